@@ -1,0 +1,1 @@
+"""One module per `cbm` subcommand; each defines register(subparsers)."""

@@ -1,0 +1,10 @@
+"""Errors of cbm. `InputError` is the user's fault (bad file, bad option): the CLI prints its message as one
+line and exits 2."""
+
+
+class CbmError(Exception):
+    """Base of cbm errors."""
+
+
+class InputError(CbmError, ValueError):
+    """Bad input; the message names the file/field and what was expected."""

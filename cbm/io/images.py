@@ -1,0 +1,120 @@
+"""Image files through OpenImageIO: lossless 16-bit PNG/TIFF for frames, float EXR for components.
+
+Writes are atomic (temporary file in the same folder, fsync, rename), so a crash never leaves a half
+image under the final name.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from cbm.errors import InputError
+
+
+def _oiio():  # imported lazily: `import cbm` must stay light
+    import OpenImageIO as oiio
+
+    return oiio
+
+
+def read_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read an image as (H, W, C) in its stored dtype (uint8, uint16 or float32)."""
+    oiio = _oiio()
+    p = str(path)
+    if not os.path.isfile(p):
+        raise InputError(f"{p}: no such image file")
+    inp = oiio.ImageInput.open(p)
+    if inp is None:
+        raise InputError(f"{p}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
+        arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
+        if arr is None:
+            raise InputError(f"{p}: truncated or corrupt image ({inp.geterror().strip()})")
+    finally:
+        inp.close()
+    arr = np.asarray(arr)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    if arr.dtype == np.float64:
+        arr = arr.astype(np.float32)
+    return arr
+
+
+def image_encoding(path: str | os.PathLike[str]) -> str:
+    """'srgb' for 8-bit JPEG/PNG that declare (or default to) sRGB, else 'linear'."""
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"{path}: not a readable image")
+    try:
+        spec = inp.spec()
+        cs = str(spec.get_string_attribute("oiio:ColorSpace", "")).lower()
+        is8 = spec.format.basetype == oiio.UINT8
+    finally:
+        inp.close()
+    if "linear" in cs:
+        return "linear"
+    return "srgb" if is8 else "linear"
+
+
+def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = True) -> None:
+    """Write (H, W[, C]) uint8/uint16/float32 atomically. The format comes from the extension."""
+    oiio = _oiio()
+    p = Path(path)
+    a = np.ascontiguousarray(img)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.dtype not in (np.uint8, np.uint16, np.float32, np.float16):
+        a = a.astype(np.float32)
+    fmt = {np.dtype(np.uint8): oiio.UINT8, np.dtype(np.uint16): oiio.UINT16,
+           np.dtype(np.float16): oiio.HALF}.get(a.dtype, oiio.FLOAT)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
+    os.close(fd)
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise InputError(f"{p}: no image writer for '{p.suffix}'")
+        spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
+        if p.suffix.lower() == ".exr":
+            spec.attribute("compression", "zip")
+        if not out.open(tmp, spec):
+            raise InputError(f"{p}: cannot write ({out.geterror().strip()})")
+        ok = out.write_image(a)
+        out.close()
+        if not ok:
+            raise InputError(f"{p}: write failed")
+        if fsync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 decoding of values in [0, 1]."""
+    x = np.asarray(x, np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 encoding; input clipped to [0, 1]."""
+    x = np.clip(np.asarray(x, np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def to_float(img: np.ndarray) -> np.ndarray:
+    """Integer images to float32 with full scale = 1.0; float images unchanged."""
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    if img.dtype == np.uint16:
+        return img.astype(np.float32) / 65535.0
+    return img.astype(np.float32, copy=False)
