@@ -1,0 +1,156 @@
+"""What every model is fitted on: light directions and the per-light images, split into components.
+
+`FitInput` is the one input type of `cbm.fit.fit` and of every registered model. Its arrays are always
+**linear** radiometric values, float32, full scale 1.0: loaders that read sRGB-encoded files (8-bit JPEG/PNG
+RTI sets) decode them with `cbm.io.images.srgb_to_linear` first and record `encoding="srgb"`, so that a
+model fits physics (the cosine law is linear in radiance) and `cbm.model.Model` can encode its renders back
+into the encoding of the inputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbm.errors import InputError
+
+ENCODINGS = ("linear", "srgb")
+
+
+@dataclass(frozen=True)
+class FitInput:
+    """Light directions and the images under each, as components.
+
+    Attributes
+    ----------
+    light_dirs : (N, 3) float
+        Unit vectors from the surface to the light (x right, y up, z to the camera).
+    direct : (N, H, W, C) float32
+        Direct component; for plain RTI input (no separation) the whole images.
+    global_ : (N, H, W, C) float32 or None
+        Global component, or None when the input was not separated.
+    valid : (N, H, W) bool or None
+        False marks a sample to treat as missing (saturated, masked); None = all valid.
+    encoding : str
+        Encoding of the *source files* ("linear" or "srgb"); the arrays here are linear either way.
+    names : tuple of str
+        Per-light source names (empty or N entries).
+    """
+
+    light_dirs: np.ndarray
+    direct: np.ndarray
+    global_: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    encoding: str = "linear"
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        l = np.asarray(self.light_dirs)
+        d = self.direct
+        if l.ndim != 2 or l.shape[1] != 3:
+            raise InputError(f"light_dirs: expected shape (N, 3), got {l.shape}")
+        if d.ndim != 4:
+            raise InputError(f"direct: expected shape (N, H, W, C), got {d.shape}")
+        if d.shape[0] != l.shape[0]:
+            raise InputError(f"direct has {d.shape[0]} images but light_dirs has {l.shape[0]} rows")
+        if not np.all(np.isfinite(l)):
+            raise InputError("light_dirs: non-finite values")
+        norms = np.linalg.norm(l, axis=1)
+        if np.any(np.abs(norms - 1.0) > 1e-3):
+            raise InputError(f"light_dirs: not unit vectors (norms {norms.min():.4f}..{norms.max():.4f})")
+        if self.global_ is not None and self.global_.shape != d.shape:
+            raise InputError(f"global_: expected shape {d.shape} like direct, got {self.global_.shape}")
+        if self.valid is not None:
+            if self.valid.shape != d.shape[:3] or self.valid.dtype != np.bool_:
+                raise InputError(f"valid: expected bool {d.shape[:3]}, "
+                                 f"got {self.valid.dtype} {self.valid.shape}")
+        if self.encoding not in ENCODINGS:
+            raise InputError(f"encoding: expected one of {ENCODINGS}, got {self.encoding!r}")
+        if self.names and len(self.names) != l.shape[0]:
+            raise InputError(f"names: expected {l.shape[0]} entries, got {len(self.names)}")
+
+    # --- shape --------------------------------------------------------------------------------------
+    @property
+    def n_lights(self) -> int:
+        return int(self.direct.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(H, W, C) of one image."""
+        n, h, w, c = self.direct.shape
+        return int(h), int(w), int(c)
+
+    @property
+    def separated(self) -> bool:
+        return self.global_ is not None
+
+    def total(self) -> np.ndarray:
+        """(N, H, W, C) full images: direct + global (the direct itself for plain RTI input)."""
+        if self.global_ is None:
+            return np.asarray(self.direct, np.float32)
+        return (np.asarray(self.direct, np.float32) + np.asarray(self.global_, np.float32)).astype(np.float32)
+
+    def valid_or_none(self) -> np.ndarray | None:
+        """The mask, or None when every sample is valid (lets models use one shared pseudo-inverse)."""
+        if self.valid is None or bool(self.valid.all()):
+            return None
+        return self.valid
+
+    # --- slicing ------------------------------------------------------------------------------------
+    def rows(self, start: int, stop: int) -> FitInput:
+        """The band of image rows [start, stop) (views, no copy)."""
+        return FitInput(
+            light_dirs=self.light_dirs,
+            direct=self.direct[:, start:stop],
+            global_=None if self.global_ is None else self.global_[:, start:stop],
+            valid=None if self.valid is None else self.valid[:, start:stop],
+            encoding=self.encoding,
+            names=self.names,
+        )
+
+    def lights(self, index: np.ndarray | slice | list[int]) -> FitInput:
+        """A subset of the lights (e.g. to hold some out for evaluation)."""
+        idx = np.arange(self.n_lights)[index]
+        return FitInput(
+            light_dirs=np.asarray(self.light_dirs)[idx],
+            direct=self.direct[idx],
+            global_=None if self.global_ is None else self.global_[idx],
+            valid=None if self.valid is None else self.valid[idx],
+            encoding=self.encoding,
+            names=tuple(self.names[i] for i in idx) if self.names else (),
+        )
+
+    def with_components(self, direct: np.ndarray, global_: np.ndarray | None) -> FitInput:
+        """Same lights, mask and encoding; other images (e.g. the summed image as plain RTI input)."""
+        return FitInput(self.light_dirs, direct, global_, self.valid, self.encoding, self.names)
+
+
+def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarray | None = None,
+                   valid: np.ndarray | None = None, encoding: str = "linear",
+                   names: tuple[str, ...] | list[str] = ()) -> FitInput:
+    """Build a FitInput from loose arrays: normalizes light vectors, casts to float32, replaces non-finite
+    pixels by 0 and marks them invalid (so no model ever sees NaN/inf)."""
+    l = np.asarray(light_dirs, np.float64)
+    if l.ndim != 2 or l.shape[1] != 3:
+        raise InputError(f"light_dirs: expected shape (N, 3), got {l.shape}")
+    n = np.linalg.norm(l, axis=1, keepdims=True)
+    if np.any(~np.isfinite(n)) or np.any(n < 1e-9):
+        raise InputError("light_dirs: zero-length or non-finite vector")
+    l = l / n
+    d = np.asarray(direct, np.float32)
+    if d.ndim == 3:
+        d = d[..., None]
+    g = None if global_ is None else np.asarray(global_, np.float32)
+    if g is not None and g.ndim == 3:
+        g = g[..., None]
+    bad = np.asarray(~np.isfinite(d).all(axis=-1))
+    if g is not None and g.shape == d.shape:
+        bad |= np.asarray(~np.isfinite(g).all(axis=-1))
+    v = None if valid is None else np.asarray(valid, bool)
+    if bad.any():
+        d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+        if g is not None:
+            g = np.where(np.isfinite(g), g, 0.0).astype(np.float32)
+        v = ~bad if v is None else (v & ~bad)
+    return FitInput(l, d, g, v, encoding, tuple(names))

@@ -1,0 +1,96 @@
+"""Fitting entry point: `fit(inp, kind, **opts)` for any registered model, tiled so that working memory is
+bounded by the tile, not the image.
+
+Which images a single-stack baseline (PTM, HSH, RBF) sees when the input was separated is a choice
+(``components``):
+
+- ``"total"`` (default): the full image direct + global, which is what PTM/HSH users fit and what their
+  files store; the fair baseline to compare CBM against.
+- ``"separate"``: the baseline fitted to the direct and the global component apart and summed at render
+  (a :class:`SumModel`); isolates what the component split alone buys.
+
+Models registered with ``input="components"`` (CBM) always get the FitInput as is.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cbm import models as registry
+from cbm.data import FitInput
+from cbm.errors import InputError
+from cbm.models import FittedModel, merge_diagnostics
+from cbm.models.composite import SumModel
+
+DEFAULT_TILE_PIXELS = 1 << 16
+
+
+def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int = DEFAULT_TILE_PIXELS,
+        **opts: Any) -> FittedModel:
+    """Fit model ``kind`` to ``inp``.
+
+    Parameters
+    ----------
+    inp : FitInput
+    kind : str
+        A registered model name (``cbm.models.names()``).
+    components : "total" | "separate"
+        For single-stack baselines on separated input: fit direct+global, or each component apart.
+    tile_pixels : int
+        Pixels per tile (bands of whole rows); bounds memory.
+    **opts
+        Passed to the model's fit function.
+    """
+    spec = registry.get(kind)
+    if components not in ("total", "separate"):
+        raise InputError(f"components: expected 'total' or 'separate', got {components!r}")
+    if spec.input == "image" and inp.global_ is not None:
+        if components == "separate":
+            d = fit(inp.with_components(inp.direct, None), kind, tile_pixels=tile_pixels, **opts)
+            g = fit(inp.with_components(inp.global_, None), kind, tile_pixels=tile_pixels, **opts)
+            return SumModel({"direct": d, "global": g})
+        inp = inp.with_components(inp.total(), None)
+    if spec.prepare is not None:
+        opts = dict(spec.prepare(inp, **opts))
+    h, w, _ = inp.shape
+    rows = max(1, int(tile_pixels) // max(w, 1))
+    if not spec.tileable or rows >= h:
+        return spec.fit(inp, **opts)
+    halo = spec.halo
+    tiles: list[FittedModel] = []
+    crops: list[tuple[int, int]] = []
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
+        tiles.append(spec.fit(inp.rows(a0, a1), **opts))
+        crops.append((r0 - a0, r0 - a0 + (r1 - r0)))
+    return stitch(tiles, crops, (h, w))
+
+
+def stitch(tiles: list[FittedModel], crops: list[tuple[int, int]], hw: tuple[int, int]) -> FittedModel:
+    """Join row-band models into one through the kind's load function.
+
+    Per-pixel arrays (leading dims = the tile's rows and W) are cropped to ``crops`` and concatenated;
+    arrays named in ``meta()["shared_arrays"]`` are taken from the first tile; diagnostics are merged.
+    """
+    metas = [t.meta() for t in tiles]
+    shared = set(metas[0].get("shared_arrays", []))
+    first = tiles[0].arrays()
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in first if k not in shared}
+    weights: list[int] = []
+    for t, (c0, c1) in zip(tiles, crops, strict=True):
+        arrs = t.arrays()
+        for k in parts:
+            a = np.asarray(arrs[k])
+            if a.ndim < 2 or a.shape[1] != hw[1]:
+                raise ValueError(f"stitch: array {k!r} of {metas[0]['kind']} is not per-pixel (shape "
+                                 f"{a.shape}); name it in meta()['shared_arrays']")
+            parts[k].append(a[c0:c1])
+        weights.append((c1 - c0) * hw[1])
+    arrays = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
+    arrays.update({k: first[k] for k in shared if k in first})
+    meta = dict(metas[0])
+    meta["diagnostics"] = merge_diagnostics([m.get("diagnostics", {}) for m in metas], weights)
+    return registry.load(meta, arrays)

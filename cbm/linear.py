@@ -1,0 +1,143 @@
+"""Per-pixel linear least squares in a basis of light-direction functions, with fallbacks.
+
+Every linear per-pixel model (PTM, HSH, the paper's bilinear direct term, its biquadratic and
+paraboloid global models, the biquadratic shadow classifier) solves, for each pixel p,
+``values[:, p] ~ design @ coef[p]``. When every pixel sees every light, all pixels share the design
+matrix, so one pseudo-inverse fits the whole image in a single matrix product. When samples are masked
+per pixel, weighted normal equations are built and solved in a batch (``einsum`` + ``np.linalg.solve``),
+never in a Python loop over pixels.
+
+Degenerate designs (all lights at one elevation, fewer lights than terms, a pixel with few valid samples) are
+detected by the condition number of the column-scaled design and handled by falling back, level by level, to
+a smaller basis given as a matrix ``T`` (K, K_j): the reduced design is ``design @ T`` and its coefficients
+map back to the full layout as ``T @ c``, so rendering never changes. A pixel without any valid sample gets
+zeros and the level ``len(fallbacks) + 1``. The level is returned per pixel: a mask plus a reason code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+DEFAULT_RCOND = 1e-3  # reciprocal condition (column-scaled) below which a basis is not identifiable
+
+
+def _scaled_rcond(b: np.ndarray) -> float:
+    """Reciprocal condition number of the design after scaling its columns to unit norm."""
+    norms = np.linalg.norm(b, axis=0)
+    if b.shape[0] < b.shape[1] or np.any(norms < 1e-12):
+        return 0.0
+    s = np.linalg.svd(b / norms, compute_uv=False)
+    return float(s[-1] / s[0])
+
+
+def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None = None,
+                fallbacks: Sequence[np.ndarray] = (), rcond: float = DEFAULT_RCOND,
+                ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares coefficients of every pixel, falling back to smaller bases where unidentifiable.
+
+    Parameters
+    ----------
+    design : (N, K)
+        Basis functions evaluated at the N fit lights.
+    values : (N, P, C)
+        Observations (P pixels, C channels).
+    valid : (N, P) bool or None
+        False = sample missing; None = all valid.
+    fallbacks : sequence of (K, K_j) arrays
+        Reduced bases tried in order when the full one is not identifiable.
+    rcond : float
+        Minimum reciprocal condition number of the column-scaled design.
+    ridge : float
+        Optional Tikhonov weight, relative to the mean diagonal of the normal matrix.
+
+    Returns
+    -------
+    coef : (P, K, C) float32
+    level : (P,) uint8, 0 = full basis, j = ``fallbacks[j-1]``, len(fallbacks)+1 = no valid sample (zeros).
+    """
+    y = np.asarray(design, np.float64)
+    n, k = y.shape
+    vals = np.asarray(values, np.float32)
+    if vals.ndim != 3 or vals.shape[0] != n:
+        raise ValueError(f"values: expected ({n}, P, C), got {vals.shape}")
+    _, p, c = vals.shape
+    levels = [np.eye(k)] + [np.asarray(t, np.float64) for t in fallbacks]
+    coef = np.zeros((p, k, c), np.float32)
+    level = np.full(p, len(levels), np.uint8)
+    if p == 0:
+        return coef, level
+    vals = np.where(np.isfinite(vals), vals, 0.0).astype(np.float32, copy=False)
+
+    if valid is None:
+        todo = np.zeros(p, bool)
+        shared = np.ones(p, bool)
+    else:
+        vmask = np.asarray(valid, bool)
+        shared = np.asarray(vmask.all(axis=0))
+        todo = ~shared
+    if shared.any():
+        for j, t in enumerate(levels):
+            b = y @ t
+            if _scaled_rcond(b) < rcond:
+                continue
+            if ridge > 0:
+                a = b.T @ b
+                a += ridge * np.trace(a) / a.shape[0] * np.eye(a.shape[0])
+                pinv = np.linalg.solve(a, b.T)
+            else:
+                pinv = np.linalg.pinv(b)
+            m = (t @ pinv).astype(np.float32)  # (K, N): full-layout coefficients from the data at once
+            sel = np.flatnonzero(shared)
+            if sel.size == p:
+                coef[:] = np.einsum("kn,npc->pkc", m, vals, optimize=True)
+            else:
+                coef[sel] = np.einsum("kn,npc->pkc", m, vals[:, sel], optimize=True)
+            level[sel] = j
+            break
+        else:  # no level identifiable with all samples: per-pixel path (it ends at the zero level)
+            todo |= shared
+    if todo.any():
+        w_all = np.ones((n, p), bool) if valid is None else np.asarray(valid, bool)
+        _solve_weighted(y, vals, w_all, levels, rcond, ridge, np.flatnonzero(todo), coef, level)
+    return coef, level
+
+
+def _solve_weighted(y: np.ndarray, vals: np.ndarray, w_all: np.ndarray, levels: list[np.ndarray],
+                    rcond: float, ridge: float, idx: np.ndarray, coef: np.ndarray, level: np.ndarray) -> None:
+    """Batched normal equations for the pixels ``idx``, trying each level on the pixels still unsolved."""
+    for j, t in enumerate(levels):
+        if idx.size == 0:
+            return
+        b = y @ t  # (N, Kj)
+        kj = b.shape[1]
+        w = w_all[:, idx].astype(np.float64)  # (N, P')
+        a = np.einsum("nk,np,nl->pkl", b, w, b, optimize=True)
+        d = np.einsum("pkk->pk", a)
+        ok = (w.sum(axis=0) >= kj) & np.all(d > 1e-12, axis=1)
+        if ok.any():
+            ds = np.sqrt(np.where(d > 1e-12, d, 1.0))
+            a_s = a / (ds[:, :, None] * ds[:, None, :])
+            ev = np.linalg.eigvalsh(a_s[ok])
+            # eigenvalues of the normal matrix are squared singular values of the design
+            good = ev[:, 0] > (rcond**2) * np.maximum(ev[:, -1], 1e-300)
+            ok_idx = np.flatnonzero(ok)
+            ok[ok_idx[~good]] = False
+        if not ok.any():
+            continue
+        sel = idx[ok]
+        a_ok = a[ok]
+        if ridge > 0:
+            a_ok = a_ok + ridge * (np.trace(a_ok, axis1=1, axis2=2) / kj)[:, None, None] * np.eye(kj)
+        rhs = np.einsum("nk,np,npc->pkc", b, w[:, ok], vals[:, sel].astype(np.float64), optimize=True)
+        cj = np.linalg.solve(a_ok, rhs)  # (P'', Kj, C)
+        coef[sel] = np.einsum("kj,pjc->pkc", t, cj).astype(np.float32)
+        level[sel] = j
+        idx = idx[~ok]
+
+
+def level_counts(level: np.ndarray, labels: Sequence[str]) -> dict[str, int]:
+    """{label: pixel count} for a level map; labels[j] names level j, the last one is 'no_data'."""
+    counts = np.bincount(np.asarray(level).ravel(), minlength=len(labels))
+    return {lab: int(counts[i]) for i, lab in enumerate(labels) if counts[i]}

@@ -1,0 +1,141 @@
+"""Polynomial Texture Maps (Malzbender, Gelb, Wolters 2001): per pixel
+``L(u, v) = a0 u^2 + a1 v^2 + a2 u v + a3 u + a4 v + a5`` with (u, v) = (lx, ly).
+
+- ``ptm`` (RGB PTM): one coefficient set per channel, 6 C numbers per pixel.
+- ``ptm-lrgb`` (LRGB PTM): one luminance polynomial and a per-pixel colour, output = L(u, v) * rgb;
+  6 + C numbers per pixel. Luminance is Rec. 709 Y of linear RGB; rgb is the least-squares colour scale
+  ``sum_n L_n RGB_n / sum_n L_n^2`` over valid samples, so Y(rgb) is about 1.
+
+Degenerate light sets fall back (``cbm.linear``): a ring at one elevation makes u^2 + v^2 constant, so
+u^2, v^2 and 1 are collinear; the fallback keeps the azimuthal terms (u^2 - v^2, uv, u, v, 1), then the
+linear (u, v, 1), then the constant. The level per pixel is stored (``level``) and counted in diagnostics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cbm.data import FitInput
+from cbm.linear import DEFAULT_RCOND, level_counts, solve_basis
+from cbm.models import apply_intensities, check_light_dirs, register
+
+TERMS = ("u2", "v2", "uv", "u", "v", "1")
+LEVELS = ("full", "azimuthal", "linear", "constant", "no_data")
+REC709 = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def ptm_basis(light_dirs: np.ndarray) -> np.ndarray:
+    """(N, 3) light directions -> (N, 6) PTM design [u^2, v^2, uv, u, v, 1] (float64)."""
+    l = np.asarray(light_dirs, np.float64)
+    u, v = l[:, 0], l[:, 1]
+    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=1)
+
+
+def ptm_fallbacks() -> list[np.ndarray]:
+    """Reduced bases (6, K_j) in the PTM coefficient layout, tried in order."""
+    azim = np.zeros((6, 5))
+    azim[0, 0], azim[1, 0] = 0.5, -0.5  # (u^2 - v^2)/2: the part of u^2, v^2 a ring still sees
+    azim[2:, 1:] = np.eye(4)
+    lin = np.zeros((6, 3))
+    lin[3:, :] = np.eye(3)
+    const = np.zeros((6, 1))
+    const[5, 0] = 1.0
+    return [azim, lin, const]
+
+
+def luminance(img: np.ndarray) -> np.ndarray:
+    """(..., C) -> (...) Rec. 709 luminance of linear RGB (C = 3), the channel itself for C = 1, else mean."""
+    c = img.shape[-1]
+    if c == 3:
+        return np.asarray(img, np.float32) @ REC709
+    return np.asarray(img, np.float32).mean(axis=-1)
+
+
+def _solve(inp: FitInput, values: np.ndarray, rcond: float, ridge: float) -> tuple[np.ndarray, np.ndarray]:
+    """values (N, H, W, C) -> coef (H, W, 6, C), level (H, W)."""
+    n, h, w, c = values.shape
+    valid = inp.valid_or_none()
+    coef, level = solve_basis(ptm_basis(inp.light_dirs), values.reshape(n, h * w, c),
+                              None if valid is None else valid.reshape(n, h * w),
+                              ptm_fallbacks(), rcond=rcond, ridge=ridge)
+    return coef.reshape(h, w, 6, c), level.reshape(h, w)
+
+
+@dataclass(frozen=True, eq=False)
+class PtmModel:
+    """RGB (``rgb is None``) or LRGB PTM.
+
+    coef: (H, W, 6, C) for RGB, (H, W, 6, 1) luminance for LRGB; rgb: (H, W, C) or None; level: (H, W) uint8.
+    """
+
+    coef: np.ndarray
+    level: np.ndarray
+    rgb: np.ndarray | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:  # type: ignore[override]
+        return "ptm" if self.rgb is None else "ptm-lrgb"
+
+    def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
+               combine: bool = False) -> np.ndarray:
+        b = ptm_basis(check_light_dirs(light_dirs)).astype(np.float32)
+        out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
+        if self.rgb is not None:
+            out = out * self.rgb[None]
+        return apply_intensities(out, intensities, combine)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a = {"coef": self.coef, "level": self.level}
+        if self.rgb is not None:
+            a["rgb"] = self.rgb
+        return a
+
+    def meta(self) -> dict[str, Any]:
+        c = int(self.coef.shape[-1]) if self.rgb is None else int(self.rgb.shape[-1])
+        return {
+            "kind": self.kind,
+            "params": {"terms": list(TERMS), "levels": list(LEVELS), **self.params},
+            "diagnostics": dict(self.diagnostics),
+            "components": ["image"],
+            "n_coefficients": 6 * c if self.rgb is None else 6 + c,
+            "shared_arrays": [],
+        }
+
+
+def _diag(level: np.ndarray) -> dict[str, Any]:
+    return {"fallback_pixels": level_counts(level, LEVELS)}
+
+
+def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0) -> PtmModel:
+    """RGB PTM of the images ``inp.total()``, one coefficient set per channel."""
+    coef, level = _solve(inp, inp.total(), rcond, ridge)
+    return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge}, _diag(level))
+
+
+def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0) -> PtmModel:
+    """LRGB PTM: a luminance polynomial times a per-pixel colour."""
+    img = inp.total()
+    lum = luminance(img)  # (N, H, W)
+    coef, level = _solve(inp, lum[..., None], rcond, ridge)
+    wts = np.ones(lum.shape, np.float32) if inp.valid is None else inp.valid.astype(np.float32)
+    num = np.einsum("nhw,nhwc->hwc", wts * lum, img)
+    den = np.einsum("nhw,nhw->hw", wts * lum, lum)
+    ok = den > 1e-12
+    rgb = np.where(ok[..., None], num / np.where(ok, den, 1.0)[..., None], 1.0).astype(np.float32)
+    diag = _diag(level)
+    diag["dark_pixels"] = int((~ok).sum())  # no luminance anywhere: colour set to white
+    return PtmModel(coef, level, rgb, {"rcond": rcond, "ridge": ridge, "luminance": "rec709"}, diag)
+
+
+def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> PtmModel:
+    params = {k: v for k, v in meta.get("params", {}).items() if k not in ("terms", "levels")}
+    return PtmModel(arrays["coef"], arrays["level"], arrays.get("rgb"), params, meta.get("diagnostics", {}))
+
+
+register("ptm", fit_ptm, _load, description="PTM RGB (Malzbender 2001), 6 coefficients per channel")
+register("ptm-lrgb", fit_ptm_lrgb, _load, description="PTM LRGB: luminance biquadratic x per-pixel colour")
