@@ -84,7 +84,7 @@ class PatternConfig(BaseModel):
 
     def patterns(self) -> list[Pattern]:
         s, st = self.square, self.step_px
-        out = []
+        out: list[Pattern] = []
         for dy in range(0, 2 * s, st):
             for dx in range(0, s, st):
                 out.append(Pattern(f"checker_{len(out):02d}", "checker", s, dx, dy))

@@ -1,0 +1,92 @@
+"""A capture plan is plain data: what to do, in order, listable and dry-runnable. The sequencer does it;
+the session store keeps it.
+
+Per position: move, settle, then for each frame (full white, full black, the K shifted checkerboards):
+show the pattern, flush stale frames, capture (optionally the mean of n exposures). An optional ambient
+frame (projector off) opens the session.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from rig.patterns import BLACK, OFF, WHITE, Pattern, PatternConfig
+from rig.positions import ResolvedPosition
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """One frame of the session: its index in capture order, position (None for the ambient frame),
+    pattern, and file name relative to the session folder."""
+
+    index: int
+    position: ResolvedPosition | None
+    pattern: Pattern
+
+    @property
+    def file(self) -> str:
+        where = self.position.name if self.position is not None else "ambient"
+        return f"frames/{where}/{self.pattern.id}.png"
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (self.position.name if self.position is not None else "", self.pattern.id)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One action of the plan, for listing and for the sequencer."""
+
+    kind: Literal["move", "settle", "show", "flush", "capture"]
+    args: dict[str, Any] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        a = " ".join(f"{k}={v}" for k, v in self.args.items())
+        return f"{self.kind:8s} {a}"
+
+
+@dataclass(frozen=True)
+class Plan:
+    positions: tuple[ResolvedPosition, ...]
+    patterns: PatternConfig
+    flush: int = 0
+    average: int = 1
+    ambient: bool = True
+
+    def position_patterns(self) -> list[Pattern]:
+        return [WHITE, BLACK, *self.patterns.patterns()]
+
+    def frames(self) -> list[FrameSpec]:
+        out: list[FrameSpec] = []
+        if self.ambient:
+            out.append(FrameSpec(0, None, OFF))
+        for pos in self.positions:
+            for pat in self.position_patterns():
+                out.append(FrameSpec(len(out), pos, pat))
+        return out
+
+    def frames_of(self, position_name: str) -> list[FrameSpec]:
+        return [f for f in self.frames() if f.position is not None and f.position.name == position_name]
+
+    def steps(self, start: int = 0) -> Iterator[tuple[Step, FrameSpec | None]]:
+        """The plan's actions from frame `start` on (a resume starts mid-plan, at a move)."""
+        current: str | None = None
+        for f in self.frames()[start:]:
+            name = f.position.name if f.position is not None else None
+            if f.position is not None and name != current:
+                p = f.position
+                yield Step("move", {"position": p.name, "azimuth": p.azimuth, "elevation": p.elevation}), None
+                yield Step("settle", {"seconds": p.settle_s}), None
+            current = name
+            yield Step("show", {"pattern": f.pattern.id}), f
+            if self.flush:
+                yield Step("flush", {"frames": self.flush}), f
+            yield Step("capture", {"frame": f.index, "file": f.file, "average": self.average}), f
+
+    def describe(self) -> dict[str, Any]:
+        return {"flush": self.flush, "average": self.average, "ambient": self.ambient,
+                "square": self.patterns.square, "step": self.patterns.step_px,
+                "patterns": [p.id for p in self.position_patterns()],
+                "frames": len(self.frames())}

@@ -1,0 +1,182 @@
+"""Light positions on the hemisphere: the positions file, its validation, and a generator of well-spread sets.
+
+File format (YAML)::
+
+    settle_s: 0.5                  # default settle time after each move (seconds)
+    positions:
+      - {name: p00, azimuth: 0.0, elevation: 15.0}    # degrees
+      - {name: p01, direction: [0.3, 0.2, 0.93]}      # or a (not necessarily unit) direction
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from rig.errors import ConfigError
+from rig.yamlconf import format_validation_error, parse_yaml_with_lines
+
+MIN_POSITIONS = 6  # PTM, the smallest model, has 6 coefficients per pixel
+
+
+class Position(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = None
+    azimuth: float | None = Field(None, description="degrees, counter-clockwise from the image's +x axis")
+    elevation: float | None = Field(None, description="degrees above the sample plane, in (0, 90]")
+    direction: tuple[float, float, float] | None = None
+    settle_s: float | None = Field(None, ge=0, le=600)
+
+    @field_validator("azimuth")
+    @classmethod
+    def _az(cls, v: float | None) -> float | None:
+        if v is not None and not math.isfinite(v):
+            raise ValueError("expected a finite azimuth in degrees")
+        return v
+
+    @field_validator("elevation")
+    @classmethod
+    def _el(cls, v: float | None) -> float | None:
+        if v is not None and not (0 < v <= 90):
+            raise ValueError("expected 0 < elevation <= 90 degrees")
+        return v
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Position:
+        angles = self.azimuth is not None or self.elevation is not None
+        if self.direction is not None:
+            if angles:
+                raise ValueError("expected either azimuth/elevation or direction, not both")
+            x, y, z = self.direction
+            n = math.sqrt(x * x + y * y + z * z)
+            if not math.isfinite(n) or n == 0:
+                raise ValueError("expected a non-zero finite direction")
+            el = math.degrees(math.asin(max(-1.0, min(1.0, z / n))))
+            if not (0 < el <= 90):
+                raise ValueError("expected a direction above the sample plane (z > 0)")
+        elif self.azimuth is None or self.elevation is None:
+            raise ValueError("expected both azimuth and elevation (or a direction)")
+        return self
+
+    def az_el(self) -> tuple[float, float]:
+        if self.direction is not None:
+            x, y, z = self.direction
+            n = math.sqrt(x * x + y * y + z * z)
+            return math.degrees(math.atan2(y, x)) % 360.0, math.degrees(math.asin(z / n))
+        assert self.azimuth is not None and self.elevation is not None
+        return self.azimuth % 360.0, self.elevation
+
+
+class PositionsFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    settle_s: float = Field(0.5, ge=0, le=600)
+    positions: list[Position]
+
+
+class ResolvedPosition(BaseModel):
+    """A position as the plan uses it: a name, angles, the unit light direction and the settle time."""
+
+    model_config = ConfigDict(frozen=True)
+
+    index: int
+    name: str
+    azimuth: float
+    elevation: float
+    settle_s: float
+
+    @property
+    def light_dir(self) -> np.ndarray:
+        az, el = math.radians(self.azimuth), math.radians(self.elevation)
+        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def find_positions_file(path: str | Path) -> Path:
+    """`path` if it exists; else, for a bare file name, the copy shipped with the package."""
+    p = Path(path)
+    if p.exists():
+        return p
+    if p.parent == Path("."):
+        shipped = resources.files("rig") / "data" / p.name
+        if shipped.is_file():
+            return Path(str(shipped))
+    raise ConfigError(f"{p}: no such positions file (and no built-in file of that name)")
+
+
+def load_positions(path: str | Path) -> list[ResolvedPosition]:
+    p = find_positions_file(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read: {exc}") from None
+    return parse_positions(text, str(p))
+
+
+def parse_positions(text: str, name: str = "<positions>") -> list[ResolvedPosition]:
+    data, lines = parse_yaml_with_lines(text, name)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}:1: <top>: expected a mapping with a 'positions' list, got "
+                          f"{type(data).__name__ if data is not None else 'an empty file'}")
+    try:
+        pf = PositionsFile.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, data, lines, name)) from None
+    out: list[ResolvedPosition] = []
+    seen: dict[str, int] = {}
+    dirs: list[np.ndarray] = []
+    for i, pos in enumerate(pf.positions):
+        line = lines.get(("positions", i), 1)
+        az, el = pos.az_el()
+        nm = pos.name or f"p{i:02d}"
+        if not nm.replace("_", "").replace("-", "").replace(".", "").isalnum() or not nm.isascii():
+            raise ConfigError(f"{name}:{line}: positions[{i}].name: expected letters, digits, '-', '_' or "
+                              f"'.', got {nm!r}")
+        if nm in seen:
+            raise ConfigError(f"{name}:{line}: positions[{i}].name: duplicate of "
+                              f"positions[{seen[nm]}] ({nm!r})")
+        seen[nm] = i
+        rp = ResolvedPosition(index=i, name=nm, azimuth=az, elevation=el,
+                              settle_s=pos.settle_s if pos.settle_s is not None else pf.settle_s)
+        d = rp.light_dir
+        for j, dj in enumerate(dirs):
+            if float(np.degrees(np.arccos(np.clip(d @ dj, -1, 1)))) < 0.05:
+                raise ConfigError(f"{name}:{line}: positions[{i}]: duplicate position (same direction as "
+                                  f"positions[{j}])")
+        dirs.append(d)
+        out.append(rp)
+    if len(out) < MIN_POSITIONS:
+        raise ConfigError(f"{name}:{lines.get(('positions',), 1)}: positions: expected at least "
+                          f"{MIN_POSITIONS} positions (the smallest model has {MIN_POSITIONS} coefficients), "
+                          f"got {len(out)}")
+    return out
+
+
+def hemisphere(count: int, min_elevation: float = 15.0, max_elevation: float = 80.0,
+               offset: float = 0.0) -> list[tuple[float, float]]:
+    """`count` (azimuth, elevation) pairs spread evenly over the band of the hemisphere between the two
+    elevations: a Fibonacci spiral, equal-area in z = sin(elevation), the golden angle between successive
+    azimuths, so every light has its own elevation (no single ring) and neighbours differ in azimuth."""
+    if count < 1:
+        raise ValueError("count must be positive")
+    if not (0 < min_elevation <= max_elevation <= 90):
+        raise ValueError("need 0 < min_elevation <= max_elevation <= 90")
+    z0, z1 = math.sin(math.radians(min_elevation)), math.sin(math.radians(max_elevation))
+    golden = 180.0 * (3.0 - math.sqrt(5.0))
+    out = []
+    for i in range(count):
+        z = z0 + (z1 - z0) * (i + 0.5) / count
+        out.append((round((offset + i * golden) % 360.0, 3), round(math.degrees(math.asin(z)), 3)))
+    return out
+
+
+def positions_yaml(pairs: list[tuple[float, float]], settle_s: float = 0.5, prefix: str = "p") -> str:
+    doc = {"settle_s": settle_s,
+           "positions": [{"name": f"{prefix}{i:02d}", "azimuth": az, "elevation": el}
+                         for i, (az, el) in enumerate(pairs)]}
+    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
