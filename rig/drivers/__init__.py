@@ -1,0 +1,48 @@
+"""Real device drivers (GRBL arm, V4L2 camera, framebuffer projector), the GRBL emulator, and the
+factories `rig.config.build_rig` uses to turn config sections into devices."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.config import ArmConfig, CameraConfig, ProjectorConfig
+    from rig.devices import Arm, Camera, Projector
+
+
+def make_arm(cfg: ArmConfig) -> Arm:
+    if cfg.driver == "grbl":
+        from rig.drivers.grbl import GrblArm, open_transport
+
+        return GrblArm(open_transport(cfg.port, cfg.baudrate), cfg)
+    from rig.sim.devices import SimArm
+
+    return SimArm(
+        speed_deg_s=cfg.speed_deg_s,
+        park_position=(cfg.park.azimuth, cfg.park.elevation),
+        elevation_limits=(cfg.elevation.min_deg, cfg.elevation.max_deg),
+    )
+
+
+def make_projector(cfg: ProjectorConfig) -> Projector:
+    if cfg.driver == "framebuffer":
+        from rig.drivers.framebuffer import FramebufferProjector
+
+        return FramebufferProjector(cfg)
+    from rig.sim.devices import SimProjector
+
+    return SimProjector()
+
+
+def make_camera(cfg: CameraConfig, *, arm: Arm, projector: Projector) -> Camera:
+    if cfg.driver == "v4l2":
+        from rig.drivers.v4l2 import V4l2Camera
+
+        return V4l2Camera(cfg)
+    from rig.sim.capture import SimOptics
+    from rig.sim.devices import SimCamera
+    from rig.sim.scene import make_scene
+
+    scene = make_scene(cfg.scene, size=cfg.size, seed=cfg.seed)
+    # SimCamera renders whatever arm/projector it is given: a real arm's reported position works too
+    return SimCamera(scene, arm, projector, optics=SimOptics(noise=cfg.noise), seed=cfg.seed)  # type: ignore[arg-type]
