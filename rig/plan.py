@@ -24,11 +24,12 @@ class FrameSpec:
     index: int
     position: ResolvedPosition | None
     pattern: Pattern
+    ext: str = "tif"
 
     @property
     def file(self) -> str:
         where = self.position.name if self.position is not None else "ambient"
-        return f"frames/{where}/{self.pattern.id}.png"
+        return f"frames/{where}/{self.pattern.id}.{self.ext}"
 
     @property
     def key(self) -> tuple[str, str]:
@@ -54,6 +55,7 @@ class Plan:
     flush: int = 0
     average: int = 1
     ambient: bool = True
+    frame_format: Literal["tif", "png"] = "tif"  # lossless 16-bit; uncompressed TIFF writes ~25x faster
 
     def position_patterns(self) -> list[Pattern]:
         return [WHITE, BLACK, *self.patterns.patterns()]
@@ -61,10 +63,10 @@ class Plan:
     def frames(self) -> list[FrameSpec]:
         out: list[FrameSpec] = []
         if self.ambient:
-            out.append(FrameSpec(0, None, OFF))
+            out.append(FrameSpec(0, None, OFF, self.frame_format))
         for pos in self.positions:
             for pat in self.position_patterns():
-                out.append(FrameSpec(len(out), pos, pat))
+                out.append(FrameSpec(len(out), pos, pat, self.frame_format))
         return out
 
     def frames_of(self, position_name: str) -> list[FrameSpec]:
@@ -87,6 +89,7 @@ class Plan:
 
     def describe(self) -> dict[str, Any]:
         return {"flush": self.flush, "average": self.average, "ambient": self.ambient,
+                "frame_format": self.frame_format,
                 "square": self.patterns.square, "step": self.patterns.step_px,
                 "patterns": [p.id for p in self.position_patterns()],
                 "frames": len(self.frames())}

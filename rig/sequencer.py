@@ -115,7 +115,10 @@ class Sequencer:
                         w.write_frame(spec, img)
                         last = time.monotonic()
                         bar(spec)
-                        if spec.position is not None:
+                        if spec.position is None:
+                            if self.on_position_done is not None:
+                                self.on_position_done("", {spec.pattern.id: img})
+                        else:
                             pending[spec.pattern.id] = img
                             if spec is self._last_of_position(frames, spec):
                                 if self.on_position_done is not None:
@@ -127,7 +130,7 @@ class Sequencer:
             self._stop_safely()
             w.set_status("incomplete")
             raise
-        except CaptureAborted:
+        except Exception:
             self._stop_safely()
             w.set_status("incomplete")
             raise

@@ -3,7 +3,7 @@
     SESSION/
       manifest.json    schema, software, rig snapshot, positions, patterns, plan, simulation; status
       journal.jsonl    append-only, one line per frame: index, position, pattern, file, sha256, bytes
-      frames/<position>/<pattern>.png   lossless 16-bit PNG (ambient frame: frames/ambient/off.png)
+      frames/<position>/<pattern>.tif   lossless 16-bit TIFF or PNG (ambient frame: frames/ambient/off.tif)
 
 Every frame file and the manifest are written atomically (temporary file, fsync, rename); a journal line is
 appended and fsynced only after its frame is in place. After a crash at any instant, `open_for_resume`
@@ -93,7 +93,11 @@ def plan_from_manifest(m: dict[str, Any], where: str) -> Plan:
                                      settle_s=p["settle_s"]) for i, p in enumerate(m["positions"]))
         pc = PatternConfig(square=m["patterns"]["square"], step=m["patterns"]["step"])
         pl = m["plan"]
-        return Plan(pos, pc, flush=int(pl["flush"]), average=int(pl["average"]), ambient=bool(pl["ambient"]))
+        fmt = pl.get("frame_format", "tif")
+        if fmt not in ("tif", "png"):
+            raise ValueError(f"plan.frame_format: expected 'tif' or 'png', got {fmt!r}")
+        return Plan(pos, pc, flush=int(pl["flush"]), average=int(pl["average"]), ambient=bool(pl["ambient"]),
+                    frame_format=fmt)
     except (KeyError, TypeError, ValueError) as exc:
         raise SessionError(f"{where}: manifest does not describe a plan ({exc})") from None
 
@@ -170,7 +174,7 @@ class SessionWriter:
             raise SessionError(f"{self.root}: frame {spec.index} written out of order (expected {self.done})")
         _crash_point("before-frame", spec.index)
         path = self.root / spec.file
-        write_image(path, img)
+        write_image(path, img, compression="none" if path.suffix == ".tif" else None)
         _crash_point("after-frame", spec.index)
         entry = {"i": spec.index, "position": spec.key[0], "pattern": spec.key[1], "file": spec.file,
                  "sha256": sha256_file(path), "bytes": path.stat().st_size,

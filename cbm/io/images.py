@@ -63,8 +63,13 @@ def image_encoding(path: str | os.PathLike[str]) -> str:
     return "srgb" if is8 else "linear"
 
 
-def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = True) -> None:
-    """Write (H, W[, C]) uint8/uint16/float32 atomically. The format comes from the extension."""
+def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = True,
+                compression: str | None = None) -> None:
+    """Write (H, W[, C]) uint8/uint16/float32 atomically. The format comes from the extension.
+
+    compression: e.g. "none" (TIFF: fastest), "zip", "lzw"; None = the format's default (EXR: zip).
+    Files carry no timestamp, so the same pixels always give the same bytes.
+    """
     oiio = _oiio()
     p = Path(path)
     a = np.ascontiguousarray(img)
@@ -82,8 +87,12 @@ def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = 
         if out is None:
             raise InputError(f"{p}: no image writer for '{p.suffix}'")
         spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
-        if p.suffix.lower() == ".exr":
+        if compression is not None:
+            spec.attribute("compression", compression)
+        elif p.suffix.lower() == ".exr":
             spec.attribute("compression", "zip")
+        spec.attribute("DateTime", "")
+        spec.attribute("Software", "cbm-rig")
         if not out.open(tmp, spec):
             raise InputError(f"{p}: cannot write ({out.geterror().strip()})")
         ok = out.write_image(a)

@@ -123,14 +123,14 @@ def frame_seed(seed: int, l: np.ndarray, pattern_id: str, repeat: int) -> np.ran
 
 def expose(signal: np.ndarray, optics: SimOptics, rng: np.random.Generator | None) -> np.ndarray:
     """Camera: noise, quantization and clipping. Returns uint16 with full scale 65535."""
-    x = signal.astype(np.float64) * optics.gain
+    x = signal.astype(np.float32) * np.float32(optics.gain)
     if optics.noise and rng is not None:
-        electrons = np.clip(x, 0, None) * optics.full_well
-        sigma = np.sqrt(electrons + optics.read_noise**2) / optics.full_well
-        x = x + rng.standard_normal(x.shape) * sigma
+        electrons = np.clip(x, 0, None) * np.float32(optics.full_well)
+        sigma = np.sqrt(electrons + np.float32(optics.read_noise**2)) / np.float32(optics.full_well)
+        x = x + rng.standard_normal(x.shape, dtype=np.float32) * sigma
     levels = (1 << optics.bit_depth) - 1
-    q = np.clip(np.round(x * levels), 0, levels)
-    return np.round(q * (65535.0 / levels)).astype(np.uint16)
+    q = np.clip(np.round(x * np.float32(levels)), 0, levels)
+    return np.round(q * np.float32(65535.0 / levels)).astype(np.uint16)
 
 
 def simulate_frame(scene: Scene, l: np.ndarray, pattern: Pattern, optics: SimOptics, seed: int,

@@ -1,0 +1,85 @@
+"""Capture orchestration shared by `rig capture` and `rig replay`: rig from options or manifest, the
+sequencer, fit after capture, and the summary the CLI prints."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from rig.devices import Rig
+from rig.errors import SessionError
+from rig.fitting import LiveFitter
+from rig.plan import Plan
+from rig.sequencer import CaptureResult, RetryPolicy, Sequencer
+from rig.session import SessionWriter, atomic_write_text
+from rig.sim.capture import SimOptics
+from rig.sim.devices import sim_rig
+from rig.sim.scene import make_scene
+
+MODEL_NAME = "model.cbm"
+
+
+def simulation_spec(scene: str, seed: int, size: tuple[int, int], optics: SimOptics) -> dict[str, Any]:
+    return {"scene": scene, "seed": seed, "size": list(size), "optics": asdict(optics)}
+
+
+def rig_from_simulation(spec: dict[str, Any]) -> Rig:
+    try:
+        fields: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in spec["optics"].items()}
+        optics = SimOptics(**fields)
+        scene = make_scene(spec["scene"], tuple(spec["size"]), int(spec["seed"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SessionError(f"manifest simulation section is unusable ({exc})") from None
+    return sim_rig(scene, optics=optics, seed=int(spec["seed"]))
+
+
+def rig_snapshot(rig: Rig) -> dict[str, Any]:
+    devs = []
+    for d in (rig.arm, rig.projector, rig.camera):
+        i = d.info()
+        devs.append({"kind": i.kind, "driver": i.driver, "identity": i.identity,
+                     "settings": json.loads(json.dumps(i.settings, default=str))})
+    return {"description": rig.description, "devices": devs}
+
+
+def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Callable[[float], None],
+                progress: bool, retry: RetryPolicy | None = None) -> tuple[CaptureResult, dict[str, Any] | None]:
+    """Capture the rest of `writer`'s plan on `rig`; with `fit`, separate as positions complete and fit."""
+    plan: Plan = writer.plan
+    fitter = None
+    if fit:
+        fitter = LiveFitter({p.name: p.light_dir for p in plan.positions},
+                            [p.id for p in plan.patterns.patterns()], model=fit)
+        if plan.ambient and writer.done > 0:
+            from cbm.io.images import read_image
+
+            fitter.ambient = read_image(writer.root / plan.frames()[0].file)
+    rig.connect()
+    try:
+        seq = Sequencer(rig, writer, sleep=sleep, progress=progress, retry=retry,
+                        on_position_done=fitter.position_done if fitter else None)
+        result = seq.run()
+    finally:
+        rig.close()
+    summary = None
+    if fitter is not None:
+        summary = fitter.finish([p.name for p in plan.positions], writer.root / MODEL_NAME,
+                                result.last_frame_time)
+        atomic_write_text(writer.root / "fit-summary.json", json.dumps(summary, indent=1))
+    return result, summary
+
+
+def no_sleep(_: float) -> None:
+    """The simulated rig settles instantly."""
+
+
+def now_name() -> str:
+    return time.strftime("session-%Y%m%d-%H%M%S")
+
+
+def ensure_dir_parent(p: Path) -> None:
+    p.parent.mkdir(parents=True, exist_ok=True)

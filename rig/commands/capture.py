@@ -1,0 +1,151 @@
+"""rig capture: positions x shifted checkerboards into a crash-safe session (optionally fit right after)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rig.capture import no_sleep, now_name, rig_from_simulation, rig_snapshot, run_capture, simulation_spec
+from rig.errors import ConfigError
+from rig.patterns import PatternConfig
+from rig.plan import Plan
+from rig.positions import load_positions
+from rig.session import SessionWriter, read_manifest
+from rig.sim.capture import SimOptics
+from rig.sim.scene import SCENES
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("capture", help="capture a session (simulated rig unless --rig is given)")
+    p.add_argument("--positions", help="positions YAML (bare names also find the built-in files)")
+    p.add_argument("--out", help="session folder to create (default session-YYYYmmdd-HHMMSS)")
+    p.add_argument("--resume", metavar="DIR", help="verify an interrupted session and continue it")
+    p.add_argument("--rig", metavar="RIG_YAML", help="rig configuration (default: the built-in simulator)")
+    p.add_argument("--scene", default="stone", choices=SCENES, help="simulated scene (default stone)")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--size", type=_size, default=(256, 256), help="simulated image size WxH or N")
+    p.add_argument("--black-level", type=float, default=0.02, help="simulated projector black level b")
+    p.add_argument("--square", type=int, default=8, help="checker square in projector pixels (default 8)")
+    p.add_argument("--step", type=int, default=None, help="checker shift step in pixels (default square/2)")
+    p.add_argument("--average", type=int, default=1, help="exposures averaged per frame (default 1)")
+    p.add_argument("--flush", type=int, default=0, help="stale frames discarded after each pattern change")
+    p.add_argument("--no-ambient", action="store_true", help="skip the projector-off ambient frame")
+    p.add_argument("--frame-format", choices=("tif", "png"), default="tif",
+                   help="lossless 16-bit frame files (default tif: uncompressed, fastest)")
+    p.add_argument("--fit", action="store_true", help="separate while capturing and fit a model at the end")
+    p.add_argument("--model", default="ptm", help="model kind for --fit (default ptm)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--realtime", action="store_true", help="simulated rig waits the settle times")
+    p.set_defaults(handler=run)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        if "x" in text:
+            w, h = (int(v) for v in text.lower().split("x"))
+        else:
+            w = h = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH or N, got {text!r}") from None
+    if not (8 <= w <= 8192 and 8 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"expected sizes between 8 and 8192, got {text!r}")
+    return (h, w)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.resume:
+        return _resume(args)
+    if not args.positions:
+        raise ConfigError("--positions: expected a positions file (e.g. hemisphere30.yaml)")
+    for name in ("average", "square"):
+        if getattr(args, name) < 1:
+            raise ConfigError(f"--{name}: expected a positive integer, got {getattr(args, name)}")
+    if args.flush < 0:
+        raise ConfigError(f"--flush: expected 0 or more, got {args.flush}")
+    if not (0.0 <= args.black_level < 1.0):
+        raise ConfigError(f"--black-level: expected 0 <= b < 1, got {args.black_level}")
+    positions = load_positions(args.positions)
+    try:
+        patterns = PatternConfig(square=args.square, step=args.step)
+    except ValueError as exc:
+        raise ConfigError(f"--square/--step: {str(exc).splitlines()[-1].strip()}") from None
+    plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
+                frame_format=args.frame_format)
+    if args.rig:
+        from rig.config import build_rig, load_rig_config
+
+        cfg = load_rig_config(args.rig)
+        rig = build_rig(cfg)
+        extra = {"rig_config": cfg.model_dump(mode="json"), "simulation": None}
+        print(f"rig: using {args.rig}: {rig.description}", flush=True)
+        sleep = None
+    else:
+        sim = simulation_spec(args.scene, args.seed, args.size, SimOptics(black_level=args.black_level))
+        rig = rig_from_simulation(sim)
+        extra = {"simulation": sim}
+        h, w = args.size
+        print(f"rig: using the built-in simulated rig (scene {args.scene}, seed {args.seed}, {w}x{h})", flush=True)
+        sleep = None if args.realtime else no_sleep
+    if args.dry_run:
+        for step, _ in plan.steps():
+            print(step)
+        print(f"# {len(plan.frames())} frames at {len(positions)} positions", file=sys.stderr)
+        return 0
+    out = Path(args.out or now_name())
+    from rig.session import SessionWriter
+
+    extra["rig"] = rig_snapshot(rig)
+    writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
+    return _capture(rig, writer, args, sleep)
+
+
+def _capture(rig, writer, args, sleep) -> int:  # type: ignore[no-untyped-def]
+    import time
+
+    from rig.sequencer import CaptureAborted
+
+    try:
+        result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
+                                      sleep=sleep or time.sleep, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
+              f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)
+        return 130
+    except CaptureAborted as exc:
+        print(f"rig: capture stopped: {exc}; session incomplete, resume with: rig capture --resume "
+              f"{writer.root}", file=sys.stderr)
+        return 1
+    print(f"rig: session {writer.root}: {writer.done} frames at {len(writer.plan.positions)} positions "
+          f"({result.frames_written} captured now, {result.seconds:.1f} s)")
+    if summary is not None:
+        print(f"rig: model {summary['model']} ({summary['model_kind']}) ready "
+              f"{summary['ready_after_last_frame_s']:.2f} s after the last frame; masked "
+              f"{100 * summary['masked_fraction']:.2f}% of pixels; warnings: "
+              f"{'; '.join(summary['warnings']) or 'none'}")
+    return 0
+
+
+def _resume(args: argparse.Namespace) -> int:
+    root = Path(args.resume)
+    m = read_manifest(root)
+    if m.get("status") == "complete":
+        print(f"rig: {root} is already complete")
+        return 0
+    writer, notes = SessionWriter.open_for_resume(root)
+    for n in notes:
+        print(f"rig: resume: {n}", file=sys.stderr)
+    if m.get("simulation"):
+        rig = rig_from_simulation(m["simulation"])
+        sleep = None if args.realtime else no_sleep
+    else:
+        from rig.config import RigConfig, build_rig, load_rig_config
+
+        cfg = load_rig_config(args.rig) if args.rig else RigConfig.model_validate(m["rig_config"])
+        rig = build_rig(cfg)
+        sleep = None
+    print(f"rig: resuming {root} at frame {writer.done} of {len(writer.plan.frames())} ({rig.description})",
+          flush=True)
+    return _capture(rig, writer, args, sleep)

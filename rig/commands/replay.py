@@ -1,0 +1,57 @@
+"""rig replay: run a recorded session's plan through replay devices (and optionally fit)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rig.capture import no_sleep, rig_snapshot, run_capture
+from rig.errors import ReplayError
+from rig.replay import replay_rig
+from rig.sequencer import CaptureAborted
+from rig.session import SessionWriter, read_session, sha256_file
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("replay", help="replay a recorded session through the capture pipeline")
+    p.add_argument("session")
+    p.add_argument("--out", help="replayed session folder (default SESSION-replay)")
+    p.add_argument("--positions", help="replay this positions file's plan instead of the recorded one")
+    p.add_argument("--fit", action="store_true", help="separate and fit as in a live capture")
+    p.add_argument("--model", default="ptm")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    src = read_session(args.session, require_complete=True)
+    plan = src.plan
+    if args.positions:
+        from dataclasses import replace
+
+        from rig.positions import load_positions
+
+        plan = replace(plan, positions=tuple(load_positions(args.positions)))
+    out = Path(args.out or f"{str(src.root).rstrip('/')}-replay")
+    rig = replay_rig(src)
+    extra = {k: v for k, v in src.manifest.items() if k in ("simulation", "rig_config", "calibration")}
+    extra["rig"] = rig_snapshot(rig)
+    extra["replay_of"] = str(src.root)
+    writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
+    try:
+        result, summary = run_capture(rig, writer, fit=args.model if args.fit else None, sleep=no_sleep,
+                                      progress=not args.no_progress)
+    except CaptureAborted as exc:
+        cause = exc.__cause__
+        raise ReplayError(str(cause) if isinstance(cause, ReplayError) else str(exc)) from None
+    same = all(sha256_file(out / f.file) == sha256_file(src.root / f.file) for f in plan.frames())
+    print(f"rig: replayed {result.frames_written} frames into {out}: "
+          f"{'identical to' if same else 'DIFFERENT from'} {src.root}")
+    if summary is not None:
+        print(f"rig: model {summary['model']} ready {summary['ready_after_last_frame_s']:.2f} s after the last frame")
+    if not same:
+        print("rig: replay produced different frames", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,112 @@
+"""From a session to a model: separation of each position's pattern stack, then the fit.
+
+`LiveFitter` is the fit-after-capture path: the sequencer hands it each position's frames as soon as they
+are complete, separation runs on a worker thread while the arm moves on, and the model is fitted right
+after the last frame. `session_fit_input` is the same separation for a session already on disk; both go
+through `separate_frames`, so a live fit and a later `cbm fit SESSION` see identical components.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbm.data import FitInput
+from cbm.io.images import to_float
+from cbm.separation import Separation, separate
+from rig.errors import SessionError
+from rig.session import SessionData
+
+
+def separate_frames(frames: dict[str, np.ndarray], checker_ids: list[str], ambient: np.ndarray | None,
+                    black_level: float | None = None, method: str = "auto") -> Separation:
+    """Separate one position from its frames by pattern id (integer or float arrays)."""
+    missing = [p for p in (*checker_ids, "white", "black") if p not in frames]
+    if missing:
+        raise SessionError(f"position is missing frames: {', '.join(missing)}")
+    stack = np.stack([to_float(frames[p]) for p in checker_ids])
+    return separate(stack, white=to_float(frames["white"]), black=to_float(frames["black"]),
+                    ambient=None if ambient is None else to_float(ambient), black_level=black_level,
+                    method=method)
+
+
+@dataclass
+class SeparatedSession:
+    """Per position components and the summaries of their separation."""
+
+    light_dirs: np.ndarray
+    names: list[str]
+    separations: list[Separation]
+
+    def fit_input(self) -> FitInput:
+        d = np.stack([s.direct for s in self.separations])
+        g = np.stack([s.global_ for s in self.separations])
+        valid = np.stack([s.valid for s in self.separations])
+        return FitInput(light_dirs=self.light_dirs, direct=d, global_=g, valid=valid, names=tuple(self.names))
+
+    def summary(self) -> dict[str, Any]:
+        warnings = sorted({w for s in self.separations for w in s.warnings})
+        masked = float(np.mean([1.0 - s.valid.mean() for s in self.separations]))
+        return {"positions": len(self.names), "masked_fraction": round(masked, 5), "warnings": warnings}
+
+
+def session_components(session: SessionData, black_level: float | None = None,
+                       method: str = "auto") -> SeparatedSession:
+    if not session.complete:
+        raise SessionError(f"{session.root}: session is incomplete; finish it with: "
+                           f"rig capture --resume {session.root}")
+    amb = session.ambient()
+    ids = session.checker_ids()
+    seps = []
+    for name in session.position_names:
+        frames = {p: session.raw_frame(name, p) for p in (*ids, "white", "black")}
+        seps.append(separate_frames(frames, ids, amb, black_level, method))
+    return SeparatedSession(session.light_dirs, session.position_names, seps)
+
+
+class LiveFitter:
+    """Separates positions as they complete (on a worker thread) and fits when the capture ends."""
+
+    def __init__(self, light_dirs: dict[str, np.ndarray], checker_ids: list[str], *, model: str = "ptm",
+                 black_level: float | None = None, ambient: np.ndarray | None = None) -> None:
+        self.light_dirs = light_dirs
+        self.checker_ids = checker_ids
+        self.model = model
+        self.black_level = black_level
+        self.ambient = ambient
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="separate")
+        self._futures: dict[str, Future[Separation]] = {}
+
+    def position_done(self, name: str, frames: dict[str, np.ndarray]) -> None:
+        if name == "":  # the ambient (projector off) frame opens the session
+            self.ambient = frames.get("off", self.ambient)
+            return
+        if name in self._futures:
+            return
+        frames = dict(frames)
+        self._futures[name] = self._pool.submit(separate_frames, frames, self.checker_ids, self.ambient,
+                                                self.black_level)
+
+    def finish(self, order: list[str], out: Path, last_frame_time: float) -> dict[str, Any]:
+        """Wait for the separations, fit, save the model at `out`; returns a summary with the seconds from
+        the last frame to the model on disk."""
+        from cbm.fit import fit_model
+        from cbm.io.modelfile import save_model
+
+        try:
+            seps = [self._futures[n].result() for n in order]
+        finally:
+            self._pool.shutdown(wait=True)
+        ss = SeparatedSession(np.asarray([self.light_dirs[n] for n in order]), order, seps)
+        t_sep = time.monotonic()
+        model = fit_model(ss.fit_input(), self.model)
+        save_model(model, out)
+        t_end = time.monotonic()
+        return {**ss.summary(), "model": str(out), "model_kind": self.model,
+                "separation_wait_s": round(t_sep - last_frame_time, 3),
+                "ready_after_last_frame_s": round(t_end - last_frame_time, 3)}
