@@ -308,35 +308,28 @@ def _as_rgb(c: np.ndarray) -> np.ndarray:
     raise InputError(f"a PTM holds 1 or 3 colour channels, the model has {c.shape[-1]}")
 
 
-def ptm_from_model(model: FittedModel, *, fmt: str = "rgb", encoding: str = "linear",
-                   light_dirs: np.ndarray | None = None) -> PtmData:
-    """A PTM of any fitted model.
+def _check_encoding(encoding: str) -> None:
+    if encoding not in ("linear", "srgb"):
+        raise InputError(f"encoding must be 'linear' or 'srgb', got {encoding!r}")
 
-    A `cbm.models.ptm.PtmModel` stored with ``encoding="linear"`` is transcoded exactly (quantization only).
-    Any other model, or ``encoding="srgb"`` (values as RTIViewer displays them), is projected by least
-    squares onto the PTM basis from renders at `light_dirs` (default: 200 lights over the hemisphere above
-    10 degrees elevation), sRGB-encoded first when asked.
 
-    fmt : "rgb" (PTM_FORMAT_RGB) or "lrgb" (PTM_FORMAT_LRGB).
+def ptm_channel_coefficients(model: FittedModel, *, encoding: str = "linear",
+                             light_dirs: np.ndarray | None = None) -> np.ndarray:
+    """Per-channel PTM coefficients (H, W, 3, 6), full scale 1.0, in .ptm term order (u^2, v^2, uv, u, v, 1).
+
+    A `cbm.models.ptm.PtmModel` in ``encoding="linear"`` is taken exactly (LRGB as luminance x colour). Any
+    other model, or ``encoding="srgb"`` (values as RTIViewer and Relight display them), is projected by least
+    squares onto the PTM basis from renders at `light_dirs` (default: 200 lights over the hemisphere above 10
+    degrees elevation), sRGB-encoded first when asked.
     """
     from cbm.models.ptm import PtmModel
 
-    if fmt not in ("rgb", "lrgb"):
-        raise InputError(f"PTM format must be 'rgb' or 'lrgb', got {fmt!r}")
-    if encoding not in ("linear", "srgb"):
-        raise InputError(f"encoding must be 'linear' or 'srgb', got {encoding!r}")
+    _check_encoding(encoding)
     if isinstance(model, PtmModel) and encoding == "linear":
         if model.rgb is None:
-            coef = _as_rgb(np.asarray(model.coef, np.float64)).transpose(0, 1, 3, 2) * 255.0  # (H, W, 3, 6)
-            return encode_rgb(coef) if fmt == "rgb" else encode_lrgb(*rgb_to_lrgb(coef))
-        lum = np.asarray(model.coef, np.float64)[..., 0] * 255.0  # (H, W, 6)
-        rgb = _as_rgb(np.asarray(model.rgb, np.float64))
-        if fmt == "rgb":
-            return encode_rgb(lum[:, :, None, :] * rgb[..., None])
-        # the file's colour multiplier is at most 1 (byte / 255): move the per-pixel peak into luminance
-        peak = np.max(np.abs(rgb), axis=2)
-        peak = np.where(peak > 1e-12, peak, 1.0)
-        return encode_lrgb(lum * peak[..., None], np.clip(rgb / peak[..., None], 0.0, 1.0) * 255.0)
+            return _as_rgb(np.asarray(model.coef, np.float64)).transpose(0, 1, 3, 2)
+        lum = np.asarray(model.coef, np.float64)[..., 0]
+        return lum[:, :, None, :] * _as_rgb(np.asarray(model.rgb, np.float64))[..., None]
     from cbm.transcode import hemisphere_lights, project
 
     encode = None
@@ -346,7 +339,29 @@ def ptm_from_model(model: FittedModel, *, fmt: str = "rgb", encoding: str = "lin
         encode = linear_to_srgb
     lights = hemisphere_lights() if light_dirs is None else np.asarray(light_dirs, np.float64)
     coef = project(model, ptm_basis, lights, encode)  # (H, W, 6, C)
-    c8 = _as_rgb(coef.astype(np.float64)).transpose(0, 1, 3, 2) * 255.0
+    return _as_rgb(coef.astype(np.float64)).transpose(0, 1, 3, 2)
+
+
+def ptm_from_model(model: FittedModel, *, fmt: str = "rgb", encoding: str = "linear",
+                   light_dirs: np.ndarray | None = None) -> PtmData:
+    """A PTM file's content for any fitted model (see `ptm_channel_coefficients` for what is exact).
+
+    fmt : "rgb" (PTM_FORMAT_RGB) or "lrgb" (PTM_FORMAT_LRGB). An LRGB PtmModel written as LRGB in linear
+    encoding keeps its own luminance/colour split; otherwise LRGB is factored by `rgb_to_lrgb`.
+    """
+    from cbm.models.ptm import PtmModel
+
+    if fmt not in ("rgb", "lrgb"):
+        raise InputError(f"PTM format must be 'rgb' or 'lrgb', got {fmt!r}")
+    _check_encoding(encoding)
+    if fmt == "lrgb" and isinstance(model, PtmModel) and model.rgb is not None and encoding == "linear":
+        lum = np.asarray(model.coef, np.float64)[..., 0] * 255.0  # (H, W, 6)
+        rgb = _as_rgb(np.asarray(model.rgb, np.float64))
+        # the file's colour multiplier is at most 1 (byte / 255): move the per-pixel peak into luminance
+        peak = np.max(np.abs(rgb), axis=2)
+        peak = np.where(peak > 1e-12, peak, 1.0)
+        return encode_lrgb(lum * peak[..., None], np.clip(rgb / peak[..., None], 0.0, 1.0) * 255.0)
+    c8 = ptm_channel_coefficients(model, encoding=encoding, light_dirs=light_dirs) * 255.0
     return encode_rgb(c8) if fmt == "rgb" else encode_lrgb(*rgb_to_lrgb(c8))
 
 

@@ -161,12 +161,12 @@ def read_rti(path: str | os.PathLike[str]) -> RtiData:
 
 
 # --- conversion to and from the model objects ------------------------------------------------------------
-def rti_from_model(model: FittedModel, *, order: int = 3, encoding: str = "linear",
-                   light_dirs: np.ndarray | None = None) -> RtiData:
-    """An HSH `.rti` of any fitted model: an `HshModel` of that order in ``encoding="linear"`` is transcoded
-    exactly (quantization only); anything else is projected onto the HSH basis from renders at `light_dirs`
+def hsh_channel_coefficients(model: FittedModel, *, order: int = 3, encoding: str = "linear",
+                             light_dirs: np.ndarray | None = None) -> np.ndarray:
+    """HSH coefficients (H, W, 3, order^2), full scale 1.0: an `HshModel` of that order in
+    ``encoding="linear"`` exactly; anything else projected onto the HSH basis from renders at `light_dirs`
     (default 200 lights over the hemisphere above 10 degrees), sRGB-encoded first for ``"srgb"``."""
-    from cbm.models.hsh import HshModel, hsh_basis
+    from cbm.models.hsh import THETA_MARGIN, HshModel, hsh_basis
 
     if encoding not in ("linear", "srgb"):
         raise InputError(f"encoding must be 'linear' or 'srgb', got {encoding!r}")
@@ -183,14 +183,18 @@ def rti_from_model(model: FittedModel, *, order: int = 3, encoding: str = "linea
 
             encode = linear_to_srgb
         lights = hemisphere_lights() if light_dirs is None else np.asarray(light_dirs, np.float64)
-        margin = float(getattr(model, "params", {}).get("theta_margin", 0.01)) if isinstance(
-            model, HshModel) else 0.01
-        coef = project(model, lambda l: hsh_basis(l, order, margin), lights, encode).astype(np.float64)
+        coef = project(model, lambda l: hsh_basis(l, order, THETA_MARGIN), lights, encode).astype(np.float64)
     if coef.shape[3] == 1:
         coef = np.repeat(coef, 3, axis=3)
     if coef.shape[3] != 3:
         raise InputError(f"an .rti holds 3 colour channels, the model has {coef.shape[3]}")
-    return encode_hsh(coef.transpose(0, 1, 3, 2))
+    return coef.transpose(0, 1, 3, 2)
+
+
+def rti_from_model(model: FittedModel, *, order: int = 3, encoding: str = "linear",
+                   light_dirs: np.ndarray | None = None) -> RtiData:
+    """An HSH `.rti`'s content for any fitted model (see `hsh_channel_coefficients` for what is exact)."""
+    return encode_hsh(hsh_channel_coefficients(model, order=order, encoding=encoding, light_dirs=light_dirs))
 
 
 def model_from_rti(data: RtiData, source: str = "") -> HshModel:
