@@ -14,6 +14,8 @@ Models registered with ``input="components"`` (CBM) always get the FitInput as i
 
 from __future__ import annotations
 
+import time
+from importlib import metadata
 from typing import Any
 
 import numpy as np
@@ -21,6 +23,7 @@ import numpy as np
 from cbm import models as registry
 from cbm.data import FitInput
 from cbm.errors import InputError
+from cbm.model import Model
 from cbm.models import FittedModel, merge_diagnostics
 from cbm.models.composite import SumModel
 
@@ -67,6 +70,33 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         tiles.append(spec.fit(inp.rows(a0, a1), **opts))
         crops.append((r0 - a0, r0 - a0 + (r1 - r0)))
     return stitch(tiles, crops, (h, w))
+
+
+def fit_model(inp: FitInput, kind: str, **opts: Any) -> Model:
+    """`fit` wrapped in the container: fit light set, encoding, shape, provenance (fit seconds, options)."""
+    t0 = time.perf_counter()
+    fitted = fit(inp, kind, **opts)
+    seconds = time.perf_counter() - t0
+    info = {"fit_seconds": round(seconds, 4), "fit_options": {k: _jsonable(v) for k, v in opts.items()},
+            "cbm_version": _version(), "separated": inp.separated}
+    return Model(fitted, np.asarray(inp.light_dirs, np.float64), inp.shape, inp.encoding, inp.names, info)
+
+
+def _version() -> str:
+    # from the installed distribution: the editable install can import `cbm` as a namespace package
+    # (outside the repository), where cbm/__init__.py and its __version__ are not loaded
+    try:
+        return metadata.version("cbm-rig")
+    except metadata.PackageNotFoundError:  # pragma: no cover
+        return "unknown"
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v if isinstance(v, (str, int, float, bool, type(None), list, dict)) else repr(v)
 
 
 def stitch(tiles: list[FittedModel], crops: list[tuple[int, int]], hw: tuple[int, int]) -> FittedModel:

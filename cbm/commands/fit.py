@@ -1,0 +1,44 @@
+"""`cbm fit INPUT --model KIND --out MODEL`: fit a relighting model to a session or an .lp of images."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit", help="fit a model (ptm, ptm-lrgb, hsh2, hsh3, rbf, cbm...) to a capture")
+    p.add_argument("input", help="a session folder, an .lp of images, or an .lp of pattern folders")
+    p.add_argument("--model", default="cbm", help="model kind (see `cbm fit --list`); default cbm")
+    p.add_argument("--out", help="model folder to write")
+    p.add_argument("--black-level", type=float, default=None, help="projector black level b (0..1)")
+    p.add_argument("--components", choices=("total", "separate"), default="total",
+                   help="baselines on separated input: fit direct+global (default) or each apart")
+    p.add_argument("--list", action="store_true", help="list the model kinds and exit")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cbm import models
+    from cbm.errors import InputError
+
+    if args.list:
+        for name in models.names():
+            print(f"{name:20s} {models.get(name).description}")
+        return 0
+    if not args.out:
+        raise InputError("--out MODEL is required")
+    models.get(args.model)  # unknown kinds fail before reading the input
+    from cbm.fit import fit_model
+    from cbm.io.inputs import read_input
+    from cbm.io.modelfile import save_model
+
+    inp = read_input(args.input, args.black_level)
+    model = fit_model(inp, args.model, components=args.components)
+    model.info["source"] = str(args.input)
+    path = save_model(model, args.out)
+    fb = model.diagnostics.get("fallback_pixels")
+    logging.getLogger("cbm").info("fitted %s in %.2fs%s", model.kind, model.info["fit_seconds"],
+                                  f"; fallbacks {fb}" if fb else "")
+    print(path)
+    return 0

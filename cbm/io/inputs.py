@@ -1,0 +1,125 @@
+"""Reading what `cbm fit` and `cbm eval` take as INPUT into a `cbm.data.FitInput`:
+
+- an ``.lp`` of ordinary images (plain RTI: no separation, ``global_`` None). 8-bit sRGB images (JPEG,
+  untagged PNG) are decoded to linear and the FitInput records ``encoding="srgb"``; a DiLiGenT-style
+  ``light_intensities.txt`` beside the ``.lp`` divides each image by its light's intensity;
+- an ``.lp`` whose entries are *folders* of pattern frames (``white.*``, ``black.*``, optional ``off.*``
+  and the shifted checkerboards, all other images in the folder): each folder is separated with
+  ``cbm.separation.separate``;
+- a session folder (``rig`` capture): read with ``rig.session.read_session`` and separated per position
+  (``rig.fitting.session_components`` when present).
+
+Saturated samples (>= 0.998 full scale in integer inputs) are marked invalid.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbm.data import FitInput, make_fit_input
+from cbm.errors import InputError
+from cbm.io.images import image_encoding, read_image, srgb_to_linear, to_float
+
+IMAGE_EXT = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".exr")
+SATURATION = 0.998
+
+
+def read_stack(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, str]:
+    """Images -> (N, H, W, C) linear float32, saturation mask (N, H, W) True = valid, encoding."""
+    if not paths:
+        raise InputError("no images to read")
+    enc = image_encoding(paths[0])
+    imgs: list[np.ndarray] = []
+    valid: list[np.ndarray] = []
+    for p in paths:
+        raw = read_image(p)
+        if imgs and raw.shape != imgs[0].shape:
+            raise InputError(f"{p}: image is {raw.shape}, the first one was {imgs[0].shape}")
+        f = to_float(raw)
+        integer = raw.dtype in (np.uint8, np.uint16)
+        valid.append(np.asarray(~(f >= SATURATION).any(axis=-1)) if integer else np.ones(f.shape[:2], bool))
+        imgs.append(srgb_to_linear(f) if enc == "srgb" else f)
+    return np.stack(imgs), np.stack(valid), enc
+
+
+def _folder_frames(folder: Path) -> dict[str, Path]:
+    return {q.stem.lower(): q for q in sorted(folder.iterdir()) if q.suffix.lower() in IMAGE_EXT}
+
+
+def _separate_folder(folder: Path, black_level: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    from cbm.separation import separate
+
+    frames = _folder_frames(folder)
+    special = {k: frames.pop(k) for k in ("white", "black", "off", "ambient") if k in frames}
+    if len(frames) < 2:
+        raise InputError(f"{folder}: a pattern folder needs at least 2 checkerboard frames, "
+                         f"found {len(frames)}")
+
+    def rd(p: Path | None) -> np.ndarray | None:
+        return None if p is None else to_float(read_image(p))
+
+    stack = np.stack([to_float(read_image(p)) for p in frames.values()])
+    sep = separate(stack, white=rd(special.get("white")), black=rd(special.get("black")),
+                   ambient=rd(special.get("off", special.get("ambient"))), black_level=black_level)
+    return sep.direct, sep.global_, sep.valid
+
+
+def read_lp_input(lp_path: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
+    """A FitInput from an ``.lp`` of images or of pattern folders."""
+    from cbm.io.lp import apply_intensities, read_lp
+
+    lp = read_lp(lp_path)
+    folders = [p.is_dir() for p in lp.paths]
+    if all(folders):
+        parts = [_separate_folder(p, black_level) for p in lp.paths]
+        d = np.stack([x[0] for x in parts])
+        g = np.stack([x[1] for x in parts])
+        v = np.stack([x[2] for x in parts])
+        d, g = apply_intensities(d, lp.intensities), apply_intensities(g, lp.intensities)
+        return make_fit_input(lp.directions, d, g, v, "linear", lp.names)
+    if any(folders):
+        raise InputError(f"{lp_path}: mixes image files and pattern folders")
+    for p in lp.paths:
+        if not p.is_file():
+            raise InputError(f"{lp_path}: image {p} listed but not found")
+    stack, valid, enc = read_stack(list(lp.paths))
+    stack = apply_intensities(stack, lp.intensities)
+    return make_fit_input(lp.directions, stack, None, valid, enc, lp.names)
+
+
+def read_session_input(root: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
+    """A FitInput from a rig session folder, separated per position."""
+    from rig.session import read_session
+
+    session = read_session(Path(root), require_complete=True)
+    try:
+        from rig import fitting
+    except ImportError:  # pragma: no cover - trees without rig.fitting
+        fitting = None  # type: ignore[assignment]
+    if fitting is not None:
+        inp = fitting.session_components(session, black_level=black_level).fit_input()
+        return make_fit_input(inp.light_dirs, inp.direct, inp.global_, inp.valid, inp.encoding, inp.names)
+    from cbm.separation import separate
+
+    amb = session.ambient()
+    seps: list[Any] = []
+    for name in session.position_names:
+        seps.append(separate(session.stack(name), white=session.frame(name, "white"),
+                             black=session.frame(name, "black"), ambient=amb, black_level=black_level))
+    return make_fit_input(session.light_dirs, np.stack([s.direct for s in seps]),
+                          np.stack([s.global_ for s in seps]), np.stack([s.valid for s in seps]),
+                          "linear", tuple(session.position_names))
+
+
+def read_input(path: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
+    """Dispatch on what ``path`` is: an ``.lp`` file or a session folder."""
+    p = Path(path)
+    if p.is_dir():
+        return read_session_input(p, black_level)
+    if p.is_file():
+        return read_lp_input(p, black_level)
+    raise InputError(f"{p}: no such .lp file or session folder")
