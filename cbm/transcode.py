@@ -54,3 +54,13 @@ def project(model: FittedModel, basis: Callable[[np.ndarray], np.ndarray], light
         acc = part if acc is None else acc + part
     assert acc is not None
     return acc
+
+
+def refit_lights(fit_lights: np.ndarray | None, n: int = 200) -> np.ndarray:
+    """Lights to project a model at for export: the hemisphere down to the lowest fitted elevation
+    (clamped to 5..45 degrees; 10 when the fit lights are unknown), where the model was constrained by data."""
+    el = 10.0
+    if fit_lights is not None and len(fit_lights):
+        z = np.clip(np.asarray(fit_lights, np.float64).reshape(-1, 3)[:, 2], -1.0, 1.0)
+        el = float(np.clip(np.degrees(np.arcsin(z.min())), 5.0, 45.0))
+    return hemisphere_lights(n, el)
