@@ -4,9 +4,9 @@
 Basis in theta (from the surface normal, z) and phi (azimuth from +x), with the normalization and term order
 of the RTI viewers, so coefficients can be exported to .rti unchanged. theta is clamped to
 ``pi/2 - theta_margin`` (Relight uses 0.01) at fit and render alike, so grazing lights stay in the basis's
-domain. Fallbacks for degenerate light sets: a ring at one elevation cannot separate the theta-only terms,
-so the fallback keeps the azimuthal ones (1, cos phi, sin phi, cos 2phi, sin 2phi); then order 2; then the
-constant.
+domain. Fallbacks for degenerate light sets: fewer lights than terms drop to order 2; a ring at one
+elevation cannot separate the theta-only terms, so the next fallback keeps the azimuthal ones (1, cos phi,
+sin phi, cos 2phi, sin 2phi), then (1, cos phi, sin phi); then the constant.
 """
 
 from __future__ import annotations
@@ -57,8 +57,8 @@ def _select(k: int, keep: list[int]) -> np.ndarray:
 
 def hsh_fallbacks(order: int) -> tuple[list[np.ndarray], tuple[str, ...]]:
     if order == 3:
-        keep = ([0, 1, 3, 4, 8], [0, 1, 2, 3], [0, 1, 3], [0])
-        labels = ("full", "azimuthal", "order2", "azimuthal2", "constant", "no_data")
+        keep = ([0, 1, 2, 3], [0, 1, 3, 4, 8], [0, 1, 3], [0])
+        labels = ("full", "order2", "azimuthal", "azimuthal2", "constant", "no_data")
         return [_select(9, k) for k in keep], labels
     if order == 2:
         return [_select(4, [0, 1, 3]), _select(4, [0])], ("full", "azimuthal", "constant", "no_data")

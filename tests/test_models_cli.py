@@ -1,0 +1,52 @@
+"""`cbm fit`, `cbm render`, `cbm eval` end to end on a small .lp of 8-bit sRGB images."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_models_ptm import hemisphere
+
+from cbm.cli import main
+from cbm.io.images import linear_to_srgb, read_image, write_image
+from cbm.io.lp import write_lp
+
+
+@pytest.fixture()
+def rti_set(tmp_path):
+    l = hemisphere(24, seed=40)
+    yy, xx = np.mgrid[0:16, 0:20]
+    n = np.stack([0.3 * np.sin(xx / 3), 0.3 * np.cos(yy / 4), np.ones(xx.shape)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    lin = np.clip(np.einsum("hwk,nk->nhw", n, l), 0, None)[..., None] * np.array([0.8, 0.6, 0.4]) * 0.9
+    names = [f"img{i:02d}.jpg" for i in range(24)]
+    for i, name in enumerate(names):
+        write_image(tmp_path / name, np.round(linear_to_srgb(lin[i]) * 255).astype(np.uint8))
+    write_lp(tmp_path / "fit.lp", names[:20], l[:20])
+    write_lp(tmp_path / "held.lp", names[20:], l[20:])
+    return tmp_path
+
+
+def test_fit_render_eval(rti_set, capsys):
+    d = rti_set
+    assert main(["fit", str(d / "fit.lp"), "--model", "hsh3", "--out", str(d / "m")]) == 0
+    assert main(["render", str(d / "m"), "--light", "0.2", "0.1", "0.97", "--out", str(d / "one.png")]) == 0
+    img = read_image(d / "one.png")
+    assert img.dtype == np.uint8 and img.shape == (16, 20, 3)  # sRGB 8-bit in, sRGB 8-bit out
+    assert main(["render", str(d / "m"), "--lp", str(d / "held.lp"), "--out", str(d / "out"),
+                 "--format", "exr"]) == 0
+    assert sorted(p.name for p in (d / "out").iterdir()) == [f"img{i}.exr" for i in range(20, 24)]
+    capsys.readouterr()
+    assert main(["eval", str(d / "m"), "--lp", str(d / "held.lp"), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["kind"] == "hsh3" and res["lights"] == 4 and res["units"] == "srgb"
+    assert res["rmse"] < 0.03  # JPEG noise plus the model's error
+
+
+def test_user_errors_exit_2(rti_set, capsys):
+    d = rti_set
+    assert main(["fit", str(d / "fit.lp"), "--model", "nope", "--out", str(d / "m")]) == 2
+    assert "unknown model kind" in capsys.readouterr().err
+    assert main(["render", str(d / "missing"), "--light", "0", "0", "1", "--out", str(d / "x.png")]) == 2
+    assert main(["fit", str(d / "nothing.lp"), "--model", "ptm", "--out", str(d / "m")]) == 2
