@@ -171,9 +171,7 @@ def test_work_position_uses_last_wco(h: Harness) -> None:
     assert arm.position() == (10.0, 5.0)
 
 
-@pytest.mark.parametrize(
-    ("az", "el"), [(0, -0.5), (0, 90.01), (361, 10), (float("nan"), 10), (0, float("inf"))]
-)
+@pytest.mark.parametrize(("az", "el"), [(0, -0.5), (0, 90.01), (361, 10), (float("nan"), 10), (0, float("inf"))])
 def test_out_of_limits_is_refused_before_any_traffic(h: Harness, az: float, el: float) -> None:
     arm, d = h.arm(CONNECT)
     arm.connect()

@@ -84,9 +84,7 @@ class GrblError(DeviceError):
     def __init__(self, code: int, command: str | None, reply: str) -> None:
         self.code = code
         self.meaning = ERROR_MEANINGS.get(code, "unknown error code")
-        super().__init__(
-            f"arm: GRBL error:{code} ({self.meaning}) for {command!r}", command=command, reply=reply
-        )
+        super().__init__(f"arm: GRBL error:{code} ({self.meaning}) for {command!r}", command=command, reply=reply)
 
 
 class GrblAlarm(DeviceError):
@@ -95,9 +93,7 @@ class GrblAlarm(DeviceError):
     def __init__(self, code: int, command: str | None, reply: str) -> None:
         self.code = code
         self.meaning = ALARM_MEANINGS.get(code, "unknown alarm code")
-        super().__init__(
-            f"arm: GRBL ALARM:{code} ({self.meaning}) during {command!r}", command=command, reply=reply
-        )
+        super().__init__(f"arm: GRBL ALARM:{code} ({self.meaning}) during {command!r}", command=command, reply=reply)
 
 
 class ControllerReset(ProtocolError):
@@ -301,9 +297,7 @@ class GrblArm:
             raise GrblAlarm(code, command, line)
         if _BANNER.match(line):
             self._target = None
-            raise ControllerReset(
-                f"arm: controller reset unexpectedly during {command!r}", command=command, reply=line
-            )
+            raise ControllerReset(f"arm: controller reset unexpectedly during {command!r}", command=command, reply=line)
         return False
 
     def _record(self, st: StatusReport) -> None:
@@ -367,8 +361,7 @@ class GrblArm:
         elif st.state == "Alarm":
             if not self.config.unlock_on_connect:
                 raise DeviceError(
-                    f"arm: controller on {self._port()} is locked in Alarm; set "
-                    "unlock_on_connect or home_on_connect",
+                    f"arm: controller on {self._port()} is locked in Alarm; set unlock_on_connect or home_on_connect",
                     command="?",
                     reply=st.raw,
                 )
@@ -390,6 +383,18 @@ class GrblArm:
         self.transport.timeout = self._read_timeout
         self._buf.clear()
 
+    def _reopen(self) -> None:
+        """Open again, retrying for banner_s: a USB adapter takes a moment to come back."""
+        deadline = self._clock() + self.config.timeouts.banner_s
+        while True:
+            try:
+                self._open()
+                return
+            except LinkError:
+                if self._clock() >= deadline:
+                    raise
+                self._sleep(self.config.poll_interval_s)
+
     def _boot(self) -> None:
         banner = self._wait_banner(self.config.timeouts.banner_s)
         if banner is None:
@@ -397,9 +402,7 @@ class GrblArm:
             self._write(b"\x18", "0x18")
             banner = self._wait_banner(self.config.timeouts.banner_s)
         if banner is None:
-            raise DeviceTimeout(
-                f"arm: no GRBL banner from {self._port()}, even after a soft reset", command="0x18"
-            )
+            raise DeviceTimeout(f"arm: no GRBL banner from {self._port()}, even after a soft reset", command="0x18")
         self.banner = banner
         self._target = None
 
@@ -442,8 +445,7 @@ class GrblArm:
     def _at(self, st: StatusReport, target: dict[str, float]) -> bool:
         pos = st.work_position(self._wco)
         return all(
-            AXIS_INDEX[a] < len(pos) and abs(pos[AXIS_INDEX[a]] - v) <= self.config.tolerance
-            for a, v in target.items()
+            AXIS_INDEX[a] < len(pos) and abs(pos[AXIS_INDEX[a]] - v) <= self.config.tolerance for a, v in target.items()
         )
 
     def _poll_idle(self, target: dict[str, float], needed: int, deadline: float, cmd: str) -> None:
@@ -456,9 +458,7 @@ class GrblArm:
             if count >= needed:
                 return
             if st.state == "Idle" and not self._at(st, target):
-                raise DeviceError(
-                    f"arm: controller Idle away from the target of {cmd!r}", command=cmd, reply=st.raw
-                )
+                raise DeviceError(f"arm: controller Idle away from the target of {cmd!r}", command=cmd, reply=st.raw)
             if self._clock() >= deadline:
                 raise DeviceTimeout(
                     f"arm: move {cmd!r} not complete within {self.config.timeouts.move_s}s",
@@ -498,37 +498,36 @@ class GrblArm:
                 before = self._hold()
             except DeviceError:
                 before = None
-        self._open()
-        self._buf.clear()
-        self._write(b"\x18", "0x18")
-        banner = self._wait_banner(self.config.timeouts.banner_s)
-        if banner is None:
-            raise DeviceTimeout(f"arm: no GRBL banner from {self._port()} after a soft reset", command="0x18")
-        self.banner = banner
-        self._target = None
+        if self._link_broken:
+            self._reopen()
+            self._boot()  # a reopened port may reboot the controller (DTR): banner, else soft reset
+        else:
+            self._buf.clear()
+            self._write(b"\x18", "0x18")
+            banner = self._wait_banner(self.config.timeouts.banner_s)
+            if banner is None:
+                raise DeviceTimeout(f"arm: no GRBL banner from {self._port()} after a soft reset", command="0x18")
+            self.banner = banner
+            self._target = None
         if self.config.recovery.rehome:
             self.home()
             self._position_lost = False
             return
         if self._position_lost:
-            raise DeviceError(
-                f"arm: position on {self._port()} lost (alarm); set recovery.rehome to home instead"
-            )
+            raise DeviceError(f"arm: position on {self._port()} lost (alarm); set recovery.rehome to home instead")
         st = self.status()
         if st.state == "Alarm":
             self.command("$X")
         st = self.status()
         if before is None:
             raise DeviceError(
-                f"arm: position on {self._port()} unknown after reconnecting; "
-                "set recovery.rehome to home instead",
+                f"arm: position on {self._port()} unknown after reconnecting; set recovery.rehome to home instead",
                 reply=st.raw,
             )
         a, b = before.work_position(self._wco), st.work_position(self._wco)
         if any(abs(x - y) > self.config.tolerance for x, y in zip(a, b, strict=False)):
             raise DeviceError(
-                f"arm: position changed over the reset ({before.raw} -> {st.raw}); "
-                "set recovery.rehome to home instead",
+                f"arm: position changed over the reset ({before.raw} -> {st.raw}); set recovery.rehome to home instead",
                 reply=st.raw,
             )
 

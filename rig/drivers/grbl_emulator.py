@@ -60,8 +60,7 @@ class Fault:
         m = re.fullmatch(r"([a-z_]+)(?::(\d+))?@(line|move)(\d+)", spec.strip())
         if not m or m.group(1) not in _FAULT_KINDS:
             raise ValueError(
-                f"bad fault {spec!r}: expected KIND[:CODE]@(line|move)N with KIND one of "
-                f"{', '.join(_FAULT_KINDS)}"
+                f"bad fault {spec!r}: expected KIND[:CODE]@(line|move)N with KIND one of {', '.join(_FAULT_KINDS)}"
             )
         kind, code, on, at = m.group(1), int(m.group(2) or 0), m.group(3), int(m.group(4))
         if kind in ("error", "alarm") and not code:
@@ -143,6 +142,7 @@ class GrblEmulator:
         self.settings[20] = int(self.soft_limits)
         self.settings[22] = int(self.homing)
         self.settings[10] = self.status_mask
+        self.settings[25] = self.max_rate  # homing seek as fast as the axes go, so tests stay quick
         for i in range(3):
             self.settings[110 + i] = self.max_rate
             self.settings[130 + i] = self.travel[i][1] - self.travel[i][0]
@@ -161,7 +161,8 @@ class GrblEmulator:
 
     # ------------------------------------------------------------------------------------ host side
     def power_on(self) -> None:
-        """Boot (power-up, or the DTR reset of opening the port): machine position is lost."""
+        """Boot (power-up, or the DTR reset of opening the port): machine position and unsent output are lost."""
+        self._out.clear()
         self.pos = (0.0, 0.0, 0.0)
         self.homed = False
         self.power_cycles += 1
