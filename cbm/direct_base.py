@@ -1,0 +1,141 @@
+"""The smooth (unshadowed, non-specular) part of the direct component as a function of light direction.
+
+Two bases, both fitted per pixel on *lit* samples only (weights from a shadow/visibility estimate), so that
+cast shadows do not drag the base down:
+
+- ``bilinear``: the paper's eq. 6, ``L = alpha lu + beta lv + gamma`` (3 coefficients). It has no ``lz`` term,
+  so it cannot follow the cosine law across elevations (it over-predicts at grazing light and under-predicts
+  near the zenith).
+- ``lambert``: ``L = max(0, k . l)`` with ``k = albedo * normal`` (3 coefficients, the same count). This is the
+  cosine law itself; the clamp at 0 gives attached shadows for free. ``lambert4`` adds ``lz^2`` to bend the
+  elevation profile for rough / non-lambertian surfaces (4 coefficients).
+
+Colour: the direct component has (nearly) constant chromaticity over light direction (paper Sec. 2.1.2), so
+the base is a luminance model times a per-pixel RGB chroma (``rgb = chroma * lum``, 3 values per pixel).
+
+Shapes: light directions ``(N, 3)``; per-pixel data flattened to ``(P, N)``; coefficients ``(P, F)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "LUMA",
+    "BASES",
+    "base_features",
+    "luminance",
+    "fit_chroma",
+    "weighted_lstsq",
+    "fit_base",
+    "eval_base",
+    "DirectBase",
+]
+
+# Rec. 709 luma weights: luminance of linear RGB. Single-channel input uses weight 1.
+LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+
+BASES = {"bilinear": 3, "lambert": 3, "lambert4": 4}
+
+
+def luminance(x: np.ndarray) -> np.ndarray:
+    """Luminance of ``(..., C)`` linear values, C = 3 or 1, as ``(...)`` float32."""
+    x = np.asarray(x, dtype=np.float32)
+    if x.shape[-1] == 1:
+        return x[..., 0]
+    if x.shape[-1] != 3:
+        raise ValueError(f"expected C = 1 or 3 channels, got shape {x.shape}")
+    return np.einsum("...c,c->...", x, LUMA).astype(np.float32)
+
+
+def base_features(kind: str, light_dirs: np.ndarray) -> np.ndarray:
+    """Design matrix ``(N, F)`` of base ``kind`` for light directions ``(N, 3)``."""
+    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+    lu, lv, lz = l[:, 0], l[:, 1], l[:, 2]
+    if kind == "bilinear":
+        cols = [lu, lv, np.ones_like(lu)]
+    elif kind == "lambert":
+        cols = [lu, lv, lz]
+    elif kind == "lambert4":
+        cols = [lu, lv, lz, lz * lz]
+    else:
+        raise ValueError(f"unknown direct base {kind!r}; expected one of {sorted(BASES)}")
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+def weighted_lstsq(
+    X: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 1e-4
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel weighted least squares with a shared design matrix.
+
+    ``X`` (N, F), ``y`` and ``w`` (P, N) -> coefficients (P, F) and the number of effective samples (P,).
+    Batched normal equations (einsum + solve) because weights differ per pixel. A small ridge, relative to the
+    trace of each pixel's normal matrix, keeps rank-deficient pixels (a single ring of lights, too few lit
+    samples) finite: the minimum-norm-like answer instead of NaN.
+    """
+    X = X.astype(np.float64)
+    w = np.clip(np.nan_to_num(w.astype(np.float64)), 0.0, None)
+    y = np.nan_to_num(y.astype(np.float64))
+    A = np.einsum("pn,nf,ng->pfg", w, X, X)
+    b = np.einsum("pn,nf,pn->pf", w, X, y)
+    F = X.shape[1]
+    tr = np.trace(A, axis1=1, axis2=2) / F
+    A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
+    coef = np.linalg.solve(A, b[..., None])[..., 0]
+    return coef.astype(np.float32), (w > 0).sum(axis=1)
+
+
+def fit_chroma(rgb: np.ndarray, lum: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per-pixel chroma ``(P, C)`` with ``rgb ~ chroma * lum`` over weighted samples.
+
+    ``rgb`` (P, N, C), ``lum`` and ``w`` (P, N). Pixels without weight get neutral chroma (luminance of 1).
+    """
+    num = np.einsum("pn,pn,pnc->pc", w, lum, rgb)
+    den = np.einsum("pn,pn,pn->p", w, lum, lum)
+    C = rgb.shape[-1]
+    neutral = np.ones(C, dtype=np.float32)
+    ok = den > 1e-12
+    out = np.where(ok[:, None], num / np.where(ok, den, 1.0)[:, None], neutral)
+    return np.clip(out, 0.0, 50.0).astype(np.float32)
+
+
+def eval_base(kind: str, coef: np.ndarray, light_dirs: np.ndarray) -> np.ndarray:
+    """Base luminance ``(P, M)`` for coefficients ``(P, F)`` at lights ``(M, 3)``; clamped at 0."""
+    X = base_features(kind, light_dirs)
+    out = coef @ X.T
+    if kind.startswith("lambert"):
+        # beyond the terminator the light is behind the facet: attached shadow
+        out = np.where(np.asarray(light_dirs, dtype=np.float32)[:, 2][None, :] > 0, out, 0.0)
+    return np.clip(out, 0.0, None).astype(np.float32)
+
+
+def fit_base(kind: str, lum: np.ndarray, light_dirs: np.ndarray, lit_weight: np.ndarray) -> np.ndarray:
+    """Fit base ``kind`` to luminance ``(P, N)`` using lit weights ``(P, N)`` in [0, 1]; returns (P, F)."""
+    X = base_features(kind, light_dirs)
+    w = lit_weight
+    if kind.startswith("lambert"):
+        # a lit sample whose light is behind the facet carries no information on k
+        w = w * (lum > 0)
+    coef, _ = weighted_lstsq(X, lum, w)
+    return coef
+
+
+@dataclass(frozen=True)
+class DirectBase:
+    """Fitted smooth direct base: luminance coefficients ``(H, W, F)`` and chroma ``(H, W, C)``."""
+
+    kind: str
+    coef: np.ndarray
+    chroma: np.ndarray
+
+    def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
+        """Base luminance ``(M, H, W)``."""
+        H, W, F = self.coef.shape
+        out = eval_base(self.kind, self.coef.reshape(-1, F), light_dirs)
+        return np.moveaxis(out.reshape(H, W, -1), -1, 0)
+
+    @property
+    def n_coefficients(self) -> int:
+        return BASES[self.kind] + self.chroma.shape[-1]

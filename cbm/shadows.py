@@ -1,0 +1,493 @@
+"""Cast-shadow models of the direct component: which pixels are lit for a light direction, and how much.
+
+Three models, arrays in and arrays out (images ``(H, W)``, stacks ``(N, H, W)``, lights ``(N, 3)``):
+
+- **Classification** (paper Sec. 2.1.2, Algorithm 1): per pixel a biquadratic boundary ``y(l) . a`` in
+  ``y = [lu^2, lv^2, lu lv, lu, lv, 1]``, fitted by *one shared pseudo-inverse* on +-1 labels of the binarized
+  direct images; lit where ``y . a > 0``, and a soft value in [0, 1) on the shadow side that falls with the
+  distance to the boundary (:class:`ClassifierShadow`). 6 coefficients (+1 distance scale).
+- **Interpolation** (paper Sec. 2.1.1, eqs. 1-3): render a new light from the two nearest captured direct
+  images; pixels that keep their state are interpolated linearly (eq. 1), pixels that change state follow a
+  sigmoid (eq. 2) centred at the transition point ``p_x`` (eq. 3) from neighbourhood shadow fractions taken
+  over growing windows (:func:`interpolate_direct`). Stores the whole stack.
+- **Horizon-logistic** (ours, :class:`LogisticShadow`): a calibrated probability of being lit,
+  ``v(l) = sigmoid(w . f(l))``, with ``f = [el, 1, lu, lv, lu^2 - lv^2, 2 lu lv]``: the boundary
+  ``el = h(az)`` is a horizon elevation that varies with azimuth as a 2nd-order Fourier series (the harmonics
+  are multiplied by ``cos el`` powers so the feature map is continuous at the zenith), the weight on ``el``
+  is the softness. It is fitted by batched Newton (IRLS) logistic regression on *soft* visibility targets
+  (observed direct over the smooth base's prediction, so penumbrae and noise give fractional targets) with
+  weights proportional to how much a visibility error costs (the base's brightness), an L2 prior that keeps
+  the softness finite where the captured lights do not pin the boundary down, and optionally a spatial
+  prior towards the neighbours' coefficients (shadow edges are spatially coherent). 6 coefficients.
+
+The paper's feature set spans ``{lu^2+lv^2, lu^2-lv^2, lu lv, lu, lv, 1}``; ours replaces ``cos^2 el`` by
+``el``. The main gain is not the features but the fit: least squares on +-1 labels places the boundary
+badly when a pixel is lit in most images, and a hard boundary is maximally wrong in the gaps between
+captured lights, where a calibrated probability minimizes the expected squared error.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "biquadratic_features",
+    "horizon_features",
+    "shadow_features",
+    "threshold_labels",
+    "ratio_visibility",
+    "ClassifierShadow",
+    "fit_classifier",
+    "LogisticShadow",
+    "fit_logistic",
+    "interpolate_direct",
+]
+
+
+def biquadratic_features(light_dirs: np.ndarray) -> np.ndarray:
+    """Rows ``y_i = [lu^2, lv^2, lu lv, lu, lv, 1]`` (paper eq. 5) as ``(N, 6)`` float32."""
+    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+    lu, lv = l[:, 0], l[:, 1]
+    return np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
+
+
+def horizon_features(light_dirs: np.ndarray) -> np.ndarray:
+    """Rows ``[el, 1, lu, lv, lu^2 - lv^2, 2 lu lv]`` (elevation in radians) as ``(N, 6)`` float32.
+
+    ``lu = cos el cos az`` etc., so the last four are the azimuthal harmonics ``cos az, sin az, cos 2az,
+    sin 2az`` scaled by ``cos el`` and ``cos^2 el``: the boundary ``w . f = 0`` is ``el = h(az)``, a horizon.
+    """
+    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+    lu, lv, lz = l[:, 0], l[:, 1], l[:, 2]
+    el = np.arcsin(np.clip(lz, -1.0, 1.0))
+    return np.stack([el, np.ones_like(lu), lu, lv, lu * lu - lv * lv, 2 * lu * lv], axis=1).astype(
+        np.float32
+    )
+
+
+def shadow_features(kind: str, light_dirs: np.ndarray) -> np.ndarray:
+    if kind == "biquadratic":
+        return biquadratic_features(light_dirs)
+    if kind == "horizon":
+        return horizon_features(light_dirs)
+    raise ValueError(f"unknown shadow feature set {kind!r}; expected 'biquadratic' or 'horizon'")
+
+
+def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray | None = None) -> np.ndarray:
+    """The paper's binarization: lit where the direct luminance exceeds ``rel`` of the image's bright level.
+
+    ``direct_lum`` (N, H, W) -> bool (N, H, W). The bright level is each image's 99th percentile over valid
+    pixels, so one global threshold per image, as in the paper (shadows are near zero in the direct part).
+    """
+    d = np.nan_to_num(np.asarray(direct_lum, dtype=np.float32))
+    N = d.shape[0]
+    flat = d.reshape(N, -1)
+    if valid is not None:
+        flat = np.where(valid.reshape(N, -1), flat, np.nan)
+    hi: np.ndarray = np.zeros(N)
+    if flat.size:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-invalid image: no threshold, all dark
+            hi = np.nan_to_num(np.nanpercentile(flat, 99, axis=1), nan=0.0)
+    return d > (rel * hi)[:, None, None]
+
+
+def ratio_visibility(obs: np.ndarray, pred: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Soft visibility targets from the ratio observed / unshadowed prediction.
+
+    ``obs`` and ``pred`` any equal shape -> ``(target in [0, 1], informative mask)``. A sample is informative
+    only where the base predicts light above ``floor`` (where it predicts ~0, the light is behind the facet
+    and the visibility is irrelevant to the render).
+    """
+    ok = pred > floor
+    r = np.where(ok, obs / np.where(ok, pred, 1.0), 1.0)
+    return np.clip(np.nan_to_num(r, nan=1.0), 0.0, 1.0).astype(np.float32), ok
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Classification (Algorithm 1)
+
+
+@dataclass(frozen=True)
+class ClassifierShadow:
+    """Per-pixel biquadratic shadow classifier: ``coef`` (H, W, 6), ``dist_scale`` (H, W) > 0."""
+
+    coef: np.ndarray
+    dist_scale: np.ndarray
+
+    def score(self, light_dirs: np.ndarray) -> np.ndarray:
+        """Signed distance to the boundary in feature space, (M, H, W); > 0 is lit."""
+        Y = biquadratic_features(light_dirs)
+        H, W, F = self.coef.shape
+        a = self.coef.reshape(-1, F)
+        norm = np.linalg.norm(a[:, :5], axis=1)
+        s = (a @ Y.T) / np.maximum(norm, 1e-12)[:, None]
+        return np.moveaxis(s.reshape(H, W, -1), -1, 0)
+
+    def mask(self, light_dirs: np.ndarray, soft: bool = True) -> np.ndarray:
+        """Shadow mask (M, H, W) in [0, 1]: 1 lit; shadow side 1 - d / d_scale (soft) or 0 (hard)."""
+        s = self.score(light_dirs)
+        if not soft:
+            return (s > 0).astype(np.float32)
+        m = np.where(s > 0, 1.0, np.clip(1.0 + s / self.dist_scale[None], 0.0, 1.0))
+        return m.astype(np.float32)
+
+    n_coefficients = 7
+
+
+def fit_classifier(lit: np.ndarray, light_dirs: np.ndarray, valid: np.ndarray | None = None) -> ClassifierShadow:
+    """Algorithm 1: ``Y a = b`` per pixel with ``b = +1`` lit / ``-1`` shadow, by one shared pseudo-inverse.
+
+    ``lit`` bool (N, H, W). Invalid samples (``valid`` False) are set to the pixel's majority label, which
+    keeps the shared pseudo-inverse (a per-pixel mask would need per-pixel solves). A single ring of lights
+    makes the design rank-deficient; ``pinv`` then returns the minimum-norm boundary (finite).
+    The distance scale is the largest training distance on the shadow side (the deepest observed shadow
+    maps to 0), with the image median as fallback where a pixel was never in shadow.
+    """
+    lit = np.asarray(lit, dtype=bool)
+    N, H, W = lit.shape
+    Y = biquadratic_features(light_dirs).astype(np.float64)
+    b = np.where(lit, 1.0, -1.0).reshape(N, -1)
+    if valid is not None:
+        v = np.asarray(valid, dtype=bool).reshape(N, -1)
+        majority = np.where(np.sum(np.where(v, b, 0.0), axis=0) >= 0, 1.0, -1.0)
+        b = np.where(v, b, majority[None])
+    a = np.linalg.pinv(Y, rcond=1e-6) @ b  # (6, P)
+    coef = a.T.astype(np.float32).reshape(H, W, 6)
+    norm = np.linalg.norm(a[:5], axis=0)
+    dist = (Y @ a) / np.maximum(norm, 1e-12)[None]
+    shadow_d = np.where(dist < 0, -dist, 0.0).max(axis=0)
+    pos = shadow_d[shadow_d > 0]
+    fallback = float(np.median(pos)) if pos.size else 1.0
+    scale = np.where(shadow_d > 0, shadow_d, fallback).astype(np.float32).reshape(H, W)
+    return ClassifierShadow(coef=coef, dist_scale=np.maximum(scale, 1e-6))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Horizon-logistic (ours)
+
+
+@dataclass(frozen=True)
+class LogisticShadow:
+    """Calibrated lit probability ``sigmoid(w . f(l))``: ``coef`` (H, W, 6), features ``features``."""
+
+    coef: np.ndarray
+    features: str = "horizon"
+
+    def mask(self, light_dirs: np.ndarray) -> np.ndarray:
+        X = shadow_features(self.features, light_dirs)
+        H, W, F = self.coef.shape
+        z = self.coef.reshape(-1, F) @ X.T
+        v = _sigmoid(z)
+        return np.moveaxis(v.reshape(H, W, -1), -1, 0).astype(np.float32)
+
+    n_coefficients = 6
+
+
+def _sigmoid(z: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * np.clip(z, -60.0, 60.0)))
+
+
+def fit_logistic(
+    target: np.ndarray,
+    weight: np.ndarray,
+    light_dirs: np.ndarray,
+    features: str = "horizon",
+    prior: float = 1e-2,
+    spatial: float = 0.0,
+    iterations: int = 12,
+    tile: int = 16384,
+) -> tuple[LogisticShadow, np.ndarray]:
+    """Fit :class:`LogisticShadow` by batched IRLS on soft targets.
+
+    ``target`` in [0, 1] and ``weight`` >= 0, both (N, H, W). ``prior`` is the L2 precision on all
+    coefficients but the bias (relative to the total sample weight of a pixel, so it does not depend on N or
+    on the image's brightness). ``spatial`` > 0 adds a Gaussian prior of that precision (same units) towards
+    the mean coefficients of the 8 neighbours, updated every iteration (a Jacobi sweep of an MRF prior).
+
+    Returns the model and a per-pixel reason code (H, W) uint8: 0 ok, 1 no informative samples (always
+    lit), 2 never lit in any informative sample.
+    """
+    N, H, W = target.shape
+    X = shadow_features(features, light_dirs).astype(np.float64)
+    F = X.shape[1]
+    y = np.nan_to_num(target.reshape(N, -1).T.astype(np.float64), nan=1.0)
+    m = np.clip(np.nan_to_num(weight.reshape(N, -1).T.astype(np.float64)), 0.0, None)
+    P = y.shape[0]
+    tot = m.sum(axis=1)
+    reason = np.zeros(P, dtype=np.uint8)
+    reason[tot <= 0] = 1
+    mean_y = np.where(tot > 0, (m * y).sum(axis=1) / np.maximum(tot, 1e-12), 1.0)
+    reason[(tot > 0) & (mean_y < 1e-3)] = 2
+    scale = np.maximum(tot, 1e-6)
+    reg = np.full(F, prior)
+    bias = 1 if features == "horizon" else 5  # index of the constant feature
+    reg[bias] = 1e-6
+    w = np.zeros((P, F))
+    # start from the pixel's mean lit rate: sensible even where nothing else is known
+    w[:, bias] = np.log(np.clip(mean_y, 1e-3, 1 - 1e-3) / (1 - np.clip(mean_y, 1e-3, 1 - 1e-3)))
+    w[tot <= 0, bias] = 6.0
+    for _ in range(iterations):
+        if spatial > 0:
+            wimg = w.reshape(H, W, F)
+            k = np.ones((3, 3, 1)) / 8.0
+            k[1, 1, 0] = 0.0
+            wmean = ndimage.convolve(wimg, k, mode="nearest").reshape(P, F)
+        for s0 in range(0, P, tile):
+            sl = slice(s0, min(P, s0 + tile))
+            z = w[sl] @ X.T
+            p = _sigmoid(z)
+            g = np.einsum("pn,nf->pf", m[sl] * (p - y[sl]), X) + scale[sl, None] * reg * w[sl]
+            Hs = np.einsum("pn,nf,ng->pfg", m[sl] * np.maximum(p * (1 - p), 1e-6), X, X)
+            Hs += (scale[sl, None] * reg)[:, :, None] * np.eye(F)[None]
+            if spatial > 0:
+                g += spatial * scale[sl, None] * (w[sl] - wmean[sl])
+                Hs += (spatial * scale[sl])[:, None, None] * np.eye(F)[None]
+            step = np.linalg.solve(Hs, g[..., None])[..., 0]
+            w[sl] -= np.clip(step, -20.0, 20.0)
+    w = np.nan_to_num(w)
+    if features == "horizon":
+        # lit probability must not fall as the light rises (height-field shadows are monotone in elevation)
+        w[:, 0] = np.maximum(w[:, 0], 0.0)
+    return LogisticShadow(coef=w.astype(np.float32).reshape(H, W, F), features=features), reason.reshape(H, W)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Interpolation (Sec. 2.1.1)
+
+_WINDOWS = (3, 5, 9, 17, 33)
+
+
+def _pick_pair(light_dirs: np.ndarray, p0: np.ndarray) -> tuple[int, int, float]:
+    """Two captured lights around ``p0``: the nearest, and the nearest on the other side of ``p0``."""
+    d = np.linalg.norm(light_dirs - p0[None], axis=1)
+    order = np.argsort(d)
+    i1 = int(order[0])
+    if d[i1] < 1e-6 or len(order) == 1:
+        return i1, i1, 0.0
+    v1 = light_dirs[i1] - p0
+    i2 = int(order[1])
+    for j in order[1:]:
+        if np.dot(light_dirs[j] - p0, v1) < 0:
+            i2 = int(j)
+            break
+    seg = light_dirs[i2] - light_dirs[i1]
+    t = float(np.clip(np.dot(p0 - light_dirs[i1], seg) / max(float(np.dot(seg, seg)), 1e-12), 0.0, 1.0))
+    return i1, i2, t
+
+
+def _neighbour_fraction(states: np.ndarray) -> np.ndarray:
+    """Fractions (len(_WINDOWS), H, W) of True in growing square windows."""
+    f = states.astype(np.float32)
+    return np.stack([ndimage.uniform_filter(f, size=s, mode="nearest") for s in _WINDOWS])
+
+
+def interpolate_direct(
+    direct: np.ndarray,
+    lit: np.ndarray,
+    light_dirs: np.ndarray,
+    new_dirs: np.ndarray,
+    steepness: float = 12.0,
+) -> np.ndarray:
+    """Direct images (M, H, W, C) at ``new_dirs`` from the captured stack (paper Sec. 2.1.1).
+
+    ``direct`` (N, H, W, C), ``lit`` bool (N, H, W). For each new light ``p0`` the pair ``p1, p2`` is chosen
+    and ``p0`` is projected onto the segment (parameter ``t``). Pixels lit in both or shadowed in both are
+    interpolated with eq. 1 (weights ``|D(p0, p2)|`` for ``L1``, ``|D(p0, p1)|`` for ``L2``). A pixel in shadow
+    at ``p_s`` and lit at ``p_ns`` has its transition at ``t_x`` from eq. 3, with ``chi_s`` the fraction of its
+    neighbours in shadow at ``p_s`` and ``chi_ns`` the fraction lit at ``p_ns``, taken over the smallest
+    window (3, 5, 9, ...) where both are strictly between 0 and 1; its value follows the sigmoid of eq. 2
+    with slope ``steepness`` per unit of segment.
+    """
+    direct = np.asarray(direct, dtype=np.float32)
+    L = np.asarray(light_dirs, dtype=np.float64)
+    out = []
+    for p0 in np.asarray(new_dirs, dtype=np.float64).reshape(-1, 3):
+        i1, i2, t = _pick_pair(L, p0)
+        D1, D2 = direct[i1], direct[i2]
+        if i1 == i2:
+            out.append(D1.copy())
+            continue
+        w1 = np.linalg.norm(p0 - L[i1])  # omega_1 = |D(p0, p1)|
+        w2 = np.linalg.norm(p0 - L[i2])
+        lin = (w2 * D1 + w1 * D2) / max(w1 + w2, 1e-12)
+        s1, s2 = ~lit[i1], ~lit[i2]
+        fs1, fs2 = _neighbour_fraction(s1), _neighbour_fraction(s2)  # shadow fractions
+        # case A: shadow at p1, lit at p2; case B: lit at p1, shadow at p2 (roles swapped)
+        chi_s_a, chi_ns_a = fs1, 1.0 - fs2
+        chi_s_b, chi_ns_b = fs2, 1.0 - fs1
+        tx_a = _transition(chi_s_a, chi_ns_a)
+        tx_b = _transition(chi_s_b, chi_ns_b)
+        # eq 2/3 along the segment, oriented from the shadowed to the lit end
+        sig_a = _sigmoid(steepness * (t - tx_a))  # p1 shadowed: 0 at p1 side, 1 at p2 side
+        sig_b = _sigmoid(steepness * ((1.0 - t) - tx_b))
+        val_a = D1 + (D2 - D1) * sig_a[..., None]
+        val_b = D2 + (D1 - D2) * sig_b[..., None]
+        a = (s1 & ~s2)[..., None]
+        b = (~s1 & s2)[..., None]
+        out.append(np.where(a, val_a, np.where(b, val_b, lin)))
+    return np.stack(out).astype(np.float32)
+
+
+def _transition(chi_s: np.ndarray, chi_ns: np.ndarray) -> np.ndarray:
+    """Segment parameter of eq. 3, ``t_x = chi_s / (chi_ns + chi_s)``, from the first informative window."""
+    ok = (chi_s > 0) & (chi_s < 1) & (chi_ns > 0) & (chi_ns < 1)
+    first = np.argmax(ok, axis=0)
+    any_ok = ok.any(axis=0)
+    idx = np.where(any_ok, first, len(_WINDOWS) - 1)
+    cs = np.take_along_axis(chi_s, idx[None], axis=0)[0]
+    cn = np.take_along_axis(chi_ns, idx[None], axis=0)[0]
+    den = cs + cn
+    return np.where(den > 1e-6, cs / np.where(den > 1e-6, den, 1.0), 0.5)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Height-field horizon (ours): shadows cast by the surface the normals describe
+
+
+def integrate_normals(normals: np.ndarray, min_nz: float = 0.1) -> np.ndarray:
+    """Height field (H, W), in pixel units, whose gradient best matches the normals (H, W, 3).
+
+    Least squares (Poisson) with Neumann boundaries, solved exactly by a DCT: no periodicity assumption
+    (Frankot-Chellappa's FFT wraps the borders), O(HW log HW). Normals are x right, y up: ``dh/dx = -nx/nz``,
+    ``dh/drow = +ny/nz`` (rows grow downward). ``nz`` is floored at ``min_nz`` (grazing facets would give
+    unbounded slopes).
+    """
+    from scipy import fft
+
+    n = np.nan_to_num(np.asarray(normals, dtype=np.float64))
+    H, W = n.shape[:2]
+    nz = np.maximum(n[..., 2], min_nz)
+    p = -n[..., 0] / nz  # dh / dcol
+    q = n[..., 1] / nz  # dh / drow
+    gx = np.zeros((H, W))
+    gy = np.zeros((H, W))
+    gx[:, :-1] = 0.5 * (p[:, :-1] + p[:, 1:])  # forward differences live between pixels
+    gy[:-1] = 0.5 * (q[:-1] + q[1:])
+    div = np.zeros((H, W))
+    div[:, :-1] += gx[:, :-1]
+    div[:, 1:] -= gx[:, :-1]
+    div[:-1] += gy[:-1]
+    div[1:] -= gy[:-1]
+    D = fft.dctn(div, norm="ortho")
+    yy, xx = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    den = (2 * np.cos(np.pi * xx / W) - 2) + (2 * np.cos(np.pi * yy / H) - 2)
+    den[0, 0] = 1.0
+    Z = D / den
+    Z[0, 0] = 0.0
+    return fft.idctn(Z, norm="ortho").astype(np.float32)
+
+
+def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 3.0) -> np.ndarray:
+    """Tangent of the horizon elevation (H, W) seen from each pixel toward ``azimuth`` (radians, CCW from +x).
+
+    ``max_t (h(p + t d) - h(p)) / t`` marched in image space (bilinear samples, steps of 1 px, then 2 px past
+    16 px), up to the distance at which the height range can no longer rise above ``min_elevation_deg``.
+    The tangent scales linearly with the height, so a height scale is applied without marching again.
+    Outside the image the border height continues (no occluder there).
+    """
+    h = np.asarray(height, dtype=np.float32)
+    H, W = h.shape
+    dx, dy = np.cos(azimuth), -np.sin(azimuth)  # columns right, rows down
+    span = float(h.max() - h.min()) if h.size else 0.0
+    t_max = int(min(max(H, W), np.ceil(span / np.tan(np.radians(min_elevation_deg))) + 2))
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    best = np.full((H, W), -1e3, np.float32)
+    t = 1.0
+    while t <= t_max:
+        x = np.clip(xs + np.float32(t * dx), 0, W - 1)
+        y = np.clip(ys + np.float32(t * dy), 0, H - 1)
+        x0 = np.minimum(np.floor(x).astype(np.intp), W - 2) if W > 1 else np.zeros_like(x, np.intp)
+        y0 = np.minimum(np.floor(y).astype(np.intp), H - 2) if H > 1 else np.zeros_like(y, np.intp)
+        fx = x - x0
+        fy = y - y0
+        x1 = np.minimum(x0 + 1, W - 1)
+        y1 = np.minimum(y0 + 1, H - 1)
+        s = (h[y0, x0] * (1 - fx) + h[y0, x1] * fx) * (1 - fy) + (h[y1, x0] * (1 - fx) + h[y1, x1] * fx) * fy
+        np.maximum(best, (s - h) / np.float32(t), out=best)
+        t += 1.0 if t < 16 else 2.0
+    return best
+
+
+def _azimuth_elevation(light_dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
+    return np.arctan2(l[:, 1], l[:, 0]), np.arcsin(np.clip(l[:, 2], -1.0, 1.0))
+
+
+@dataclass(frozen=True)
+class HeightShadow:
+    """Cast shadows of a height field: ``v = sigmoid((el - horizon(az) - offset) / softness)``.
+
+    ``height`` (H, W) in pixel units (integrated from the base's normals), ``offset`` (H, W) a per-pixel
+    horizon correction (radians) fitted to the captured shadows; ``scale`` (global height scale) and
+    ``softness`` (radians: the light's angular size plus label noise) are fitted image-wide.
+    2 coefficients per pixel. Rendering marches the height field (non-local, like a horizon map lookup).
+    """
+
+    height: np.ndarray
+    offset: np.ndarray
+    scale: float
+    softness: float
+
+    def horizon(self, light_dirs: np.ndarray) -> np.ndarray:
+        """Horizon elevation (M, H, W) in radians, offset included."""
+        az, _ = _azimuth_elevation(light_dirs)
+        cache: dict[float, np.ndarray] = {}
+        out = []
+        for a in az:
+            key = round(float(a), 9)
+            if key not in cache:
+                cache[key] = np.arctan(self.scale * tan_horizon(self.height, float(a)))
+            out.append(cache[key] + self.offset)
+        return np.stack(out).astype(np.float32) if out else np.zeros((0, *self.height.shape), np.float32)
+
+    def mask(self, light_dirs: np.ndarray) -> np.ndarray:
+        _, el = _azimuth_elevation(light_dirs)
+        hor = self.horizon(light_dirs)
+        v = _sigmoid((el[:, None, None] - hor) / max(self.softness, 1e-4))
+        return v.astype(np.float32)
+
+    n_coefficients = 2
+
+
+def fit_height_shadow(
+    normals: np.ndarray,
+    target: np.ndarray,
+    weight: np.ndarray,
+    light_dirs: np.ndarray,
+    scales: tuple[float, ...] = tuple(np.round(np.arange(0.5, 1.55, 0.05), 3)),
+    softness_deg: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0),
+    offsets_deg: tuple[float, ...] = tuple(np.arange(-15.0, 15.1, 1.0)),
+) -> HeightShadow:
+    """Fit :class:`HeightShadow` to soft visibility targets (N, H, W) with weights (N, H, W).
+
+    The height comes from the normals alone; the captured shadows then choose, by weighted squared error over
+    the fit lights, an image-wide height scale and softness (normal estimates are biased in magnitude by
+    specular and rough-surface effects), and per pixel a horizon offset (with a small tie-break toward 0, so
+    a pixel with no shadow evidence keeps the geometric horizon).
+    """
+    height = integrate_normals(normals)
+    N, H, W = target.shape
+    az, el = _azimuth_elevation(light_dirs)
+    y = np.nan_to_num(target.reshape(N, -1)).astype(np.float32)
+    w = np.clip(np.nan_to_num(weight.reshape(N, -1)), 0, None).astype(np.float32) ** 2
+    th = np.stack([tan_horizon(height, float(a)).ravel() for a in az])  # (N, P)
+    best = (np.inf, 1.0, 0.02)
+    for s in scales:
+        hor = np.arctan(s * th)
+        for sd in softness_deg:
+            v = _sigmoid((el[:, None] - hor) / np.radians(sd))
+            e = float((w * (v - y) ** 2).sum())
+            if e < best[0]:
+                best = (e, float(s), float(np.radians(sd)))
+    _, s, soft = best
+    hor = np.arctan(s * th)
+    offs = np.radians(np.asarray(offsets_deg, dtype=np.float32))
+    errs = np.stack([(w * (_sigmoid((el[:, None] - hor - o) / soft) - y) ** 2).sum(0) for o in offs])
+    errs = errs + 1e-6 * (errs.mean() + 1e-12) * np.abs(offs)[:, None]
+    off = offs[np.argmin(errs, axis=0)].reshape(H, W)
+    return HeightShadow(height=height, offset=off.astype(np.float32), scale=s, softness=soft)

@@ -1,0 +1,168 @@
+"""Specular highlights of the direct component (paper Sec. 2.1.3, eq. 7).
+
+``S(l) = eta exp(-((lu - mu_x)^2 + (lv - mu_y)^2) / delta)`` per pixel, optionally times a tint (RGB).
+
+The lobe is fitted to the *residual* of the direct luminance after the shadowed smooth base, on lit samples:
+
+1. **Detection**, only where the data show a highlight: the largest residual must exceed ``k`` robust noise
+   levels (1.4826 x the median absolute residual of that pixel, floored by the image's median noise) -- a
+   smooth misfit of the base spreads over many samples and raises the MAD, a highlight is concentrated in a
+   few.
+2. **Peak direction** ``mu``: two candidates, the residual-weighted centroid of the significant samples, and
+   (when a surface normal is known from a lambertian base) the mirror direction ``2 (n . v) n - v`` with
+   ``v = (0, 0, 1)``; the better-fitting one per pixel is kept.
+3. **Fall-off** ``delta``: a highlight is usually seen in only 1-3 of ~30 images, which pins ``eta`` but not
+   ``delta`` (any narrow lobe fits one sample). Roughness is a material property and spatially coherent, so
+   ``delta`` is chosen from a log grid by the fitting error *summed over a spatial neighbourhood* of
+   detected pixels; the samples without highlight bound it from above.
+4. **Magnitude** ``eta``: closed-form least squares given ``mu`` and ``delta``, over all lit samples.
+
+4 coefficients per pixel (``mu_x, mu_y, eta, delta``), +3 with tint.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
+
+_DELTAS = np.geomspace(2e-3, 0.5, 16).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class SpecularLobe:
+    """``mu`` (H, W, 2), ``eta`` (H, W) (0 where absent), ``delta`` (H, W), ``tint`` (H, W, C) or None."""
+
+    mu: np.ndarray
+    eta: np.ndarray
+    delta: np.ndarray
+    tint: np.ndarray | None
+    present: np.ndarray
+
+    def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
+        """Highlight luminance (M, H, W)."""
+        l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+        du = l[:, 0][:, None, None] - self.mu[None, ..., 0]
+        dv = l[:, 1][:, None, None] - self.mu[None, ..., 1]
+        s = self.eta[None] * np.exp(-(du * du + dv * dv) / np.maximum(self.delta[None], 1e-6))
+        return np.where(l[:, 2][:, None, None] > 0, s, 0.0).astype(np.float32)
+
+    def render(self, light_dirs: np.ndarray, channels: int) -> np.ndarray:
+        """Highlight (M, H, W, C): white (the light's colour) unless a tint was fitted."""
+        s = self.luminance(light_dirs)[..., None]
+        if self.tint is None:
+            return np.repeat(s, channels, axis=-1)
+        return (s * self.tint[None]).astype(np.float32)
+
+    @property
+    def n_coefficients(self) -> int:
+        return 4 + (0 if self.tint is None else self.tint.shape[-1])
+
+
+def mirror_direction(normals: np.ndarray) -> np.ndarray:
+    """Light direction ``(..., 3)`` whose mirror reflection reaches the camera ``v = (0, 0, 1)``."""
+    n = np.asarray(normals, dtype=np.float32)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    r = 2 * n[..., 2:3] * n
+    r[..., 2] -= 1.0
+    return r
+
+
+def _lobe(l_uv: np.ndarray, mu: np.ndarray, delta: np.ndarray | float) -> np.ndarray:
+    """l_uv (N, 2), mu (P, 2), delta (P,) or scalar -> (P, N)."""
+    d2 = ((l_uv[None] - mu[:, None]) ** 2).sum(-1)
+    return np.exp(-d2 / np.maximum(np.asarray(delta, dtype=np.float32)[..., None], 1e-6))
+
+
+def fit_specular(
+    residual: np.ndarray,
+    lit_weight: np.ndarray,
+    light_dirs: np.ndarray,
+    normals: np.ndarray | None = None,
+    residual_rgb: np.ndarray | None = None,
+    k_sigma: float = 6.0,
+    window: int = 7,
+) -> SpecularLobe:
+    """Fit the eq. 7 lobe to the direct-luminance residual (N, H, W) with lit weights (N, H, W) in [0, 1].
+
+    ``normals`` (H, W, 3) from a lambertian base give the mirror-direction candidate for ``mu``;
+    ``residual_rgb`` (N, H, W, C) enables a per-pixel tint.
+    """
+    R = np.nan_to_num(np.asarray(residual, dtype=np.float32))
+    N, H, W = R.shape
+    P = H * W
+    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+    luv = l[:, :2]
+    r = R.reshape(N, P).T  # (P, N)
+    w = np.clip(np.nan_to_num(lit_weight.reshape(N, P).T), 0.0, 1.0)
+    lit = w > 0.5
+    rw = np.where(lit, r, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a pixel never lit: no residual statistics
+        med = np.nanmedian(rw, axis=1)
+        mad = np.nanmedian(np.abs(rw - med[:, None]), axis=1)
+    med = np.nan_to_num(med)
+    sigma_pix = 1.4826 * np.nan_to_num(mad)
+    scale = float(np.percentile(np.abs(r[lit]), 99)) if lit.any() else 0.0
+    sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
+    sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
+    rc = np.where(lit, r - med[:, None], 0.0)
+    peak = rc.max(axis=1, initial=0.0)
+    present = peak > k_sigma * sigma
+    sig = lit & (rc > 2.0 * sigma[:, None]) & present[:, None]
+    # candidate 1: residual-weighted centroid of the significant samples
+    ws = np.where(sig, rc, 0.0) ** 2
+    tot = ws.sum(1)
+    cen = np.where(tot[:, None] > 0, ws @ luv / np.maximum(tot, 1e-12)[:, None], 0.0)
+    cands = [cen]
+    if normals is not None:
+        cands.append(mirror_direction(np.asarray(normals).reshape(P, 3))[:, :2])
+    # error per (candidate, delta) of the least-squares eta, over lit samples
+    errs = np.empty((len(cands), len(_DELTAS), P), dtype=np.float32)
+    etas = np.empty_like(errs)
+    y = np.where(lit, rc, 0.0)
+    for ci, mu in enumerate(cands):
+        for di, dlt in enumerate(_DELTAS):
+            S = np.where(lit, _lobe(luv, mu, float(dlt)), 0.0)
+            # a lobe centred away from every sample would need an unbounded eta to explain the residual:
+            # never predict more than twice the largest highlight actually observed
+            eta = np.clip((S * y).sum(1) / np.maximum((S * S).sum(1), 1e-12), 0.0, 2.0 * peak)
+            etas[ci, di] = eta
+            errs[ci, di] = ((y - eta[:, None] * S) ** 2).sum(1)
+    best_c = np.argmin(errs.min(axis=1), axis=0)  # per pixel candidate
+    err_c = np.take_along_axis(errs, best_c[None, None], axis=0)[0]  # (D, P)
+    # roughness is spatially coherent: pool the error over detected neighbours before choosing delta
+    pres_img = present.reshape(H, W).astype(np.float32)
+    pooled = np.stack(
+        [
+            ndimage.uniform_filter((e.reshape(H, W) * pres_img), size=window, mode="nearest").ravel()
+            for e in err_c
+        ]
+    )
+    pooled = pooled + 1e-3 * err_c  # tie-break by the pixel itself
+    best_d = np.argmin(pooled, axis=0)
+    mu = np.where((best_c == 0)[:, None], cands[0], cands[-1])
+    eta = np.take_along_axis(np.take_along_axis(etas, best_c[None, None], axis=0)[0], best_d[None], 0)[0]
+    delta = _DELTAS[best_d]
+    present = present & (eta > 0)
+    eta = np.where(present, eta, 0.0)
+    tint = None
+    if residual_rgb is not None:
+        rr = np.moveaxis(np.nan_to_num(residual_rgb).reshape(N, P, -1), 0, 1)  # (P, N, C)
+        wt = np.where(sig, rc, 0.0)
+        num = np.einsum("pn,pnc->pc", wt, rr)
+        den = (wt * np.where(sig, rc, 0.0)).sum(1)
+        C = rr.shape[-1]
+        tint = np.where(den[:, None] > 1e-12, num / np.maximum(den, 1e-12)[:, None], np.ones(C))
+        tint = np.clip(tint, 0.0, 10.0).astype(np.float32).reshape(H, W, C)
+    return SpecularLobe(
+        mu=mu.astype(np.float32).reshape(H, W, 2),
+        eta=eta.astype(np.float32).reshape(H, W),
+        delta=delta.astype(np.float32).reshape(H, W),
+        tint=tint,
+        present=present.reshape(H, W),
+    )
