@@ -42,3 +42,9 @@ def run_cli(prog: str, description: str, commands_pkg: ModuleType, argv: Sequenc
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a bug, not the user's fault: still one line, and a way to see more
+        if os.environ.get("CBM_RIG_DEBUG"):
+            raise
+        print(f"{prog}: internal error: {type(exc).__name__}: {exc} (set CBM_RIG_DEBUG=1 for the traceback)",
+              file=sys.stderr)
+        return 1

@@ -120,7 +120,7 @@ class Sequencer:
                                 self.on_position_done("", {spec.pattern.id: img})
                         else:
                             pending[spec.pattern.id] = img
-                            if spec is self._last_of_position(frames, spec):
+                            if spec.index == self._last_of_position(frames, spec).index:
                                 if self.on_position_done is not None:
                                     self.on_position_done(spec.position.name, pending)
                                 pending = {}

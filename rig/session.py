@@ -174,6 +174,14 @@ class SessionWriter:
             raise SessionError(f"{self.root}: frame {spec.index} written out of order (expected {self.done})")
         _crash_point("before-frame", spec.index)
         path = self.root / spec.file
+        if os.environ.get("CBM_RIG_CRASH_AT") == f"mid-frame:{spec.index}":
+            # what a kill in the middle of encoding leaves: a partial temporary next to the frame
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path.parent / f".{path.stem}.partial{path.suffix}", "wb") as f:
+                f.write(img.tobytes()[: img.nbytes // 2])
+                f.flush()
+                os.fsync(f.fileno())
+            _crash_point("mid-frame", spec.index)
         write_image(path, img, compression="none" if path.suffix == ".tif" else None)
         _crash_point("after-frame", spec.index)
         entry = {"i": spec.index, "position": spec.key[0], "pattern": spec.key[1], "file": spec.file,

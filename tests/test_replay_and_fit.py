@@ -1,0 +1,85 @@
+"""Replay reproduces a recorded session through the whole pipeline; fit straight after capture."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rig.positions import hemisphere, positions_yaml
+from tests.conftest import run_cli
+from tests.test_session import files_of
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("rec")
+    pos = d / "pos.yaml"
+    pos.write_text(positions_yaml(hemisphere(12), settle_s=0.0))
+    r = run_cli("rig", "capture", "--positions", str(pos), "--out", str(d / "S"), "--size", "40", "--scene",
+                "stone", "--seed", "2", "--no-progress", "--fit")
+    assert r.returncode == 0, r.stderr
+    assert "ready" in r.stdout and "after the last frame" in r.stdout
+    return pos, d / "S"
+
+
+def test_replay_reproduces_the_recording(session: tuple[Path, Path], tmp_path: Path) -> None:
+    _, s = session
+    out = tmp_path / "R"
+    r = run_cli("rig", "replay", str(s), "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "identical to" in r.stdout
+    assert files_of(out) == files_of(s)
+
+
+def test_replay_fails_clearly_when_the_plan_asks_for_a_missing_step(session: tuple[Path, Path],
+                                                                      tmp_path: Path) -> None:
+    _, s = session
+    other = tmp_path / "other.yaml"
+    other.write_text(positions_yaml(hemisphere(12, offset=7.0), settle_s=0.0))
+    r = run_cli("rig", "replay", str(s), "--out", str(tmp_path / "R"), "--positions", str(other), "--no-progress")
+    assert r.returncode == 2
+    assert "the recording does not have" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_fit_after_capture_leaves_a_model_that_matches_a_later_fit(session: tuple[Path, Path],
+                                                                     tmp_path: Path) -> None:
+    """The live path (separation overlapping capture) and `cbm fit SESSION` see the same components."""
+    _, s = session
+    assert (s / "model.cbm").exists()
+    summary = json.loads((s / "fit-summary.json").read_text())
+    assert summary["positions"] == 12 and summary["model_kind"] == "ptm"
+    r = run_cli("cbm", "fit", str(s), "--model", "ptm", "--out", str(tmp_path / "later.cbm"))
+    assert r.returncode == 0, r.stderr
+    from cbm.io.modelfile import load_model
+
+    live, later = load_model(s / "model.cbm"), load_model(tmp_path / "later.cbm")
+    l = np.array([[0.3, -0.2, 0.93]])
+    l /= np.linalg.norm(l)
+    assert np.allclose(live.render(l), later.render(l), atol=1e-6)
+
+
+def test_live_fitted_model_relights_close_to_the_truth(session: tuple[Path, Path]) -> None:
+    """PTM on separated components vs the simulator's truth at an unseen light: a sanity bound."""
+    from cbm.io.modelfile import load_model
+    from rig.sim.scene import light_dir, make_scene
+
+    _, s = session
+    scene = make_scene("stone", (40, 40), 2)
+    l = light_dir(100, 55)
+    render = load_model(s / "model.cbm").render(l[None])[0]
+    truth = scene.full(l)
+    rel = np.linalg.norm(render - truth) / np.linalg.norm(truth)
+    assert rel < 0.15
+
+
+def test_import_cbm_loads_no_device_or_rig_code() -> None:
+    code = ("import sys, cbm, cbm.separation, cbm.fit, cbm.models; "
+            "bad = [m for m in ('serial', 'cv2', 'rig') if m in sys.modules]; print(bad)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]"
