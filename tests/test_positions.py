@@ -54,7 +54,8 @@ def _good(n: int = 6) -> str:
     "text, expect",
     [
         (_good().replace("settle_s: 0.5", "setle_s: 0.5"), "x.yaml:1: setle_s: expected no such field"),
-        (_good().replace("elevation: 26.124", "elevation: 95.0"), "positions[1].elevation: expected 0 < elevation <= 90"),
+        (_good().replace("elevation: 26.124", "elevation: 95.0"),
+         "positions[1].elevation: expected 0 < elevation <= 90"),
         (_good() + "- {name: p00b, azimuth: 0.0, elevation: 18.622}\n", "duplicate position"),
         (_good(MIN_POSITIONS - 1), f"expected at least {MIN_POSITIONS} positions"),
         ("positions: [1, 2\n", "x.yaml:2: invalid YAML"),
