@@ -71,6 +71,8 @@ COARSE_CORR_LIMIT = 0.45  # lag-1 correlation of least-squares residuals (white 
 SETTLE_CORR_LIMIT = 0.3  # lag-1 correlation of complementary-pair-sum differences (white noise: ~0)
 NONLINEAR_LIMIT = 0.03  # |mean(checker) / mean(white, black) - 1| that a linear camera cannot produce
 MIN_ALPHA_LIT = {"maxmin": 0.9, "lstsq": 0.6}  # max_k alpha below this: never lit
+MAX_ABS = 1e4  # a sample beyond this many times full scale is corrupt
+PATTERN_MEAN = 0.5  # mean lit fraction of a checkerboard: what the (wide) global transport sees
 TILE_PIXELS = 1 << 16  # lstsq works on row tiles of about this many pixels to bound memory
 
 
@@ -141,8 +143,10 @@ def _as_lit(x: Any, shape: tuple[int, int, int]) -> np.ndarray | None:
 
 
 def _finite(a: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """(a with non-finite values replaced by 0, (H, W) bool of pixels that had any) -- no copy if clean."""
-    bad = ~np.isfinite(a)
+    """(a with non-finite or absurd values replaced by 0, (H, W) bool of pixels that had any) -- no copy if
+    clean. |x| > MAX_ABS (in full-scale units) is corrupt data, not light, and would overflow float32 sums."""
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(a) <= MAX_ABS)
     if not bad.any():
         return a, None
     px = bad.any(axis=-1)
@@ -179,12 +183,14 @@ def estimate_noise_sigma(image: np.ndarray) -> float:
 
 
 def _design(lit: np.ndarray, b: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-    """c_k = b + (1-b) alpha_k (direct) and m_k = b + (1-b) abar_k (global) for lit (K, H, W)."""
+    """c_k = b + (1-b) alpha_k (direct) and m_k = b + (1-b) abar (global) for lit (K, H, W). abar is the
+    checkerboard's mean lit fraction, a property of the pattern, not of the pixels in view (so a crop or one
+    pixel gives the same answer as the whole image)."""
     k = lit.shape[0]
     bb = np.asarray(b, np.float32)
     if bb.ndim == 3:
         bb = bb[None]
-    abar = lit.reshape(k, -1).mean(axis=1).reshape(k, 1, 1, 1)
+    abar = np.full((k, 1, 1, 1), PATTERN_MEAN, np.float32)
     return bb + (1.0 - bb) * lit[..., None], bb + (1.0 - bb) * abar
 
 
@@ -560,12 +566,13 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
     if use == "lstsq":
         assert ls is not None and lit is not None
         direct, global_ = ls["direct"], ls["global_"]
-        var_d = ls["var_direct"]
+        finite_v = np.isfinite(ls["var_direct"])
+        var_d = np.where(finite_v, ls["var_direct"], 0.0)
         if noise_model is None:  # unweighted: var_direct is in units of the sample variance
             var_d = var_d * sigma**2
-        se = np.sqrt(np.where(np.isfinite(var_d), var_d, 0.0))
+        se = np.sqrt(var_d)
         ill = (ls["rel_det"] <= 1e-4).any(axis=-1) | (ls["n"] < 3).any(axis=-1)
-        low = ((direct <= 2.33 * se) | ~np.isfinite(var_d)).all(axis=-1)
+        low = ((direct <= 2.33 * se) | ~finite_v).all(axis=-1)
         reasons[ill] |= REASON_ILL_CONDITIONED
         reasons[low & ~ill] |= REASON_LOW_CONTRAST
         reasons[sat_px & ill] |= REASON_SATURATED  # saturated samples were dropped; fatal only here
