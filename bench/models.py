@@ -1,0 +1,266 @@
+"""Benchmark every registered relighting model on the simulator's scenes at held-out lights.
+
+    .venv/bin/python bench/models.py [--size 128] [--cost-size 384] [--scenes stone,cloth] [--separated]
+
+For each scene: fit on a dome-like light set (Fibonacci hemisphere, 15-85 deg elevation), render lights that
+were not in it (random, 20-75 deg), compare with the simulator's truth direct + global. Inputs:
+``true`` = the simulator's ground-truth components ("perfect separation"); with ``--separated`` also
+``sep`` = components recovered by ``cbm.separation.separate`` from simulated checkerboard frames.
+Every model in ``cbm.models.names()`` runs, so CBM variants appear as they are registered.
+
+Measured: held-out RMSE (x255: 8-bit units), |error| p50/p75/p99 and boxplot outliers (Fig. 9 of the paper),
+SSIM, RMSE inside true cast shadows (visibility < 0.5), sharpness ratio, coefficients per pixel, fit time,
+render throughput, and the fitting cost ratio: fit seconds / seconds to read the inputs once from disk
+(N full images for single-stack baselines, 2N component images for component models; 16-bit PNG), at
+``--cost-size``.
+
+Writes bench/out/models.csv, bench/out/models_cost.csv and bench/out/models_boxplot.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cbm import models  # noqa: E402
+from cbm.data import FitInput, make_fit_input  # noqa: E402
+from cbm.evaluate import compare  # noqa: E402
+from cbm.fit import fit_model  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
+SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
+
+
+def dome(n: int, el_min: float = 15.0, el_max: float = 85.0) -> np.ndarray:
+    """Fibonacci points on the hemisphere band [el_min, el_max] (uniform in solid angle)."""
+    zmin, zmax = np.sin(np.deg2rad(el_min)), np.sin(np.deg2rad(el_max))
+    i = np.arange(n) + 0.5
+    z = zmax - i / n * (zmax - zmin)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def heldout(n: int, seed: int, el_min: float = 20.0, el_max: float = 75.0) -> np.ndarray:
+    rng = np.random.default_rng(seed + 1000)
+    az = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(np.sin(np.deg2rad(el_min)), np.sin(np.deg2rad(el_max)), n)
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
+
+
+def scene_data(name: str, size: int, seed: int, lf: np.ndarray, lh: np.ndarray) -> dict[str, Any]:
+    from rig.sim.scene import make_scene
+
+    s = make_scene(name, size=(size, size), seed=seed)
+    d = np.stack([s.direct(x) for x in lf]).astype(np.float32)
+    g = np.stack([s.global_(x) for x in lf]).astype(np.float32)
+    truth = np.stack([s.direct(x) + s.global_(x) for x in lh]).astype(np.float32)
+    shadow = np.stack([s.visibility(x) < 0.5 for x in lh])
+    return {"scene": s, "true": make_fit_input(lf, d, g), "truth": truth, "shadow": shadow}
+
+
+def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
+    from cbm.separation import separate
+    from rig.patterns import PatternConfig
+    from rig.sim.capture import simulate_stack
+
+    pats = PatternConfig().patterns()
+    ds, gs, vs = [], [], []
+    for i, x in enumerate(lf):
+        st = simulate_stack(scene, x, pats, seed=seed + i)
+        sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
+                       lit_fraction=st.lit_fraction)
+        ds.append(sep.direct)
+        gs.append(sep.global_)
+        vs.append(sep.valid)
+    return make_fit_input(lf, np.stack(ds), np.stack(gs), np.stack(vs))
+
+
+def run_one(kind: str, inp: FitInput, lh: np.ndarray, truth: np.ndarray, shadow: np.ndarray) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    m = fit_model(inp, kind)
+    t_fit = time.perf_counter() - t0
+    m.render(lh[:1])  # warm
+    t0 = time.perf_counter()
+    pred = m.render(lh, encoded=False)
+    t_render = time.perf_counter() - t0
+    res = compare(pred, truth, shadow)
+    h, w, _ = m.shape
+    res.update(kind=kind, fit_s=t_fit, render_mpix_s=len(lh) * h * w / max(t_render, 1e-9) / 1e6,
+               n_coefficients=int(m.meta.get("n_coefficients", 0)),
+               abs_err=np.abs(pred - truth).ravel())
+    fb = m.diagnostics.get("fallback_pixels")
+    res["fallbacks"] = "" if not fb else ";".join(f"{k}={v}" for k, v in fb.items() if k != "full")
+    return res
+
+
+def read_seconds(stack: np.ndarray, tmp: Path, tag: str, repeat: int = 3) -> float:
+    """Seconds to read the stack back from 16-bit PNG files (best of `repeat`)."""
+    from cbm.io.images import read_image, to_float, write_image
+
+    paths = []
+    for i, img in enumerate(stack):
+        p = tmp / f"{tag}_{i:03d}.png"
+        write_image(p, np.round(np.clip(img, 0, 1) * 65535).astype(np.uint16), fsync=False)
+        paths.append(p)
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for p in paths:
+            to_float(read_image(p))
+        best = min(best, time.perf_counter() - t0)
+    return float(best)
+
+
+def cost(kinds: list[str], size: int, n: int, seed: int) -> list[dict[str, Any]]:
+    lf = dome(n)
+    lh = heldout(2, seed)
+    data = scene_data("stone", size, seed, lf, lh)
+    inp: FitInput = data["true"]
+    rows = []
+    with tempfile.TemporaryDirectory() as td:
+        t_full = read_seconds(inp.total(), Path(td), "full")
+        assert inp.global_ is not None
+        t_comp = read_seconds(inp.direct, Path(td), "d") + read_seconds(inp.global_, Path(td), "g")
+    for kind in kinds:
+        spec = models.get(kind)
+        fit_s = min(_timed_fit(inp, kind) for _ in range(2))
+        read_s = t_full if spec.input == "image" else t_comp
+        rows.append({"kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
+                     "reads": "N full images" if spec.input == "image" else "2N components",
+                     "ratio": fit_s / read_s})
+    return rows
+
+
+def _timed_fit(inp: FitInput, kind: str) -> float:
+    t0 = time.perf_counter()
+    fit_model(inp, kind)
+    return time.perf_counter() - t0
+
+
+def boxplot(results: list[dict[str, Any]], scenes: list[str], kinds: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(scenes), 1, figsize=(max(8, 0.9 * len(kinds)), 3.2 * len(scenes)),
+                             squeeze=False)
+    rng = np.random.default_rng(0)
+    for ax, sc in zip(axes[:, 0], scenes, strict=True):
+        data, labels = [], []
+        for k in kinds:
+            r = next((x for x in results if x["scene"] == sc and x["kind"] == k and x["input"] == "true"), None)
+            if r is None:
+                continue
+            e = r["abs_err"]
+            e = e[rng.choice(e.size, min(e.size, 100_000), replace=False)] * 255
+            data.append(e)
+            labels.append(f"{k}\n{100 * r['outlier_fraction']:.1f}% out")
+        ax.boxplot(data, whis=1.5, showmeans=True, flierprops={"marker": ".", "markersize": 1,
+                                                               "markeredgecolor": "red", "alpha": 0.2})
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7)
+        ax.set_ylabel("|error| (8-bit)")
+        ax.set_title(f"{sc}: held-out absolute error (true components)")
+        ax.set_yscale("symlog", linthresh=1.0)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--cost-size", type=int, default=384)
+    ap.add_argument("--lights", type=int, default=30)
+    ap.add_argument("--held", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenes", default=",".join(SCENES))
+    ap.add_argument("--models", default="", help="comma list (default: every registered model)")
+    ap.add_argument("--separated", action="store_true", help="also fit on separated simulated captures")
+    ap.add_argument("--no-cost", action="store_true")
+    args = ap.parse_args(argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    kinds = [k for k in args.models.split(",") if k] or models.names()
+    if models.failed_modules():
+        print(f"warning: model modules failed to import: {models.failed_modules()}")
+    scenes = [s for s in args.scenes.split(",") if s]
+    lf, lh = dome(args.lights), heldout(args.held, args.seed)
+    results: list[dict[str, Any]] = []
+    for sc in scenes:
+        data = scene_data(sc, args.size, args.seed, lf, lh)
+        inputs = {"true": data["true"]}
+        if args.separated:
+            inputs["sep"] = separated_input(data["scene"], lf, args.seed)
+        for tag, inp in inputs.items():
+            for k in kinds:
+                r = run_one(k, inp, lh, data["truth"], data["shadow"])
+                r.update(scene=sc, input=tag)
+                results.append(r)
+                print(f"  {sc:7s} {tag:4s} {k:18s} rmse {255 * r['rmse']:6.2f}  fit {r['fit_s']:6.2f}s",
+                      flush=True)
+
+    cols = ["scene", "input", "kind", "rmse", "psnr", "p50", "p75", "p99", "outliers", "outlier_fraction",
+            "ssim", "shadow_rmse", "shadow_fraction", "sharpness", "n_coefficients", "fit_s", "render_mpix_s",
+            "fallbacks"]
+    with open(OUT / "models.csv", "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(cols)
+        for r in results:
+            wr.writerow([r.get(c) for c in cols])
+    boxplot(results, scenes, kinds, OUT / "models_boxplot.png")
+
+    def f8(x: float | None) -> str:
+        return "   n/a" if x is None else f"{255 * x:6.2f}"
+
+    print(f"\nHeld-out lights ({args.held}), fit on {args.lights}, {args.size}x{args.size}; errors in 8-bit units")
+    hdr = (f"{'scene':7s} {'in':4s} {'model':18s} {'RMSE':>6s} {'p50':>6s} {'p75':>6s} {'p99':>6s} "
+           f"{'out%':>5s} {'SSIM':>6s} {'shadow':>6s} {'sharp':>5s} {'coef':>5s} {'fit s':>6s} {'Mpx/s':>6s}")
+    print(hdr)
+    for r in results:
+        sh = r["sharpness"]
+        print(f"{r['scene']:7s} {r['input']:4s} {r['kind']:18s} {f8(r['rmse'])} {f8(r['p50'])} {f8(r['p75'])} "
+              f"{f8(r['p99'])} {100 * r['outlier_fraction']:5.2f} {r['ssim']:6.4f} {f8(r['shadow_rmse'])} "
+              f"{'  n/a' if sh is None else f'{sh:5.2f}'} {r['n_coefficients']:5d} {r['fit_s']:6.2f} "
+              f"{r['render_mpix_s']:6.1f}")
+    rich = [s for s in scenes if s in SHADOW_RICH]
+    if rich and {"ptm", "hsh3"} <= set(kinds):
+        print("\nGeometric-mean RMSE over shadow-rich scenes, relative to the better of PTM and HSH3 per scene:")
+        for tag in sorted({r["input"] for r in results}):
+            def get(sc: str, k: str, tag: str = tag) -> float:
+                return next(x["rmse"] for x in results if x["scene"] == sc and x["kind"] == k and x["input"] == tag)
+            ref = {sc: min(get(sc, "ptm"), get(sc, "hsh3")) for sc in rich}
+            for k in kinds:
+                rel = [get(sc, k) / ref[sc] for sc in rich]
+                print(f"  {tag:4s} {k:18s} {float(np.exp(np.mean(np.log(rel)))):5.3f}   "
+                      + " ".join(f"{sc}={v:.2f}" for sc, v in zip(rich, rel, strict=True)))
+    if not args.no_cost:
+        rows = cost(kinds, args.cost_size, args.lights, args.seed)
+        with open(OUT / "models_cost.csv", "w", newline="") as f:
+            dw = csv.DictWriter(f, fieldnames=list(rows[0]))
+            dw.writeheader()
+            dw.writerows(rows)
+        print(f"\nFitting cost at {args.cost_size}x{args.cost_size}, {args.lights} lights (stone), "
+              "vs reading the inputs once (16-bit PNG):")
+        for r in rows:
+            print(f"  {r['kind']:18s} fit {r['fit_s']:7.3f}s  read {r['read_s']:6.3f}s ({r['reads']})  "
+                  f"ratio {r['ratio']:5.2f}")
+    print(f"\nwrote {OUT / 'models.csv'}, {OUT / 'models_boxplot.png'}"
+          + ("" if args.no_cost else f", {OUT / 'models_cost.csv'}"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
