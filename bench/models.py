@@ -76,7 +76,7 @@ def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
     from rig.patterns import PatternConfig
     from rig.sim.capture import simulate_stack
 
-    pats = PatternConfig().patterns()
+    pats = PatternConfig(square=8, step=None).patterns()
     ds, gs, vs = [], [], []
     for i, x in enumerate(lf):
         st = simulate_stack(scene, x, pats, seed=seed + i)

@@ -68,7 +68,8 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
     level = np.full(p, len(levels), np.uint8)
     if p == 0:
         return coef, level
-    vals = np.where(np.isfinite(vals), vals, 0.0).astype(np.float32, copy=False)
+    if not np.isfinite(vals).all():
+        vals = np.where(np.isfinite(vals), vals, 0.0).astype(np.float32)
 
     if valid is None:
         todo = np.zeros(p, bool)
@@ -91,9 +92,9 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
             m = (t @ pinv).astype(np.float32)  # (K, N): full-layout coefficients from the data at once
             sel = np.flatnonzero(shared)
             if sel.size == p:
-                coef[:] = np.einsum("kn,npc->pkc", m, vals, optimize=True)
+                coef[:] = _apply(m, vals)
             else:
-                coef[sel] = np.einsum("kn,npc->pkc", m, vals[:, sel], optimize=True)
+                coef[sel] = _apply(m, vals[:, sel])
             level[sel] = j
             break
         else:  # no level identifiable with all samples: per-pixel path (it ends at the zero level)
@@ -102,6 +103,13 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
         w_all = np.ones((n, p), bool) if valid is None else np.asarray(valid, bool)
         _solve_weighted(y, vals, w_all, levels, rcond, ridge, np.flatnonzero(todo), coef, level)
     return coef, level
+
+
+def _apply(m: np.ndarray, vals: np.ndarray) -> np.ndarray:
+    """(K, N) @ (N, P, C) -> (P, K, C) as one BLAS matrix product (einsum's path is several times slower)."""
+    n, p, c = vals.shape
+    out = m @ vals.reshape(n, p * c)
+    return out.reshape(m.shape[0], p, c).transpose(1, 0, 2)
 
 
 def _solve_weighted(y: np.ndarray, vals: np.ndarray, w_all: np.ndarray, levels: list[np.ndarray],

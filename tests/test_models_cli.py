@@ -50,3 +50,18 @@ def test_user_errors_exit_2(rti_set, capsys):
     assert "unknown model kind" in capsys.readouterr().err
     assert main(["render", str(d / "missing"), "--light", "0", "0", "1", "--out", str(d / "x.png")]) == 2
     assert main(["fit", str(d / "nothing.lp"), "--model", "ptm", "--out", str(d / "m")]) == 2
+
+
+def test_fit_a_session_folder(tmp_path):
+    from rig.cli import main as rig_main
+
+    s = tmp_path / "session"
+    assert rig_main(["capture", "--positions", "hemisphere30.yaml", "--size", "16", "--out", str(s),
+                     "--no-progress"]) == 0
+    assert main(["fit", str(s), "--model", "ptm", "--out", str(tmp_path / "m")]) == 0
+    assert main(["render", str(tmp_path / "m"), "--light", "0", "0", "1", "--light", "0.5", "0", "0.87",
+                 "--intensity", "0.5", "--intensity", "0.5", "--out", str(tmp_path / "two.exr")]) == 0
+    img = read_image(tmp_path / "two.exr")
+    assert img.dtype == np.float32 and img.shape == (16, 16, 3) and np.isfinite(img).all()
+    h = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert h["info"]["separated"] is True and len(h["light_dirs"]) == 30

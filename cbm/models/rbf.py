@@ -157,7 +157,8 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
     n, h, w, c = img.shape
     k = n + 3
     vals = img.reshape(n, h * w, c).astype(np.float64)
-    vals = np.where(np.isfinite(vals), vals, 0.0)
+    if not np.isfinite(vals).all():
+        vals = np.where(np.isfinite(vals), vals, 0.0)
     coef = np.zeros((h * w, k, c), np.float32)
     level = np.full(h * w, len(LEVELS) - 1, np.uint8)
     base = _system(l, eps, lam)
@@ -168,7 +169,7 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
         if not trend:
             a[n:, :], a[:, n:], a[n:, n:] = 0.0, 0.0, np.eye(3)
         m = np.linalg.inv(a)[:, :n]  # (K, N); float64: a small smoothing makes the system ill-conditioned
-        coef[:] = np.einsum("kn,npc->pkc", m, vals, optimize=True)
+        coef[:] = (m @ vals.reshape(n, -1)).reshape(k, h * w, c).transpose(1, 0, 2)
         level[:] = 0 if trend else 1
     else:
         vm = valid.reshape(n, h * w)
