@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ def to16(x: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def lp_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, object]]:
+def lp_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     from rig.sim.capture import simulate_stack
     from rig.sim.scene import light_dir, make_scene
 
@@ -38,7 +39,7 @@ def lp_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str
         folder = root / f"light {i}"  # a space: the output name must be sanitized
         folder.mkdir()
         for k in rng.permutation(len(ss.frames)):  # any file names, any order
-            write_image(folder / f"img_{rng.integers(1e6):06d}_{k}.png", to16(ss.frames[k]))
+            write_image(folder / f"img_{rng.integers(1_000_000):06d}_{k}.png", to16(ss.frames[k]))
         write_image(folder / "white.png", to16(ss.white))
         write_image(folder / "black.png", to16(ss.black))
         write_image(folder / "off.png", to16(ss.ambient))
@@ -49,7 +50,7 @@ def lp_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str
     return lp, truth
 
 
-def test_lp_of_folders(lp_capture: tuple[Path, dict[str, object]], tmp_path: Path) -> None:
+def test_lp_of_folders(lp_capture: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     lp, truth = lp_capture
     out = tmp_path / "out"
     assert main(["separate", str(lp), "--out", str(out)]) == 0
@@ -65,13 +66,13 @@ def test_lp_of_folders(lp_capture: tuple[Path, dict[str, object]], tmp_path: Pat
         g = read_image(out / "global" / f"{name}.exr")
         mask = read_image(out / "mask" / f"{name}.png")
         assert d.dtype == np.float32 and d.shape == (48, 48, 3) and mask.dtype == np.uint8
-        assert rel(d, ss.direct) < 0.04  # type: ignore[attr-defined]
-        assert rel(g, ss.global_) < 0.10  # type: ignore[attr-defined]
+        assert rel(d, ss.direct) < 0.04
+        assert rel(g, ss.global_) < 0.10
         per = next(p for p in summary["per_light"] if p["name"] == name)
         assert per["method"] == "maxmin" and abs(per["black_level"] - 0.02) < 0.003
 
 
-def test_maxmin_only_on_lp_and_lstsq_refused(lp_capture: tuple[Path, dict[str, object]], tmp_path: Path,
+def test_maxmin_only_on_lp_and_lstsq_refused(lp_capture: tuple[Path, dict[str, Any]], tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     lp, _ = lp_capture
     assert main(["separate", str(lp), "--out", str(tmp_path / "o"), "--method", "lstsq"]) == 2
