@@ -106,13 +106,18 @@ def _resolve(folder: Path, name: str) -> Path:
 
 
 def _unit_rows(vecs: np.ndarray, path: Path, linenos: Sequence[int]) -> np.ndarray:
-    norms = np.linalg.norm(vecs, axis=1) if len(vecs) else np.zeros(0)
+    if not len(vecs):
+        return vecs.reshape(0, 3)
     for k in range(len(vecs)):
-        if not np.all(np.isfinite(vecs[k])) or not np.isfinite(norms[k]):
+        if not np.all(np.isfinite(vecs[k])):
             raise InputError(f"{path}:{linenos[k]}: light direction is not finite")
-        if norms[k] < 1e-9:
-            raise InputError(f"{path}:{linenos[k]}: light direction is the zero vector")
-    return vecs / norms[:, None] if len(vecs) else vecs.reshape(0, 3)
+    # scale each row by its largest component first: 1e200 or 1e-200 must not overflow/underflow the norm
+    big = np.abs(vecs).max(axis=1)
+    zero = np.flatnonzero(big < 1e-300)
+    if zero.size:
+        raise InputError(f"{path}:{linenos[int(zero[0])]}: light direction is the zero vector")
+    u = vecs / big[:, None]
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
 
 
 def read_lp(path: str | os.PathLike[str], *, intensities: bool = True) -> LightPositions:

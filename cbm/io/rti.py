@@ -32,6 +32,7 @@ MAX_SIDE = 1 << 16
 MAX_PIXELS = 1 << 28
 _HEADER_MAX = 4096
 TERMS = (1, 4, 9, 16)
+MAX_VALUE = 1e15  # |scale|, |bias|, |float coefficient|: products stay far inside float32
 
 
 @dataclass(frozen=True)
@@ -151,12 +152,14 @@ def read_rti(path: str | os.PathLike[str]) -> RtiData:
     scale, bias = sb[:terms].astype(np.float32), sb[terms:].astype(np.float32)
     if not (np.all(np.isfinite(scale)) and np.all(np.isfinite(bias))):
         raise InputError(f"{p}: non-finite HSH scale or bias")
+    if np.any(np.abs(scale) > MAX_VALUE) or np.any(np.abs(bias) > MAX_VALUE):
+        raise InputError(f"{p}: absurd HSH scale/bias (|value| > {MAX_VALUE:g})")
     if elem == 1:
         coeff = np.frombuffer(body, np.uint8).reshape(h, w, 3, terms).copy()
     else:
         coeff = np.frombuffer(body, "<f4").reshape(h, w, 3, terms).astype(np.float32)
-        if not np.all(np.isfinite(coeff)):
-            raise InputError(f"{p}: non-finite HSH coefficients")
+        if not np.all(np.isfinite(coeff)) or np.any(np.abs(coeff) > MAX_VALUE):
+            raise InputError(f"{p}: non-finite or absurd HSH coefficients")
     return RtiData(coeff, scale, bias)
 
 
