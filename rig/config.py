@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from rig.devices import Rig
 from rig.yamlconf import load_yaml_model
+
+if TYPE_CHECKING:
+    from rig.sequencer import RetryPolicy
 
 
 class _Model(BaseModel):
@@ -246,3 +249,27 @@ def build_rig(config: RigConfig, *, description: str = "") -> Rig:
         or f"{config.name}: arm={config.arm.driver} "
         f"camera={config.camera.driver} projector={config.projector.driver}",
     )
+
+
+def retry_policy(config: RigConfig) -> RetryPolicy:
+    """The sequencer's fault policy for this rig: `arm.recovery.retries` attempts, each after
+    `rig.drivers.recover_rig` (GRBL: hold, soft reset, re-home or verify; camera: reopen)."""
+    from rig.drivers import recover_rig
+    from rig.sequencer import RetryPolicy
+
+    return RetryPolicy(max_retries=config.arm.recovery.retries, recover=recover_rig)
+
+
+def discard_frames(rig: Rig, config: RigConfig) -> int:
+    """Frames to discard after each pattern change on a connected rig: `camera.discard`, raised to
+    `projector.settle_frames`, or to the latency measured now (`measure_latency`) when settle_frames is
+    unset and both the projector and the camera are real."""
+    n = config.camera.discard
+    settle = config.projector.settle_frames
+    if settle is not None:
+        return max(n, settle)
+    if config.projector.driver == "sim" or config.camera.driver == "sim":
+        return n
+    from rig.drivers.framebuffer import measure_latency
+
+    return max(n, measure_latency(rig.projector, rig.camera))

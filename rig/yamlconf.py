@@ -155,8 +155,10 @@ def _describe(err: Any, exists: bool) -> str:
     if etype == "union_tag_invalid":
         return f"expected one of {ctx.get('expected_tags')}, got {ctx.get('tag')!r}"
     if etype == "union_tag_not_found":
-        return f"expected a {ctx.get('discriminator', 'driver')} key, got none"
+        return f"expected a {str(ctx.get('discriminator', 'driver')).strip(chr(39))} key, got none"
     if msg.startswith("Value error, "):
-        return f"{msg[len('Value error, ') :]}, got {value!r}"
+        text = msg[len("Value error, ") :]
+        # a rule across fields: the offending values are in the message, the whole section is noise
+        return text if isinstance(value, dict | list) else f"{text}, got {value!r}"
     text = msg[len("Input should be ") :] if msg.startswith("Input should be ") else msg
     return f"expected {text}, got {value!r}"

@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from rig.config import ArmConfig, CameraConfig, ProjectorConfig
-    from rig.devices import Arm, Camera, Projector
+    from rig.devices import Arm, Camera, Projector, Rig
+    from rig.errors import DeviceError
 
 
 def make_arm(cfg: ArmConfig) -> Arm:
@@ -46,3 +47,24 @@ def make_camera(cfg: CameraConfig, *, arm: Arm, projector: Projector) -> Camera:
     scene = make_scene(cfg.scene, size=cfg.size, seed=cfg.seed)
     # SimCamera renders whatever arm/projector it is given: a real arm's reported position works too
     return SimCamera(scene, arm, projector, optics=SimOptics(noise=cfg.noise), seed=cfg.seed)  # type: ignore[arg-type]
+
+
+def recover_rig(rig: Rig, err: DeviceError) -> None:
+    """The sequencer's recovery hook (`RetryPolicy.recover`) after a device fault.
+
+    A camera fault reopens the camera only. Anything else recovers the arm (`GrblArm.recover`: reopen the
+    link if it broke, hold, soft reset, then re-home or unlock and verify the position; other arms are
+    closed and reconnected) and reconnects the camera; the projector is left as is (the sequencer shows the
+    pattern again). Raises when recovery fails; the sequencer then stops cleanly.
+    """
+    from rig.drivers.grbl import GrblArm
+
+    source = str(err).split(":", 1)[0]
+    if "camera" not in source:
+        if isinstance(rig.arm, GrblArm):
+            rig.arm.recover()
+        else:
+            rig.arm.close()
+            rig.arm.connect()
+    rig.camera.close()
+    rig.camera.connect()

@@ -198,8 +198,9 @@ def measure_latency(
     """Frames the camera still shows from before a pattern change (the discard count after a change).
 
     Alternates black -> white -> black `repeats` times; after each change reads `max_frames` frames and
-    finds the first whose mean crossed halfway from the previous level to the new one (the last frame). Raises when white and black differ
-    by less than `min_contrast` of full scale (projector not aimed at the sample, or covered).
+    finds the first whose mean crossed halfway from the previous level to the new one (the last frame).
+    Raises when white and black differ by less than `min_contrast` of full scale (projector off, not
+    aimed at the sample, or covered).
     """
     full = float(2**camera.bit_depth - 1)
     worst = 0
