@@ -65,3 +65,21 @@ def test_fit_a_session_folder(tmp_path):
     assert img.dtype == np.float32 and img.shape == (16, 16, 3) and np.isfinite(img).all()
     h = json.loads((tmp_path / "m" / "model.json").read_text())
     assert h["info"]["separated"] is True and len(h["light_dirs"]) == 30
+
+
+def test_fit_the_output_of_cbm_separate(tmp_path):
+    from rig.cli import main as rig_main
+
+    s = tmp_path / "session"
+    assert rig_main(["capture", "--positions", "hemisphere30.yaml", "--size", "16", "--out", str(s),
+                     "--no-progress"]) == 0
+    assert main(["separate", str(s), "--out", str(tmp_path / "sep")]) == 0
+    assert main(["fit", str(tmp_path / "sep"), "--model", "ptm", "--out", str(tmp_path / "a")]) == 0
+    assert main(["fit", str(s), "--model", "ptm", "--out", str(tmp_path / "b")]) == 0
+    from cbm.io.modelfile import load_model
+
+    a, b = load_model(tmp_path / "a"), load_model(tmp_path / "b")
+    lights = np.array([[0.0, 0.0, 1.0], [0.4, -0.3, 0.87]])
+    # the same capture separated on disk or in memory (the separate command may choose another method)
+    assert a.names == b.names and np.allclose(a.light_dirs, b.light_dirs)
+    np.testing.assert_allclose(a.render(lights), b.render(lights), atol=0.02)

@@ -8,7 +8,8 @@ import logging
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit", help="fit a model (ptm, ptm-lrgb, hsh2, hsh3, rbf, cbm...) to a capture")
-    p.add_argument("input", help="a session folder, an .lp of images, or an .lp of pattern folders")
+    p.add_argument("input", help="a session folder, an .lp of images or of pattern folders, or the output "
+                   "folder of `cbm separate`")
     p.add_argument("--model", default="cbm", help="model kind (see `cbm fit --list`); default cbm")
     p.add_argument("--out", help="model folder to write")
     p.add_argument("--black-level", type=float, default=None, help="projector black level b (0..1)")

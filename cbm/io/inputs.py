@@ -7,7 +7,9 @@
   and the shifted checkerboards, all other images in the folder): each folder is separated with
   ``cbm.separation.separate``;
 - a session folder (``rig`` capture): read with ``rig.session.read_session`` and separated per position
-  (``rig.fitting.session_components`` when present).
+  (``rig.fitting.session_components`` when present);
+- the output folder of ``cbm separate`` (``direct.lp``, ``global.lp``, ``mask/<name>.png`` reason bits,
+  0 = valid): the components as they were separated.
 
 Saturated samples (>= 0.998 full scale in integer inputs) are marked invalid.
 """
@@ -115,9 +117,33 @@ def read_session_input(root: str | os.PathLike[str], black_level: float | None =
                           "linear", tuple(session.position_names))
 
 
+def read_separated_input(folder: str | os.PathLike[str]) -> FitInput:
+    """A FitInput from the output folder of ``cbm separate``."""
+    from cbm.io.lp import read_lp
+
+    f = Path(folder)
+    dl, gl = read_lp(f / "direct.lp", intensities=False), read_lp(f / "global.lp", intensities=False)
+    if len(dl) != len(gl) or not np.allclose(dl.directions, gl.directions, atol=1e-6):
+        raise InputError(f"{f}: direct.lp and global.lp list different lights")
+    d, _, _ = read_stack(list(dl.paths))
+    g, _, _ = read_stack(list(gl.paths))
+    valid = np.ones(d.shape[:3], bool)
+    for i, p in enumerate(dl.paths):
+        mp = f / "mask" / f"{p.stem}.png"
+        if mp.is_file():
+            m = read_image(mp)
+            if m.shape[:2] != d.shape[1:3]:
+                raise InputError(f"{mp}: mask is {m.shape[:2]}, the components are {d.shape[1:3]}")
+            valid[i] = m[..., 0] == 0
+    names = tuple(Path(n).stem for n in dl.names)
+    return make_fit_input(dl.directions, d, g, valid, "linear", names)
+
+
 def read_input(path: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
-    """Dispatch on what ``path`` is: an ``.lp`` file or a session folder."""
+    """Dispatch on what ``path`` is: an ``.lp`` file, a ``cbm separate`` output or a session folder."""
     p = Path(path)
+    if p.is_dir() and (p / "direct.lp").is_file() and (p / "global.lp").is_file():
+        return read_separated_input(p)
     if p.is_dir():
         return read_session_input(p, black_level)
     if p.is_file():
