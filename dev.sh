@@ -6,9 +6,11 @@ venv() {
   if [ ! -x .venv/bin/python ]; then python3 -m venv .venv; fi
   local stamp=.venv/.installed-$1
   if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-    .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
-    if [ "$1" = dev ]; then .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev]'
-    else .venv/bin/python -m pip install -q --disable-pip-version-check -e .; fi
+    echo "dev.sh: installing into .venv (log: .venv/install.log)" >&2
+    local spec=.; [ "$1" = dev ] && spec='.[dev]'
+    if ! .venv/bin/python -m pip install --disable-pip-version-check -e "$spec" >.venv/install.log 2>&1; then
+      tail -n 30 .venv/install.log >&2; echo "dev.sh: install failed (see .venv/install.log)" >&2; exit 1
+    fi
     touch "$stamp"
   fi
 }

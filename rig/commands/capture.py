@@ -6,14 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from rig.capture import no_sleep, now_name, rig_from_simulation, rig_snapshot, run_capture, simulation_spec
 from rig.errors import ConfigError
-from rig.patterns import PatternConfig
-from rig.plan import Plan
-from rig.positions import load_positions
-from rig.session import SessionWriter, read_manifest
-from rig.sim.capture import SimOptics
-from rig.sim.scene import SCENES
+
+SCENES = ("stone", "cloth", "sponge", "glossy", "matte")  # rig.sim.scene.SCENES, without importing cv2 here
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -56,6 +51,12 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
+    from rig.patterns import PatternConfig
+    from rig.plan import Plan
+    from rig.positions import load_positions
+    from rig.sim.capture import SimOptics
+
     if args.resume:
         return _resume(args)
     if not args.positions:
@@ -88,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
         extra = {"simulation": sim}
         h, w = args.size
         print(f"rig: using the built-in simulated rig (scene {args.scene}, seed {args.seed}, {w}x{h})", flush=True)
+        from rig.capture import no_sleep
+
         sleep = None if args.realtime else no_sleep
     if args.dry_run:
         for step, _ in plan.steps():
@@ -105,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
 def _capture(rig, writer, args, sleep) -> int:  # type: ignore[no-untyped-def]
     import time
 
+    from rig.capture import run_capture
     from rig.sequencer import CaptureAborted
 
     try:
@@ -129,6 +133,9 @@ def _capture(rig, writer, args, sleep) -> int:  # type: ignore[no-untyped-def]
 
 
 def _resume(args: argparse.Namespace) -> int:
+    from rig.capture import no_sleep, rig_from_simulation
+    from rig.session import SessionWriter, read_manifest
+
     root = Path(args.resume)
     m = read_manifest(root)
     if m.get("status") == "complete":

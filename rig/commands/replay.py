@@ -6,11 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rig.capture import no_sleep, rig_snapshot, run_capture
 from rig.errors import ReplayError
-from rig.replay import replay_rig
-from rig.sequencer import CaptureAborted
-from rig.session import SessionWriter, read_session, sha256_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -26,6 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.capture import no_sleep, rig_snapshot, run_capture
+    from rig.replay import replay_rig
+    from rig.sequencer import CaptureAborted
+    from rig.session import SessionWriter, read_session, sha256_file
+
     src = read_session(args.session, require_complete=True)
     plan = src.plan
     if args.positions:

@@ -1,0 +1,54 @@
+"""`rig capture` options: the dry-run plan, and bad options exit 2 with one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import run_cli
+
+
+def test_dry_run_lists_the_plan_without_writing(positions8: Path, tmp_path: Path) -> None:
+    r = run_cli("rig", "capture", "--positions", str(positions8), "--dry-run", "--out", str(tmp_path / "S"))
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("rig: using the built-in simulated rig")
+    steps = [ln.split()[0] for ln in lines[1:]]
+    assert steps.count("move") == 8 and steps.count("settle") == 8
+    assert steps.count("capture") == 1 + 8 * 10  # ambient + (white, black, 8 checkers) per position
+    assert steps[:2] == ["show", "capture"]  # the ambient frame first, before any move
+    assert "81 frames at 8 positions" in r.stderr
+    assert not (tmp_path / "S").exists()
+
+
+def test_custom_checker_square_and_step_change_the_pattern_count(positions8: Path) -> None:
+    r = run_cli("rig", "capture", "--positions", str(positions8), "--dry-run", "--square", "12", "--step", "3")
+    assert r.returncode == 0, r.stderr
+    shows = [ln for ln in r.stdout.splitlines() if ln.startswith("show") and "checker_" in ln]
+    assert len(shows) == 8 * (12 // 3) * (24 // 3)
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["--square", "0"], "--square"),
+    (["--size", "abc"], "--size"),
+    (["--scene", "marble"], "--scene"),
+    (["--black-level", "1.5"], "--black-level"),
+    (["--square", "8", "--step", "9"], "step"),
+    (["--average", "0"], "--average"),
+])
+def test_bad_options_exit_2_with_one_line(positions8: Path, tmp_path: Path, args: list[str], expect: str) -> None:
+    r = run_cli("rig", "capture", "--positions", str(positions8), "--out", str(tmp_path / "S"), *args)
+    assert r.returncode == 2, r.stdout
+    assert expect in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "S").exists()
+
+
+def test_missing_positions_file_and_missing_session(tmp_path: Path) -> None:
+    r = run_cli("rig", "capture", "--positions", str(tmp_path / "nope.yaml"))
+    assert r.returncode == 2 and "nope.yaml" in r.stderr
+    r = run_cli("rig", "capture", "--resume", str(tmp_path / "nothing"))
+    assert r.returncode == 2 and "no such session" in r.stderr
+    r = run_cli("rig", "replay", str(tmp_path / "nothing"))
+    assert r.returncode == 2 and "no such session" in r.stderr
