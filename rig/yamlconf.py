@@ -64,6 +64,12 @@ def parse_yaml_with_lines(text: str, name: str = "<string>") -> tuple[Any, dict[
     loader = yaml.SafeLoader("")
     try:
         return _build(node, (), lines, loader, name), lines
+    except yaml.MarkedYAMLError as exc:  # e.g. an unknown tag (!foo, !!python/object) or a bare '='
+        mark = exc.problem_mark or exc.context_mark
+        line = mark.line + 1 if mark is not None else 1
+        raise ConfigError(f"{name}:{line}: invalid YAML: {exc.problem or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{name}: invalid YAML: {exc}") from None
     finally:
         loader.dispose()
 

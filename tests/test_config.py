@@ -8,6 +8,7 @@ import pytest
 from pydantic import BaseModel, ConfigDict
 
 from rig.config import (
+    FramebufferProjectorConfig,
     GrblArmConfig,
     RigConfig,
     SimArmConfig,
@@ -57,6 +58,7 @@ def test_minimal_config_has_documented_defaults(tmp_path: Path) -> None:
     assert (a.azimuth.axis, a.elevation.axis, a.azimuth.units_per_degree, a.baudrate) == ("X", "Y", 1.0, 115200)
     assert (a.elevation.min_deg, a.elevation.max_deg, a.home_on_connect, a.completion) == (0.0, 90.0, False, "both")
     assert (c.camera.device, c.camera.fourcc, c.camera.discard, c.camera.average) == ("/dev/video0", "YUYV", 2, 1)
+    assert isinstance(c.projector, FramebufferProjectorConfig)
     assert c.projector.device == "/dev/fb0" and c.projector.settle_frames is None
 
 
@@ -192,3 +194,9 @@ def test_settle_frames_and_sim_arm_limits() -> None:
     assert discard_frames(rig, c) == 3
     with pytest.raises(DeviceError):
         rig.arm.move_to(0, 5)
+
+
+@pytest.mark.parametrize(("text", "line"), [("arm:\n  driver: !foo sim\n", 2), ("=\n", 1),
+                                            ("arm: !!python/object:os.system x\n", 1)])
+def test_unknown_tags_are_config_errors(tmp_path: Path, text: str, line: int) -> None:
+    assert error_of(tmp_path, text).startswith(f"{tmp_path / 'rig.yaml'}:{line}: invalid YAML: ")
