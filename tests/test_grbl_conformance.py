@@ -195,5 +195,7 @@ def test_disconnect_without_rehome_stops_cleanly(link: Callable[..., AbstractCon
         arm.connect()
         with pytest.raises((LinkError, DeviceTimeout)):
             arm.move_to(30.0, 40.0)
-        with pytest.raises(DeviceError, match="unknown after reconnecting|position"):
+        with pytest.raises(DeviceError, match="unknown after reconnecting"):
             arm.recover()
+        with pytest.raises(DeviceError, match="not known after a fault; home it"):
+            arm.move_to(30.0, 40.0)  # refused without moving: the zero may be wrong

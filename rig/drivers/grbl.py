@@ -351,7 +351,11 @@ class GrblArm:
 
     # ------------------------------------------------------------------------------------ Arm API
     def connect(self) -> None:
-        """Open the port, wait for the banner (soft reset if none), read $I, unlock or home."""
+        """Open the port, wait for the banner (soft reset if none), read $I, unlock or home.
+
+        Connecting trusts the controller's position (as GRBL does without homing); configure
+        `home_on_connect` when it cannot be trusted."""
+        self._position_lost = False
         self._open()
         self._boot()
         self.build_info = self.command("$I")
@@ -431,6 +435,13 @@ class GrblArm:
 
     def move_to(self, azimuth_deg: float, elevation_deg: float) -> None:
         cmd = self.move_command(azimuth_deg, elevation_deg)
+        if self._position_lost:
+            # moving on a wrong zero would aim the light wrongly, or into the hard stops
+            raise DeviceError(
+                f"arm: position on {self._port()} is not known after a fault; home it (recovery.rehome"
+                " or home_on_connect) before moving",
+                command=cmd,
+            )
         target = self._controller_target(azimuth_deg, elevation_deg)
         self._target = None
         self.command(cmd)
@@ -520,12 +531,14 @@ class GrblArm:
             self.command("$X")
         st = self.status()
         if before is None:
+            self._position_lost = True
             raise DeviceError(
                 f"arm: position on {self._port()} unknown after reconnecting; set recovery.rehome to home instead",
                 reply=st.raw,
             )
         a, b = before.work_position(self._wco), st.work_position(self._wco)
         if any(abs(x - y) > self.config.tolerance for x, y in zip(a, b, strict=False)):
+            self._position_lost = True
             raise DeviceError(
                 f"arm: position changed over the reset ({before.raw} -> {st.raw}); set recovery.rehome to home instead",
                 reply=st.raw,
