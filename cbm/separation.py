@@ -167,6 +167,19 @@ def _noise_order_stats(k: int) -> tuple[float, float]:
     return rng_q99, sd_min
 
 
+def _sub(img: np.ndarray, target: int = 1 << 16) -> np.ndarray:
+    """A regular subsample of an (H, W, ...) image of about `target` pixels (for robust statistics)."""
+    step = max(1, int(np.ceil(np.sqrt(img.shape[0] * img.shape[1] / target))))
+    return img[::step, ::step]
+
+
+def _band(img: np.ndarray, target: int = 1 << 16) -> np.ndarray:
+    """A band of whole rows of an (H, W, ...) image, about `target` pixels (neighbours kept)."""
+    rows = max(3, target // max(img.shape[1], 1))
+    r0 = max(0, (img.shape[0] - rows) // 2)
+    return img[r0:r0 + rows]
+
+
 def estimate_noise_sigma(image: np.ndarray) -> float:
     """Robust per-sample noise sigma of one (H, W[, C]) image (Immerkaer's Laplacian-difference operator,
     median absolute response, so edges and texture in a minority of pixels do not inflate it)."""
@@ -204,7 +217,7 @@ def estimate_noise_model(stack: np.ndarray, lit: np.ndarray, direct: np.ndarray,
     k = stack.shape[0]
     if k < 4:
         return None
-    step = _subsample(stack.shape, target=1 << 15)
+    step = _subsample(stack.shape, target=1 << 13)
     sl = (slice(None, None, step), slice(None, None, step))
     bb = np.asarray(b, np.float32)
     cm = _design(lit[:, sl[0], sl[1]], bb[sl] if bb.ndim == 3 else bb)
@@ -247,6 +260,7 @@ def _black_level(black_level: Any, white: np.ndarray | None, black: np.ndarray |
         return b, "given"
     if white is None or black is None:
         return 0.0, "assumed 0 (no white/black frames)"
+    white, black = _sub(white), _sub(black)
     ok = (white > max(20 * sigma_floor, 0.02)) & (white < sat) & np.isfinite(white) & np.isfinite(black)
     if ok.sum() < 16:
         return 0.0, "assumed 0 (white frame too dark or saturated to measure it)"
@@ -271,40 +285,50 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
     1 / (var0 + gain * I), I being the level the ``prior`` (direct, global_) fit predicts, else the sample.
     Works on row tiles (batched 2x2 normal equations) to bound memory.
 
-    Returns a dict of (H, W, C) arrays: direct, global_, rel_det (conditioning, 0..1), rss (chi^2 when
-    weighted), n (usable samples), var_direct (variance of direct in the weights' units).
+    Returns a dict of (H, W, C) arrays: direct, global_, rel_det (conditioning, 0..1), n (usable
+    samples), var_direct (variance of direct in the weights' units: sigma^2 = 1 when unweighted).
     """
     k, h, w, c = st.shape
     bb = np.asarray(b, np.float32)
-    out = {name: np.empty((h, w, c), np.float32)
-           for name in ("direct", "global_", "rel_det", "rss", "n", "var_direct")}
+    out = {name: np.empty((h, w, c), np.float32) for name in ("direct", "global_", "rel_det", "n", "var_direct")}
     rows = max(1, TILE_PIXELS // max(w, 1))
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         ct, mt = _design(lit[:, r0:r1], bb[r0:r1] if bb.ndim == 3 else bb)
         it = st[:, r0:r1]
-        ct, mt = np.broadcast_to(ct, it.shape), np.broadcast_to(mt, it.shape)
-        wt = None
-        if noise_model is not None:
-            var0, gain = noise_model
-            v0 = np.asarray(var0, np.float32)
-            v0 = v0[r0:r1] if v0.ndim == 3 else v0
-            level = it if prior is None else ct * prior[0][None, r0:r1] + mt * prior[1][None, r0:r1]
-            wt = (1.0 / np.maximum(v0 + gain * np.maximum(level, 0.0), 1e-12)).astype(np.float32)
-        if sat is not None:
-            ok = (~sat[:, r0:r1]).astype(np.float32)
-            wt = ok if wt is None else wt * ok
-            n = ok.sum(0)
+        if noise_model is None and sat is None:
+            # equal weights: the sums over k of the design do not depend on the channel
+            wc, wm = ct, mt
+            n = np.float32(k)
         else:
-            n = np.full((r1 - r0, w, c), float(k), np.float32)
-        if wt is not None:  # scaling the rows by sqrt(w) makes the normal equations the weighted ones
-            sw = np.sqrt(wt)
-            ct, mt, it = ct * sw, mt * sw, it * sw
-        scc = np.einsum("k...,k...->...", ct, ct)
-        scm = np.einsum("k...,k...->...", ct, mt)
-        smm = np.einsum("k...,k...->...", mt, mt)
-        sci = np.einsum("k...,k...->...", ct, it)
-        smi = np.einsum("k...,k...->...", mt, it)
+            if noise_model is not None:
+                var0, gain = noise_model
+                v0 = np.asarray(var0, np.float32)
+                v0 = v0[r0:r1] if v0.ndim == 3 else v0
+                if prior is None:
+                    level = it
+                elif sat is None and v0.ndim == 0 and ct.shape[-1] == 1 and mt.shape[-1] == 1:
+                    # one weight per sample for all channels (from the channel-mean level): the weights set
+                    # how lit and dark samples are balanced, which the channels share; 3x less work
+                    level = (ct * prior[0][None, r0:r1].mean(-1, keepdims=True)
+                             + mt * prior[1][None, r0:r1].mean(-1, keepdims=True))
+                else:
+                    level = ct * prior[0][None, r0:r1] + mt * prior[1][None, r0:r1]
+                wt = 1.0 / np.maximum(v0 + np.float32(gain) * np.maximum(level, 0.0), np.float32(1e-12))
+            else:
+                wt = np.ones(it.shape, np.float32)
+            if sat is not None:
+                ok = ~sat[:, r0:r1]
+                wt = wt * ok
+                n = ok.sum(0, dtype=np.float32)
+            else:
+                n = np.float32(k)
+            wc, wm = wt * ct, wt * mt
+        scc = np.einsum("k...,k...->...", wc, ct)
+        scm = np.einsum("k...,k...->...", wc, mt)
+        smm = np.einsum("k...,k...->...", wm, mt)
+        sci = np.einsum("k...,k...->...", wc, it)
+        smi = np.einsum("k...,k...->...", wm, it)
         det = scc * smm - scm * scm
         norm = scc * smm
         rel = np.where(norm > 0, det / np.where(norm > 0, norm, 1.0), 0.0)
@@ -315,12 +339,9 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
         # Ld >= 0 is physics: where the free fit goes below 0 (or cannot tell), fit the global term alone
         only_g = np.where(smm > 0, smi / np.where(smm > 0, smm, 1.0), 0.0)
         lg = np.where((ld < 0) | ~good, only_g, lg)
-        ld = np.maximum(ld, 0.0)
-        res = it - ct * ld[None] - mt * lg[None]
-        out["direct"][r0:r1] = ld
+        out["direct"][r0:r1] = np.maximum(ld, 0.0)
         out["global_"][r0:r1] = lg
         out["rel_det"][r0:r1] = rel
-        out["rss"][r0:r1] = np.einsum("k...,k...->...", res, res)
         out["n"][r0:r1] = n
         out["var_direct"][r0:r1] = np.where(good, smm / safe, np.inf)
     return out
@@ -341,7 +362,7 @@ def _level_histogram(st: np.ndarray, lmax: np.ndarray, lmin: np.ndarray, sigma: 
     Gaussian blur sigma and squares of s px (two edge orientations, each 1.35 sigma wide per s). Needs no
     pattern, and holds for rotated and stretched squares (s is then the short side).
     """
-    step = _subsample(st.shape)
+    step = _subsample(st.shape, target=1 << 15)
     s = st[:, ::step, ::step].mean(axis=-1)
     hi = lmax[::step, ::step].mean(axis=-1)
     lo = lmin[::step, ::step].mean(axis=-1)
@@ -413,9 +434,8 @@ def _settle_check(st: np.ndarray, pairs: list[tuple[int, int]], white: np.ndarra
 def _model_residual_corr(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, direct: np.ndarray,
                          global_: np.ndarray, ok_px: np.ndarray) -> float:
     """Spatial structure of the least-squares residuals (noise-only residuals are white)."""
-    step = _subsample(st.shape, target=1 << 15)
     # keep full resolution (lag 1 must mean 1 px) but use a band of rows when the image is large
-    rows = slice(0, min(st.shape[1], max(16, (1 << 15) // max(st.shape[2], 1) * step)))
+    rows = slice(0, min(st.shape[1], max(16, (1 << 15) // max(st.shape[2], 1))))
     bb = np.asarray(b, np.float32)
     ct, mt = _design(lit[:, rows], bb[rows] if bb.ndim == 3 else bb)
     res = (st[:, rows] - ct * direct[None, rows] - mt * global_[None, rows]).mean(axis=-1)
@@ -535,7 +555,7 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
         sigma_src = "given"
     else:
         # the min image is the smoothest one; its noise is that of a min of K/2 samples
-        sigma = float(np.sqrt((estimate_noise_sigma(lmin) / max(sd_min, 1e-3)) ** 2 + quant_var))
+        sigma = float(np.sqrt((estimate_noise_sigma(_band(lmin)) / max(sd_min, 1e-3)) ** 2 + quant_var))
         sigma_src = "estimated (min image)"
 
     b, b_src = _black_level(black_level, wf, bf, sat_level, sigma, shape3)
@@ -546,20 +566,28 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
                             "ambient_subtracted": af is not None}
     noise_model: tuple[Any, float] | None = None
 
+    mm_direct, mm_global = _maxmin(lmax, lmin, b)
     ls: dict[str, np.ndarray] | None = None
     if lit is not None:
-        # ordinary least squares, then the camera's noise model from its residuals, then weighted LS
-        ls = _lstsq(st, lit, b, sat)
+        # the camera's noise model from the residuals of an unweighted fit on a subsample, then weighted
+        # least squares over the whole image with the max/min estimate as the levels behind the weights
         if given_var is not None:
             noise_model = (given_var, 0.0)
         else:
-            nm = estimate_noise_model(st, lit, ls["direct"], ls["global_"], b, sat)
+            step = _subsample(st.shape, target=1 << 13)
+            sub = (slice(None), slice(None, None, step), slice(None, None, step))
+            b_sub = np.asarray(b)[sub[1:]] if np.ndim(b) == 3 else b
+            sat_sub = sat[sub] if sat is not None else None
+            ols = _lstsq(st[sub], lit[sub], b_sub, sat_sub)
+            nm = estimate_noise_model(st[sub], lit[sub], ols["direct"], ols["global_"], b_sub, sat_sub)
             if nm is not None:
                 noise_model = (nm[0] + quant_var, nm[1])
-                sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(lmean))))
+                sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(_sub(lmean)))))
                 sigma_src = "estimated (least-squares residuals)"
         if noise_model is not None:
-            ls = _lstsq(st, lit, b, sat, noise_model, prior=(ls["direct"], ls["global_"]))
+            ls = _lstsq(st, lit, b, sat, noise_model, prior=(mm_direct, mm_global))
+        else:
+            ls = _lstsq(st, lit, b, sat)
         info["noise_model"] = None if noise_model is None else {
             "var0": float(np.median(noise_model[0])), "gain": float(noise_model[1])}
 
@@ -577,7 +605,7 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
         reasons[low & ~ill] |= REASON_LOW_CONTRAST
         reasons[sat_px & ill] |= REASON_SATURATED  # saturated samples were dropped; fatal only here
     else:
-        direct, global_ = _maxmin(lmax, lmin, b)
+        direct, global_ = mm_direct, mm_global
         if given_var is not None:
             var_hi = given_var
         elif noise_model is not None:
