@@ -75,11 +75,18 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--square/--step: {str(exc).splitlines()[-1].strip()}") from None
     plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
                 frame_format=args.frame_format)
+    retry = None
     if args.rig:
-        from rig.config import build_rig, load_rig_config
+        from dataclasses import replace
+
+        from rig.config import build_rig, load_rig_config, retry_policy
 
         cfg = load_rig_config(args.rig)
         rig = build_rig(cfg)
+        retry = retry_policy(cfg)
+        # the rig's own stale-frame and averaging needs, unless the command line asks for more
+        plan = replace(plan, flush=max(args.flush, cfg.camera.discard, cfg.projector.settle_frames or 0),
+                       average=max(args.average, cfg.camera.average))
         extra = {"rig_config": cfg.model_dump(mode="json"), "simulation": None}
         print(f"rig: using {args.rig}: {rig.description}", flush=True)
         sleep = None
@@ -102,10 +109,10 @@ def run(args: argparse.Namespace) -> int:
 
     extra["rig"] = rig_snapshot(rig)
     writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
-    return _capture(rig, writer, args, sleep)
+    return _capture(rig, writer, args, sleep, retry)
 
 
-def _capture(rig, writer, args, sleep) -> int:  # type: ignore[no-untyped-def]
+def _capture(rig, writer, args, sleep, retry=None) -> int:  # type: ignore[no-untyped-def]
     import time
 
     from rig.capture import run_capture
@@ -113,7 +120,7 @@ def _capture(rig, writer, args, sleep) -> int:  # type: ignore[no-untyped-def]
 
     try:
         result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
-                                      sleep=sleep or time.sleep, progress=not args.no_progress)
+                                      sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry)
     except KeyboardInterrupt:
         print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
               f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)
@@ -144,15 +151,17 @@ def _resume(args: argparse.Namespace) -> int:
     writer, notes = SessionWriter.open_for_resume(root)
     for n in notes:
         print(f"rig: resume: {n}", file=sys.stderr)
+    retry = None
     if m.get("simulation"):
         rig = rig_from_simulation(m["simulation"])
         sleep = None if args.realtime else no_sleep
     else:
-        from rig.config import RigConfig, build_rig, load_rig_config
+        from rig.config import RigConfig, build_rig, load_rig_config, retry_policy
 
         cfg = load_rig_config(args.rig) if args.rig else RigConfig.model_validate(m["rig_config"])
         rig = build_rig(cfg)
+        retry = retry_policy(cfg)
         sleep = None
     print(f"rig: resuming {root} at frame {writer.done} of {len(writer.plan.frames())} ({rig.description})",
           flush=True)
-    return _capture(rig, writer, args, sleep)
+    return _capture(rig, writer, args, sleep, retry)
