@@ -136,3 +136,46 @@ def test_simulator_direct_component_beats_full_images() -> None:
         e[name] = angular_error_deg(nm.normals, sc.normals)[nm.valid].mean()
         assert nm.valid.mean() > 0.95
     assert e["direct"] < 2.5 and e["direct"] < e["full"] / 2, e
+
+
+def test_cli_on_an_lp_input_writes_a_16bit_png_and_exr(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbm.cli import main
+    from cbm.io.images import read_image, write_image
+    from cbm.io.lp import write_lp
+
+    l, n = _lights(16), _normals(10, 14)
+    img = _lambert(n, l, np.full(n.shape, 0.8))
+    names = []
+    for i in range(len(l)):
+        names.append(f"img_{i:02d}.png")
+        write_image(tmp_path / names[-1], np.clip(img[i] * 65535 + 0.5, 0, 65535).astype(np.uint16))
+    write_lp(tmp_path / "set.lp", names, l)
+    out = tmp_path / "normals.png"
+    assert main(["normals", str(tmp_path / "set.lp"), "--out", str(out), "--albedo", str(tmp_path / "a.exr")]) == 0
+    assert "140/140 valid" in capsys.readouterr().out
+    png = read_image(out)
+    assert png.dtype == np.uint16 and png.shape == (10, 14, 4)
+    got = png[..., :3].astype(np.float64) / 65535 * 2 - 1
+    assert angular_error_deg(got, n).max() < 0.1  # 16-bit input quantization
+    exr_path = tmp_path / "normals.exr"
+    assert main(["normals", str(tmp_path / "set.lp"), "--out", str(exr_path), "--classic"]) == 0
+    exr = read_image(exr_path)
+    assert exr.dtype == np.float32 and angular_error_deg(exr[..., :3], n).max() < 0.1
+    np.testing.assert_allclose(read_image(tmp_path / "a.exr"), 0.8, atol=1e-3)
+    assert main(["normals", str(tmp_path / "set.lp"), "--out", str(tmp_path / "n.jpg")]) == 2
+
+
+def test_cli_on_a_model_uses_its_direct_component(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbm.cli import main
+    from cbm.data import FitInput
+    from cbm.fit import fit_model
+    from cbm.io.images import read_image
+    from cbm.io.modelfile import save_model
+
+    l, n = _lights(30, 7), _normals(8, 8, 8)
+    img = _lambert(n, l, np.full(n.shape, 0.6))
+    save_model(fit_model(FitInput(light_dirs=l, direct=img), "ptm"), tmp_path / "m")
+    assert main(["normals", str(tmp_path / "m"), "--out", str(tmp_path / "n.exr")]) == 0
+    exr = read_image(tmp_path / "n.exr")
+    # a PTM only approximates the cosine lobe: a few degrees
+    assert np.mean(angular_error_deg(exr[..., :3], n)) < 8.0
