@@ -17,6 +17,7 @@ from rig.drivers import recover_rig
 from rig.drivers.grbl import GrblArm, open_transport
 from rig.drivers.grbl_emulator import GrblEmulator, parse_faults
 from rig.drivers.pty_link import PtyLink
+from rig.errors import DeviceTimeout
 from rig.patterns import PatternConfig
 from rig.plan import Plan
 from rig.positions import hemisphere, parse_positions, positions_yaml
@@ -105,3 +106,55 @@ def test_unrecoverable_fault_stops_cleanly_then_resumes_identically(reference: d
         run_capture(rig2, writer, fit=None, sleep=no_sleep, progress=False)
     assert files_of(root) == reference
     assert read_manifest(root)["status"] == "complete"
+
+
+class FlakyCamera:
+    """The simulated camera failing its reads `fail_at` (1-based capture numbers), like a V4L2 stall."""
+
+    def __init__(self, inner: SimCamera, fail_at: set[int]) -> None:
+        self.inner = inner
+        self.fail_at = fail_at
+        self.calls = 0
+        self.reconnects = 0
+        self.bit_depth = inner.bit_depth
+
+    def connect(self) -> None:
+        self.reconnects += 1
+        self.inner.connect()
+
+    def flush(self, n: int) -> None:
+        self.inner.flush(n)
+
+    def capture(self, average: int = 1):  # type: ignore[no-untyped-def]
+        self.calls += 1
+        if self.calls in self.fail_at:
+            raise DeviceTimeout("camera /dev/video0: failed to read 4 times in a row (bound read_retries=3)")
+        return self.inner.capture(average)
+
+    def info(self):  # type: ignore[no-untyped-def]
+        return self.inner.info()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+@pytest.mark.parametrize(("fail_at", "completes"), [({5, 20}, True), (set(range(30, 40)), False)])
+def test_camera_faults_retry_then_stop_cleanly_and_resume(reference: dict[str, bytes], tmp_path: Path,
+                                                          fail_at: set[int], completes: bool) -> None:
+    root = tmp_path / "S"
+    with grbl_rig() as (rig, emu):
+        assert isinstance(rig.camera, SimCamera)
+        flaky = FlakyCamera(rig.camera, fail_at)
+        rig = Rig(rig.arm, rig.projector, flaky)  # type: ignore[arg-type]
+        if completes:
+            capture(rig, root, RetryPolicy(max_retries=2, recover=recover_rig))
+            assert flaky.reconnects == 1 + 2  # connect, then one reopen per fault
+            assert sum(line == "$I" for line in emu.log) == 1  # camera faults leave the arm alone
+        else:
+            with pytest.raises(CaptureAborted, match="camera /dev/video0: failed to read"):
+                capture(rig, root, RetryPolicy(max_retries=2, recover=recover_rig))
+            writer, _ = SessionWriter.open_for_resume(root)
+            assert writer.done == 29
+            with grbl_rig() as (rig2, _):
+                run_capture(rig2, writer, fit=None, sleep=no_sleep, progress=False)
+    assert files_of(root) == reference
