@@ -5,6 +5,7 @@ The arm moves: small moves near the park position only, within the default soft 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import pytest
 
@@ -18,7 +19,7 @@ pytestmark = [
 
 
 @pytest.fixture
-def arm() -> GrblArm:
+def arm() -> Iterator[GrblArm]:
     port = os.environ.get("CBM_RIG_ARM_PORT", "/dev/ttyUSB0")
     cfg = GrblArmConfig(
         driver="grbl",
@@ -28,7 +29,7 @@ def arm() -> GrblArm:
     )
     a = GrblArm(open_transport(port, cfg.baudrate), cfg)
     a.connect()
-    yield a  # type: ignore[misc]
+    yield a
     a.close()
 
 
