@@ -64,6 +64,13 @@ def test_connect_with_banner_reads_build_info_and_status(h: Harness) -> None:
     assert info.identity == "Grbl 1.1h ['$' for help] [VER:1.1h.20190825:] on dialogue://"
 
 
+def test_connect_twice_talks_once(h: Harness) -> None:
+    arm, d = h.arm(CONNECT)
+    arm.connect()
+    arm.connect()
+    assert d.opens == 1
+
+
 def test_connect_without_banner_soft_resets_then_unlocks_alarm(h: Harness) -> None:
     t0 = h.clock.t
     arm, _ = h.arm(

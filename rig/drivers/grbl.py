@@ -354,7 +354,9 @@ class GrblArm:
         """Open the port, wait for the banner (soft reset if none), read $I, unlock or home.
 
         Connecting trusts the controller's position (as GRBL does without homing); configure
-        `home_on_connect` when it cannot be trusted."""
+        `home_on_connect` when it cannot be trusted. A second call on a healthy link does nothing."""
+        if self._connected and self.transport.is_open and not self._link_broken:
+            return
         self._position_lost = False
         self._open()
         self._boot()
