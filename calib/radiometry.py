@@ -1,0 +1,283 @@
+"""Radiometric calibration: what a pixel value means before anything is fitted to it.
+
+- **Dark frame**: the mean of frames with the lens capped / projector off and no room light, subtracted
+  from every frame (sensor offset and fixed-pattern).
+- **Flat field**: the gain of every pixel (vignetting, projector falloff, dust) from frames of a uniform
+  white reference target, normalized to 1 at the image centre; frames are divided by it.
+- **Linearity**: a series of one static view at several exposures must scale with the exposure. `linearity`
+  measures the exponent (1 = linear) and the worst relative deviation; `fit_response` recovers a monotone
+  response curve (Debevec & Malik 1997, with a smoothness term) that `ResponseCurve.linearize` inverts.
+- **Saturation**: clipped pixels per frame (any channel at the clip level); `merge_brackets` merges an
+  exposure bracket into one linear frame, each pixel from its unclipped exposures weighted by exposure
+  (shot-noise SNR grows with it); pixels clipped in every exposure are returned invalid, never guessed.
+- **Black level b and ambient**: b is what an "off" projector pixel still emits relative to an "on" one,
+  ``b = median((black - ambient) / (white - ambient))`` over well-lit pixels; the ambient frame (projector
+  off) is recorded with its level relative to white.
+
+All functions take float32 images (full scale 1) and return float32; no files, no printing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.linalg import lsqr
+
+from cbm.errors import InputError
+
+CLIP_LEVEL = 0.999  # a frame value at or above this (full scale 1) is taken as clipped
+
+
+def _stack(frames: np.ndarray | list[np.ndarray], name: str) -> np.ndarray:
+    s = np.asarray(frames, np.float32)
+    if s.ndim == 3:
+        s = s[None]
+    if s.ndim != 4 or s.shape[0] == 0:
+        raise InputError(f"{name}: expected (K, H, W, C) frames, got shape {s.shape}")
+    return s
+
+
+def dark_frame(frames: np.ndarray | list[np.ndarray]) -> np.ndarray:
+    """(H, W, C) mean of dark frames (K, H, W, C) (median when there are 3 or more: hot pixels/cosmics)."""
+    s = _stack(frames, "dark frames")
+    return (np.median(s, axis=0) if len(s) >= 3 else s.mean(axis=0)).astype(np.float32)
+
+
+def subtract_dark(frame: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
+    f = np.asarray(frame, np.float32)
+    if dark is None:
+        return f
+    if dark.shape != f.shape[-3:]:
+        raise InputError(f"dark frame {dark.shape} does not match frame {f.shape}")
+    return (f - dark).astype(np.float32)
+
+
+def flat_field(white: np.ndarray | list[np.ndarray], dark: np.ndarray | None = None,
+               centre_frac: float = 0.1, min_gain: float = 0.05) -> np.ndarray:
+    """(H, W, C) gain from frames of a uniform white target, 1 at the image centre (mean over the central
+    `centre_frac` of each side); gains below `min_gain` (dead pixels, outside the target) are set to 1."""
+    s = _stack(white, "white reference frames")
+    w = subtract_dark(s.mean(axis=0), dark)
+    h, ww = w.shape[:2]
+    dh, dw = max(1, int(h * centre_frac / 2)), max(1, int(ww * centre_frac / 2))
+    ref = w[h // 2 - dh : h // 2 + dh + 1, ww // 2 - dw : ww // 2 + dw + 1].mean(axis=(0, 1))
+    if np.any(ref <= 0):
+        raise InputError("white reference: the image centre is black (no target, or no light)")
+    g = w / ref
+    return np.where(g >= min_gain, g, 1.0).astype(np.float32)
+
+
+def apply_flat(frame: np.ndarray, flat: np.ndarray | None, dark: np.ndarray | None = None) -> np.ndarray:
+    """(frame - dark) / flat, for one frame (H, W, C) or a stack (N, H, W, C)."""
+    f = subtract_dark(frame, dark)
+    if flat is None:
+        return f
+    if flat.shape != f.shape[-3:]:
+        raise InputError(f"flat field {flat.shape} does not match frame {f.shape}")
+    return (f / flat).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Saturation:
+    """Clipped pixels of one frame."""
+
+    mask: np.ndarray  # (H, W) bool, True = clipped in some channel
+    fraction: float
+
+
+def saturation(frame: np.ndarray, level: float = CLIP_LEVEL) -> Saturation:
+    f = np.asarray(frame, np.float32)
+    m = np.asarray((f >= level).any(axis=-1) if f.ndim == 3 else f >= level)
+    return Saturation(m, float(m.mean()))
+
+
+def saturation_per_frame(frames: np.ndarray, level: float = CLIP_LEVEL) -> np.ndarray:
+    """(N,) clipped fraction of each frame of an (N, H, W, C) stack."""
+    s = _stack(frames, "frames")
+    return (s >= level).any(axis=-1).mean(axis=(1, 2))
+
+
+def merge_brackets(frames: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | None = None,
+                   response: ResponseCurve | None = None, level: float = CLIP_LEVEL,
+                   low: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
+    """Merge an exposure bracket (K, H, W, C) at relative exposures (K,) into one linear frame.
+
+    Returns (H, W, C) float32 in units of the exposure-1 frame, and (H, W) bool valid (False where every
+    exposure clipped: those pixels hold the shortest exposure's value, to be treated as missing)."""
+    s = _stack(frames, "bracket")
+    t = np.asarray(exposures, np.float64).reshape(-1)
+    if len(t) != len(s) or np.any(~np.isfinite(t)) or np.any(t <= 0):
+        raise InputError(f"exposures: expected {len(s)} positive values, got {t.tolist()}")
+    clipped = (s >= level).any(axis=-1, keepdims=True)
+    lin = s if response is None else response.linearize(s)
+    lin = subtract_dark(lin, dark)
+    w = np.where(clipped | (s < low), 0.0, t[:, None, None, None]).astype(np.float32)
+    # values below `low` carry little signal but are kept when nothing better exists
+    w_low = np.where(clipped, 0.0, 1e-6 * t[:, None, None, None]).astype(np.float32)
+    w = w + w_low
+    num = (w * lin / t[:, None, None, None].astype(np.float32)).sum(axis=0)
+    den = w.sum(axis=0)
+    k0 = int(np.argmin(t))
+    out = np.where(den > 0, num / np.maximum(den, 1e-30), lin[k0] / np.float32(t[k0]))
+    return out.astype(np.float32), (den[..., 0] > 0)
+
+
+@dataclass(frozen=True)
+class Linearity:
+    """How a camera's values scale with exposure."""
+
+    exponent: float  # v ~ t^exponent; 1 = linear
+    max_rel_dev: float  # worst (median over pixels) relative deviation from proportionality
+    linear: bool
+    pixels: int
+
+    def message(self) -> str:
+        if self.linear:
+            return f"camera response is linear (exponent {self.exponent:.3f}, deviation {self.max_rel_dev:.1%})"
+        return (f"camera response is NOT linear (exponent {self.exponent:.3f}, deviation {self.max_rel_dev:.1%}): "
+                "check gamma/tone settings or fit a response curve from an exposure series")
+
+
+def _series_samples(series: np.ndarray, exposures: np.ndarray, dark: np.ndarray | None, n: int,
+                    level: float, low: float) -> tuple[np.ndarray, np.ndarray]:
+    s = _stack(series, "exposure series")
+    t = np.asarray(exposures, np.float64).reshape(-1)
+    if len(t) != len(s) or len(t) < 2 or np.any(t <= 0):
+        raise InputError(f"exposures: expected {len(s)} (>= 2) positive values, got {t.tolist()}")
+    g = subtract_dark(s, dark).mean(axis=-1).reshape(len(s), -1)  # (K, P)
+    idx = np.linspace(0, g.shape[1] - 1, min(n, g.shape[1])).astype(np.int64)
+    return g[:, idx].astype(np.float64), t
+
+
+def linearity(series: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | None = None,
+              tolerance: float = 0.02, level: float = CLIP_LEVEL, low: float = 0.01,
+              samples: int = 4000) -> Linearity:
+    """Check that frames of one static view at several exposures scale with the exposure."""
+    g, t = _series_samples(series, exposures, dark, samples, level, low)
+    ok = (g > low) & (g < level)
+    cols = ok.sum(axis=0) >= 2
+    if cols.sum() < 10:
+        raise InputError("exposure series: too few pixels that are neither dark nor clipped at two exposures")
+    g, ok = g[:, cols], ok[:, cols]
+    lg, lt = np.log(np.where(ok, g, 1.0)), np.log(t)[:, None]
+    # shared exponent, one intercept per pixel: centre each pixel's samples, then one slope
+    cnt = ok.sum(axis=0)
+    mt = (lt * ok).sum(axis=0) / cnt
+    mg = (lg * ok).sum(axis=0) / cnt
+    dt, dg = (lt - mt) * ok, (lg - mg) * ok
+    beta = float((dt * dg).sum() / max((dt * dt).sum(), 1e-30))
+    # deviation from proportionality: per pixel the best k in v = k t, then the worst relative residual
+    k = (g * t[:, None] * ok).sum(axis=0) / (t[:, None] ** 2 * ok).sum(axis=0)
+    rel = np.where(ok, np.abs(g - k * t[:, None]) / np.maximum(k * t[:, None], 1e-12), 0.0).max(axis=0)
+    dev = float(np.median(rel))
+    return Linearity(beta, dev, abs(beta - 1) < tolerance and dev < tolerance, int(cols.sum()))
+
+
+@dataclass(frozen=True)
+class ResponseCurve:
+    """Inverse camera response: frame value v in [0, 1] -> linear value, 1 at v = 1 (monotone)."""
+
+    values: np.ndarray  # (K,) increasing frame values
+    linear: np.ndarray  # (K,) linear values
+
+    def linearize(self, frames: np.ndarray) -> np.ndarray:
+        f = np.asarray(frames, np.float32)
+        return np.interp(f, self.values, self.linear).astype(np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"values": np.round(self.values, 6).tolist(), "linear": np.round(self.linear, 6).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ResponseCurve:
+        v, lin = np.asarray(d["values"], np.float64), np.asarray(d["linear"], np.float64)
+        if v.shape != lin.shape or v.ndim != 1 or len(v) < 2 or np.any(np.diff(v) <= 0) or np.any(np.diff(lin) < 0):
+            raise InputError("response curve: expected increasing 'values' and non-decreasing 'linear' lists")
+        return cls(v, lin)
+
+
+def fit_response(series: np.ndarray, exposures: np.ndarray, *, knots: int = 33, smooth: float = 10.0,
+                 dark: np.ndarray | None = None, samples: int = 2000, level: float = CLIP_LEVEL,
+                 low: float = 0.002) -> ResponseCurve:
+    """Fit the inverse response g(v) = ln E + ln t (Debevec & Malik) on `knots` piecewise-linear knots over
+    [0, 1], a second-difference smoothness term, g(1) = 0 (linear value 1 at full scale)."""
+    g, t = _series_samples(series, exposures, dark, samples, level, low)
+    ok = (g > low) & (g < level)
+    cols = ok.sum(axis=0) >= 2
+    if cols.sum() < 10:
+        raise InputError("exposure series: too few pixels that are neither dark nor clipped at two exposures")
+    g, ok = g[:, cols], ok[:, cols]
+    kk, p = g.shape
+    x = np.linspace(0.0, 1.0, knots)
+    rows, cols_i, vals, rhs = [], [], [], []
+    r = 0
+    wts = 1.0 - np.abs(2 * g - 1)  # the hat weight of Debevec & Malik: trust mid-range values most
+    for j in range(p):
+        for k in range(kk):
+            if not ok[k, j]:
+                continue
+            pos = g[k, j] * (knots - 1)
+            i0 = min(int(pos), knots - 2)
+            f = pos - i0
+            w = wts[k, j] + 1e-3
+            rows += [r, r, r]
+            cols_i += [i0, i0 + 1, knots + j]
+            vals += [w * (1 - f), w * f, -w]
+            rhs.append(w * np.log(t[k]))
+            r += 1
+    for i in range(1, knots - 1):
+        rows += [r, r, r]
+        cols_i += [i - 1, i, i + 1]
+        vals += [smooth, -2 * smooth, smooth]
+        rhs.append(0.0)
+        r += 1
+    rows.append(r)
+    cols_i.append(knots - 1)
+    vals.append(100.0)
+    rhs.append(0.0)
+    r += 1
+    a = coo_matrix((vals, (rows, cols_i)), shape=(r, knots + p)).tocsr()
+    sol = lsqr(a, np.asarray(rhs), atol=1e-12, btol=1e-12, iter_lim=20000)[0]
+    lin = np.exp(sol[:knots] - sol[knots - 1])
+    lin = np.maximum.accumulate(lin)  # monotone
+    lin[0] = 0.0  # a dark value is dark
+    return ResponseCurve(x, lin)
+
+
+def black_level(white: np.ndarray, black: np.ndarray, ambient: np.ndarray | None = None,
+                min_signal: float = 0.05) -> tuple[float, np.ndarray]:
+    """Projector black level b from full-white and full-black frames (H, W, C) (and the ambient frame):
+    the median over well-lit, unclipped pixels of (black - ambient) / (white - ambient); also per channel."""
+    w = np.asarray(white, np.float32)
+    b = np.asarray(black, np.float32)
+    a = np.zeros_like(w) if ambient is None else np.asarray(ambient, np.float32)
+    sig = w - a
+    good = (sig > min_signal) & (w < CLIP_LEVEL)
+    if good.sum() < 10:
+        raise InputError(f"black level: fewer than 10 pixels lit above {min_signal} of full scale in the white frame")
+    ratio = np.where(good, (b - a) / np.where(good, sig, 1.0), np.nan)
+    per = np.array([float(np.nanmedian(ratio[..., c])) if good[..., c].any() else float("nan")
+                    for c in range(ratio.shape[-1])])
+    return float(np.nanmedian(ratio)), per
+
+
+def ambient_stats(ambient: np.ndarray, white: np.ndarray | None = None) -> dict[str, float]:
+    """Level of the ambient (projector off) frame, and relative to a white frame when given."""
+    a = np.asarray(ambient, np.float32)
+    out = {"mean": float(a.mean()), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+    if white is not None:
+        w = np.asarray(white, np.float32)
+        out["relative_to_white"] = float(a.mean() / max(float(w.mean()), 1e-12))
+    return out
+
+
+def patch_gains(frames: np.ndarray, box: tuple[int, int, int, int], dark: np.ndarray | None = None
+                ) -> np.ndarray:
+    """(N, C) mean value of a white reference patch (u0, v0, u1, v1) in each frame (light intensity x cos)."""
+    s = subtract_dark(_stack(frames, "frames"), dark)
+    u0, v0, u1, v1 = box
+    if not (0 <= u0 < u1 <= s.shape[2] and 0 <= v0 < v1 <= s.shape[1]):
+        raise InputError(f"white patch box {box} is outside the {s.shape[2]}x{s.shape[1]} frame")
+    return s[:, v0:v1, u0:u1].mean(axis=(1, 2)).astype(np.float32)
