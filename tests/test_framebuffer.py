@@ -166,3 +166,27 @@ def test_latency_without_contrast_raises(tmp_path: Path) -> None:
     cam.connect()
     with pytest.raises(DeviceError, match="aimed at the sample"):
         measure_latency(p, cam)
+
+
+@pytest.fixture(params=["sim", "framebuffer"])
+def any_projector(request: pytest.FixtureRequest, tmp_path: Path) -> Projector:
+    from rig.sim.devices import SimProjector
+
+    if request.param == "sim":
+        return SimProjector()
+    dev, sysfs = fake_fb(tmp_path, 8, 4, 32, 32)
+    return projector(dev, sysfs)
+
+
+def test_projector_conformance(any_projector: Projector) -> None:
+    p = any_projector
+    assert isinstance(p, Projector)
+    p.connect()
+    p.show(CHECK)
+    assert p.current() == CHECK
+    p.dark()
+    cur = p.current()
+    assert cur is not None and cur.kind == "black" and cur.lit_fraction == 0.0
+    assert p.info().kind == "projector"
+    p.close()
+    p.close()
