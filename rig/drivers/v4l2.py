@@ -73,7 +73,13 @@ def fourcc_str(code: float) -> str:
 def _open_cv2(device: str | int) -> VideoCaptureLike:
     import cv2
 
-    cap: VideoCaptureLike = cv2.VideoCapture(device, cv2.CAP_V4L2)
+    # OpenCV logs its own warning for a device it cannot open; connect() raises a clearer error
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        cap: VideoCaptureLike = cv2.VideoCapture(device, cv2.CAP_V4L2)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     return cap
 
 
