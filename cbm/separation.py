@@ -67,12 +67,15 @@ METHODS = ("auto", "maxmin", "lstsq")
 DEFAULT_SATURATION = 0.998  # of full scale, for inputs that clip at 1.0
 # thresholds of the detectors, calibrated on the simulator (bench/separation.py) -- see the decision note
 BLUR_RATIO_LIMIT = 1.0 / 8.0  # sigma / square
-COARSE_CORR_LIMIT = 0.45  # lag-1 correlation of least-squares residuals (white noise: ~0)
+COARSE_CORR_LIMIT = 0.2  # lag-1 correlation of least-squares residuals (white noise: ~0)
+COARSE_AMP_LIMIT = 0.01  # ... and their structured part's rms relative to the direct level (clean sim: <= 0.005)
 SETTLE_CORR_LIMIT = 0.3  # lag-1 correlation of complementary-pair-sum differences (white noise: ~0)
 NONLINEAR_LIMIT = 0.03  # |mean(checker) / mean(white, black) - 1| that a linear camera cannot produce
 MIN_ALPHA_LIT = {"maxmin": 0.9, "lstsq": 0.6}  # max_k alpha below this: never lit
 MAX_ABS = 1e4  # a sample beyond this many times full scale is corrupt
 PATTERN_MEAN = 0.5  # mean lit fraction of a checkerboard: what the (wide) global transport sees
+MIN_LIT_SPREAD = 0.2  # lstsq: the usable samples' lit fractions must span at least this much
+MIN_REL_DET = 1e-2  # lstsq: det / (S_cc S_mm) of the usable samples (sharp: ~0.5, blur s/2: ~0.04)
 TILE_PIXELS = 1 << 16  # lstsq works on row tiles of about this many pixels to bound memory
 
 
@@ -208,7 +211,8 @@ def _design(lit: np.ndarray, b: np.ndarray | float) -> tuple[np.ndarray, np.ndar
 
 
 def estimate_noise_model(stack: np.ndarray, lit: np.ndarray, direct: np.ndarray, global_: np.ndarray,
-                         b: np.ndarray | float, sat: np.ndarray | None = None) -> tuple[float, float] | None:
+                         b: np.ndarray | float, sat: np.ndarray | None = None,
+                         solvable: np.ndarray | None = None) -> tuple[float, float] | None:
     """Camera noise ``var(I) = var0 + gain * I`` from the residuals of a least-squares separation.
 
     The squared residuals of all samples, binned by the fitted level and corrected for the 2 fitted
@@ -226,6 +230,8 @@ def estimate_noise_model(stack: np.ndarray, lit: np.ndarray, direct: np.ndarray,
     ok = np.isfinite(r2) & (fit > 0)
     if sat is not None:
         ok &= ~sat[:, sl[0], sl[1]]
+    if solvable is not None:
+        ok &= solvable[sl][None]
     lev, var = np.broadcast_to(fit, r2.shape)[ok], r2[ok] * (k / (k - 2.0))
     if lev.size < 256:
         return None
@@ -291,11 +297,17 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
     k, h, w, c = st.shape
     bb = np.asarray(b, np.float32)
     out = {name: np.empty((h, w, c), np.float32) for name in ("direct", "global_", "rel_det", "n", "var_direct")}
+    out["solvable"] = np.empty((h, w, c), bool)
     rows = max(1, TILE_PIXELS // max(w, 1))
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         ct, mt = _design(lit[:, r0:r1], bb[r0:r1] if bb.ndim == 3 else bb)
         it = st[:, r0:r1]
+        at = lit[:, r0:r1, :, None]
+        if sat is not None:  # the usable (unsaturated) samples must include a lit and a dark one
+            spread = (np.where(sat[:, r0:r1], -1.0, at).max(0) - np.where(sat[:, r0:r1], 2.0, at).min(0))
+        else:
+            spread = at.max(0) - at.min(0)
         if noise_model is None and sat is None:
             # equal weights: the sums over k of the design do not depend on the channel
             wc, wm = ct, mt
@@ -332,7 +344,7 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
         det = scc * smm - scm * scm
         norm = scc * smm
         rel = np.where(norm > 0, det / np.where(norm > 0, norm, 1.0), 0.0)
-        good = rel > 1e-4
+        good = (rel > MIN_REL_DET) & (spread >= MIN_LIT_SPREAD)
         safe = np.where(good, det, 1.0)
         ld = np.where(good, (smm * sci - scm * smi) / safe, 0.0)
         lg = (scc * smi - scm * sci) / safe
@@ -342,6 +354,7 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
         out["direct"][r0:r1] = np.maximum(ld, 0.0)
         out["global_"][r0:r1] = lg
         out["rel_det"][r0:r1] = rel
+        out["solvable"][r0:r1] = good
         out["n"][r0:r1] = n
         out["var_direct"][r0:r1] = np.where(good, smm / safe, np.inf)
     return out
@@ -432,15 +445,22 @@ def _settle_check(st: np.ndarray, pairs: list[tuple[int, int]], white: np.ndarra
 
 
 def _model_residual_corr(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, direct: np.ndarray,
-                         global_: np.ndarray, ok_px: np.ndarray) -> float:
-    """Spatial structure of the least-squares residuals (noise-only residuals are white)."""
+                         global_: np.ndarray, ok_px: np.ndarray) -> tuple[float, float]:
+    """Spatial structure of the least-squares residuals (noise-only residuals are white): the lag-1
+    correlation, and the structured part's rms (sqrt of the lag-1 covariance) relative to the mean direct."""
     # keep full resolution (lag 1 must mean 1 px) but use a band of rows when the image is large
+    if min(st.shape[1:3]) < 4:
+        return 0.0, 0.0
     rows = slice(0, min(st.shape[1], max(16, (1 << 15) // max(st.shape[2], 1))))
     bb = np.asarray(b, np.float32)
     ct, mt = _design(lit[:, rows], bb[rows] if bb.ndim == 3 else bb)
     res = (st[:, rows] - ct * direct[None, rows] - mt * global_[None, rows]).mean(axis=-1)
-    res = np.where(ok_px[None, rows], res, 0.0)
-    return _lag1_corr(res)
+    ok = ok_px[None, rows]
+    res = np.where(ok, res - res[np.broadcast_to(ok, res.shape)].mean() if ok.any() else res, 0.0)
+    rho = _lag1_corr(res)
+    cov1 = float((res[..., :, 1:] * res[..., :, :-1]).mean() + (res[..., 1:, :] * res[..., :-1, :]).mean()) / 2
+    level = float(np.mean(direct[rows].mean(axis=-1)[ok[0]])) if ok.any() else 0.0
+    return rho, (float(np.sqrt(max(cov1, 0.0))) / level if level > 0 else 0.0)
 
 
 def _looks_8bit(st: np.ndarray) -> bool:
@@ -579,7 +599,8 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
             b_sub = np.asarray(b)[sub[1:]] if np.ndim(b) == 3 else b
             sat_sub = sat[sub] if sat is not None else None
             ols = _lstsq(st[sub], lit[sub], b_sub, sat_sub)
-            nm = estimate_noise_model(st[sub], lit[sub], ols["direct"], ols["global_"], b_sub, sat_sub)
+            nm = estimate_noise_model(st[sub], lit[sub], ols["direct"], ols["global_"], b_sub, sat_sub,
+                                      ols["solvable"])
             if nm is not None:
                 noise_model = (nm[0] + quant_var, nm[1])
                 sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(_sub(lmean)))))
@@ -593,13 +614,16 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
 
     if use == "lstsq":
         assert ls is not None and lit is not None
-        direct, global_ = ls["direct"], ls["global_"]
+        # unsolvable samples (e.g. every lit frame saturated) keep the max/min value: flagged, best effort
+        solv = ls["solvable"]
+        direct = np.where(solv, ls["direct"], mm_direct)
+        global_ = np.where(solv, ls["global_"], mm_global)
         finite_v = np.isfinite(ls["var_direct"])
         var_d = np.where(finite_v, ls["var_direct"], 0.0)
         if noise_model is None:  # unweighted: var_direct is in units of the sample variance
             var_d = var_d * sigma**2
         se = np.sqrt(var_d)
-        ill = (ls["rel_det"] <= 1e-4).any(axis=-1) | (ls["n"] < 3).any(axis=-1)
+        ill = (~solv).any(axis=-1) | (ls["n"] < 3).any(axis=-1)
         low = ((direct <= 2.33 * se) | ~finite_v).all(axis=-1)
         reasons[ill] |= REASON_ILL_CONDITIONED
         reasons[low & ~ill] |= REASON_LOW_CONTRAST
@@ -661,9 +685,9 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
                  f"about sigma = {ratio:.2f} x the square (limit {BLUR_RATIO_LIMIT:.3f}); refocus the "
                  "projector or use larger squares" + ("" if use == "lstsq" else "; max/min loses direct light"))
     if ls is not None and lit is not None:
-        rho = _model_residual_corr(st, lit, b, ls["direct"], ls["global_"], usable)
-        diag["residual_corr"] = rho
-        if rho > COARSE_CORR_LIMIT and WARN_UNSETTLED not in codes:
+        rho, amp = _model_residual_corr(st, lit, b, ls["direct"], ls["global_"], usable)
+        diag["residual_corr"], diag["residual_structure"] = rho, amp
+        if rho > COARSE_CORR_LIMIT and amp > COARSE_AMP_LIMIT and WARN_UNSETTLED not in codes:
             warn(WARN_COARSE_CHECKER, f"checker too coarse for the global transport: the frames deviate from "
                  f"the two-component model in a pattern-shaped way (structure {rho:.2f}); light scattered at "
                  "the scale of a square is counted as direct -- use smaller squares")

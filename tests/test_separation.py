@@ -146,6 +146,11 @@ def test_lstsq_survives_saturated_samples_that_maxmin_must_mask() -> None:
     assert satmask.mean() > 0.01
     assert ls.valid[satmask].mean() > mm.valid[satmask].mean()
     assert np.isfinite(ls.direct).all()
+    kept = satmask & ls.valid  # what lstsq keeps valid there must be right (frames carry the 2.2 gain)
+    assert kept.sum() > 20
+    assert rel(ls.direct[kept], 2.2 * ss.direct[kept]) < 0.05
+    lost = satmask & ~ls.valid  # every lit frame clipped: flagged saturated + ill-conditioned, finite
+    assert ((ls.reasons[lost] & sep.REASON_SATURATED) > 0).all()
 
 
 # ---- validity ----------------------------------------------------------------------------------------------
@@ -172,16 +177,20 @@ def test_no_nan_or_inf_on_degenerate_input(kind: str, method: str) -> None:
          "ones": np.ones((k, h, w, 3)), "huge": np.full((k, h, w, 3), 1e30),
          "negative": -np.ones((k, h, w, 3))}.get(kind)
     if x is None:
-        x = synth((h, w))["frames"].astype(np.float64)
+        d = synth((h, w))
+        x = d["frames"].astype(np.float64)
         x[:, 3, 4, 1] = np.nan if kind == "nan" else np.inf
+        white, black = d["white"], d["black"]
+    else:
+        white, black = x[0], x[1]  # as degenerate as the frames
     x = x.astype(np.float32)
-    r = sep.separate(x, white=x[0], black=x[1], lit_fraction=checker_lit((h, w)), method=method)
+    r = sep.separate(x, white=white, black=black, lit_fraction=checker_lit((h, w)), method=method)
     for a in (r.direct, r.global_):
         assert a.dtype == np.float32 and np.isfinite(a).all()
     assert (r.direct >= 0).all()
     if kind in ("zeros", "constant"):
         assert not r.valid.any()
-        assert sep.WARN_LOW_CONTRAST in r.info["warning_codes"]
+        assert (r.reasons & (sep.REASON_LOW_CONTRAST | sep.REASON_ILL_CONDITIONED)).all()
     if kind == "ones":
         assert ((r.reasons & sep.REASON_SATURATED) > 0).all() and sep.WARN_SATURATION in r.info["warning_codes"]
     if kind in ("nan", "inf"):
