@@ -129,11 +129,26 @@ class ArmOffsets:
         return d / np.linalg.norm(d)
 
 
-def _sphere_layer(sph: MirrorSphere, shape: tuple[int, int], l: np.ndarray, light_pos: np.ndarray | None,
-                  emitted: float, penumbra_deg: float, props: Props
-                  ) -> tuple[tuple[int, int, int, int], np.ndarray, np.ndarray] | None:
-    """(box, coverage (h, w), contribution (h, w)) of one sphere, or None when it is off the frame. The
-    contribution (coverage x radiance) is already blurred by the PSF at sub-pixel resolution."""
+@dataclass(frozen=True, eq=False)
+class _Geometry:
+    """What a sphere looks like regardless of the light: its box, sub-sample hits, surface points and
+    reflected view rays (computed once per sphere, view and frame size)."""
+
+    box: tuple[int, int, int, int]
+    s: int
+    hit: np.ndarray  # (hh, ww, s, s) bool
+    cov: np.ndarray  # (hh, ww) float32
+    points: np.ndarray  # (M, 3) world points of the hits
+    refl: np.ndarray  # (M, 3) reflected view rays of the hits
+
+
+_GEOMETRY: dict[tuple[object, ...], _Geometry | None] = {}
+
+
+def _geometry(sph: MirrorSphere, shape: tuple[int, int], props: Props) -> _Geometry | None:
+    key = (sph.center_px, sph.radius_px, sph.height_px, shape, props.view, props.supersample, props.psf_px)
+    if key in _GEOMETRY:
+        return _GEOMETRY[key]
     h, w = shape
     c = sph.center_world(shape)
     r = sph.radius_px
@@ -151,6 +166,7 @@ def _sphere_layer(sph: MirrorSphere, shape: tuple[int, int], l: np.ndarray, ligh
     u0, v0 = max(0, int(math.floor(cu - ri - m))), max(0, int(math.floor(cv_ - ri - m)))
     u1, v1 = min(w, int(math.ceil(cu + ri + m)) + 1), min(h, int(math.ceil(cv_ + ri + m)) + 1)
     if u1 <= u0 or v1 <= v0:
+        _GEOMETRY[key] = None
         return None
     s = props.supersample
     offs = (np.arange(s) + 0.5) / s - 0.5
@@ -170,30 +186,48 @@ def _sphere_layer(sph: MirrorSphere, shape: tuple[int, int], l: np.ndarray, ligh
     b = (oc * ray).sum(-1)
     disc = b * b - ((oc * oc).sum(-1) - r * r)
     hit = disc > 0
-    t = -b - np.sqrt(np.clip(disc, 0, None))
-    x = org + t[..., None] * ray
+    t = -b[hit] - np.sqrt(disc[hit])
+    x = org[hit] + t[:, None] * ray[hit]
     n = (x - c) / r
-    v = -ray
+    v = -ray[hit]
     refl = 2 * (n * v).sum(-1, keepdims=True) * n - v
-    if light_pos is None:
-        ldir = np.broadcast_to(l / np.linalg.norm(l), refl.shape)
-    else:
-        ldir = light_pos - x
-        ldir = ldir / np.linalg.norm(ldir, axis=-1, keepdims=True)
+    geo = _Geometry((u0, v0, u1, v1), s, hit, hit.mean(axis=(-1, -2)).astype(np.float32), x, refl)
+    if len(_GEOMETRY) > 32:
+        _GEOMETRY.clear()
+    _GEOMETRY[key] = geo
+    return geo
+
+
+def _sphere_layer(sph: MirrorSphere, shape: tuple[int, int], l: np.ndarray, light_pos: np.ndarray | None,
+                  emitted: float, penumbra_deg: float, props: Props
+                  ) -> tuple[tuple[int, int, int, int], np.ndarray, np.ndarray] | None:
+    """(box, coverage (h, w), contribution (h, w)) of one sphere, or None when it is off the frame. The
+    contribution (coverage x radiance) is already blurred by the PSF at sub-pixel resolution."""
+    geo = _geometry(sph, shape, props)
+    if geo is None:
+        return None
     rad_deg = sph.light_radius_deg if sph.light_radius_deg is not None else penumbra_deg
     rho = math.radians(max(rad_deg, 0.05))
-    gam = np.arccos(np.clip((refl * ldir).sum(-1), -1, 1))
-    x01 = np.clip((rho * 1.25 - gam) / (rho * 0.5), 0, 1)  # a disc with a soft edge: 1 inside 0.75 rho
-    disc_l = x01 * x01 * (3 - 2 * x01)
-    lit = sph.reflectance * (sph.environment + emitted * sph.light_radiance * disc_l)
-    cov = hit.mean(axis=(-1, -2))
-    contrib = np.where(hit, lit, 0.0).astype(np.float32)  # (hh, ww, s, s) -> sub-pixel image, blurred
-    hh, ww = contrib.shape[:2]
+    if light_pos is None:
+        cosg = geo.refl @ (np.asarray(l, np.float64) / np.linalg.norm(l))
+    else:
+        ld = light_pos - geo.points
+        cosg = (geo.refl * ld).sum(-1) / np.linalg.norm(ld, axis=-1)
+    lit = np.full(len(cosg), sph.reflectance * sph.environment, np.float32)
+    near = cosg > math.cos(1.25 * rho)  # only the few samples that see the light disc
+    if near.any():
+        gam = np.arccos(np.clip(cosg[near], -1, 1))
+        x01 = np.clip((rho * 1.25 - gam) / (rho * 0.5), 0, 1)  # a disc with a soft edge: 1 inside 0.75 rho
+        lit[near] += (sph.reflectance * emitted * sph.light_radiance * x01 * x01 * (3 - 2 * x01)).astype(np.float32)
+    contrib = np.zeros(geo.hit.shape, np.float32)  # (hh, ww, s, s) -> sub-pixel image, blurred
+    contrib[geo.hit] = lit
+    s = geo.s
+    hh, ww = int(geo.hit.shape[0]), int(geo.hit.shape[1])
     fine: np.ndarray = contrib.transpose(0, 2, 1, 3).reshape(hh * s, ww * s)
     if props.psf_px > 0:
         fine = cv2.GaussianBlur(fine, (0, 0), props.psf_px * s, borderType=cv2.BORDER_CONSTANT)
     val = fine.reshape(hh, s, ww, s).mean(axis=(1, 3))
-    return (u0, v0, u1, v1), cov.astype(np.float32), val.astype(np.float32)
+    return geo.box, geo.cov, val.astype(np.float32)
 
 
 def composite(signal: np.ndarray, scene: Scene, l: np.ndarray, emitted: np.ndarray, props: Props,

@@ -1,0 +1,174 @@
+"""Files of the calibration (the only calib module that touches them): frame lists from a folder or an
+`.lp`, frames read as linear float32, the lights JSON report, `.lp` output, small JSON documents.
+
+Sessions are read by the `rig calib` command (calib does not import rig); it hands the frame paths here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.sphere import LightCalibration
+from cbm.errors import InputError
+
+IMAGE_EXTS = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".exr")
+LIGHTS_SCHEMA = "cbm-rig.calib-lights/1"
+ARM_SCHEMA = "cbm-rig.calib-arm/1"
+
+
+@dataclass(frozen=True)
+class FrameList:
+    """Images to calibrate: names for the report, paths, and nominal directions when the source has them."""
+
+    names: tuple[str, ...]
+    paths: tuple[Path, ...]
+    nominal: np.ndarray | None = None
+    source: str = ""
+
+
+def list_folder(folder: str | os.PathLike[str]) -> FrameList:
+    """The images of a folder, sorted by name."""
+    p = Path(folder)
+    if not p.is_dir():
+        raise InputError(f"{p}: no such folder")
+    files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_EXTS
+                   and not f.name.startswith("."))
+    if not files:
+        raise InputError(f"{p}: no images ({', '.join(IMAGE_EXTS)}) in the folder")
+    return FrameList(tuple(f.name for f in files), tuple(files), None, str(p))
+
+
+def list_lp(path: str | os.PathLike[str]) -> FrameList:
+    """The images an `.lp` lists (its directions are kept only as nominal ones for the report)."""
+    from cbm.io.lp import read_lp
+
+    lp = read_lp(path, intensities=False)
+    return FrameList(lp.names, lp.paths, lp.directions, str(path))
+
+
+def read_frame(path: str | os.PathLike[str]) -> np.ndarray:
+    """A frame as linear float32 (H, W, C), full scale 1 (8-bit sRGB files are decoded)."""
+    from cbm.io.images import image_encoding, read_image, srgb_to_linear, to_float
+
+    img = to_float(read_image(path))
+    if img.dtype != np.float32:
+        img = img.astype(np.float32)
+    if image_encoding(path) == "srgb":
+        img = srgb_to_linear(img)
+    return img
+
+
+def read_frames(paths: Sequence[Path], subtract: np.ndarray | None = None
+                ) -> tuple[list[np.ndarray | None], list[str]]:
+    """Frames (None where unreadable) and the per-frame read errors ("" when read)."""
+    frames: list[np.ndarray | None] = []
+    errors: list[str] = []
+    for p in paths:
+        try:
+            f = read_frame(p)
+            if subtract is not None and subtract.shape == f.shape:
+                f = np.clip(f - subtract, 0.0, None).astype(np.float32)
+            frames.append(f)
+            errors.append("")
+        except (InputError, OSError) as exc:
+            frames.append(None)
+            errors.append(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    return frames, errors
+
+
+def _r(x: float | None, nd: int = 6) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+def lights_report(cal: LightCalibration, frames: FrameList, read_errors: Sequence[str] = (),
+                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The lights JSON: per light its direction, reason, residuals (angle to nominal, spread between spheres)
+    and highlights; the rejected frames with their reasons; the outlines."""
+    lights = []
+    for f in cal.frames:
+        nominal = None if frames.nominal is None else [round(float(v), 9) for v in frames.nominal[f.index]]
+        detail = f.detail
+        if read_errors and read_errors[f.index]:
+            detail = read_errors[f.index]
+        lights.append({
+            "index": f.index, "name": f.name, "file": str(frames.paths[f.index]), "ok": f.ok, "reason": f.reason,
+            "detail": detail,
+            "direction": [round(float(v), 9) for v in f.direction] if f.ok else None,
+            "nominal": nominal,
+            "residual_deg": _r(f.nominal_error_deg) if f.nominal_error_deg is not None else None,
+            "spread_deg": _r(f.spread_deg),
+            "highlights": [{"ok": h.ok, "reason": h.reason, "u": _r(h.u, 4), "v": _r(h.v, 4), "area_px": h.area_px,
+                            "contrast": _r(h.contrast, 5), "saturated_px": h.saturated_px} for h in f.highlights],
+        })
+    ok = [x for x in lights if x["ok"]]
+    res = [float(f.nominal_error_deg) for f in cal.frames if f.ok and f.nominal_error_deg is not None]
+    spreads = [float(f.spread_deg) for f in cal.frames if f.ok]
+    return {
+        "schema": LIGHTS_SCHEMA, "source": frames.source, "frames": len(lights), "accepted": len(ok),
+        "outline_error": cal.outline_error or None,
+        "outlines": [o.to_dict() for o in cal.outlines],
+        "summary": {"rms_to_nominal_deg": _r(float(np.sqrt(np.mean(np.square(res))))) if res else None,
+                    "max_to_nominal_deg": _r(max(res)) if res else None,
+                    "max_spread_deg": _r(max(spreads)) if spreads else None},
+        "rejected": [{"index": x["index"], "name": x["name"], "reason": x["reason"], "detail": x["detail"]}
+                     for x in lights if not x["ok"]],
+        "lights": lights, **(extra or {}),
+    }
+
+
+def write_json(path: str | os.PathLike[str], doc: dict[str, Any]) -> None:
+    """Write a JSON document atomically (temporary file, fsync, rename)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def read_json(path: str | os.PathLike[str], schema: str | None = None) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{p}: not JSON ({exc})") from None
+    if not isinstance(doc, dict) or (schema is not None and doc.get("schema") != schema):
+        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise InputError(f"{p}: schema: expected {schema!r}, got {got!r}")
+    return doc
+
+
+def write_lights_lp(path: str | os.PathLike[str], cal: LightCalibration, frames: FrameList) -> int:
+    """Write the accepted frames' directions as an `.lp` (names relative to its folder); returns the count.
+    Rejected frames are left out: their images have no measured light."""
+    from cbm.io.lp import write_lp
+
+    p = Path(path)
+    folder = p.resolve().parent
+    names, dirs = [], []
+    for f in cal.frames:
+        if f.ok:
+            names.append(Path(os.path.relpath(frames.paths[f.index].resolve(), folder)).as_posix())
+            dirs.append(f.direction)
+    if not names:
+        raise InputError(f"{p}: no light was measured in any frame; nothing to write")
+    write_lp(p, names, np.asarray(dirs))
+    return len(names)
