@@ -85,9 +85,8 @@ class Sequencer:
                     (self.retry.recover or _default_recover)(self.rig, err)
                     if reposition is not None:
                         self.rig.arm.move_to(*reposition)
-                except DeviceError as err2:
-                    if attempt >= self.retry.max_retries:
-                        raise CaptureAborted(f"{what}: recovery failed: {err2}") from err2
+                except DeviceError as err2:  # a rig that cannot recover is not retried blind
+                    raise CaptureAborted(f"{what}: {err}; recovery failed: {err2}") from err2
 
     def run(self) -> CaptureResult:
         w = self.writer

@@ -85,8 +85,11 @@ def run(args: argparse.Namespace) -> int:
         rig = build_rig(cfg)
         retry = retry_policy(cfg)
         # the rig's own stale-frame and averaging needs, unless the command line asks for more
+        settle = cfg.arm.settle_s
         plan = replace(plan, flush=max(args.flush, cfg.camera.discard, cfg.projector.settle_frames or 0),
-                       average=max(args.average, cfg.camera.average))
+                       average=max(args.average, cfg.camera.average),
+                       positions=tuple(p.model_copy(update={"settle_s": max(p.settle_s, settle)})
+                                       for p in plan.positions))
         extra = {"rig_config": cfg.model_dump(mode="json"), "simulation": None}
         print(f"rig: using {args.rig}: {rig.description}", flush=True)
         sleep = None
