@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cbm.data import make_fit_input  # noqa: E402
+from cbm.models.cbm import VARIANTS as REGISTERED  # noqa: E402
 from cbm.models.cbm import TrueShadowOracle, fit_cbm  # noqa: E402
 from rig.sim.scene import light_dir, make_scene  # noqa: E402
 
@@ -126,20 +127,18 @@ def metrics(pred: np.ndarray, truth: np.ndarray, vis: np.ndarray) -> dict[str, f
 
 # ---- variants -------------------------------------------------------------------------------------------
 VARIANTS: dict[str, dict[str, Any]] = {
-    "cbm": dict(),
-    "cbm-height": dict(shadow="height"),
-    "cbm-height-norefine": dict(shadow="height", refine_base=0),
-    "cbm-paper-class": dict(shadow="classifier", labels="threshold", base="bilinear", use_normals=False),
-    "cbm-paper-interp": dict(shadow="interp", labels="threshold", base="bilinear", specular=False),
-    "cbm-class-ratio-lambert": dict(shadow="classifier", labels="ratio", base="lambert"),
-    "cbm-logistic-biquad": dict(shadow_features="biquadratic"),
-    "cbm-spatial": dict(spatial=1.0),
-    "cbm-nospec": dict(specular=False),
-    "cbm-noshadow": dict(shadow="none"),
-    "cbm-true-shadow": dict(shadow="true"),
-    "cbm-biquadratic": dict(global_model="biquadratic"),
-    "cbm-paraboloid": dict(global_model="paraboloid"),
-    "cbm-lrgb-global": dict(global_color="lrgb"),
+    # registered variants (cbm.models.cbm.VARIANTS), then ablations of the best one
+    **{k: dict(v) for k, v in REGISTERED.items()},
+    "abl-class-ratio-lambert": dict(REGISTERED["cbm"], shadow="classifier"),
+    "abl-logistic-biquad-feat": dict(REGISTERED["cbm-logistic"], shadow_features="biquadratic"),
+    "abl-logistic-spatial": dict(REGISTERED["cbm-logistic"], spatial=0.1),
+    "abl-bilinear-base": dict(REGISTERED["cbm"], base="bilinear"),
+    "abl-no-refine": dict(REGISTERED["cbm"], refine_base=0),
+    "abl-no-specular": dict(REGISTERED["cbm"], specular=False),
+    "abl-cauchy-lobe": dict(REGISTERED["cbm"], spec_shape="cauchy"),
+    "abl-linear-global": dict(REGISTERED["cbm"], global_model="linear"),
+    "abl-no-shadow": dict(REGISTERED["cbm"], shadow="none"),
+    "oracle-true-shadow": dict(REGISTERED["cbm"], shadow="true"),
 }
 
 

@@ -27,6 +27,7 @@ __all__ = [
     "BASES",
     "base_features",
     "luminance",
+    "masked_median",
     "fit_chroma",
     "weighted_lstsq",
     "fit_base",
@@ -38,6 +39,17 @@ __all__ = [
 LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 
 BASES = {"bilinear": 3, "lambert": 3, "lambert4": 4}
+
+
+def masked_median(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Median of ``x`` over ``axis`` using only ``mask``-ed entries (0 where none); a sort, not nanmedian
+    (which is an order of magnitude slower on short axes)."""
+    xs = np.sort(np.where(mask, x, np.inf), axis=axis)
+    n = mask.sum(axis=axis)
+    lo = np.take_along_axis(xs, np.expand_dims(np.maximum((n - 1) // 2, 0), axis), axis=axis)
+    hi = np.take_along_axis(xs, np.expand_dims(np.maximum(n // 2, 0), axis), axis=axis)
+    med = 0.5 * (np.squeeze(lo, axis) + np.squeeze(hi, axis))
+    return np.where(n > 0, med, 0.0).astype(np.float32)
 
 
 def luminance(x: np.ndarray) -> np.ndarray:
@@ -78,9 +90,10 @@ def weighted_lstsq(
     X = X.astype(np.float64)
     w = np.clip(np.nan_to_num(w.astype(np.float64)), 0.0, None)
     y = np.nan_to_num(y.astype(np.float64))
-    A = np.einsum("pn,nf,ng->pfg", w, X, X)
-    b = np.einsum("pn,nf,pn->pf", w, X, y)
     F = X.shape[1]
+    # per-pixel normal matrices as one BLAS product: weights (P, N) @ outer products (N, F*F)
+    A = (w @ np.einsum("nf,ng->nfg", X, X).reshape(len(X), F * F)).reshape(-1, F, F)
+    b = (w * y) @ X
     tr = np.trace(A, axis1=1, axis2=2) / F
     A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
     coef = np.linalg.solve(A, b[..., None])[..., 0]

@@ -32,15 +32,29 @@ from cbm.shadows import biquadratic_features
 
 __all__ = ["GLOBAL_MODELS", "global_features", "GlobalModel", "fit_global"]
 
-GLOBAL_MODELS = {"gaussian": 6, "biquadratic": 6, "paraboloid": 5}
+GLOBAL_MODELS = {"gaussian": 6, "biquadratic": 6, "paraboloid": 5, "linear": 3, "cosine": 6}
 
 
 def global_features(kind: str, light_dirs: np.ndarray) -> np.ndarray:
+    """Design ``(N, F)`` of global model ``kind``.
+
+    ``linear`` = ``[lu, lv, lz]`` and ``cosine`` = ``[lu, lv, lz, lu^2 - lv^2, lu lv, lz^2]`` are ours: global
+    light is a linear functional of the irradiance that entered the surface, ``sum_q K(p, q) E0 rho_q
+    (n_q . l)``, which is *linear in l* wherever the neighbourhood is lit; the paper's three models live in
+    ``(lu, lv)`` only and cannot follow that cosine fall-off over elevation. The quadratic terms of
+    ``cosine`` absorb the attenuation by cast shadows at low elevation.
+    """
     Y = biquadratic_features(light_dirs)
     if kind in ("gaussian", "biquadratic"):
         return Y
     if kind == "paraboloid":
         return Y[:, [0, 1, 3, 4, 5]]
+    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+    lu, lv, lz = l[:, 0], l[:, 1], l[:, 2]
+    if kind == "linear":
+        return np.stack([lu, lv, lz], axis=1)
+    if kind == "cosine":
+        return np.stack([lu, lv, lz, lu * lu - lv * lv, lu * lv, lz * lz], axis=1)
     raise ValueError(f"unknown global model {kind!r}; expected one of {sorted(GLOBAL_MODELS)}")
 
 

@@ -29,7 +29,7 @@ captured lights, where a calibrated probability minimizes the expected squared e
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -227,6 +227,7 @@ def fit_logistic(
     reg = np.full(F, prior)
     bias = 1 if features == "horizon" else 5  # index of the constant feature
     reg[bias] = 1e-6
+    XX = np.einsum("nf,ng->nfg", X, X).reshape(N, F * F)
     w = np.zeros((P, F))
     # start from the pixel's mean lit rate: sensible even where nothing else is known
     w[:, bias] = np.log(np.clip(mean_y, 1e-3, 1 - 1e-3) / (1 - np.clip(mean_y, 1e-3, 1 - 1e-3)))
@@ -241,8 +242,8 @@ def fit_logistic(
             sl = slice(s0, min(P, s0 + tile))
             z = w[sl] @ X.T
             p = _sigmoid(z)
-            g = np.einsum("pn,nf->pf", m[sl] * (p - y[sl]), X) + scale[sl, None] * reg * w[sl]
-            Hs = np.einsum("pn,nf,ng->pfg", m[sl] * np.maximum(p * (1 - p), 1e-6), X, X)
+            g = (m[sl] * (p - y[sl])) @ X + scale[sl, None] * reg * w[sl]
+            Hs = ((m[sl] * np.maximum(p * (1 - p), 1e-6)) @ XX).reshape(-1, F, F)
             Hs += (scale[sl, None] * reg)[:, :, None] * np.eye(F)[None]
             if spatial > 0:
                 g += spatial * scale[sl, None] * (w[sl] - wmean[sl])
@@ -382,11 +383,12 @@ def integrate_normals(normals: np.ndarray, min_nz: float = 0.1) -> np.ndarray:
     return fft.idctn(Z, norm="ortho").astype(np.float32)
 
 
-def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 3.0) -> np.ndarray:
+def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5.0) -> np.ndarray:
     """Tangent of the horizon elevation (H, W) seen from each pixel toward ``azimuth`` (radians, CCW from +x).
 
-    ``max_t (h(p + t d) - h(p)) / t`` marched in image space (bilinear samples, steps of 1 px, then 2 px past
-    16 px), up to the distance at which the height range can no longer rise above ``min_elevation_deg``.
+    ``max_t (h(p + t d) - h(p)) / t`` marched in image space (bilinear samples, steps of 1 px up to 16 px,
+    then growing as t / 16: a far occluder's elevation changes slowly with t), up to the distance at which
+    the height range can no longer rise above ``min_elevation_deg``.
     The tangent scales linearly with the height, so a height scale is applied without marching again.
     Outside the image the border height continues (no occluder there).
     """
@@ -395,21 +397,26 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 3
     dx, dy = np.cos(azimuth), -np.sin(azimuth)  # columns right, rows down
     span = float(h.max() - h.min()) if h.size else 0.0
     t_max = int(min(max(H, W), np.ceil(span / np.tan(np.radians(min_elevation_deg))) + 2))
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     best = np.full((H, W), -1e3, np.float32)
+    if t_max < 1:
+        return best
+    # the sample offset t * d is the same for every pixel, so bilinear sampling is four shifted views of
+    # the edge-padded height with constant weights (no per-pixel gather)
+    pad = t_max + 2
+    hp = np.pad(h, pad, mode="edge")
     t = 1.0
     while t <= t_max:
-        x = np.clip(xs + np.float32(t * dx), 0, W - 1)
-        y = np.clip(ys + np.float32(t * dy), 0, H - 1)
-        x0 = np.minimum(np.floor(x).astype(np.intp), W - 2) if W > 1 else np.zeros_like(x, np.intp)
-        y0 = np.minimum(np.floor(y).astype(np.intp), H - 2) if H > 1 else np.zeros_like(y, np.intp)
-        fx = x - x0
-        fy = y - y0
-        x1 = np.minimum(x0 + 1, W - 1)
-        y1 = np.minimum(y0 + 1, H - 1)
-        s = (h[y0, x0] * (1 - fx) + h[y0, x1] * fx) * (1 - fy) + (h[y1, x0] * (1 - fx) + h[y1, x1] * fx) * fy
-        np.maximum(best, (s - h) / np.float32(t), out=best)
-        t += 1.0 if t < 16 else 2.0
+        ox, oy = t * dx, t * dy
+        ix, iy = int(np.floor(ox)), int(np.floor(oy))
+        fx, fy = np.float32(ox - ix), np.float32(oy - iy)
+        r0, c0 = pad + iy, pad + ix
+        a = hp[r0 : r0 + H, c0 : c0 + W]
+        b = hp[r0 : r0 + H, c0 + 1 : c0 + 1 + W]
+        c = hp[r0 + 1 : r0 + 1 + H, c0 : c0 + W]
+        d = hp[r0 + 1 : r0 + 1 + H, c0 + 1 : c0 + 1 + W]
+        s = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+        np.maximum(best, (s - h) * np.float32(1.0 / t), out=best)
+        t += max(1.0, np.floor(t / 16.0))
     return best
 
 
@@ -432,17 +439,21 @@ class HeightShadow:
     offset: np.ndarray
     scale: float
     softness: float
+    _cache: dict[float, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def tan_horizon(self, azimuth: float) -> np.ndarray:
+        """Unscaled horizon tangent toward ``azimuth`` (cached: renders revisit the fit azimuths)."""
+        key = round(float(azimuth), 9)
+        if key not in self._cache:
+            if len(self._cache) >= 64:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[key] = tan_horizon(self.height, float(azimuth))
+        return self._cache[key]
 
     def horizon(self, light_dirs: np.ndarray) -> np.ndarray:
         """Horizon elevation (M, H, W) in radians, offset included."""
         az, _ = _azimuth_elevation(light_dirs)
-        cache: dict[float, np.ndarray] = {}
-        out = []
-        for a in az:
-            key = round(float(a), 9)
-            if key not in cache:
-                cache[key] = np.arctan(self.scale * tan_horizon(self.height, float(a)))
-            out.append(cache[key] + self.offset)
+        out = [np.arctan(self.scale * self.tan_horizon(float(a))) + self.offset for a in az]
         return np.stack(out).astype(np.float32) if out else np.zeros((0, *self.height.shape), np.float32)
 
     def mask(self, light_dirs: np.ndarray) -> np.ndarray:
@@ -461,7 +472,7 @@ def fit_height_shadow(
     light_dirs: np.ndarray,
     scales: tuple[float, ...] = tuple(np.round(np.arange(0.5, 1.55, 0.05), 3)),
     softness_deg: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0),
-    offsets_deg: tuple[float, ...] = tuple(np.arange(-15.0, 15.1, 1.0)),
+    offsets_deg: tuple[float, ...] = tuple(np.arange(-12.0, 12.1, 1.0)),
 ) -> HeightShadow:
     """Fit :class:`HeightShadow` to soft visibility targets (N, H, W) with weights (N, H, W).
 
@@ -475,13 +486,17 @@ def fit_height_shadow(
     az, el = _azimuth_elevation(light_dirs)
     y = np.nan_to_num(target.reshape(N, -1)).astype(np.float32)
     w = np.clip(np.nan_to_num(weight.reshape(N, -1)), 0, None).astype(np.float32) ** 2
-    th = np.stack([tan_horizon(height, float(a)).ravel() for a in az])  # (N, P)
+    model = HeightShadow(height=height, offset=np.zeros((H, W), np.float32), scale=1.0, softness=0.02)
+    th = np.stack([model.tan_horizon(float(a)).ravel() for a in az])  # (N, P)
+    # the two image-wide scalars from a fixed pixel subsample (enough for two numbers, and fast)
+    sub = slice(None, None, max(1, th.shape[1] // 8000))
+    th_s, y_s, w_s = th[:, sub], y[:, sub], w[:, sub]
     best = (np.inf, 1.0, 0.02)
     for s in scales:
-        hor = np.arctan(s * th)
+        hor = np.arctan(s * th_s)
         for sd in softness_deg:
             v = _sigmoid((el[:, None] - hor) / np.radians(sd))
-            e = float((w * (v - y) ** 2).sum())
+            e = float((w_s * (v - y_s) ** 2).sum())
             if e < best[0]:
                 best = (e, float(s), float(np.radians(sd)))
     _, s, soft = best
@@ -490,4 +505,5 @@ def fit_height_shadow(
     errs = np.stack([(w * (_sigmoid((el[:, None] - hor - o) / soft) - y) ** 2).sum(0) for o in offs])
     errs = errs + 1e-6 * (errs.mean() + 1e-12) * np.abs(offs)[:, None]
     off = offs[np.argmin(errs, axis=0)].reshape(H, W)
-    return HeightShadow(height=height, offset=off.astype(np.float32), scale=s, softness=soft)
+    return HeightShadow(height=height, offset=off.astype(np.float32), scale=s, softness=soft,
+                        _cache=model._cache)

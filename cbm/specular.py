@@ -22,15 +22,16 @@ The lobe is fitted to the *residual* of the direct luminance after the shadowed 
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
+from cbm.direct_base import masked_median
+
 __all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
 
-_DELTAS = np.geomspace(2e-3, 0.5, 16).astype(np.float32)
+_DELTAS = np.geomspace(2e-3, 0.5, 12).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -42,13 +43,14 @@ class SpecularLobe:
     delta: np.ndarray
     tint: np.ndarray | None
     present: np.ndarray
+    shape: str = "gaussian"
 
     def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
         """Highlight luminance (M, H, W)."""
         l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
         du = l[:, 0][:, None, None] - self.mu[None, ..., 0]
         dv = l[:, 1][:, None, None] - self.mu[None, ..., 1]
-        s = self.eta[None] * np.exp(-(du * du + dv * dv) / np.maximum(self.delta[None], 1e-6))
+        s = self.eta[None] * _falloff(du * du + dv * dv, np.maximum(self.delta[None], 1e-6), self.shape)
         return np.where(l[:, 2][:, None, None] > 0, s, 0.0).astype(np.float32)
 
     def render(self, light_dirs: np.ndarray, channels: int) -> np.ndarray:
@@ -72,10 +74,23 @@ def mirror_direction(normals: np.ndarray) -> np.ndarray:
     return r
 
 
-def _lobe(l_uv: np.ndarray, mu: np.ndarray, delta: np.ndarray | float) -> np.ndarray:
+SHAPES = ("gaussian", "cauchy")
+
+
+def _falloff(d2: np.ndarray, delta: np.ndarray | float, shape: str) -> np.ndarray:
+    """Lobe of squared distance ``d2``: eq. 7's Gaussian, or ``1 / (1 + d2 / delta)^2``, the long-tailed
+    fall-off of a GGX / Trowbridge-Reitz microfacet distribution (its NDF in the slope domain)."""
+    if shape == "gaussian":
+        return np.exp(-d2 / delta)
+    if shape == "cauchy":
+        return 1.0 / np.square(1.0 + d2 / delta)
+    raise ValueError(f"unknown lobe shape {shape!r}; expected one of {SHAPES}")
+
+
+def _lobe(l_uv: np.ndarray, mu: np.ndarray, delta: np.ndarray | float, shape: str = "gaussian") -> np.ndarray:
     """l_uv (N, 2), mu (P, 2), delta (P,) or scalar -> (P, N)."""
     d2 = ((l_uv[None] - mu[:, None]) ** 2).sum(-1)
-    return np.exp(-d2 / np.maximum(np.asarray(delta, dtype=np.float32)[..., None], 1e-6))
+    return _falloff(d2, np.maximum(np.asarray(delta, dtype=np.float32)[..., None], 1e-6), shape)
 
 
 def fit_specular(
@@ -86,6 +101,8 @@ def fit_specular(
     residual_rgb: np.ndarray | None = None,
     k_sigma: float = 6.0,
     window: int = 7,
+    shape: str = "gaussian",
+    peak_cap: float = 2.0,
 ) -> SpecularLobe:
     """Fit the eq. 7 lobe to the direct-luminance residual (N, H, W) with lit weights (N, H, W) in [0, 1].
 
@@ -100,13 +117,8 @@ def fit_specular(
     r = R.reshape(N, P).T  # (P, N)
     w = np.clip(np.nan_to_num(lit_weight.reshape(N, P).T), 0.0, 1.0)
     lit = w > 0.5
-    rw = np.where(lit, r, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a pixel never lit: no residual statistics
-        med = np.nanmedian(rw, axis=1)
-        mad = np.nanmedian(np.abs(rw - med[:, None]), axis=1)
-    med = np.nan_to_num(med)
-    sigma_pix = 1.4826 * np.nan_to_num(mad)
+    med = masked_median(r, lit, axis=1)
+    sigma_pix = 1.4826 * masked_median(np.abs(r - med[:, None]), lit, axis=1)
     scale = float(np.percentile(np.abs(r[lit]), 99)) if lit.any() else 0.0
     sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
     sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
@@ -121,18 +133,25 @@ def fit_specular(
     cands = [cen]
     if normals is not None:
         cands.append(mirror_direction(np.asarray(normals).reshape(P, 3))[:, :2])
-    # error per (candidate, delta) of the least-squares eta, over lit samples
-    errs = np.empty((len(cands), len(_DELTAS), P), dtype=np.float32)
-    etas = np.empty_like(errs)
-    y = np.where(lit, rc, 0.0)
+    # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are
+    # searched (the others keep eta = 0 and do not enter the pooling)
+    idx = np.flatnonzero(present)
+    errs = np.zeros((len(cands), len(_DELTAS), P), dtype=np.float32)
+    etas = np.zeros_like(errs)
+    y = np.where(lit, rc, 0.0)[idx]
+    litx = lit[idx]
+    yy = (y * y).sum(1)
     for ci, mu in enumerate(cands):
+        d2 = ((luv[None] - mu[idx, None]) ** 2).sum(-1)
         for di, dlt in enumerate(_DELTAS):
-            S = np.where(lit, _lobe(luv, mu, float(dlt)), 0.0)
+            S = np.where(litx, _falloff(d2, float(dlt), shape), 0.0)
+            sy = (S * y).sum(1)
+            ss = np.maximum((S * S).sum(1), 1e-12)
             # a lobe centred away from every sample would need an unbounded eta to explain the residual:
             # never predict more than twice the largest highlight actually observed
-            eta = np.clip((S * y).sum(1) / np.maximum((S * S).sum(1), 1e-12), 0.0, 2.0 * peak)
-            etas[ci, di] = eta
-            errs[ci, di] = ((y - eta[:, None] * S) ** 2).sum(1)
+            eta = np.clip(sy / ss, 0.0, peak_cap * peak[idx])
+            etas[ci, di, idx] = eta
+            errs[ci, di, idx] = yy - 2 * eta * sy + eta * eta * ss
     best_c = np.argmin(errs.min(axis=1), axis=0)  # per pixel candidate
     err_c = np.take_along_axis(errs, best_c[None, None], axis=0)[0]  # (D, P)
     # roughness is spatially coherent: pool the error over detected neighbours before choosing delta
@@ -165,4 +184,5 @@ def fit_specular(
         delta=delta.astype(np.float32).reshape(H, W),
         tint=tint,
         present=present.reshape(H, W),
+        shape=shape,
     )

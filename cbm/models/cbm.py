@@ -4,16 +4,23 @@
 
 Registered variants (see docs/decisions/cbm-models.md for the study behind the defaults):
 
-=====================  ==========================================================================================
-``cbm``                ours: horizon-logistic shadow on ratio labels, lambertian base, eq. 7 lobe, Gaussian
-                       global per channel
-``cbm-paper-class``    the paper literally: threshold labels, Algorithm 1 classifier + distance soft mask,
-                       bilinear eq. 6 base, eq. 7 lobe, Gaussian eq. 8 global
-``cbm-paper-interp``   the paper's interpolation (Sec. 2.1.1, eqs. 1-3) of the stored direct images, Gaussian global
-``cbm-biquadratic``,   ``cbm`` with the global model of eq. 9 / eq. 10
+======================  ===========================================================================================
+``cbm``                 ours: height-field horizon shadows (normals of the lambertian base integrated to a height
+                        field, horizons marched, scale/softness/per-pixel offset fitted to the captured shadows),
+                        lambertian base, eq. 7 lobe centred by the normal's mirror direction, cosine global
+                        per channel. 30 numbers per pixel (2 + 3 + 3 + 4 + 18).
+``cbm-compact``         ``cbm`` with a luminance x chroma global: 21 per pixel.
+``cbm-logistic``        ours, purely per pixel: horizon-logistic shadow (6) instead of the height field.
+``cbm-paper-class``     the paper literally: threshold labels, Algorithm 1 classifier + distance soft mask,
+                        bilinear eq. 6 base, eq. 7 lobe, Gaussian eq. 8 global.
+``cbm-paper-interp``    the paper's interpolation (Sec. 2.1.1, eqs. 1-3) of the stored direct images, eq. 8 global.
+``cbm-gaussian``,       ``cbm`` with the paper's global models, eq. 8 / 9 / 10.
+``cbm-biquadratic``,
 ``cbm-paraboloid``
-``cbm-true-shadow``    not listed: an oracle used by the study only (needs ``true_visibility``)
-=====================  ==========================================================================================
+======================  ===========================================================================================
+
+The height-field variants fit the whole image at once (``tileable=False``: a row band would cut shadows
+cast across its border); their per-pixel work is tiled inside.
 
 Plain RTI input (``inp.global_ is None``): the direct model is applied to the whole images and there is no
 global part.
@@ -31,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.direct_base import BASES, DirectBase, eval_base, fit_base, fit_chroma, luminance
+from cbm.direct_base import BASES, DirectBase, eval_base, fit_base, fit_chroma, luminance, masked_median
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
 from cbm.models import apply_intensities, check_light_dirs, register
 from cbm.shadows import (
@@ -51,14 +58,20 @@ __all__ = ["CbmModel", "fit_cbm", "VARIANTS"]
 
 # options of each registered variant
 VARIANTS: dict[str, dict[str, Any]] = {
-    "cbm": dict(shadow="logistic", labels="ratio", base="lambert", specular=True, global_model="gaussian"),
+    "cbm": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine"),
+    "cbm-compact": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine",
+                        global_color="lrgb"),
+    "cbm-logistic": dict(shadow="logistic", labels="ratio", base="lambert", specular=True,
+                         global_model="cosine"),
     "cbm-paper-class": dict(shadow="classifier", labels="threshold", base="bilinear", specular=True,
                             global_model="gaussian", use_normals=False),
     "cbm-paper-interp": dict(shadow="interp", labels="threshold", base="bilinear", specular=False,
                              global_model="gaussian"),
-    "cbm-biquadratic": dict(shadow="logistic", labels="ratio", base="lambert", specular=True,
+    "cbm-gaussian": dict(shadow="height", labels="ratio", base="lambert", specular=True,
+                         global_model="gaussian"),
+    "cbm-biquadratic": dict(shadow="height", labels="ratio", base="lambert", specular=True,
                             global_model="biquadratic"),
-    "cbm-paraboloid": dict(shadow="logistic", labels="ratio", base="lambert", specular=True,
+    "cbm-paraboloid": dict(shadow="height", labels="ratio", base="lambert", specular=True,
                            global_model="paraboloid"),
 }
 
@@ -190,23 +203,38 @@ class CbmModel:
 
 
 # ---------------------------------------------------------------------------------------------------------
+def _robust_fit_weights(lum: np.ndarray, pred: np.ndarray, lit: np.ndarray) -> np.ndarray:
+    """Lit samples that are not above the base by more than the pixel's own scatter (N, P) bool.
+
+    Highlights only add light and shadows only remove it, so the smooth base is the *middle* of the lit
+    samples: a sample more than 3 robust sigmas (1.4826 MAD of the lit residuals) above it is a highlight.
+    """
+    e = lum - pred
+    med = masked_median(e, lit, axis=0)
+    mad = masked_median(np.abs(e - med[None]), lit, axis=0)
+    return lit & (lum - pred < med[None] + 3.0 * 1.4826 * mad[None] + 0.02 * pred)
+
+
 def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str,
-                 valid: np.ndarray | None, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """(lit weights (N, P) in {0, 1}, base coefficients (P, F)) by alternating base fit and labelling."""
+                 valid: np.ndarray | None, iterations: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lit labels (N, P), base-fit weights (N, P), base coefficients (P, F)) by alternating base fit and
+    labelling: a sample is lit where it reaches half the unshadowed base (ratio labels) or the image's
+    threshold (the paper's labels)."""
     N, P = lum.shape
     v = np.ones((N, P), bool) if valid is None else valid.reshape(N, P)
     lit = threshold_labels(lum[:, None, :]).reshape(N, P) & v
     coef = fit_base(base, lum.T, light_dirs, lit.T.astype(np.float32))
     if labels == "threshold":
-        return lit, coef
+        return lit, lit, coef
+    fitw = lit
     for _ in range(iterations):
         pred = eval_base(base, coef, light_dirs).T  # (N, P)
         floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
         r, ok = ratio_visibility(lum, pred, floor)
-        # lit and not a highlight: highlights would pull the smooth base up
-        lit = v & ok & (r > 0.5) & (lum < 1.5 * pred)
-        coef = fit_base(base, lum.T, light_dirs, lit.T.astype(np.float32))
-    return lit, coef
+        lit = v & ok & (r > 0.5)
+        fitw = _robust_fit_weights(lum, pred, lit)
+        coef = fit_base(base, lum.T, light_dirs, fitw.T.astype(np.float32))
+    return lit, fitw, coef
 
 
 def fit_cbm(
@@ -224,7 +252,8 @@ def fit_cbm(
     use_normals: bool = True,
     spec_tint: bool = False,
     soft_mask: bool = True,
-    refine_base: int = 2,
+    refine_base: int = 1,
+    spec_shape: str = "gaussian",
     kind: str = "cbm",
 ) -> CbmModel:
     """Fit a CBM variant to ``inp`` (see the module docstring and :data:`VARIANTS`).
@@ -243,7 +272,7 @@ def fit_cbm(
     P = H * W
     valid = inp.valid_or_none()
     lum = luminance(direct).reshape(N, P)
-    lit, coef = _lit_weights(lum, light, base, labels, valid)
+    lit, fitw, coef = _lit_weights(lum, light, base, labels, valid)
     if specular and refine_base and labels == "ratio" and base.startswith("lambert") and shadow != "interp":
         # highlights bias the normals (and so the base and the height field): alternate lobe and base fits
         for _ in range(refine_base):
@@ -254,15 +283,17 @@ def fit_cbm(
             floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
             r, ok = ratio_visibility(diffuse, pred, floor)
             lit = ok & (r > 0.5) & (True if valid is None else valid.reshape(N, P))
-            coef = fit_base(base, diffuse.T, light, lit.T.astype(np.float32))
+            fitw = _robust_fit_weights(diffuse, pred, lit)
+            coef = fit_base(base, diffuse.T, light, fitw.T.astype(np.float32))
     diag: dict[str, Any] = {"base_no_lit": int((lit.sum(0) == 0).sum())}
     rgb = np.moveaxis(direct.reshape(N, P, C), 0, 1)
-    chroma = fit_chroma(rgb, lum.T, lit.T.astype(np.float32))
+    chroma = fit_chroma(rgb, lum.T, fitw.T.astype(np.float32))
     dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
     params: dict[str, Any] = dict(shadow=shadow, labels=labels, base=base, specular=specular,
                                   global_model=global_model, global_color=global_color,
                                   shadow_features=shadow_features, prior=prior, spatial=spatial,
-                                  use_normals=use_normals, spec_tint=spec_tint, soft_mask=soft_mask)
+                                  use_normals=use_normals, spec_tint=spec_tint, soft_mask=soft_mask,
+                                  spec_shape=spec_shape)
     pred = eval_base(base, coef, light).T  # (N, P)
     sh: ClassifierShadow | LogisticShadow | HeightShadow | None = None
     stack = stack_lit = stack_dirs = None
@@ -314,8 +345,14 @@ def fit_cbm(
         if spec_tint:
             rr = direct - (vis * pred)[..., None].reshape(N, H, W, 1) * chroma.reshape(1, H, W, C)
         spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
-                            residual_rgb=rr)
+                            residual_rgb=rr, shape=spec_shape)
         diag["specular_pixels"] = int(spec.present.sum())
+        if not spec_tint:
+            # highlights are the light's colour: take them out before the diffuse chroma is measured, or
+            # their tails pull the chroma of a dark, saturated material toward white
+            S = spec.luminance(light).reshape(N, P)
+            chroma = fit_chroma(rgb - S.T[..., None], lum.T - S.T, fitw.T.astype(np.float32))
+            dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
     glob = None
     if inp.global_ is not None:
         glob = fit_global(global_model, inp.global_, light, valid, color=global_color)
@@ -362,7 +399,10 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
         base = DirectBase(kind=p["base"], coef=np.asarray(arrays["base.coef"]),
                           chroma=np.asarray(arrays["base.chroma"]))
     sh: ClassifierShadow | LogisticShadow | HeightShadow | None = None
-    if "shadow.dist_scale" in arrays:
+    if "shadow.height" in arrays:
+        sh = HeightShadow(height=np.asarray(arrays["shadow.height"]), offset=np.asarray(arrays["shadow.offset"]),
+                          scale=float(p["height_scale"]), softness=float(p["shadow_softness"]))
+    elif "shadow.dist_scale" in arrays:
         sh = ClassifierShadow(coef=np.asarray(arrays["shadow.coef"]),
                               dist_scale=np.asarray(arrays["shadow.dist_scale"]))
     elif "shadow.coef" in arrays:
@@ -371,7 +411,7 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
     if "spec.eta" in arrays:
         spec = SpecularLobe(mu=np.asarray(arrays["spec.mu"]), eta=np.asarray(arrays["spec.eta"]),
                             delta=np.asarray(arrays["spec.delta"]), tint=arrays.get("spec.tint"),
-                            present=np.asarray(arrays["spec.present"]))
+                            present=np.asarray(arrays["spec.present"]), shape=p.get("spec_shape", "gaussian"))
     glob = None
     if "global.coef" in arrays:
         glob = GlobalModel(kind=p["global_model"], coef=np.asarray(arrays["global.coef"]),
@@ -397,14 +437,20 @@ def _make_fit(name: str, defaults: dict[str, Any]) -> Any:
 
 
 _DESCRIPTIONS = {
-    "cbm": "CBM, ours: horizon-logistic shadows, lambertian base, eq.7 highlights, Gaussian global per channel",
+    "cbm": "CBM, ours: height-field horizon shadows, lambertian base, eq.7 highlights, cosine global per channel",
+    "cbm-compact": "CBM, ours, luminance x chroma global (21 coefficients per pixel)",
+    "cbm-logistic": "CBM, ours, per-pixel horizon-logistic shadows (no height field; purely per pixel)",
     "cbm-paper-class": "CBM as in the paper: Algorithm 1 shadow classifier, bilinear base, eq.7, eq.8 global",
     "cbm-paper-interp": "CBM as in the paper: shadow interpolation of stored direct images (eqs 1-3), eq.8",
+    "cbm-gaussian": "CBM (ours) with the paper's Gaussian global model (eq. 8)",
     "cbm-biquadratic": "CBM (ours) with the biquadratic global model (eq. 9)",
     "cbm-paraboloid": "CBM (ours) with the paraboloid global model (eq. 10)",
 }
-_HALO = {"cbm-paper-interp": 16}
+# the height field is integrated over the whole image (a tile would cut shadows cast across its border);
+# the per-pixel variants only look at neighbours through the lobe's roughness pooling and eqs 1-3
+_HALO = {"cbm-paper-interp": 16, "cbm-logistic": 4, "cbm-paper-class": 4}
 
 for _name, _defaults in VARIANTS.items():
+    _tileable = _defaults["shadow"] != "height"
     register(_name, _make_fit(_name, _defaults), _load, description=_DESCRIPTIONS[_name], input="components",
-             halo=_HALO.get(_name, 4))
+             halo=_HALO.get(_name, 0), tileable=_tileable)
