@@ -150,6 +150,36 @@ def _timed_fit(inp: FitInput, kind: str) -> float:
     return time.perf_counter() - t0
 
 
+def global_table(scenes: list[str], size: int, seed: int, lf: np.ndarray, lh: np.ndarray) -> None:
+    """Table 1 of the paper: held-out RMSE (8-bit) of the global component alone, per global model."""
+    try:
+        from cbm.global_ import fit_global
+    except ImportError:
+        return
+    from rig.sim.scene import make_scene
+
+    kinds = ("gaussian", "biquadratic", "paraboloid")
+    rows = []
+    for sc in scenes:
+        s = make_scene(sc, size=(size, size), seed=seed)
+        g = np.stack([s.global_(x) for x in lf]).astype(np.float32)
+        gt = np.stack([s.global_(x) for x in lh]).astype(np.float32)
+        rmses = []
+        for k in kinds:
+            m = fit_global(k, g, lf)
+            rmses.append(float(np.sqrt(np.mean((m.render(lh) - gt) ** 2))) * 255)
+        rows.append((sc, rmses))
+    print("\nGlobal component alone, held-out RMSE (8-bit), cf. the paper's Table 1:")
+    print(f"  {'scene':8s} " + " ".join(f"{k:>11s}" for k in kinds))
+    for sc, r in rows:
+        print(f"  {sc:8s} " + " ".join(f"{v:11.2f}" for v in r))
+    with open(OUT / "models_global.csv", "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["scene", *kinds])
+        for sc, r in rows:
+            wr.writerow([sc, *r])
+
+
 def boxplot(results: list[dict[str, Any]], scenes: list[str], kinds: list[str], path: Path) -> None:
     import matplotlib
 
@@ -171,10 +201,11 @@ def boxplot(results: list[dict[str, Any]], scenes: list[str], kinds: list[str], 
             labels.append(f"{k}\n{100 * r['outlier_fraction']:.1f}% out")
         ax.boxplot(data, whis=1.5, showmeans=True, flierprops={"marker": ".", "markersize": 1,
                                                                "markeredgecolor": "red", "alpha": 0.2})
-        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7)
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7, rotation=25, ha="right")
         ax.set_ylabel("|error| (8-bit)")
         ax.set_title(f"{sc}: held-out absolute error (true components)")
         ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylim(bottom=0)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -246,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                 rel = [get(sc, k) / ref[sc] for sc in rich]
                 print(f"  {tag:4s} {k:18s} {float(np.exp(np.mean(np.log(rel)))):5.3f}   "
                       + " ".join(f"{sc}={v:.2f}" for sc, v in zip(rich, rel, strict=True)))
+    global_table(scenes, args.size, args.seed, lf, lh)
     if not args.no_cost:
         rows = cost(kinds, args.cost_size, args.lights, args.seed)
         with open(OUT / "models_cost.csv", "w", newline="") as f:

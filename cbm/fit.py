@@ -54,20 +54,25 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
             d = fit(inp.with_components(inp.direct, None), kind, tile_pixels=tile_pixels, **opts)
             g = fit(inp.with_components(inp.global_, None), kind, tile_pixels=tile_pixels, **opts)
             return SumModel({"direct": d, "global": g})
-        inp = inp.with_components(inp.total(), None)
-    if spec.prepare is not None:
+    # image models see direct + global, summed tile by tile so that no full-size sum is ever held
+    as_image = spec.input == "image" and inp.global_ is not None
+
+    def part(t: FitInput) -> FitInput:
+        return t.with_components(t.total(), None) if as_image else t
+
+    if spec.prepare is not None:  # sees the input as given; samples it sparsely
         opts = dict(spec.prepare(inp, **opts))
     h, w, _ = inp.shape
     rows = max(1, int(tile_pixels) // max(w, 1))
     if not spec.tileable or rows >= h:
-        return spec.fit(inp, **opts)
+        return spec.fit(part(inp), **opts)
     halo = spec.halo
     tiles: list[FittedModel] = []
     crops: list[tuple[int, int]] = []
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
-        tiles.append(spec.fit(inp.rows(a0, a1), **opts))
+        tiles.append(spec.fit(part(inp.rows(a0, a1)), **opts))
         crops.append((r0 - a0, r0 - a0 + (r1 - r0)))
     return stitch(tiles, crops, (h, w))
 

@@ -74,7 +74,8 @@ class ModelSpec:
     halo: rows of context a tile needs on each side (spatial models); 0 = purely per pixel.
     tileable: False when the model must see the whole image at once.
     prepare: optional ``prepare(inp, **opts) -> opts`` run once on the whole input before tiling, to make
-    image-wide choices (a kernel width) that every tile must share.
+    image-wide choices (a kernel width) that every tile must share. It gets the input as given (possibly
+    separated, for image models too) and should sample it sparsely: memory must stay bounded.
     """
 
     name: str

@@ -71,10 +71,12 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
     if eps is not None and lam is not None:
         return {"eps": float(eps), "lam": float(lam), **opts}
     n = len(l)
-    img = inp.total()
     h, w, c = inp.shape
     step = max(1, int(np.sqrt(h * w / max(1, sample_pixels))))
-    f = img[:, ::step, ::step].reshape(n, -1).astype(np.float64)
+    f = inp.direct[:, ::step, ::step].astype(np.float64)
+    if inp.global_ is not None:
+        f = f + inp.global_[:, ::step, ::step]
+    f = f.reshape(n, -1)
     if inp.valid is not None:  # LOO on fully valid pixels only (the closed form assumes the shared system)
         keep = inp.valid[:, ::step, ::step].reshape(n, -1).all(axis=0)
         keep = np.repeat(keep, c)
