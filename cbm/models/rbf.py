@@ -166,27 +166,30 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
     base = _system(l, eps, lam)
     valid = inp.valid_or_none()
     trend = _trend_ok(l)
-    if valid is None:
+    shared = np.ones(h * w, bool) if valid is None else valid.reshape(n, h * w).all(axis=0)
+    if shared.any():  # pixels that see every light share one inverse
         a = base.copy()
         if not trend:
             a[n:, :], a[:, n:], a[n:, n:] = 0.0, 0.0, np.eye(3)
         m = np.linalg.inv(a)[:, :n]  # (K, N); float64: a small smoothing makes the system ill-conditioned
-        coef[:] = (m @ vals.reshape(n, -1)).reshape(k, h * w, c).transpose(1, 0, 2)
-        level[:] = 0 if trend else 1
-    else:
+        sel = np.flatnonzero(shared)
+        vs = vals if sel.size == h * w else vals[:, sel]
+        coef[sel] = (m @ vs.reshape(n, -1)).reshape(k, sel.size, c).transpose(1, 0, 2)
+        level[sel] = 0 if trend else 1
+    if valid is not None and not shared.all():
         vm = valid.reshape(n, h * w)
-        for s0 in range(0, h * w, BATCH):
-            sl = slice(s0, min(h * w, s0 + BATCH))
+        todo = np.flatnonzero(~shared)
+        pts = _trend(l)
+        for s0 in range(0, todo.size, BATCH):
+            sl = todo[s0:s0 + BATCH]
             v = vm[:, sl].T  # (P, N)
             cnt = v.sum(axis=1)
-            pts = _trend(l)
             gram = np.einsum("pn,nk,nl->pkl", v.astype(np.float64), pts, pts)
             ev = np.linalg.eigvalsh(gram)
             has_trend = trend & (cnt >= 4) & (ev[:, 0] > 1e-8 * np.maximum(ev[:, -1], 1e-300))
-            a = np.broadcast_to(base, (len(v), k, k)).copy()
             vv = np.concatenate([v, np.ones((len(v), 3), bool)], axis=1)
             keep = vv[:, :, None] & vv[:, None, :]
-            a = np.where(keep, a, 0.0)
+            a = np.where(keep, base[None], 0.0)
             diag = np.einsum("pkk->pk", a)
             diag[:, :n][~v] = 1.0  # masked centres: identity row/column, w = 0
             off = ~has_trend
