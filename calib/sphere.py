@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -81,6 +81,7 @@ class SphereOutline:
     source: str = "auto"  # "auto" | "manual" | "manual+refined"
     residual_px: float = float("nan")  # rms distance of the edge points to the fitted outline
     edge_points: np.ndarray | None = field(default=None, repr=False)  # (M, 2) sub-pixel edge points
+    edge_sigma_px: float = float("nan")  # blur of the outline (Gaussian sigma), measured on its edges
 
     @property
     def radius(self) -> float:
@@ -117,7 +118,8 @@ class SphereOutline:
         return {"cx": round(self.cx, 4), "cy": round(self.cy, 4), "a": round(self.a, 4), "b": round(self.b, 4),
                 "angle_deg": round(self.angle_deg, 3), "kind": self.kind, "source": self.source,
                 "residual_px": None if not np.isfinite(self.residual_px) else round(self.residual_px, 4),
-                "edge_points": 0 if self.edge_points is None else len(self.edge_points)}
+                "edge_points": 0 if self.edge_points is None else len(self.edge_points),
+                "edge_sigma_px": None if not np.isfinite(self.edge_sigma_px) else round(self.edge_sigma_px, 4)}
 
 
 @dataclass(frozen=True)
@@ -167,26 +169,34 @@ def find_spheres(summary: np.ndarray, count: int = 1, *, min_radius_px: float = 
     sm = cv2.GaussianBlur(g, (0, 0), 1.0)
     lo, hi = float(sm.min()), float(sm.max())
     u8 = np.round((sm - lo) / (hi - lo) * 255).astype(np.uint8)
-    t, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-    cands: list[tuple[float, float, float, float]] = []  # (score, cx, cy, r)
-    for mask in (u8 <= t, u8 > t):
-        m: np.ndarray = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-        contours, _ = cv2.findContours(m, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-        for c in contours:
-            area = float(cv2.contourArea(c))
-            if area < np.pi * min_radius_px**2:
-                continue
-            (cx, cy), r = cv2.minEnclosingCircle(c)
-            if r > 0.5 * min(h, w) + 1:
-                continue
-            circ = area / (np.pi * r * r)
-            if circ >= min_circularity:
-                cands.append((area * circ, float(cx), float(cy), float(r)))
+    otsu, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    # a sweep of thresholds besides Otsu's: a dark sphere on a dark, glossy sample only separates from
+    # its surroundings at some level between the two
+    levels = sorted({float(otsu), *np.percentile(u8, [3, 6, 10, 15, 20, 30, 40, 50, 60, 70, 80, 90, 95]).tolist()})
+    cands: list[tuple[float, float, float, float]] = []  # (circularity, cx, cy, r)
+    for t in levels:
+        for mask in (u8 <= t, u8 > t):
+            m: np.ndarray = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+            contours, _ = cv2.findContours(m, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+            for c in contours:
+                area = float(cv2.contourArea(c))
+                if area < np.pi * min_radius_px**2:
+                    continue
+                (cx, cy), r = cv2.minEnclosingCircle(c)
+                if r > 0.5 * min(h, w) + 1:
+                    continue
+                circ = area / (np.pi * r * r)
+                if circ >= min_circularity:
+                    cands.append((circ, float(cx), float(cy), float(r)))
+    # one outline per sphere: at one place keep the roundest blob (the sphere alone, not merged with a
+    # neighbour, nor a highlight-free inner disc); across places prefer large round blobs
     cands.sort(reverse=True)
-    chosen: list[tuple[float, float, float]] = []
-    for _, cx, cy, r in cands:  # one outline per sphere: the inner and outer contour of a ring are one
-        if all(np.hypot(cx - x, cy - y) > 0.5 * (r + rr) for x, y, rr in chosen):
-            chosen.append((cx, cy, r))
+    best: list[tuple[float, float, float, float]] = []
+    for circ, cx, cy, r in cands:
+        if all(np.hypot(cx - x, cy - y) > 0.5 * (r + rr) for _, x, y, rr in best):
+            best.append((circ, cx, cy, r))
+    best.sort(key=lambda b: b[0] * b[3] ** 2, reverse=True)
+    chosen = [(cx, cy, r) for _, cx, cy, r in best]
     if len(chosen) < count:
         raise SphereNotFound(f"no sphere found: expected {count} round blob(s) of radius >= {min_radius_px} px, "
                              f"found {len(chosen)}")
@@ -201,7 +211,8 @@ def find_sphere(summary: np.ndarray, **kw: object) -> SphereOutline:
 
 
 def edge_points(gray: np.ndarray, guess: SphereOutline, *, span: float = 0.25,
-                min_contrast: float = 0.01, local: bool = False) -> np.ndarray:
+                min_contrast: float = 0.01, local: bool = False, _widths: list[float] | None = None
+                ) -> np.ndarray:
     """(M, 2) sub-pixel outline points: on rays from the guessed centre, where the profile crosses the
     level half-way between the inside and the outside (rays without contrast are skipped).
 
@@ -252,7 +263,7 @@ def edge_points(gray: np.ndarray, guess: SphereOutline, *, span: float = 0.25,
     d = (prof - mid) * sign  # negative inside, positive outside
     with np.errstate(invalid="ignore"):
         cross = (d[:, :-1] < 0) & (d[:, 1:] >= 0)
-    pts = []
+    pts, widths = [], []
     for k in np.flatnonzero(good):
         idx = np.flatnonzero(cross[k])
         if len(idx) == 0:
@@ -260,8 +271,17 @@ def edge_points(gray: np.ndarray, guess: SphereOutline, *, span: float = 0.25,
         j = idx[np.argmin(np.abs(rho[idx] - r0))]
         d0, d1 = d[k, j], d[k, j + 1]
         f = d0 / (d0 - d1) if d1 != d0 else 0.5
-        rad = (rho[j] + f * (rho[j + 1] - rho[j])) * rdir[k, 0] / r0
+        rc = rho[j] + f * (rho[j + 1] - rho[j])
+        rad = rc * rdir[k, 0] / r0
         pts.append((guess.cx + rad * cth[k, 0], guess.cy + rad * sth[k, 0]))
+        # edge width: where the normalized profile leaves 0.5 -/+ 0.4 around the crossing (10%-90%)
+        dn = d[k] / abs(contrast[k])
+        lo = np.flatnonzero(dn[:j + 1] < -0.4)
+        hi = np.flatnonzero(dn[j + 1:] > 0.4)
+        if len(lo) and len(hi):
+            widths.append(rho[j + 1 + hi[0]] - rho[lo[-1]] - 0.25)
+    if _widths is not None:
+        _widths.extend(widths)
     return np.asarray(pts, np.float64).reshape(-1, 2)
 
 
@@ -288,8 +308,10 @@ def refine_outline(gray: np.ndarray, guess: SphereOutline, *, shape: str = "auto
         raise ValueError(f"shape: expected 'auto', 'circle' or 'ellipse', got {shape!r}")
     source = guess.source if guess.source == "auto" else "manual+refined"
     cur = guess
+    widths: list[float] = []
     for it in range(iterations):
-        pts = edge_points(gray, cur, local=it > 0)
+        widths.clear()
+        pts = edge_points(gray, cur, local=it > 0, _widths=widths)
         if len(pts) < 12:
             raise SphereNotFound(f"no sphere outline near ({guess.cx:.1f}, {guess.cy:.1f}) r={guess.radius:.1f}: "
                                  f"only {len(pts)} edge points")
@@ -317,6 +339,11 @@ def refine_outline(gray: np.ndarray, guess: SphereOutline, *, shape: str = "auto
             cur = best
             break
         cur = best
+    # the half level of a blurred disc runs inside its edge by sigma^2 / (2 r) (curvature): put it back,
+    # sigma from the edges' 10-90% width (2.563 sigma for a Gaussian edge)
+    if len(widths) >= 12:
+        sig = float(np.median(widths)) / 2.563
+        cur = replace(cur, a=cur.a + sig * sig / (2 * cur.a), b=cur.b + sig * sig / (2 * cur.b), edge_sigma_px=sig)
     return cur
 
 
