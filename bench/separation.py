@@ -160,18 +160,25 @@ def sweeps(size: int, scenes: tuple[str, ...]) -> list[dict[str, Any]]:
     return rows
 
 
+DEFAULTS = {"black_level": 0.02, "blur": 0.6 / SQUARE, "noise": 1 / np.sqrt(20000.0), "K": 8, "exposure": 1.0,
+            "jitter": 0.0}
+
+
 def breakdowns(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """First value of each sweep where a method misses a target (direct 3 %, global 6 %)."""
+    """Where each method misses a target (direct 3 %, global 6 %): ``breaks_at`` is the first such value
+    going away from the default, on the harsher side (for K: both ways, the nearest to 8)."""
     out = []
     keys = sorted({(r["scene"], r["sweep"], r["method"]) for r in rows})
     for scene, sweep, method in keys:
         sel = sorted((r for r in rows if (r["scene"], r["sweep"], r["method"]) == (scene, sweep, method)),
-                     key=lambda r: r["value"] if sweep != "K" else -r["value"])
-        first = next((r for r in sel if r["err_direct"] > TARGET_DIRECT or r["err_global"] > TARGET_GLOBAL),
-                     None)
-        warned = next((r for r in sel if r["warnings"]), None)
-        out.append({"scene": scene, "sweep": sweep, "method": method,
-                    "breaks_at": None if first is None else first["value"],
+                     key=lambda r: r["value"])
+        miss = [r["value"] for r in sel if r["err_direct"] > TARGET_DIRECT or r["err_global"] > TARGET_GLOBAL]
+        d0 = DEFAULTS[sweep]
+        harsher = [v for v in miss if v >= d0] if sweep != "K" else miss
+        first = min(harsher, key=lambda v: abs(np.log(v / d0)) if sweep == "K" else v - d0, default=None)
+        warned = next((r for r in sel if r["warnings"] and r["value"] >= d0), None)
+        out.append({"scene": scene, "sweep": sweep, "method": method, "breaks_at": first,
+                    "misses_at": " ".join(f"{v:.4g}" for v in miss),
                     "first_warning_at": None if warned is None else warned["value"],
                     "first_warning": None if warned is None else warned["warnings"]})
     return out
@@ -206,6 +213,9 @@ def chart(rows: list[dict[str, Any]], bd: list[dict[str, Any]], path: Path) -> N
                     b = next((x for x in bd if (x["scene"], x["sweep"], x["method"]) == (scene, sweep, m)), None)
                     if b and b["breaks_at"] is not None and m != "auto":
                         ax.axvline(b["breaks_at"], color=colors[m], ls=styles[scene], lw=0.8, alpha=0.6)
+                    mx = [r["value"] for r in sel if r[key] > target]
+                    my = [max(r[key], 1e-4) for r in sel if r[key] > target]
+                    ax.scatter(mx, my, marker="o", s=60, facecolors="none", edgecolors="red", zorder=4)
             ax.axhline(target, color="gray", lw=0.8, ls="-.")
             ax.set_yscale("log")
             if sweep in ("noise", "K"):
@@ -215,15 +225,15 @@ def chart(rows: list[dict[str, Any]], bd: list[dict[str, Any]], path: Path) -> N
             ax.tick_params(labelsize=7)
             if i == 0 and j == 0:
                 ax.legend(fontsize=6)
-    fig.suptitle("cbm.separation stability (x: a warning fired; vertical lines: breakdown, first miss of "
-                 "the target; dash-dot: target)", fontsize=10)
+    fig.suptitle("cbm.separation stability on the simulator (x: a warning fired; red ring: target missed; "
+                 "vertical line: breakdown; dash-dot: target)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 # ---- 3. throughput -----------------------------------------------------------------------------------------
-def best_of(fn: Callable[[], object], n: int = 3) -> float:
+def best_of(fn: Callable[[], object], n: int = 5) -> float:
     best = float("inf")
     for _ in range(n):
         t = time.perf_counter()
@@ -318,18 +328,18 @@ def main(argv: list[str] | None = None) -> int:
         chart(rows, bd, OUT / "separation_sweeps.png")
         print(f"\n== stability ({args.sweep_size}x{args.sweep_size}); breakdown = first value missing "
               "direct 3 % / global 6 %")
-        print(f"{'scene':7s} {'sweep':12s} {'method':7s} {'breaks at':>10s} {'1st warning at':>15s}  warning")
+        print(f"{'scene':7s} {'sweep':12s} {'method':7s} {'breaks at':>10s} {'warns from':>11s}  "
+              f"{'warning':24s} misses the target at")
         for b in bd:
             ba = "never" if b["breaks_at"] is None else f"{b['breaks_at']:.4g}"
             wa = "-" if b["first_warning_at"] is None else f"{b['first_warning_at']:.4g}"
-            print(f"{b['scene']:7s} {b['sweep']:12s} {b['method']:7s} {ba:>10s} {wa:>15s}  "
-                  f"{b['first_warning'] or '-'}")
-        print(f"{'':7s} {'(K sweeps from large K down)'}")
+            print(f"{b['scene']:7s} {b['sweep']:12s} {b['method']:7s} {ba:>10s} {wa:>11s}  "
+                  f"{(b['first_warning'] or '-'):24s} {b['misses_at'] or '-'}")
 
     if "throughput" not in skip:
         tp = throughput(args.tp_size)
         write_csv(OUT / "separation_throughput.csv", tp)
-        print(f"\n== throughput ({args.tp_size}x{args.tp_size}x3, 8 patterns + white/black/off; best of 3)")
+        print(f"\n== throughput ({args.tp_size}x{args.tp_size}x3, 8 patterns + white/black/off; best of 5)")
         print(f"{'what':48s} {'fmt':4s} {'read s':>8s} {'work s':>8s} {'ratio':>6s}")
         for r in tp:
             print(f"{r['what']:48s} {r['format']:4s} {r['read_s']:8.3f} {r['work_s']:8.3f} {r['ratio']:6.2f}")

@@ -25,6 +25,8 @@ each is detected.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -76,7 +78,8 @@ MAX_ABS = 1e4  # a sample beyond this many times full scale is corrupt
 PATTERN_MEAN = 0.5  # mean lit fraction of a checkerboard: what the (wide) global transport sees
 MIN_LIT_SPREAD = 0.2  # lstsq: the usable samples' lit fractions must span at least this much
 MIN_REL_DET = 1e-2  # lstsq: det / (S_cc S_mm) of the usable samples (sharp: ~0.5, blur s/2: ~0.04)
-TILE_PIXELS = 1 << 16  # lstsq works on row tiles of about this many pixels to bound memory
+TILE_PIXELS = 1 << 15  # lstsq works on row tiles of about this many pixels to bound memory
+WORKERS = min(4, os.cpu_count() or 1)  # threads over the tiles
 
 
 @dataclass(frozen=True)
@@ -142,6 +145,9 @@ def _as_lit(x: Any, shape: tuple[int, int, int]) -> np.ndarray | None:
         a = a[..., 0]
     if a.shape != shape:
         raise InputError(f"lit_fraction has shape {a.shape}, expected (K, H, W) = {shape}")
+    lo, hi = float(a.min()), float(a.max())
+    if np.isfinite(lo) and np.isfinite(hi) and lo >= 0.0 and hi <= 1.0:
+        return a  # the usual case: no copy
     return np.clip(np.nan_to_num(a, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
 
 
@@ -282,6 +288,14 @@ def _maxmin(lmax: np.ndarray, lmin: np.ndarray, b: np.ndarray | float) -> tuple[
     return direct, global_
 
 
+def _ksum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sum_k a_k b_k over the first axis; einsum when the shapes agree, else (broadcasting) multiply-sum,
+    which numpy runs faster than einsum's broadcasting path."""
+    if a.shape == b.shape:
+        return np.einsum("k...,k...->...", a, b)
+    return (a * b).sum(axis=0)
+
+
 def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarray | None,
            noise_model: tuple[Any, float] | None = None,
            prior: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -299,7 +313,8 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
     out = {name: np.empty((h, w, c), np.float32) for name in ("direct", "global_", "rel_det", "n", "var_direct")}
     out["solvable"] = np.empty((h, w, c), bool)
     rows = max(1, TILE_PIXELS // max(w, 1))
-    for r0 in range(0, h, rows):
+
+    def solve(r0: int) -> None:
         r1 = min(h, r0 + rows)
         ct, mt = _design(lit[:, r0:r1], bb[r0:r1] if bb.ndim == 3 else bb)
         it = st[:, r0:r1]
@@ -336,11 +351,8 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
             else:
                 n = np.float32(k)
             wc, wm = wt * ct, wt * mt
-        scc = np.einsum("k...,k...->...", wc, ct)
-        scm = np.einsum("k...,k...->...", wc, mt)
-        smm = np.einsum("k...,k...->...", wm, mt)
-        sci = np.einsum("k...,k...->...", wc, it)
-        smi = np.einsum("k...,k...->...", wm, it)
+        scc, scm, smm = _ksum(wc, ct), _ksum(wc, mt), _ksum(wm, mt)
+        sci, smi = _ksum(wc, it), _ksum(wm, it)
         det = scc * smm - scm * scm
         norm = scc * smm
         rel = np.where(norm > 0, det / np.where(norm > 0, norm, 1.0), 0.0)
@@ -357,6 +369,14 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
         out["solvable"][r0:r1] = good
         out["n"][r0:r1] = n
         out["var_direct"][r0:r1] = np.where(good, smm / safe, np.inf)
+
+    starts = list(range(0, h, rows))
+    if len(starts) > 1 and WORKERS > 1:  # numpy releases the GIL in the tile's array work
+        with ThreadPoolExecutor(max_workers=min(WORKERS, len(starts))) as pool:
+            list(pool.map(solve, starts))
+    else:
+        for r0 in starts:
+            solve(r0)
     return out
 
 
@@ -419,7 +439,8 @@ def _complementary_pairs(st: np.ndarray, lmean: np.ndarray) -> list[tuple[int, i
 
 
 def _settle_check(st: np.ndarray, pairs: list[tuple[int, int]], white: np.ndarray | None,
-                  black: np.ndarray | None, ok_px: np.ndarray) -> dict[str, float]:
+                  black: np.ndarray | None, ok_px: np.ndarray, white_ok: np.ndarray | None = None
+                  ) -> dict[str, float]:
     """Complementary patterns sum to full white whatever the blur or transport: I_j + I_j' = white + black
     for a static rig and a linear camera. Differences between those sums are pure noise (no spatial
     structure) unless the pattern or the scene moved between frames; a gamma-encoded input shifts
@@ -438,6 +459,8 @@ def _settle_check(st: np.ndarray, pairs: list[tuple[int, int]], white: np.ndarra
         ref = (white[sl] + black[sl]).mean(axis=-1)
         pred = np.asarray(sums).mean(axis=0) if sums else 2.0 * st[(slice(None), *sl)].mean(axis=(0, -1))
         good = okm & (ref > 0.02)
+        if white_ok is not None:
+            good &= white_ok[sl]
         if good.sum() >= 64:
             out["white_relative_bias"] = float(np.median(pred[good] / ref[good]) - 1.0)
             out["white_sum_corr"] = _lag1_corr(np.where(good, pred - ref, 0.0)[None])
@@ -518,9 +541,16 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
     frames = {n: _as_frame(x, n, shape3) for n, x in (("white", white), ("black", black), ("ambient", ambient))}
 
     reasons = np.zeros((h, w), np.uint8)
-    st, bad = _finite(st)
-    if bad is not None:
-        reasons[bad] |= REASON_NONFINITE
+    # one pass each for max, min and mean; NaN/inf/absurd samples show in max/min, so clean input (the
+    # usual case) costs no extra pass, and ambient is subtracted from the per-pixel results, not re-reduced
+    lmax, lmin = st.max(axis=0), st.min(axis=0)
+    with np.errstate(invalid="ignore"):
+        clean = bool((np.abs(lmax) <= MAX_ABS).all() and (np.abs(lmin) <= MAX_ABS).all())
+    if not clean:
+        st, bad = _finite(st)
+        if bad is not None:
+            reasons[bad] |= REASON_NONFINITE
+        lmax, lmin = st.max(axis=0), st.min(axis=0)
     for name, fr in frames.items():
         if fr is not None:
             frames[name], badf = _finite(fr)
@@ -528,32 +558,30 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
                 reasons[badf] |= REASON_NONFINITE
     wf, bf, af = frames["white"], frames["black"], frames["ambient"]
 
+    vmax = float(lmax.max())
     if saturation is None:
-        sat_level = DEFAULT_SATURATION if float(st.max()) <= 1.0 + 1e-6 else np.inf
+        sat_level = DEFAULT_SATURATION if vmax <= 1.0 + 1e-6 else np.inf
     else:
         sat_level = float(saturation)
-    sat = st >= sat_level if np.isfinite(sat_level) else None
-    if sat is not None and not sat.any():
-        sat = None
+    sat = st >= sat_level if np.isfinite(sat_level) and vmax >= sat_level else None
     sat_px = sat.any(axis=(0, 3)) if sat is not None else np.zeros((h, w), bool)
     white_sat = wf is not None and np.isfinite(sat_level) and bool((wf >= sat_level).any())
+    white_ok = np.asarray((wf < sat_level).all(axis=-1)) if wf is not None and np.isfinite(sat_level) else None
     eight_bit = _looks_8bit(st)
     quant_var = (1.0 / 255.0) ** 2 / 12.0 if eight_bit else 0.0
 
+    lmean = st.mean(axis=0)
     if af is not None:
         st = st - af[None]
+        lmax, lmin, lmean = lmax - af, lmin - af, lmean - af
         wf = wf - af if wf is not None else None
         bf = bf - af if bf is not None else None
-
-    lmax = st.max(axis=0)
-    lmin = st.min(axis=0)
-    lmean = st.mean(axis=0)
 
     # the settle/linearity check needs no estimate, and decides whether known lit fractions can be trusted
     usable = ~sat_px & ((reasons & REASON_NONFINITE) == 0)
     pairs = _complementary_pairs(st, lmean) if k >= 4 else []
     sc: dict[str, float] = {"complementary_pairs": float(len(pairs))}
-    sc.update(_settle_check(st, pairs, wf, bf, usable))
+    sc.update(_settle_check(st, pairs, wf, bf, usable, white_ok))
     nonlinear = abs(sc.get("white_relative_bias", 0.0)) > NONLINEAR_LIMIT
     moved = max(sc.get("pair_sum_corr", 0.0), sc.get("white_sum_corr", 0.0))
     unsettled = moved > SETTLE_CORR_LIMIT and not nonlinear
