@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -242,6 +243,10 @@ def best_of(fn: Callable[[], object], n: int = 5) -> float:
     return best
 
 
+def read_all(paths: list[Path]) -> list[np.ndarray]:
+    return [to_float(read_image(p)) for p in paths]
+
+
 def throughput(size: int) -> list[dict[str, Any]]:
     scene = make_scene("stone", (size, size), seed=0)
     ss = simulate_stack(scene, light_dir(30.0, 50.0), patterns(8), seed=0)
@@ -255,11 +260,11 @@ def throughput(size: int) -> list[dict[str, Any]]:
                 p = d / f"{k}.{ext}"
                 write_image(p, np.round(np.clip(f, 0, 1) * 65535).astype(np.uint16))
                 paths.append(p)
-            t_read = best_of(lambda paths=paths: [to_float(read_image(p)) for p in paths])
+            t_read = best_of(partial(read_all, list(paths)))
             for m in METHODS:
                 lit = ss.lit_fraction if m == "lstsq" else None
-                t_sep = best_of(lambda lit=lit, m=m: separate(ss.frames, white=ss.white, black=ss.black,
-                                                              ambient=ss.ambient, lit_fraction=lit, method=m))
+                t_sep = best_of(partial(separate, ss.frames, white=ss.white, black=ss.black, ambient=ss.ambient,
+                                        lit_fraction=lit, method=m))
                 rows.append({"what": f"separate {m}", "format": ext, "size": size, "frames": len(imgs),
                              "read_s": t_read, "work_s": t_sep, "ratio": t_sep / t_read})
         # the CLI pipeline: an .lp of pattern folders -> EXR components (reads overlap separation)
@@ -278,7 +283,7 @@ def throughput(size: int) -> list[dict[str, Any]]:
             folder_paths += sorted(f.iterdir())
             rows_lp.append(f"L{i} 0 0 1")
         (d / "x.lp").write_text(f"{lights}\n" + "\n".join(rows_lp) + "\n")
-        t_read = best_of(lambda: [to_float(read_image(p)) for p in folder_paths], 2)
+        t_read = best_of(partial(read_all, folder_paths), 2)
         t_cli = best_of(lambda: separate_to_folder(plan_input(d / "x.lp"), d / "out"), 2)
         rows.append({"what": "cbm separate pipeline (read+separate+write EXR)", "format": "tif", "size": size,
                      "frames": len(folder_paths), "read_s": t_read, "work_s": t_cli, "ratio": t_cli / t_read})
