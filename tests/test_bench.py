@@ -1,0 +1,63 @@
+"""`cbm bench --quick`: the one-command benchmark runs every registered method and writes its CSV and charts."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+
+from cbm import models
+from cbm.benchmark import pareto_front, summarize
+from cbm.cli import main
+
+
+def _csv(path):
+    with open(path, encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_quick_bench_runs_every_method_and_writes_csv_and_charts(tmp_path, capsys):
+    out = tmp_path / "b"
+    assert main(["bench", "--quick", "--out", str(out), "--sweeps", "lights,saturation"]) == 0
+    text = capsys.readouterr().out
+    rows = _csv(out / "bench.csv")
+    assert {r["kind"] for r in rows} == set(models.names())
+    for r in rows:
+        assert r.get("error", "") == "", r
+        assert np.isfinite(float(r["rmse"])) and float(r["fit_s"]) > 0 and int(r["disk_bytes"]) > 0
+        assert r["nonfinite"] == "False"
+    ptm = next(r for r in rows if r["kind"] == "ptm")
+    assert float(ptm["fit_vs_ptm"]) == 1.0
+    for name in ("pareto.png", "stability.png", "stability_lights.png", "stability_saturation.csv",
+                 "bench_summary.csv"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "pareto.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "auto:" in text and "coefficients/pixel" in text and "Breakdown points" in text
+    stab = _csv(out / "stability.csv")
+    assert {r["sweep"] for r in stab} == {"lights", "saturation"}
+
+
+def test_bench_unknown_sweep_is_a_one_line_error(tmp_path, capsys):
+    assert main(["bench", "--quick", "--no-stability", "--models", "ptm", "--sweeps", "nope",
+                 "--out", str(tmp_path)]) == 2
+    assert "unknown sweep" in capsys.readouterr().err
+
+
+def test_pareto_front_keeps_only_undominated_points():
+    x = [1.0, 2.0, 3.0, 0.5, 4.0, float("nan")]
+    y = [5.0, 3.0, 4.0, 6.0, 1.0, 0.1]
+    assert pareto_front(x, y) == [3, 0, 1, 4]
+
+
+def test_summary_ratios_are_relative_to_ptm_on_the_same_dataset():
+    rows = [
+        {"dataset": "a", "kind": "ptm", "rmse": 0.02, "p99": 0.1, "ssim": 0.9, "sharpness": 0.8, "fit_s": 0.01,
+         "fit_vs_ptm": 1.0, "render_mpix_s": 100.0, "render_vs_ptm": 1.0, "n_coefficients": 18.0,
+         "bytes_per_pixel": 73.0},
+        {"dataset": "a", "kind": "x", "rmse": 0.01, "p99": 0.05, "ssim": 0.95, "sharpness": 1.0, "fit_s": 0.1,
+         "fit_vs_ptm": 10.0, "render_mpix_s": 10.0, "render_vs_ptm": 0.1, "n_coefficients": 9.0,
+         "bytes_per_pixel": 37.0},
+        {"dataset": "b", "kind": "x", "rmse": None},
+    ]
+    s = {r["kind"]: r for r in summarize(rows)}
+    assert s["x"]["rmse_vs_ptm"] == 0.5 and s["x"]["fit_vs_ptm"] == 10.0 and s["x"]["failed"] == 1
