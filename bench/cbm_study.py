@@ -142,11 +142,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def run_scene(name: str, size: int, variants: list[str], seed: int = 0) -> list[dict[str, Any]]:
+def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0
+              ) -> list[dict[str, Any]]:
     scene = make_scene(name, size=(size, size), seed=seed)
     Lf, Lt = fit_lights(), test_lights()
     d = np.stack([scene.direct(l) for l in Lf])
     g = np.stack([scene.global_(l) for l in Lf])
+    if noise > 0:
+        # separation noise: independent per component (the max-min / least-squares estimates amplify the
+        # camera's), so negative values occur, as in real separated data
+        rng = np.random.default_rng(seed + 1)
+        d = (d + rng.normal(0, noise, d.shape)).astype(np.float32)
+        g = (g + rng.normal(0, noise, g.shape)).astype(np.float32)
     truth = np.stack([scene.full(l) for l in Lt])
     vis_t = np.stack([scene.visibility(l) for l in Lt])[..., None] * np.ones((1, 1, 1, 3))
     inp = make_fit_input(Lf, d, g)
@@ -155,7 +162,7 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0) -> list[
         t0 = time.perf_counter()
         m = fit_baseline(b, Lf, d + g)
         tf = time.perf_counter() - t0
-        rows.append(dict(scene=name, method=b, ncoef=m.n_coefficients, fit_s=tf,
+        rows.append(dict(scene=name, noise=noise, method=b, ncoef=m.n_coefficients, fit_s=tf,
                          **metrics(m.render(Lt), truth, vis_t)))
     for v in variants:
         opts = dict(VARIANTS[v])
@@ -165,7 +172,8 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0) -> list[
         if opts.get("shadow") == "true":
             m = TrueShadowOracle(m, vis_t[..., 0])
         ncoef = m.meta()["n_coefficients"]
-        rows.append(dict(scene=name, method=v, ncoef=ncoef, fit_s=tf, **metrics(m.render(Lt), truth, vis_t)))
+        rows.append(dict(scene=name, noise=noise, method=v, ncoef=ncoef, fit_s=tf,
+                         **metrics(m.render(Lt), truth, vis_t)))
     return rows
 
 
@@ -175,12 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", default="stone,cloth,sponge,glossy,matte")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "cbm_study.csv"))
+    ap.add_argument("--noise", type=float, default=0.0, help="separation noise sigma added to both components")
+    ap.add_argument("--out", default=None, help="CSV path (default bench/out/cbm_study[_noiseX].csv)")
     a = ap.parse_args(argv)
     variants = [v for v in a.variants.split(",") if v]
     rows: list[dict[str, Any]] = []
     for s in a.scenes.split(","):
-        rows += run_scene(s, a.size, variants, a.seed)
+        rows += run_scene(s, a.size, variants, a.seed, a.noise)
     best_base = {}
     for r in rows:
         if r["method"] in ("ptm", "hsh3"):
@@ -200,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         rs = [r["rmse_vs_best_baseline"] for r in rows if r["method"] == mth and r["scene"] in SHADOW_RICH]
         if rs:
             print(f"  {mth:26s} {float(np.exp(np.mean(np.log(rs)))):.3f}")
-    out = Path(a.out)
+    out = Path(a.out) if a.out else ROOT / "bench" / "out" / (
+        "cbm_study.csv" if a.noise == 0 else f"cbm_study_noise{a.noise:g}.csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w", newline="") as f:
         wr = csv.DictWriter(f, fieldnames=list(rows[0]))

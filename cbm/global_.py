@@ -16,7 +16,7 @@ Colour (``color``): ``rgb`` fits each channel separately (3 x F coefficients), s
 with light direction, as the paper observes for interreflections; ``lrgb`` fits luminance and one constant
 chroma per pixel (F + 3).
 
-Per-pixel fallbacks (``reason`` codes): 0 ok; 1 Gaussian with fewer than 6 samples above the floor ->
+Per-pixel, per-channel fallbacks (``reason`` codes): 0 ok; 1 Gaussian with fewer than 6 samples above the floor ->
 biquadratic; 2 no positive sample -> zero. Fewer lights than coefficients, or a single ring of lights, makes the
 design rank-deficient: the minimum-norm (pseudo-inverse / ridge) fit is used and ``rank_deficient`` is set.
 """
@@ -60,7 +60,8 @@ def global_features(kind: str, light_dirs: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class GlobalModel:
-    """``coef`` (H, W, K, F) for K fitted channels (3 for rgb, 1 for lrgb); ``chroma`` (H, W, C) or None."""
+    """``coef`` (H, W, K, F) for K fitted channels (3 for rgb, 1 for lrgb); ``chroma`` (H, W, C) or None;
+    ``reason`` (H, W, K) uint8 per fitted channel."""
 
     kind: str
     coef: np.ndarray
@@ -73,14 +74,16 @@ class GlobalModel:
         """Global component (M, H, W, C) at lights (M, 3)."""
         X = global_features(self.kind, light_dirs)
         z = np.einsum("hwkf,mf->mhwk", self.coef, X)
+        # (H, W) reason codes (one for all channels, older files) broadcast like (H, W, 1)
+        reason = self.reason if self.reason.ndim == 3 else self.reason[..., None]
         if self.kind == "gaussian":
             out = np.exp(np.minimum(z, np.log(max(self.cap, 1e-12))))
             # fallback pixels (biquadratic coefficients) are stored with reason 1 and evaluated linearly
-            lin = (self.reason == 1)[None, :, :, None]
+            lin = (reason == 1)[None]
             out = np.where(lin, np.clip(z, 0.0, self.cap), out)
-            out = np.where((self.reason == 2)[None, :, :, None], 0.0, out)
         else:
             out = np.clip(z, 0.0, self.cap)
+        out = np.where((reason == 2)[None], 0.0, out)
         if self.chroma is not None:
             out = out * self.chroma[None]
         return out.astype(np.float32)
@@ -136,12 +139,12 @@ def fit_global(
         raise ValueError(f"color must be 'rgb' or 'lrgb', got {color!r}")
     X = global_features(kind, light_dirs)
     F = X.shape[1]
-    reason = np.zeros(H * W, dtype=np.uint8)
     # fewer lights than coefficients (or a rank-deficient light set, e.g. one ring): pinv/ridge give the
     # minimum-norm fit, finite; recorded in the model
     rank_deficient = bool(np.linalg.matrix_rank(X.astype(np.float64), tol=1e-6) < F)
     chan = g if color == "rgb" else luminance(g)[..., None]
     K = chan.shape[-1]
+    reason = np.zeros((H * W, K), dtype=np.uint8)
     vals = np.moveaxis(chan.reshape(N, H * W, K), 0, 1)  # (P, N, K)
     v = None if valid is None else np.asarray(valid, dtype=bool).reshape(N, -1).T
     coef = np.zeros((H * W, K, F), dtype=np.float32)
@@ -156,9 +159,13 @@ def fit_global(
                 y = np.where(vs, y, 0.0 if kind == "gaussian" else mean[:, None])
             if kind == "gaussian":
                 c, r = _fit_gaussian_channel(y, X)
-                reason[sl] = np.maximum(reason[sl], r)
+                reason[sl, k] = r
             else:
                 c = (y @ pinv.T).astype(np.float32)
+                # no positive sample: zero global (e.g. a surface without interreflection), recorded
+                none = (y <= 0).all(axis=1) if v is None else ((y <= 0) | ~v[sl]).all(axis=1)
+                reason[sl, k] = np.where(none, 2, 0)
+                c[none] = 0.0
             coef[sl, k] = c
     chroma = None
     if color == "lrgb":
@@ -172,6 +179,6 @@ def fit_global(
         coef=coef.reshape(H, W, K, F),
         chroma=chroma,
         cap=cap,
-        reason=reason.reshape(H, W),
+        reason=reason.reshape(H, W, K),
         rank_deficient=rank_deficient,
     )

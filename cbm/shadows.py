@@ -93,7 +93,8 @@ def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # an all-invalid image: no threshold, all dark
             hi = np.nan_to_num(np.nanpercentile(flat, 99, axis=1), nan=0.0)
-    return d > (rel * hi)[:, None, None]
+    lit = d > (rel * hi)[:, None, None]
+    return lit if valid is None else lit & np.asarray(valid, dtype=bool)
 
 
 def ratio_visibility(obs: np.ndarray, pred: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
@@ -251,6 +252,9 @@ def fit_logistic(
             step = np.linalg.solve(Hs, g[..., None])[..., 0]
             w[sl] -= np.clip(step, -20.0, 20.0)
     w = np.nan_to_num(w)
+    # nothing observed: no evidence of a shadow, so the default of an unshadowed pixel (always lit)
+    w[tot <= 0] = 0.0
+    w[tot <= 0, bias] = 6.0
     if features == "horizon":
         # lit probability must not fall as the light rises (height-field shadows are monotone in elevation)
         w[:, 0] = np.maximum(w[:, 0], 0.0)

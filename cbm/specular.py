@@ -8,9 +8,10 @@ The lobe is fitted to the *residual* of the direct luminance after the shadowed 
    levels (1.4826 x the median absolute residual of that pixel, floored by the image's median noise) -- a
    smooth misfit of the base spreads over many samples and raises the MAD, a highlight is concentrated in a
    few.
-2. **Peak direction** ``mu``: two candidates, the residual-weighted centroid of the significant samples, and
-   (when a surface normal is known from a lambertian base) the mirror direction ``2 (n . v) n - v`` with
-   ``v = (0, 0, 1)``; the better-fitting one per pixel is kept.
+2. **Peak direction** ``mu``: candidates are the residual-weighted centroid of the significant samples, the
+   peak of eq. 7 fitted in the log domain (where at least 4 samples show the highlight and it curves down),
+   and (when a surface normal is known from a lambertian base) the mirror direction ``2 (n . v) n - v``
+   with ``v = (0, 0, 1)``; the best-fitting one per pixel is kept.
 3. **Fall-off** ``delta``: a highlight is usually seen in only 1-3 of ~30 images, which pins ``eta`` but not
    ``delta`` (any narrow lobe fits one sample). Roughness is a material property and spatially coherent, so
    ``delta`` is chosen from a log grid by the fitting error *summed over a spatial neighbourhood* of
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import masked_median
+from cbm.direct_base import masked_median, weighted_lstsq
 
 __all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
 
@@ -131,6 +132,17 @@ def fit_specular(
     tot = ws.sum(1)
     cen = np.where(tot[:, None] > 0, ws @ luv / np.maximum(tot, 1e-12)[:, None], 0.0)
     cands = [cen]
+    # candidate 2: eq. 7 in the log domain, ln r = c0 + c1 lu + c2 lv + c3 (lu^2 + lv^2), weighted by r^2
+    # (log-domain errors mapped back to linear); the peak is -(c1, c2) / (2 c3) where c3 < 0, else the
+    # centroid. Exact on eq. 7 data and unbiased by where the lights happen to sit.
+    Xq = np.stack([np.ones(N, np.float32), luv[:, 0], luv[:, 1], (luv**2).sum(1)], axis=1)
+    lr = np.log(np.where(sig, np.maximum(rc, 1e-12), 1.0))
+    cq, nq = weighted_lstsq(Xq, lr, ws, ridge=1e-6)
+    curv = cq[:, 3]
+    okq = (nq >= 4) & (curv < -1e-3)
+    muq = np.where(okq[:, None], -cq[:, 1:3] / (2 * np.where(okq, curv, -1.0))[:, None], cen)
+    far = np.linalg.norm(muq - cen, axis=1) > 0.5  # an extrapolated peak far from every highlight sample
+    cands.append(np.where(far[:, None], cen, muq).astype(np.float32))
     if normals is not None:
         cands.append(mirror_direction(np.asarray(normals).reshape(P, 3))[:, :2])
     # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are
@@ -164,7 +176,7 @@ def fit_specular(
     )
     pooled = pooled + 1e-3 * err_c  # tie-break by the pixel itself
     best_d = np.argmin(pooled, axis=0)
-    mu = np.where((best_c == 0)[:, None], cands[0], cands[-1])
+    mu = np.take_along_axis(np.stack(cands), best_c[None, :, None], axis=0)[0]
     eta = np.take_along_axis(np.take_along_axis(etas, best_c[None, None], axis=0)[0], best_d[None], 0)[0]
     delta = _DELTAS[best_d]
     present = present & (eta > 0)

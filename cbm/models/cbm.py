@@ -356,8 +356,8 @@ def fit_cbm(
     glob = None
     if inp.global_ is not None:
         glob = fit_global(global_model, inp.global_, light, valid, color=global_color)
-        diag["global_fallback_biquadratic"] = int((glob.reason == 1).sum())
-        diag["global_zero"] = int((glob.reason == 2).sum())
+        diag["global_fallback_biquadratic"] = int((glob.reason == 1).any(axis=-1).sum())
+        diag["global_zero"] = int((glob.reason == 2).all(axis=-1).sum())
         diag["global_rank_deficient"] = bool(glob.rank_deficient)
     model = CbmModel(kind=kind, base=dbase, shadow=sh, specular=spec, global_=glob, params=params,
                      diagnostics=diag, stack=stack, stack_lit=stack_lit, stack_dirs=stack_dirs, channels=C)
