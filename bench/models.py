@@ -77,7 +77,7 @@ def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
     from rig.sim.capture import simulate_stack
 
     pats = PatternConfig(square=8, step=None).patterns()
-    ds, gs, vs = [], [], []
+    ds, gs, vs, rs = [], [], [], []
     for i, x in enumerate(lf):
         st = simulate_stack(scene, x, pats, seed=seed + i)
         sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
@@ -85,7 +85,8 @@ def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
         ds.append(sep.direct)
         gs.append(sep.global_)
         vs.append(sep.valid)
-    return make_fit_input(lf, np.stack(ds), np.stack(gs), np.stack(vs))
+        rs.append(sep.reasons)
+    return make_fit_input(lf, np.stack(ds), np.stack(gs), np.stack(vs), reasons=np.stack(rs))
 
 
 def run_one(kind: str, inp: FitInput, lh: np.ndarray, truth: np.ndarray, shadow: np.ndarray) -> dict[str, Any]:

@@ -36,6 +36,12 @@ class FitInput:
         Encoding of the *source files* ("linear" or "srgb"); the arrays here are linear either way.
     names : tuple of str
         Per-light source names (empty or N entries).
+    reasons : (N, H, W) uint8 or None
+        The separation's reason bits per sample (``cbm.separation.REASON_*``, 0 = separated reliably), when
+        the input was separated. ``valid`` says whether the *split* is usable; ``reasons`` lets a model see
+        why not: a low-contrast sample (a cast shadow: direct within noise of 0) or an ill-conditioned split
+        still has a trustworthy sum direct + global, which is what single-stack baselines fit
+        (:meth:`total_valid`).
     """
 
     light_dirs: np.ndarray
@@ -44,6 +50,7 @@ class FitInput:
     valid: np.ndarray | None = None
     encoding: str = "linear"
     names: tuple[str, ...] = ()
+    reasons: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         l = np.asarray(self.light_dirs)
@@ -67,6 +74,8 @@ class FitInput:
                                  f"got {self.valid.dtype} {self.valid.shape}")
         if self.encoding not in ENCODINGS:
             raise InputError(f"encoding: expected one of {ENCODINGS}, got {self.encoding!r}")
+        if self.reasons is not None and self.reasons.shape != d.shape[:3]:
+            raise InputError(f"reasons: expected {d.shape[:3]}, got {self.reasons.shape}")
         if self.names and len(self.names) != l.shape[0]:
             raise InputError(f"names: expected {l.shape[0]} entries, got {len(self.names)}")
 
@@ -97,6 +106,17 @@ class FitInput:
             return None
         return self.valid
 
+    def total_valid(self) -> np.ndarray | None:
+        """Mask of samples whose sum direct + global is usable (None = all): ``valid``, plus the samples
+        invalid only for reasons that concern the split, not the sum (low contrast, ill-conditioned)."""
+        if self.valid is None or self.reasons is None:
+            return self.valid_or_none()
+        from cbm.separation import REASON_ILL_CONDITIONED, REASON_LOW_CONTRAST
+
+        split_only = np.uint8(REASON_LOW_CONTRAST | REASON_ILL_CONDITIONED)
+        v = self.valid | ((self.reasons & ~split_only) == 0)
+        return None if bool(v.all()) else v
+
     # --- slicing ------------------------------------------------------------------------------------
     def rows(self, start: int, stop: int) -> FitInput:
         """The band of image rows [start, stop) (views, no copy)."""
@@ -107,6 +127,7 @@ class FitInput:
             valid=None if self.valid is None else self.valid[:, start:stop],
             encoding=self.encoding,
             names=self.names,
+            reasons=None if self.reasons is None else self.reasons[:, start:stop],
         )
 
     def lights(self, index: np.ndarray | slice | list[int]) -> FitInput:
@@ -119,16 +140,23 @@ class FitInput:
             valid=None if self.valid is None else self.valid[idx],
             encoding=self.encoding,
             names=tuple(self.names[i] for i in idx) if self.names else (),
+            reasons=None if self.reasons is None else self.reasons[idx],
         )
 
     def with_components(self, direct: np.ndarray, global_: np.ndarray | None) -> FitInput:
-        """Same lights, mask and encoding; other images (e.g. the summed image as plain RTI input)."""
-        return FitInput(self.light_dirs, direct, global_, self.valid, self.encoding, self.names)
+        """Same lights, mask, reasons and encoding; other images (e.g. one component as plain input)."""
+        return FitInput(self.light_dirs, direct, global_, self.valid, self.encoding, self.names, self.reasons)
+
+    def as_image(self) -> FitInput:
+        """Plain-RTI view: the sum direct + global as the only stack, masked by :meth:`total_valid`."""
+        if self.global_ is None:
+            return self
+        return FitInput(self.light_dirs, self.total(), None, self.total_valid(), self.encoding, self.names)
 
 
 def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarray | None = None,
                    valid: np.ndarray | None = None, encoding: str = "linear",
-                   names: tuple[str, ...] | list[str] = ()) -> FitInput:
+                   names: tuple[str, ...] | list[str] = (), reasons: np.ndarray | None = None) -> FitInput:
     """Build a FitInput from loose arrays: normalizes light vectors, casts to float32, replaces non-finite
     pixels by 0 and marks them invalid (so no model ever sees NaN/inf)."""
     l = np.asarray(light_dirs, np.float64)
@@ -153,4 +181,9 @@ def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarr
         if g is not None:
             g = np.where(np.isfinite(g), g, 0.0).astype(np.float32)
         v = ~bad if v is None else (v & ~bad)
-    return FitInput(l, d, g, v, encoding, tuple(names))
+    r = None if reasons is None else np.asarray(reasons, np.uint8)
+    if r is not None and bad.any():
+        from cbm.separation import REASON_NONFINITE
+
+        r = np.where(bad, r | np.uint8(REASON_NONFINITE), r).astype(np.uint8)
+    return FitInput(l, d, g, v, encoding, tuple(names), r)

@@ -58,7 +58,7 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     as_image = spec.input == "image" and inp.global_ is not None
 
     def part(t: FitInput) -> FitInput:
-        return t.with_components(t.total(), None) if as_image else t
+        return t.as_image() if as_image else t
 
     if spec.prepare is not None:  # sees the input as given; samples it sparsely
         opts = dict(spec.prepare(inp, **opts))

@@ -8,7 +8,9 @@ per pixel, weighted normal equations are built and solved in a batch (``einsum``
 never in a Python loop over pixels.
 
 Degenerate designs (all lights at one elevation, fewer lights than terms, a pixel with few valid samples) are
-detected by the condition number of the column-scaled design and handled by falling back, level by level, to
+detected by the condition number of the column-scaled design, and masked pixels whose valid lights would
+leave other capture lights to wild extrapolation by the prediction variance there; both are handled by
+falling back, level by level, to
 a smaller basis given as a matrix ``T`` (K, K_j): the reduced design is ``design @ T`` and its coefficients
 map back to the full layout as ``T @ c``, so rendering never changes. A pixel without any valid sample gets
 zeros and the level ``len(fallbacks) + 1``. The level is returned per pixel: a mask plus a reason code.
@@ -21,6 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 DEFAULT_RCOND = 1e-3  # reciprocal condition (column-scaled) below which a basis is not identifiable
+DEFAULT_MAX_VARIANCE = 1.0  # prediction variance at any capture light, in units of one sample's noise
 
 
 def _scaled_rcond(b: np.ndarray) -> float:
@@ -34,7 +37,8 @@ def _scaled_rcond(b: np.ndarray) -> float:
 
 def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None = None,
                 fallbacks: Sequence[np.ndarray] = (), rcond: float = DEFAULT_RCOND,
-                ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                ridge: float = 0.0, max_variance: float | None = DEFAULT_MAX_VARIANCE
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares coefficients of every pixel, falling back to smaller bases where unidentifiable.
 
     Parameters
@@ -51,6 +55,11 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
         Minimum reciprocal condition number of the column-scaled design.
     ridge : float
         Optional Tikhonov weight, relative to the mean diagonal of the normal matrix.
+    max_variance : float or None
+        For pixels with masked samples: the largest prediction variance allowed at any of the N lights, in
+        units of one sample's noise variance (``b_i^T (B^T W B)^-1 b_i``). A pixel whose valid lights
+        leave part of the light set to extrapolation (e.g. only high lights valid) falls back to a basis
+        that predicts the whole set no worse than one raw sample would. None disables the check.
 
     Returns
     -------
@@ -101,7 +110,7 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
             todo |= shared
     if todo.any():
         w_all = np.ones((n, p), bool) if valid is None else np.asarray(valid, bool)
-        _solve_weighted(y, vals, w_all, levels, rcond, ridge, np.flatnonzero(todo), coef, level)
+        _solve_weighted(y, vals, w_all, levels, rcond, ridge, max_variance, np.flatnonzero(todo), coef, level)
     return coef, level
 
 
@@ -113,7 +122,8 @@ def _apply(m: np.ndarray, vals: np.ndarray) -> np.ndarray:
 
 
 def _solve_weighted(y: np.ndarray, vals: np.ndarray, w_all: np.ndarray, levels: list[np.ndarray],
-                    rcond: float, ridge: float, idx: np.ndarray, coef: np.ndarray, level: np.ndarray) -> None:
+                    rcond: float, ridge: float, max_variance: float | None, idx: np.ndarray, coef: np.ndarray,
+                    level: np.ndarray) -> None:
     """Batched normal equations for the pixels ``idx``, trying each level on the pixels still unsolved."""
     for j, t in enumerate(levels):
         if idx.size == 0:
@@ -134,12 +144,23 @@ def _solve_weighted(y: np.ndarray, vals: np.ndarray, w_all: np.ndarray, levels: 
             ok[ok_idx[~good]] = False
         if not ok.any():
             continue
-        sel = idx[ok]
         a_ok = a[ok]
         if ridge > 0:
             a_ok = a_ok + ridge * (np.trace(a_ok, axis1=1, axis2=2) / kj)[:, None, None] * np.eye(kj)
+        a_inv = np.linalg.inv(a_ok)
+        if max_variance is not None:
+            # prediction variance at every light of the capture, in units of one sample's noise variance:
+            # <= 1 at observed lights by construction; far above 1 where masked lights are extrapolated to
+            var = np.einsum("nk,pkl,nl->pn", b, a_inv, b, optimize=True).max(axis=1)
+            fine = var <= max_variance
+            ok_idx = np.flatnonzero(ok)
+            ok[ok_idx[~fine]] = False
+            a_inv = a_inv[fine]
+            if not ok.any():
+                continue
+        sel = idx[ok]
         rhs = np.einsum("nk,np,npc->pkc", b, w[:, ok], vals[:, sel].astype(np.float64), optimize=True)
-        cj = np.linalg.solve(a_ok, rhs)  # (P'', Kj, C)
+        cj = np.einsum("pkl,plc->pkc", a_inv, rhs)  # (P'', Kj, C)
         coef[sel] = np.einsum("kj,pjc->pkc", t, cj).astype(np.float32)
         level[sel] = j
         idx = idx[~ok]

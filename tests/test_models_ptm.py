@@ -62,8 +62,28 @@ def test_masked_samples_are_ignored():
     coef, imgs = biquadratic_stack(l)
     valid = np.random.default_rng(6).random(imgs.shape[:3]) > 0.3
     corrupt = np.where(valid[..., None], imgs, 50.0).astype(np.float32)
-    m = fit(make_fit_input(l, corrupt, valid=valid), "ptm")
+    # the extrapolation guard off: exact data is recovered from whatever samples are left
+    m = fit(make_fit_input(l, corrupt, valid=valid), "ptm", max_variance=None)
     np.testing.assert_allclose(m.arrays()["coef"], coef, atol=1e-3)
+    guarded = fit(make_fit_input(l, corrupt, valid=valid), "ptm")
+    full = guarded.arrays()["level"] == 0
+    assert full.mean() > 0.3  # many pixels keep the full basis ...
+    np.testing.assert_allclose(guarded.arrays()["coef"][full], coef[full], atol=1e-3)  # ... exactly
+    assert np.abs(guarded.render(l)).max() < 50.0  # the corrupt values never leak in
+
+
+def test_extrapolation_guard_falls_back_when_only_high_lights_are_valid():
+    l = hemisphere(30, seed=5)
+    rng = np.random.default_rng(7)
+    imgs = rng.normal(0.5, 0.05, (30, 4, 4, 1)).astype(np.float32)  # noise around a constant
+    valid = np.broadcast_to((l[:, 2] > np.sin(np.deg2rad(60)))[:, None, None], (30, 4, 4)).copy()
+    assert 6 <= valid[:, 0, 0].sum() <= 15
+    wild = fit(make_fit_input(l, imgs, valid=valid), "ptm", max_variance=None)
+    safe = fit(make_fit_input(l, imgs, valid=valid), "ptm")
+    low = hemisphere(20, seed=8, el_range=(0.2, 0.4))  # far from every valid light
+    assert "full" not in safe.meta()["diagnostics"]["fallback_pixels"]
+    err_safe = np.abs(safe.render(low) - 0.5).max()
+    assert err_safe < 0.1 < np.abs(wild.render(low) - 0.5).max()
 
 
 def test_ring_of_lights_falls_back_to_azimuthal_terms():

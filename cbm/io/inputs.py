@@ -52,7 +52,7 @@ def _folder_frames(folder: Path) -> dict[str, Path]:
     return {q.stem.lower(): q for q in sorted(folder.iterdir()) if q.suffix.lower() in IMAGE_EXT}
 
 
-def _separate_folder(folder: Path, black_level: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _separate_folder(folder: Path, black_level: float | None) -> tuple[np.ndarray, ...]:
     from cbm.separation import separate
 
     frames = _folder_frames(folder)
@@ -67,7 +67,7 @@ def _separate_folder(folder: Path, black_level: float | None) -> tuple[np.ndarra
     stack = np.stack([to_float(read_image(p)) for p in frames.values()])
     sep = separate(stack, white=rd(special.get("white")), black=rd(special.get("black")),
                    ambient=rd(special.get("off", special.get("ambient"))), black_level=black_level)
-    return sep.direct, sep.global_, sep.valid
+    return sep.direct, sep.global_, sep.valid, sep.reasons
 
 
 def read_lp_input(lp_path: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
@@ -81,8 +81,9 @@ def read_lp_input(lp_path: str | os.PathLike[str], black_level: float | None = N
         d = np.stack([x[0] for x in parts])
         g = np.stack([x[1] for x in parts])
         v = np.stack([x[2] for x in parts])
+        r = np.stack([x[3] for x in parts])
         d, g = apply_intensities(d, lp.intensities), apply_intensities(g, lp.intensities)
-        return make_fit_input(lp.directions, d, g, v, "linear", lp.names)
+        return make_fit_input(lp.directions, d, g, v, "linear", lp.names, r)
     if any(folders):
         raise InputError(f"{lp_path}: mixes image files and pattern folders")
     for p in lp.paths:
@@ -103,8 +104,11 @@ def read_session_input(root: str | os.PathLike[str], black_level: float | None =
     except ImportError:  # pragma: no cover - trees without rig.fitting
         fitting = None  # type: ignore[assignment]
     if fitting is not None:
-        inp = fitting.session_components(session, black_level=black_level).fit_input()
-        return make_fit_input(inp.light_dirs, inp.direct, inp.global_, inp.valid, inp.encoding, inp.names)
+        ss = fitting.session_components(session, black_level=black_level)
+        inp = ss.fit_input()
+        reasons = np.stack([s.reasons for s in ss.separations])
+        return make_fit_input(inp.light_dirs, inp.direct, inp.global_, inp.valid, inp.encoding, inp.names,
+                              reasons)
     from cbm.separation import separate
 
     amb = session.ambient()
@@ -114,7 +118,7 @@ def read_session_input(root: str | os.PathLike[str], black_level: float | None =
                              black=session.frame(name, "black"), ambient=amb, black_level=black_level))
     return make_fit_input(session.light_dirs, np.stack([s.direct for s in seps]),
                           np.stack([s.global_ for s in seps]), np.stack([s.valid for s in seps]),
-                          "linear", tuple(session.position_names))
+                          "linear", tuple(session.position_names), np.stack([s.reasons for s in seps]))
 
 
 def read_separated_input(folder: str | os.PathLike[str]) -> FitInput:
@@ -127,16 +131,16 @@ def read_separated_input(folder: str | os.PathLike[str]) -> FitInput:
         raise InputError(f"{f}: direct.lp and global.lp list different lights")
     d, _, _ = read_stack(list(dl.paths))
     g, _, _ = read_stack(list(gl.paths))
-    valid = np.ones(d.shape[:3], bool)
+    reasons = np.zeros(d.shape[:3], np.uint8)
     for i, p in enumerate(dl.paths):
         mp = f / "mask" / f"{p.stem}.png"
         if mp.is_file():
             m = read_image(mp)
             if m.shape[:2] != d.shape[1:3]:
                 raise InputError(f"{mp}: mask is {m.shape[:2]}, the components are {d.shape[1:3]}")
-            valid[i] = m[..., 0] == 0
+            reasons[i] = m[..., 0]
     names = tuple(Path(n).stem for n in dl.names)
-    return make_fit_input(dl.directions, d, g, valid, "linear", names)
+    return make_fit_input(dl.directions, d, g, reasons == 0, "linear", names, reasons)
 
 
 def read_input(path: str | os.PathLike[str], black_level: float | None = None) -> FitInput:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.linear import DEFAULT_RCOND, level_counts, solve_basis
+from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
 THETA_MARGIN = 0.01
@@ -101,16 +101,17 @@ class HshModel:
 
 
 def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
-            theta_margin: float = THETA_MARGIN) -> HshModel:
+            theta_margin: float = THETA_MARGIN, max_variance: float | None = DEFAULT_MAX_VARIANCE) -> HshModel:
     """HSH of the given order fitted to ``inp.total()`` per pixel and channel."""
     img = inp.total()
     n, h, w, c = img.shape
     valid = inp.valid_or_none()
     fallbacks, labels = hsh_fallbacks(order)
     coef, level = solve_basis(hsh_basis(inp.light_dirs, order, theta_margin), img.reshape(n, h * w, c),
-                              None if valid is None else valid.reshape(n, h * w), fallbacks, rcond, ridge)
+                              None if valid is None else valid.reshape(n, h * w), fallbacks, rcond, ridge,
+                              max_variance)
     return HshModel(coef.reshape(h, w, order * order, c), level.reshape(h, w), order,
-                    {"rcond": rcond, "ridge": ridge, "theta_margin": theta_margin},
+                    {"rcond": rcond, "ridge": ridge, "theta_margin": theta_margin, "max_variance": max_variance},
                     {"fallback_pixels": level_counts(level, labels)})
 
 

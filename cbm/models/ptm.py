@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.linear import DEFAULT_RCOND, level_counts, solve_basis
+from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
 TERMS = ("u2", "v2", "uv", "u", "v", "1")
@@ -54,13 +54,14 @@ def luminance(img: np.ndarray) -> np.ndarray:
     return np.asarray(img, np.float32).mean(axis=-1)
 
 
-def _solve(inp: FitInput, values: np.ndarray, rcond: float, ridge: float) -> tuple[np.ndarray, np.ndarray]:
+def _solve(inp: FitInput, values: np.ndarray, rcond: float, ridge: float,
+           max_variance: float | None) -> tuple[np.ndarray, np.ndarray]:
     """values (N, H, W, C) -> coef (H, W, 6, C), level (H, W)."""
     n, h, w, c = values.shape
     valid = inp.valid_or_none()
     coef, level = solve_basis(ptm_basis(inp.light_dirs), values.reshape(n, h * w, c),
                               None if valid is None else valid.reshape(n, h * w),
-                              ptm_fallbacks(), rcond=rcond, ridge=ridge)
+                              ptm_fallbacks(), rcond=rcond, ridge=ridge, max_variance=max_variance)
     return coef.reshape(h, w, 6, c), level.reshape(h, w)
 
 
@@ -111,17 +112,20 @@ def _diag(level: np.ndarray) -> dict[str, Any]:
     return {"fallback_pixels": level_counts(level, LEVELS)}
 
 
-def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0) -> PtmModel:
+def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
+            max_variance: float | None = DEFAULT_MAX_VARIANCE) -> PtmModel:
     """RGB PTM of the images ``inp.total()``, one coefficient set per channel."""
-    coef, level = _solve(inp, inp.total(), rcond, ridge)
-    return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge}, _diag(level))
+    coef, level = _solve(inp, inp.total(), rcond, ridge, max_variance)
+    return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance},
+                    _diag(level))
 
 
-def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0) -> PtmModel:
+def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
+                 max_variance: float | None = DEFAULT_MAX_VARIANCE) -> PtmModel:
     """LRGB PTM: a luminance polynomial times a per-pixel colour."""
     img = inp.total()
     lum = luminance(img)  # (N, H, W)
-    coef, level = _solve(inp, lum[..., None], rcond, ridge)
+    coef, level = _solve(inp, lum[..., None], rcond, ridge, max_variance)
     wts = np.ones(lum.shape, np.float32) if inp.valid is None else inp.valid.astype(np.float32)
     num = np.einsum("nhw,nhwc->hwc", wts * lum, img)
     den = np.einsum("nhw,nhw->hw", wts * lum, lum)
@@ -129,7 +133,8 @@ def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 
     rgb = np.where(ok[..., None], num / np.where(ok, den, 1.0)[..., None], 1.0).astype(np.float32)
     diag = _diag(level)
     diag["dark_pixels"] = int((~ok).sum())  # no luminance anywhere: colour set to white
-    return PtmModel(coef, level, rgb, {"rcond": rcond, "ridge": ridge, "luminance": "rec709"}, diag)
+    return PtmModel(coef, level, rgb, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance,
+                                       "luminance": "rec709"}, diag)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> PtmModel:
