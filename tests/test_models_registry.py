@@ -141,3 +141,19 @@ def test_srgb_model_renders_back_in_srgb():
     assert m.encoding == "srgb"
     np.testing.assert_allclose(m.render(l), enc, atol=5e-3)  # the input's encoding
     np.testing.assert_allclose(m.render(l, encoded=False), lin, atol=5e-3)
+
+
+def test_baselines_use_samples_whose_split_failed_but_sum_is_fine():
+    from cbm.separation import REASON_LOW_CONTRAST, REASON_SATURATED
+
+    inp, held = scene_input()
+    reasons = np.zeros(inp.direct.shape[:3], np.uint8)
+    reasons[:5, :4] = REASON_LOW_CONTRAST  # cast shadow: direct within noise of 0, the sum is still right
+    reasons[5:8, 8:] = REASON_SATURATED  # the sum is clipped: truly missing
+    sep = make_fit_input(inp.light_dirs, inp.direct, inp.global_, reasons == 0, reasons=reasons)
+    tv = sep.total_valid()
+    assert tv is not None and tv[:5, :4].all() and not tv[5:8, 8:].any()
+    full = fit(make_fit_input(inp.light_dirs, inp.total()), "ptm")
+    masked = fit(sep, "ptm")
+    np.testing.assert_allclose(masked.render(held)[:, :4], full.render(held)[:, :4], atol=1e-5)
+    assert sep.rows(2, 6).reasons.shape == (16, 4, 16) and sep.lights([0, 1]).reasons.shape == (2, 16, 16)
