@@ -57,5 +57,5 @@ def test_degenerate_never_nan():
     out = m.render(hemisphere(5))
     assert np.isfinite(out).all()
     fb = m.meta()["diagnostics"]["fallback_pixels"]
-    assert fb["no_data"] == 1 and fb["no_trend"] >= 1
+    assert fb["no_data"] == 1 and fb["constant_trend"] >= 1
     assert np.all(out[:, 0, 0] == 0)

@@ -3,10 +3,11 @@
     f(l) = sum_i w_i exp(-|l - l_i|^2 / eps^2) + c0 + c1 u + c2 v
 
 with the fit lights l_i as centres (chord distance between unit vectors) and a linear trend in (u, v) so
-that lights far from every sample fall back to a plane, not to black. The weights solve the augmented
-system ``[[K + lam I, P], [P^T, 0]] [w; c] = [f; 0]``, shared by all pixels (one inverse for the image);
-pixels with masked samples get their own system, solved in batches, with the masked centres pinned to
-w = 0 (their row and column replaced by the identity) so they drop out exactly.
+that lights far from every sample fall back to a plane, not to black (to the constant where the valid
+lights of a masked pixel cannot pin a plane down without extrapolating: ``cbm.linear``'s guard). The
+weights solve the augmented system ``[[K + lam I, P], [P^T, 0]] [w; c] = [f; 0]``, shared by all pixels
+(one inverse for the image); pixels with masked samples get their own system, solved in batches, with the
+masked centres pinned to w = 0 (their row and column replaced by the identity) so they drop out exactly.
 
 The kernel width and smoothing are chosen once per image (``prepare``, before tiling) by leave-one-out
 cross-validation over a grid, with Rippa's closed form ``e_i = a_i / (A^-1)_ii``, on a subsample of pixels:
@@ -21,10 +22,10 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.linear import level_counts
+from cbm.linear import DEFAULT_MAX_VARIANCE, level_counts
 from cbm.models import apply_intensities, check_light_dirs, register
 
-LEVELS = ("full", "no_trend", "no_data")
+LEVELS = ("full", "constant_trend", "no_data")
 EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
 LAMBDAS = (1e-6, 1e-3, 1e-2, 1e-1)
 BATCH = 2048
@@ -56,6 +57,14 @@ def nearest_spacing(l: np.ndarray) -> float:
     nn = d.min(axis=1)
     nn = nn[np.isfinite(nn)]
     return float(np.median(nn)) if nn.size and np.median(nn) > 1e-6 else 0.5
+
+
+def _constant_trend(a: np.ndarray, n: int) -> None:
+    """Pin the u, v trend weights of the system(s) ``a`` (..., N+3, N+3) to 0, keeping the constant."""
+    a[..., n + 1:, :] = 0.0
+    a[..., :, n + 1:] = 0.0
+    a[..., n + 1, n + 1] = 1.0
+    a[..., n + 2, n + 2] = 1.0
 
 
 def _trend_ok(l: np.ndarray) -> bool:
@@ -90,9 +99,7 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
         for lm in lam_grid:
             a = _system(l, e, lm)
             if not trend:
-                a[n:, :] = 0.0
-                a[:, n:] = 0.0
-                a[n:, n:] = np.eye(3)
+                _constant_trend(a, n)
             try:
                 ainv = np.linalg.inv(a)
             except np.linalg.LinAlgError:
@@ -148,7 +155,7 @@ class RbfModel:
 
 
 def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None, loo_rmse: float = -1.0,
-            sample_pixels: int = 4096) -> RbfModel:
+            sample_pixels: int = 4096, max_variance: float | None = DEFAULT_MAX_VARIANCE) -> RbfModel:
     """RBF interpolation of ``inp.total()``; eps/lam chosen by leave-one-out when not given."""
     if eps is None or lam is None:
         chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels)
@@ -170,7 +177,7 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
     if shared.any():  # pixels that see every light share one inverse
         a = base.copy()
         if not trend:
-            a[n:, :], a[:, n:], a[n:, n:] = 0.0, 0.0, np.eye(3)
+            _constant_trend(a, n)
         m = np.linalg.inv(a)[:, :n]  # (K, N); float64: a small smoothing makes the system ill-conditioned
         sel = np.flatnonzero(shared)
         vs = vals if sel.size == h * w else vals[:, sel]
@@ -187,15 +194,22 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
             gram = np.einsum("pn,nk,nl->pkl", v.astype(np.float64), pts, pts)
             ev = np.linalg.eigvalsh(gram)
             has_trend = trend & (cnt >= 4) & (ev[:, 0] > 1e-8 * np.maximum(ev[:, -1], 1e-300))
+            if max_variance is not None and has_trend.any():
+                # the plane must not extrapolate to the masked lights (see cbm.linear: prediction variance)
+                gi = np.linalg.inv(gram[has_trend])
+                var = np.einsum("nk,pkl,nl->pn", pts, gi, pts).max(axis=1)
+                ht = np.flatnonzero(has_trend)
+                has_trend[ht[var > max_variance]] = False
             vv = np.concatenate([v, np.ones((len(v), 3), bool)], axis=1)
             keep = vv[:, :, None] & vv[:, None, :]
             a = np.where(keep, base[None], 0.0)
             diag = np.einsum("pkk->pk", a)
             diag[:, :n][~v] = 1.0  # masked centres: identity row/column, w = 0
             off = ~has_trend
-            a[off, n:, :] = 0.0
-            a[off, :, n:] = 0.0
-            a[off, n:, n:] = np.eye(3)
+            sub = a[off]
+            _constant_trend(sub, n)
+            a[off] = sub
+            a[cnt == 0] = np.eye(k)  # nothing observed: solved to zeros
             rhs = np.zeros((len(v), k, c))
             rhs[:, :n] = np.where(v[:, :, None], np.moveaxis(vals[:, sl], 0, 1), 0.0)
             sol = np.linalg.solve(a, rhs)
