@@ -138,3 +138,19 @@ def test_bad_options_are_one_line_errors(session: Path, tmp_path: Path, capsys: 
     assert "--sphere: expected 3" in capsys.readouterr().err
     assert main(["calib", "lights", str(tmp_path / "nope"), "--out", str(tmp_path / "x.lp")]) == 2
     assert math.isfinite(1.0)
+
+
+def test_two_spheres_and_a_near_light_give_positions(tmp_path: Path):
+    scene = make_scene("matte", (96, 96), seed=1)
+    spheres = (MirrorSphere((26.0, 28.0), 20.0), MirrorSphere((72.0, 70.0), 20.0))
+    pos = np.array([[60.0, 80.0, 200.0], [-90.0, 40.0, 180.0], [10.0, -120.0, 150.0]])
+    fr = sphere_frames(scene, pos / np.linalg.norm(pos, axis=1, keepdims=True), Props(spheres=spheres),
+                       light_positions=list(pos))
+    folder = tmp_path / "near"
+    for i, f in enumerate(fr):
+        write_image(folder / f"n{i}.png", np.round(f * 65535).astype(np.uint16))
+    out = tmp_path / "near.lp"
+    assert main(["calib", "lights", str(folder), "--out", str(out), "--spheres", "2"]) == 0
+    rep = json.loads(out.with_suffix(".json").read_text())
+    got = np.array([x["position"] for x in rep["near_lights"]["lights"]])
+    assert np.all(np.linalg.norm(got - pos, axis=1) / np.linalg.norm(pos, axis=1) < 0.05)

@@ -82,8 +82,11 @@ def _lights(args: argparse.Namespace) -> int:
     res = _measure_lights(args)
     n = _write_lights(args, res)
     if res.session is not None and not args.no_manifest:
-        _record(res.session, {"light_dirs": res.light_dirs(), "light_dirs_source": res.sources(),
-                              "lights": res.summary()}, args.force)
+        rec: dict[str, Any] = {"light_dirs": res.light_dirs(), "light_dirs_source": res.sources(),
+                               "lights": res.summary()}
+        if res.near is not None:
+            rec["light_positions"] = [np.round(nl.position, 4).tolist() if nl.ok else None for nl in res.near]
+        _record(res.session, rec, args.force)
     print(f"rig calib lights: {n} of {len(res.cal.frames)} lights measured -> {args.out}"
           + (f"; {len(res.cal.frames) - n} rejected (see {res.json_path})" if n < len(res.cal.frames) else ""))
     return 0
@@ -197,6 +200,7 @@ class _Measured:
         self.cal, self.frames, self.session, self.shape = cal, frames, session, shape
         self.json_path, self.errors = json_path, errors
         self.arm: Any = None
+        self.near: list[Any] | None = None
 
     def _fallback(self) -> np.ndarray:
         if self.session is None:
@@ -277,10 +281,20 @@ def _measure_lights(args: argparse.Namespace) -> _Measured:
     out = getattr(args, "out", None)
     json_path = args.json or (out.with_suffix(".json") if out is not None else None)
     res = _Measured(cal, frames, session, (int(shape[0]), int(shape[1])), json_path, errors)
+    extra: dict[str, Any] = {}
+    if len(cal.outlines) >= 2:  # several spheres: near-light positions by triangulation
+        from calib.nearlight import triangulate_lights
+
+        res.near = triangulate_lights(cal, res.shape)
+        extra["near_lights"] = {
+            "units": "pixels of the orthographic view; origin at the image centre on the sample plane, z up",
+            "lights": [{"index": i, "ok": nl.ok, "reason": nl.reason,
+                        "position": np.round(nl.position, 4).tolist() if nl.ok else None,
+                        "ray_rms": None if not nl.ok else round(nl.ray_rms, 5)} for i, nl in enumerate(res.near)]}
     if json_path is not None:
         from calib.io import lights_report, write_json
 
-        write_json(json_path, lights_report(cal, frames, errors))
+        write_json(json_path, lights_report(cal, frames, errors, extra))
     if not cal.outlines:
         raise SessionError(f"{src}: {cal.outline_error} (report: {json_path})")
     return res
