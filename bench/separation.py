@@ -190,6 +190,7 @@ def chart(rows: list[dict[str, Any]], bd: list[dict[str, Any]], path: Path) -> N
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     scenes = sorted({r["scene"] for r in rows})
     fig, axes = plt.subplots(2, len(SWEEPS), figsize=(4.2 * len(SWEEPS), 7.5), squeeze=False)
@@ -221,6 +222,7 @@ def chart(rows: list[dict[str, Any]], bd: list[dict[str, Any]], path: Path) -> N
             ax.set_yscale("log")
             if sweep in ("noise", "K"):
                 ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_xlabel(label, fontsize=8)
             ax.set_ylabel(f"relative error, {key[4:]}", fontsize=8)
             ax.tick_params(labelsize=7)

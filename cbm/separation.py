@@ -68,7 +68,7 @@ WARNINGS = (WARN_SATURATION, WARN_NONLINEAR, WARN_BLUR, WARN_COARSE_CHECKER, WAR
 METHODS = ("auto", "maxmin", "lstsq")
 DEFAULT_SATURATION = 0.998  # of full scale, for inputs that clip at 1.0
 # thresholds of the detectors, calibrated on the simulator (bench/separation.py) -- see the decision note
-BLUR_RATIO_LIMIT = 1.0 / 8.0  # sigma / square
+BLUR_RATIO_LIMIT = 0.11  # estimated sigma / square; the estimate reads 0.107-0.125 at a true s/8
 COARSE_CORR_LIMIT = 0.2  # lag-1 correlation of least-squares residuals (white noise: ~0)
 COARSE_AMP_LIMIT = 0.01  # ... and their structured part's rms relative to the direct level (clean sim: <= 0.005)
 SETTLE_CORR_LIMIT = 0.3  # lag-1 correlation of complementary-pair-sum differences (white noise: ~0)
