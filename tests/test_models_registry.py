@@ -157,3 +157,12 @@ def test_baselines_use_samples_whose_split_failed_but_sum_is_fine():
     masked = fit(sep, "ptm")
     np.testing.assert_allclose(masked.render(held)[:, :4], full.render(held)[:, :4], atol=1e-5)
     assert sep.rows(2, 6).reasons.shape == (16, 4, 16) and sep.lights([0, 1]).reasons.shape == (2, 16, 16)
+
+
+@pytest.mark.parametrize("kind", BASELINES)
+def test_one_pixel_gives_the_whole_image_answer(kind):
+    inp, held = scene_input()
+    opts = {"eps": 0.5, "lam": 1e-3} if kind == "rbf" else {}  # the RBF width is image-wide: fix it
+    whole = fit(inp, kind, **opts).render(held)
+    one = fit(FitInput(inp.light_dirs, inp.direct[:, 7:8, 3:4], inp.global_[:, 7:8, 3:4]), kind, **opts)
+    np.testing.assert_allclose(one.render(held)[:, 0, 0], whole[:, 7, 3], atol=1e-5)
