@@ -85,6 +85,32 @@ def read_frames(paths: Sequence[Path], subtract: np.ndarray | None = None
     return frames, errors
 
 
+def write_float_image(path: str | os.PathLike[str], img: np.ndarray) -> None:
+    """A float32 calibration image (dark frame, flat field) as EXR/TIFF, atomically."""
+    from cbm.io.images import write_image
+
+    write_image(path, np.asarray(img, np.float32))
+
+
+def read_stack(frames: FrameList) -> np.ndarray:
+    """(N, H, W, C) float32 linear frames; an unreadable or differently sized frame is an InputError."""
+    imgs = [read_frame(p) for p in frames.paths]
+    shapes = {i.shape for i in imgs}
+    if len(shapes) != 1:
+        raise InputError(f"{frames.source}: frames differ in size: {sorted(shapes)}")
+    return np.stack(imgs).astype(np.float32)
+
+
+def list_frames(path: str | os.PathLike[str]) -> FrameList:
+    """A folder of images or an `.lp` listing them."""
+    p = Path(path)
+    if p.is_dir():
+        return list_folder(p)
+    if p.suffix.lower() == ".lp":
+        return list_lp(p)
+    raise InputError(f"{p}: expected a folder of images or an .lp file")
+
+
 def _r(x: float | None, nd: int = 6) -> float | None:
     return None if x is None or not math.isfinite(x) else round(float(x), nd)
 

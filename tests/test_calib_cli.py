@@ -154,3 +154,38 @@ def test_two_spheres_and_a_near_light_give_positions(tmp_path: Path):
     rep = json.loads(out.with_suffix(".json").read_text())
     got = np.array([x["position"] for x in rep["near_lights"]["lights"]])
     assert np.all(np.linalg.norm(got - pos, axis=1) / np.linalg.norm(pos, axis=1) < 0.05)
+
+
+def test_flat_and_linearity_commands(session: Path, tmp_path: Path):
+    from cbm.io.images import read_image
+    from rig.patterns import OFF, WHITE
+    from rig.sim.capture import radiance
+    from rig.sim.scene import light_dir
+    from rig.sim.sphere import white_card
+
+    l = light_dir(0, 60)
+    props = Props(vignetting=0.3, psf_px=0.0)
+    wdir, ddir = tmp_path / "white", tmp_path / "dark"
+    for i in range(3):
+        w = sphere_frames(white_card(SIZE), [l], props, seed=i)[0]
+        d = sphere_frames(white_card(SIZE), [l], props, seed=i, pattern=OFF)[0]
+        write_image(wdir / f"w{i}.png", np.round(w * 65535).astype(np.uint16))
+        write_image(ddir / f"d{i}.png", np.round(d * 65535).astype(np.uint16))
+    out = tmp_path / "cal"
+    assert main(["calib", "flat", str(wdir), "--dark", str(ddir), "--out", str(out), "--session", str(session)]) == 0
+    flat = read_image(out / "flat.exr")
+    assert abs(float(flat[0, 0].mean()) - (1 - 0.3 * 0.97)) < 0.03 and abs(float(flat[32, 32].mean()) - 1) < 0.02
+    rad = read_session(session).manifest["calibration"]["radiometry"]
+    assert Path(rad["flat"]).is_file() and Path(rad["dark"]).is_file()
+    # an exposure series: linear camera passes, a gamma camera is flagged and gets a response curve
+    sig, _ = radiance(make_scene("matte", SIZE, seed=7), l, WHITE, SimOptics())
+    t = [0.25, 0.5, 1.0, 1.5]
+    for name, enc in (("lin", 1.0), ("gam", 1 / 2.2)):
+        d = tmp_path / name
+        for i, k in enumerate(t):
+            write_image(d / f"e{i}.png", np.round(np.clip(sig * k, 0, 1) ** enc * 65535).astype(np.uint16))
+        assert main(["calib", "linearity", str(d), "--exposures", ",".join(map(str, t)),
+                     "--out", str(tmp_path / f"{name}.json")]) == 0
+    lin, gam = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("lin", "gam"))
+    assert lin["linear"] and "response" not in lin
+    assert not gam["linear"] and abs(gam["exponent"] - 1 / 2.2) < 0.03 and len(gam["response"]["values"]) > 8

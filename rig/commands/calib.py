@@ -6,6 +6,8 @@ session manifest under "calibration" (which `SessionData.light_dirs`, hence `cbm
     rig calib apply SESSION --arm arm.json       record the arm model's directions in a session
     rig calib positions IN.yaml --arm arm.json --out OUT.yaml   light directions -> arm commands
     rig calib radiometry SESSION                 black level b, ambient, clipped pixels per frame
+    rig calib flat WHITE --dark DARK --out DIR   flat field (+ dark frame) from white-target frames
+    rig calib linearity SERIES --exposures 1,2,4 --out response.json   linearity check, response curve
 """
 
 from __future__ import annotations
@@ -75,6 +77,23 @@ def register(subparsers: Any) -> None:
     q.add_argument("--no-manifest", action="store_true")
     q.add_argument("--force", action="store_true")
     q.set_defaults(handler=_radiometry)
+
+    q = sub.add_parser("flat", help="flat field from frames of a uniform white target (and a dark frame)")
+    q.add_argument("white", type=Path, help="folder (or .lp) of white-target frames")
+    q.add_argument("--dark", type=Path, help="folder (or .lp) of dark frames (lens capped / projector off)")
+    q.add_argument("--out", type=Path, required=True, help="folder for flat.exr (and dark.exr)")
+    q.add_argument("--session", type=Path, help="record the files in this session's manifest")
+    q.add_argument("--force", action="store_true")
+    q.set_defaults(handler=_flat)
+
+    q = sub.add_parser("linearity", help="check the camera response over an exposure series; fit a curve")
+    q.add_argument("series", type=Path, help="folder (or .lp) of frames of one static view, in exposure order")
+    q.add_argument("--exposures", required=True, help="relative exposures, comma-separated, one per frame")
+    q.add_argument("--dark", type=Path, help="folder (or .lp) of dark frames")
+    q.add_argument("--out", type=Path, required=True, help="response JSON (linearity report + curve)")
+    q.add_argument("--session", type=Path, help="record the result in this session's manifest")
+    q.add_argument("--force", action="store_true")
+    q.set_defaults(handler=_linearity)
 
 
 # ---- handlers --------------------------------------------------------------------------------------------
@@ -186,11 +205,60 @@ def _radiometry(args: argparse.Namespace) -> int:
     if amb is not None:
         rad["ambient"] = {k: round(v, 6) for k, v in ambient_stats(amb, s.frame(s.position_names[0], "white")).items()}
     if not args.no_manifest:
-        _record(s, {"radiometry": rad}, args.force)
+        _record_radiometry(args.session, rad, args.force)
     print(f"rig calib radiometry: black level b = {rad['black_level']:.4f}"
           + (f", ambient mean {rad['ambient']['mean']:.4f}" if "ambient" in rad else "")
           + f", max clipped {max(sat.values()):.2%} of a white frame")
     return 0
+
+
+def _flat(args: argparse.Namespace) -> int:
+    from calib.io import list_frames, read_stack, write_float_image
+    from calib.radiometry import dark_frame, flat_field
+
+    dark = dark_frame(read_stack(list_frames(args.dark))) if args.dark else None
+    flat = flat_field(read_stack(list_frames(args.white)), dark)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_float_image(args.out / "flat.exr", flat)
+    files = {"flat": str((args.out / "flat.exr").resolve())}
+    if dark is not None:
+        write_float_image(args.out / "dark.exr", dark)
+        files["dark"] = str((args.out / "dark.exr").resolve())
+    if args.session:
+        _record_radiometry(args.session, files, args.force)
+    print(f"rig calib flat: gain {float(flat.min()):.3f}..{float(flat.max()):.3f} -> {args.out}/flat.exr")
+    return 0
+
+
+def _linearity(args: argparse.Namespace) -> int:
+    from calib.io import list_frames, read_stack, write_json
+    from calib.radiometry import dark_frame, fit_response, linearity
+
+    series = read_stack(list_frames(args.series))
+    t = _parse_floats(args.exposures, len(series), "--exposures")
+    dark = dark_frame(read_stack(list_frames(args.dark))) if args.dark else None
+    rep = linearity(series, np.array(t), dark=dark)
+    doc: dict[str, Any] = {"schema": "cbm-rig.calib-response/1", "exposures": t, "linear": rep.linear,
+                           "exponent": round(rep.exponent, 5), "max_rel_dev": round(rep.max_rel_dev, 5),
+                           "pixels": rep.pixels, "message": rep.message()}
+    if not rep.linear:
+        log.warning("%s", rep.message())
+        doc["response"] = fit_response(series, np.array(t), dark=dark).to_dict()
+    write_json(args.out, doc)
+    if args.session:
+        _record_radiometry(args.session, {"linearity": {k: v for k, v in doc.items() if k != "schema"},
+                                          "response_file": str(args.out.resolve())}, args.force)
+    print(f"rig calib linearity: {rep.message()} -> {args.out}")
+    return 0
+
+
+def _record_radiometry(session_root: Path, values: dict[str, Any], force: bool) -> None:
+    from rig.session import read_session
+
+    s = read_session(session_root)
+    rad = dict(s.manifest.get("calibration", {}).get("radiometry") or {})
+    rad.update(values)
+    _record(s, {"radiometry": rad}, force)
 
 
 # ---- shared ----------------------------------------------------------------------------------------------
