@@ -137,7 +137,9 @@ def cost(kinds: list[str], size: int, n: int, seed: int) -> list[dict[str, Any]]
         t_comp = read_seconds(inp.direct, Path(td), "d") + read_seconds(inp.global_, Path(td), "g")
     for kind in kinds:
         spec = models.get(kind)
-        fit_s = min(_timed_fit(inp, kind) for _ in range(2))
+        fit_s = _timed_fit(inp, kind)
+        if fit_s < 5.0:  # fast fits are noisy: best of two
+            fit_s = min(fit_s, _timed_fit(inp, kind))
         read_s = t_full if spec.input == "image" else t_comp
         rows.append({"kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
                      "reads": "N full images" if spec.input == "image" else "2N components",
