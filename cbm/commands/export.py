@@ -1,4 +1,5 @@
-"""`cbm export MODEL --format ptm|rti|relight --out X`: write a model in the RTI world's formats."""
+"""`cbm export MODEL --format ptm|rti|relight|viewer --out X`: a model in the RTI world's formats, or as a
+self-contained WebGL2 viewer page (`--with OTHER` shows a second model beside it, e.g. PTM next to CBM)."""
 
 from __future__ import annotations
 
@@ -6,10 +7,11 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("export", help="write a model as .ptm, HSH .rti or a Relight/OpenLIME folder")
+    p = sub.add_parser("export", help="write a model as .ptm, HSH .rti, a Relight/OpenLIME folder or a viewer")
     p.add_argument("model", help="model folder (cbm fit), .ptm or .rti")
-    p.add_argument("--format", required=True, choices=("ptm", "rti", "relight"))
-    p.add_argument("--out", required=True, help="output file (.ptm, .rti) or folder (relight)")
+    p.add_argument("--format", required=True, choices=("ptm", "rti", "relight", "viewer"))
+    p.add_argument("--out", required=True, help="output file (.ptm, .rti) or folder (relight, viewer)")
+    p.add_argument("--with", dest="other", help="viewer: a second model shown beside MODEL")
     p.add_argument("--encoding", choices=("srgb", "linear"), default="srgb",
                    help="values stored: srgb (default; what RTIViewer/Relight display as is) or linear "
                         "(exact transcoding of a PTM/HSH model)")
@@ -31,6 +33,14 @@ def run(args: argparse.Namespace) -> int:
     from cbm.transcode import refit_lights
 
     model = load_any(args.model, encoding=args.input_encoding)
+    if args.format == "viewer":
+        from cbm.io.viewer import write_viewer
+
+        models = [(Path(args.model).name, model)]
+        if args.other:
+            models.insert(0, (Path(args.other).name, load_any(args.other, encoding=args.input_encoding)))
+        print(write_viewer(args.out, models, title=f"cbm viewer: {Path(args.model).name}"))
+        return 0
     lights = refit_lights(model.light_dirs)
     fitted, encoding = model.fitted, args.encoding
     if isinstance(fitted, DecodedModel) and encoding == "srgb":
