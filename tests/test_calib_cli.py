@@ -189,3 +189,15 @@ def test_flat_and_linearity_commands(session: Path, tmp_path: Path):
     lin, gam = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("lin", "gam"))
     assert lin["linear"] and "response" not in lin
     assert not gam["linear"] and abs(gam["exponent"] - 1 / 2.2) < 0.03 and len(gam["response"]["values"]) > 8
+
+
+def test_cbm_fit_uses_the_calibrated_directions_without_flags(session: Path, tmp_path: Path):
+    from cbm.cli import main as cbm_main
+    from cbm.io.modelfile import load_model
+
+    assert main(["calib", "lights", str(session), "--out", str(tmp_path / "l.lp")]) == 0
+    assert cbm_main(["fit", str(session), "--model", "ptm", "--out", str(tmp_path / "m")]) == 0
+    model = load_model(tmp_path / "m")
+    cal = np.asarray(read_session(session).manifest["calibration"]["light_dirs"])
+    assert np.allclose(model.light_dirs, cal, atol=1e-6)
+    assert angle_deg(model.light_dirs, _true_dirs()).max() < 0.5
