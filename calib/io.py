@@ -67,6 +67,31 @@ def read_frame(path: str | os.PathLike[str]) -> np.ndarray:
     return img
 
 
+class LazyFrames(Sequence[np.ndarray | None]):
+    """Frames read when indexed (None where unreadable; the error kept in `errors`), so that a calibration
+    of many large frames holds one at a time. `subtract` (e.g. the ambient frame) is removed from each."""
+
+    def __init__(self, paths: Sequence[Path], subtract: np.ndarray | None = None) -> None:
+        self.paths = list(paths)
+        self.subtract = subtract
+        self.errors = [""] * len(self.paths)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):  # type: ignore[no-untyped-def, override]
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        try:
+            f = read_frame(self.paths[i])
+        except (InputError, OSError) as exc:
+            self.errors[i] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            return None
+        if self.subtract is not None and self.subtract.shape == f.shape:
+            f = np.clip(f - self.subtract, 0.0, None).astype(np.float32)
+        return f
+
+
 def read_frames(paths: Sequence[Path], subtract: np.ndarray | None = None
                 ) -> tuple[list[np.ndarray | None], list[str]]:
     """Frames (None where unreadable) and the per-frame read errors ("" when read)."""

@@ -535,13 +535,20 @@ class LightCalibration:
 def summary_image(frames: Sequence[np.ndarray | None]) -> np.ndarray:
     """(H, W) per-pixel maximum of the frames' grey: the background at its brightest (no shadows), the
     sphere's rim at the dark room it reflects (the highlights stay inside 0.71 of the radius)."""
-    gs = [luminance(f) for f in frames if f is not None]
-    if not gs:
+    out: np.ndarray | None = None
+    for f in frames:  # a running maximum: frames may be read lazily, one at a time
+        if f is None:
+            continue
+        g = luminance(f)
+        if out is None:
+            out = g.copy()
+        elif g.shape != out.shape:
+            raise InputError(f"frames differ in size: {out.shape} and {g.shape}")
+        else:
+            np.maximum(out, g, out=out)
+    if out is None:
         raise SphereNotFound("no sphere found: no readable frames")
-    shapes = {g.shape for g in gs}
-    if len(shapes) > 1:
-        raise InputError(f"frames differ in size: {sorted(shapes)}")
-    return np.max(np.stack(gs), axis=0).astype(np.float32)
+    return out
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -584,8 +591,8 @@ def calibrate_lights(frames: Sequence[np.ndarray | None], *, outlines: Sequence[
         else:
             found = tuple(outlines)
     except SphereNotFound as exc:
-        rej = tuple(FrameLight(i, nm[i], False, NO_SPHERE if frames[i] is not None else UNREADABLE, str(exc),
-                               np.zeros(3), (), np.zeros((0, 3)), 0.0) for i in range(n))
+        rej = tuple(FrameLight(i, nm[i], False, NO_SPHERE if fr is not None else UNREADABLE, str(exc),
+                               np.zeros(3), (), np.zeros((0, 3)), 0.0) for i, fr in enumerate(frames))
         return LightCalibration((), rej, str(exc))
     out = []
     for i, fr in enumerate(frames):

@@ -316,7 +316,7 @@ def _parse_floats(text: str, n: int, what: str) -> list[float]:
 
 
 def _measure_lights(args: argparse.Namespace) -> _Measured:
-    from calib.io import list_folder, list_lp, read_frames
+    from calib.io import LazyFrames, list_folder, list_lp
     from calib.sphere import HighlightParams, Intrinsics, SphereOutline, calibrate_lights
     from rig.session import MANIFEST, read_session
 
@@ -334,7 +334,7 @@ def _measure_lights(args: argparse.Namespace) -> _Measured:
         raise ConfigError(f"{src}: no such session, folder or .lp file")
     else:
         raise ConfigError(f"{src}: expected a session folder, a folder of images or an .lp file")
-    imgs, errors = read_frames(frames.paths, sub)
+    imgs = LazyFrames(frames.paths, sub)
     outlines = None
     if args.sphere:
         outlines = []
@@ -345,7 +345,9 @@ def _measure_lights(args: argparse.Namespace) -> _Measured:
     spheres = args.spheres or (len(outlines) if outlines else 1)
     cal = calibrate_lights(imgs, outlines=outlines, spheres=spheres, intrinsics=k, names=list(frames.names),
                            nominal=frames.nominal, params=HighlightParams(), refine=not args.no_refine)
-    shape = next((i.shape[:2] for i in imgs if i is not None), (0, 0))
+    errors = imgs.errors
+    first = next((i for i in imgs if i is not None), None)
+    shape = first.shape[:2] if first is not None else (0, 0)
     out = getattr(args, "out", None)
     json_path = args.json or (out.with_suffix(".json") if out is not None else None)
     res = _Measured(cal, frames, session, (int(shape[0]), int(shape[1])), json_path, errors)
