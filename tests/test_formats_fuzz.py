@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, reject, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cbm.errors import InputError
@@ -126,23 +126,10 @@ def _check(reader: Callable[[Path], object], suffix: str, blob: bytes, errors: t
         p.write_bytes(blob)
         try:
             reader(p)
-        except _known_yaml_bug() as exc:
-            if KNOWN_BUG_FILTER:
-                reject()  # see test_yaml_tags_are_config_errors; the fuzzer keeps looking for other bugs
-            raise exc
         except errors as exc:
             # the CLI prints the first line; it must say which file is wrong
             first = str(exc).splitlines()[0] if str(exc) else ""
             assert p.name in first, f"first line of the error must name the file: {str(exc)!r}"
-
-
-KNOWN_BUG_FILTER = True
-
-
-def _known_yaml_bug() -> type[BaseException]:
-    import yaml
-
-    return yaml.constructor.ConstructorError
 
 
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True,
@@ -215,18 +202,17 @@ def test_random_bytes_never_crash(name: str, reader: Callable[[Path], object], s
 YAML_READERS = [r for r in READERS if r[2] == ".yaml"]
 
 
-@pytest.mark.xfail(strict=True, reason="rig/yamlconf.py: loader.construct_object in _build raises "
-                   "yaml ConstructorError for an unknown tag (e.g. '!!python/object:x', '!foo') outside the "
-                   "try, so it escapes as a traceback (a file holding just '=' too); found by the fuzzer. Fix there, "
-                   "then drop this xfail and KNOWN_BUG_FILTER.")
 @pytest.mark.parametrize(("name", "reader", "suffix", "seed", "errors"), YAML_READERS,
                          ids=[r[0] for r in YAML_READERS])
 def test_yaml_tags_are_config_errors(name: str, reader: Callable[[Path], object], suffix: str, seed: bytes,
                                      errors: tuple[type[BaseException], ...]) -> None:
-    global KNOWN_BUG_FILTER
-    KNOWN_BUG_FILTER = False
-    try:
-        for blob in (seed.replace(b"settle_s: 0.5", b"settle_s: !foo 0.5"), b"="):
-            _check(reader, suffix, blob, errors)
-    finally:
-        KNOWN_BUG_FILTER = True
+    """Unknown tags (and a file holding just '=') once escaped rig/yamlconf.py as yaml ConstructorError
+    tracebacks; found by the fuzzer above, fixed there."""
+    for blob in (seed.replace(b"settle_s: 0.5", b"settle_s: !foo 0.5"), b"=",
+                 seed.replace(b"settle_s: 0.5", b"settle_s: !!python/object:os.system 0.5")):
+        with tempfile.TemporaryDirectory() as t:
+            p = Path(t) / f"f{suffix}"
+            p.write_bytes(blob)
+            with pytest.raises(errors) as e:
+                reader(p)
+            assert p.name in str(e.value).splitlines()[0]
