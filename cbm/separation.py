@@ -303,56 +303,73 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
 
     Saturated samples get weight 0. With ``noise_model = (var0, gain)`` each sample is weighted by
     1 / (var0 + gain * I), I being the level the ``prior`` (direct, global_) fit predicts, else the sample.
-    Works on row tiles (batched 2x2 normal equations) to bound memory.
+    Works on row tiles (batched 2x2 normal equations, threads over tiles) to bound memory; inside a tile the
+    channel axis goes first, so numpy's inner loops run along image rows instead of over 3 channels.
 
     Returns a dict of (H, W, C) arrays: direct, global_, rel_det (conditioning, 0..1), n (usable
-    samples), var_direct (variance of direct in the weights' units: sigma^2 = 1 when unweighted).
+    samples), var_direct (variance of direct in the weights' units: sigma^2 = 1 when unweighted), and
+    solvable (bool).
     """
     k, h, w, c = st.shape
     bb = np.asarray(b, np.float32)
+    bcf = np.moveaxis(bb, -1, 0) if bb.ndim == 3 else bb  # (Cb, H, W) or scalar
+    m_pat = np.float32(PATTERN_MEAN)
     out = {name: np.empty((h, w, c), np.float32) for name in ("direct", "global_", "rel_det", "n", "var_direct")}
     out["solvable"] = np.empty((h, w, c), bool)
     rows = max(1, TILE_PIXELS // max(w, 1))
 
+    def cf(a: np.ndarray, r0: int, r1: int) -> np.ndarray:  # (..., H, W, C) rows -> contiguous (..., C, h, W)
+        return np.ascontiguousarray(np.moveaxis(a[..., r0:r1, :, :], -1, -3))
+
     def solve(r0: int) -> None:
         r1 = min(h, r0 + rows)
-        ct, mt = _design(lit[:, r0:r1], bb[r0:r1] if bb.ndim == 3 else bb)
-        it = st[:, r0:r1]
-        at = lit[:, r0:r1, :, None]
-        if sat is not None:  # the usable (unsaturated) samples must include a lit and a dark one
-            spread = (np.where(sat[:, r0:r1], -1.0, at).max(0) - np.where(sat[:, r0:r1], 2.0, at).min(0))
+        it = cf(st, r0, r1)  # (K, C, h, W)
+        at = lit[:, None, r0:r1]  # (K, 1, h, W)
+        b_t = bcf[:, r0:r1] if bb.ndim == 3 else bcf
+        ct = b_t + (1.0 - b_t) * at  # (K, 1|Cb, h, W)
+        mt = np.broadcast_to(b_t + (1.0 - b_t) * m_pat, ct.shape[1:])[None]  # (1, 1|Cb, h, W), same for all k
+        sat_t = cf(sat, r0, r1) if sat is not None else None
+        if sat_t is not None:  # the usable (unsaturated) samples must include a lit and a dark one
+            spread = np.where(sat_t, -1.0, at).max(0) - np.where(sat_t, 2.0, at).min(0)
         else:
             spread = at.max(0) - at.min(0)
-        if noise_model is None and sat is None:
-            # equal weights: the sums over k of the design do not depend on the channel
-            wc, wm = ct, mt
-            n = np.float32(k)
+        if noise_model is None and sat_t is None:
+            wt: np.ndarray | None = None
+            n: Any = np.float32(k)
         else:
             if noise_model is not None:
                 var0, gain = noise_model
                 v0 = np.asarray(var0, np.float32)
-                v0 = v0[r0:r1] if v0.ndim == 3 else v0
+                v0 = cf(v0, r0, r1) if v0.ndim == 3 else v0
                 if prior is None:
                     level = it
-                elif sat is None and v0.ndim == 0 and ct.shape[-1] == 1 and mt.shape[-1] == 1:
+                elif sat_t is None and v0.ndim == 0 and ct.shape[1] == 1:
                     # one weight per sample for all channels (from the channel-mean level): the weights set
                     # how lit and dark samples are balanced, which the channels share; 3x less work
-                    level = (ct * prior[0][None, r0:r1].mean(-1, keepdims=True)
-                             + mt * prior[1][None, r0:r1].mean(-1, keepdims=True))
+                    pd = prior[0][r0:r1].mean(-1)[None, None]
+                    pg = prior[1][r0:r1].mean(-1)[None, None]
+                    level = ct * pd + mt * pg
                 else:
-                    level = ct * prior[0][None, r0:r1] + mt * prior[1][None, r0:r1]
+                    level = ct * cf(prior[0], r0, r1)[None] + mt * cf(prior[1], r0, r1)[None]
                 wt = 1.0 / np.maximum(v0 + np.float32(gain) * np.maximum(level, 0.0), np.float32(1e-12))
             else:
                 wt = np.ones(it.shape, np.float32)
-            if sat is not None:
-                ok = ~sat[:, r0:r1]
-                wt = wt * ok
-                n = ok.sum(0, dtype=np.float32)
+            if sat_t is not None:
+                wt = wt * ~sat_t
+                n = (~sat_t).sum(0, dtype=np.float32)
             else:
                 n = np.float32(k)
-            wc, wm = wt * ct, wt * mt
-        scc, scm, smm = _ksum(wc, ct), _ksum(wc, mt), _ksum(wm, mt)
-        sci, smi = _ksum(wc, it), _ksum(wm, it)
+        # sums over k; m_k is the same for every k, so its sums factor out of the weights' sums
+        if wt is None:
+            sw, swc = np.float32(k), ct.sum(0)
+            scc, swi, swci = (ct * ct).sum(0), it.sum(0), (ct * it).sum(0)
+        else:
+            wc = wt * ct
+            sw, swc, scc = wt.sum(0), wc.sum(0), (wc * ct).sum(0)
+            swi, swci = (wt * it).sum(0), (wc * it).sum(0)
+        m0 = mt[0]
+        scm, smm = m0 * swc, m0 * m0 * sw
+        sci, smi = swci, m0 * swi
         det = scc * smm - scm * scm
         norm = scc * smm
         rel = np.where(norm > 0, det / np.where(norm > 0, norm, 1.0), 0.0)
@@ -363,12 +380,10 @@ def _lstsq(st: np.ndarray, lit: np.ndarray, b: np.ndarray | float, sat: np.ndarr
         # Ld >= 0 is physics: where the free fit goes below 0 (or cannot tell), fit the global term alone
         only_g = np.where(smm > 0, smi / np.where(smm > 0, smm, 1.0), 0.0)
         lg = np.where((ld < 0) | ~good, only_g, lg)
-        out["direct"][r0:r1] = np.maximum(ld, 0.0)
-        out["global_"][r0:r1] = lg
-        out["rel_det"][r0:r1] = rel
-        out["solvable"][r0:r1] = good
-        out["n"][r0:r1] = n
-        out["var_direct"][r0:r1] = np.where(good, smm / safe, np.inf)
+        shape = (c, r1 - r0, w)
+        for name, val in (("direct", np.maximum(ld, 0.0)), ("global_", lg), ("rel_det", rel), ("solvable", good),
+                          ("n", n), ("var_direct", np.where(good, smm / safe, np.inf))):
+            out[name][r0:r1] = np.moveaxis(np.broadcast_to(val, shape), 0, -1)
 
     starts = list(range(0, h, rows))
     if len(starts) > 1 and WORKERS > 1:  # numpy releases the GIL in the tile's array work
