@@ -113,24 +113,13 @@ def _lights(args: argparse.Namespace) -> int:
 
 def _arm(args: argparse.Namespace) -> int:
     from calib.io import ARM_SCHEMA, write_json
-    from calib.kinematics import fit_arm
 
     if args.json is None:  # the lights report beside the arm model, not over it
         args.json = args.out.with_name(args.out.stem + "-lights.json")
     res = _measure_lights(args)
-    if res.session is None:
-        raise ConfigError(f"{args.session}: `rig calib arm` needs a session (commanded positions)")
-    if not res.cal.ok.any():
-        raise SessionError(f"{args.session}: no light measured in any frame ({res.cal.frames[0].reason})")
-    cmd = np.array([[p.azimuth, p.elevation] for p in res.session.plan.positions])
-    pts = np.array([_sphere_point(o, res.shape) for o in res.cal.outlines])
-    meas = np.stack([[f.sphere_dirs[k] for f in res.cal.frames] for k in range(len(pts))])
-    valid = np.linalg.norm(meas, axis=-1) > 0.5
-    fd = {"auto": None, "fit": True, "inf": False}[args.distance]
-    fit = fit_arm(cmd, meas, valid=valid, points=pts, fit_tilt=not args.no_tilt, fit_distance=fd)
-    doc = {"schema": ARM_SCHEMA, "session": str(args.session), "sphere_points": pts.round(4).tolist(),
-           "positions": [p.name for p in res.session.plan.positions], **fit.to_dict()}
-    write_json(args.out, doc)
+    fit, pts = _fit_session_arm(res, args)
+    write_json(args.out, {"schema": ARM_SCHEMA, "session": str(args.session), "sphere_points": pts.round(4).tolist(),
+                          "positions": res.session.position_names, **fit.to_dict()})
     res.arm = fit.model
     if not args.no_manifest:
         _record(res.session, {"light_dirs": res.light_dirs(), "light_dirs_source": res.sources(),
@@ -140,6 +129,23 @@ def _arm(args: argparse.Namespace) -> int:
     print(f"rig calib arm: az0 {m.az0_deg:+.3f} el0 {m.el0_deg:+.3f} tilt ({m.tilt_x_deg:+.3f}, {m.tilt_y_deg:+.3f}) "
           f"deg, distance {dist}; residual rms {fit.rms_deg:.3f} max {fit.max_deg:.3f} deg -> {args.out}")
     return 0
+
+
+def _fit_session_arm(res: _Measured, args: argparse.Namespace) -> tuple[Any, np.ndarray]:
+    """The arm model fitted to every sphere's directions (each seen from its own centre)."""
+    from calib.kinematics import fit_arm
+
+    if res.session is None:
+        raise ConfigError(f"{args.session}: `rig calib arm` needs a session (commanded positions)")
+    if not res.cal.ok.any():
+        raise SessionError(f"{args.session}: no light measured in any frame ({res.cal.frames[0].reason})")
+    cmd = np.array([[p.azimuth, p.elevation] for p in res.session.plan.positions])
+    pts = np.array([_sphere_point(o, res.shape) for o in res.cal.outlines])
+    meas = np.stack([[f.sphere_dirs[k] for f in res.cal.frames] for k in range(len(pts))])
+    fd = {"auto": None, "fit": True, "inf": False}[args.distance]
+    fit = fit_arm(cmd, meas, valid=np.linalg.norm(meas, axis=-1) > 0.5, points=pts, fit_tilt=not args.no_tilt,
+                  fit_distance=fd)
+    return fit, pts
 
 
 def _apply(args: argparse.Namespace) -> int:
@@ -182,11 +188,22 @@ def _positions(args: argparse.Namespace) -> int:
 
 
 def _radiometry(args: argparse.Namespace) -> int:
-    from calib.radiometry import ambient_stats, black_level, saturation
-    from cbm.errors import InputError
     from rig.session import read_session
 
-    s = read_session(args.session)
+    rad = _session_radiometry(read_session(args.session))
+    if not args.no_manifest:
+        _record_radiometry(args.session, rad, args.force)
+    print(f"rig calib radiometry: black level b = {rad['black_level']:.4f}"
+          + (f", ambient mean {rad['ambient']['mean']:.4f}" if "ambient" in rad else "")
+          + f", max clipped {max(rad['white_clipped_fraction'].values()):.2%} of a white frame")
+    return 0
+
+
+def _session_radiometry(s: Any) -> dict[str, Any]:
+    """Black level b (median over positions), ambient level, clipped fraction of each white frame."""
+    from calib.radiometry import ambient_stats, black_level, saturation
+    from cbm.errors import InputError
+
     amb = s.ambient()
     bs, sat = [], {}
     for name in s.position_names:
@@ -199,17 +216,12 @@ def _radiometry(args: argparse.Namespace) -> int:
             log.info("black level at %s: %s", name, exc)
         sat[name] = round(saturation(w).fraction, 6)
     if not bs:
-        raise SessionError(f"{args.session}: no position with enough light for the black level")
+        raise SessionError(f"{s.root}: no position with enough light for the black level")
     rad: dict[str, Any] = {"black_level": round(float(np.median(bs)), 6),
                            "black_level_spread": round(float(np.ptp(bs)), 6), "white_clipped_fraction": sat}
     if amb is not None:
         rad["ambient"] = {k: round(v, 6) for k, v in ambient_stats(amb, s.frame(s.position_names[0], "white")).items()}
-    if not args.no_manifest:
-        _record_radiometry(args.session, rad, args.force)
-    print(f"rig calib radiometry: black level b = {rad['black_level']:.4f}"
-          + (f", ambient mean {rad['ambient']['mean']:.4f}" if "ambient" in rad else "")
-          + f", max clipped {max(sat.values()):.2%} of a white frame")
-    return 0
+    return rad
 
 
 def _flat(args: argparse.Namespace) -> int:
