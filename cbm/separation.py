@@ -10,8 +10,9 @@ mean lit fraction (the global light integrates over many projector pixels). Two 
     min down, growing with K) and by blur (a pixel that is never fully lit or dark).
 ``lstsq``
     when ``alpha`` is known (simulator, or projector-camera mapping), solve the 2-unknown linear model over
-    all K frames per pixel (batched 2x2 normal equations, saturated samples dropped). Unbiased, uses every
-    frame, and models blur exactly through ``alpha``.
+    all K frames per pixel (batched 2x2 normal equations, saturated samples dropped), weighted by a
+    Poisson-Gaussian noise model learned from the residuals (`estimate_noise_model`). Unbiased, uses every
+    frame, and models blur exactly through ``alpha``. ``abar`` is the checkerboard's 1/2.
 
 Ambient light (a projector-off frame) is subtracted from every frame; the black level ``b`` is measured as
 the median of ``(black - ambient) / (white - ambient)`` over well-exposed pixels, or given.
@@ -37,17 +38,18 @@ from cbm.errors import InputError
 
 __all__ = [
     "REASONS", "WARNINGS", "Separation", "separate", "separate_many", "estimate_noise_sigma",
+    "estimate_noise_model",
     "REASON_NONFINITE", "REASON_SATURATED", "REASON_NEVER_LIT", "REASON_NEVER_DARK", "REASON_LOW_CONTRAST",
     "REASON_ILL_CONDITIONED",
 ]
 
 # ---- reason bits (Separation.reasons): why a pixel is invalid ----------------------------------------------
-REASON_NONFINITE = 1  # NaN/inf in some input frame at this pixel (treated as 0)
-REASON_SATURATED = 2  # at/above the saturation level in some frame (maxmin), or too many frames (lstsq)
+REASON_NONFINITE = 1  # NaN/inf (or |x| > MAX_ABS) in some input frame at this pixel (treated as 0)
+REASON_SATURATED = 2  # saturated in some frame (maxmin); lstsq: so many frames that the rest cannot separate
 REASON_NEVER_LIT = 4  # lit fraction known: the pixel is never (nearly) fully lit across the shifts
 REASON_NEVER_DARK = 8  # lit fraction known: never (nearly) fully dark across the shifts
 REASON_LOW_CONTRAST = 16  # the lit/dark contrast is within what noise alone produces (e.g. cast shadow)
-REASON_ILL_CONDITIONED = 32  # lstsq: the usable frames do not tell direct from global apart
+REASON_ILL_CONDITIONED = 32  # lstsq: the usable frames' lit fractions do not tell direct from global apart
 REASONS = {
     REASON_NONFINITE: "nonfinite", REASON_SATURATED: "saturated", REASON_NEVER_LIT: "never_lit",
     REASON_NEVER_DARK: "never_dark", REASON_LOW_CONTRAST: "low_contrast",
@@ -93,8 +95,10 @@ class Separation:
     valid : (H, W) bool, True where the pixel was separated reliably
     reasons : (H, W) uint8, OR of the `REASON_*` bits of an invalid pixel (0 where valid)
     warnings : human-readable sentences about the whole capture
-    info : ``black_level``, ``black_level_source``, ``method``, ``K``, ``mask_fraction``,
-        ``noise_sigma``, ``saturation``, ``warning_codes`` and the diagnostics behind each warning
+    info : ``method`` (used), ``method_fallback`` (why auto left lstsq, or None), ``K``, ``black_level``,
+        ``black_level_source``, ``saturation``, ``ambient_subtracted``, ``noise_sigma`` (+ ``_source``),
+        ``noise_model`` (``var0``, ``gain``; lit fractions known), ``mask_fraction``, ``saturated_fraction``,
+        ``reason_counts`` (pixels per reason), ``warning_codes`` and ``diagnostics`` (the detector values)
     """
 
     direct: np.ndarray
