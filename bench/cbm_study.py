@@ -113,16 +113,47 @@ def _grad_energy(img: np.ndarray) -> float:
     return float((gx**2).mean() + (gy**2).mean())
 
 
-def metrics(pred: np.ndarray, truth: np.ndarray, vis: np.ndarray) -> dict[str, float]:
+def metrics(pred: np.ndarray, truth: np.ndarray, vis: np.ndarray, spec: np.ndarray) -> dict[str, float]:
+    """``spec`` (M, H, W): the true highlight luminance. highlight_recall: of the pixels with a true highlight
+    above 0.05, the fraction rendered with at least half of it; false_highlights: of the pixels without one
+    (< 0.01), the fraction rendered more than 0.05 too bright."""
     err = pred - truth
     ae = np.abs(err)
     sh = vis < 0.5
+    lum_err = err.mean(axis=-1)
+    hi, lo = spec > 0.05, spec < 0.01
     return {
         "rmse": float(np.sqrt((err**2).mean())),
         "p99": float(np.percentile(ae, 99)),
         "rmse_shadow": float(np.sqrt((err[sh] ** 2).mean())) if sh.any() else 0.0,
         "sharpness": _grad_energy(pred) / max(_grad_energy(truth), 1e-12),
+        "highlight_recall": float((lum_err[hi] > -0.5 * spec[hi]).mean()) if hi.any() else float("nan"),
+        "false_highlights": float((lum_err[lo] > 0.05).mean()) if lo.any() else float("nan"),
     }
+
+
+def true_specular(scene: Any, l: np.ndarray) -> np.ndarray:
+    """The highlight part of the simulator's direct component (H, W), as in rig.sim.scene.Scene.direct."""
+    return (scene.exposure * scene.visibility(l) * scene.ks * scene.specular_lobe(l)
+            * (scene.cosine(l) > 0)).astype(np.float32)
+
+
+def separated(scene: Any, lights: np.ndarray, seed: int) -> Any:
+    """FitInput from simulated checkerboard captures separated by cbm.separation (realistic noise/bias)."""
+    from cbm.separation import separate
+    from rig.patterns import PatternConfig
+    from rig.sim.capture import simulate_stack
+
+    pats = PatternConfig(square=8, step=None).patterns()
+    ds, gs, vs = [], [], []
+    for i, x in enumerate(lights):
+        st = simulate_stack(scene, x, pats, seed=seed + i)
+        sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
+                       lit_fraction=st.lit_fraction)
+        ds.append(sep.direct)
+        gs.append(sep.global_)
+        vs.append(sep.valid)
+    return make_fit_input(lights, np.stack(ds), np.stack(gs), np.stack(vs))
 
 
 # ---- variants -------------------------------------------------------------------------------------------
@@ -142,8 +173,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0
-              ) -> list[dict[str, Any]]:
+def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0,
+              sep: bool = False) -> list[dict[str, Any]]:
     scene = make_scene(name, size=(size, size), seed=seed)
     Lf, Lt = fit_lights(), test_lights()
     d = np.stack([scene.direct(l) for l in Lf])
@@ -156,14 +187,18 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
         g = (g + rng.normal(0, noise, g.shape)).astype(np.float32)
     truth = np.stack([scene.full(l) for l in Lt])
     vis_t = np.stack([scene.visibility(l) for l in Lt])[..., None] * np.ones((1, 1, 1, 3))
-    inp = make_fit_input(Lf, d, g)
+    spec_t = np.stack([true_specular(scene, l) for l in Lt])
+    inp = make_fit_input(Lf, d, g) if not sep else separated(scene, Lf, seed)
+    d, g = inp.direct, inp.global_
+    assert g is not None
+    cond = "separated" if sep else f"noise={noise:g}"
     rows = []
     for b in ("ptm", "hsh3"):
         t0 = time.perf_counter()
         m = fit_baseline(b, Lf, d + g)
         tf = time.perf_counter() - t0
-        rows.append(dict(scene=name, noise=noise, method=b, ncoef=m.n_coefficients, fit_s=tf,
-                         **metrics(m.render(Lt), truth, vis_t)))
+        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=m.n_coefficients, fit_s=tf,
+                         **metrics(m.render(Lt), truth, vis_t, spec_t)))
     for v in variants:
         opts = dict(VARIANTS[v])
         t0 = time.perf_counter()
@@ -172,8 +207,8 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
         if opts.get("shadow") == "true":
             m = TrueShadowOracle(m, vis_t[..., 0])
         ncoef = m.meta()["n_coefficients"]
-        rows.append(dict(scene=name, noise=noise, method=v, ncoef=ncoef, fit_s=tf,
-                         **metrics(m.render(Lt), truth, vis_t)))
+        rows.append(dict(scene=name, seed=seed, input=cond, method=v, ncoef=ncoef, fit_s=tf,
+                         **metrics(m.render(Lt), truth, vis_t, spec_t)))
     return rows
 
 
@@ -184,12 +219,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", type=float, default=0.0, help="separation noise sigma added to both components")
+    ap.add_argument("--separated", action="store_true",
+                    help="fit on components separated from simulated checkerboard captures")
     ap.add_argument("--out", default=None, help="CSV path (default bench/out/cbm_study[_noiseX].csv)")
     a = ap.parse_args(argv)
     variants = [v for v in a.variants.split(",") if v]
     rows: list[dict[str, Any]] = []
     for s in a.scenes.split(","):
-        rows += run_scene(s, a.size, variants, a.seed, a.noise)
+        rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated)
     best_base = {}
     for r in rows:
         if r["method"] in ("ptm", "hsh3"):
@@ -197,11 +234,12 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         r["rmse_vs_best_baseline"] = r["rmse"] / best_base[r["scene"]]
     hdr = f"{'scene':8s} {'method':26s} {'ncoef':>5s} {'rmse':>8s} {'xbest':>6s} {'p99':>7s} {'rmse_sh':>8s} " \
-          f"{'sharp':>6s} {'fit_s':>6s}"
+          f"{'sharp':>6s} {'hl_rec':>6s} {'hl_fp':>6s} {'fit_s':>6s}"
     print(hdr)
     for r in rows:
         print(f"{r['scene']:8s} {r['method']:26s} {r['ncoef']:5d} {r['rmse']:8.5f} {r['rmse_vs_best_baseline']:6.3f} "
-              f"{r['p99']:7.4f} {r['rmse_shadow']:8.5f} {r['sharpness']:6.3f} {r['fit_s']:6.2f}")
+              f"{r['p99']:7.4f} {r['rmse_shadow']:8.5f} {r['sharpness']:6.3f} {r['highlight_recall']:6.3f} "
+              f"{r['false_highlights']:6.3f} {r['fit_s']:6.2f}")
     # geometric mean over the shadow-rich scenes of the ratio to the better baseline
     print("\ngeometric mean of rmse / min(PTM, HSH3) over shadow-rich scenes present:")
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -210,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         if rs:
             print(f"  {mth:26s} {float(np.exp(np.mean(np.log(rs)))):.3f}")
     out = Path(a.out) if a.out else ROOT / "bench" / "out" / (
+        "cbm_study_separated.csv" if a.separated else
         "cbm_study.csv" if a.noise == 0 else f"cbm_study_noise{a.noise:g}.csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w", newline="") as f:

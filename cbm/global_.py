@@ -131,7 +131,7 @@ def fit_global(
     """Fit global model ``kind`` to ``global_`` (N, H, W, C) at ``light_dirs`` (N, 3).
 
     ``valid`` bool (N, H, W) marks usable samples (unsaturated, unmasked); invalid samples get zero weight
-    (Gaussian) or are replaced by the pixel's valid mean (linear models, which keep the shared pseudo-inverse).
+    (per-pixel weighted least squares; the shared pseudo-inverse is used only when every sample is valid).
     """
     g = np.nan_to_num(np.asarray(global_, dtype=np.float32))
     N, H, W, C = g.shape
@@ -154,14 +154,17 @@ def fit_global(
         for k in range(K):
             y = vals[sl, :, k]
             if v is not None:
-                vs = v[sl]
-                mean = np.where(vs, y, 0).sum(1) / np.maximum(vs.sum(1), 1)
-                y = np.where(vs, y, 0.0 if kind == "gaussian" else mean[:, None])
+                y = np.where(v[sl], y, 0.0)
             if kind == "gaussian":
                 c, r = _fit_gaussian_channel(y, X)
                 reason[sl, k] = r
+            elif v is None:
+                c = (y @ pinv.T).astype(np.float32)  # every pixel sees every light: one pseudo-inverse
             else:
-                c = (y @ pinv.T).astype(np.float32)
+                # masked samples (saturated, unseparable) differ per pixel: batched normal equations; an
+                # imputed value would bend the fit exactly where it must extrapolate
+                c, _ = weighted_lstsq(X, y, v[sl].astype(np.float32), ridge=1e-6)
+            if kind != "gaussian":
                 # no positive sample: zero global (e.g. a surface without interreflection), recorded
                 none = (y <= 0).all(axis=1) if v is None else ((y <= 0) | ~v[sl]).all(axis=1)
                 reason[sl, k] = np.where(none, 2, 0)
