@@ -9,6 +9,7 @@ through `separate_frames`, so a live fit and a later `cbm fit SESSION` see ident
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,17 +23,47 @@ from cbm.separation import Separation, separate
 from rig.errors import SessionError
 from rig.session import SessionData
 
+Correction = Callable[[np.ndarray], np.ndarray]
+
+
+def radiometric_correction(manifest: dict[str, Any]) -> Correction | None:
+    """The session's recorded radiometric calibration (`rig calib linearity/flat`) as one function applied
+    to every float frame before separation: camera response linearized, then dark subtracted and divided by
+    the flat field. None when nothing was recorded."""
+    rad = (manifest.get("calibration") or {}).get("radiometry") or {}
+    resp = (rad.get("linearity") or {}).get("response")
+    if not (resp or rad.get("flat") or rad.get("dark")):
+        return None
+    from calib.radiometry import ResponseCurve, apply_flat
+    from cbm.io.images import read_image
+
+    curve = ResponseCurve.from_dict(resp) if resp else None
+    flat = to_float(read_image(rad["flat"])) if rad.get("flat") else None
+    dark = to_float(read_image(rad["dark"])) if rad.get("dark") else None
+
+    def correct(x: np.ndarray) -> np.ndarray:
+        if curve is not None:
+            x = curve.linearize(x)
+        return apply_flat(x, flat, dark)
+
+    return correct
+
 
 def separate_frames(frames: dict[str, np.ndarray], checker_ids: list[str], ambient: np.ndarray | None,
-                    black_level: float | None = None, method: str = "auto") -> Separation:
+                    black_level: float | None = None, method: str = "auto",
+                    correct: Correction | None = None) -> Separation:
     """Separate one position from its frames by pattern id (integer or float arrays)."""
     missing = [p for p in (*checker_ids, "white", "black") if p not in frames]
     if missing:
         raise SessionError(f"position is missing frames: {', '.join(missing)}")
-    stack = np.stack([to_float(frames[p]) for p in checker_ids])
-    return separate(stack, white=to_float(frames["white"]), black=to_float(frames["black"]),
-                    ambient=None if ambient is None else to_float(ambient), black_level=black_level,
-                    method=method)
+
+    def f(x: np.ndarray) -> np.ndarray:
+        y = to_float(x)
+        return correct(y) if correct is not None else y
+
+    stack = np.stack([f(frames[p]) for p in checker_ids])
+    return separate(stack, white=f(frames["white"]), black=f(frames["black"]),
+                    ambient=None if ambient is None else f(ambient), black_level=black_level, method=method)
 
 
 @dataclass
@@ -62,10 +93,11 @@ def session_components(session: SessionData, black_level: float | None = None,
                            f"rig capture --resume {session.root}")
     amb = session.ambient()
     ids = session.checker_ids()
+    correct = radiometric_correction(session.manifest)
     seps = []
     for name in session.position_names:
         frames = {p: session.raw_frame(name, p) for p in (*ids, "white", "black")}
-        seps.append(separate_frames(frames, ids, amb, black_level, method))
+        seps.append(separate_frames(frames, ids, amb, black_level, method, correct))
     return SeparatedSession(session.light_dirs, session.position_names, seps)
 
 

@@ -199,6 +199,12 @@ class SessionWriter:
         self.done += 1
 
     def set_status(self, status: str, **extra: Any) -> None:
+        # re-read first: a calibration recorded into the manifest meanwhile must not be lost
+        with contextlib.suppress(SessionError):
+            on_disk = read_manifest(self.root)
+            self.manifest = {**self.manifest, **{k: v for k, v in on_disk.items() if k not in self.manifest}}
+            if "calibration" in on_disk:
+                self.manifest["calibration"] = on_disk["calibration"]
         self.manifest["status"] = status
         self.manifest.update(extra)
         atomic_write_text(self.root / MANIFEST, json.dumps(self.manifest, indent=1))

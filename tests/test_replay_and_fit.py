@@ -83,3 +83,32 @@ def test_import_cbm_loads_no_device_or_rig_code() -> None:
             "bad = [m for m in ('serial', 'cv2', 'rig') if m in sys.modules]; print(bad)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]"
+
+
+def test_recorded_flat_field_and_dark_are_applied_before_separation(session: tuple[Path, Path],
+                                                                      tmp_path: Path) -> None:
+    import shutil
+
+    from cbm.io.images import write_image
+    from rig.fitting import session_components
+    from rig.session import read_session
+
+    _, s = session
+    s2 = tmp_path / "S"
+    shutil.copytree(s, s2)
+    plain = session_components(read_session(s2))
+    m = json.loads((s2 / "manifest.json").read_text())
+    flat = np.full((40, 40, 3), 0.5, np.float32)
+    flat[:, :20] = 0.25  # a vignetted left half
+    write_image(tmp_path / "flat.exr", flat)
+    m["calibration"] = {"radiometry": {"flat": str(tmp_path / "flat.exr")}}
+    (s2 / "manifest.json").write_text(json.dumps(m))
+    corrected = session_components(read_session(s2))
+    k = 3
+    ok = plain.separations[k].valid & corrected.separations[k].valid
+    ratio = corrected.separations[k].direct[ok] / np.maximum(plain.separations[k].direct[ok], 1e-6)
+    left = np.zeros((40, 40), bool)
+    left[:, :20] = True
+    big = plain.separations[k].direct[ok].mean(axis=-1) > 0.02
+    assert np.median(ratio[(left[ok]) & big]) == pytest.approx(4.0, rel=0.02)
+    assert np.median(ratio[(~left[ok]) & big]) == pytest.approx(2.0, rel=0.02)

@@ -138,3 +138,20 @@ def test_ctrl_c_leaves_session_resumable(reference: tuple[Path, Path], tmp_path:
     assert r.returncode == 0
     assert files_of(out) == files_of(ref)
     assert os.path.exists(out / "manifest.json")
+
+
+def test_calibration_recorded_during_a_capture_survives_the_final_manifest_write(tmp_path: Path) -> None:
+    from rig.patterns import PatternConfig
+    from rig.plan import Plan
+    from rig.positions import hemisphere, parse_positions, positions_yaml
+    from rig.session import SessionWriter, atomic_write_text, read_manifest
+
+    plan = Plan(tuple(parse_positions(positions_yaml(hemisphere(6)))), PatternConfig())
+    w = SessionWriter.create(tmp_path / "S", plan, {"simulation": None})
+    m = read_manifest(tmp_path / "S")
+    m["calibration"] = {"light_dirs": [[0, 0, 1]] * 6}
+    atomic_write_text(tmp_path / "S" / "manifest.json", json.dumps(m))
+    w.set_status("complete")
+    w.close()
+    after = read_manifest(tmp_path / "S")
+    assert after["status"] == "complete" and after["calibration"] == m["calibration"]
