@@ -52,3 +52,27 @@ def test_missing_positions_file_and_missing_session(tmp_path: Path) -> None:
     assert r.returncode == 2 and "no such session" in r.stderr
     r = run_cli("rig", "replay", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "no such session" in r.stderr
+
+
+def test_arm_calibration_records_calibrated_directions_used_by_the_fit(positions8: Path, tmp_path: Path) -> None:
+    import json
+
+    import numpy as np
+
+    from calib.kinematics import ArmModel
+    from rig.session import read_session
+
+    arm = ArmModel(az0_deg=3.0, el0_deg=-2.0)
+    (tmp_path / "arm.json").write_text(json.dumps({"schema": "cbm-rig.calib-arm/1", "model": arm.to_dict()}))
+    out = tmp_path / "S"
+    r = run_cli("rig", "capture", "--positions", str(positions8), "--out", str(out), "--size", "16",
+                "--no-progress", "--arm-calibration", str(tmp_path / "arm.json"))
+    assert r.returncode == 0, r.stderr
+    s = read_session(out)
+    nominal = np.array([p.light_dir for p in s.plan.positions])
+    cmd = np.array([[p.azimuth, p.elevation] for p in s.plan.positions])
+    assert np.allclose(s.light_dirs, arm.light_dirs(cmd), atol=1e-8)
+    assert np.degrees(np.arccos(np.clip((s.light_dirs * nominal).sum(1), -1, 1))).min() > 1.0
+    r = run_cli("rig", "capture", "--positions", str(positions8), "--out", str(tmp_path / "T"),
+                "--arm-calibration", str(tmp_path / "nope.json"))
+    assert r.returncode == 2 and "nope.json" in r.stderr and not (tmp_path / "T").exists()

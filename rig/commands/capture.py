@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--no-ambient", action="store_true", help="skip the projector-off ambient frame")
     p.add_argument("--frame-format", choices=("tif", "png"), default="tif",
                    help="lossless 16-bit frame files (default tif: uncompressed, fastest)")
+    p.add_argument("--arm-calibration", metavar="ARM_JSON",
+                   help="arm model from `rig calib arm`: record calibrated light directions in the session")
     p.add_argument("--fit", action="store_true", help="separate while capturing and fit a model at the end")
     p.add_argument("--model", default="ptm", help="model kind for --fit (default ptm)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
@@ -107,6 +109,17 @@ def run(args: argparse.Namespace) -> int:
             print(step)
         print(f"# {len(plan.frames())} frames at {len(positions)} positions", file=sys.stderr)
         return 0
+    if args.arm_calibration:
+        import numpy as np
+
+        from calib.io import ARM_SCHEMA, read_json
+        from calib.kinematics import ArmModel
+
+        arm_model = ArmModel.from_dict(read_json(args.arm_calibration, ARM_SCHEMA)["model"])
+        dirs = arm_model.light_dirs(np.array([[p.azimuth, p.elevation] for p in plan.positions]))
+        extra["calibration"] = {"light_dirs": dirs.round(9).tolist(),
+                                "light_dirs_source": ["arm_model"] * len(dirs),
+                                "arm": {"file": str(args.arm_calibration), "model": arm_model.to_dict()}}
     out = Path(args.out or now_name())
     from rig.session import SessionWriter
 
