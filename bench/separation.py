@@ -245,6 +245,19 @@ def best_of(fn: Callable[[], object], n: int = 5) -> float:
     return best
 
 
+def interleaved(jobs: dict[str, Callable[[], object]], n: int = 7) -> dict[str, float]:
+    """Best-of-n seconds of each job, the jobs taking turns so that a busy machine slows all of them alike."""
+    best = dict.fromkeys(jobs, float("inf"))
+    for fn in jobs.values():  # warm-up (imports, caches)
+        fn()
+    for _ in range(n):
+        for name, fn in jobs.items():
+            t = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t)
+    return best
+
+
 def read_all(paths: list[Path]) -> list[np.ndarray]:
     return [to_float(read_image(p)) for p in paths]
 
@@ -262,13 +275,14 @@ def throughput(size: int) -> list[dict[str, Any]]:
                 p = d / f"{k}.{ext}"
                 write_image(p, np.round(np.clip(f, 0, 1) * 65535).astype(np.uint16))
                 paths.append(p)
-            t_read = best_of(partial(read_all, list(paths)))
+            jobs: dict[str, Callable[[], object]] = {"read": partial(read_all, list(paths))}
             for m in METHODS:
-                lit = ss.lit_fraction if m == "lstsq" else None
-                t_sep = best_of(partial(separate, ss.frames, white=ss.white, black=ss.black, ambient=ss.ambient,
-                                        lit_fraction=lit, method=m))
+                jobs[m] = partial(separate, ss.frames, white=ss.white, black=ss.black, ambient=ss.ambient,
+                                  lit_fraction=ss.lit_fraction if m == "lstsq" else None, method=m)
+            best = interleaved(jobs)
+            for m in METHODS:
                 rows.append({"what": f"separate {m}", "format": ext, "size": size, "frames": len(imgs),
-                             "read_s": t_read, "work_s": t_sep, "ratio": t_sep / t_read})
+                             "read_s": best["read"], "work_s": best[m], "ratio": best[m] / best["read"]})
         # the CLI pipeline: an .lp of pattern folders -> EXR components (reads overlap separation)
         from cbm.commands.separate import plan_input, separate_to_folder
 
@@ -346,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
     if "throughput" not in skip:
         tp = throughput(args.tp_size)
         write_csv(OUT / "separation_throughput.csv", tp)
-        print(f"\n== throughput ({args.tp_size}x{args.tp_size}x3, 8 patterns + white/black/off; best of 5)")
+        print(f"\n== throughput ({args.tp_size}x{args.tp_size}x3, 8 patterns + white/black/off; "
+              "best of 7, interleaved)")
         print(f"{'what':48s} {'fmt':4s} {'read s':>8s} {'work s':>8s} {'ratio':>6s}")
         for r in tp:
             print(f"{r['what']:48s} {r['format']:4s} {r['read_s']:8.3f} {r['work_s']:8.3f} {r['ratio']:6.2f}")
