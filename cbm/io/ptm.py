@@ -210,6 +210,9 @@ def _atomic_write_bytes(p: Path, blob: bytes) -> None:
             f.write(blob)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; the file is a normal output
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):
