@@ -38,7 +38,7 @@ from cbm.errors import InputError
 
 __all__ = [
     "REASONS", "WARNINGS", "Separation", "separate", "separate_many", "estimate_noise_sigma",
-    "estimate_noise_model",
+    "estimate_noise_model", "estimate_noise_from_pairs",
     "REASON_NONFINITE", "REASON_SATURATED", "REASON_NEVER_LIT", "REASON_NEVER_DARK", "REASON_LOW_CONTRAST",
     "REASON_ILL_CONDITIONED",
 ]
@@ -218,6 +218,40 @@ def _design(lit: np.ndarray, b: np.ndarray | float) -> tuple[np.ndarray, np.ndar
         bb = bb[None]
     abar = np.full((k, 1, 1, 1), PATTERN_MEAN, np.float32)
     return bb + (1.0 - bb) * lit[..., None], bb + (1.0 - bb) * abar
+
+
+def estimate_noise_from_pairs(stack: np.ndarray, pairs: list[tuple[int, int]], ok_px: np.ndarray
+                              ) -> tuple[float, float] | None:
+    """Camera noise ``var(I) = var0 + gain * I`` without the pattern, from complementary frame pairs.
+
+    Each pair sums to the same full-white image, so the difference of two pair sums is pure noise with
+    variance ``4 var0 + gain * (sum of the 4 levels) ~ 4 var0 + 2 gain * S`` (S the mean pair sum): binned by
+    S and fitted by a non-negative line. Blind to model misfit (unlike residuals), but needs a settled rig.
+    """
+    if len(pairs) < 2:
+        return None
+    step = _subsample(stack.shape, target=1 << 14)
+    sl = (slice(None, None, step), slice(None, None, step))
+    ok = ok_px[sl]
+    sums = np.asarray([stack[i][sl] + stack[j][sl] for i, j in pairs])[:, ok]  # (P, n, C)
+    if sums.shape[1] < 64:
+        return None
+    sbar = sums.mean(axis=0)
+    d2 = [(sums[a] - sums[b]) ** 2 for a in range(len(pairs)) for b in range(a + 1, len(pairs))]
+    var = np.concatenate([x.ravel() for x in d2])
+    lev = np.tile(sbar.ravel(), len(d2))
+    edges = np.quantile(lev, np.linspace(0, 1, 17))
+    idx = np.clip(np.searchsorted(edges, lev, side="right") - 1, 0, 15)
+    cnt = np.bincount(idx, minlength=16)
+    keep = cnt > 8
+    xs = np.bincount(idx, lev, minlength=16)[keep] / cnt[keep]
+    ys = np.bincount(idx, var, minlength=16)[keep] / cnt[keep]
+    if xs.size < 2:
+        return None
+    from scipy.optimize import nnls
+
+    coef, _ = nnls(np.column_stack([np.full(xs.size, 4.0), 2.0 * xs]), ys)
+    return float(coef[0]), float(coef[1])
 
 
 def estimate_noise_model(stack: np.ndarray, lit: np.ndarray, direct: np.ndarray, global_: np.ndarray,
@@ -634,13 +668,18 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
     noise_model: tuple[Any, float] | None = None
 
     mm_direct, mm_global = _maxmin(lmax, lmin, b)
+    if given_var is not None:
+        noise_model = (given_var, 0.0)
+    elif len(pairs) >= 2 and not unsettled:
+        nm = estimate_noise_from_pairs(st, pairs, usable)
+        if nm is not None:
+            noise_model = (nm[0] + quant_var, nm[1])
+            sigma_src = "estimated (complementary pair sums)"
     ls: dict[str, np.ndarray] | None = None
     if lit is not None:
-        # the camera's noise model from the residuals of an unweighted fit on a subsample, then weighted
-        # least squares over the whole image with the max/min estimate as the levels behind the weights
-        if given_var is not None:
-            noise_model = (given_var, 0.0)
-        else:
+        # weighted least squares over the whole image, the max/min estimate giving the levels behind the
+        # weights; without a pair-sum noise model, one from the residuals of an unweighted subsample fit
+        if noise_model is None:
             step = _subsample(st.shape, target=1 << 13)
             sub = (slice(None), slice(None, None, step), slice(None, None, step))
             b_sub = np.asarray(b)[sub[1:]] if np.ndim(b) == 3 else b
@@ -650,14 +689,15 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
                                       ols["solvable"])
             if nm is not None:
                 noise_model = (nm[0] + quant_var, nm[1])
-                sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(_sub(lmean)))))
                 sigma_src = "estimated (least-squares residuals)"
         if noise_model is not None:
             ls = _lstsq(st, lit, b, sat, noise_model, prior=(mm_direct, mm_global))
         else:
             ls = _lstsq(st, lit, b, sat)
-        info["noise_model"] = None if noise_model is None else {
-            "var0": float(np.median(noise_model[0])), "gain": float(noise_model[1])}
+    if noise_model is not None and given_var is None:
+        sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(_sub(lmean)))))
+    info["noise_model"] = None if noise_model is None else {
+        "var0": float(np.median(noise_model[0])), "gain": float(noise_model[1])}
 
     if use == "lstsq":
         assert ls is not None and lit is not None

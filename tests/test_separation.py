@@ -130,11 +130,23 @@ def test_simulator_accuracy_and_lstsq_beats_maxmin(name: str) -> None:
     assert ls.info["mask_fraction"] < 0.02
 
 
-def test_noise_model_is_estimated_from_residuals() -> None:
-    ss = sim("stone", full_well=5000.0)
-    r = run(ss)
+@pytest.mark.parametrize("with_lit", [True, False])
+def test_noise_model_is_estimated(with_lit: bool) -> None:
+    ss = sim("stone", full_well=5000.0, read_noise=8.0)  # var = (8/5000)^2 + I/5000
+    r = run(ss, lit_fraction=ss.lit_fraction if with_lit else None)
     nm = r.info["noise_model"]
-    assert nm["gain"] == pytest.approx(1 / 5000.0, rel=0.25)
+    assert r.info["noise_sigma_source"] == "estimated (complementary pair sums)"
+    assert nm["gain"] == pytest.approx(1 / 5000.0, rel=0.1)
+    assert nm["var0"] == pytest.approx((8 / 5000.0) ** 2, rel=0.5)
+
+
+def test_noise_model_from_residuals_when_frames_have_no_complementary_pairs() -> None:
+    ss = sim("stone", full_well=5000.0)
+    keep = [0, 1, 2, 3, 5]  # one complementary pair left (1, 5): too few for the pair-sum model
+    r = sep.separate(ss.frames[keep], white=ss.white, black=ss.black, ambient=ss.ambient,
+                     lit_fraction=ss.lit_fraction[keep])
+    assert r.info["noise_sigma_source"] == "estimated (least-squares residuals)"
+    assert r.info["noise_model"]["gain"] == pytest.approx(1 / 5000.0, rel=0.25)
 
 
 def test_lstsq_survives_saturated_samples_that_maxmin_must_mask() -> None:
