@@ -36,6 +36,7 @@ from cbm.model import Model
 DEFAULT_SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
 SWEEP_METHODS = ("ptm", "hsh3", "rbf", "cbm", "auto")
 FLOOR = 1.0 / 255.0
+RENDER_PIXELS = 1 << 20
 
 
 class SceneLike(Protocol):
@@ -52,7 +53,10 @@ class SceneSource(Protocol):
     def lights(self, count: int, min_elevation: float, max_elevation: float) -> np.ndarray: ...
 
     def separated(self, scene: SceneLike, light_dirs: np.ndarray, *, black_level: float, defocus_px: float,
-                  seed: int) -> FitInput: ...
+                  seed: int) -> tuple[FitInput, dict[str, Any]]:
+        """Separated components of simulated pattern captures, and what the separation reported
+        (``separation_warnings``: its warning codes, ``separation_invalid``: fraction of invalid samples)."""
+        ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,16 +89,17 @@ def sim_dataset(source: SceneSource, scene: str, size: int, seed: int = 0, *, li
     s = source.scene(scene, size, seed, **(overrides or {}))
     lf = source.lights(30, 15.0, 85.0) if lights is None else np.asarray(lights, np.float64)
     lh = held_out_lights(held, seed)
+    info: dict[str, Any] = {}
     if separation is not None:
-        inp = source.separated(s, lf, black_level=float(separation.get("black_level", 0.02)),
-                               defocus_px=float(separation.get("defocus_px", 0.6)), seed=seed)
+        inp, info = source.separated(s, lf, black_level=float(separation.get("black_level", 0.02)),
+                                     defocus_px=float(separation.get("defocus_px", 0.6)), seed=seed)
     else:
         d = np.stack([s.direct(x) for x in lf]).astype(np.float32)
         g = np.stack([s.global_(x) for x in lf]).astype(np.float32)
         inp = make_fit_input(lf, d, g)
     truth = np.stack([s.direct(x) + s.global_(x) for x in lh]).astype(np.float32)
     shadow = np.stack([s.visibility(x) < 0.5 for x in lh])
-    return Dataset(name or scene, inp, lh, truth, shadow)
+    return Dataset(name or scene, inp, lh, truth, shadow, info=dict(info))
 
 
 def holdout_split(inp: FitInput, name: str, every: int = 5) -> Dataset:
@@ -143,10 +148,15 @@ def run_method(kind: str, ds: Dataset, *, repeats: int = 3,
                 fit_s.append(time.perf_counter() - t0)
                 m = m or mi
             assert m is not None
-            m.render(ds.held_dirs[:1], encoded=False)  # warm caches
+            pred = m.render(ds.held_dirs, encoded=False)
+            h, w, _ = m.shape
+            # throughput on at least RENDER_PIXELS pixels (the held-out lights, repeated): short renders time
+            # only the call overhead
+            reps = int(np.ceil(RENDER_PIXELS / max(1, h * w * len(ds.held_dirs))))
+            many = np.tile(ds.held_dirs, (max(1, reps), 1))
             for _ in range(max(1, repeats)):
                 t0 = time.perf_counter()
-                pred = m.render(ds.held_dirs, encoded=False)
+                m.render(many, encoded=False)
                 render_s.append(time.perf_counter() - t0)
         except Exception as exc:  # noqa: BLE001 - a failing model is a result of the study, not a crash
             row["error"] = f"{type(exc).__name__}: {exc}"
@@ -162,8 +172,7 @@ def run_method(kind: str, ds: Dataset, *, repeats: int = 3,
     row.update(
         rmse=res["rmse"], p99=res["p99"], ssim=res["ssim"], sharpness=res["sharpness"],
         shadow_rmse=res.get("shadow_rmse"),
-        fit_s=float(np.median(fit_s)), render_mpix_s=len(ds.held_dirs) * h * w / max(float(np.median(render_s)),
-                                                                                    1e-9) / 1e6,
+        fit_s=float(np.median(fit_s)), render_mpix_s=len(many) * h * w / max(float(np.median(render_s)), 1e-9) / 1e6,
         n_coefficients=float(meta.get("mean_coefficients", meta.get("n_coefficients", 0))),
         bytes_per_pixel=float(sum(np.asarray(a).nbytes for a in m.fitted.arrays().values())) / (h * w),
         pixels=h * w, lights=ds.fit.n_lights,
@@ -401,7 +410,8 @@ def format_breakdowns(sweep_rows: dict[str, list[dict[str, Any]]], kinds: Sequen
             if b is None:
                 parts.append(f"{k}: holds")
             else:
-                what = b.get("error") or b.get("fallbacks") or ("warnings" if b.get("warnings") else "")
+                what = (b.get("error") or b.get("fallbacks") or b.get("separation_warnings")
+                        or b.get("warning_text") or "")
                 parts.append(f"{k}: {b['condition']}" + (f" [{what[:60]}]" if what else ""))
         nan = sum(1 for r in rows if r.get("nonfinite"))
         err = sum(1 for r in rows if r.get("error"))

@@ -61,3 +61,27 @@ def test_summary_ratios_are_relative_to_ptm_on_the_same_dataset():
     ]
     s = {r["kind"]: r for r in summarize(rows)}
     assert s["x"]["rmse_vs_ptm"] == 0.5 and s["x"]["fit_vs_ptm"] == 10.0 and s["x"]["failed"] == 1
+
+
+def test_bench_on_an_lp_dataset_holds_lights_out(tmp_path, capsys):
+    from test_models_ptm import hemisphere
+
+    from cbm.io.images import write_image
+    from cbm.io.lp import write_lp
+    from rig.sim.scene import make_scene
+
+    s = make_scene("glossy", size=(16, 16), seed=1)
+    l = hemisphere(20, seed=4)
+    names = []
+    for i, x in enumerate(l):
+        img = np.clip(s.direct(x) + s.global_(x), 0, 1)
+        names.append(f"img{i:02d}.png")
+        write_image(tmp_path / names[-1], np.round(img * 65535).astype(np.uint16), fsync=False)
+    write_lp(tmp_path / "set.lp", names, l)
+    out = tmp_path / "o"
+    assert main(["bench", "--lp", str(tmp_path / "set.lp"), "--models", "ptm,hsh3,auto", "--no-stability",
+                 "--repeats", "1", "--out", str(out)]) == 0
+    rows = _csv(out / "bench.csv")
+    assert [r["dataset"] for r in rows] == ["set"] * 3 and {r["held_out"] for r in rows} == {"4"}
+    assert all(np.isfinite(float(r["rmse"])) for r in rows)
+    assert "auto" in capsys.readouterr().out

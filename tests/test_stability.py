@@ -42,6 +42,13 @@ def test_single_ring_is_recorded_in_the_cbm_diagnostics():
     assert m.meta()["diagnostics"].get("global_rank_deficient") is True
 
 
+def test_six_lights_breakdown_of_hsh3_is_its_order2_fallback_on_every_pixel():
+    ds = bm.SWEEPS["lights"].build(SRC, 6, SIZE, 0)
+    rows = _run(ds, ["ptm", "hsh3", "auto"])
+    assert f"fallback_pixels.order2={SIZE * SIZE}" in rows["hsh3"]["fallbacks"]
+    assert "fallback" not in rows["ptm"]["fallbacks"]  # exactly determined: PTM keeps its 6 terms
+
+
 def test_fewer_lights_than_coefficients_fall_back_and_stay_finite():
     ds = bm.SWEEPS["lights"].build(SRC, 4, SIZE, 0)
     assert ds.fit.n_lights == 4  # fewer than PTM's 6 and HSH3's 9 terms per channel
@@ -96,3 +103,19 @@ def test_breakdown_is_the_first_condition_past_twice_the_benign_error():
     failing = [{"kind": "m", "condition": "0", "rmse": 0.01}, {"kind": "m", "condition": "1", "rmse": None}]
     assert bm.breakdown(failing, "m")["condition"] == "1"
     assert bm.breakdown(rows[:2], "m") is None
+
+
+def test_strong_saturation_breakdown_records_fallbacks_where_the_mask_leaves_too_few_samples():
+    ds = bm.SWEEPS["saturation"].build(SRC, 6.0, SIZE, 0)
+    rows = _run(ds, ["ptm", "hsh3", "cbm", "auto"])
+    for k in ("ptm", "hsh3"):
+        assert "fallback_pixels.azimuthal=" in rows[k]["fallbacks"], rows[k]["fallbacks"]
+    assert rows["cbm"]["rmse"] < rows["ptm"]["rmse"] and rows["auto"]["rmse"] < rows["ptm"]["rmse"]
+
+
+def test_projector_blur_breakdown_is_flagged_by_the_separation():
+    sharp = bm.SWEEPS["blur"].build(SRC, 0.6, SIZE, 0)
+    blurred = bm.SWEEPS["blur"].build(SRC, 2.0, SIZE, 0)  # where cbm and auto break down
+    assert "blur" not in sharp.info["separation_warnings"]
+    assert "blur" in blurred.info["separation_warnings"].split(",")
+    _run(blurred, ["cbm", "auto"])

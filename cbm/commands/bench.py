@@ -21,8 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lp", nargs="+", action="extend", default=[], metavar="DATASET.lp",
                    help=".lp captures to include; every 5th light is held out as the truth")
     p.add_argument("--models", default="", help="comma list of methods (default: every registered one)")
-    p.add_argument("--size", type=int, default=64, help="simulated image size for the speed/accuracy runs")
-    p.add_argument("--sweep-size", type=int, default=48, help="image size for the stability sweeps")
+    p.add_argument("--size", type=int, default=96, help="simulated image size for the speed/accuracy runs")
+    p.add_argument("--sweep-size", type=int, default=64, help="image size for the stability sweeps")
     p.add_argument("--repeats", type=int, default=3, help="timing repeats (medians are reported)")
     p.add_argument("--sweeps", default="", help="comma list of stability sweeps (default: all)")
     p.add_argument("--sweep-models", default="", help="comma list of methods in the sweeps")
@@ -57,13 +57,17 @@ class SimSource:
         optics = SimOptics(black_level=black_level, defocus_px=defocus_px)
         pats = PatternConfig(square=8).patterns()
         ds, gs, vs = [], [], []
+        codes: set[str] = set()
         for i, l in enumerate(light_dirs):
             st = simulate_stack(scene, l, pats, seed=seed + i, optics=optics)
             sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient)
             ds.append(sep.direct)
             gs.append(sep.global_)
             vs.append(sep.valid)
-        return make_fit_input(light_dirs, np.stack(ds), np.stack(gs), np.stack(vs))
+            codes.update(str(c) for c in sep.info.get("warning_codes", ()) or ())
+        v = np.stack(vs)
+        info = {"separation_warnings": ",".join(sorted(codes)), "separation_invalid": float(1.0 - v.mean())}
+        return make_fit_input(light_dirs, np.stack(ds), np.stack(gs), v), info
 
 
 def _disk_bytes(model: Any) -> int:

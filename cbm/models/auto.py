@@ -373,14 +373,15 @@ def fit_auto(
                          "horizon-logistic or no shadow model")
     n, h, w, c = inp.direct.shape
     p = h * w
-    lum = np.nan_to_num(luminance(np.asarray(inp.direct, np.float32))).reshape(n, p).astype(np.float64)
-    vw = np.ones((n, p)) if valid is None else valid.reshape(n, p).astype(np.float64)
-    b = base.luminance(light).reshape(n, p).astype(np.float64)
-    m = np.ones((n, p)) if sh is None else sh.mask(light).reshape(n, p).astype(np.float64)
-    s = np.zeros((n, p)) if spec is None else spec.luminance(light).reshape(n, p).astype(np.float64)
+    # float32 (N, P) working arrays, sums in float64: the selection sees the whole image at once
+    lum = np.nan_to_num(luminance(np.asarray(inp.direct, np.float32))).reshape(n, p)
+    vw = np.ones((n, p), np.float32) if valid is None else valid.reshape(n, p).astype(np.float32)
+    b = base.luminance(light).reshape(n, p)
+    m = np.ones((n, p), np.float32) if sh is None else sh.mask(light).reshape(n, p)
+    s = np.zeros((n, p), np.float32) if spec is None else spec.luminance(light).reshape(n, p)
 
     def sse(pred: np.ndarray) -> np.ndarray:
-        return (((lum - pred) ** 2) * vw).sum(axis=0)
+        return (((lum - pred) ** 2) * vw).sum(axis=0, dtype=np.float64)
 
     r_full = np.abs(lum - (b * m + s))[vw > 0]
     scale = float(np.percentile(lum[vw > 0], 99)) if r_full.size else 0.0
@@ -392,7 +393,7 @@ def fit_auto(
         present = np.asarray(spec.present).ravel() & (np.asarray(spec.eta).ravel() > 0)
         gain = sse(b * m) - sse(b * m + s)
         keep_spec = present & (force_specular | (gain > 2 * 4 * sigma2))
-    s_kept = np.where(keep_spec[None], s, 0.0)
+    s_kept = np.where(keep_spec[None], s, np.float32(0.0))
     keep_shadow = np.zeros(p, bool)
     keep_offset = np.zeros(p, bool)
     gain_sh = sse(b + s_kept) - sse(b * m + s_kept)
@@ -408,8 +409,8 @@ def fit_auto(
         el0 = float(np.arcsin(np.clip(light[:, 2].min(), 0.0, 1.0)))
         az = np.deg2rad(np.arange(0.0, 360.0, 10.0))
         probe = np.stack([np.cos(el0) * np.cos(az), np.cos(el0) * np.sin(az), np.full(len(az), np.sin(el0))], 1)
-        hor = replace(sh, offset=np.zeros_like(sh.offset)).horizon(probe).reshape(len(az), p).astype(np.float64)
-        off = np.asarray(sh.offset, np.float64).ravel()
+        hor = replace(sh, offset=np.zeros_like(sh.offset)).horizon(probe).reshape(len(az), p)
+        off = np.asarray(sh.offset, np.float32).ravel()
         soft = max(float(sh.softness), 1e-4)
         diff = np.zeros(p)
         for el in np.linspace(el0, np.pi / 2, 12):
