@@ -19,7 +19,6 @@ from __future__ import annotations
 import base64
 import json
 import os
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -211,7 +210,9 @@ def _describe(name: str, kind: str, pl: _Planes, u: dict[str, Any]) -> dict[str,
 
 def viewer_html(descs: list[dict[str, Any]], title: str = "cbm viewer") -> str:
     """The page with the models embedded (base64 of the texture layers)."""
-    template = resources.files("cbm").joinpath("viewer/index.html").read_text(encoding="utf-8")
+    # beside the package's modules (package data); not importlib.resources: the editable install can import
+    # `cbm` as a namespace package outside the repository, where resources.files("cbm") fails
+    template = (Path(__file__).resolve().parents[1] / "viewer" / "index.html").read_text(encoding="utf-8")
     payload = []
     for d in descs:
         dd = {k: v for k, v in d.items() if k != "layers"}
