@@ -15,6 +15,7 @@ Models registered with ``input="components"`` (CBM) always get the FitInput as i
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
@@ -31,7 +32,7 @@ DEFAULT_TILE_PIXELS = 1 << 16
 
 
 def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int = DEFAULT_TILE_PIXELS,
-        **opts: Any) -> FittedModel:
+        progress: Callable[[int, int], None] | None = None, **opts: Any) -> FittedModel:
     """Fit model ``kind`` to ``inp``.
 
     Parameters
@@ -43,6 +44,8 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         For single-stack baselines on separated input: fit direct+global, or each component apart.
     tile_pixels : int
         Pixels per tile (bands of whole rows); bounds memory.
+    progress : callable (done, total), optional
+        Called after each tile (the CLI draws a progress bar with it).
     **opts
         Passed to the model's fit function.
     """
@@ -52,7 +55,8 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     if spec.input == "image" and inp.global_ is not None:
         if components == "separate":
             d = fit(inp.with_components(inp.direct, None), kind, tile_pixels=tile_pixels, **opts)
-            g = fit(inp.with_components(inp.global_, None), kind, tile_pixels=tile_pixels, **opts)
+            g = fit(inp.with_components(inp.global_, None), kind, tile_pixels=tile_pixels, progress=progress,
+                    **opts)
             return SumModel({"direct": d, "global": g})
     # image models see direct + global, summed tile by tile so that no full-size sum is ever held
     as_image = spec.input == "image" and inp.global_ is not None
@@ -65,15 +69,21 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     h, w, _ = inp.shape
     rows = max(1, int(tile_pixels) // max(w, 1))
     if not spec.tileable or rows >= h:
-        return spec.fit(part(inp), **opts)
+        one = spec.fit(part(inp), **opts)
+        if progress is not None:
+            progress(1, 1)
+        return one
     halo = spec.halo
     tiles: list[FittedModel] = []
     crops: list[tuple[int, int]] = []
-    for r0 in range(0, h, rows):
+    starts = range(0, h, rows)
+    for i, r0 in enumerate(starts):
         r1 = min(h, r0 + rows)
         a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
         tiles.append(spec.fit(part(inp.rows(a0, a1)), **opts))
         crops.append((r0 - a0, r0 - a0 + (r1 - r0)))
+        if progress is not None:
+            progress(i + 1, len(starts))
     return stitch(tiles, crops, (h, w))
 
 

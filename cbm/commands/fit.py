@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--components", choices=("total", "separate"), default="total",
                    help="baselines on separated input: fit direct+global (default) or each apart")
     p.add_argument("--list", action="store_true", help="list the model kinds and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=run)
 
 
@@ -35,7 +37,15 @@ def run(args: argparse.Namespace) -> int:
     from cbm.io.modelfile import save_model
 
     inp = read_input(args.input, args.black_level)
-    model = fit_model(inp, args.model, components=args.components)
+    if args.no_progress or not sys.stderr.isatty():
+        model = fit_model(inp, args.model, components=args.components)
+    else:
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task(f"fitting {args.model}", total=None)
+            model = fit_model(inp, args.model, components=args.components,
+                              progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
     path = save_model(model, args.out)
     fb = model.diagnostics.get("fallback_pixels")
