@@ -149,6 +149,9 @@ def test_degenerate_inputs_never_nan_and_are_recorded(kind, lights):
     assert diag["global_zero"] == 64  # zero global everywhere, recorded
     if lights in ("ring", "few"):
         assert diag["global_rank_deficient"] is True
+        assert diag["shadow_classifier_rank_deficient"] is True
+    else:
+        assert diag["base_rank_deficient"] is False
     if kind not in ("cbm-paper-class", "cbm-paper-interp"):
         assert diag["base_no_lit"] >= 1  # the always-dark pixel: no base, recorded
     np.testing.assert_allclose(out[:, 0, 0], 0.0, atol=1e-6)  # never lit stays dark

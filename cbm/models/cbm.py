@@ -38,13 +38,23 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.direct_base import BASES, DirectBase, eval_base, fit_base, fit_chroma, luminance, masked_median
+from cbm.direct_base import (
+    BASES,
+    DirectBase,
+    base_features,
+    eval_base,
+    fit_base,
+    fit_chroma,
+    luminance,
+    masked_median,
+)
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
 from cbm.models import apply_intensities, check_light_dirs, register
 from cbm.shadows import (
     ClassifierShadow,
     HeightShadow,
     LogisticShadow,
+    biquadratic_features,
     fit_classifier,
     fit_height_shadow,
     fit_logistic,
@@ -286,6 +296,12 @@ def fit_cbm(
             fitw = _robust_fit_weights(diffuse, pred, lit)
             coef = fit_base(base, diffuse.T, light, fitw.T.astype(np.float32))
     diag: dict[str, Any] = {"base_no_lit": int((lit.sum(0) == 0).sum())}
+    # light-set degeneracies (one ring, fewer lights than terms): the fits stay finite (ridge / pinv
+    # minimum-norm solutions), recorded here so a user knows which terms the data could not determine
+    for name, X in (("base", base_features(base, light)), ("shadow_classifier", biquadratic_features(light))):
+        diag[f"{name}_rank_deficient"] = bool(np.linalg.matrix_rank(X.astype(np.float64), tol=1e-6) < X.shape[1])
+    el = np.degrees(np.arcsin(np.clip(light[:, 2], -1, 1)))
+    diag["light_elevation_range_deg"] = [float(el.min()), float(el.max())] if len(el) else [0.0, 0.0]
     rgb = np.moveaxis(direct.reshape(N, P, C), 0, 1)
     chroma = fit_chroma(rgb, lum.T, fitw.T.astype(np.float32))
     dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
