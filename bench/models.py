@@ -1,6 +1,7 @@
 """Benchmark every registered relighting model on the simulator's scenes at held-out lights.
 
     .venv/bin/python bench/models.py [--size 128] [--cost-size 384] [--scenes stone,cloth] [--separated]
+                                     [--models ptm,hsh3] [--memory]
 
 For each scene: fit on a dome-like light set (Fibonacci hemisphere, 15-85 deg elevation), render lights that
 were not in it (random, 20-75 deg), compare with the simulator's truth direct + global. Inputs:
@@ -125,7 +126,7 @@ def read_seconds(stack: np.ndarray, tmp: Path, tag: str, repeat: int = 3) -> flo
     return float(best)
 
 
-def cost(kinds: list[str], size: int, n: int, seed: int) -> list[dict[str, Any]]:
+def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False) -> list[dict[str, Any]]:
     lf = dome(n)
     lh = heldout(2, seed)
     data = scene_data("stone", size, seed, lf, lh)
@@ -141,9 +142,18 @@ def cost(kinds: list[str], size: int, n: int, seed: int) -> list[dict[str, Any]]
         if fit_s < 5.0:  # fast fits are noisy: best of two
             fit_s = min(fit_s, _timed_fit(inp, kind))
         read_s = t_full if spec.input == "image" else t_comp
-        rows.append({"kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
-                     "reads": "N full images" if spec.input == "image" else "2N components",
-                     "ratio": fit_s / read_s})
+        row = {"kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
+               "reads": "N full images" if spec.input == "image" else "2N components", "ratio": fit_s / read_s}
+        if memory:  # a separate, traced run: tracemalloc slows allocation down
+            import tracemalloc
+
+            tracemalloc.start()
+            m = fit_model(inp, kind)
+            row["peak_mb"] = tracemalloc.get_traced_memory()[1] / 1e6
+            tracemalloc.stop()
+            row["model_mb"] = sum(np.asarray(a).nbytes for a in m.fitted.arrays().values()) / 1e6
+            row["input_mb"] = 2 * inp.direct.nbytes / 1e6
+        rows.append(row)
     return rows
 
 
@@ -225,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default="", help="comma list (default: every registered model)")
     ap.add_argument("--separated", action="store_true", help="also fit on separated simulated captures")
     ap.add_argument("--no-cost", action="store_true")
+    ap.add_argument("--memory", action="store_true", help="also trace peak memory of each fit (slower)")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     kinds = [k for k in args.models.split(",") if k] or models.names()
@@ -282,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
                       + " ".join(f"{sc}={v:.2f}" for sc, v in zip(rich, rel, strict=True)))
     global_table(scenes, args.size, args.seed, lf, lh)
     if not args.no_cost:
-        rows = cost(kinds, args.cost_size, args.lights, args.seed)
+        rows = cost(kinds, args.cost_size, args.lights, args.seed, args.memory)
         with open(OUT / "models_cost.csv", "w", newline="") as f:
             dw = csv.DictWriter(f, fieldnames=list(rows[0]))
             dw.writeheader()
@@ -290,8 +301,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nFitting cost at {args.cost_size}x{args.cost_size}, {args.lights} lights (stone), "
               "vs reading the inputs once (16-bit PNG):")
         for r in rows:
+            mem = (f"  peak {r['peak_mb']:6.0f} MB (input {r['input_mb']:.0f}, model {r['model_mb']:.0f})"
+                   if "peak_mb" in r else "")
             print(f"  {r['kind']:18s} fit {r['fit_s']:7.3f}s  read {r['read_s']:6.3f}s ({r['reads']})  "
-                  f"ratio {r['ratio']:5.2f}")
+                  f"ratio {r['ratio']:5.2f}{mem}")
     print(f"\nwrote {OUT / 'models.csv'}, {OUT / 'models_boxplot.png'}"
           + ("" if args.no_cost else f", {OUT / 'models_cost.csv'}"))
     return 0

@@ -73,7 +73,7 @@ def _trend_ok(l: np.ndarray) -> bool:
 
 
 def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None,
-                sample_pixels: int = 4096, **opts: Any) -> dict[str, Any]:
+                sample_pixels: int = 1024, **opts: Any) -> dict[str, Any]:
     """Choose eps and lam by leave-one-out over a pixel subsample (unless both are given)."""
     l = np.asarray(inp.light_dirs, np.float64)
     h0 = nearest_spacing(l)
@@ -93,27 +93,19 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
     eps_grid = [float(eps)] if eps is not None else [k * h0 for k in EPS_FACTORS]
     lam_grid = [float(lam)] if lam is not None else list(LAMBDAS)
     trend = _trend_ok(l)
-    best = (np.inf, eps_grid[0], lam_grid[0])
-    scores: dict[str, float] = {}
-    for e in eps_grid:
-        for lm in lam_grid:
-            a = _system(l, e, lm)
-            if not trend:
-                _constant_trend(a, n)
-            try:
-                ainv = np.linalg.inv(a)
-            except np.linalg.LinAlgError:
-                continue
-            coef = ainv[:n, :n] @ f
-            dg = np.diag(ainv)[:n]
-            if np.any(np.abs(dg) < 1e-300):
-                continue
-            err = float(np.sqrt(np.mean((coef / dg[:, None]) ** 2)))
-            if not np.isfinite(err):
-                continue
-            scores[f"eps={e:.4g},lam={lm:.0e}"] = err
-            if err < best[0]:
-                best = (err, e, lm)
+    grid = [(e, lm) for e in eps_grid for lm in lam_grid]
+    systems = np.stack([_system(l, e, lm) for e, lm in grid])
+    if not trend:
+        _constant_trend(systems, n)
+    ainv = np.linalg.inv(systems)  # (G, N+3, N+3); the kernel + lam I block is positive definite
+    dg = np.einsum("gii->gi", ainv)[:, :n]
+    # every grid point in one matrix product (many small ones are slow on a busy BLAS)
+    coef = (np.ascontiguousarray(ainv[:, :n, :n]).reshape(-1, n) @ f).reshape(len(grid), n, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.sqrt(np.mean((coef / dg[:, :, None]) ** 2, axis=(1, 2)))
+    err = np.where(np.isfinite(err), err, np.inf)
+    g = int(np.argmin(err))
+    best = (float(err[g]), grid[g][0], grid[g][1])
     return {"eps": best[1], "lam": best[2], "loo_rmse": best[0] if np.isfinite(best[0]) else -1.0, **opts}
 
 
@@ -155,7 +147,7 @@ class RbfModel:
 
 
 def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None, loo_rmse: float = -1.0,
-            sample_pixels: int = 4096, max_variance: float | None = DEFAULT_MAX_VARIANCE) -> RbfModel:
+            sample_pixels: int = 1024, max_variance: float | None = DEFAULT_MAX_VARIANCE) -> RbfModel:
     """RBF interpolation of ``inp.total()``; eps/lam chosen by leave-one-out when not given."""
     if eps is None or lam is None:
         chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels)
