@@ -174,7 +174,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0,
-              sep: bool = False) -> list[dict[str, Any]]:
+              sep: bool = False, plain: bool = False) -> list[dict[str, Any]]:
     scene = make_scene(name, size=(size, size), seed=seed)
     Lf, Lt = fit_lights(), test_lights()
     d = np.stack([scene.direct(l) for l in Lf])
@@ -192,6 +192,9 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
     d, g = inp.direct, inp.global_
     assert g is not None
     cond = "separated" if sep else f"noise={noise:g}"
+    if plain:  # ordinary RTI images: no separation, the direct model sees the whole image
+        inp = make_fit_input(Lf, d + g)
+        cond += ",plain"
     rows = []
     for b in ("ptm", "hsh3"):
         t0 = time.perf_counter()
@@ -212,6 +215,24 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
     return rows
 
 
+def global_table(scenes: list[str], size: int, seed: int) -> list[dict[str, Any]]:
+    """Table-1-style: held-out RMSE of each global model alone, on the true global component."""
+    from cbm.global_ import GLOBAL_MODELS, fit_global
+
+    rows = []
+    Lf, Lt = fit_lights(), test_lights()
+    for name in scenes:
+        scene = make_scene(name, size=(size, size), seed=seed)
+        g = np.stack([scene.global_(l) for l in Lf])
+        gt = np.stack([scene.global_(l) for l in Lt])
+        for kind in GLOBAL_MODELS:
+            for color in ("rgb", "lrgb"):
+                m = fit_global(kind, g, Lf, color=color)
+                rows.append(dict(scene=name, model=kind, color=color, ncoef=m.n_coefficients,
+                                 rmse=float(np.sqrt(((m.render(Lt) - gt) ** 2).mean()))))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=128)
@@ -219,6 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", type=float, default=0.0, help="separation noise sigma added to both components")
+    ap.add_argument("--global-table", action="store_true", help="also the Table-1-style global model comparison")
+    ap.add_argument("--plain", action="store_true", help="fit CBM on whole images (plain RTI input)")
     ap.add_argument("--separated", action="store_true",
                     help="fit on components separated from simulated checkerboard captures")
     ap.add_argument("--out", default=None, help="CSV path (default bench/out/cbm_study[_noiseX].csv)")
@@ -226,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     variants = [v for v in a.variants.split(",") if v]
     rows: list[dict[str, Any]] = []
     for s in a.scenes.split(","):
-        rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated)
+        rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated, a.plain)
     best_base = {}
     for r in rows:
         if r["method"] in ("ptm", "hsh3"):
@@ -248,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         if rs:
             print(f"  {mth:26s} {float(np.exp(np.mean(np.log(rs)))):.3f}")
     out = Path(a.out) if a.out else ROOT / "bench" / "out" / (
-        "cbm_study_separated.csv" if a.separated else
+        "cbm_study_plain.csv" if a.plain else "cbm_study_separated.csv" if a.separated else
         "cbm_study.csv" if a.noise == 0 else f"cbm_study_noise{a.noise:g}.csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w", newline="") as f:
@@ -256,6 +279,20 @@ def main(argv: list[str] | None = None) -> int:
         wr.writeheader()
         wr.writerows(rows)
     print(f"\nwrote {out}")
+    if a.global_table:
+        gt = global_table(a.scenes.split(","), a.size, a.seed)
+        print("\nglobal component alone, held-out RMSE x 1000 (Table 1 style; rgb = per channel):")
+        models_ = list(dict.fromkeys((r["model"], r["color"]) for r in gt))
+        print(f"{'scene':8s} " + " ".join(f"{m + '/' + c:>17s}" for m, c in models_))
+        for sc in dict.fromkeys(r["scene"] for r in gt):
+            vals = {(r["model"], r["color"]): r["rmse"] for r in gt if r["scene"] == sc}
+            print(f"{sc:8s} " + " ".join(f"{1000 * vals[k]:17.3f}" for k in models_))
+        gout = out.with_name("cbm_global_table.csv")
+        with gout.open("w", newline="") as f:
+            wr = csv.DictWriter(f, fieldnames=list(gt[0]))
+            wr.writeheader()
+            wr.writerows(gt)
+        print(f"wrote {gout}")
     return 0
 
 

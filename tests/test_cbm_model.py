@@ -98,10 +98,13 @@ def test_paper_count_is_19_for_luminance_only():
 
 
 def test_plain_rti_input_and_multi_light_render(cloth):
-    inp, lt, _, _ = cloth
+    inp, lt, truth, _ = cloth
     rti = make_fit_input(inp.light_dirs, inp.total())
     m = fit(rti, "cbm")
     assert m.meta()["components"] == ["direct"]
+    # global light still reaches cast shadows in whole images: one ambient fraction per pixel
+    assert "shadow.ambient" in m.arrays() and m.meta()["n_coefficients"] == 30 - 18 + 1
+    assert rmse(m.render(lt), truth) < rmse(fit(rti, "ptm").render(lt), truth)
     k = np.array([0.5, 1.0, 2.0, 0.0, 1.0, 1.0], np.float32)
     comb = m.render(lt, k, combine=True)
     np.testing.assert_allclose(comb[0], np.tensordot(k, m.render(lt), axes=1), rtol=1e-4, atol=1e-5)

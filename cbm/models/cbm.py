@@ -102,6 +102,7 @@ class CbmModel:
     stack_lit: np.ndarray | None = None  # (H, W, N) bool
     stack_dirs: np.ndarray | None = None  # (N, 3)
     channels: int = 3
+    ambient: np.ndarray | None = None  # (H, W): fraction of the base left in cast shadow (plain RTI input)
 
     # ---- rendering ------------------------------------------------------------------------------------
     def shadow_mask(self, light_dirs: np.ndarray) -> np.ndarray:
@@ -110,7 +111,10 @@ class CbmModel:
         if isinstance(self.shadow, ClassifierShadow):
             return self.shadow.mask(l, soft=bool(self.params.get("soft_mask", True)))
         if isinstance(self.shadow, LogisticShadow | HeightShadow):
-            return self.shadow.mask(l)
+            v = self.shadow.mask(l)
+            if self.ambient is not None:
+                v = v + (1.0 - v) * self.ambient[None]
+            return v
         assert self.base is not None
         H, W = self.base.coef.shape[:2]
         return np.ones((len(l), H, W), np.float32)
@@ -150,6 +154,8 @@ class CbmModel:
         elif isinstance(self.shadow, HeightShadow):
             a["shadow.height"] = self.shadow.height
             a["shadow.offset"] = self.shadow.offset
+        if self.ambient is not None:
+            a["shadow.ambient"] = self.ambient
         if self.specular is not None:
             a["spec.mu"] = self.specular.mu
             a["spec.eta"] = self.specular.eta
@@ -200,7 +206,7 @@ class CbmModel:
             b["base"] = BASES[self.base.kind]
             b["direct_chroma"] = int(self.base.chroma.shape[-1])
         if self.shadow is not None:
-            b["shadow"] = int(self.shadow.n_coefficients)
+            b["shadow"] = int(self.shadow.n_coefficients) + (0 if self.ambient is None else 1)
         if self.specular is not None:
             b["specular"] = self.specular.n_coefficients
         if self.global_ is not None:
@@ -264,6 +270,7 @@ def fit_cbm(
     soft_mask: bool = True,
     refine_base: int = 1,
     spec_shape: str = "gaussian",
+    ambient: bool | None = None,
     kind: str = "cbm",
 ) -> CbmModel:
     """Fit a CBM variant to ``inp`` (see the module docstring and :data:`VARIANTS`).
@@ -309,39 +316,53 @@ def fit_cbm(
                                   global_model=global_model, global_color=global_color,
                                   shadow_features=shadow_features, prior=prior, spatial=spatial,
                                   use_normals=use_normals, spec_tint=spec_tint, soft_mask=soft_mask,
-                                  spec_shape=spec_shape)
+                                  spec_shape=spec_shape, ambient=ambient)
     pred = eval_base(base, coef, light).T  # (N, P)
     sh: ClassifierShadow | LogisticShadow | HeightShadow | None = None
     stack = stack_lit = stack_dirs = None
+    amb_img: np.ndarray | None = None
     if shadow == "classifier":
         sh = fit_classifier(lit.reshape(N, H, W), light,
                             None if valid is None else valid)
         vis = sh.mask(light, soft=soft_mask).reshape(N, P)
-    elif shadow == "logistic":
+    elif shadow in ("logistic", "height"):
         floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
         target, ok = ratio_visibility(lum, pred, floor)
         wt = np.where(ok, pred, 0.0)
         if valid is not None:
             wt = wt * valid.reshape(N, P)
-        wt = wt / np.maximum(wt.mean(axis=0, keepdims=True), 1e-12)
-        sh, reason = fit_logistic(target.reshape(N, H, W), wt.reshape(N, H, W), light,
-                                  features=shadow_features, prior=prior, spatial=spatial)
-        diag["shadow_always_lit"] = int((reason == 1).sum())
-        diag["shadow_never_lit"] = int((reason == 2).sum())
-        vis = sh.mask(light).reshape(N, P)
-    elif shadow == "height":
-        floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
-        target, ok = ratio_visibility(lum, pred, floor)
-        wt = np.where(ok, pred, 0.0)
-        if valid is not None:
-            wt = wt * valid.reshape(N, P)
-        # the bilinear base has no normal: a flat field (the offsets then carry the shadows)
-        nrm = coef[:, :3].reshape(H, W, 3) if base.startswith("lambert") else np.dstack(
-            [np.zeros((H, W, 2)), np.ones((H, W, 1))])
-        sh = fit_height_shadow(nrm, target.reshape(N, H, W), wt.reshape(N, H, W), light)
-        params["height_scale"] = sh.scale
-        params["shadow_softness"] = sh.softness
-        vis = sh.mask(light).reshape(N, P)
+
+        def fit_shadow(t: np.ndarray) -> tuple[LogisticShadow | HeightShadow, np.ndarray]:
+            if shadow == "logistic":
+                w1 = wt / np.maximum(wt.mean(axis=0, keepdims=True), 1e-12)
+                lg, reason = fit_logistic(t.reshape(N, H, W), w1.reshape(N, H, W), light,
+                                          features=shadow_features, prior=prior, spatial=spatial)
+                diag["shadow_always_lit"] = int((reason == 1).sum())
+                diag["shadow_never_lit"] = int((reason == 2).sum())
+                return lg, lg.mask(light).reshape(N, P)
+            # the bilinear base has no normal: a flat field (the offsets then carry the shadows)
+            nrm = coef[:, :3].reshape(H, W, 3) if base.startswith("lambert") else np.dstack(
+                [np.zeros((H, W, 2)), np.ones((H, W, 1))])
+            hs = fit_height_shadow(nrm, t.reshape(N, H, W), wt.reshape(N, H, W), light)
+            params["height_scale"] = hs.scale
+            params["shadow_softness"] = hs.softness
+            return hs, hs.mask(light).reshape(N, P)
+
+        sh, vis = fit_shadow(target)
+        if ambient is None:
+            ambient = inp.global_ is None
+        params["ambient"] = bool(ambient)
+        if ambient:
+            # plain RTI images: global light (interreflection, subsurface) still reaches a pixel in cast
+            # shadow, roughly following the same cosine: a shadowed sample is ambient x base. One number per
+            # pixel, from its shadowed samples; the shadow model is refitted on targets without it
+            sel = ok & (vis < 0.5) & (True if valid is None else valid.reshape(N, P))
+            num = (np.where(sel, lum * pred, 0.0)).sum(axis=0)
+            den = (np.where(sel, pred * pred, 0.0)).sum(axis=0)
+            amb = np.clip(np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0), 0.0, 0.9)
+            sh, vis = fit_shadow(np.clip((target - amb[None]) / (1.0 - amb[None]), 0.0, 1.0))
+            amb_img = amb.astype(np.float32).reshape(H, W)
+            vis = vis + (1.0 - vis) * amb[None]
     elif shadow == "interp":
         stack = np.moveaxis(direct, 0, 2).copy()
         stack_lit = np.moveaxis(lit.reshape(N, H, W), 0, 2).copy()
@@ -376,7 +397,8 @@ def fit_cbm(
         diag["global_zero"] = int((glob.reason == 2).all(axis=-1).sum())
         diag["global_rank_deficient"] = bool(glob.rank_deficient)
     model = CbmModel(kind=kind, base=dbase, shadow=sh, specular=spec, global_=glob, params=params,
-                     diagnostics=diag, stack=stack, stack_lit=stack_lit, stack_dirs=stack_dirs, channels=C)
+                     diagnostics=diag, stack=stack, stack_lit=stack_lit, stack_dirs=stack_dirs, channels=C,
+                     ambient=amb_img)
     return model
 
 
@@ -439,7 +461,7 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
     return CbmModel(kind=str(meta["kind"]), base=base, shadow=sh, specular=spec, global_=glob, params=p,
                     diagnostics=dict(meta.get("diagnostics", {})), stack=arrays.get("interp.stack"),
                     stack_lit=arrays.get("interp.lit"), stack_dirs=arrays.get("interp.light_dirs"),
-                    channels=int(meta.get("channels", 3)))
+                    channels=int(meta.get("channels", 3)), ambient=arrays.get("shadow.ambient"))
 
 
 def _make_fit(name: str, defaults: dict[str, Any]) -> Any:
