@@ -47,7 +47,8 @@ def rig_snapshot(rig: Rig) -> dict[str, Any]:
 
 
 def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Callable[[float], None],
-                progress: bool, retry: RetryPolicy | None = None) -> tuple[CaptureResult, dict[str, Any] | None]:
+                progress: bool, retry: RetryPolicy | None = None,
+                report: bool = False) -> tuple[CaptureResult, dict[str, Any] | None]:
     """Capture the rest of `writer`'s plan on `rig`; with `fit`, separate as positions complete and fit."""
     plan: Plan = writer.plan
     fitter = None
@@ -70,6 +71,13 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
         summary = fitter.finish([p.name for p in plan.positions], writer.root / MODEL_NAME,
                                 result.last_frame_time)
         atomic_write_text(writer.root / "fit-summary.json", json.dumps(summary, indent=1))
+        if report:
+            from cbm.io.report import write_report
+
+            t0 = time.perf_counter()
+            kinds = tuple(dict.fromkeys((str(fit), "ptm", "hsh3")))
+            summary["report"] = str(write_report(writer.root, writer.root / "report.html", kinds=kinds))
+            summary["report_s"] = round(time.perf_counter() - t0, 2)
     return result, summary
 
 

@@ -32,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="arm model from `rig calib arm`: record calibrated light directions in the session")
     p.add_argument("--fit", action="store_true", help="separate while capturing and fit a model at the end")
     p.add_argument("--model", default="ptm", help="model kind for --fit (default ptm)")
+    p.add_argument("--no-report", action="store_true", help="with --fit: skip the HTML report (report.html)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -136,7 +137,8 @@ def _capture(rig, writer, args, sleep, retry=None) -> int:  # type: ignore[no-un
 
     try:
         result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
-                                      sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry)
+                                      sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
+                                      report=not getattr(args, "no_report", True))
     except KeyboardInterrupt:
         print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
               f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)
@@ -152,6 +154,8 @@ def _capture(rig, writer, args, sleep, retry=None) -> int:  # type: ignore[no-un
               f"{summary['ready_after_last_frame_s']:.2f} s after the last frame; masked "
               f"{100 * summary['masked_fraction']:.2f}% of pixels; warnings: "
               f"{'; '.join(summary['warnings']) or 'none'}")
+        if "report" in summary:
+            print(f"rig: report {summary['report']} ({summary['report_s']:.1f} s)")
     return 0
 
 
