@@ -186,9 +186,12 @@ def _simulated_lit_fractions(session: Any) -> Callable[[np.ndarray], np.ndarray]
         from rig.sim.scene import make_scene
     except ImportError:  # pragma: no cover
         return None
-    fields: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in spec["optics"].items()}
-    optics = SimOptics(**fields)
-    scene = make_scene(spec["scene"], tuple(spec["size"]), int(spec["seed"]))
+    try:
+        fields: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in spec["optics"].items()}
+        optics = SimOptics(**fields)
+        scene = make_scene(spec["scene"], tuple(spec["size"]), int(spec["seed"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise InputError(f"{session.root}: manifest simulation section is unusable ({exc})") from None
     patterns = session.plan.patterns.patterns()
 
     def lit(l: np.ndarray) -> np.ndarray:
