@@ -53,8 +53,12 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
     plan: Plan = writer.plan
     fitter = None
     if fit:
+        from rig.fitting import lit_fraction_source
+
         fitter = LiveFitter({p.name: p.light_dir for p in plan.positions},
-                            [p.id for p in plan.patterns.patterns()], model=fit)
+                            [p.id for p in plan.patterns.patterns()], model=fit,
+                            lit_of=lit_fraction_source(writer.manifest, plan.patterns.patterns()),
+                            fit_light_dirs=_calibrated_dirs(writer.manifest, plan))
         if plan.ambient and writer.done > 0:
             from cbm.io.images import read_image
 
@@ -79,6 +83,15 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
             summary["report"] = str(write_report(writer.root, writer.root / "report.html", kinds=kinds))
             summary["report_s"] = round(time.perf_counter() - t0, 2)
     return result, summary
+
+
+def _calibrated_dirs(manifest: dict[str, Any], plan: Plan) -> dict[str, Any] | None:
+    cal = (manifest.get("calibration") or {}).get("light_dirs")
+    if cal is None:
+        return None
+    import numpy as np
+
+    return {p.name: np.asarray(d, np.float64) for p, d in zip(plan.positions, cal, strict=True)}
 
 
 def no_sleep(_: float) -> None:

@@ -49,9 +49,36 @@ def radiometric_correction(manifest: dict[str, Any]) -> Correction | None:
     return correct
 
 
+LitFractions = Callable[[np.ndarray], np.ndarray]
+
+
+def lit_fraction_source(manifest: dict[str, Any], patterns: list[Any]) -> LitFractions | None:
+    """The rig's projector-camera mapping, when known: light direction -> (K, H, W) lit fraction of each
+    checker at each camera pixel, which lets separation use least squares instead of max/min.
+
+    The simulated rig knows it exactly (what a real rig gets from a calibrated projector-camera homography
+    per arm position); for other sessions None."""
+    spec = manifest.get("simulation")
+    if not spec:
+        return None
+    from rig.capture import rig_from_simulation
+    from rig.sim.capture import lit_fraction, projector_coords
+    from rig.sim.devices import SimCamera
+
+    cam = rig_from_simulation(spec).camera
+    assert isinstance(cam, SimCamera)
+    scene, optics = cam.scene, cam.optics
+
+    def lit(l: np.ndarray) -> np.ndarray:
+        coords = projector_coords(scene, l, optics)
+        return np.asarray([lit_fraction(scene, l, p, optics, coords) for p in patterns], np.float32)
+
+    return lit
+
+
 def separate_frames(frames: dict[str, np.ndarray], checker_ids: list[str], ambient: np.ndarray | None,
                     black_level: float | None = None, method: str = "auto",
-                    correct: Correction | None = None) -> Separation:
+                    correct: Correction | None = None, lit: np.ndarray | None = None) -> Separation:
     """Separate one position from its frames by pattern id (integer or float arrays)."""
     missing = [p for p in (*checker_ids, "white", "black") if p not in frames]
     if missing:
@@ -63,7 +90,8 @@ def separate_frames(frames: dict[str, np.ndarray], checker_ids: list[str], ambie
 
     stack = np.stack([f(frames[p]) for p in checker_ids])
     return separate(stack, white=f(frames["white"]), black=f(frames["black"]),
-                    ambient=None if ambient is None else f(ambient), black_level=black_level, method=method)
+                    ambient=None if ambient is None else f(ambient), black_level=black_level, method=method,
+                    lit_fraction=lit)
 
 
 @dataclass
@@ -94,10 +122,12 @@ def session_components(session: SessionData, black_level: float | None = None,
     amb = session.ambient()
     ids = session.checker_ids()
     correct = radiometric_correction(session.manifest)
+    lit_of = lit_fraction_source(session.manifest, session.plan.patterns.patterns()) if method != "maxmin" else None
     seps = []
-    for name in session.position_names:
-        frames = {p: session.raw_frame(name, p) for p in (*ids, "white", "black")}
-        seps.append(separate_frames(frames, ids, amb, black_level, method, correct))
+    for pos in session.plan.positions:
+        frames = {p: session.raw_frame(pos.name, p) for p in (*ids, "white", "black")}
+        lit = lit_of(pos.light_dir) if lit_of is not None else None
+        seps.append(separate_frames(frames, ids, amb, black_level, method, correct, lit))
     return SeparatedSession(session.light_dirs, session.position_names, seps)
 
 
@@ -105,12 +135,15 @@ class LiveFitter:
     """Separates positions as they complete (on a worker thread) and fits when the capture ends."""
 
     def __init__(self, light_dirs: dict[str, np.ndarray], checker_ids: list[str], *, model: str = "ptm",
-                 black_level: float | None = None, ambient: np.ndarray | None = None) -> None:
+                 black_level: float | None = None, ambient: np.ndarray | None = None,
+                 lit_of: LitFractions | None = None, fit_light_dirs: dict[str, np.ndarray] | None = None) -> None:
         self.light_dirs = light_dirs
         self.checker_ids = checker_ids
         self.model = model
         self.black_level = black_level
         self.ambient = ambient
+        self.lit_of = lit_of
+        self.fit_light_dirs = fit_light_dirs or light_dirs  # calibrated directions, when recorded
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="separate")
         self._futures: dict[str, Future[Separation]] = {}
 
@@ -121,8 +154,11 @@ class LiveFitter:
         if name in self._futures:
             return
         frames = dict(frames)
-        self._futures[name] = self._pool.submit(separate_frames, frames, self.checker_ids, self.ambient,
-                                                self.black_level)
+        self._futures[name] = self._pool.submit(self._separate, name, frames)
+
+    def _separate(self, name: str, frames: dict[str, np.ndarray]) -> Separation:
+        lit = self.lit_of(self.light_dirs[name]) if self.lit_of is not None else None
+        return separate_frames(frames, self.checker_ids, self.ambient, self.black_level, lit=lit)
 
     def finish(self, order: list[str], out: Path, last_frame_time: float) -> dict[str, Any]:
         """Wait for the separations, fit, save the model at `out`; returns a summary with the seconds from
@@ -134,7 +170,7 @@ class LiveFitter:
             seps = [self._futures[n].result() for n in order]
         finally:
             self._pool.shutdown(wait=True)
-        ss = SeparatedSession(np.asarray([self.light_dirs[n] for n in order]), order, seps)
+        ss = SeparatedSession(np.asarray([self.fit_light_dirs[n] for n in order]), order, seps)
         t_sep = time.monotonic()
         model = fit_model(ss.fit_input(), self.model)
         save_model(model, out)

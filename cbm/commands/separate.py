@@ -176,29 +176,10 @@ def _session_lights(root: Path, method: str) -> list[Light]:
 
 
 def _simulated_lit_fractions(session: Any) -> Callable[[np.ndarray], np.ndarray] | None:
-    """For a simulated session, the projector-camera mapping is known exactly: the lit fraction of each
-    checker at each pixel (what a calibrated real rig would get from its projector-camera homography)."""
-    spec = session.manifest.get("simulation")
-    if not spec:
-        return None
-    try:
-        from rig.sim.capture import SimOptics, lit_fraction, projector_coords
-        from rig.sim.scene import make_scene
-    except ImportError:  # pragma: no cover
-        return None
-    try:
-        fields: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in spec["optics"].items()}
-        optics = SimOptics(**fields)
-        scene = make_scene(spec["scene"], tuple(spec["size"]), int(spec["seed"]))
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise InputError(f"{session.root}: manifest simulation section is unusable ({exc})") from None
-    patterns = session.plan.patterns.patterns()
+    """The rig's projector-camera mapping when known (see rig.fitting.lit_fraction_source)."""
+    from rig.fitting import lit_fraction_source
 
-    def lit(l: np.ndarray) -> np.ndarray:
-        coords = projector_coords(scene, l, optics)
-        return np.asarray([lit_fraction(scene, l, p, optics, coords) for p in patterns], np.float32)
-
-    return lit
+    return lit_fraction_source(session.manifest, session.plan.patterns.patterns())
 
 
 # ---- separation and output ---------------------------------------------------------------------------------
