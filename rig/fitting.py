@@ -106,7 +106,9 @@ class SeparatedSession:
         d = np.stack([s.direct for s in self.separations])
         g = np.stack([s.global_ for s in self.separations])
         valid = np.stack([s.valid for s in self.separations])
-        return FitInput(light_dirs=self.light_dirs, direct=d, global_=g, valid=valid, names=tuple(self.names))
+        reasons = np.stack([s.reasons for s in self.separations])
+        return FitInput(light_dirs=self.light_dirs, direct=d, global_=g, valid=valid, reasons=reasons,
+                        names=tuple(self.names))
 
     def summary(self) -> dict[str, Any]:
         warnings = sorted({w for s in self.separations for w in s.warnings})

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -96,29 +95,13 @@ def read_lp_input(lp_path: str | os.PathLike[str], black_level: float | None = N
 
 def read_session_input(root: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
     """A FitInput from a rig session folder, separated per position."""
+    from rig.fitting import session_components
     from rig.session import read_session
 
     session = read_session(Path(root), require_complete=True)
-    try:
-        from rig import fitting
-    except ImportError:  # pragma: no cover - trees without rig.fitting
-        fitting = None  # type: ignore[assignment]
-    if fitting is not None:
-        ss = fitting.session_components(session, black_level=black_level)
-        inp = ss.fit_input()
-        reasons = np.stack([s.reasons for s in ss.separations])
-        return make_fit_input(inp.light_dirs, inp.direct, inp.global_, inp.valid, inp.encoding, inp.names,
-                              reasons)
-    from cbm.separation import separate
-
-    amb = session.ambient()
-    seps: list[Any] = []
-    for name in session.position_names:
-        seps.append(separate(session.stack(name), white=session.frame(name, "white"),
-                             black=session.frame(name, "black"), ambient=amb, black_level=black_level))
-    return make_fit_input(session.light_dirs, np.stack([s.direct for s in seps]),
-                          np.stack([s.global_ for s in seps]), np.stack([s.valid for s in seps]),
-                          "linear", tuple(session.position_names), np.stack([s.reasons for s in seps]))
+    inp = session_components(session, black_level=black_level).fit_input()
+    return make_fit_input(inp.light_dirs, inp.direct, inp.global_, inp.valid, inp.encoding, inp.names,
+                          inp.reasons)
 
 
 def read_separated_input(folder: str | os.PathLike[str]) -> FitInput:
