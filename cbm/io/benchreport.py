@@ -55,10 +55,13 @@ def pareto_png(summary: Sequence[dict[str, Any]], path: str | os.PathLike[str], 
         xs = [float(s[key]) for s in pts]
         ys = [255 * float(s["rmse"]) for s in pts]
         front = pareto_front(xs, ys)
-        for i, s in enumerate(pts):
+        order = sorted(range(len(pts)), key=lambda i: ys[i])
+        for rank, i in enumerate(order):
             on = i in front
             ax.scatter(xs[i], ys[i], s=36 if on else 22, c="C3" if on else "C0", zorder=3)
-            ax.annotate(s["kind"], (xs[i], ys[i]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            # neighbours in error alternate above/below their point, so close labels do not overprint
+            ax.annotate(pts[i]["kind"], (xs[i], ys[i]), fontsize=7, xytext=(4, 3 if rank % 2 else -9),
+                        textcoords="offset points")
         if front:
             fx = [xs[i] for i in front]
             fy = [ys[i] for i in front]
