@@ -83,3 +83,33 @@ def test_fit_the_output_of_cbm_separate(tmp_path):
     # the same capture separated on disk or in memory (the separate command may choose another method)
     assert a.names == b.names and np.allclose(a.light_dirs, b.light_dirs)
     np.testing.assert_allclose(a.render(lights), b.render(lights), atol=0.02)
+
+
+def test_render_and_eval_open_a_ptm_file_directly(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """`cbm render X.ptm` works on files from other tools (and ours): load_any behind render and eval."""
+    import numpy as np
+
+    from cbm.cli import main
+    from cbm.data import FitInput
+    from cbm.fit import fit_model
+    from cbm.io.images import read_image
+    from cbm.io.lp import write_lp
+    from cbm.io.modelfile import save_model
+    from rig.positions import hemisphere
+    from rig.sim.scene import light_dir, make_scene
+
+    sc = make_scene("matte", (16, 24), 1)
+    l = np.array([light_dir(a, e) for a, e in hemisphere(20)])
+    model = fit_model(FitInput(light_dirs=l, direct=np.stack([sc.full(x) for x in l])), "ptm")
+    save_model(model, tmp_path / "m.cbm")
+    assert main(["export", str(tmp_path / "m.cbm"), "--format", "ptm", "--out", str(tmp_path / "m.ptm")]) == 0
+    assert main(["render", str(tmp_path / "m.ptm"), "--light", "0", "0", "1", "--out", str(tmp_path / "r.png")]) == 0
+    img = read_image(tmp_path / "r.png")
+    assert img.shape == (16, 24, 3) and img.max() > 0
+    write_lp(tmp_path / "h.lp", ["r.png"], np.array([[0.0, 0.0, 1.0]]))  # its own render as the truth
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "m.ptm"), "--lp", str(tmp_path / "h.lp"), "--json"]) == 0
+    import json
+
+    res = json.loads(capsys.readouterr().out)
+    assert res["lights"] == 1 and res["rmse"] < 1.5 / 255  # its own render, through 8-bit files

@@ -21,10 +21,10 @@ def run(args: argparse.Namespace) -> int:
     from cbm.errors import InputError
     from cbm.evaluate import compare
     from cbm.io.inputs import read_lp_input
-    from cbm.io.modelfile import load_model
+    from cbm.io.loaders import load_any
     from cbm.model import linear_to_srgb
 
-    model = load_model(args.model)
+    model = load_any(args.model)
     held = read_lp_input(args.lp)
     if held.global_ is not None:
         truth = held.total()

@@ -25,10 +25,10 @@ def run(args: argparse.Namespace) -> int:
 
     from cbm.errors import InputError
     from cbm.io.images import write_image
-    from cbm.io.modelfile import load_model
+    from cbm.io.loaders import load_any
     from cbm.render import render_for_file
 
-    model = load_model(args.model)
+    model = load_any(args.model)
     if args.light:
         lights = np.asarray(args.light, np.float64)
         k = None
