@@ -30,6 +30,7 @@ __all__ = [
     "masked_median",
     "fit_chroma",
     "weighted_lstsq",
+    "joint_lstsq",
     "fit_base",
     "eval_base",
     "DirectBase",
@@ -98,6 +99,22 @@ def weighted_lstsq(
     A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
     coef = np.linalg.solve(A, b[..., None])[..., 0]
     return coef.astype(np.float32), (w > 0).sum(axis=1)
+
+
+def joint_lstsq(X: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: np.ndarray) -> np.ndarray:
+    """Per-pixel weighted least squares with a *per-pixel* design: ``X`` (N, P, F), ``y`` and ``w`` (N, P)
+    -> (P, F). ``ridge`` (F,) is relative to the trace of each pixel's normal matrix / F, so a term the data
+    cannot tell apart from another is resolved toward the one with the smaller ridge (batched normal
+    equations, einsum + solve)."""
+    X = np.nan_to_num(X.astype(np.float64))
+    w = np.clip(np.nan_to_num(w.astype(np.float64)), 0.0, None)
+    y = np.nan_to_num(y.astype(np.float64))
+    F = X.shape[2]
+    A = np.einsum("np,npf,npg->pfg", w, X, X)
+    b = np.einsum("np,npf,np->pf", w, X, y)
+    tr = np.trace(A, axis1=1, axis2=2) / F
+    A += (tr[:, None, None] + 1e-12) * np.diag(np.asarray(ridge, dtype=np.float64))[None] + 1e-12 * np.eye(F)
+    return np.linalg.solve(A, b[..., None])[..., 0].astype(np.float32)
 
 
 def fit_chroma(rgb: np.ndarray, lum: np.ndarray, w: np.ndarray) -> np.ndarray:

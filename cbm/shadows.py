@@ -499,15 +499,29 @@ def fit_height_shadow(
     for s in scales:
         hor = np.arctan(s * th_s)
         for sd in softness_deg:
-            v = _sigmoid((el[:, None] - hor) / np.radians(sd))
+            v = _sigmoid((el[:, None] - hor) / np.radians(sd)).astype(np.float32)
             e = float((w_s * (v - y_s) ** 2).sum())
             if e < best[0]:
                 best = (e, float(s), float(np.radians(sd)))
     _, s, soft = best
-    hor = np.arctan(s * th)
+    # per-pixel offset, coarse to fine over the grid (the error is close to unimodal in the offset)
+    rel = (el.astype(np.float32)[:, None] - np.arctan(np.float32(s) * th)).astype(np.float32)
+    inv_soft = np.float32(1.0 / soft)
     offs = np.radians(np.asarray(offsets_deg, dtype=np.float32))
-    errs = np.stack([(w * (_sigmoid((el[:, None] - hor - o) / soft) - y) ** 2).sum(0) for o in offs])
-    errs = errs + 1e-6 * (errs.mean() + 1e-12) * np.abs(offs)[:, None]
-    off = offs[np.argmin(errs, axis=0)].reshape(H, W)
+    step = max(1, len(offs) // 6)
+    centre = len(offs) // 2
+
+    def err(o: np.ndarray) -> np.ndarray:  # o (P,) -> (P,), with a tie-break toward 0
+        e = (w * (_sigmoid((rel - o[None]) * inv_soft) - y) ** 2).sum(0)
+        return e + 1e-6 * (float(e.mean()) + 1e-12) * np.abs(o)
+
+    P = rel.shape[1]
+    coarse = np.unique(np.r_[np.arange(centre % step, len(offs), step), centre])
+    ec = np.stack([err(np.full(P, offs[i], np.float32)) for i in coarse])
+    best_i = coarse[np.argmin(ec, axis=0)]
+    fine = np.arange(-(step - 1), step)
+    cand = np.clip(best_i[None] + fine[:, None], 0, len(offs) - 1)
+    ef = np.stack([err(offs[c]) for c in cand])
+    off = offs[np.take_along_axis(cand, np.argmin(ef, axis=0)[None], 0)[0]].reshape(H, W)
     return HeightShadow(height=height, offset=off.astype(np.float32), scale=s, softness=soft,
                         _cache=model._cache)

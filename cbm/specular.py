@@ -136,13 +136,17 @@ def fit_specular(
     # (log-domain errors mapped back to linear); the peak is -(c1, c2) / (2 c3) where c3 < 0, else the
     # centroid. Exact on eq. 7 data and unbiased by where the lights happen to sit.
     Xq = np.stack([np.ones(N, np.float32), luv[:, 0], luv[:, 1], (luv**2).sum(1)], axis=1)
-    lr = np.log(np.where(sig, np.maximum(rc, 1e-12), 1.0))
-    cq, nq = weighted_lstsq(Xq, lr, ws, ridge=1e-6)
-    curv = cq[:, 3]
-    okq = (nq >= 4) & (curv < -1e-3)
-    muq = np.where(okq[:, None], -cq[:, 1:3] / (2 * np.where(okq, curv, -1.0))[:, None], cen)
-    far = np.linalg.norm(muq - cen, axis=1) > 0.5  # an extrapolated peak far from every highlight sample
-    cands.append(np.where(far[:, None], cen, muq).astype(np.float32))
+    muq = cen.copy()
+    pix = np.flatnonzero(present)
+    if pix.size:
+        lr = np.log(np.where(sig[pix], np.maximum(rc[pix], 1e-12), 1.0))
+        cq, nq = weighted_lstsq(Xq, lr, ws[pix], ridge=1e-6)
+        curv = cq[:, 3]
+        okq = (nq >= 4) & (curv < -1e-3)
+        mq = np.where(okq[:, None], -cq[:, 1:3] / (2 * np.where(okq, curv, -1.0))[:, None], cen[pix])
+        far = np.linalg.norm(mq - cen[pix], axis=1) > 0.5  # extrapolated far from every highlight sample
+        muq[pix] = np.where(far[:, None], cen[pix], mq)
+    cands.append(muq.astype(np.float32))
     if normals is not None:
         cands.append(mirror_direction(np.asarray(normals).reshape(P, 3))[:, :2])
     # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are

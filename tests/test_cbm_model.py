@@ -100,10 +100,10 @@ def test_paper_count_is_19_for_luminance_only():
 def test_plain_rti_input_and_multi_light_render(cloth):
     inp, lt, truth, _ = cloth
     rti = make_fit_input(inp.light_dirs, inp.total())
-    m = fit(rti, "cbm")
-    assert m.meta()["components"] == ["direct"]
-    # global light still reaches cast shadows in whole images: one ambient fraction per pixel
-    assert "shadow.ambient" in m.arrays() and m.meta()["n_coefficients"] == 30 - 18 + 1
+    assert fit(rti, "cbm").meta()["components"] == ["direct"]
+    m = fit(rti, "cbm-rti")
+    # global light still reaches cast shadows in whole images: a linear global term, fitted jointly
+    assert m.meta()["params"]["plain_global"] is True and m.meta()["n_coefficients"] == 30 - 18 + 9
     assert rmse(m.render(lt), truth) < rmse(fit(rti, "ptm").render(lt), truth)
     k = np.array([0.5, 1.0, 2.0, 0.0, 1.0, 1.0], np.float32)
     comb = m.render(lt, k, combine=True)

@@ -10,6 +10,8 @@ Registered variants (see docs/decisions/cbm-models.md for the study behind the d
                         lambertian base, eq. 7 lobe centred by the normal's mirror direction, cosine global
                         per channel. 30 numbers per pixel (2 + 3 + 3 + 4 + 18).
 ``cbm-compact``         ``cbm`` with a luminance x chroma global: 21 per pixel.
+``cbm-rti``             ``cbm`` for plain RTI images (no separation): + a linear global term fitted jointly
+                        with the base (21 per pixel); on separated input identical to ``cbm``.
 ``cbm-logistic``        ours, purely per pixel: horizon-logistic shadow (6) instead of the height field.
 ``cbm-paper-class``     the paper literally: threshold labels, Algorithm 1 classifier + distance soft mask,
                         bilinear eq. 6 base, eq. 7 lobe, Gaussian eq. 8 global.
@@ -22,8 +24,10 @@ Registered variants (see docs/decisions/cbm-models.md for the study behind the d
 The height-field variants fit the whole image at once (``tileable=False``: a row band would cut shadows
 cast across its border); their per-pixel work is tiled inside.
 
-Plain RTI input (``inp.global_ is None``): the direct model is applied to the whole images and there is no
-global part.
+Plain RTI input (``inp.global_ is None``): the direct model is applied to the whole images. With
+``plain_global`` (variant ``cbm-rti``), a global term linear in l (3 per channel) is fitted jointly with the
+base: ``I = v (k . l) + g . l``, told apart by the shadowed samples (global light reaches cast shadows, direct
+light does not). Off by default because ``auto`` fits ``cbm`` on the direct component alone.
 
 Diagnostics (per-pixel failures are counted, never NaN): ``base_no_lit`` (pixels never lit: base 0),
 ``shadow_always_lit`` / ``shadow_never_lit``, ``specular_pixels``, ``global_fallback_biquadratic``,
@@ -45,6 +49,7 @@ from cbm.direct_base import (
     eval_base,
     fit_base,
     fit_chroma,
+    joint_lstsq,
     luminance,
     masked_median,
 )
@@ -71,6 +76,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "cbm": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine"),
     "cbm-compact": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine",
                         global_color="lrgb"),
+    "cbm-rti": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine",
+                    plain_global=True),
     "cbm-logistic": dict(shadow="logistic", labels="ratio", base="lambert", specular=True,
                          global_model="cosine"),
     "cbm-paper-class": dict(shadow="classifier", labels="threshold", base="bilinear", specular=True,
@@ -232,7 +239,7 @@ def _robust_fit_weights(lum: np.ndarray, pred: np.ndarray, lit: np.ndarray) -> n
 
 
 def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str,
-                 valid: np.ndarray | None, iterations: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 valid: np.ndarray | None, iterations: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(lit labels (N, P), base-fit weights (N, P), base coefficients (P, F)) by alternating base fit and
     labelling: a sample is lit where it reaches half the unshadowed base (ratio labels) or the image's
     threshold (the paper's labels)."""
@@ -270,7 +277,8 @@ def fit_cbm(
     soft_mask: bool = True,
     refine_base: int = 1,
     spec_shape: str = "gaussian",
-    ambient: bool | None = None,
+    ambient: bool = False,
+    plain_global: bool = False,
     kind: str = "cbm",
 ) -> CbmModel:
     """Fit a CBM variant to ``inp`` (see the module docstring and :data:`VARIANTS`).
@@ -316,7 +324,8 @@ def fit_cbm(
                                   global_model=global_model, global_color=global_color,
                                   shadow_features=shadow_features, prior=prior, spatial=spatial,
                                   use_normals=use_normals, spec_tint=spec_tint, soft_mask=soft_mask,
-                                  spec_shape=spec_shape, ambient=ambient)
+                                  spec_shape=spec_shape, ambient=ambient,
+                                  plain_global=plain_global)
     pred = eval_base(base, coef, light).T  # (N, P)
     sh: ClassifierShadow | LogisticShadow | HeightShadow | None = None
     stack = stack_lit = stack_dirs = None
@@ -349,8 +358,6 @@ def fit_cbm(
             return hs, hs.mask(light).reshape(N, P)
 
         sh, vis = fit_shadow(target)
-        if ambient is None:
-            ambient = inp.global_ is None
         params["ambient"] = bool(ambient)
         if ambient:
             # plain RTI images: global light (interreflection, subsurface) still reaches a pixel in cast
@@ -391,7 +398,38 @@ def fit_cbm(
             chroma = fit_chroma(rgb - S.T[..., None], lum.T - S.T, fitw.T.astype(np.float32))
             dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
     glob = None
-    if inp.global_ is not None:
+    # needs shadows that are right at the fit lights *and* between them (the height-field model), a normal
+    # (lambertian base) and whole images (no separated global)
+    plain_global = bool(plain_global and inp.global_ is None and shadow == "height" and base.startswith("lambert"))
+    params["plain_global"] = plain_global
+    if plain_global:
+        # plain RTI images hold global light too. It is linear in l (a linear functional of the irradiance)
+        # and, unlike the direct part, reaches pixels in cast shadow: I = v (k . l) + g . l (+ highlight).
+        # The two are told apart only by the shadowed samples; elsewhere the ridge gives the light to the
+        # direct term. Luminance first (k, g_lum), then per channel the chroma and g_c with k fixed.
+        Lw = light.astype(np.float64)
+        S = spec.luminance(light).reshape(N, P) if spec is not None else np.zeros((N, P), np.float32)
+        wv = np.broadcast_to((Lw[:, 2] > 0)[:, None], (N, P)).astype(np.float32)
+        if valid is not None:
+            wv = wv * valid.reshape(N, P)
+        Lb = np.broadcast_to(Lw[:, None, :], (N, P, 3))
+        vv = vis.astype(np.float64)
+        kg = joint_lstsq(np.concatenate([vv[..., None] * Lb, Lb], axis=2), lum - S, wv,
+                         np.array([1e-6] * 3 + [0.1] * 3))
+        coef = kg[:, :3]
+        kd = np.clip(Lw @ coef.T.astype(np.float64), 0.0, None)  # (N, P)
+        Xc = np.concatenate([(vv * kd)[..., None], Lb], axis=2)
+        gc = np.zeros((P, C, 3), np.float32)
+        for c in range(C):
+            sol = joint_lstsq(Xc, direct.reshape(N, P, C)[..., c] - S, wv, np.array([1e-6, 0.1, 0.1, 0.1]))
+            chroma[:, c] = np.clip(sol[:, 0], 0.0, 50.0)
+            gc[:, c] = sol[:, 1:]
+        dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
+        cap = float(2.0 * max(float(direct.max(initial=0.0)), 1e-6))
+        glob = GlobalModel(kind="linear", coef=gc.reshape(H, W, C, 3), chroma=None, cap=cap,
+                           reason=np.zeros((H, W, C), np.uint8), rank_deficient=False)
+        params["global_model"] = "linear"
+    elif inp.global_ is not None:
         glob = fit_global(global_model, inp.global_, light, valid, color=global_color)
         diag["global_fallback_biquadratic"] = int((glob.reason == 1).any(axis=-1).sum())
         diag["global_zero"] = int((glob.reason == 2).all(axis=-1).sum())
@@ -477,6 +515,7 @@ def _make_fit(name: str, defaults: dict[str, Any]) -> Any:
 _DESCRIPTIONS = {
     "cbm": "CBM, ours: height-field horizon shadows, lambertian base, eq.7 highlights, cosine global per channel",
     "cbm-compact": "CBM, ours, luminance x chroma global (21 coefficients per pixel)",
+    "cbm-rti": "CBM for plain RTI images (no separation): cbm + a linear global term fitted jointly with the base",
     "cbm-logistic": "CBM, ours, per-pixel horizon-logistic shadows (no height field; purely per pixel)",
     "cbm-paper-class": "CBM as in the paper: Algorithm 1 shadow classifier, bilinear base, eq.7, eq.8 global",
     "cbm-paper-interp": "CBM as in the paper: shadow interpolation of stored direct images (eqs 1-3), eq.8",
