@@ -111,11 +111,17 @@ def test_global_that_is_linear_in_l_gets_the_small_model_and_zero_global_gets_no
     assert not any(k.startswith("global.") for k in z.arrays())
 
 
-def test_plain_rti_input_is_direct_only():
-    inp, held, _ = sim_input("glossy", size=16)
-    m = fit(inp.with_components(inp.total(), None), "auto")
-    assert m.meta()["components"] == ["direct"] and not m.globals_
-    assert np.isfinite(m.render(held)).all()
+def test_plain_rti_input_is_modelled_like_the_variant_and_never_larger():
+    inp, held, truth = sim_input("glossy", size=24)
+    plain = inp.with_components(inp.total(), None)  # no separation: whole images
+    m = fit(plain, "auto")
+    full = fit(plain, "cbm")
+    assert m.meta()["components"] == full.meta()["components"]
+    assert m.coefficients_per_pixel().max() <= full.meta()["n_coefficients"]
+    out = m.render(held)
+    assert np.isfinite(out).all()
+    e_auto = np.sqrt(((out - truth) ** 2).mean())
+    assert e_auto <= 1.05 * np.sqrt(((full.render(held) - truth) ** 2).mean())
 
 
 @pytest.mark.parametrize("case", ["ring", "few_lights", "masked", "dark"])

@@ -169,7 +169,7 @@ class AutoModel:
         for j, gm in self.globals_.items():
             name = self.candidates[j]
             a[f"global.{name}.coef"] = gm.coef[0]
-            if gm.kind == "gaussian":
+            if np.any(gm.reason):  # fallback / zero channels (per channel in newer global_ modules)
                 a[f"global.{name}.reason"] = np.asarray(gm.reason[0], np.uint8)
             if gm.chroma is not None:
                 a[f"global.{name}.chroma"] = gm.chroma[0]
@@ -361,10 +361,14 @@ def fit_auto(
         raise ValueError(f"auto: folds must be >= 2 and tile >= 1, got {folds}, {tile}")
     light = np.asarray(inp.light_dirs, np.float64)
     valid = inp.valid_or_none()
-    direct_inp = inp.with_components(inp.direct, None)
     from cbm.fit import fit as fit_any  # cbm.fit imports the registry, which imports this module
+    from cbm.models.cbm import CbmModel
 
-    full = fit_any(direct_inp, direct_variant)
+    # the whole input, as the variant would see it: a direct-only call would look like plain RTI input, which
+    # the height-field variants model differently (a global term fitted jointly with the base)
+    full = fit_any(inp, direct_variant)
+    if not isinstance(full, CbmModel):
+        raise ValueError(f"auto: direct_variant {direct_variant!r} is not a CBM variant")
     base = getattr(full, "base", None)
     sh = getattr(full, "shadow", None)
     spec = getattr(full, "specular", None)
@@ -435,7 +439,12 @@ def fit_auto(
         lobe = SpecularLobe(mu=_row(spec.mu.reshape(p, 2)[keep_spec]), eta=_row(spec.eta.ravel()[keep_spec]),
                             delta=_row(spec.delta.ravel()[keep_spec]), tint=None,
                             present=_row(np.ones(int(keep_spec.sum()), bool)))
+    plain = None  # plain RTI input: the global term the variant fitted jointly with the base, kept as is
+    if inp.global_ is None and full.global_ is not None:
+        plain = (f"{full.global_.kind}-{'rgb' if full.global_.chroma is None else 'lrgb'}", full.global_)
     names = ["zero"] if inp.global_ is None else list(global_candidates or global_candidate_names())
+    if plain is not None and plain[0] not in names:
+        names.append(plain[0])
     if "zero" not in names:
         names = ["zero", *names]
     for nm in names[1:]:
@@ -447,7 +456,7 @@ def fit_auto(
     if inp.global_ is not None:
         g = np.nan_to_num(np.asarray(inp.global_, np.float32))
         scale_g = float(np.percentile(luminance(inp.total()), 99))
-        res = (full.render(light) - np.asarray(inp.direct, np.float32)) ** 2  # fitted on direct only
+        res = (full.render_direct(light) - np.asarray(inp.direct, np.float32)) ** 2
         direct_err = (res.sum(axis=-1) * vw.reshape(n, h, w)).sum(axis=0)
         choice, cv, pruned = _select_global(g, light, valid, names, folds, tile, rel_tol,
                                             (global_floor * scale_g) ** 2, direct_err)
@@ -465,6 +474,13 @@ def fit_auto(
             # the image-wide cap of the full model, so the same choice renders the same
             globals_[int(j)] = replace(gm, cap=_global_cap(g, color))
         select = (select | (choice.ravel().astype(np.uint8) << GLOBAL_SHIFT)).astype(np.uint8)
+    elif plain is not None:
+        j = names.index(plain[0])
+        gp = plain[1]
+        globals_[j] = replace(gp, coef=_row(gp.coef.reshape(p, *gp.coef.shape[2:])),
+                              chroma=None if gp.chroma is None else _row(gp.chroma.reshape(p, -1)),
+                              reason=_row(np.asarray(gp.reason).reshape(p, *np.asarray(gp.reason).shape[2:])))
+        select = (select | np.uint8(j << GLOBAL_SHIFT)).astype(np.uint8)
     params = dict(folds=folds, tile=tile, rel_tol=rel_tol, tolerance=tolerance, global_floor=global_floor,
                   direct_variant=direct_variant,
                   base=base.kind, force_shadow=force_shadow, force_specular=force_specular)
