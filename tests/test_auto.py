@@ -115,7 +115,7 @@ def test_plain_rti_input_is_modelled_like_the_variant_and_never_larger():
     inp, held, truth = sim_input("glossy", size=24)
     plain = inp.with_components(inp.total(), None)  # no separation: whole images
     m = fit(plain, "auto")
-    full = fit(plain, "cbm")
+    full = fit(plain, m.params["direct_variant"])  # cbm-rti where registered
     assert m.meta()["components"] == full.meta()["components"]
     assert m.coefficients_per_pixel().max() <= full.meta()["n_coefficients"]
     out = m.render(held)

@@ -33,7 +33,7 @@ asks for an int).
 Options (``cbm fit --model auto`` uses the defaults): ``folds`` (4), ``tile`` (4), ``rel_tol`` (0.03),
 ``tolerance`` (1e-3), ``global_floor`` (1e-5), ``global_candidates`` (names like ``"paraboloid-lrgb"``;
 default: every available one), ``force_shadow`` / ``force_specular`` (keep every term the full model has: for
-tests), ``direct_variant`` ("cbm").
+tests), ``direct_variant`` (default ``cbm``, or ``cbm-rti`` for plain RTI input where registered).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ from cbm.data import FitInput
 from cbm.direct_base import DirectBase, luminance
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
 from cbm.models import apply_intensities, check_light_dirs, register
+from cbm.models import names as registered_names
 from cbm.shadows import HeightShadow, LogisticShadow
 from cbm.specular import SpecularLobe
 
@@ -354,7 +355,7 @@ def fit_auto(
     global_candidates: list[str] | tuple[str, ...] | None = None,
     force_shadow: bool = False,
     force_specular: bool = False,
-    direct_variant: str = "cbm",
+    direct_variant: str | None = None,
 ) -> AutoModel:
     """Fit ``auto`` (see the module docstring). ``inp`` may be plain RTI input (no global component)."""
     if folds < 2 or tile < 1:
@@ -363,6 +364,9 @@ def fit_auto(
     valid = inp.valid_or_none()
     from cbm.fit import fit as fit_any  # cbm.fit imports the registry, which imports this module
     from cbm.models.cbm import CbmModel
+
+    if direct_variant is None:  # the variant made for the input: plain RTI images have their own
+        direct_variant = "cbm-rti" if inp.global_ is None and "cbm-rti" in registered_names() else "cbm"
 
     # the whole input, as the variant would see it: a direct-only call would look like plain RTI input, which
     # the height-field variants model differently (a global term fitted jointly with the base)
