@@ -167,6 +167,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "abl-no-refine": dict(REGISTERED["cbm"], refine_base=0),
     "abl-no-specular": dict(REGISTERED["cbm"], specular=False),
     "abl-cauchy-lobe": dict(REGISTERED["cbm"], spec_shape="cauchy"),
+    "abl-halfvector-lobe": dict(REGISTERED["cbm"], spec_space="half"),
     "abl-linear-global": dict(REGISTERED["cbm"], global_model="linear"),
     "abl-no-shadow": dict(REGISTERED["cbm"], shadow="none"),
     "oracle-true-shadow": dict(REGISTERED["cbm"], shadow="true"),

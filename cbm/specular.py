@@ -45,12 +45,15 @@ class SpecularLobe:
     tint: np.ndarray | None
     present: np.ndarray
     shape: str = "gaussian"
+    space: str = "light"
 
     def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
         """Highlight luminance (M, H, W)."""
         l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
-        du = l[:, 0][:, None, None] - self.mu[None, ..., 0]
-        dv = l[:, 1][:, None, None] - self.mu[None, ..., 1]
+        q = _coords(l[:, :2], self.space)
+        m = _coords(self.mu.reshape(-1, 2), self.space).reshape(self.mu.shape)
+        du = q[:, 0][:, None, None] - m[None, ..., 0]
+        dv = q[:, 1][:, None, None] - m[None, ..., 1]
         s = self.eta[None] * _falloff(du * du + dv * dv, np.maximum(self.delta[None], 1e-6), self.shape)
         return np.where(l[:, 2][:, None, None] > 0, s, 0.0).astype(np.float32)
 
@@ -76,6 +79,23 @@ def mirror_direction(normals: np.ndarray) -> np.ndarray:
 
 
 SHAPES = ("gaussian", "cauchy")
+SPACES = ("light", "half")
+
+
+def _coords(uv: np.ndarray, space: str) -> np.ndarray:
+    """Lobe coordinates of light directions given by (lu, lv) (..., 2): the paper's ``(lu, lv)`` (``light``)
+    or the half vector's ``(hu, hv)`` with ``h = normalize(l + v)``, ``v = (0, 0, 1)`` (``half``): microfacet
+    lobes are functions of the half vector, so in these coordinates a lobe keeps its shape wherever the
+    mirror direction lies (in light coordinates it is squashed toward the horizon)."""
+    uv = np.asarray(uv, dtype=np.float32)
+    if space == "light":
+        return uv
+    if space != "half":
+        raise ValueError(f"unknown lobe space {space!r}; expected one of {SPACES}")
+    lz = np.sqrt(np.clip(1.0 - (uv**2).sum(-1, keepdims=True), 0.0, 1.0))
+    h = np.concatenate([uv, lz + 1.0], axis=-1)
+    h = h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+    return h[..., :2]
 
 
 def _falloff(d2: np.ndarray, delta: np.ndarray | float, shape: str) -> np.ndarray:
@@ -104,6 +124,7 @@ def fit_specular(
     window: int = 7,
     shape: str = "gaussian",
     peak_cap: float = 2.0,
+    space: str = "light",
 ) -> SpecularLobe:
     """Fit the eq. 7 lobe to the direct-luminance residual (N, H, W) with lit weights (N, H, W) in [0, 1].
 
@@ -157,8 +178,9 @@ def fit_specular(
     y = np.where(lit, rc, 0.0)[idx]
     litx = lit[idx]
     yy = (y * y).sum(1)
+    qv = _coords(luv, space)
     for ci, mu in enumerate(cands):
-        d2 = ((luv[None] - mu[idx, None]) ** 2).sum(-1)
+        d2 = ((qv[None] - _coords(mu[idx], space)[:, None]) ** 2).sum(-1)
         for di, dlt in enumerate(_DELTAS):
             S = np.where(litx, _falloff(d2, float(dlt), shape), 0.0)
             sy = (S * y).sum(1)
@@ -201,4 +223,5 @@ def fit_specular(
         tint=tint,
         present=present.reshape(H, W),
         shape=shape,
+        space=space,
     )

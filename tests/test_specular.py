@@ -56,6 +56,21 @@ def test_mirror_candidate_from_normals_is_used():
     np.testing.assert_allclose(sp.mu[2, 2], mu, atol=0.02)
 
 
+def test_half_vector_lobe_recovered():
+    l = dome()
+    n = np.array([np.sin(0.3), 0.0, np.cos(0.3)])  # tilted normal: mirror direction at 0.6 rad
+    h = l + np.array([0.0, 0.0, 1.0])
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    truth = 0.4 * np.exp(-((h[:, 0] - n[0]) ** 2 + (h[:, 1] - n[1]) ** 2) / 0.01)
+    r = np.broadcast_to(truth[:, None, None], (len(l), 5, 5)).astype(np.float32)
+    sp = fit_specular(r, np.ones_like(r), l, normals=np.broadcast_to(n, (5, 5, 3)), space="half")
+    test = dome(9, (25, 50))
+    ht = test + np.array([0.0, 0.0, 1.0])
+    ht /= np.linalg.norm(ht, axis=1, keepdims=True)
+    want = 0.4 * np.exp(-((ht[:, 0] - n[0]) ** 2 + (ht[:, 1] - n[1]) ** 2) / 0.01)
+    assert np.abs(sp.luminance(test)[:, 2, 2] - want).max() < 0.05
+
+
 def test_no_highlight_no_lobe_and_noise_is_not_detected():
     l = dome()
     rng = np.random.default_rng(0)

@@ -277,6 +277,7 @@ def fit_cbm(
     soft_mask: bool = True,
     refine_base: int = 1,
     spec_shape: str = "gaussian",
+    spec_space: str = "light",
     ambient: bool = False,
     plain_global: bool = False,
     kind: str = "cbm",
@@ -324,7 +325,7 @@ def fit_cbm(
                                   global_model=global_model, global_color=global_color,
                                   shadow_features=shadow_features, prior=prior, spatial=spatial,
                                   use_normals=use_normals, spec_tint=spec_tint, soft_mask=soft_mask,
-                                  spec_shape=spec_shape, ambient=ambient,
+                                  spec_shape=spec_shape, spec_space=spec_space, ambient=ambient,
                                   plain_global=plain_global)
     pred = eval_base(base, coef, light).T  # (N, P)
     sh: ClassifierShadow | LogisticShadow | HeightShadow | None = None
@@ -389,7 +390,7 @@ def fit_cbm(
         if spec_tint:
             rr = direct - (vis * pred)[..., None].reshape(N, H, W, 1) * chroma.reshape(1, H, W, C)
         spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
-                            residual_rgb=rr, shape=spec_shape)
+                            residual_rgb=rr, shape=spec_shape, space=spec_space)
         diag["specular_pixels"] = int(spec.present.sum())
         if not spec_tint:
             # highlights are the light's colour: take them out before the diffuse chroma is measured, or
@@ -487,7 +488,8 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
     if "spec.eta" in arrays:
         spec = SpecularLobe(mu=np.asarray(arrays["spec.mu"]), eta=np.asarray(arrays["spec.eta"]),
                             delta=np.asarray(arrays["spec.delta"]), tint=arrays.get("spec.tint"),
-                            present=np.asarray(arrays["spec.present"]), shape=p.get("spec_shape", "gaussian"))
+                            present=np.asarray(arrays["spec.present"]), shape=p.get("spec_shape", "gaussian"),
+                            space=p.get("spec_space", "light"))
     glob = None
     if "global.coef" in arrays:
         glob = GlobalModel(kind=p["global_model"], coef=np.asarray(arrays["global.coef"]),
