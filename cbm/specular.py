@@ -125,12 +125,15 @@ def fit_specular(
     shape: str = "gaussian",
     peak_cap: float = 2.0,
     space: str = "light",
+    deltas: np.ndarray | None = None,
 ) -> SpecularLobe:
     """Fit the eq. 7 lobe to the direct-luminance residual (N, H, W) with lit weights (N, H, W) in [0, 1].
 
     ``normals`` (H, W, 3) from a lambertian base give the mirror-direction candidate for ``mu``;
-    ``residual_rgb`` (N, H, W, C) enables a per-pixel tint.
+    ``residual_rgb`` (N, H, W, C) enables a per-pixel tint. ``deltas``: the fall-off grid (default 12 values,
+    log-spaced 0.002-0.5).
     """
+    grid = _DELTAS if deltas is None else np.asarray(deltas, dtype=np.float32)
     R = np.nan_to_num(np.asarray(residual, dtype=np.float32))
     N, H, W = R.shape
     P = H * W
@@ -173,7 +176,7 @@ def fit_specular(
     # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are
     # searched (the others keep eta = 0 and do not enter the pooling)
     idx = np.flatnonzero(present)
-    errs = np.zeros((len(cands), len(_DELTAS), P), dtype=np.float32)
+    errs = np.zeros((len(cands), len(grid), P), dtype=np.float32)
     etas = np.zeros_like(errs)
     y = np.where(lit, rc, 0.0)[idx]
     litx = lit[idx]
@@ -181,7 +184,7 @@ def fit_specular(
     qv = _coords(luv, space)
     for ci, mu in enumerate(cands):
         d2 = ((qv[None] - _coords(mu[idx], space)[:, None]) ** 2).sum(-1)
-        for di, dlt in enumerate(_DELTAS):
+        for di, dlt in enumerate(grid):
             S = np.where(litx, _falloff(d2, float(dlt), shape), 0.0)
             sy = (S * y).sum(1)
             ss = np.maximum((S * S).sum(1), 1e-12)
@@ -204,7 +207,7 @@ def fit_specular(
     best_d = np.argmin(pooled, axis=0)
     mu = np.take_along_axis(np.stack(cands), best_c[None, :, None], axis=0)[0]
     eta = np.take_along_axis(np.take_along_axis(etas, best_c[None, None], axis=0)[0], best_d[None], 0)[0]
-    delta = _DELTAS[best_d]
+    delta = grid[best_d]
     present = present & (eta > 0)
     eta = np.where(present, eta, 0.0)
     tint = None

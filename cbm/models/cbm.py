@@ -303,6 +303,7 @@ def fit_cbm(
         # highlights bias the normals (and so the base and the height field): alternate lobe and base fits
         for _ in range(refine_base):
             pred = eval_base(base, coef, light).T
+            # the full fall-off grid matters here too (a coarse one: glossy held-out RMSE +16% at 96 px)
             lobe = fit_specular((lum - lit * pred).reshape(N, H, W), lit.reshape(N, H, W).astype(np.float32),
                                 light, normals=coef[:, :3].reshape(H, W, 3))
             diffuse = lum - lobe.luminance(light).reshape(N, P)
