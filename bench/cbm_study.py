@@ -40,6 +40,15 @@ def fit_lights() -> np.ndarray:
     return np.array(rows)
 
 
+def random_lights(n: int, seed: int, el_min: float = 12.0, el_max: float = 88.0) -> np.ndarray:
+    """n lights uniform in solid angle between two elevations (a hand-held / irregular dome)."""
+    rng = np.random.default_rng(seed)
+    az = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(np.sin(np.radians(el_min)), np.sin(np.radians(el_max)), n)
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
+
+
 def test_lights() -> np.ndarray:
     """10 held-out lights between the fit rings, at azimuths between the fit azimuths."""
     rows = [light_dir(a, 22.0) for a in (11.0, 101.0, 191.0, 281.0)]
@@ -175,9 +184,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0,
-              sep: bool = False, plain: bool = False) -> list[dict[str, Any]]:
+              sep: bool = False, plain: bool = False, lights: str = "rings") -> list[dict[str, Any]]:
     scene = make_scene(name, size=(size, size), seed=seed)
-    Lf, Lt = fit_lights(), test_lights()
+    if lights == "random":
+        Lf, Lt = random_lights(30, 100 + seed), random_lights(10, 200 + seed, 18.0, 80.0)
+    else:
+        Lf, Lt = fit_lights(), test_lights()
     d = np.stack([scene.direct(l) for l in Lf])
     g = np.stack([scene.global_(l) for l in Lf])
     if noise > 0:
@@ -243,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise", type=float, default=0.0, help="separation noise sigma added to both components")
     ap.add_argument("--global-table", action="store_true", help="also the Table-1-style global model comparison")
     ap.add_argument("--plain", action="store_true", help="fit CBM on whole images (plain RTI input)")
+    ap.add_argument("--lights", choices=("rings", "random"), default="rings",
+                    help="rings: 30 on rings + 10 between them; random: 30 + 10 uniform on the dome")
     ap.add_argument("--separated", action="store_true",
                     help="fit on components separated from simulated checkerboard captures")
     ap.add_argument("--out", default=None, help="CSV path (default bench/out/cbm_study[_noiseX].csv)")
@@ -250,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     variants = [v for v in a.variants.split(",") if v]
     rows: list[dict[str, Any]] = []
     for s in a.scenes.split(","):
-        rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated, a.plain)
+        rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated, a.plain, a.lights)
     best_base = {}
     for r in rows:
         if r["method"] in ("ptm", "hsh3"):
@@ -272,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         if rs:
             print(f"  {mth:26s} {float(np.exp(np.mean(np.log(rs)))):.3f}")
     out = Path(a.out) if a.out else ROOT / "bench" / "out" / (
+        "cbm_study_random_lights.csv" if a.lights == "random" else
         "cbm_study_plain.csv" if a.plain else "cbm_study_separated.csv" if a.separated else
         "cbm_study.csv" if a.noise == 0 else f"cbm_study_noise{a.noise:g}.csv")
     out.parent.mkdir(parents=True, exist_ok=True)
