@@ -177,6 +177,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "abl-no-specular": dict(REGISTERED["cbm"], specular=False),
     "abl-cauchy-lobe": dict(REGISTERED["cbm"], spec_shape="cauchy"),
     "abl-halfvector-lobe": dict(REGISTERED["cbm"], spec_space="half"),
+    "abl-fill-unseen-lobes": dict(REGISTERED["cbm"], spec_fill=True),
     "abl-linear-global": dict(REGISTERED["cbm"], global_model="linear"),
     "abl-no-shadow": dict(REGISTERED["cbm"], shadow="none"),
     "oracle-true-shadow": dict(REGISTERED["cbm"], shadow="true"),

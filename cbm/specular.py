@@ -126,6 +126,8 @@ def fit_specular(
     peak_cap: float = 2.0,
     space: str = "light",
     deltas: np.ndarray | None = None,
+    fill_unobserved: bool = False,
+    fill_window: int = 15,
 ) -> SpecularLobe:
     """Fit the eq. 7 lobe to the direct-luminance residual (N, H, W) with lit weights (N, H, W) in [0, 1].
 
@@ -210,6 +212,28 @@ def fit_specular(
     delta = grid[best_d]
     present = present & (eta > 0)
     eta = np.where(present, eta, 0.0)
+    if fill_unobserved and normals is not None and present.any():
+        # a highlight is only seen if some light fell inside the lobe; where none did (the mirror direction lies
+        # in a gap of the light set) the data are silent, not negative. Specular reflectance is a material
+        # property, spatially coherent: such pixels take the lobe (eta, delta) of the detected neighbours
+        # around their own mirror direction. Pixels whose lobe *was* sampled and showed nothing stay matte.
+        pres_f = present.reshape(H, W).astype(np.float32)
+        frac = ndimage.uniform_filter(pres_f, size=fill_window, mode="nearest")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            eta_n = ndimage.uniform_filter(eta.reshape(H, W) * pres_f, size=fill_window, mode="nearest") / frac
+            ldel = np.log(np.maximum(delta, 1e-6)).reshape(H, W) * pres_f
+            del_n = np.exp(ndimage.uniform_filter(ldel, size=fill_window, mode="nearest") / frac)
+        mir = mirror_direction(np.asarray(normals).reshape(P, 3))
+        dmin = ((luv[None] - mir[:, None, :2]) ** 2).sum(-1)
+        dmin = np.where(mir[:, 2:3] > 0.05, dmin, 0.0).min(axis=1)  # mirror below the horizon: observed as 0
+        del_n, eta_n, frac = del_n.ravel(), eta_n.ravel(), frac.ravel()
+        # "sampled": some light where the neighbours' lobe is above a quarter of its peak
+        unseen = (dmin > np.log(4.0) * np.nan_to_num(del_n)) & ~present & (frac >= 0.25)
+        unseen &= np.isfinite(eta_n) & np.isfinite(del_n)
+        mu = np.where(unseen[:, None], mir[:, :2], mu)
+        eta = np.where(unseen, eta_n, eta)
+        delta = np.where(unseen, del_n, delta).astype(np.float32)
+        present = present | unseen
     tint = None
     if residual_rgb is not None:
         rr = np.moveaxis(np.nan_to_num(residual_rgb).reshape(N, P, -1), 0, 1)  # (P, N, C)

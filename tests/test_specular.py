@@ -100,3 +100,27 @@ def test_render_with_tint_and_below_horizon():
     out = sp.render(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]), 3)
     np.testing.assert_allclose(out[0, 0, 0], [1.0, 0.5, 0.25], atol=1e-6)
     np.testing.assert_allclose(out[1], 0.0)  # light behind the surface
+
+
+def test_unobserved_lobes_are_filled_from_neighbours_only_where_no_light_could_show_them():
+    # lights on two low rings: a flat facet's mirror direction (the zenith) is never sampled
+    l = dome(24, (20, 35))
+    H, W = 12, 12
+    n = np.zeros((H, W, 3))
+    n[..., 2] = 1.0
+    t = np.radians(27.5)  # tilted facets: mirror direction at 35 deg elevation, az 0 -> sampled
+    n[:, :6] = [np.cos(t), 0.0, np.sin(t)]
+    mir = mirror_direction(n)
+    d2 = ((l[:, None, None, :2] - mir[None, ..., :2]) ** 2).sum(-1)
+    r = (0.5 * np.exp(-d2 / 0.01)).astype(np.float32)  # same material everywhere
+    r[:, :, 9:] = 0.0  # ...except a matte strip, whose lobe would also be unsampled
+    zen = np.array([[0.0, 0.0, 1.0]])
+    plain = fit_specular(r, np.ones_like(r), l, normals=n)
+    filled = fit_specular(r, np.ones_like(r), l, normals=n, fill_unobserved=True, fill_window=15)
+    assert plain.present[:, :6].all() and not plain.present[:, 6:].any()
+    assert plain.luminance(zen)[0, :, 6:].max() < 1e-6
+    # flat pixels next to glossy ones get the neighbours' lobe around their own mirror direction
+    assert filled.luminance(zen)[0, :, 6:8].min() > 0.2
+    np.testing.assert_allclose(filled.mu[:, 6:8], 0.0, atol=1e-5)
+    # tilted pixels (sampled) keep their own fit
+    np.testing.assert_allclose(filled.eta[:, :6], plain.eta[:, :6])

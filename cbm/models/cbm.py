@@ -278,6 +278,7 @@ def fit_cbm(
     refine_base: int = 1,
     spec_shape: str = "gaussian",
     spec_space: str = "light",
+    spec_fill: bool = False,
     ambient: bool = False,
     plain_global: bool = False,
     kind: str = "cbm",
@@ -326,7 +327,7 @@ def fit_cbm(
                                   global_model=global_model, global_color=global_color,
                                   shadow_features=shadow_features, prior=prior, spatial=spatial,
                                   use_normals=use_normals, spec_tint=spec_tint, soft_mask=soft_mask,
-                                  spec_shape=spec_shape, spec_space=spec_space, ambient=ambient,
+                                  spec_shape=spec_shape, spec_space=spec_space, spec_fill=spec_fill, ambient=ambient,
                                   plain_global=plain_global)
     pred = eval_base(base, coef, light).T  # (N, P)
     sh: ClassifierShadow | LogisticShadow | HeightShadow | None = None
@@ -391,7 +392,8 @@ def fit_cbm(
         if spec_tint:
             rr = direct - (vis * pred)[..., None].reshape(N, H, W, 1) * chroma.reshape(1, H, W, C)
         spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
-                            residual_rgb=rr, shape=spec_shape, space=spec_space)
+                            residual_rgb=rr, shape=spec_shape, space=spec_space,
+                            fill_unobserved=spec_fill)
         diag["specular_pixels"] = int(spec.present.sum())
         if not spec_tint:
             # highlights are the light's colour: take them out before the diffuse chroma is measured, or
