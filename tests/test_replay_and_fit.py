@@ -53,8 +53,8 @@ def test_fit_after_capture_leaves_a_model_that_matches_a_later_fit(session: tupl
     _, s = session
     assert (s / "model.cbm").exists()
     summary = json.loads((s / "fit-summary.json").read_text())
-    assert summary["positions"] == 12 and summary["model_kind"] == "ptm"
-    r = run_cli("cbm", "fit", str(s), "--model", "ptm", "--out", str(tmp_path / "later.cbm"))
+    assert summary["positions"] == 12 and summary["model_kind"] == "cbm"
+    r = run_cli("cbm", "fit", str(s), "--model", "cbm", "--out", str(tmp_path / "later.cbm"))
     assert r.returncode == 0, r.stderr
     from cbm.io.modelfile import load_model
 
@@ -65,17 +65,23 @@ def test_fit_after_capture_leaves_a_model_that_matches_a_later_fit(session: tupl
 
 
 def test_live_fitted_model_relights_close_to_the_truth(session: tuple[Path, Path]) -> None:
-    """PTM on separated components vs the simulator's truth at an unseen light: a sanity bound."""
+    """The live-fitted CBM model vs the simulator's truth at an unseen light, and against PTM."""
+    from cbm.fit import fit_model
     from cbm.io.modelfile import load_model
+    from rig.fitting import session_components
+    from rig.session import read_session
     from rig.sim.scene import light_dir, make_scene
 
     _, s = session
     scene = make_scene("stone", (40, 40), 2)
-    l = light_dir(100, 55)
-    render = load_model(s / "model.cbm").render(l[None])[0]
-    truth = scene.full(l)
-    rel = np.linalg.norm(render - truth) / np.linalg.norm(truth)
-    assert rel < 0.15
+    ls = np.array([light_dir(100, 55), light_dir(250, 25), light_dir(10, 40)])
+    truth = np.stack([scene.full(l) for l in ls])
+    cbm_render = load_model(s / "model.cbm").render(ls)
+    ptm_render = fit_model(session_components(read_session(s)).fit_input(), "ptm").render(ls)
+    err = lambda r: float(np.sqrt(np.mean((r - truth) ** 2)))  # noqa: E731
+    print("rmse x255: cbm", 255 * err(cbm_render), "ptm", 255 * err(ptm_render))
+    assert err(cbm_render) < 0.8 * err(ptm_render)
+    assert np.linalg.norm(cbm_render - truth) / np.linalg.norm(truth) < 0.1
 
 
 def test_import_cbm_loads_no_device_or_rig_code() -> None:

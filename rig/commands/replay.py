@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", help="replayed session folder (default SESSION-replay)")
     p.add_argument("--positions", help="replay this positions file's plan instead of the recorded one")
     p.add_argument("--fit", action="store_true", help="separate and fit as in a live capture")
-    p.add_argument("--model", default="ptm")
+    p.add_argument("--model", default="cbm", help="model kind for --fit (default cbm)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run)
