@@ -1,6 +1,6 @@
 """Benchmark the calibration on the simulator's known sphere, lights and arm.
 
-    .venv/bin/python bench/calib.py [--size 192] [--lights 30] [--quick]
+    .venv/bin/python bench/calibration.py [--size 192] [--lights 30] [--quick]
 
 1. Light directions from one mirror sphere (automatic outline) vs camera noise and blur: mean / p95 / max
    angular error over the lights. Noise factor k scales the camera's noise (full well / k^2, read noise x k);
