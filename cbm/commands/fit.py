@@ -37,14 +37,19 @@ def run(args: argparse.Namespace) -> int:
     from cbm.io.modelfile import save_model
 
     inp = read_input(args.input, args.black_level)
+    kind = args.model
+    if kind == "cbm" and inp.global_ is None:
+        # plain RTI images (no separation): the variant that fits a global term jointly with the base
+        kind = "cbm-rti"
+        print("cbm: input is not separated (plain images): fitting cbm-rti", file=sys.stderr)
     if args.no_progress or not sys.stderr.isatty():
-        model = fit_model(inp, args.model, components=args.components)
+        model = fit_model(inp, kind, components=args.components)
     else:
         from rich.progress import Progress
 
         with Progress(transient=True) as bar:
-            task = bar.add_task(f"fitting {args.model}", total=None)
-            model = fit_model(inp, args.model, components=args.components,
+            task = bar.add_task(f"fitting {kind}", total=None)
+            model = fit_model(inp, kind, components=args.components,
                               progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
     path = save_model(model, args.out)
