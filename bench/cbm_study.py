@@ -203,8 +203,8 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
     vis_t = np.stack([scene.visibility(l) for l in Lt])[..., None] * np.ones((1, 1, 1, 3))
     spec_t = np.stack([true_specular(scene, l) for l in Lt])
     inp = make_fit_input(Lf, d, g) if not sep else separated(scene, Lf, seed)
+    assert inp.global_ is not None
     d, g = inp.direct, inp.global_
-    assert g is not None
     cond = "separated" if sep else f"noise={noise:g}"
     if plain:  # ordinary RTI images: no separation, the direct model sees the whole image
         inp = make_fit_input(Lf, d + g)
@@ -212,10 +212,10 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
     rows = []
     for b in ("ptm", "hsh3"):
         t0 = time.perf_counter()
-        m = fit_baseline(b, Lf, d + g)
+        base = fit_baseline(b, Lf, d + g)
         tf = time.perf_counter() - t0
-        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=m.n_coefficients, fit_s=tf,
-                         **metrics(m.render(Lt), truth, vis_t, spec_t)))
+        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=base.n_coefficients, fit_s=tf,
+                         **metrics(base.render(Lt), truth, vis_t, spec_t)))
     for v in variants:
         opts = dict(VARIANTS[v])
         t0 = time.perf_counter()
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for s in a.scenes.split(","):
         rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated, a.plain, a.lights)
-    best_base = {}
+    best_base: dict[str, float] = {}
     for r in rows:
         if r["method"] in ("ptm", "hsh3"):
             best_base[r["scene"]] = min(best_base.get(r["scene"], np.inf), r["rmse"])
