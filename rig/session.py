@@ -19,13 +19,13 @@ import hashlib
 import json
 import os
 import signal
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cbm.io.atomic import atomic_write_text
 from cbm.io.images import read_image, to_float, write_image
 from rig import __version__
 from rig.errors import SessionError
@@ -43,29 +43,6 @@ def _crash_point(name: str, index: int) -> None:
     spec = os.environ.get("CBM_RIG_CRASH_AT")
     if spec and spec == f"{name}:{index}":
         os.kill(os.getpid(), signal.SIGKILL)
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def sha256_file(path: Path) -> str:

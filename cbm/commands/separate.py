@@ -262,18 +262,10 @@ def separate_to_folder(lights: list[Light], out: Path, *, method: str = "auto",
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    import os
-    import tempfile
+    from cbm.io.atomic import atomic_write_text
 
-    fd, tmp = tempfile.mkstemp(prefix=".summary.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    text = json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    atomic_write_text(path, text + "\n")
 
 
 class _Bar:

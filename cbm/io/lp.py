@@ -25,6 +25,7 @@ from pathlib import Path, PureWindowsPath
 import numpy as np
 
 from cbm.errors import InputError
+from cbm.io.atomic import atomic_write_text
 
 INTENSITIES_NAME = "light_intensities.txt"
 MAX_LIGHTS = 100_000  # more rows than any capture; a bigger count is a corrupt file, not a capture
@@ -233,23 +234,4 @@ def write_lp(path: str | os.PathLike[str], names: Sequence[str], directions: np.
     d = d / norms[:, None]
     rows = [f"{n} {x:.9f} {y:.9f} {z:.9f}" for n, (x, y, z) in zip(names, d, strict=True)]
     lines = [str(len(names)), *rows]
-    _atomic_write_text(p, "\n".join(lines) + "\n")
-
-
-def _atomic_write_text(p: Path, text: str) -> None:
-    import tempfile
-
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="ascii", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; the file is a normal output
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write_text(p, "\n".join(lines) + "\n", encoding="ascii")

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cbm.errors import InputError
+from cbm.io.atomic import atomic_write_bytes
 
 if TYPE_CHECKING:
     from cbm.models import FittedModel
@@ -197,26 +198,9 @@ def write_ptm(path: str | os.PathLike[str], data: PtmData) -> None:
         assert data.rgb_bytes is not None
         payload = (np.ascontiguousarray(flip).tobytes()
                    + np.ascontiguousarray(data.rgb_bytes[::-1]).tobytes())
-    _atomic_write_bytes(p, header + payload)
+    atomic_write_bytes(p, header + payload)
 
 
-def _atomic_write_bytes(p: Path, blob: bytes) -> None:
-    import tempfile
-
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; the file is a normal output
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 _TOKEN = re.compile(rb"[^\s]+")

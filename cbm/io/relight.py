@@ -88,7 +88,7 @@ def write_relight(folder: str | os.PathLike[str], model: FittedModel, *, basis: 
                   colorspace: str = "rgb", encoding: str = "srgb", quality: int = 95,
                   light_dirs: np.ndarray | None = None, fit_lights: np.ndarray | None = None) -> Path:
     """Write `info.json` and `plane_K.jpg` into `folder` (created). Returns the info.json path."""
-    from cbm.io.ptm import _atomic_write_bytes
+    from cbm.io.atomic import atomic_write_bytes
 
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +111,7 @@ def write_relight(folder: str | os.PathLike[str], model: FittedModel, *, basis: 
     if fit_lights is not None:
         info["lights"] = [float(v) for v in np.asarray(fit_lights, np.float64).reshape(-1)]
     path = out / "info.json"
-    _atomic_write_bytes(path, (json.dumps(info, indent=1) + "\n").encode("ascii"))
+    atomic_write_bytes(path, (json.dumps(info, indent=1) + "\n").encode("ascii"))
     return path
 
 

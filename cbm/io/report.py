@@ -323,7 +323,7 @@ def session_summary(root: Path) -> dict[str, Any]:
 def write_report(source: str | os.PathLike[str], out: str | os.PathLike[str], *,
                  kinds: tuple[str, ...] = DEFAULT_KINDS) -> Path:
     """Build the report for a session / input (.lp, cbm separate output) or a model, and write it."""
-    from cbm.io.ptm import _atomic_write_bytes
+    from cbm.io.atomic import atomic_write_bytes
 
     p = Path(source)
     title = f"cbm report: {p.name}"
@@ -340,5 +340,5 @@ def write_report(source: str | os.PathLike[str], out: str | os.PathLike[str], *,
         page = report_for_input(read_input(p), title=title, summary=session_summary(p) if p.is_dir() else None,
                                 kinds=kinds)
     o = Path(out)
-    _atomic_write_bytes(o, page.encode("utf-8"))
+    atomic_write_bytes(o, page.encode("utf-8"))
     return o

@@ -82,7 +82,7 @@ def encode_hsh(coeffs: np.ndarray) -> RtiData:
 
 def write_rti(path: str | os.PathLike[str], data: RtiData) -> None:
     """Write an HSH `.rti` (bytes, RTIBuilder's header with CR LF line ends), atomically."""
-    from cbm.io.ptm import _atomic_write_bytes
+    from cbm.io.atomic import atomic_write_bytes
 
     h, w, bands, t = data.coeff.shape
     if bands != 3 or t not in TERMS or data.coeff.dtype != np.uint8:
@@ -91,7 +91,7 @@ def write_rti(path: str | os.PathLike[str], data: RtiData) -> None:
     header = f"#HSH1.2\r\n3\r\n{w} {h} 3\r\n{t} 2 1\r\n".encode("ascii")
     blob = (header + np.asarray(data.scale, "<f4").tobytes() + np.asarray(data.bias, "<f4").tobytes()
             + np.ascontiguousarray(data.coeff).tobytes())
-    _atomic_write_bytes(Path(path), blob)
+    atomic_write_bytes(Path(path), blob)
 
 
 def _line(head: bytes, pos: int, p: Path) -> tuple[str, int]:

@@ -226,7 +226,7 @@ def viewer_html(descs: list[dict[str, Any]], title: str = "cbm viewer") -> str:
 def write_viewer(folder: str | os.PathLike[str], models: list[tuple[str, Any]], title: str = "cbm viewer"
                  ) -> Path:
     """Write ``folder/index.html`` for up to two (name, model) pairs of the same image size."""
-    from cbm.io.ptm import _atomic_write_bytes
+    from cbm.io.atomic import atomic_write_bytes
 
     if not 1 <= len(models) <= 2:
         raise InputError(f"viewer: 1 or 2 models, got {len(models)}")
@@ -236,7 +236,7 @@ def write_viewer(folder: str | os.PathLike[str], models: list[tuple[str, Any]], 
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "index.html"
-    _atomic_write_bytes(path, viewer_html(descs, title).encode("utf-8"))
+    atomic_write_bytes(path, viewer_html(descs, title).encode("utf-8"))
     return path
 
 
