@@ -58,11 +58,12 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
         fitter = LiveFitter({p.name: p.light_dir for p in plan.positions},
                             [p.id for p in plan.patterns.patterns()], model=fit,
                             lit_of=lit_fraction_source(writer.manifest, plan.patterns.patterns()),
-                            fit_light_dirs=_calibrated_dirs(writer.manifest, plan))
-        if plan.ambient and writer.done > 0:
+                            fit_light_dirs=_calibrated_dirs(writer.manifest, plan), exposures=plan.exposures)
+        amb = [f for f in plan.frames() if f.position is None]
+        if amb and all(f.index < writer.done for f in amb):  # resumed after the ambient frame(s)
             from cbm.io.images import read_image
 
-            fitter.ambient = read_image(writer.root / plan.frames()[0].file)
+            fitter.position_done("", {f.frame_id: read_image(writer.root / f.file) for f in amb})
     rig.connect()
     try:
         seq = Sequencer(rig, writer, sleep=sleep, progress=progress, retry=retry,

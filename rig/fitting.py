@@ -21,7 +21,7 @@ from cbm.data import FitInput
 from cbm.io.images import to_float
 from cbm.separation import Separation, separate
 from rig.errors import SessionError
-from rig.session import SessionData
+from rig.session import SessionData, merge_exposures
 
 Correction = Callable[[np.ndarray], np.ndarray]
 
@@ -127,7 +127,7 @@ def session_components(session: SessionData, black_level: float | None = None,
     lit_of = lit_fraction_source(session.manifest, session.plan.patterns.patterns()) if method != "maxmin" else None
     seps = []
     for pos in session.plan.positions:
-        frames = {p: session.raw_frame(pos.name, p) for p in (*ids, "white", "black")}
+        frames = session.position_frames(pos.name)
         lit = lit_of(pos.light_dir) if lit_of is not None else None
         seps.append(separate_frames(frames, ids, amb, black_level, method, correct, lit))
     return SeparatedSession(session.light_dirs, session.position_names, seps)
@@ -138,25 +138,27 @@ class LiveFitter:
 
     def __init__(self, light_dirs: dict[str, np.ndarray], checker_ids: list[str], *, model: str = "ptm",
                  black_level: float | None = None, ambient: np.ndarray | None = None,
-                 lit_of: LitFractions | None = None, fit_light_dirs: dict[str, np.ndarray] | None = None) -> None:
+                 lit_of: LitFractions | None = None, fit_light_dirs: dict[str, np.ndarray] | None = None,
+                 exposures: tuple[float, ...] = (1.0,)) -> None:
         self.light_dirs = light_dirs
         self.checker_ids = checker_ids
         self.model = model
         self.black_level = black_level
         self.ambient = ambient
         self.lit_of = lit_of
+        self.exposures = exposures
         self.fit_light_dirs = fit_light_dirs or light_dirs  # calibrated directions, when recorded
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="separate")
         self._futures: dict[str, Future[Separation]] = {}
 
     def position_done(self, name: str, frames: dict[str, np.ndarray]) -> None:
         if name == "":  # the ambient (projector off) frame opens the session
-            self.ambient = frames.get("off", self.ambient)
+            self.ambient = merge_exposures(frames, ["off"], self.exposures).get("off", self.ambient)
             return
         if name in self._futures:
             return
-        frames = dict(frames)
-        self._futures[name] = self._pool.submit(self._separate, name, frames)
+        merged = merge_exposures(dict(frames), [*self.checker_ids, "white", "black"], self.exposures)
+        self._futures[name] = self._pool.submit(self._separate, name, merged)
 
     def _separate(self, name: str, frames: dict[str, np.ndarray]) -> Separation:
         lit = self.lit_of(self.light_dirs[name]) if self.lit_of is not None else None

@@ -25,15 +25,22 @@ class FrameSpec:
     position: ResolvedPosition | None
     pattern: Pattern
     ext: str = "tif"
+    exposure: float = 1.0  # relative to the camera's configured exposure (an exposure bracket)
+    bracketed: bool = False  # part of a bracket: the frame id names its exposure
+
+    @property
+    def frame_id(self) -> str:
+        """The pattern id, plus the exposure when the plan brackets exposures (e.g. checker_03_x4)."""
+        return f"{self.pattern.id}_x{self.exposure:g}" if self.bracketed else self.pattern.id
 
     @property
     def file(self) -> str:
         where = self.position.name if self.position is not None else "ambient"
-        return f"frames/{where}/{self.pattern.id}.{self.ext}"
+        return f"frames/{where}/{self.frame_id}.{self.ext}"
 
     @property
     def key(self) -> tuple[str, str]:
-        return (self.position.name if self.position is not None else "", self.pattern.id)
+        return (self.position.name if self.position is not None else "", self.frame_id)
 
 
 @dataclass(frozen=True)
@@ -56,17 +63,21 @@ class Plan:
     average: int = 1
     ambient: bool = True
     frame_format: Literal["tif", "png"] = "tif"  # lossless 16-bit; uncompressed TIFF writes ~25x faster
+    exposures: tuple[float, ...] = (1.0,)  # exposure bracket per frame, merged into one linear frame on read
 
     def position_patterns(self) -> list[Pattern]:
         return [WHITE, BLACK, *self.patterns.patterns()]
 
     def frames(self) -> list[FrameSpec]:
         out: list[FrameSpec] = []
+        br = len(self.exposures) > 1
         if self.ambient:
-            out.append(FrameSpec(0, None, OFF, self.frame_format))
+            for e in self.exposures:
+                out.append(FrameSpec(len(out), None, OFF, self.frame_format, e, br))
         for pos in self.positions:
             for pat in self.position_patterns():
-                out.append(FrameSpec(len(out), pos, pat, self.frame_format))
+                for e in self.exposures:
+                    out.append(FrameSpec(len(out), pos, pat, self.frame_format, e, br))
         return out
 
     def frames_of(self, position_name: str) -> list[FrameSpec]:
@@ -82,14 +93,18 @@ class Plan:
                 yield Step("move", {"position": p.name, "azimuth": p.azimuth, "elevation": p.elevation}), None
                 yield Step("settle", {"seconds": p.settle_s}), None
             current = name
-            yield Step("show", {"pattern": f.pattern.id}), f
-            if self.flush:
-                yield Step("flush", {"frames": self.flush}), f
-            yield Step("capture", {"frame": f.index, "file": f.file, "average": self.average}), f
+            if not (f.bracketed and f.exposure != self.exposures[0]):  # a bracket shares one pattern change
+                yield Step("show", {"pattern": f.pattern.id}), f
+                if self.flush:
+                    yield Step("flush", {"frames": self.flush}), f
+            args: dict[str, Any] = {"frame": f.index, "file": f.file, "average": self.average}
+            if f.bracketed:
+                args["exposure"] = f.exposure
+            yield Step("capture", args), f
 
     def describe(self) -> dict[str, Any]:
         return {"flush": self.flush, "average": self.average, "ambient": self.ambient,
-                "frame_format": self.frame_format,
+                "frame_format": self.frame_format, "exposures": list(self.exposures),
                 "square": self.patterns.square, "step": self.patterns.step_px,
                 "patterns": [p.id for p in self.position_patterns()],
                 "frames": len(self.frames())}

@@ -82,12 +82,17 @@ class ReplayCamera:
         self._order = [(e["position"], e["pattern"]) for e in
                        sorted(session.entries.values(), key=lambda e: int(e["i"]))]
         self._next = 0
+        self._exposure = 1.0
+        self._bracketed = len(session.plan.exposures) > 1
 
     def connect(self) -> None:
         pass
 
     def flush(self, n: int) -> None:
         pass
+
+    def set_exposure_scale(self, scale: float) -> None:
+        self._exposure = float(scale)
 
     @property
     def bit_depth(self) -> int:
@@ -99,7 +104,8 @@ class ReplayCamera:
     def capture(self, average: int = 1) -> np.ndarray:
         pat = self.projector.current()
         where = "" if pat is not None and pat.kind == "off" else (self.arm.current_name or "")
-        want = (where, pat.id if pat is not None else "")
+        pid = pat.id if pat is not None else ""
+        want = (where, f"{pid}_x{self._exposure:g}" if self._bracketed else pid)
         if self._next >= len(self._order):
             raise ReplayError(f"{self.session.root}: the plan asks for frame {self._next} "
                               f"(position {want[0] or 'ambient'!r}, pattern {want[1]!r}) but the recording "

@@ -66,6 +66,7 @@ class Sequencer:
         self.retry = retry or RetryPolicy()
         self.progress = progress
         self._retries = 0
+        self._shown: object = None
 
     def _with_retry(self, what: str, fn: Callable[[], None], reposition: tuple[float, float] | None) -> None:
         attempt = 0
@@ -81,6 +82,7 @@ class Sequencer:
                         f"{what}: {err} (gave up after {self.retry.max_retries} retries)") from err
                 log.warning("%s failed (%s); recovering, retry %d of %d", what, err, attempt,
                             self.retry.max_retries)
+                self._shown = None  # after a fault, show the pattern again
                 try:
                     (self.retry.recover or _default_recover)(self.rig, err)
                     if reposition is not None:
@@ -95,6 +97,7 @@ class Sequencer:
         t0 = time.monotonic()
         last = t0
         pending: dict[str, np.ndarray] = {}
+        pending_amb: dict[str, np.ndarray] = {}
         current_pos: tuple[float, float] | None = None
         start = w.done
         try:
@@ -115,10 +118,12 @@ class Sequencer:
                         last = time.monotonic()
                         bar(spec)
                         if spec.position is None:
-                            if self.on_position_done is not None:
-                                self.on_position_done("", {spec.pattern.id: img})
+                            pending_amb[spec.frame_id] = img
+                            if self.on_position_done is not None and spec.index == self._last_of_position(
+                                    frames, spec).index:
+                                self.on_position_done("", pending_amb)
                         else:
-                            pending[spec.pattern.id] = img
+                            pending[spec.frame_id] = img
                             if spec.index == self._last_of_position(frames, spec).index:
                                 if self.on_position_done is not None:
                                     self.on_position_done(spec.position.name, pending)
@@ -140,12 +145,22 @@ class Sequencer:
 
     def _capture(self, spec: FrameSpec, pos: tuple[float, float] | None) -> np.ndarray:
         out: list[np.ndarray] = []
+        plan = self.writer.plan
+        cam = self.rig.camera
 
         def once() -> None:
-            self.rig.projector.show(spec.pattern)
-            if self.writer.plan.flush:
-                self.rig.camera.flush(self.writer.plan.flush)
-            out.append(self.rig.camera.capture(self.writer.plan.average))
+            if spec.exposure == plan.exposures[0] or self._shown != spec.pattern:
+                self.rig.projector.show(spec.pattern)
+                if plan.flush:
+                    cam.flush(plan.flush)
+                self._shown = spec.pattern
+            if spec.bracketed:
+                set_exposure = getattr(cam, "set_exposure_scale", None)
+                if set_exposure is None:
+                    raise CaptureAborted(f"the camera ({cam.info().driver}) cannot change its exposure; "
+                                         "exposure brackets need one that can")
+                set_exposure(spec.exposure)
+            out.append(cam.capture(plan.average))
 
         self._with_retry(f"frame {spec.index} ({spec.file})", once, pos)
         return out[-1]
@@ -157,7 +172,7 @@ class Sequencer:
         got: dict[str, np.ndarray] = {}
         for f in self.writer.plan.frames_of(position):
             if f.index < self.writer.done:
-                got[f.pattern.id] = read_image(self.writer.root / f.file)
+                got[f.frame_id] = read_image(self.writer.root / f.file)
         return got
 
     @staticmethod

@@ -73,8 +73,9 @@ def plan_from_manifest(m: dict[str, Any], where: str) -> Plan:
         fmt = pl.get("frame_format", "tif")
         if fmt not in ("tif", "png"):
             raise ValueError(f"plan.frame_format: expected 'tif' or 'png', got {fmt!r}")
+        ex = tuple(float(e) for e in pl.get("exposures", [1.0]))
         return Plan(pos, pc, flush=int(pl["flush"]), average=int(pl["average"]), ambient=bool(pl["ambient"]),
-                    frame_format=fmt)
+                    frame_format=fmt, exposures=ex)
     except (KeyError, TypeError, ValueError) as exc:
         raise SessionError(f"{where}: manifest does not describe a plan ({exc})") from None
 
@@ -208,6 +209,24 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
     return m
 
 
+def merge_exposures(raw: dict[str, np.ndarray], pattern_ids: list[str], exposures: tuple[float, ...]
+                    ) -> dict[str, np.ndarray]:
+    """Frames by frame id -> float32 frames by pattern id (full scale 1, in units of exposure 1): a plain
+    conversion without brackets, else each bracket merged into one linear frame (clipped exposures left out;
+    where every exposure clipped, the pixel stays at full scale so separation masks it as saturated)."""
+    if len(exposures) <= 1:
+        return {p: to_float(raw[p]) for p in pattern_ids if p in raw}
+    from calib.radiometry import merge_brackets
+
+    out: dict[str, np.ndarray] = {}
+    for p in pattern_ids:
+        ids = [f"{p}_x{e:g}" for e in exposures]
+        if all(i in raw for i in ids):
+            merged, ok = merge_brackets(np.stack([to_float(raw[i]) for i in ids]), np.asarray(exposures))
+            out[p] = np.where(ok[..., None], merged, np.float32(1.0)).astype(np.float32)
+    return out
+
+
 @dataclass
 class SessionData:
     """A session read back for fitting and replay. Frames are loaded lazily, as float32 full scale 1."""
@@ -234,6 +253,8 @@ class SessionData:
         return np.asarray([p.light_dir for p in self.plan.positions])
 
     def has(self, position: str, pattern: str) -> bool:
+        if len(self.plan.exposures) > 1:
+            return all((position, f"{pattern}_x{e:g}") in self.entries for e in self.plan.exposures)
         return (position, pattern) in self.entries
 
     def frame_path(self, position: str, pattern: str) -> Path:
@@ -242,11 +263,17 @@ class SessionData:
             raise SessionError(f"{self.root}: no frame for position {position!r}, pattern {pattern!r}")
         return self.root / e["file"]
 
-    def raw_frame(self, position: str, pattern: str) -> np.ndarray:
-        return read_image(self.frame_path(position, pattern))
+    def raw_frame(self, position: str, frame_id: str) -> np.ndarray:
+        """One recorded frame as stored (a bracketed frame's id names its exposure: checker_03_x4)."""
+        return read_image(self.frame_path(position, frame_id))
 
     def frame(self, position: str, pattern: str) -> np.ndarray:
-        return to_float(self.raw_frame(position, pattern))
+        """The linear float frame of a pattern (an exposure bracket merged into one)."""
+        ex = self.plan.exposures
+        if len(ex) <= 1:
+            return to_float(self.raw_frame(position, pattern))
+        raw = {f"{pattern}_x{e:g}": self.raw_frame(position, f"{pattern}_x{e:g}") for e in ex}
+        return merge_exposures(raw, [pattern], ex)[pattern]
 
     def checker_ids(self) -> list[str]:
         return [p.id for p in self.plan.patterns.patterns()]
@@ -257,6 +284,11 @@ class SessionData:
 
     def ambient(self) -> np.ndarray | None:
         return self.frame("", "off") if self.has("", "off") else None
+
+    def position_frames(self, position: str) -> dict[str, np.ndarray]:
+        """Float frames by pattern id (checkers, white, black) of one position, brackets merged."""
+        ids = [*self.checker_ids(), "white", "black"]
+        return {p: self.frame(position, p) for p in ids}
 
 
 def read_session(root: str | Path, require_complete: bool = False) -> SessionData:

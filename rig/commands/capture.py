@@ -21,11 +21,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     p.add_argument("--size", type=_size, default=(256, 256), help="simulated image size WxH or N")
     p.add_argument("--black-level", type=float, default=0.02, help="simulated projector black level b")
+    p.add_argument("--sim-exposure", type=float, default=1.0,
+                   help="simulated camera exposure (1 = default; larger clips highlights)")
     p.add_argument("--square", type=int, default=8, help="checker square in projector pixels (default 8)")
     p.add_argument("--step", type=int, default=None, help="checker shift step in pixels (default square/2)")
     p.add_argument("--average", type=int, default=1, help="exposures averaged per frame (default 1)")
     p.add_argument("--flush", type=int, default=0, help="stale frames discarded after each pattern change")
     p.add_argument("--no-ambient", action="store_true", help="skip the projector-off ambient frame")
+    p.add_argument("--brackets", metavar="E1,E2,...", default=None,
+                   help="exposure bracket per frame, relative exposures (e.g. 0.25,1): merged into one linear "
+                        "frame for separation, so highlights that clip at one exposure are kept")
     p.add_argument("--frame-format", choices=("tif", "png"), default="tif",
                    help="lossless 16-bit frame files (default tif: uncompressed, fastest)")
     p.add_argument("--arm-calibration", metavar="ARM_JSON",
@@ -53,6 +58,18 @@ def _size(text: str) -> tuple[int, int]:
     return (h, w)
 
 
+def _brackets(text: str | None) -> tuple[float, ...]:
+    if not text:
+        return (1.0,)
+    try:
+        ex = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--brackets: expected comma-separated relative exposures, got {text!r}") from None
+    if any(not (0 < e < 1e4) for e in ex) or len(set(ex)) != len(ex) or len(ex) > 8:
+        raise ConfigError(f"--brackets: expected up to 8 distinct positive exposures, got {text!r}")
+    return ex
+
+
 def run(args: argparse.Namespace) -> int:
     from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
     from rig.patterns import PatternConfig
@@ -77,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"--square/--step: {str(exc).splitlines()[-1].strip()}") from None
     plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
-                frame_format=args.frame_format)
+                frame_format=args.frame_format, exposures=_brackets(args.brackets))
     retry = None
     if args.rig:
         from dataclasses import replace
@@ -97,7 +114,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"rig: using {args.rig}: {rig.description}", flush=True)
         sleep = None
     else:
-        sim = simulation_spec(args.scene, args.seed, args.size, SimOptics(black_level=args.black_level))
+        if not (0 < args.sim_exposure <= 1000):
+            raise ConfigError(f"--sim-exposure: expected a positive exposure, got {args.sim_exposure}")
+        sim = simulation_spec(args.scene, args.seed, args.size,
+                              SimOptics(black_level=args.black_level, gain=args.sim_exposure))
         rig = rig_from_simulation(sim)
         extra = {"simulation": sim}
         h, w = args.size

@@ -171,6 +171,22 @@ class V4l2Camera:
     def bit_depth(self) -> int:
         return 16 if self.fourcc in SIXTEEN_BIT else 8
 
+    def set_exposure_scale(self, scale: float) -> None:
+        """Exposure `scale` times the configured `exposure_us` (exposure brackets); read back, then the
+        configured number of frames discarded, since queued frames still carry the old exposure."""
+        c = self.config
+        if c.exposure_us is None:
+            raise DeviceError("camera: exposure brackets need a manual exposure (set camera.exposure_us)")
+        cap = self._require()
+        asked = c.exposure_us * scale / c.exposure_unit_us
+        cap.set(CAP_PROP_EXPOSURE, asked)
+        got = cap.get(CAP_PROP_EXPOSURE)
+        if not self._same(CAP_PROP_EXPOSURE, asked, got):
+            raise DeviceError(f"camera {c.device}: exposure x{scale:g}: asked {asked:g}, driver gave {got:g} "
+                              "(outside the camera's range or the frame interval)")
+        if c.discard:
+            self.flush(c.discard)
+
     def _require(self) -> VideoCaptureLike:
         if self._cap is None:
             raise DeviceError("camera: not connected (call connect() first)")

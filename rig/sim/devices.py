@@ -101,6 +101,7 @@ class SimCamera:
         self._coords_key: tuple[float, float] | None = None
         self._coords: tuple[np.ndarray, np.ndarray] | None = None
         self.captures = 0
+        self.exposure_scale = 1.0
 
     def connect(self) -> None:
         pass
@@ -112,6 +113,12 @@ class SimCamera:
     def bit_depth(self) -> int:
         return 16
 
+    def set_exposure_scale(self, scale: float) -> None:
+        """Exposure relative to the configured one (for exposure brackets)."""
+        if not (np.isfinite(scale) and scale > 0):
+            raise DeviceError(f"sim camera: exposure scale must be positive, got {scale}")
+        self.exposure_scale = float(scale)
+
     def capture(self, average: int = 1) -> np.ndarray:
         pattern = self.projector.current()
         if pattern is None:
@@ -122,7 +129,13 @@ class SimCamera:
             self._coords = projector_coords(self.scene, l, self.optics)
             self._coords_key = pos
         self.captures += 1
-        return simulate_frame(self.scene, l, pattern, self.optics, self.seed, average, self._coords)
+        optics, key = self.optics, pattern
+        if self.exposure_scale != 1.0:  # its own noise: a bracket's frames are separate exposures
+            from dataclasses import replace
+
+            optics = replace(optics, gain=optics.gain * self.exposure_scale)
+            key = replace(pattern, id=f"{pattern.id}_x{self.exposure_scale:g}")
+        return simulate_frame(self.scene, l, key, optics, self.seed, average, self._coords)
 
     def info(self) -> DeviceInfo:
         h, w = self.scene.shape
