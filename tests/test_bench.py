@@ -85,3 +85,10 @@ def test_bench_on_an_lp_dataset_holds_lights_out(tmp_path, capsys):
     assert [r["dataset"] for r in rows] == ["set"] * 3 and {r["held_out"] for r in rows} == {"4"}
     assert all(np.isfinite(float(r["rmse"])) for r in rows)
     assert "auto" in capsys.readouterr().out
+
+
+def test_unknown_scene_is_a_one_line_error() -> None:
+    from tests.conftest import run_cli
+
+    r = run_cli("cbm", "bench", "--scenes", "marble", "--quick")
+    assert r.returncode == 2 and "--scenes: unknown scene 'marble'" in r.stderr and "Traceback" not in r.stderr
