@@ -48,7 +48,7 @@ def rig_snapshot(rig: Rig) -> dict[str, Any]:
 
 def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Callable[[float], None],
                 progress: bool, retry: RetryPolicy | None = None,
-                report: bool = False) -> tuple[CaptureResult, dict[str, Any] | None]:
+                report: bool = False, connected: bool = False) -> tuple[CaptureResult, dict[str, Any] | None]:
     """Capture the rest of `writer`'s plan on `rig`; with `fit`, separate as positions complete and fit."""
     plan: Plan = writer.plan
     fitter = None
@@ -64,7 +64,8 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
             from cbm.io.images import read_image
 
             fitter.position_done("", {f.frame_id: read_image(writer.root / f.file) for f in amb})
-    rig.connect()
+    if not connected:
+        rig.connect()
     try:
         seq = Sequencer(rig, writer, sleep=sleep, progress=progress, retry=retry,
                         on_position_done=fitter.position_done if fitter else None)

@@ -76,3 +76,14 @@ def test_arm_calibration_records_calibrated_directions_used_by_the_fit(positions
     r = run_cli("rig", "capture", "--positions", str(positions8), "--out", str(tmp_path / "T"),
                 "--arm-calibration", str(tmp_path / "nope.json"))
     assert r.returncode == 2 and "nope.json" in r.stderr and not (tmp_path / "T").exists()
+
+
+def test_capture_on_a_rig_that_is_not_there_fails_cleanly_and_writes_nothing(positions8: Path,
+                                                                             tmp_path: Path) -> None:
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(f"arm: {{driver: grbl, port: {tmp_path / 'ttyNOPE'}}}\ncamera: {{driver: sim}}\n"
+                   "projector: {driver: sim}\n")
+    r = run_cli("rig", "capture", "--rig", str(rig), "--positions", str(positions8), "--out", str(tmp_path / "S"),
+                "--no-progress")
+    assert r.returncode == 2 and "ttyNOPE" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "S").exists()

@@ -144,12 +144,17 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out or now_name())
     from rig.session import SessionWriter
 
-    extra["rig"] = rig_snapshot(rig)
-    writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
-    return _capture(rig, writer, args, sleep, retry)
+    rig.connect()  # before the session folder exists: a rig that is not there leaves nothing behind
+    try:
+        extra["rig"] = rig_snapshot(rig)
+        writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
+    except BaseException:
+        rig.close()
+        raise
+    return _capture(rig, writer, args, sleep, retry, connected=True)
 
 
-def _capture(rig, writer, args, sleep, retry=None) -> int:  # type: ignore[no-untyped-def]
+def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # type: ignore[no-untyped-def]
     import time
 
     from rig.capture import run_capture
@@ -158,7 +163,7 @@ def _capture(rig, writer, args, sleep, retry=None) -> int:  # type: ignore[no-un
     try:
         result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
                                       sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
-                                      report=not getattr(args, "no_report", True))
+                                      report=not getattr(args, "no_report", True), connected=connected)
     except KeyboardInterrupt:
         print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
               f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)
