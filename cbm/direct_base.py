@@ -28,6 +28,7 @@ __all__ = [
     "base_features",
     "luminance",
     "masked_median",
+    "finite",
     "fit_chroma",
     "weighted_lstsq",
     "joint_lstsq",
@@ -42,14 +43,24 @@ LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 BASES = {"bilinear": 3, "lambert": 3, "lambert4": 4}
 
 
+def finite(x: np.ndarray, nan: float = 0.0) -> np.ndarray:
+    """``np.nan_to_num(x, nan=nan)``, but ``x`` itself (no copy) when it is all finite already, which one
+    sum tells (any NaN or infinity makes the sum non-finite; an overflowing sum only costs the copy)."""
+    x = np.asarray(x)
+    if x.dtype.kind not in "fc" or np.isfinite(x.sum()):
+        return x
+    return np.nan_to_num(x, nan=nan)
+
+
 def masked_median(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> np.ndarray:
     """Median of ``x`` over ``axis`` using only ``mask``-ed entries (0 where none); a sort, not nanmedian
-    (which is an order of magnitude slower on short axes)."""
-    xs = np.sort(np.where(mask, x, np.inf), axis=axis)
+    (which is an order of magnitude slower on short axes). The sort runs along a contiguous last axis."""
+    xs = np.ascontiguousarray(np.where(np.moveaxis(mask, axis, -1), np.moveaxis(x, axis, -1), np.inf))
+    xs.sort(axis=-1)
     n = mask.sum(axis=axis)
-    lo = np.take_along_axis(xs, np.expand_dims(np.maximum((n - 1) // 2, 0), axis), axis=axis)
-    hi = np.take_along_axis(xs, np.expand_dims(np.maximum(n // 2, 0), axis), axis=axis)
-    med = 0.5 * (np.squeeze(lo, axis) + np.squeeze(hi, axis))
+    lo = np.take_along_axis(xs, np.maximum((n - 1) // 2, 0)[..., None], axis=-1)[..., 0]
+    hi = np.take_along_axis(xs, np.maximum(n // 2, 0)[..., None], axis=-1)[..., 0]
+    med = 0.5 * (lo + hi)
     return np.where(n > 0, med, 0.0).astype(np.float32)
 
 
@@ -89,8 +100,9 @@ def weighted_lstsq(
     samples) finite: the minimum-norm-like answer instead of NaN.
     """
     X = X.astype(np.float64)
-    w = np.clip(np.nan_to_num(w.astype(np.float64)), 0.0, None)
-    y = np.nan_to_num(y.astype(np.float64))
+    w = finite(w.astype(np.float64))
+    np.clip(w, 0.0, None, out=w)
+    y = finite(y.astype(np.float64))
     F = X.shape[1]
     # per-pixel normal matrices as one BLAS product: weights (P, N) @ outer products (N, F*F)
     A = (w @ np.einsum("nf,ng->nfg", X, X).reshape(len(X), F * F)).reshape(-1, F, F)

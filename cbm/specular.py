@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import masked_median, weighted_lstsq
+from cbm.direct_base import finite, masked_median, weighted_lstsq
 
 __all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
 
@@ -136,13 +136,13 @@ def fit_specular(
     log-spaced 0.002-0.5).
     """
     grid = _DELTAS if deltas is None else np.asarray(deltas, dtype=np.float32)
-    R = np.nan_to_num(np.asarray(residual, dtype=np.float32))
+    R = finite(np.asarray(residual, dtype=np.float32))
     N, H, W = R.shape
     P = H * W
     l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
     luv = l[:, :2]
     r = R.reshape(N, P).T  # (P, N)
-    w = np.clip(np.nan_to_num(lit_weight.reshape(N, P).T), 0.0, 1.0)
+    w = np.clip(finite(lit_weight.reshape(N, P).T), 0.0, 1.0)
     lit = w > 0.5
     med = masked_median(r, lit, axis=1)
     sigma_pix = 1.4826 * masked_median(np.abs(r - med[:, None]), lit, axis=1)
@@ -180,21 +180,34 @@ def fit_specular(
     idx = np.flatnonzero(present)
     errs = np.zeros((len(cands), len(grid), P), dtype=np.float32)
     etas = np.zeros_like(errs)
+    errs_x = np.zeros((len(cands), len(grid), idx.size), dtype=np.float32)
+    etas_x = np.zeros_like(errs_x)
     y = np.where(lit, rc, 0.0)[idx]
     litx = lit[idx]
     yy = (y * y).sum(1)
+    cap = peak_cap * peak[idx]
     qv = _coords(luv, space)
-    for ci, mu in enumerate(cands):
-        d2 = ((qv[None] - _coords(mu[idx], space)[:, None]) ** 2).sum(-1)
-        for di, dlt in enumerate(grid):
-            S = np.where(litx, _falloff(d2, float(dlt), shape), 0.0)
-            sy = (S * y).sum(1)
-            ss = np.maximum((S * S).sum(1), 1e-12)
-            # a lobe centred away from every sample would need an unbounded eta to explain the residual:
-            # never predict more than twice the largest highlight actually observed
-            eta = np.clip(sy / ss, 0.0, peak_cap * peak[idx])
-            etas[ci, di, idx] = eta
-            errs[ci, di, idx] = yy - 2 * eta * sy + eta * eta * ss
+    mus = [_coords(mu[idx], space) for mu in cands]
+    # blocks of pixels small enough that the (block, N) temporaries stay in cache
+    block = 4096
+    buf = np.empty((min(block, idx.size), N), dtype=np.float32)
+    for b0 in range(0, idx.size, block):
+        b = slice(b0, min(idx.size, b0 + block))
+        yb, t = y[b], buf[: len(y[b])]
+        for ci, mub in enumerate(mus):
+            d2 = ((qv[None] - mub[b][:, None]) ** 2).sum(-1)
+            d2[~litx[b]] = np.inf  # the lobe of an unlit sample is exactly 0
+            for di, dlt in enumerate(grid):
+                S = _falloff(d2, float(dlt), shape)
+                sy = np.multiply(S, yb, out=t).sum(1)
+                ss = np.maximum(np.multiply(S, S, out=t).sum(1), 1e-12)
+                # a lobe centred away from every sample would need an unbounded eta to explain the residual:
+                # never predict more than twice the largest highlight actually observed
+                eta = np.clip(sy / ss, 0.0, cap[b])
+                etas_x[ci, di, b] = eta
+                errs_x[ci, di, b] = yy[b] - 2 * eta * sy + eta * eta * ss
+    etas[:, :, idx] = etas_x
+    errs[:, :, idx] = errs_x
     best_c = np.argmin(errs.min(axis=1), axis=0)  # per pixel candidate
     err_c = np.take_along_axis(errs, best_c[None, None], axis=0)[0]  # (D, P)
     # roughness is spatially coherent: pool the error over detected neighbours before choosing delta
