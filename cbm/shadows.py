@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from cbm.direct_base import finite
+
 __all__ = [
     "biquadratic_features",
     "horizon_features",
@@ -189,8 +191,15 @@ class LogisticShadow:
     n_coefficients = 6
 
 
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 0.5 * (1.0 + np.tanh(0.5 * np.clip(z, -60.0, 60.0)))
+def _sigmoid(z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``1 / (1 + exp(-z))`` as ``0.5 (1 + tanh(z / 2))``, ``z`` clipped to +-60; into ``out`` (may be ``z``)
+    if given."""
+    t = np.clip(z, -60.0, 60.0, out=out)
+    t *= 0.5
+    np.tanh(t, out=t)
+    t += 1.0
+    t *= 0.5
+    return t
 
 
 def fit_logistic(
@@ -408,18 +417,26 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
     # the edge-padded height with constant weights (no per-pixel gather)
     pad = t_max + 2
     hp = np.pad(h, pad, mode="edge")
+    # the horizontal interpolation of rows r0 + 1.. is that of rows r0.. one row on: done once, on H + 1 rows
+    hx = np.empty((H + 1, W), np.float32)
+    tmp = np.empty((H + 1, W), np.float32)
+    s = np.empty((H, W), np.float32)
     t = 1.0
     while t <= t_max:
         ox, oy = t * dx, t * dy
         ix, iy = int(np.floor(ox)), int(np.floor(oy))
         fx, fy = np.float32(ox - ix), np.float32(oy - iy)
         r0, c0 = pad + iy, pad + ix
-        a = hp[r0 : r0 + H, c0 : c0 + W]
-        b = hp[r0 : r0 + H, c0 + 1 : c0 + 1 + W]
-        c = hp[r0 + 1 : r0 + 1 + H, c0 : c0 + W]
-        d = hp[r0 + 1 : r0 + 1 + H, c0 + 1 : c0 + 1 + W]
-        s = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-        np.maximum(best, (s - h) * np.float32(1.0 / t), out=best)
+        rows = hp[r0 : r0 + H + 1]
+        np.multiply(rows[:, c0 : c0 + W], 1 - fx, out=hx)
+        np.multiply(rows[:, c0 + 1 : c0 + 1 + W], fx, out=tmp)
+        hx += tmp
+        np.multiply(hx[:-1], 1 - fy, out=s)
+        np.multiply(hx[1:], fy, out=tmp[:-1])
+        s += tmp[:-1]  # the bilinear sample
+        s -= h
+        s *= np.float32(1.0 / t)
+        np.maximum(best, s, out=best)
         t += max(1.0, np.floor(t / 16.0))
     return best
 
@@ -488,34 +505,54 @@ def fit_height_shadow(
     height = integrate_normals(normals)
     N, H, W = target.shape
     az, el = _azimuth_elevation(light_dirs)
-    y = np.nan_to_num(target.reshape(N, -1)).astype(np.float32)
-    w = np.clip(np.nan_to_num(weight.reshape(N, -1)), 0, None).astype(np.float32) ** 2
+    y = finite(target.reshape(N, -1)).astype(np.float32, copy=False)
+    w = np.clip(finite(weight.reshape(N, -1)), 0, None).astype(np.float32, copy=False)
+    np.square(w, out=w)
     model = HeightShadow(height=height, offset=np.zeros((H, W), np.float32), scale=1.0, softness=0.02)
     th = np.stack([model.tan_horizon(float(a)).ravel() for a in az])  # (N, P)
     # the two image-wide scalars from a fixed pixel subsample (enough for two numbers, and fast)
     sub = slice(None, None, max(1, th.shape[1] // 8000))
-    th_s, y_s, w_s = th[:, sub], y[:, sub], w[:, sub]
+    th_s, y_s, w_s = th[:, sub], np.ascontiguousarray(y[:, sub]), np.ascontiguousarray(w[:, sub])
+    z = np.empty(y_s.shape)  # float64, like el
+    v = np.empty(y_s.shape, np.float32)
     best = (np.inf, 1.0, 0.02)
     for s in scales:
-        hor = np.arctan(s * th_s)
+        rel_s = el[:, None] - np.arctan(s * th_s)
         for sd in softness_deg:
-            v = _sigmoid((el[:, None] - hor) / np.radians(sd)).astype(np.float32)
-            e = float((w_s * (v - y_s) ** 2).sum())
+            _sigmoid(np.divide(rel_s, np.radians(sd), out=z), out=z)
+            np.copyto(v, z, casting="same_kind")
+            v -= y_s
+            np.square(v, out=v)
+            v *= w_s
+            e = float(v.sum())
             if e < best[0]:
                 best = (e, float(s), float(np.radians(sd)))
     _, s, soft = best
     # per-pixel offset, coarse to fine over the grid (the error is close to unimodal in the offset)
-    rel = (el.astype(np.float32)[:, None] - np.arctan(np.float32(s) * th)).astype(np.float32)
+    rel = np.arctan(np.float32(s) * th)
+    np.subtract(el.astype(np.float32)[:, None], rel, out=rel)
     inv_soft = np.float32(1.0 / soft)
     offs = np.radians(np.asarray(offsets_deg, dtype=np.float32))
     step = max(1, len(offs) // 6)
     centre = len(offs) // 2
+    P = rel.shape[1]
+    block = 4096  # pixels at a time: the (N, block) temporaries stay in cache
+    buf = np.empty((N, min(block, P)), np.float32)
 
     def err(o: np.ndarray) -> np.ndarray:  # o (P,) -> (P,), with a tie-break toward 0
-        e = (w * (_sigmoid((rel - o[None]) * inv_soft) - y) ** 2).sum(0)
+        e = np.empty(P, np.float32)
+        for c0 in range(0, P, block):
+            c = slice(c0, min(P, c0 + block))
+            t = buf[:, : c.stop - c0]
+            np.subtract(rel[:, c], o[None, c], out=t)
+            t *= inv_soft
+            _sigmoid(t, out=t)
+            t -= y[:, c]
+            np.square(t, out=t)
+            t *= w[:, c]
+            t.sum(0, out=e[c])
         return e + 1e-6 * (float(e.mean()) + 1e-12) * np.abs(o)
 
-    P = rel.shape[1]
     coarse = np.unique(np.r_[np.arange(centre % step, len(offs), step), centre])
     ec = np.stack([err(np.full(P, offs[i], np.float32)) for i in coarse])
     best_i = coarse[np.argmin(ec, axis=0)]
