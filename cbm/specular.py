@@ -114,6 +114,31 @@ def _lobe(l_uv: np.ndarray, mu: np.ndarray, delta: np.ndarray | float, shape: st
     return _falloff(d2, np.maximum(np.asarray(delta, dtype=np.float32)[..., None], 1e-6), shape)
 
 
+def _sum_lights(a: np.ndarray) -> np.ndarray:
+    """Sum over axis 0 of ``a`` (N, P) in numpy's pairwise order for a contiguous row (blocks of 8
+    accumulators, halves above 128), so the result equals ``a.T.sum(1)`` bit for bit, which a plain
+    ``a.sum(0)`` (one row after the other) does not; each step is one operation over all P columns."""
+    n = a.shape[0]
+    if n < 8:
+        res = np.zeros(a.shape[1:], a.dtype)
+        for i in range(n):
+            res += a[i]
+        return res
+    if n > 128:
+        half = n // 2 - (n // 2) % 8
+        return _sum_lights(a[:half]) + _sum_lights(a[half:])
+    m = n - n % 8
+    r = a[0:8].copy()
+    for i in range(8, m, 8):
+        r += a[i : i + 8]
+    q = r[0::2] + r[1::2]
+    res = q[0::2] + q[1::2]
+    res = res[0] + res[1]
+    for i in range(m, n):
+        res += a[i]
+    return res
+
+
 def fit_specular(
     residual: np.ndarray,
     lit_weight: np.ndarray,
@@ -183,24 +208,24 @@ def fit_specular(
     errs_x = np.zeros((len(cands), len(grid), idx.size), dtype=np.float32)
     etas_x = np.zeros_like(errs_x)
     y = np.where(lit, rc, 0.0)[idx]
-    litx = lit[idx]
     yy = (y * y).sum(1)
+    # lights first, pixels contiguous: each operation below runs over a block of pixels at once
+    yT, unlitT = np.ascontiguousarray(y.T), ~np.ascontiguousarray(lit[idx].T)
     cap = peak_cap * peak[idx]
     qv = _coords(luv, space)
     mus = [_coords(mu[idx], space) for mu in cands]
-    # blocks of pixels small enough that the (block, N) temporaries stay in cache
-    block = 4096
-    buf = np.empty((min(block, idx.size), N), dtype=np.float32)
+    block = 16384
+    buf = np.empty((N, min(block, idx.size)), dtype=np.float32)
     for b0 in range(0, idx.size, block):
         b = slice(b0, min(idx.size, b0 + block))
-        yb, t = y[b], buf[: len(y[b])]
+        t = buf[:, : b.stop - b0]
         for ci, mub in enumerate(mus):
-            d2 = ((qv[None] - mub[b][:, None]) ** 2).sum(-1)
-            d2[~litx[b]] = np.inf  # the lobe of an unlit sample is exactly 0
+            d2 = (qv[:, 0, None] - mub[None, b, 0]) ** 2 + (qv[:, 1, None] - mub[None, b, 1]) ** 2  # (N, block)
+            d2[unlitT[:, b]] = np.inf  # the lobe of an unlit sample is exactly 0
             for di, dlt in enumerate(grid):
                 S = _falloff(d2, float(dlt), shape)
-                sy = np.multiply(S, yb, out=t).sum(1)
-                ss = np.maximum(np.multiply(S, S, out=t).sum(1), 1e-12)
+                sy = _sum_lights(np.multiply(S, yT[:, b], out=t))
+                ss = np.maximum(_sum_lights(np.multiply(S, S, out=t)), 1e-12)
                 # a lobe centred away from every sample would need an unbounded eta to explain the residual:
                 # never predict more than twice the largest highlight actually observed
                 eta = np.clip(sy / ss, 0.0, cap[b])
