@@ -28,6 +28,7 @@ __all__ = [
     "base_features",
     "luminance",
     "masked_median",
+    "masked_median_mad",
     "finite",
     "fit_chroma",
     "weighted_lstsq",
@@ -52,16 +53,37 @@ def finite(x: np.ndarray, nan: float = 0.0) -> np.ndarray:
     return np.nan_to_num(x, nan=nan)
 
 
-def masked_median(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> np.ndarray:
-    """Median of ``x`` over ``axis`` using only ``mask``-ed entries (0 where none); a sort, not nanmedian
-    (which is an order of magnitude slower on short axes). The sort runs along a contiguous last axis."""
-    xs = np.ascontiguousarray(np.where(np.moveaxis(mask, axis, -1), np.moveaxis(x, axis, -1), np.inf))
-    xs.sort(axis=-1)
-    n = mask.sum(axis=axis)
+def _sorted_median(xs: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Median of the first ``n`` entries of each row of ``xs`` (rows sorted ascending), 0 where n = 0."""
     lo = np.take_along_axis(xs, np.maximum((n - 1) // 2, 0)[..., None], axis=-1)[..., 0]
     hi = np.take_along_axis(xs, np.maximum(n // 2, 0)[..., None], axis=-1)[..., 0]
     med = 0.5 * (lo + hi)
     return np.where(n > 0, med, 0.0).astype(np.float32)
+
+
+def _masked_sorted(x: np.ndarray, mask: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` with ``axis`` moved last (contiguous), masked-out entries +inf, each row sorted; and the counts."""
+    xs = np.ascontiguousarray(np.where(np.moveaxis(mask, axis, -1), np.moveaxis(x, axis, -1), np.inf))
+    xs.sort(axis=-1)
+    return xs, mask.sum(axis=axis)
+
+
+def masked_median(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Median of ``x`` over ``axis`` using only ``mask``-ed entries (0 where none); a sort, not nanmedian
+    (which is an order of magnitude slower on short axes). The sort runs along a contiguous last axis."""
+    return _sorted_median(*_masked_sorted(x, mask, axis))
+
+
+def masked_median_mad(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``med = masked_median(x, mask, axis)`` and the median absolute deviation
+    ``masked_median(|x - med|, mask, axis)`` (both float32, 0 where no entry), from one masked copy: the
+    deviations of the sorted entries are sorted again (masked entries stay +inf, at the end)."""
+    xs, n = _masked_sorted(x, mask, axis)
+    med = _sorted_median(xs, n)
+    xs -= med[..., None]
+    np.abs(xs, out=xs)
+    xs.sort(axis=-1)
+    return med, _sorted_median(xs, n)
 
 
 def luminance(x: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbm.direct_base import fit_chroma, luminance, weighted_lstsq
+from cbm.direct_base import finite, fit_chroma, luminance, weighted_lstsq
 from cbm.shadows import biquadratic_features
 
 __all__ = ["GLOBAL_MODELS", "global_features", "GlobalModel", "fit_global"]
@@ -133,7 +133,7 @@ def fit_global(
     ``valid`` bool (N, H, W) marks usable samples (unsaturated, unmasked); invalid samples get zero weight
     (per-pixel weighted least squares; the shared pseudo-inverse is used only when every sample is valid).
     """
-    g = np.nan_to_num(np.asarray(global_, dtype=np.float32))
+    g = finite(np.asarray(global_, dtype=np.float32))
     N, H, W, C = g.shape
     if color not in ("rgb", "lrgb"):
         raise ValueError(f"color must be 'rgb' or 'lrgb', got {color!r}")

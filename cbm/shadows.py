@@ -85,7 +85,7 @@ def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray
     ``direct_lum`` (N, H, W) -> bool (N, H, W). The bright level is each image's 99th percentile over valid
     pixels, so one global threshold per image, as in the paper (shadows are near zero in the direct part).
     """
-    d = np.nan_to_num(np.asarray(direct_lum, dtype=np.float32))
+    d = finite(np.asarray(direct_lum, dtype=np.float32))
     N = d.shape[0]
     flat = d.reshape(N, -1)
     if valid is not None:
@@ -108,7 +108,8 @@ def ratio_visibility(obs: np.ndarray, pred: np.ndarray, floor: float) -> tuple[n
     """
     ok = pred > floor
     r = np.where(ok, obs / np.where(ok, pred, 1.0), 1.0)
-    return np.clip(np.nan_to_num(r, nan=1.0), 0.0, 1.0).astype(np.float32), ok
+    r = finite(r, nan=1.0)
+    return np.clip(r, 0.0, 1.0, out=r).astype(np.float32, copy=False), ok
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -373,7 +374,7 @@ def integrate_normals(normals: np.ndarray, min_nz: float = 0.1) -> np.ndarray:
     """
     from scipy import fft
 
-    n = np.nan_to_num(np.asarray(normals, dtype=np.float64))
+    n = finite(np.asarray(normals, dtype=np.float64))
     H, W = n.shape[:2]
     nz = np.maximum(n[..., 2], min_nz)
     p = -n[..., 0] / nz  # dh / dcol

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import finite, masked_median, weighted_lstsq
+from cbm.direct_base import finite, masked_median_mad, weighted_lstsq
 
 __all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
 
@@ -169,8 +169,8 @@ def fit_specular(
     r = R.reshape(N, P).T  # (P, N)
     w = np.clip(finite(lit_weight.reshape(N, P).T), 0.0, 1.0)
     lit = w > 0.5
-    med = masked_median(r, lit, axis=1)
-    sigma_pix = 1.4826 * masked_median(np.abs(r - med[:, None]), lit, axis=1)
+    med, mad = masked_median_mad(r, lit, axis=1)
+    sigma_pix = 1.4826 * mad
     scale = float(np.percentile(np.abs(r[lit]), 99)) if lit.any() else 0.0
     sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
     sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))

@@ -47,11 +47,12 @@ from cbm.direct_base import (
     DirectBase,
     base_features,
     eval_base,
+    finite,
     fit_base,
     fit_chroma,
     joint_lstsq,
     luminance,
-    masked_median,
+    masked_median_mad,
 )
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
 from cbm.models import apply_intensities, check_light_dirs, register
@@ -233,9 +234,8 @@ def _robust_fit_weights(lum: np.ndarray, pred: np.ndarray, lit: np.ndarray) -> n
     samples: a sample more than 3 robust sigmas (1.4826 MAD of the lit residuals) above it is a highlight.
     """
     e = lum - pred
-    med = masked_median(e, lit, axis=0)
-    mad = masked_median(np.abs(e - med[None]), lit, axis=0)
-    return lit & (lum - pred < med[None] + 3.0 * 1.4826 * mad[None] + 0.02 * pred)
+    med, mad = masked_median_mad(e, lit, axis=0)
+    return lit & (e < med[None] + 3.0 * 1.4826 * mad[None] + 0.02 * pred)
 
 
 def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str,
@@ -294,7 +294,7 @@ def fit_cbm(
     if global_model not in GLOBAL_MODELS:
         raise ValueError(f"global_model must be one of {sorted(GLOBAL_MODELS)}, got {global_model!r}")
     light = np.asarray(inp.light_dirs, np.float32)
-    direct = np.nan_to_num(np.asarray(inp.direct, np.float32))
+    direct = finite(np.asarray(inp.direct, np.float32))
     N, H, W, C = direct.shape
     P = H * W
     valid = inp.valid_or_none()
