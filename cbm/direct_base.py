@@ -18,7 +18,11 @@ Shapes: light directions ``(N, 3)``; per-pixel data flattened to ``(P, N)``; coe
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -30,6 +34,7 @@ __all__ = [
     "masked_median",
     "masked_median_mad",
     "finite",
+    "parallel_map",
     "fit_chroma",
     "weighted_lstsq",
     "joint_lstsq",
@@ -42,6 +47,20 @@ __all__ = [
 LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 
 BASES = {"bilinear": 3, "lambert": 3, "lambert4": 4}
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(x) for x in items]``, on up to one thread per available CPU (numpy releases the GIL in its
+    loops, so independent array work per item runs in parallel); in order, the same results."""
+    workers = min(len(items), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else
+                  (os.cpu_count() or 1))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as ex:
+        return list(ex.map(fn, items))
 
 
 def finite(x: np.ndarray, nan: float = 0.0) -> np.ndarray:

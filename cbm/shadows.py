@@ -29,12 +29,13 @@ captured lights, where a calibrated probability minimizes the expected squared e
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import finite
+from cbm.direct_base import finite, parallel_map
 
 __all__ = [
     "biquadratic_features",
@@ -465,17 +466,25 @@ class HeightShadow:
 
     def tan_horizon(self, azimuth: float) -> np.ndarray:
         """Unscaled horizon tangent toward ``azimuth`` (cached: renders revisit the fit azimuths)."""
-        key = round(float(azimuth), 9)
-        if key not in self._cache:
+        return self.tan_horizons([azimuth])[0]
+
+    def tan_horizons(self, azimuths: Sequence[float] | np.ndarray) -> list[np.ndarray]:
+        """:meth:`tan_horizon` for each azimuth; those not cached are marched on parallel threads."""
+        first: dict[float, float] = {}  # cache key -> the azimuth marched for it
+        for a in azimuths:
+            first.setdefault(round(float(a), 9), float(a))
+        todo = [k for k in first if k not in self._cache]
+        fresh = dict(zip(todo, parallel_map(lambda k: tan_horizon(self.height, first[k]), todo), strict=True))
+        for k, v in fresh.items():
             if len(self._cache) >= 64:
                 self._cache.pop(next(iter(self._cache)))
-            self._cache[key] = tan_horizon(self.height, float(azimuth))
-        return self._cache[key]
+            self._cache[k] = v
+        return [fresh[k] if k in fresh else self._cache[k] for k in (round(float(a), 9) for a in azimuths)]
 
     def horizon(self, light_dirs: np.ndarray) -> np.ndarray:
         """Horizon elevation (M, H, W) in radians, offset included."""
         az, _ = _azimuth_elevation(light_dirs)
-        out = [np.arctan(self.scale * self.tan_horizon(float(a))) + self.offset for a in az]
+        out = [np.arctan(self.scale * t) + self.offset for t in self.tan_horizons(az)]
         return np.stack(out).astype(np.float32) if out else np.zeros((0, *self.height.shape), np.float32)
 
     def mask(self, light_dirs: np.ndarray) -> np.ndarray:
@@ -510,7 +519,7 @@ def fit_height_shadow(
     w = np.clip(finite(weight.reshape(N, -1)), 0, None).astype(np.float32, copy=False)
     np.square(w, out=w)
     model = HeightShadow(height=height, offset=np.zeros((H, W), np.float32), scale=1.0, softness=0.02)
-    th = np.stack([model.tan_horizon(float(a)).ravel() for a in az])  # (N, P)
+    th = np.stack([t.ravel() for t in model.tan_horizons(az)])  # (N, P)
     # the two image-wide scalars from a fixed pixel subsample (enough for two numbers, and fast)
     sub = slice(None, None, max(1, th.shape[1] // 8000))
     th_s, y_s, w_s = th[:, sub], np.ascontiguousarray(y[:, sub]), np.ascontiguousarray(w[:, sub])

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import finite, masked_median_mad, weighted_lstsq
+from cbm.direct_base import finite, masked_median_mad, parallel_map, weighted_lstsq
 
 __all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
 
@@ -203,9 +203,7 @@ def fit_specular(
     # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are
     # searched (the others keep eta = 0 and do not enter the pooling)
     idx = np.flatnonzero(present)
-    errs = np.zeros((len(cands), len(grid), P), dtype=np.float32)
-    etas = np.zeros_like(errs)
-    errs_x = np.zeros((len(cands), len(grid), idx.size), dtype=np.float32)
+    errs_x = np.zeros((len(cands), len(grid), idx.size), dtype=np.float32)  # of the detected pixels idx
     etas_x = np.zeros_like(errs_x)
     y = np.where(lit, rc, 0.0)[idx]
     yy = (y * y).sum(1)
@@ -214,16 +212,19 @@ def fit_specular(
     cap = peak_cap * peak[idx]
     qv = _coords(luv, space)
     mus = [_coords(mu[idx], space) for mu in cands]
-    block = 16384
-    buf = np.empty((N, min(block, idx.size)), dtype=np.float32)
-    for b0 in range(0, idx.size, block):
-        b = slice(b0, min(idx.size, b0 + block))
-        t = buf[:, : b.stop - b0]
+
+    def search(b: slice) -> None:  # fills errs_x, etas_x of the pixel block b
+        t = np.empty((N, b.stop - b.start), dtype=np.float32)
+        S = np.empty_like(t)
         for ci, mub in enumerate(mus):
             d2 = (qv[:, 0, None] - mub[None, b, 0]) ** 2 + (qv[:, 1, None] - mub[None, b, 1]) ** 2  # (N, block)
             d2[unlitT[:, b]] = np.inf  # the lobe of an unlit sample is exactly 0
+            nd2 = np.negative(d2)
             for di, dlt in enumerate(grid):
-                S = _falloff(d2, float(dlt), shape)
+                if shape == "gaussian":  # _falloff, into a buffer
+                    np.exp(np.divide(nd2, float(dlt), out=S), out=S)
+                else:
+                    S = _falloff(d2, float(dlt), shape)
                 sy = _sum_lights(np.multiply(S, yT[:, b], out=t))
                 ss = np.maximum(_sum_lights(np.multiply(S, S, out=t)), 1e-12)
                 # a lobe centred away from every sample would need an unbounded eta to explain the residual:
@@ -231,10 +232,17 @@ def fit_specular(
                 eta = np.clip(sy / ss, 0.0, cap[b])
                 etas_x[ci, di, b] = eta
                 errs_x[ci, di, b] = yy[b] - 2 * eta * sy + eta * eta * ss
-    etas[:, :, idx] = etas_x
-    errs[:, :, idx] = errs_x
-    best_c = np.argmin(errs.min(axis=1), axis=0)  # per pixel candidate
-    err_c = np.take_along_axis(errs, best_c[None, None], axis=0)[0]  # (D, P)
+
+    block = 16384
+    parallel_map(search, [slice(b0, min(idx.size, b0 + block)) for b0 in range(0, idx.size, block)])
+    # per pixel candidate (undetected pixels: all errors 0, candidate 0) and its errors / etas per delta
+    best_cx = np.argmin(errs_x.min(axis=1), axis=0)
+    best_c = np.zeros(P, dtype=best_cx.dtype)
+    best_c[idx] = best_cx
+    err_c = np.zeros((len(grid), P), dtype=np.float32)
+    err_c[:, idx] = np.take_along_axis(errs_x, best_cx[None, None], axis=0)[0]
+    eta_c = np.zeros((len(grid), P), dtype=np.float32)
+    eta_c[:, idx] = np.take_along_axis(etas_x, best_cx[None, None], axis=0)[0]
     # roughness is spatially coherent: pool the error over detected neighbours before choosing delta
     pres_img = present.reshape(H, W).astype(np.float32)
     pooled = np.stack(
@@ -246,7 +254,7 @@ def fit_specular(
     pooled = pooled + 1e-3 * err_c  # tie-break by the pixel itself
     best_d = np.argmin(pooled, axis=0)
     mu = np.take_along_axis(np.stack(cands), best_c[None, :, None], axis=0)[0]
-    eta = np.take_along_axis(np.take_along_axis(etas, best_c[None, None], axis=0)[0], best_d[None], 0)[0]
+    eta = np.take_along_axis(eta_c, best_d[None], 0)[0]
     delta = grid[best_d]
     present = present & (eta > 0)
     eta = np.where(present, eta, 0.0)
