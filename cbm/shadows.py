@@ -475,11 +475,12 @@ class HeightShadow:
             first.setdefault(round(float(a), 9), float(a))
         todo = [k for k in first if k not in self._cache]
         fresh = dict(zip(todo, parallel_map(lambda k: tan_horizon(self.height, first[k]), todo), strict=True))
+        out = [fresh[k] if k in fresh else self._cache[k] for k in (round(float(a), 9) for a in azimuths)]
         for k, v in fresh.items():
             if len(self._cache) >= 64:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = v
-        return [fresh[k] if k in fresh else self._cache[k] for k in (round(float(a), 9) for a in azimuths)]
+        return out
 
     def horizon(self, light_dirs: np.ndarray) -> np.ndarray:
         """Horizon elevation (M, H, W) in radians, offset included."""
