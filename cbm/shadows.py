@@ -524,18 +524,24 @@ def fit_height_shadow(
     # the two image-wide scalars from a fixed pixel subsample (enough for two numbers, and fast)
     sub = slice(None, None, max(1, th.shape[1] // 8000))
     th_s, y_s, w_s = th[:, sub], np.ascontiguousarray(y[:, sub]), np.ascontiguousarray(w[:, sub])
-    z = np.empty(y_s.shape)  # float64, like el
-    v = np.empty(y_s.shape, np.float32)
-    best = (np.inf, 1.0, 0.02)
-    for s in scales:
+
+    def grid_errors(s: float) -> list[float]:  # error of each softness at height scale s
+        z = np.empty(y_s.shape)  # float64, like el
+        v = np.empty(y_s.shape, np.float32)
         rel_s = el[:, None] - np.arctan(s * th_s)
+        out = []
         for sd in softness_deg:
             _sigmoid(np.divide(rel_s, np.radians(sd), out=z), out=z)
             np.copyto(v, z, casting="same_kind")
             v -= y_s
             np.square(v, out=v)
             v *= w_s
-            e = float(v.sum())
+            out.append(float(v.sum()))
+        return out
+
+    best = (np.inf, 1.0, 0.02)
+    for s, errors in zip(scales, parallel_map(grid_errors, scales), strict=True):
+        for sd, e in zip(softness_deg, errors, strict=True):
             if e < best[0]:
                 best = (e, float(s), float(np.radians(sd)))
     _, s, soft = best
@@ -548,20 +554,21 @@ def fit_height_shadow(
     centre = len(offs) // 2
     P = rel.shape[1]
     block = 4096  # pixels at a time: the (N, block) temporaries stay in cache
-    buf = np.empty((N, min(block, P)), np.float32)
+    blocks = [slice(c0, min(P, c0 + block)) for c0 in range(0, P, block)]
 
     def err(o: np.ndarray) -> np.ndarray:  # o (P,) -> (P,), with a tie-break toward 0
         e = np.empty(P, np.float32)
-        for c0 in range(0, P, block):
-            c = slice(c0, min(P, c0 + block))
-            t = buf[:, : c.stop - c0]
-            np.subtract(rel[:, c], o[None, c], out=t)
+
+        def err_block(c: slice) -> None:
+            t = np.subtract(rel[:, c], o[None, c])
             t *= inv_soft
             _sigmoid(t, out=t)
             t -= y[:, c]
             np.square(t, out=t)
             t *= w[:, c]
             t.sum(0, out=e[c])
+
+        parallel_map(err_block, blocks)
         return e + 1e-6 * (float(e.mean()) + 1e-12) * np.abs(o)
 
     coarse = np.unique(np.r_[np.arange(centre % step, len(offs), step), centre])

@@ -171,7 +171,9 @@ def fit_specular(
     lit = w > 0.5
     med, mad = masked_median_mad(r, lit, axis=1)
     sigma_pix = 1.4826 * mad
-    scale = float(np.percentile(np.abs(r[lit]), 99)) if lit.any() else 0.0
+    # a percentile does not depend on the order of the values: gather them in memory order (lights first)
+    lit_abs = np.abs(R.reshape(N, P)[lit.T])
+    scale = float(np.percentile(lit_abs, 99, overwrite_input=True)) if lit_abs.size else 0.0
     sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
     sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
     rc = np.where(lit, r - med[:, None], 0.0)

@@ -321,7 +321,9 @@ def fit_cbm(
     el = np.degrees(np.arcsin(np.clip(light[:, 2], -1, 1)))
     diag["light_elevation_range_deg"] = [float(el.min()), float(el.max())] if len(el) else [0.0, 0.0]
     rgb = np.moveaxis(direct.reshape(N, P, C), 0, 1)
-    chroma = fit_chroma(rgb, lum.T, fitw.T.astype(np.float32))
+    # with a white lobe the chroma is measured once the highlights are taken out (below)
+    white_lobe = specular and shadow != "interp" and not spec_tint
+    chroma = np.ones((P, C), np.float32) if white_lobe else fit_chroma(rgb, lum.T, fitw.T.astype(np.float32))
     dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
     params: dict[str, Any] = dict(shadow=shadow, labels=labels, base=base, specular=specular,
                                   global_model=global_model, global_color=global_color,
