@@ -147,7 +147,7 @@ def weighted_lstsq(
     F = X.shape[1]
     # per-pixel normal matrices as one BLAS product: weights (P, N) @ outer products (N, F*F)
     A = (w @ np.einsum("nf,ng->nfg", X, X).reshape(len(X), F * F)).reshape(-1, F, F)
-    b = (w * y) @ X
+    b = np.multiply(w, y, out=y) @ X
     tr = np.trace(A, axis1=1, axis2=2) / F
     A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
     coef = np.linalg.solve(A, b[..., None])[..., 0]
@@ -188,10 +188,11 @@ def eval_base(kind: str, coef: np.ndarray, light_dirs: np.ndarray) -> np.ndarray
     """Base luminance ``(P, M)`` for coefficients ``(P, F)`` at lights ``(M, 3)``; clamped at 0."""
     X = base_features(kind, light_dirs)
     out = coef @ X.T
-    if kind.startswith("lambert"):
+    front = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)[:, 2] > 0
+    if kind.startswith("lambert") and not front.all():
         # beyond the terminator the light is behind the facet: attached shadow
-        out = np.where(np.asarray(light_dirs, dtype=np.float32)[:, 2][None, :] > 0, out, 0.0)
-    return np.clip(out, 0.0, None).astype(np.float32)
+        out = np.where(front[None, :], out, 0.0)
+    return np.clip(out, 0.0, None, out=out).astype(np.float32, copy=False)
 
 
 def fit_base(kind: str, lum: np.ndarray, light_dirs: np.ndarray, lit_weight: np.ndarray) -> np.ndarray:

@@ -95,7 +95,8 @@ def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray
     if flat.size:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # an all-invalid image: no threshold, all dark
-            hi = np.nan_to_num(np.nanpercentile(flat, 99, axis=1), nan=0.0)
+            pct = np.percentile if valid is None else np.nanpercentile  # no NaN without a mask
+            hi = np.nan_to_num(pct(flat, 99, axis=1), nan=0.0)
     lit = d > (rel * hi)[:, None, None]
     return lit if valid is None else lit & np.asarray(valid, dtype=bool)
 

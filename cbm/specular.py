@@ -55,7 +55,8 @@ class SpecularLobe:
         du = q[:, 0][:, None, None] - m[None, ..., 0]
         dv = q[:, 1][:, None, None] - m[None, ..., 1]
         s = self.eta[None] * _falloff(du * du + dv * dv, np.maximum(self.delta[None], 1e-6), self.shape)
-        return np.where(l[:, 2][:, None, None] > 0, s, 0.0).astype(np.float32)
+        front = l[:, 2] > 0
+        return (s if front.all() else np.where(front[:, None, None], s, 0.0)).astype(np.float32, copy=False)
 
     def render(self, light_dirs: np.ndarray, channels: int) -> np.ndarray:
         """Highlight (M, H, W, C): white (the light's colour) unless a tint was fitted."""
