@@ -227,6 +227,13 @@ class CbmModel:
 
 
 # ---------------------------------------------------------------------------------------------------------
+def _ratio_floor(pred: np.ndarray) -> float:
+    """1e-3 of the base's 99th-percentile prediction (at least 1e-9): below it a ratio says nothing. The
+    percentile does not depend on the order of the values, so they are read in memory order."""
+    flat = pred.T if pred.T.flags.c_contiguous else pred
+    return 1e-3 * max(float(np.percentile(flat, 99)), 1e-6)
+
+
 def _robust_fit_weights(lum: np.ndarray, pred: np.ndarray, lit: np.ndarray) -> np.ndarray:
     """Lit samples that are not above the base by more than the pixel's own scatter (N, P) bool.
 
@@ -252,7 +259,7 @@ def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str
     fitw = lit
     for _ in range(iterations):
         pred = eval_base(base, coef, light_dirs).T  # (N, P)
-        floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
+        floor = _ratio_floor(pred)
         r, ok = ratio_visibility(lum, pred, floor)
         lit = v & ok & (r > 0.5)
         fitw = _robust_fit_weights(lum, pred, lit)
@@ -308,7 +315,7 @@ def fit_cbm(
             lobe = fit_specular((lum - lit * pred).reshape(N, H, W), lit.reshape(N, H, W).astype(np.float32),
                                 light, normals=coef[:, :3].reshape(H, W, 3))
             diffuse = lum - lobe.luminance(light).reshape(N, P)
-            floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
+            floor = _ratio_floor(pred)
             r, ok = ratio_visibility(diffuse, pred, floor)
             lit = ok & (r > 0.5) & (True if valid is None else valid.reshape(N, P))
             fitw = _robust_fit_weights(diffuse, pred, lit)
@@ -340,7 +347,7 @@ def fit_cbm(
                             None if valid is None else valid)
         vis = sh.mask(light, soft=soft_mask).reshape(N, P)
     elif shadow in ("logistic", "height"):
-        floor = 1e-3 * max(float(np.percentile(pred, 99)), 1e-6)
+        floor = _ratio_floor(pred)
         target, ok = ratio_visibility(lum, pred, floor)
         wt = np.where(ok, pred, 0.0)
         if valid is not None:
