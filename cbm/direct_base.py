@@ -34,6 +34,7 @@ __all__ = [
     "masked_median",
     "masked_median_mad",
     "finite",
+    "percentile_high",
     "parallel_map",
     "fit_chroma",
     "weighted_lstsq",
@@ -61,6 +62,25 @@ def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
         return [fn(x) for x in items]
     with ThreadPoolExecutor(workers) as ex:
         return list(ex.map(fn, items))
+
+
+def percentile_high(x: np.ndarray, q: float) -> float:
+    """``float(np.percentile(x, q))`` of finite values, faster for a high ``q`` on a large array: the
+    values below a threshold sampled under the q-th percentile are replaced by -inf in a copy of the same
+    length, which leaves the order statistics the percentile interpolates (and so the result) unchanged
+    and is partitioned much faster. Falls back to the plain percentile when the threshold was too high."""
+    flat = np.asarray(x).reshape(-1)
+    n = flat.size
+    if n < 100_000 or q < 50:
+        return float(np.percentile(flat, q))
+    sub = np.sort(flat[:: n // 10_000])
+    tau = sub[int((q - 1.0) / 100.0 * (sub.size - 1))]
+    top = flat[flat >= tau]
+    if n - top.size > int(np.floor(q / 100.0 * (n - 1))) - 1:  # the order statistics may lie below tau
+        return float(np.percentile(flat, q))
+    z = np.full(n, -np.inf, dtype=flat.dtype)
+    z[n - top.size :] = top
+    return float(np.percentile(z, q, overwrite_input=True))
 
 
 def finite(x: np.ndarray, nan: float = 0.0) -> np.ndarray:

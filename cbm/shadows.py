@@ -28,6 +28,7 @@ captured lights, where a calibrated probability minimizes the expected squared e
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -427,7 +428,7 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
     t = 1.0
     while t <= t_max:
         ox, oy = t * dx, t * dy
-        ix, iy = int(np.floor(ox)), int(np.floor(oy))
+        ix, iy = math.floor(ox), math.floor(oy)
         fx, fy = np.float32(ox - ix), np.float32(oy - iy)
         r0, c0 = pad + iy, pad + ix
         rows = hp[r0 : r0 + H + 1]
@@ -440,7 +441,7 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
         s -= h
         s *= np.float32(1.0 / t)
         np.maximum(best, s, out=best)
-        t += max(1.0, np.floor(t / 16.0))
+        t += max(1.0, math.floor(t / 16.0))
     return best
 
 

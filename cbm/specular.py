@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import finite, masked_median_mad, parallel_map, weighted_lstsq
+from cbm.direct_base import finite, masked_median_mad, parallel_map, percentile_high, weighted_lstsq
 
 __all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
 
@@ -174,7 +174,7 @@ def fit_specular(
     sigma_pix = 1.4826 * mad
     # a percentile does not depend on the order of the values: gather them in memory order (lights first)
     lit_abs = np.abs(R.reshape(N, P)[lit.T])
-    scale = float(np.percentile(lit_abs, 99, overwrite_input=True)) if lit_abs.size else 0.0
+    scale = percentile_high(lit_abs, 99) if lit_abs.size else 0.0
     sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
     sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
     rc = np.where(lit, r - med[:, None], 0.0)

@@ -53,6 +53,7 @@ from cbm.direct_base import (
     joint_lstsq,
     luminance,
     masked_median_mad,
+    percentile_high,
 )
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
 from cbm.models import apply_intensities, check_light_dirs, register
@@ -231,7 +232,7 @@ def _ratio_floor(pred: np.ndarray) -> float:
     """1e-3 of the base's 99th-percentile prediction (at least 1e-9): below it a ratio says nothing. The
     percentile does not depend on the order of the values, so they are read in memory order."""
     flat = pred.T if pred.T.flags.c_contiguous else pred
-    return 1e-3 * max(float(np.percentile(flat, 99)), 1e-6)
+    return 1e-3 * max(percentile_high(flat, 99), 1e-6)
 
 
 def _robust_fit_weights(lum: np.ndarray, pred: np.ndarray, lit: np.ndarray) -> np.ndarray:
