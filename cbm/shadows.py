@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from cbm.direct_base import finite, parallel_map
+from cbm.direct_base import finite, parallel_map, percentile_high
 
 __all__ = [
     "biquadratic_features",
@@ -96,8 +96,10 @@ def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray
     if flat.size:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # an all-invalid image: no threshold, all dark
-            pct = np.percentile if valid is None else np.nanpercentile  # no NaN without a mask
-            hi = np.nan_to_num(pct(flat, 99, axis=1), nan=0.0)
+            if valid is None:  # no NaN without a mask
+                hi = np.array([percentile_high(row, 99) for row in flat], dtype=flat.dtype)
+            else:
+                hi = np.nan_to_num(np.nanpercentile(flat, 99, axis=1), nan=0.0)
     lit = d > (rel * hi)[:, None, None]
     return lit if valid is None else lit & np.asarray(valid, dtype=bool)
 
@@ -110,7 +112,8 @@ def ratio_visibility(obs: np.ndarray, pred: np.ndarray, floor: float) -> tuple[n
     and the visibility is irrelevant to the render).
     """
     ok = pred > floor
-    r = np.where(ok, obs / np.where(ok, pred, 1.0), 1.0)
+    r = np.ones(np.broadcast_shapes(np.shape(obs), np.shape(pred)), np.result_type(obs, pred))
+    np.divide(obs, pred, out=r, where=ok)
     r = finite(r, nan=1.0)
     return np.clip(r, 0.0, 1.0, out=r).astype(np.float32, copy=False), ok
 
