@@ -491,13 +491,15 @@ class HeightShadow:
         """Horizon elevation (M, H, W) in radians, offset included."""
         az, _ = _azimuth_elevation(light_dirs)
         out = [np.arctan(self.scale * t) + self.offset for t in self.tan_horizons(az)]
-        return np.stack(out).astype(np.float32) if out else np.zeros((0, *self.height.shape), np.float32)
+        if not out:
+            return np.zeros((0, *self.height.shape), np.float32)
+        return np.stack(out).astype(np.float32, copy=False)
 
     def mask(self, light_dirs: np.ndarray) -> np.ndarray:
         _, el = _azimuth_elevation(light_dirs)
-        hor = self.horizon(light_dirs)
-        v = _sigmoid((el[:, None, None] - hor) / max(self.softness, 1e-4))
-        return v.astype(np.float32)
+        z = el[:, None, None] - self.horizon(light_dirs)
+        z /= max(self.softness, 1e-4)
+        return _sigmoid(z, out=z).astype(np.float32)
 
     n_coefficients = 2
 
