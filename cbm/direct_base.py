@@ -170,7 +170,10 @@ def weighted_lstsq(
     b = np.multiply(w, y, out=y) @ X
     tr = np.trace(A, axis1=1, axis2=2) / F
     A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
-    coef = np.linalg.solve(A, b[..., None])[..., 0]
+    # independent small systems: solved in blocks on parallel threads
+    blocks = [slice(p0, p0 + 32768) for p0 in range(0, len(A), 32768)]
+    coef = np.concatenate(parallel_map(lambda s: np.linalg.solve(A[s], b[s, :, None])[..., 0], blocks)
+                          or [np.zeros((0, F))])
     return coef.astype(np.float32), (w > 0).sum(axis=1)
 
 
