@@ -149,20 +149,10 @@ def true_specular(scene: Any, l: np.ndarray) -> np.ndarray:
 
 def separated(scene: Any, lights: np.ndarray, seed: int) -> Any:
     """FitInput from simulated checkerboard captures separated by cbm.separation (realistic noise/bias)."""
-    from cbm.separation import separate
-    from rig.patterns import PatternConfig
-    from rig.sim.capture import simulate_stack
+    from rig.sim.capture import separated_captures
 
-    pats = PatternConfig(square=8, step=None).patterns()
-    ds, gs, vs = [], [], []
-    for i, x in enumerate(lights):
-        st = simulate_stack(scene, x, pats, seed=seed + i)
-        sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
-                       lit_fraction=st.lit_fraction)
-        ds.append(sep.direct)
-        gs.append(sep.global_)
-        vs.append(sep.valid)
-    return make_fit_input(lights, np.stack(ds), np.stack(gs), np.stack(vs))
+    c = separated_captures(scene, lights, seed=seed)
+    return make_fit_input(lights, c.direct, c.global_, c.valid)
 
 
 # ---- variants -------------------------------------------------------------------------------------------

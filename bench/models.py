@@ -73,21 +73,10 @@ def scene_data(name: str, size: int, seed: int, lf: np.ndarray, lh: np.ndarray) 
 
 
 def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
-    from cbm.separation import separate
-    from rig.patterns import PatternConfig
-    from rig.sim.capture import simulate_stack
+    from rig.sim.capture import separated_captures
 
-    pats = PatternConfig(square=8, step=None).patterns()
-    ds, gs, vs, rs = [], [], [], []
-    for i, x in enumerate(lf):
-        st = simulate_stack(scene, x, pats, seed=seed + i)
-        sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
-                       lit_fraction=st.lit_fraction)
-        ds.append(sep.direct)
-        gs.append(sep.global_)
-        vs.append(sep.valid)
-        rs.append(sep.reasons)
-    return make_fit_input(lf, np.stack(ds), np.stack(gs), np.stack(vs), reasons=np.stack(rs))
+    c = separated_captures(scene, lf, seed=seed)
+    return make_fit_input(lf, c.direct, c.global_, c.valid, reasons=c.reasons)
 
 
 def run_one(kind: str, inp: FitInput, lh: np.ndarray, truth: np.ndarray, shadow: np.ndarray) -> dict[str, Any]:

@@ -31,20 +31,10 @@ from rig.sim.scene import SCENES, light_dir, make_scene  # noqa: E402
 
 
 def separated(scene, lights: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
-    from cbm.separation import separate
-    from rig.patterns import PatternConfig
-    from rig.sim.capture import simulate_stack
+    from rig.sim.capture import separated_captures
 
-    pats = PatternConfig(square=8, step=None).patterns()
-    ds, fs, vs = [], [], []
-    for i, x in enumerate(lights):
-        st = simulate_stack(scene, x, pats, seed=seed + i)
-        sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
-                       lit_fraction=st.lit_fraction)
-        ds.append(sep.direct)
-        fs.append(np.clip(st.white - st.ambient, 0, None))  # the full-on image a plain RTI capture records
-        vs.append(sep.valid)
-    return np.stack(ds), np.stack(fs), np.stack(vs)
+    c = separated_captures(scene, lights, seed=seed)
+    return c.direct, c.full, c.valid
 
 
 def main(argv: list[str] | None = None) -> int:

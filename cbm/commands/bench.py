@@ -50,24 +50,12 @@ class SimSource:
     def separated(self, scene: Any, light_dirs: np.ndarray, *, black_level: float, defocus_px: float,
                   seed: int) -> Any:
         from cbm.data import make_fit_input
-        from cbm.separation import separate
-        from rig.patterns import PatternConfig
-        from rig.sim.capture import SimOptics, simulate_stack
+        from rig.sim.capture import SimOptics, separated_captures
 
-        optics = SimOptics(black_level=black_level, defocus_px=defocus_px)
-        pats = PatternConfig(square=8).patterns()
-        ds, gs, vs = [], [], []
-        codes: set[str] = set()
-        for i, l in enumerate(light_dirs):
-            st = simulate_stack(scene, l, pats, seed=seed + i, optics=optics)
-            sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient)
-            ds.append(sep.direct)
-            gs.append(sep.global_)
-            vs.append(sep.valid)
-            codes.update(str(c) for c in sep.info.get("warning_codes", ()) or ())
-        v = np.stack(vs)
-        info = {"separation_warnings": ",".join(sorted(codes)), "separation_invalid": float(1.0 - v.mean())}
-        return make_fit_input(light_dirs, np.stack(ds), np.stack(gs), v), info
+        c = separated_captures(scene, light_dirs, seed=seed, known_lit_fraction=False,
+                               optics=SimOptics(black_level=black_level, defocus_px=defocus_px))
+        info = {"separation_warnings": ",".join(c.warning_codes), "separation_invalid": float(1.0 - c.valid.mean())}
+        return make_fit_input(light_dirs, c.direct, c.global_, c.valid), info
 
 
 def _disk_bytes(model: Any) -> int:

@@ -175,3 +175,40 @@ def simulate_stack(scene: Scene, l: np.ndarray, patterns: list[Pattern], seed: i
     return SimStack(frames=np.asarray(frames, np.float32) / 65535.0, lit_fraction=np.asarray(lits),
                     white=f[0], black=f[1], ambient=f[2], direct=scene.direct(l).copy(),
                     global_=scene.global_(l).copy(), black_level=optics.black_level)
+
+
+@dataclass(frozen=True)
+class SeparatedCaptures:
+    """Simulated checkerboard captures at several lights, each separated by `cbm.separation.separate`:
+    the components a real capture would give, with their masks, and the full-on images."""
+
+    direct: np.ndarray  # (N, H, W, 3)
+    global_: np.ndarray  # (N, H, W, 3)
+    valid: np.ndarray  # (N, H, W) bool
+    reasons: np.ndarray  # (N, H, W) uint8
+    full: np.ndarray  # (N, H, W, 3) white minus ambient: what a plain RTI capture records
+    warning_codes: tuple[str, ...]
+
+
+def separated_captures(scene: Scene, light_dirs: np.ndarray, *, seed: int = 0, optics: SimOptics | None = None,
+                       known_lit_fraction: bool = True) -> SeparatedCaptures:
+    """Capture (8 shifted 8 px checkerboards) and separate at every light; light i draws noise with seed + i.
+    `known_lit_fraction` gives separation the projector-camera mapping (least squares), else max/min."""
+    from cbm.separation import separate
+    from rig.patterns import PatternConfig
+
+    pats = PatternConfig(square=8).patterns()
+    ds, gs, vs, rs, fs = [], [], [], [], []
+    codes: set[str] = set()
+    for i, l in enumerate(np.asarray(light_dirs)):
+        st = simulate_stack(scene, l, pats, seed=seed + i, optics=optics)
+        sep = separate(st.frames, white=st.white, black=st.black, ambient=st.ambient,
+                       lit_fraction=st.lit_fraction if known_lit_fraction else None)
+        ds.append(sep.direct)
+        gs.append(sep.global_)
+        vs.append(sep.valid)
+        rs.append(sep.reasons)
+        fs.append(np.clip(st.white - st.ambient, 0, None))
+        codes.update(str(c) for c in sep.info.get("warning_codes", ()) or ())
+    return SeparatedCaptures(np.stack(ds), np.stack(gs), np.stack(vs), np.stack(rs), np.stack(fs),
+                             tuple(sorted(codes)))
