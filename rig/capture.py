@@ -7,7 +7,6 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
 from rig.devices import Rig
@@ -103,6 +102,3 @@ def no_sleep(_: float) -> None:
 def now_name() -> str:
     return time.strftime("session-%Y%m%d-%H%M%S")
 
-
-def ensure_dir_parent(p: Path) -> None:
-    p.parent.mkdir(parents=True, exist_ok=True)

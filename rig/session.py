@@ -180,9 +180,9 @@ class SessionWriter:
         # re-read first: a calibration recorded into the manifest meanwhile must not be lost
         with contextlib.suppress(SessionError):
             on_disk = read_manifest(self.root)
-            self.manifest = {**self.manifest, **{k: v for k, v in on_disk.items() if k not in self.manifest}}
-            if "calibration" in on_disk:
-                self.manifest["calibration"] = on_disk["calibration"]
+            for key, value in on_disk.items():
+                if key == "calibration" or key not in self.manifest:
+                    self.manifest[key] = value
         self.manifest["status"] = status
         self.manifest.update(extra)
         atomic_write_text(self.root / MANIFEST, json.dumps(self.manifest, indent=1))
@@ -299,12 +299,13 @@ def read_session(root: str | Path, require_complete: bool = False) -> SessionDat
     jpath = r / JOURNAL
     if not jpath.is_file():
         raise SessionError(f"{r}: no {JOURNAL}")
-    for n, raw in enumerate(jpath.read_text(encoding="utf-8").splitlines()):
+    lines = jpath.read_text(encoding="utf-8").splitlines()
+    for n, raw in enumerate(lines):
         try:
             e = json.loads(raw)
             entries[(e["position"], e["pattern"])] = e
         except (json.JSONDecodeError, KeyError, TypeError):
-            if n + 1 == len(jpath.read_text(encoding="utf-8").splitlines()):
+            if n + 1 == len(lines):
                 break  # a torn last line: the session is incomplete
             raise SessionError(f"{jpath}:{n + 1}: unreadable journal line") from None
     if require_complete and m.get("status") != "complete":
