@@ -401,12 +401,16 @@ class GrblArm:
                     raise
                 self._sleep(self.config.poll_interval_s)
 
+    def _soft_reset(self) -> str | None:
+        """Send 0x18 and wait for the banner GRBL prints after a reset (None if it never came)."""
+        self._buf.clear()
+        self._write(b"\x18", "0x18")
+        return self._wait_banner(self.config.timeouts.banner_s)
+
     def _boot(self) -> None:
         banner = self._wait_banner(self.config.timeouts.banner_s)
         if banner is None:
-            self._buf.clear()
-            self._write(b"\x18", "0x18")
-            banner = self._wait_banner(self.config.timeouts.banner_s)
+            banner = self._soft_reset()
         if banner is None:
             raise DeviceTimeout(f"arm: no GRBL banner from {self._port()}, even after a soft reset", command="0x18")
         self.banner = banner
@@ -515,9 +519,7 @@ class GrblArm:
             self._reopen()
             self._boot()  # a reopened port may reboot the controller (DTR): banner, else soft reset
         else:
-            self._buf.clear()
-            self._write(b"\x18", "0x18")
-            banner = self._wait_banner(self.config.timeouts.banner_s)
+            banner = self._soft_reset()
             if banner is None:
                 raise DeviceTimeout(f"arm: no GRBL banner from {self._port()} after a soft reset", command="0x18")
             self.banner = banner
