@@ -42,6 +42,9 @@ class FitInput:
         why not: a low-contrast sample (a cast shadow: direct within noise of 0) or an ill-conditioned split
         still has a trustworthy sum direct + global, which is what single-stack baselines fit
         (:meth:`total_valid`).
+    row0 : int
+        Row of the whole image at which these rows start (0 unless this is a row band of a tiled fit, see
+        :meth:`rows`): lets a model look up image-wide state fitted before tiling.
     """
 
     light_dirs: np.ndarray
@@ -51,6 +54,7 @@ class FitInput:
     encoding: str = "linear"
     names: tuple[str, ...] = ()
     reasons: np.ndarray | None = None
+    row0: int = 0
 
     def __post_init__(self) -> None:
         l = np.asarray(self.light_dirs)
@@ -128,6 +132,21 @@ class FitInput:
             encoding=self.encoding,
             names=self.names,
             reasons=None if self.reasons is None else self.reasons[:, start:stop],
+            row0=self.row0 + int(start),
+        )
+
+    def strided(self, step: int) -> FitInput:
+        """Every ``step``-th row and column (views, no copy): a sparse sample of the image for image-wide
+        statistics (``row0`` 0: its rows are not a band of the image)."""
+        k = max(1, int(step))
+        return FitInput(
+            light_dirs=self.light_dirs,
+            direct=self.direct[:, ::k, ::k],
+            global_=None if self.global_ is None else self.global_[:, ::k, ::k],
+            valid=None if self.valid is None else self.valid[:, ::k, ::k],
+            encoding=self.encoding,
+            names=self.names,
+            reasons=None if self.reasons is None else self.reasons[:, ::k, ::k],
         )
 
     def lights(self, index: np.ndarray | slice | list[int]) -> FitInput:
@@ -141,17 +160,20 @@ class FitInput:
             encoding=self.encoding,
             names=tuple(self.names[i] for i in idx) if self.names else (),
             reasons=None if self.reasons is None else self.reasons[idx],
+            row0=self.row0,
         )
 
     def with_components(self, direct: np.ndarray, global_: np.ndarray | None) -> FitInput:
         """Same lights, mask, reasons and encoding; other images (e.g. one component as plain input)."""
-        return FitInput(self.light_dirs, direct, global_, self.valid, self.encoding, self.names, self.reasons)
+        return FitInput(self.light_dirs, direct, global_, self.valid, self.encoding, self.names, self.reasons,
+                        self.row0)
 
     def as_image(self) -> FitInput:
         """Plain-RTI view: the sum direct + global as the only stack, masked by :meth:`total_valid`."""
         if self.global_ is None:
             return self
-        return FitInput(self.light_dirs, self.total(), None, self.total_valid(), self.encoding, self.names)
+        return FitInput(self.light_dirs, self.total(), None, self.total_valid(), self.encoding, self.names,
+                        row0=self.row0)
 
 
 def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarray | None = None,

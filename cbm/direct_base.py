@@ -19,6 +19,7 @@ Shapes: light directions ``(N, 3)``; per-pixel data flattened to ``(P, N)``; coe
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -53,15 +54,45 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
-def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+_pool_worker = threading.local()
+
+
+def parallel_map(fn: Callable[[T], R], items: Sequence[T],
+                 progress: Callable[[int, int], None] | None = None) -> list[R]:
     """``[fn(x) for x in items]``, on up to one thread per available CPU (numpy releases the GIL in its
-    loops, so independent array work per item runs in parallel); in order, the same results."""
-    workers = min(len(items), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else
-                  (os.cpu_count() or 1))
-    if workers <= 1:
-        return [fn(x) for x in items]
+    loops, so independent array work per item runs in parallel); in order, the same results.
+
+    Called from inside another ``parallel_map`` item (tiles fitted in parallel, each with its own parallel
+    steps) it runs serially: the CPUs are already busy, and nested pools would oversubscribe them.
+    ``progress(done, total)`` is called as results arrive, in order.
+    """
+    workers = min(len(items), available_cpus())
+    out: list[R] = []
+    if workers <= 1 or getattr(_pool_worker, "active", False):
+        for x in items:
+            out.append(fn(x))
+            if progress is not None:
+                progress(len(out), len(items))
+        return out
+
+    def run(x: T) -> R:
+        _pool_worker.active = True
+        try:
+            return fn(x)
+        finally:
+            _pool_worker.active = False
+
     with ThreadPoolExecutor(workers) as ex:
-        return list(ex.map(fn, items))
+        for r in ex.map(run, items):
+            out.append(r)
+            if progress is not None:
+                progress(len(out), len(items))
+    return out
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def percentile_high(x: np.ndarray, q: float) -> float:

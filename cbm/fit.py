@@ -23,6 +23,7 @@ import numpy as np
 
 from cbm import models as registry
 from cbm.data import FitInput
+from cbm.direct_base import available_cpus, parallel_map
 from cbm.errors import InputError
 from cbm.model import Model
 from cbm.models import FittedModel, merge_diagnostics
@@ -64,27 +65,39 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     def part(t: FitInput) -> FitInput:
         return t.as_image() if as_image else t
 
-    if spec.prepare is not None:  # sees the input as given; samples it sparsely
-        opts = dict(spec.prepare(inp, **opts))
+    if spec.prepare is not None:  # sees the input as given; samples it sparsely or tile by tile
+        opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), **opts))
     h, w, _ = inp.shape
-    rows = max(1, int(tile_pixels) // max(w, 1))
+    rows = tile_rows(tile_pixels, w, h)
     if not spec.tileable or rows >= h:
         one = spec.fit(part(inp), **opts)
         if progress is not None:
             progress(1, 1)
         return one
-    halo = spec.halo
-    tiles: list[FittedModel] = []
-    crops: list[tuple[int, int]] = []
-    starts = range(0, h, rows)
-    for i, r0 in enumerate(starts):
-        r1 = min(h, r0 + rows)
-        a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
-        tiles.append(spec.fit(part(inp.rows(a0, a1)), **opts))
-        crops.append((r0 - a0, r0 - a0 + (r1 - r0)))
-        if progress is not None:
-            progress(i + 1, len(starts))
+    halo = spec.halo_for(opts)
+    bands = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
+
+    def fit_band(band: tuple[int, int]) -> FittedModel:
+        r0, r1 = band
+        return spec.fit(part(inp.rows(max(0, r0 - halo), min(h, r1 + halo))), **opts)
+
+    # tiles are independent: fitted on parallel threads (their own steps then run serially), so memory is
+    # bounded by (threads x tile)
+    tiles = parallel_map(fit_band, bands, progress)
+    crops = [(r0 - max(0, r0 - halo), r1 - max(0, r0 - halo)) for r0, r1 in bands]
     return stitch(tiles, crops, (h, w))
+
+
+def tile_rows(tile_pixels: int, width: int, height: int) -> int:
+    """Rows per tile band: within the pixel budget (at least 1 row), and bands of equal size in a number
+    that the CPUs share evenly (3 bands on 2 CPUs would leave one idle a third of the time)."""
+    most = max(1, int(tile_pixels) // max(int(width), 1))
+    if most >= height:
+        return most
+    cpus = available_cpus()
+    n = -(-int(height) // most)
+    n = -(-n // cpus) * cpus
+    return max(1, -(-int(height) // n))
 
 
 def fit_model(inp: FitInput, kind: str, **opts: Any) -> Model:

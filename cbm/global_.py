@@ -127,11 +127,13 @@ def fit_global(
     valid: np.ndarray | None = None,
     color: str = "rgb",
     tile: int = 65536,
+    cap: float | None = None,
 ) -> GlobalModel:
     """Fit global model ``kind`` to ``global_`` (N, H, W, C) at ``light_dirs`` (N, 3).
 
     ``valid`` bool (N, H, W) marks usable samples (unsaturated, unmasked); invalid samples get zero weight
     (per-pixel weighted least squares; the shared pseudo-inverse is used only when every sample is valid).
+    ``cap`` bounds renders (default twice the largest fitted value; a tile of a tiled fit gets the image's).
     """
     g = finite(np.asarray(global_, dtype=np.float32))
     N, H, W, C = g.shape
@@ -176,7 +178,8 @@ def fit_global(
         rgb = np.moveaxis(g.reshape(N, -1, C), 0, 1)
         w = np.ones((H * W, N), dtype=np.float32) if v is None else v.astype(np.float32)
         chroma = fit_chroma(rgb, lum.reshape(N, -1).T, w).reshape(H, W, C)
-    cap = float(2.0 * max(float(chan.max(initial=0.0)), 1e-6))
+    if cap is None:
+        cap = float(2.0 * max(float(chan.max(initial=0.0)), 1e-6))
     return GlobalModel(
         kind=kind,
         coef=coef.reshape(H, W, K, F),

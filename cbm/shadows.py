@@ -81,12 +81,23 @@ def shadow_features(kind: str, light_dirs: np.ndarray) -> np.ndarray:
     raise ValueError(f"unknown shadow feature set {kind!r}; expected 'biquadratic' or 'horizon'")
 
 
-def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray | None = None) -> np.ndarray:
+def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray | None = None,
+                     bright: np.ndarray | None = None) -> np.ndarray:
     """The paper's binarization: lit where the direct luminance exceeds ``rel`` of the image's bright level.
 
     ``direct_lum`` (N, H, W) -> bool (N, H, W). The bright level is each image's 99th percentile over valid
-    pixels, so one global threshold per image, as in the paper (shadows are near zero in the direct part).
+    pixels, so one global threshold per image, as in the paper (shadows are near zero in the direct part);
+    ``bright`` (N,) gives the levels instead (a tile of a tiled fit uses the whole image's).
     """
+    d = finite(np.asarray(direct_lum, dtype=np.float32))
+    if bright is None:
+        bright = bright_levels(d, valid)
+    lit = d > (rel * np.asarray(bright))[:, None, None]
+    return lit if valid is None else lit & np.asarray(valid, dtype=bool)
+
+
+def bright_levels(direct_lum: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Each image's 99th-percentile luminance over its valid pixels (N,) (0 for an all-invalid image)."""
     d = finite(np.asarray(direct_lum, dtype=np.float32))
     N = d.shape[0]
     flat = d.reshape(N, -1)
@@ -100,8 +111,7 @@ def threshold_labels(direct_lum: np.ndarray, rel: float = 0.1, valid: np.ndarray
                 hi = np.array([percentile_high(row, 99) for row in flat], dtype=flat.dtype)
             else:
                 hi = np.nan_to_num(np.nanpercentile(flat, 99, axis=1), nan=0.0)
-    lit = d > (rel * hi)[:, None, None]
-    return lit if valid is None else lit & np.asarray(valid, dtype=bool)
+    return hi
 
 
 def ratio_visibility(obs: np.ndarray, pred: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
@@ -403,7 +413,8 @@ def integrate_normals(normals: np.ndarray, min_nz: float = 0.1) -> np.ndarray:
     return fft.idctn(Z, norm="ortho").astype(np.float32)
 
 
-def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5.0) -> np.ndarray:
+def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5.0,
+                rows: slice | np.ndarray | None = None) -> np.ndarray:
     """Tangent of the horizon elevation (H, W) seen from each pixel toward ``azimuth`` (radians, CCW from +x).
 
     ``max_t (h(p + t d) - h(p)) / t`` marched in image space (bilinear samples, steps of 1 px up to 16 px,
@@ -411,21 +422,40 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
     the height range can no longer rise above ``min_elevation_deg``.
     The tangent scales linearly with the height, so a height scale is applied without marching again.
     Outside the image the border height continues (no occluder there).
+
+    ``rows`` (a slice or row indices) marches only those rows of the (whole) height field -- ``(len(rows), W)``,
+    the same values as those rows of the full result: a row band of a tiled fit sees occluders beyond it.
     """
-    h = np.asarray(height, dtype=np.float32)
-    H, W = h.shape
+    h_all = np.asarray(height, dtype=np.float32)
+    H_all, W = h_all.shape
+    sel = np.arange(H_all)[rows] if rows is not None else None
+    h = h_all if sel is None else h_all[sel]
+    H = h.shape[0]
     dx, dy = np.cos(azimuth), -np.sin(azimuth)  # columns right, rows down
-    span = float(h.max() - h.min()) if h.size else 0.0
-    t_max = int(min(max(H, W), np.ceil(span / np.tan(np.radians(min_elevation_deg))) + 2))
+    span = float(h_all.max() - h_all.min()) if h_all.size else 0.0
+    t_max = int(min(max(H_all, W), np.ceil(span / np.tan(np.radians(min_elevation_deg))) + 2))
     best = np.full((H, W), -1e3, np.float32)
-    if t_max < 1:
+    if t_max < 1 or H == 0:
         return best
     # the sample offset t * d is the same for every pixel, so bilinear sampling is four shifted views of
     # the edge-padded height with constant weights (no per-pixel gather)
     pad = t_max + 2
-    hp = np.pad(h, pad, mode="edge")
-    # the horizontal interpolation of rows r0 + 1.. is that of rows r0.. one row on: done once, on H + 1 rows
+    hp = np.pad(h_all, pad, mode="edge")
+    consecutive = sel is None or (sel.size and np.array_equal(sel, np.arange(sel[0], sel[0] + H)))
+    _march(hp, pad, (0 if sel is None else int(sel[0])) if consecutive else sel, h, dx, dy, t_max, best)
+    return best
+
+
+def _march(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: float, dy: float, t_max: int,
+           best: np.ndarray) -> None:
+    """:func:`tan_horizon` into ``best`` of the rows ``rows`` (the first of a consecutive band, or scattered
+    row indices) with heights ``h`` (rows, W), from the whole field edge-padded by ``pad`` (``hp``)."""
+    H, W = h.shape
+    band = isinstance(rows, int)
+    # a band: the horizontal interpolation of rows r0 + 1.. is that of rows r0.. one row on, done once on
+    # H + 1 rows; scattered rows: the two rows each sample needs are gathered (the same arithmetic)
     hx = np.empty((H + 1, W), np.float32)
+    hx2 = hx[1:] if band else np.empty((H, W), np.float32)
     tmp = np.empty((H + 1, W), np.float32)
     s = np.empty((H, W), np.float32)
     t = 1.0
@@ -433,22 +463,30 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
         ox, oy = t * dx, t * dy
         ix, iy = math.floor(ox), math.floor(oy)
         fx, fy = np.float32(ox - ix), np.float32(oy - iy)
-        r0, c0 = pad + iy, pad + ix
-        rows = hp[r0 : r0 + H + 1]
-        np.multiply(rows[:, c0 : c0 + W], 1 - fx, out=hx)
-        np.multiply(rows[:, c0 + 1 : c0 + 1 + W], fx, out=tmp)
-        hx += tmp
-        np.multiply(hx[:-1], 1 - fy, out=s)
-        np.multiply(hx[1:], fy, out=tmp[:-1])
-        s += tmp[:-1]  # the bilinear sample
+        c0 = pad + ix
+        if isinstance(rows, int):
+            r0 = pad + rows + iy
+            _lerp_columns(hp[r0 : r0 + H + 1], c0, W, fx, hx, tmp)
+        else:
+            _lerp_columns(hp[pad + iy + rows], c0, W, fx, hx[:H], tmp[:H])
+            _lerp_columns(hp[pad + iy + 1 + rows], c0, W, fx, hx2, tmp[:H])
+        np.multiply(hx[:H], 1 - fy, out=s)
+        np.multiply(hx2, fy, out=tmp[:H])
+        s += tmp[:H]  # the bilinear sample
         s -= h
         s *= np.float32(1.0 / t)
         np.maximum(best, s, out=best)
         t += max(1.0, math.floor(t / 16.0))
-    return best
 
 
-def _azimuth_elevation(light_dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _lerp_columns(src: np.ndarray, c0: int, W: int, fx: np.float32, out: np.ndarray, tmp: np.ndarray) -> None:
+    """``out = (1 - fx) src[:, c0:c0+W] + fx src[:, c0+1:c0+1+W]``."""
+    np.multiply(src[:, c0 : c0 + W], 1 - fx, out=out)
+    np.multiply(src[:, c0 + 1 : c0 + 1 + W], fx, out=tmp)
+    out += tmp
+
+
+def azimuth_elevation(light_dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
     return np.arctan2(l[:, 1], l[:, 0]), np.arcsin(np.clip(l[:, 2], -1.0, 1.0))
 
@@ -489,14 +527,14 @@ class HeightShadow:
 
     def horizon(self, light_dirs: np.ndarray) -> np.ndarray:
         """Horizon elevation (M, H, W) in radians, offset included."""
-        az, _ = _azimuth_elevation(light_dirs)
+        az, _ = azimuth_elevation(light_dirs)
         out = [np.arctan(self.scale * t) + self.offset for t in self.tan_horizons(az)]
         if not out:
             return np.zeros((0, *self.height.shape), np.float32)
         return np.stack(out).astype(np.float32, copy=False)
 
     def mask(self, light_dirs: np.ndarray) -> np.ndarray:
-        _, el = _azimuth_elevation(light_dirs)
+        _, el = azimuth_elevation(light_dirs)
         z = el[:, None, None] - self.horizon(light_dirs)
         z /= max(self.softness, 1e-4)
         return _sigmoid(z, out=z).astype(np.float32)
@@ -504,38 +542,63 @@ class HeightShadow:
     n_coefficients = 2
 
 
+SCALES = tuple(float(x) for x in np.round(np.arange(0.5, 1.55, 0.05), 3))
+SOFTNESS_DEG = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0)
+OFFSETS_DEG = tuple(float(x) for x in np.arange(-12.0, 12.1, 1.0))
+
+
 def fit_height_shadow(
     normals: np.ndarray,
     target: np.ndarray,
     weight: np.ndarray,
     light_dirs: np.ndarray,
-    scales: tuple[float, ...] = tuple(np.round(np.arange(0.5, 1.55, 0.05), 3)),
-    softness_deg: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0),
-    offsets_deg: tuple[float, ...] = tuple(np.arange(-12.0, 12.1, 1.0)),
+    scales: tuple[float, ...] = SCALES,
+    softness_deg: tuple[float, ...] = SOFTNESS_DEG,
+    offsets_deg: tuple[float, ...] = OFFSETS_DEG,
 ) -> HeightShadow:
     """Fit :class:`HeightShadow` to soft visibility targets (N, H, W) with weights (N, H, W).
 
     The height comes from the normals alone; the captured shadows then choose, by weighted squared error over
     the fit lights, an image-wide height scale and softness (normal estimates are biased in magnitude by
     specular and rough-surface effects), and per pixel a horizon offset (with a small tie-break toward 0, so
-    a pixel with no shadow evidence keeps the geometric horizon).
+    a pixel with no shadow evidence keeps the geometric horizon). A tiled fit runs the same three steps
+    apart: :func:`integrate_normals` once, :func:`fit_height_scalars` on a pixel sample, and
+    :func:`fit_height_offsets` per tile.
     """
     height = integrate_normals(normals)
     N, H, W = target.shape
-    az, el = _azimuth_elevation(light_dirs)
-    y = finite(target.reshape(N, -1)).astype(np.float32, copy=False)
-    w = np.clip(finite(weight.reshape(N, -1)), 0, None).astype(np.float32, copy=False)
-    np.square(w, out=w)
+    az, el = azimuth_elevation(light_dirs)
+    y, w = height_fit_weights(target, weight)
     model = HeightShadow(height=height, offset=np.zeros((H, W), np.float32), scale=1.0, softness=0.02)
     th = np.stack([t.ravel() for t in model.tan_horizons(az)])  # (N, P)
     # the two image-wide scalars from a fixed pixel subsample (enough for two numbers, and fast)
     sub = slice(None, None, max(1, th.shape[1] // 8000))
-    th_s, y_s, w_s = th[:, sub], np.ascontiguousarray(y[:, sub]), np.ascontiguousarray(w[:, sub])
+    s, soft = fit_height_scalars(th[:, sub], y[:, sub], w[:, sub], el, scales, softness_deg)
+    off = fit_height_offsets(th, y, w, el, s, soft, offsets_deg).reshape(H, W)
+    return HeightShadow(height=height, offset=off, scale=s, softness=soft, _cache=model._cache)
+
+
+def height_fit_weights(target: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Targets and squared weights (N, P) float32 of the height-shadow fits, from (N, ...) arrays."""
+    N = target.shape[0]
+    y = finite(target.reshape(N, -1)).astype(np.float32, copy=False)
+    w = np.clip(finite(weight.reshape(N, -1)), 0, None).astype(np.float32, copy=False)
+    np.square(w, out=w)
+    return y, w
+
+
+def fit_height_scalars(th: np.ndarray, y: np.ndarray, w: np.ndarray, el: np.ndarray,
+                       scales: tuple[float, ...] = SCALES,
+                       softness_deg: tuple[float, ...] = SOFTNESS_DEG) -> tuple[float, float]:
+    """Image-wide (height scale, softness in radians) by weighted squared error over a grid, from unscaled
+    horizon tangents ``th``, targets ``y`` and squared weights ``w`` (N, S) of a pixel sample, at light
+    elevations ``el`` (N,) (offsets 0)."""
+    y_s, w_s = np.ascontiguousarray(y), np.ascontiguousarray(w)
 
     def grid_errors(s: float) -> list[float]:  # error of each softness at height scale s
         z = np.empty(y_s.shape)  # float64, like el
         v = np.empty(y_s.shape, np.float32)
-        rel_s = el[:, None] - np.arctan(s * th_s)
+        rel_s = el[:, None] - np.arctan(s * th)
         out = []
         for sd in softness_deg:
             _sigmoid(np.divide(rel_s, np.radians(sd), out=z), out=z)
@@ -551,11 +614,17 @@ def fit_height_shadow(
         for sd, e in zip(softness_deg, errors, strict=True):
             if e < best[0]:
                 best = (e, float(s), float(np.radians(sd)))
-    _, s, soft = best
-    # per-pixel offset, coarse to fine over the grid (the error is close to unimodal in the offset)
-    rel = np.arctan(np.float32(s) * th)
-    np.subtract(el.astype(np.float32)[:, None], rel, out=rel)
-    inv_soft = np.float32(1.0 / soft)
+    return best[1], best[2]
+
+
+def fit_height_offsets(th: np.ndarray, y: np.ndarray, w: np.ndarray, el: np.ndarray, scale: float,
+                       softness: float, offsets_deg: tuple[float, ...] = OFFSETS_DEG) -> np.ndarray:
+    """Per-pixel horizon offsets (P,) float32 in radians, coarse to fine over the grid ``offsets_deg`` (the
+    error is close to unimodal in the offset), from unscaled tangents ``th``, targets ``y`` and squared
+    weights ``w`` (N, P), at the image-wide ``scale`` and ``softness``."""
+    rel = np.arctan(np.float32(scale) * th)
+    np.subtract(np.asarray(el, np.float32)[:, None], rel, out=rel)
+    inv_soft = np.float32(1.0 / softness)
     offs = np.radians(np.asarray(offsets_deg, dtype=np.float32))
     step = max(1, len(offs) // 6)
     centre = len(offs) // 2
@@ -563,7 +632,11 @@ def fit_height_shadow(
     block = 4096  # pixels at a time: the (N, block) temporaries stay in cache
     blocks = [slice(c0, min(P, c0 + block)) for c0 in range(0, P, block)]
 
-    def err(o: np.ndarray) -> np.ndarray:  # o (P,) -> (P,), with a tie-break toward 0
+    # tie-break toward 0, in each pixel's own error units (its total weight): no image-wide mean, so a tile's
+    # offsets are those of the whole image
+    tie = 1e-6 * (w.sum(axis=0, dtype=np.float32) + np.float32(1e-12))
+
+    def err(o: np.ndarray) -> np.ndarray:  # o (P,) -> (P,), with the tie-break
         e = np.empty(P, np.float32)
 
         def err_block(c: slice) -> None:
@@ -576,7 +649,7 @@ def fit_height_shadow(
             t.sum(0, out=e[c])
 
         parallel_map(err_block, blocks)
-        return e + 1e-6 * (float(e.mean()) + 1e-12) * np.abs(o)
+        return e + tie * np.abs(o)
 
     coarse = np.unique(np.r_[np.arange(centre % step, len(offs), step), centre])
     ec = np.stack([err(np.full(P, offs[i], np.float32)) for i in coarse])
@@ -584,6 +657,14 @@ def fit_height_shadow(
     fine = np.arange(-(step - 1), step)
     cand = np.clip(best_i[None] + fine[:, None], 0, len(offs) - 1)
     ef = np.stack([err(offs[c]) for c in cand])
-    off = offs[np.take_along_axis(cand, np.argmin(ef, axis=0)[None], 0)[0]].reshape(H, W)
-    return HeightShadow(height=height, offset=off.astype(np.float32), scale=s, softness=soft,
-                        _cache=model._cache)
+    return offs[np.take_along_axis(cand, np.argmin(ef, axis=0)[None], 0)[0]].astype(np.float32)
+
+
+def height_visibility(th: np.ndarray, offset: np.ndarray, el: np.ndarray, scale: float,
+                      softness: float) -> np.ndarray:
+    """:meth:`HeightShadow.mask` from unscaled tangents ``th`` (N, P) and offsets (P,): (N, P) float32."""
+    hor = np.arctan(float(scale) * th)  # the same operations, in the same precision, as the mask
+    hor += offset.reshape(1, -1)
+    z = np.asarray(el, np.float64)[:, None] - hor
+    z /= max(softness, 1e-4)
+    return _sigmoid(z, out=z).astype(np.float32)

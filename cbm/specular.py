@@ -154,12 +154,16 @@ def fit_specular(
     deltas: np.ndarray | None = None,
     fill_unobserved: bool = False,
     fill_window: int = 15,
+    image_noise: tuple[float, float] | None = None,
+    record: dict[str, float] | None = None,
 ) -> SpecularLobe:
     """Fit the eq. 7 lobe to the direct-luminance residual (N, H, W) with lit weights (N, H, W) in [0, 1].
 
     ``normals`` (H, W, 3) from a lambertian base give the mirror-direction candidate for ``mu``;
     ``residual_rgb`` (N, H, W, C) enables a per-pixel tint. ``deltas``: the fall-off grid (default 12 values,
-    log-spaced 0.002-0.5).
+    log-spaced 0.002-0.5). ``image_noise``: the image-wide (median noise, 99th-percentile residual) to use
+    instead of this input's own (a tile of a tiled fit gets the whole image's); ``record``, if given,
+    receives the values used (keys ``noise``, ``scale``).
     """
     grid = _DELTAS if deltas is None else np.asarray(deltas, dtype=np.float32)
     R = finite(np.asarray(residual, dtype=np.float32))
@@ -173,9 +177,14 @@ def fit_specular(
     med, mad = masked_median_mad(r, lit, axis=1)
     sigma_pix = 1.4826 * mad
     # a percentile does not depend on the order of the values: gather them in memory order (lights first)
-    lit_abs = np.abs(R.reshape(N, P)[lit.T])
-    scale = percentile_high(lit_abs, 99) if lit_abs.size else 0.0
-    sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
+    if image_noise is None:
+        lit_abs = np.abs(R.reshape(N, P)[lit.T])
+        scale = percentile_high(lit_abs, 99) if lit_abs.size else 0.0
+        sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
+    else:
+        sigma_img, scale = (float(v) for v in image_noise)
+    if record is not None:
+        record.update(noise=sigma_img, scale=scale)
     sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
     rc = np.where(lit, r - med[:, None], 0.0)
     peak = rc.max(axis=1, initial=0.0)

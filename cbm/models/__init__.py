@@ -71,11 +71,13 @@ class ModelSpec:
     input: "image" for single-stack models (baselines: PTM, HSH, RBF) that model one image per light;
     ``cbm.fit.fit`` hands them the full image direct+global (or each component separately, on request).
     "components" for models that take the FitInput as is (CBM: direct and global apart).
-    halo: rows of context a tile needs on each side (spatial models); 0 = purely per pixel.
+    halo: rows of context a tile needs on each side (spatial models); 0 = purely per pixel. An int, or a
+    function of the fit options (``halo_for``) where the context depends on them.
     tileable: False when the model must see the whole image at once.
-    prepare: optional ``prepare(inp, **opts) -> opts`` run once on the whole input before tiling, to make
-    image-wide choices (a kernel width) that every tile must share. It gets the input as given (possibly
-    separated, for image models too) and should sample it sparsely: memory must stay bounded.
+    prepare: optional ``prepare(inp, *, tile_pixels, **opts) -> opts`` run once on the whole input before
+    tiling, to make image-wide choices (a kernel width, noise levels, a height field) that every tile must
+    share. It gets the input as given (possibly separated, for image models too) and should sample it
+    sparsely or visit it tile by tile: memory must stay bounded by the tile.
     """
 
     name: str
@@ -83,11 +85,15 @@ class ModelSpec:
     load: LoadFn
     description: str = ""
     input: str = "image"
-    halo: int = 0
+    halo: int | Callable[[dict[str, Any]], int] = 0
     tileable: bool = True
     prepare: PrepareFn | None = None
     listed: bool = True
     module: str = field(default="", compare=False)
+
+    def halo_for(self, opts: dict[str, Any]) -> int:
+        """Rows of context each side of a tile, for these fit options."""
+        return int(self.halo(opts)) if callable(self.halo) else int(self.halo)
 
 
 _REGISTRY: dict[str, ModelSpec] = {}
@@ -96,15 +102,17 @@ _discovered = False
 
 
 def register(name: str, fit_fn: FitFn, load_fn: LoadFn, *, description: str = "", input: str = "image",
-             halo: int = 0, tileable: bool = True, prepare: PrepareFn | None = None,
+             halo: int | Callable[[dict[str, Any]], int] = 0, tileable: bool = True,
+             prepare: PrepareFn | None = None,
              listed: bool = True) -> ModelSpec:
     """Register a model kind (call at import of the model's module). Re-registering a name replaces it.
     ``listed=False`` hides a kind from ``names()`` (containers that are loaded but never fitted by name)."""
     if input not in ("image", "components"):
         raise ValueError(f"register({name!r}): input must be 'image' or 'components', got {input!r}")
-    if halo < 0:
+    if not callable(halo) and halo < 0:
         raise ValueError(f"register({name!r}): halo must be >= 0")
-    spec = ModelSpec(name, fit_fn, load_fn, description, input, int(halo), tileable, prepare, listed,
+    spec = ModelSpec(name, fit_fn, load_fn, description, input, halo if callable(halo) else int(halo), tileable,
+                     prepare, listed,
                      module=getattr(fit_fn, "__module__", ""))
     _REGISTRY[name] = spec
     return spec

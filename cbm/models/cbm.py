@@ -21,8 +21,11 @@ Registered variants (see docs/decisions/cbm-models.md for the study behind the d
 ``cbm-paraboloid``
 ======================  ===========================================================================================
 
-The height-field variants fit the whole image at once (``tileable=False``: a row band would cut shadows
-cast across its border); their per-pixel work is tiled inside.
+Tiled fits (``cbm.fit.fit`` on an image larger than a tile): :func:`prepare_cbm` records the image-wide
+scalars on a sparse sample and, for the height-field variants, fits the base tile by tile and integrates its
+normals into one height field; each tile then fits its offsets, lobe and global part with the whole image's
+horizons. Memory is bounded by the tile plus O(H W) per-pixel state, and the result does not depend on the
+tile size.
 
 Plain RTI input (``inp.global_ is None``): the direct model is applied to the whole images. With
 ``plain_global`` (variant ``cbm-rti``), a global term linear in l (3 per channel) is fitted jointly with the
@@ -36,6 +39,8 @@ Diagnostics (per-pixel failures are counted, never NaN): ``base_no_lit`` (pixels
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,6 +58,7 @@ from cbm.direct_base import (
     joint_lstsq,
     luminance,
     masked_median_mad,
+    parallel_map,
     percentile_high,
 )
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
@@ -61,12 +67,20 @@ from cbm.shadows import (
     ClassifierShadow,
     HeightShadow,
     LogisticShadow,
+    azimuth_elevation,
     biquadratic_features,
+    bright_levels,
     fit_classifier,
+    fit_height_offsets,
+    fit_height_scalars,
     fit_height_shadow,
     fit_logistic,
+    height_fit_weights,
+    height_visibility,
+    integrate_normals,
     interpolate_direct,
     ratio_visibility,
+    tan_horizon,
     threshold_labels,
 )
 from cbm.specular import SpecularLobe, fit_specular
@@ -246,26 +260,121 @@ def _robust_fit_weights(lum: np.ndarray, pred: np.ndarray, lit: np.ndarray) -> n
     return lit & (e < med[None] + 3.0 * 1.4826 * mad[None] + 0.02 * pred)
 
 
+class _Stats:
+    """The image-wide scalars of a fit (bright levels, ratio floors, noise levels, caps), by name.
+
+    Recording (``fixed`` None): each is computed from the data at hand and kept in ``values``. Replaying (a
+    tile of a tiled fit): the value recorded on a sparse sample of the whole image is used instead, so no
+    tile's fit depends on what else happens to lie in the tile, and the tiles agree with each other.
+    """
+
+    def __init__(self, fixed: dict[str, Any] | None = None):
+        self.fixed = fixed
+        self.values: dict[str, Any] = {} if fixed is None else dict(fixed)
+
+    def get(self, name: str, compute: Any) -> Any:
+        if self.fixed is not None and name in self.fixed:
+            return self.fixed[name]
+        v = compute()
+        self.values[name] = v
+        return v
+
+    def lookup(self, name: str) -> Any:
+        """The replayed value, or None when recording."""
+        return None if self.fixed is None else self.fixed.get(name)
+
+    def put(self, name: str, value: Any) -> None:
+        if self.fixed is None or name not in self.fixed:
+            self.values[name] = value
+
+
 def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str,
-                 valid: np.ndarray | None, iterations: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 valid: np.ndarray | None, iterations: int = 2,
+                 stats: _Stats | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(lit labels (N, P), base-fit weights (N, P), base coefficients (P, F)) by alternating base fit and
     labelling: a sample is lit where it reaches half the unshadowed base (ratio labels) or the image's
     threshold (the paper's labels)."""
+    st = _Stats() if stats is None else stats
     N, P = lum.shape
     v = np.ones((N, P), bool) if valid is None else valid.reshape(N, P)
-    lit = threshold_labels(lum[:, None, :]).reshape(N, P) & v
+    bright = st.get("bright", lambda: bright_levels(lum[:, None, :]))
+    lit = threshold_labels(lum[:, None, :], bright=bright).reshape(N, P) & v
     coef = fit_base(base, lum.T, light_dirs, lit.T.astype(np.float32))
     if labels == "threshold":
         return lit, lit, coef
     fitw = lit
-    for _ in range(iterations):
+    for i in range(iterations):
         pred = eval_base(base, coef, light_dirs).T  # (N, P)
-        floor = _ratio_floor(pred)
+        floor = st.get(f"floor.label{i}", lambda: _ratio_floor(pred))  # noqa: B023 (called at once)
         r, ok = ratio_visibility(lum, pred, floor)
         lit = v & ok & (r > 0.5)
         fitw = _robust_fit_weights(lum, pred, lit)
         coef = fit_base(base, lum.T, light_dirs, fitw.T.astype(np.float32))
     return lit, fitw, coef
+
+
+def _spec_noise(st: _Stats, name: str) -> tuple[tuple[float, float] | None, dict[str, float]]:
+    """(image_noise to pass to fit_specular, dict it records into); call ``_spec_recorded`` after."""
+    fixed = st.lookup(name)
+    return (None if fixed is None else (float(fixed[0]), float(fixed[1]))), {}
+
+
+def _spec_recorded(st: _Stats, name: str, rec: dict[str, float]) -> None:
+    st.put(name, (rec["noise"], rec["scale"]))
+
+
+def _direct_state(lum: np.ndarray, light: np.ndarray, base: str, labels: str, valid: np.ndarray | None,
+                  refine: bool, refine_base: int, H: int, W: int,
+                  st: _Stats) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The unshadowed base and its labels: (lit (N, P), fit weights (N, P), base coefficients (P, F))."""
+    N, P = lum.shape
+    lit, fitw, coef = _lit_weights(lum, light, base, labels, valid, stats=st)
+    if refine:
+        # highlights bias the normals (and so the base and the height field): alternate lobe and base fits
+        for i in range(refine_base):
+            pred = eval_base(base, coef, light).T
+            # the full fall-off grid matters here too (a coarse one: glossy held-out RMSE +16% at 96 px)
+            noise, rec = _spec_noise(st, f"spec.refine{i}")
+            lobe = fit_specular((lum - lit * pred).reshape(N, H, W), lit.reshape(N, H, W).astype(np.float32),
+                                light, normals=coef[:, :3].reshape(H, W, 3), image_noise=noise, record=rec)
+            _spec_recorded(st, f"spec.refine{i}", rec)
+            diffuse = lum - lobe.luminance(light).reshape(N, P)
+            floor = st.get(f"floor.refine{i}", lambda: _ratio_floor(pred))  # noqa: B023 (called at once)
+            r, ok = ratio_visibility(diffuse, pred, floor)
+            lit = ok & (r > 0.5) & (True if valid is None else valid.reshape(N, P))
+            fitw = _robust_fit_weights(diffuse, pred, lit)
+            coef = fit_base(base, diffuse.T, light, fitw.T.astype(np.float32))
+    return lit, fitw, coef
+
+
+@dataclass(frozen=True, eq=False)
+class CbmPrepared:
+    """What a tiled CBM fit shares between its tiles, made once on the whole image (:func:`prepare_cbm`).
+
+    ``stats``: the image-wide scalars (:class:`_Stats`) recorded on a sparse pixel sample. For the
+    height-field variants also the per-pixel base state of the whole image (fitted tile by tile: base
+    coefficients (H, W, F), lit labels and fit weights bit-packed over the lights (H, W, ceil(N / 8))), the
+    height field integrated from its normals, and the image-wide height scale and softness.
+    """
+
+    stats: dict[str, Any]
+    coef: np.ndarray | None = None
+    lit: np.ndarray | None = None
+    fitw: np.ndarray | None = None
+    height: np.ndarray | None = None
+    scale: float = 1.0
+    softness: float = 0.02
+
+    def state(self, r0: int, r1: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lit (N, P), fit weights (N, P), coefficients (P, F)) of rows [r0, r1)."""
+        assert self.coef is not None and self.lit is not None and self.fitw is not None
+        F = self.coef.shape[-1]
+
+        def unpack(b: np.ndarray) -> np.ndarray:
+            bits = np.unpackbits(b[r0:r1], axis=-1, count=n).reshape(-1, n)
+            return np.ascontiguousarray(bits.T).astype(bool)
+
+        return unpack(self.lit), unpack(self.fitw), np.ascontiguousarray(self.coef[r0:r1]).reshape(-1, F)
 
 
 def fit_cbm(
@@ -290,12 +399,15 @@ def fit_cbm(
     ambient: bool = False,
     plain_global: bool = False,
     kind: str = "cbm",
+    prepared: CbmPrepared | None = None,
+    _stats: _Stats | None = None,
 ) -> CbmModel:
     """Fit a CBM variant to ``inp`` (see the module docstring and :data:`VARIANTS`).
 
     ``shadow``: ``height`` (ours, height-field horizon), ``logistic`` (ours, per-pixel horizon-logistic),
     ``classifier`` (Algorithm 1), ``interp`` (Sec. 2.1.1), ``none``, or ``true`` (fitted like ``none`` but
     with lit labels for the lobe; wrap in :class:`TrueShadowOracle` to render with given masks).
+    ``prepared`` (from :func:`prepare_cbm`): ``inp`` is the row band of a tiled fit starting at ``inp.row0``.
     """
     if base not in BASES:
         raise ValueError(f"base must be one of {sorted(BASES)}, got {base!r}")
@@ -307,20 +419,14 @@ def fit_cbm(
     P = H * W
     valid = inp.valid_or_none()
     lum = luminance(direct).reshape(N, P)
-    lit, fitw, coef = _lit_weights(lum, light, base, labels, valid)
-    if specular and refine_base and labels == "ratio" and base.startswith("lambert") and shadow != "interp":
-        # highlights bias the normals (and so the base and the height field): alternate lobe and base fits
-        for _ in range(refine_base):
-            pred = eval_base(base, coef, light).T
-            # the full fall-off grid matters here too (a coarse one: glossy held-out RMSE +16% at 96 px)
-            lobe = fit_specular((lum - lit * pred).reshape(N, H, W), lit.reshape(N, H, W).astype(np.float32),
-                                light, normals=coef[:, :3].reshape(H, W, 3))
-            diffuse = lum - lobe.luminance(light).reshape(N, P)
-            floor = _ratio_floor(pred)
-            r, ok = ratio_visibility(diffuse, pred, floor)
-            lit = ok & (r > 0.5) & (True if valid is None else valid.reshape(N, P))
-            fitw = _robust_fit_weights(diffuse, pred, lit)
-            coef = fit_base(base, diffuse.T, light, fitw.T.astype(np.float32))
+    st = _stats if _stats is not None else _Stats(None if prepared is None else prepared.stats)
+    r0 = int(inp.row0)
+    if prepared is not None and prepared.coef is not None:  # fitted before tiling (height-field variants)
+        lit, fitw, coef = prepared.state(r0, r0 + H, N)
+    else:
+        refine = bool(specular and refine_base and labels == "ratio" and base.startswith("lambert")
+                      and shadow != "interp")
+        lit, fitw, coef = _direct_state(lum, light, base, labels, valid, refine, refine_base, H, W, st)
     diag: dict[str, Any] = {"base_no_lit": int((lit.sum(0) == 0).sum())}
     # light-set degeneracies (one ring, fewer lights than terms): the fits stay finite (ridge / pinv
     # minimum-norm solutions), recorded here so a user knows which terms the data could not determine
@@ -348,7 +454,7 @@ def fit_cbm(
                             None if valid is None else valid)
         vis = sh.mask(light, soft=soft_mask).reshape(N, P)
     elif shadow in ("logistic", "height"):
-        floor = _ratio_floor(pred)
+        floor = st.get("floor.shadow", lambda: _ratio_floor(pred))
         target, ok = ratio_visibility(lum, pred, floor)
         wt = np.where(ok, pred, 0.0)
         if valid is not None:
@@ -365,6 +471,19 @@ def fit_cbm(
             # the bilinear base has no normal: a flat field (the offsets then carry the shadows)
             nrm = coef[:, :3].reshape(H, W, 3) if base.startswith("lambert") else np.dstack(
                 [np.zeros((H, W, 2)), np.ones((H, W, 1))])
+            if prepared is not None and prepared.height is not None:
+                # a tile: the height field, its scale and softness are the whole image's; offsets per pixel
+                hp = prepared.height
+                az, el = azimuth_elevation(light)
+                th = np.stack([x.ravel() for x in
+                               parallel_map(lambda a: tan_horizon(hp, a, rows=slice(r0, r0 + H)), list(az))])
+                y2, w2 = height_fit_weights(t, wt)
+                off = fit_height_offsets(th, y2, w2, el, prepared.scale, prepared.softness)
+                hs = HeightShadow(height=hp[r0 : r0 + H], offset=off.reshape(H, W), scale=prepared.scale,
+                                  softness=prepared.softness)
+                params["height_scale"] = hs.scale
+                params["shadow_softness"] = hs.softness
+                return hs, height_visibility(th, off, el, hs.scale, hs.softness)
             hs = fit_height_shadow(nrm, t.reshape(N, H, W), wt.reshape(N, H, W), light)
             params["height_scale"] = hs.scale
             params["shadow_softness"] = hs.softness
@@ -401,9 +520,11 @@ def fit_cbm(
         rr = None
         if spec_tint:
             rr = direct - (vis * pred)[..., None].reshape(N, H, W, 1) * chroma.reshape(1, H, W, C)
+        noise, rec = _spec_noise(st, "spec.final")
         spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
                             residual_rgb=rr, shape=spec_shape, space=spec_space,
-                            fill_unobserved=spec_fill)
+                            fill_unobserved=spec_fill, image_noise=noise, record=rec)
+        _spec_recorded(st, "spec.final", rec)
         diag["specular_pixels"] = int(spec.present.sum())
         if not spec_tint:
             # highlights are the light's colour: take them out before the diffuse chroma is measured, or
@@ -439,12 +560,13 @@ def fit_cbm(
             chroma[:, c] = np.clip(sol[:, 0], 0.0, 50.0)
             gc[:, c] = sol[:, 1:]
         dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
-        cap = float(2.0 * max(float(direct.max(initial=0.0)), 1e-6))
+        cap = float(st.get("plain_cap", lambda: 2.0 * max(float(direct.max(initial=0.0)), 1e-6)))
         glob = GlobalModel(kind="linear", coef=gc.reshape(H, W, C, 3), chroma=None, cap=cap,
                            reason=np.zeros((H, W, C), np.uint8), rank_deficient=False)
         params["global_model"] = "linear"
     elif inp.global_ is not None:
-        glob = fit_global(global_model, inp.global_, light, valid, color=global_color)
+        glob = fit_global(global_model, inp.global_, light, valid, color=global_color, cap=st.lookup("global_cap"))
+        st.put("global_cap", glob.cap)
         diag["global_fallback_biquadratic"] = int((glob.reason == 1).any(axis=-1).sum())
         diag["global_zero"] = int((glob.reason == 2).all(axis=-1).sum())
         diag["global_rank_deficient"] = bool(glob.rank_deficient)
@@ -527,6 +649,141 @@ def _make_fit(name: str, defaults: dict[str, Any]) -> Any:
     return fit_variant
 
 
+# pixels of the sparse sample the image-wide scalars of a tiled fit are recorded on
+SAMPLE_PIXELS = 8192
+# rows x columns of the full-resolution sample the height scale and softness are chosen on
+SCALAR_SAMPLE_PIXELS = 8192
+
+
+def tile_halo(opts: dict[str, Any]) -> int:
+    """Rows of context a CBM tile needs: the radius of the neighbourhood the lobe's fall-off is chosen over
+    (7 px; 15 px to fill unobserved lobes); the interpolation variant's eqs 1-3 look further."""
+    h = 7 // 2
+    if opts.get("spec_fill"):
+        h = max(h, 15 // 2)
+    return max(h, {"interp": 16}.get(str(opts.get("shadow")), 0))
+
+
+def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm", **o: Any) -> CbmPrepared | None:
+    """Image-wide state a tiled fit of ``inp`` shares between its tiles (None when one tile holds it all).
+
+    1. The image-wide scalars (bright levels, ratio floors, noise levels, caps) are recorded by fitting a
+       sparse sample of the image (every k-th row and column, ~``SAMPLE_PIXELS``).
+    2. Height-field variants: the base (and its labels) tile by tile, in parallel; the height field
+       integrated from its normals (one (H, W) array: a tile would cut shadows cast across its border); the
+       height scale and softness on ~``SCALAR_SAMPLE_PIXELS`` pixels of evenly spread rows at full
+       resolution (horizons marched on the whole field).
+    Memory: the input, O(H W) per-pixel state (3 coefficients, 2 x N bits, the height) and the tiles at work.
+    """
+    from cbm.fit import tile_rows
+
+    H, W, _ = inp.shape
+    rows = tile_rows(tile_pixels, W, H)
+    if rows >= H:
+        return None
+    k = max(1, math.ceil(math.sqrt(H * W / SAMPLE_PIXELS)))
+    st = _Stats()
+    sample = inp.strided(k)
+    if o.get("shadow") != "height":  # purely per-pixel variants: every scalar recorded by fitting the sample
+        fit_cbm(sample, kind=kind, **o, _stats=st)
+        return CbmPrepared(stats=st.values)
+    base = str(o.get("base", "lambert"))
+    labels = str(o.get("labels", "ratio"))
+    refine_base = int(o.get("refine_base", 1))
+    refine = bool(o.get("specular", True) and refine_base and labels == "ratio" and base.startswith("lambert"))
+    light = np.asarray(inp.light_dirs, np.float32)
+    N = inp.n_lights
+    # the base's scalars on the sample; those of later steps need the height field, so come further down
+    hk, wk = sample.shape[:2]
+    lum_k = luminance(finite(np.asarray(sample.direct, np.float32))).reshape(N, -1)
+    _, _, coef_k = _direct_state(lum_k, light, base, labels, sample.valid_or_none(), refine, refine_base, hk, wk,
+                                 st)
+    st.put("floor.shadow", _ratio_floor(eval_base(base, coef_k, light).T))
+    st.put("global_cap", _global_cap(inp, str(o.get("global_color", "rgb"))))
+    st.put("plain_cap", 2.0 * max(_band_max(inp.direct), 1e-6))
+    halo = tile_halo(o)
+    bands = [(r0, min(H, r0 + rows)) for r0 in range(0, H, rows)]
+
+    def band_state(band: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r0, r1 = band
+        a0, a1 = max(0, r0 - halo), min(H, r1 + halo)
+        t = inp.rows(a0, a1)
+        h = a1 - a0
+        lum = luminance(finite(np.asarray(t.direct, np.float32))).reshape(N, -1)
+        lit, fitw, coef = _direct_state(lum, light, base, labels, t.valid_or_none(), refine, refine_base, h, W,
+                                        _Stats(st.values))
+        c0, c1 = (r0 - a0) * W, (r1 - a0) * W
+
+        def pack(b: np.ndarray) -> np.ndarray:
+            return np.packbits(np.ascontiguousarray(b[:, c0:c1].T), axis=-1).reshape(r1 - r0, W, -1)
+
+        return coef[c0:c1].reshape(r1 - r0, W, -1), pack(lit), pack(fitw)
+
+    parts = parallel_map(band_state, bands)
+    coef = np.concatenate([p[0] for p in parts])
+    lit_b = np.concatenate([p[1] for p in parts])
+    fitw_b = np.concatenate([p[2] for p in parts])
+    del parts
+    nrm = coef[..., :3] if base.startswith("lambert") else np.dstack([np.zeros((H, W, 2)), np.ones((H, W, 1))])
+    height = integrate_normals(nrm)
+    # the two image-wide scalars at full resolution on evenly spread rows (whole rows: marching is per row)
+    n_rows = int(min(H, max(16, math.ceil(SCALAR_SAMPLE_PIXELS / W))))
+    rs = np.unique(np.linspace(0, H - 1, n_rows).round().astype(int))
+    cs = slice(None, None, max(1, (len(rs) * W) // SCALAR_SAMPLE_PIXELS))
+    az, el = azimuth_elevation(light)
+    th = np.stack([x[:, cs].ravel() for x in parallel_map(lambda a: tan_horizon(height, a, rows=rs), list(az))])
+    lum_s = luminance(finite(np.asarray(inp.direct[:, rs][:, :, cs], np.float32))).reshape(N, -1)
+    pred_s = eval_base(base, np.ascontiguousarray(coef[rs][:, cs]).reshape(-1, coef.shape[-1]), light).T
+    target, ok = ratio_visibility(lum_s, pred_s, st.values["floor.shadow"])
+    wt = np.where(ok, pred_s, 0.0)
+    if inp.valid is not None:
+        wt = wt * np.asarray(inp.valid[:, rs][:, :, cs]).reshape(N, -1)
+    y, w2 = height_fit_weights(target, wt)
+    scale, softness = fit_height_scalars(th, y, w2, el)
+    if o.get("specular", True):
+        # the final lobe's noise levels, on the same pixels: their offsets, visibility and residual
+        off = fit_height_offsets(th, y, w2, el, scale, softness)
+        vis = height_visibility(th, off, el, scale, softness)
+        lit_s = np.unpackbits(lit_b[rs][:, cs], axis=-1, count=N).reshape(-1, N).T.astype(np.float32)
+        rec: dict[str, float] = {}
+        S = lum_s.shape[1]
+        fit_specular((lum_s - vis * pred_s).reshape(N, S, 1), (vis * lit_s).reshape(N, S, 1), light, record=rec)
+        _spec_recorded(st, "spec.final", rec)
+    return CbmPrepared(stats=st.values, coef=coef, lit=lit_b, fitw=fitw_b, height=height, scale=scale,
+                       softness=softness)
+
+
+def _band_max(a: np.ndarray, rows: int = 64) -> float:
+    """Largest finite value of an (N, H, W, C) stack, visited in row bands (no full-size temporary)."""
+    m = 0.0
+    for r0 in range(0, a.shape[1], rows):
+        m = max(m, float(finite(np.asarray(a[:, r0 : r0 + rows], np.float32)).max(initial=0.0)))
+    return m
+
+
+def _global_cap(inp: FitInput, color: str) -> float:
+    """:func:`fit_global`'s render cap for the whole image (twice its largest fitted value)."""
+    if inp.global_ is None:
+        return 1.0
+    if color == "rgb":
+        top = _band_max(inp.global_)
+    else:
+        top = max((float(luminance(finite(np.asarray(inp.global_[:, r0 : r0 + 64], np.float32))).max(initial=0.0))
+                   for r0 in range(0, inp.shape[0], 64)), default=0.0)
+    return float(2.0 * max(top, 1e-6))
+
+
+def _make_prepare(name: str, defaults: dict[str, Any]) -> Any:
+    def prepare_variant(inp: FitInput, *, tile_pixels: int, **opts: Any) -> dict[str, Any]:
+        o = {**defaults, **opts}
+        if o.get("prepared") is not None:
+            return opts
+        prep = prepare_cbm(inp, tile_pixels=tile_pixels, kind=name, **o)
+        return opts if prep is None else {**opts, "prepared": prep}
+
+    return prepare_variant
+
+
 _DESCRIPTIONS = {
     "cbm": "CBM, ours: height-field horizon shadows, lambertian base, eq.7 highlights, cosine global per channel",
     "cbm-compact": "CBM, ours, luminance x chroma global (21 coefficients per pixel)",
@@ -538,11 +795,12 @@ _DESCRIPTIONS = {
     "cbm-biquadratic": "CBM (ours) with the biquadratic global model (eq. 9)",
     "cbm-paraboloid": "CBM (ours) with the paraboloid global model (eq. 10)",
 }
-# the height field is integrated over the whole image (a tile would cut shadows cast across its border);
-# the per-pixel variants only look at neighbours through the lobe's roughness pooling and eqs 1-3
-_HALO = {"cbm-paper-interp": 16, "cbm-logistic": 4, "cbm-paper-class": 4}
+# the height field is integrated over the whole image before tiling (prepare_cbm); tiles then need context
+# only for the lobe's roughness pooling, and the per-pixel variants for eqs 1-3 / the logistic's neighbours
+def _make_halo(defaults: dict[str, Any]) -> Callable[[dict[str, Any]], int]:
+    return lambda opts: tile_halo({**defaults, **opts})
+
 
 for _name, _defaults in VARIANTS.items():
-    _tileable = _defaults["shadow"] != "height"
     register(_name, _make_fit(_name, _defaults), _load, description=_DESCRIPTIONS[_name], input="components",
-             halo=_HALO.get(_name, 0), tileable=_tileable)
+             halo=_make_halo(_defaults), prepare=_make_prepare(_name, _defaults))

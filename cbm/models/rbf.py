@@ -223,8 +223,8 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> RbfModel:
     return RbfModel(arrays["centers"], arrays["coef"], arrays["level"], eps, p, meta.get("diagnostics", {}))
 
 
-def _prepare(inp: FitInput, **opts: Any) -> dict[str, Any]:
-    return prepare_rbf(inp, **opts)
+def _prepare(inp: FitInput, *, tile_pixels: int = 0, **opts: Any) -> dict[str, Any]:
+    return prepare_rbf(inp, **opts)  # one width for the image, whatever the tiles
 
 
 register("rbf", fit_rbf, _load, description="Gaussian radial-basis interpolation of the light response "

@@ -1,0 +1,153 @@
+"""Tiled fits: bounded memory, results that do not depend on the tile size, and agreement with the
+whole-image fit. The height-field CBM variants integrate one height field before tiling (``prepare_cbm``),
+so a tile sees shadows cast from beyond its rows."""
+
+from __future__ import annotations
+
+import threading
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from cbm import models
+from cbm.data import make_fit_input
+from cbm.direct_base import parallel_map
+from cbm.fit import fit, tile_rows
+from cbm.shadows import tan_horizon
+
+
+def light(az_deg: float, el_deg: float) -> np.ndarray:
+    a, e = np.radians(az_deg), np.radians(el_deg)
+    return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
+FIT = np.array([light(az, el) for el, n, off in ((15, 8, 0.0), (30, 8, 22.5), (50, 8, 0.0), (70, 5, 36.0))
+                for az in off + np.arange(n) * 360.0 / n] + [light(0, 90)])
+HELD = np.array([light(a, e) for a, e in ((11, 22), (101, 22), (191, 22), (34, 40), (154, 40), (67, 60))])
+
+
+def scene_input(name: str, size: int, seed: int = 0, separated: bool = True):
+    from rig.sim.scene import make_scene
+
+    s = make_scene(name, size=(size, size), seed=seed)
+    d = np.stack([s.direct(x) for x in FIT])
+    g = np.stack([s.global_(x) for x in FIT])
+    inp = make_fit_input(FIT, d, g) if separated else make_fit_input(FIT, d + g)
+    return inp, np.stack([s.full(x) for x in HELD])
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a, np.float64) - b) ** 2)))
+
+
+def test_tan_horizon_rows_are_those_of_the_whole_field():
+    rng = np.random.default_rng(3)
+    h = rng.normal(size=(41, 37)).cumsum(0).cumsum(1).astype(np.float32) * 0.05
+    for az in (0.2, 1.9, 3.5, 5.0):
+        full = tan_horizon(h, az)
+        assert np.array_equal(tan_horizon(h, az, rows=slice(9, 30)), full[9:30])
+        rows = np.array([0, 4, 5, 22, 40])
+        assert np.array_equal(tan_horizon(h, az, rows=rows), full[rows])
+    assert tan_horizon(h, 1.0, rows=slice(5, 5)).shape == (0, 37)
+
+
+def test_nested_parallel_map_runs_serially_and_reports_progress_in_order():
+    seen: list[tuple[int, int]] = []
+    inner_threads: list[set[int]] = []
+
+    def outer(i: int) -> int:
+        ids: set[int] = set()
+
+        def inner(j: int) -> int:
+            ids.add(threading.get_ident())
+            return i * 10 + j
+
+        out = parallel_map(inner, list(range(4)))
+        inner_threads.append(ids)
+        return sum(out)
+
+    res = parallel_map(outer, list(range(5)), progress=lambda d, t: seen.append((d, t)))
+    assert res == [sum(i * 10 + j for j in range(4)) for i in range(5)]
+    assert seen == [(k, 5) for k in range(1, 6)]
+    assert all(len(ids) == 1 for ids in inner_threads)  # each item's inner map ran on its own thread only
+
+
+def test_tile_rows_balance_the_cpus_within_the_budget(monkeypatch):
+    import cbm.fit as fit_mod
+
+    monkeypatch.setattr(fit_mod, "available_cpus", lambda: 2)
+    assert tile_rows(1 << 20, 100, 50) >= 50  # one tile
+    r = tile_rows(170 * 384, 384, 384)  # 3 bands of 170 rows would leave a CPU idle: 4 of 96
+    assert r == 96 and r * 384 <= 170 * 384
+    assert tile_rows(1, 100, 7) == 1
+
+
+@pytest.mark.parametrize("kind,separated", [("cbm", True), ("cbm-rti", False), ("cbm-logistic", True)])
+def test_tiled_fit_does_not_depend_on_the_tile_and_matches_the_whole_image_fit(kind, separated):
+    inp, truth = scene_input("stone", 48, seed=1, separated=separated)
+    whole = fit(inp, kind, tile_pixels=1 << 30)
+    a = fit(inp, kind, tile_pixels=48 * 9)
+    b = fit(inp, kind, tile_pixels=48 * 14)
+    ra, rb, rw = a.render(HELD), b.render(HELD), whole.render(HELD)
+    assert np.isfinite(ra).all()
+    # the same image-wide state, tiles of other sizes: the same model (up to float summation order)
+    assert np.max(np.abs(ra - rb)) < 1e-4
+    # image-wide scalars from a sparse sample instead of every pixel: nearly the whole-image fit
+    assert abs(rmse(ra, truth) - rmse(rw, truth)) < 0.03 * rmse(rw, truth)
+    assert rmse(ra, rw) < 0.25 * rmse(rw, truth)
+    if kind != "cbm-logistic":  # one height field, stitched from the tiles, as large as the image
+        assert a.arrays()["shadow.height"].shape == (48, 48)
+        assert np.allclose(a.arrays()["shadow.height"], b.arrays()["shadow.height"], atol=1e-5)
+
+
+def test_tiled_height_field_sees_shadows_cast_across_tile_borders():
+    from rig.sim.scene import make_scene
+
+    s = make_scene("cloth", size=(48, 48), seed=2)
+    d = np.stack([s.direct(x) for x in FIT])
+    inp = make_fit_input(FIT, d, np.stack([s.global_(x) for x in FIT]))
+    # low lights from up and down the image: long shadows cast across the row bands
+    low = np.array([light(a, e) for a, e in ((90, 12), (270, 12), (80, 18), (260, 18), (100, 25), (280, 25))])
+    vis = np.stack([s.visibility(x) for x in low])
+    whole = fit(inp, "cbm", tile_pixels=1 << 30).shadow_mask(low)
+    tiled = fit(inp, "cbm", tile_pixels=48 * 6).shadow_mask(low)  # 8 bands of 6 rows
+    # each band fitted alone, with no context beyond its rows: shadows cast across the borders are lost
+    alone = np.concatenate([fit(inp.rows(r, r + 6), "cbm", tile_pixels=1 << 30).shadow_mask(low)
+                            for r in range(0, 48, 6)], axis=1)
+    err_whole, err_tiled, err_alone = (float(np.abs(m - vis).mean()) for m in (whole, tiled, alone))
+    assert err_tiled < 1.1 * err_whole + 0.005, (err_tiled, err_whole)
+    assert err_alone > 2.0 * err_tiled, (err_alone, err_tiled)
+
+
+def test_tiled_cbm_memory_is_bounded_by_the_tile_not_the_image():
+    peaks, inputs = [], []
+    for size in (96, 160):
+        inp, _ = scene_input("cloth", size)
+        tracemalloc.start()
+        fit(inp, "cbm", tile_pixels=size * 6)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        inputs.append(inp.direct.nbytes + inp.global_.nbytes)
+    # 2.8x the pixels: the input grows by 1.8 inputs; the fit's working memory only by its per-pixel state
+    # (the model, 2 x N bits of labels, a height field), a fraction of that: the sample the image-wide
+    # scalars are recorded on and the tiles at work do not grow with the image
+    assert peaks[1] - peaks[0] < 0.5 * (inputs[1] - inputs[0]), (peaks, inputs)
+    assert peaks[1] < 1.5 * inputs[1], (peaks, inputs)
+
+
+def test_halo_depends_on_the_options():
+    spec = models.get("cbm")
+    assert spec.halo_for({}) == 3
+    assert spec.halo_for({"spec_fill": True}) == 7
+    assert models.get("cbm-paper-interp").halo_for({}) == 16
+
+
+def test_rows_and_strided_views_carry_their_place():
+    inp, _ = scene_input("matte", 24)
+    band = inp.rows(5, 12).rows(2, 4)
+    assert band.row0 == 7 and band.shape[:2] == (2, 24)
+    assert np.array_equal(band.direct, inp.direct[:, 7:9])
+    assert band.with_components(band.direct, None).row0 == 7 and band.as_image().row0 == 7
+    s = inp.strided(5)
+    assert s.shape[:2] == (5, 5) and s.row0 == 0 and np.array_equal(s.direct, inp.direct[:, ::5, ::5])
