@@ -441,8 +441,12 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
     # the edge-padded height with constant weights (no per-pixel gather)
     pad = t_max + 2
     hp = np.pad(h_all, pad, mode="edge")
-    consecutive = sel is None or (sel.size and np.array_equal(sel, np.arange(sel[0], sel[0] + H)))
-    _march(hp, pad, (0 if sel is None else int(sel[0])) if consecutive else sel, h, dx, dy, t_max, best)
+    if sel is None:
+        _march(hp, pad, 0, h, dx, dy, t_max, best)
+    elif np.array_equal(sel, np.arange(sel[0], sel[0] + H)):  # a band of consecutive rows
+        _march(hp, pad, int(sel[0]), h, dx, dy, t_max, best)
+    else:
+        _march(hp, pad, sel, h, dx, dy, t_max, best)
     return best
 
 
