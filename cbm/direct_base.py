@@ -201,11 +201,33 @@ def weighted_lstsq(
     b = np.multiply(w, y, out=y) @ X
     tr = np.trace(A, axis1=1, axis2=2) / F
     A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
-    # independent small systems: solved in blocks on parallel threads
-    blocks = [slice(p0, p0 + 32768) for p0 in range(0, len(A), 32768)]
-    coef = np.concatenate(parallel_map(lambda s: np.linalg.solve(A[s], b[s, :, None])[..., 0], blocks)
-                          or [np.zeros((0, F))])
+    if F == 3:  # the common case (lambertian base): the symmetric 3x3 systems in closed form
+        coef = _solve_sym3(A, b)
+    else:  # independent small systems: solved in blocks on parallel threads
+        blocks = [slice(p0, p0 + 32768) for p0 in range(0, len(A), 32768)]
+        coef = np.concatenate(parallel_map(lambda s: np.linalg.solve(A[s], b[s, :, None])[..., 0], blocks)
+                              or [np.zeros((0, F))])
     return coef.astype(np.float32), (w > 0).sum(axis=1)
+
+
+def _solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve symmetric positive-definite (P, 3, 3) systems ``A x = b`` (P, 3) by the adjugate (Cramer's rule):
+    exact algebra, ~6x faster than a batched LAPACK call on systems this small; the ridge keeps them well
+    away from singular."""
+    a00, a01, a02 = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    a11, a12, a22 = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    inv = 1.0 / np.where(det > 0, det, 1.0)
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    x = np.stack([c00 * b0 + c01 * b1 + c02 * b2, c01 * b0 + c11 * b1 + c12 * b2, c02 * b0 + c12 * b1 + c22 * b2], 1)
+    x *= np.where(det > 0, inv, 0.0)[:, None]
+    return x
 
 
 def joint_lstsq(X: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: np.ndarray) -> np.ndarray:

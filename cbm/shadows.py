@@ -209,10 +209,9 @@ class LogisticShadow:
 
 
 def _sigmoid(z: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``1 / (1 + exp(-z))`` as ``0.5 (1 + tanh(z / 2))``, ``z`` clipped to +-60; into ``out`` (may be ``z``)
-    if given."""
-    t = np.clip(z, -60.0, 60.0, out=out)
-    t *= 0.5
+    """``1 / (1 + exp(-z))`` as ``0.5 (1 + tanh(z / 2))`` (no overflow: tanh saturates); into ``out`` (may be
+    ``z``) if given."""
+    t = np.multiply(z, 0.5, out=out)
     np.tanh(t, out=t)
     t += 1.0
     t *= 0.5
@@ -450,6 +449,10 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
     return best
 
 
+# distance (px) beyond which the march samples the nearest pixel instead of interpolating
+NEAREST_BEYOND = 32.0
+
+
 def _march(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: float, dy: float, t_max: int,
            best: np.ndarray) -> None:
     """:func:`tan_horizon` into ``best`` of the rows ``rows`` (the first of a consecutive band, or scattered
@@ -465,6 +468,16 @@ def _march(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: 
     t = 1.0
     while t <= t_max:
         ox, oy = t * dx, t * dy
+        if t > NEAREST_BEYOND:
+            # far samples: nearest pixel (a far occluder's elevation changes slowly with its position, and
+            # the steps there are already pixels apart); 3 passes instead of 9
+            c0, r0 = pad + round(ox), pad + round(oy)
+            src = hp[r0 + rows : r0 + rows + H] if isinstance(rows, int) else hp[r0 + rows]
+            np.subtract(src[:, c0 : c0 + W], h, out=s)
+            s *= np.float32(1.0 / t)
+            np.maximum(best, s, out=best)
+            t += max(1.0, math.floor(t / 16.0))
+            continue
         ix, iy = math.floor(ox), math.floor(oy)
         fx, fy = np.float32(ox - ix), np.float32(oy - iy)
         c0 = pad + ix
@@ -660,7 +673,8 @@ def fit_height_offsets(th: np.ndarray, y: np.ndarray, w: np.ndarray, el: np.ndar
     best_i = coarse[np.argmin(ec, axis=0)]
     fine = np.arange(-(step - 1), step)
     cand = np.clip(best_i[None] + fine[:, None], 0, len(offs) - 1)
-    ef = np.stack([err(offs[c]) for c in cand])
+    # the coarse winner's own error is known already (the same per-pixel sums): not evaluated again
+    ef = np.stack([ec.min(axis=0) if f == 0 else err(offs[c]) for f, c in zip(fine, cand, strict=True)])
     return offs[np.take_along_axis(cand, np.argmin(ef, axis=0)[None], 0)[0]].astype(np.float32)
 
 

@@ -64,6 +64,7 @@ from cbm.direct_base import (
 from cbm.global_ import GLOBAL_MODELS, GlobalModel, fit_global
 from cbm.models import apply_intensities, check_light_dirs, register
 from cbm.shadows import (
+    OFFSETS_DEG,
     ClassifierShadow,
     HeightShadow,
     LogisticShadow,
@@ -475,8 +476,10 @@ def fit_cbm(
                 # a tile: the height field, its scale and softness are the whole image's; offsets per pixel
                 hp = prepared.height
                 az, el = azimuth_elevation(light)
-                th = np.stack([x.ravel() for x in
-                               parallel_map(lambda a: tan_horizon(hp, a, rows=slice(r0, r0 + H)), list(az))])
+                reach = march_floors(el, prepared.scale, prepared.softness)
+                jobs = list(zip(az, reach, strict=True))
+                th = np.stack([x.ravel() for x in parallel_map(
+                    lambda ae: tan_horizon(hp, ae[0], ae[1], rows=slice(r0, r0 + H)), jobs)])
                 y2, w2 = height_fit_weights(t, wt)
                 off = fit_height_offsets(th, y2, w2, el, prepared.scale, prepared.softness)
                 hs = HeightShadow(height=hp[r0 : r0 + H], offset=off.reshape(H, W), scale=prepared.scale,
@@ -650,9 +653,9 @@ def _make_fit(name: str, defaults: dict[str, Any]) -> Any:
 
 
 # pixels of the sparse sample the image-wide scalars of a tiled fit are recorded on
-SAMPLE_PIXELS = 8192
+SAMPLE_PIXELS = 4096
 # rows x columns of the full-resolution sample the height scale and softness are chosen on
-SCALAR_SAMPLE_PIXELS = 8192
+SCALAR_SAMPLE_PIXELS = 4096
 
 
 def tile_halo(opts: dict[str, Any]) -> int:
@@ -751,6 +754,16 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm", **o: Any)
         _spec_recorded(st, "spec.final", rec)
     return CbmPrepared(stats=st.values, coef=coef, lit=lit_b, fitw=fitw_b, height=height, scale=scale,
                        softness=softness)
+
+
+def march_floors(el: np.ndarray, scale: float, softness: float) -> list[float]:
+    """Per fit light, the lowest horizon elevation (degrees) the march must resolve: a horizon more than
+    the largest offset plus 8 softnesses below the light leaves it lit (visibility > 0.9996) whatever the
+    offset, so occluders too far to rise above that need not be marched (``tan_horizon``'s
+    ``min_elevation_deg``, for the unscaled height: the scale multiplies every tangent)."""
+    margin = np.radians(max(abs(o) for o in OFFSETS_DEG)) + 8.0 * softness
+    low = np.maximum(np.asarray(el, np.float64) - margin, np.radians(5.0))
+    return [float(np.degrees(np.arctan(np.tan(x) / max(scale, 1e-6)))) for x in low]
 
 
 def _band_max(a: np.ndarray, rows: int = 64) -> float:
