@@ -1,7 +1,7 @@
 """Benchmark every registered relighting model on the simulator's scenes at held-out lights.
 
     .venv/bin/python bench/models.py [--size 128] [--cost-size 384] [--scenes stone,cloth] [--separated]
-                                     [--models ptm,hsh3] [--memory]
+                                     [--models ptm,hsh3] [--memory] [--tiling 256,512]
 
 For each scene: fit on a dome-like light set (Fibonacci hemisphere, 15-85 deg elevation), render lights that
 were not in it (random, 20-75 deg), compare with the simulator's truth direct + global. Inputs:
@@ -15,7 +15,8 @@ render throughput, and the fitting cost ratio: fit seconds / seconds to read the
 (N full images for single-stack baselines, 2N component images for component models; 16-bit PNG), at
 ``--cost-size``.
 
-Writes bench/out/models.csv, bench/out/models_cost.csv and bench/out/models_boxplot.png.
+Writes bench/out/models.csv, bench/out/models_cost.csv and bench/out/models_boxplot.png (``--tiling``:
+bench/out/models_tiling.csv).
 """
 
 from __future__ import annotations
@@ -146,6 +147,44 @@ def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False) -
     return rows
 
 
+def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: int) -> list[dict[str, Any]]:
+    """Tiled (``tile_pixels``) against whole-image fits (one tile) of the same input: held-out RMSE, fit
+    seconds and traced peak memory, at several sizes (memory of a tiled fit should grow with the per-pixel
+    state, not with the input)."""
+    import tracemalloc
+
+    from cbm.fit import fit
+
+    lf, lh = dome(n), heldout(8, seed)
+    rows = []
+    for size in sizes:
+        data = scene_data("stone", size, seed, lf, lh)
+        inp: FitInput = data["true"]
+        assert inp.global_ is not None
+        for kind in kinds:
+            if not models.get(kind).tileable:
+                continue
+            row: dict[str, Any] = {"kind": kind, "size": size, "lights": n,
+                                   "input_mb": (inp.direct.nbytes + inp.global_.nbytes) / 1e6}
+            for tag, tp in (("tiled", tile_pixels), ("whole", 1 << 40)):
+                t0 = time.perf_counter()
+                m = fit(inp, kind, tile_pixels=tp)
+                row[f"{tag}_s"] = time.perf_counter() - t0
+                row[f"{tag}_rmse"] = 255 * float(np.sqrt(np.mean((m.render(lh) - data["truth"]) ** 2)))
+                del m
+                tracemalloc.start()
+                fit(inp, kind, tile_pixels=tp)
+                row[f"{tag}_peak_mb"] = tracemalloc.get_traced_memory()[1] / 1e6
+                tracemalloc.stop()
+            rows.append(row)
+            print(f"  {kind:14s} {size:5d}px  input {row['input_mb']:6.0f} MB  "
+                  f"tiled: rmse {row['tiled_rmse']:.3f} peak {row['tiled_peak_mb']:6.0f} MB {row['tiled_s']:6.2f}s  "
+                  f"whole: rmse {row['whole_rmse']:.3f} peak {row['whole_peak_mb']:6.0f} MB {row['whole_s']:6.2f}s",
+                  flush=True)
+        del data, inp
+    return rows
+
+
 def _timed_fit(inp: FitInput, kind: str) -> float:
     t0 = time.perf_counter()
     fit_model(inp, kind)
@@ -225,11 +264,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--separated", action="store_true", help="also fit on separated simulated captures")
     ap.add_argument("--no-cost", action="store_true")
     ap.add_argument("--memory", action="store_true", help="also trace peak memory of each fit (slower)")
+    ap.add_argument("--tiling", default="", metavar="SIZES",
+                    help="only compare tiled and whole-image fits at these sizes (e.g. 256,512), stone")
+    ap.add_argument("--tile-pixels", type=int, default=1 << 16)
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     kinds = [k for k in args.models.split(",") if k] or models.names()
     if models.failed_modules():
         print(f"warning: model modules failed to import: {models.failed_modules()}")
+    if args.tiling:
+        print(f"Tiled ({args.tile_pixels} px) vs whole-image fits, stone, {args.lights} lights, 8 held out:")
+        trows = tiling(kinds, [int(x) for x in args.tiling.split(",")], args.lights, args.seed, args.tile_pixels)
+        with open(OUT / "models_tiling.csv", "w", newline="") as f:
+            dw = csv.DictWriter(f, fieldnames=list(trows[0]))
+            dw.writeheader()
+            dw.writerows(trows)
+        print(f"wrote {OUT / 'models_tiling.csv'}")
+        return 0
     scenes = [s for s in args.scenes.split(",") if s]
     lf, lh = dome(args.lights), heldout(args.held, args.seed)
     results: list[dict[str, Any]] = []
