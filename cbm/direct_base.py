@@ -191,14 +191,24 @@ def weighted_lstsq(
     trace of each pixel's normal matrix, keeps rank-deficient pixels (a single ring of lights, too few lit
     samples) finite: the minimum-norm-like answer instead of NaN.
     """
-    X = X.astype(np.float64)
-    w = finite(w.astype(np.float64))
-    np.clip(w, 0.0, None, out=w)
-    y = finite(y.astype(np.float64))
     F = X.shape[1]
-    # per-pixel normal matrices as one BLAS product: weights (P, N) @ outer products (N, F*F)
-    A = (w @ np.einsum("nf,ng->nfg", X, X).reshape(len(X), F * F)).reshape(-1, F, F)
-    b = np.multiply(w, y, out=y) @ X
+    if w.dtype == np.bool_:
+        # a mask (finite, 0 or 1): the sums of the normal equations in float32 (at most N terms of unit
+        # size: 1e-7 relative), the solve in float64 -- half the memory traffic of the general path
+        count = w.sum(axis=1)
+        X32 = np.asarray(X, np.float32)
+        wf = w.astype(np.float32)
+        A = (wf @ np.einsum("nf,ng->nfg", X32, X32).reshape(len(X32), F * F)).astype(np.float64).reshape(-1, F, F)
+        b = (np.multiply(wf, finite(np.asarray(y, np.float32)), out=wf) @ X32).astype(np.float64)
+    else:
+        X = X.astype(np.float64)
+        w = finite(w.astype(np.float64))
+        np.clip(w, 0.0, None, out=w)
+        count = (w > 0).sum(axis=1)
+        y = finite(y.astype(np.float64))
+        # per-pixel normal matrices as one BLAS product: weights (P, N) @ outer products (N, F*F)
+        A = (w @ np.einsum("nf,ng->nfg", X, X).reshape(len(X), F * F)).reshape(-1, F, F)
+        b = np.multiply(w, y, out=y) @ X
     tr = np.trace(A, axis1=1, axis2=2) / F
     A += (ridge * tr + 1e-12)[:, None, None] * np.eye(F)
     if F == 3:  # the common case (lambertian base): the symmetric 3x3 systems in closed form
@@ -207,7 +217,7 @@ def weighted_lstsq(
         blocks = [slice(p0, p0 + 32768) for p0 in range(0, len(A), 32768)]
         coef = np.concatenate(parallel_map(lambda s: np.linalg.solve(A[s], b[s, :, None])[..., 0], blocks)
                               or [np.zeros((0, F))])
-    return coef.astype(np.float32), (w > 0).sum(axis=1)
+    return coef.astype(np.float32), count
 
 
 def _solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -272,12 +282,13 @@ def eval_base(kind: str, coef: np.ndarray, light_dirs: np.ndarray) -> np.ndarray
 
 
 def fit_base(kind: str, lum: np.ndarray, light_dirs: np.ndarray, lit_weight: np.ndarray) -> np.ndarray:
-    """Fit base ``kind`` to luminance ``(P, N)`` using lit weights ``(P, N)`` in [0, 1]; returns (P, F)."""
+    """Fit base ``kind`` to luminance ``(P, N)`` using lit weights ``(P, N)`` in [0, 1] (or a bool mask);
+    returns (P, F)."""
     X = base_features(kind, light_dirs)
     w = lit_weight
     if kind.startswith("lambert"):
         # a lit sample whose light is behind the facet carries no information on k
-        w = w * (lum > 0)
+        w = (w & (lum > 0)) if w.dtype == np.bool_ else w * (lum > 0)
     coef, _ = weighted_lstsq(X, lum, w)
     return coef
 

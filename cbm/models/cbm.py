@@ -300,7 +300,7 @@ def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str
     v = np.ones((N, P), bool) if valid is None else valid.reshape(N, P)
     bright = st.get("bright", lambda: bright_levels(lum[:, None, :]))
     lit = threshold_labels(lum[:, None, :], bright=bright).reshape(N, P) & v
-    coef = fit_base(base, lum.T, light_dirs, lit.T.astype(np.float32))
+    coef = fit_base(base, lum.T, light_dirs, lit.T)
     if labels == "threshold":
         return lit, lit, coef
     fitw = lit
@@ -310,7 +310,7 @@ def _lit_weights(lum: np.ndarray, light_dirs: np.ndarray, base: str, labels: str
         r, ok = ratio_visibility(lum, pred, floor)
         lit = v & ok & (r > 0.5)
         fitw = _robust_fit_weights(lum, pred, lit)
-        coef = fit_base(base, lum.T, light_dirs, fitw.T.astype(np.float32))
+        coef = fit_base(base, lum.T, light_dirs, fitw.T)
     return lit, fitw, coef
 
 
@@ -344,7 +344,7 @@ def _direct_state(lum: np.ndarray, light: np.ndarray, base: str, labels: str, va
             r, ok = ratio_visibility(diffuse, pred, floor)
             lit = ok & (r > 0.5) & (True if valid is None else valid.reshape(N, P))
             fitw = _robust_fit_weights(diffuse, pred, lit)
-            coef = fit_base(base, diffuse.T, light, fitw.T.astype(np.float32))
+            coef = fit_base(base, diffuse.T, light, fitw.T)
     return lit, fitw, coef
 
 
