@@ -65,17 +65,30 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     def part(t: FitInput) -> FitInput:
         return t.as_image() if as_image else t
 
-    if spec.prepare is not None:  # sees the input as given; samples it sparsely or tile by tile
-        opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), **opts))
     h, w, _ = inp.shape
     rows = tile_rows(tile_pixels, w, h)
-    if not spec.tileable or rows >= h:
-        one = spec.fit(part(inp), **opts)
+    tiled = spec.tileable and rows < h
+    bands = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)] if tiled else [(0, h)]
+    # one progress scale over both stages: what prepare reports (its own steps), then the tiles
+    done_before = [0]
+
+    def prepare_progress(done: int, total: int) -> None:
+        done_before[0] = total
         if progress is not None:
-            progress(1, 1)
+            progress(done, total + len(bands))
+
+    if spec.prepare is not None:  # sees the input as given; samples it sparsely or tile by tile
+        opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), progress=prepare_progress, **opts))
+
+    def tile_progress(done: int, total: int) -> None:
+        if progress is not None:
+            progress(done_before[0] + done, done_before[0] + total)
+
+    if not tiled:
+        one = spec.fit(part(inp), **opts)
+        tile_progress(1, 1)
         return one
     halo = spec.halo_for(opts)
-    bands = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
 
     def fit_band(band: tuple[int, int]) -> FittedModel:
         r0, r1 = band
@@ -83,7 +96,7 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
 
     # tiles are independent: fitted on parallel threads (their own steps then run serially), so memory is
     # bounded by (threads x tile)
-    tiles = parallel_map(fit_band, bands, progress)
+    tiles = parallel_map(fit_band, bands, tile_progress)
     crops = [(r0 - max(0, r0 - halo), r1 - max(0, r0 - halo)) for r0, r1 in bands]
     return stitch(tiles, crops, (h, w))
 

@@ -151,3 +151,17 @@ def test_rows_and_strided_views_carry_their_place():
     assert band.with_components(band.direct, None).row0 == 7 and band.as_image().row0 == 7
     s = inp.strided(5)
     assert s.shape[:2] == (5, 5) and s.row0 == 0 and np.array_equal(s.direct, inp.direct[:, ::5, ::5])
+
+
+def test_progress_covers_prepare_and_tiles_and_ends_complete():
+    inp, _ = scene_input("stone", 40)
+    seen: list[tuple[int, int]] = []
+    fit(inp, "cbm", tile_pixels=40 * 10, progress=lambda d, t: seen.append((d, t)))
+    assert seen[-1][0] == seen[-1][1]  # ends at 100%
+    fractions = [d / t for d, t in seen]
+    assert fractions == sorted(fractions) and len(seen) >= 4  # never goes back; prepare's tiles count too
+    assert any(f <= 0.5 for f in fractions[:-1])
+    seen.clear()
+    fit(inp, "ptm", tile_pixels=40 * 10, progress=lambda d, t: seen.append((d, t)))
+    # no prepare step: one call per tile, all on one scale
+    assert [d for d, _ in seen] == list(range(1, len(seen) + 1)) and {t for _, t in seen} == {len(seen)}

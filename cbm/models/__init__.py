@@ -74,10 +74,11 @@ class ModelSpec:
     halo: rows of context a tile needs on each side (spatial models); 0 = purely per pixel. An int, or a
     function of the fit options (``halo_for``) where the context depends on them.
     tileable: False when the model must see the whole image at once.
-    prepare: optional ``prepare(inp, *, tile_pixels, **opts) -> opts`` run once on the whole input before
-    tiling, to make image-wide choices (a kernel width, noise levels, a height field) that every tile must
-    share. It gets the input as given (possibly separated, for image models too) and should sample it
-    sparsely or visit it tile by tile: memory must stay bounded by the tile.
+    prepare: optional ``prepare(inp, *, tile_pixels, progress, **opts) -> opts`` run once on the whole input
+    before tiling, to make image-wide choices (a kernel width, noise levels, a height field) that every tile
+    must share. It gets the input as given (possibly separated, for image models too) and should sample it
+    sparsely or visit it tile by tile: memory must stay bounded by the tile. ``progress(done, total)``
+    reports its own steps, if it has any worth a progress bar.
     """
 
     name: str

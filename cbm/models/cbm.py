@@ -667,7 +667,8 @@ def tile_halo(opts: dict[str, Any]) -> int:
     return max(h, {"interp": 16}.get(str(opts.get("shadow")), 0))
 
 
-def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm", **o: Any) -> CbmPrepared | None:
+def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
+                progress: Callable[[int, int], None] | None = None, **o: Any) -> CbmPrepared | None:
     """Image-wide state a tiled fit of ``inp`` shares between its tiles (None when one tile holds it all).
 
     1. The image-wide scalars (bright levels, ratio floors, noise levels, caps) are recorded by fitting a
@@ -677,6 +678,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm", **o: Any)
        height scale and softness on ~``SCALAR_SAMPLE_PIXELS`` pixels of evenly spread rows at full
        resolution (horizons marched on the whole field).
     Memory: the input, O(H W) per-pixel state (3 coefficients, 2 x N bits, the height) and the tiles at work.
+    ``progress(done, total)`` is called as the base's tiles complete.
     """
     from cbm.fit import tile_rows
 
@@ -722,7 +724,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm", **o: Any)
 
         return coef[c0:c1].reshape(r1 - r0, W, -1), pack(lit), pack(fitw)
 
-    parts = parallel_map(band_state, bands)
+    parts = parallel_map(band_state, bands, progress)
     coef = np.concatenate([p[0] for p in parts])
     lit_b = np.concatenate([p[1] for p in parts])
     fitw_b = np.concatenate([p[2] for p in parts])
@@ -787,11 +789,12 @@ def _global_cap(inp: FitInput, color: str) -> float:
 
 
 def _make_prepare(name: str, defaults: dict[str, Any]) -> Any:
-    def prepare_variant(inp: FitInput, *, tile_pixels: int, **opts: Any) -> dict[str, Any]:
+    def prepare_variant(inp: FitInput, *, tile_pixels: int, progress: Callable[[int, int], None] | None = None,
+                        **opts: Any) -> dict[str, Any]:
         o = {**defaults, **opts}
         if o.get("prepared") is not None:
             return opts
-        prep = prepare_cbm(inp, tile_pixels=tile_pixels, kind=name, **o)
+        prep = prepare_cbm(inp, tile_pixels=tile_pixels, kind=name, progress=progress, **o)
         return opts if prep is None else {**opts, "prepared": prep}
 
     return prepare_variant

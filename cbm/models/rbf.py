@@ -223,7 +223,7 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> RbfModel:
     return RbfModel(arrays["centers"], arrays["coef"], arrays["level"], eps, p, meta.get("diagnostics", {}))
 
 
-def _prepare(inp: FitInput, *, tile_pixels: int = 0, **opts: Any) -> dict[str, Any]:
+def _prepare(inp: FitInput, *, tile_pixels: int = 0, progress: Any = None, **opts: Any) -> dict[str, Any]:
     return prepare_rbf(inp, **opts)  # one width for the image, whatever the tiles
 
 
