@@ -19,10 +19,25 @@ def fsync_dir(path: str | os.PathLike[str]) -> None:
             os.close(fd)
 
 
+_UMASK: list[int] = []
+
+
+def _umask() -> int:
+    if not _UMASK:  # read once: os.umask can only be read by setting it, which races with other threads
+        u = os.umask(0o022)
+        os.umask(u)
+        _UMASK.append(u)
+    return _UMASK[0]
+
+
 def _umask_mode() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+    return 0o666 & ~_umask()
+
+
+def make_public(path: str | os.PathLike[str], directory: bool = False) -> None:
+    """Give a file (0666) or folder (0777) made by mkstemp / mkdtemp (0600 / 0700) the umask's ordinary
+    permissions, as ``open`` and ``mkdir`` would: sessions, models and renders are shared in a lab."""
+    os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from cbm.errors import InputError
+from cbm.io.atomic import make_public
 
 
 def _oiio():  # imported lazily: `import cbm` must stay light
@@ -97,6 +98,7 @@ def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = 
             raise InputError(f"{p}: cannot write ({out.geterror().strip()})")
         ok = out.write_image(a)
         out.close()
+        make_public(tmp)
         if not ok:
             raise InputError(f"{p}: write failed")
         if fsync:

@@ -27,6 +27,7 @@ import numpy as np
 
 from cbm import models as registry
 from cbm.errors import InputError
+from cbm.io.atomic import make_public
 from cbm.model import Model
 
 FORMAT = "cbm-model"
@@ -60,6 +61,7 @@ def save_model(model: Model, path: str | os.PathLike[str]) -> Path:
     meta = model.fitted.meta()
     arrays = model.fitted.arrays()
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    make_public(tmp, directory=True)
     try:
         entries: dict[str, dict[str, Any]] = {}
         used: set[str] = {HEADER}
