@@ -45,6 +45,9 @@ class FitInput:
     row0 : int
         Row of the whole image at which these rows start (0 unless this is a row band of a tiled fit, see
         :meth:`rows`): lets a model look up image-wide state fitted before tiling.
+    core : (start, stop) or None
+        In a tile with context rows, the rows (of this band) that the tile's result is kept for; models count
+        per-pixel diagnostics there only. None: all rows.
     """
 
     light_dirs: np.ndarray
@@ -55,6 +58,7 @@ class FitInput:
     names: tuple[str, ...] = ()
     reasons: np.ndarray | None = None
     row0: int = 0
+    core: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         l = np.asarray(self.light_dirs)

@@ -14,6 +14,7 @@ Models registered with ``input="components"`` (CBM) always get the FitInput as i
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from importlib import metadata
@@ -92,7 +93,9 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
 
     def fit_band(band: tuple[int, int]) -> FittedModel:
         r0, r1 = band
-        return spec.fit(part(inp.rows(max(0, r0 - halo), min(h, r1 + halo))), **opts)
+        a0 = max(0, r0 - halo)
+        t = part(inp.rows(a0, min(h, r1 + halo)))
+        return spec.fit(dataclasses.replace(t, core=(r0 - a0, r1 - a0)), **opts)
 
     # tiles are independent: fitted on parallel threads (their own steps then run serially), so memory is
     # bounded by (threads x tile)

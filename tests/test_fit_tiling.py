@@ -165,3 +165,12 @@ def test_progress_covers_prepare_and_tiles_and_ends_complete():
     fit(inp, "ptm", tile_pixels=40 * 10, progress=lambda d, t: seen.append((d, t)))
     # no prepare step: one call per tile, all on one scale
     assert [d for d, _ in seen] == list(range(1, len(seen) + 1)) and {t for _, t in seen} == {len(seen)}
+
+
+def test_tiled_diagnostics_count_each_pixel_once():
+    inp, _ = scene_input("glossy", 48, seed=0)
+    whole = fit(inp, "cbm", tile_pixels=1 << 30).meta()["diagnostics"]
+    tiled = fit(inp, "cbm", tile_pixels=48 * 8).meta()["diagnostics"]  # 6 bands, 3 context rows each side
+    assert whole["specular_pixels"] > 500
+    # tiles overlap by their context rows; their counts must not (sampled scalars may move a few pixels)
+    assert abs(tiled["specular_pixels"] - whole["specular_pixels"]) <= 0.03 * whole["specular_pixels"]

@@ -428,7 +428,13 @@ def fit_cbm(
         refine = bool(specular and refine_base and labels == "ratio" and base.startswith("lambert")
                       and shadow != "interp")
         lit, fitw, coef = _direct_state(lum, light, base, labels, valid, refine, refine_base, H, W, st)
-    diag: dict[str, Any] = {"base_no_lit": int((lit.sum(0) == 0).sum())}
+    # per-pixel counts over the tile's own rows only (not its context rows, which the next tile owns)
+    c0, c1 = inp.core if inp.core is not None else (0, H)
+
+    def count(m: np.ndarray) -> int:
+        return int(np.asarray(m).reshape(H, W)[c0:c1].sum())
+
+    diag: dict[str, Any] = {"base_no_lit": count(lit.sum(0) == 0)}
     # light-set degeneracies (one ring, fewer lights than terms): the fits stay finite (ridge / pinv
     # minimum-norm solutions), recorded here so a user knows which terms the data could not determine
     for name, X in (("base", base_features(base, light)), ("shadow_classifier", biquadratic_features(light))):
@@ -466,8 +472,8 @@ def fit_cbm(
                 w1 = wt / np.maximum(wt.mean(axis=0, keepdims=True), 1e-12)
                 lg, reason = fit_logistic(t.reshape(N, H, W), w1.reshape(N, H, W), light,
                                           features=shadow_features, prior=prior, spatial=spatial)
-                diag["shadow_always_lit"] = int((reason == 1).sum())
-                diag["shadow_never_lit"] = int((reason == 2).sum())
+                diag["shadow_always_lit"] = count(reason == 1)
+                diag["shadow_never_lit"] = count(reason == 2)
                 return lg, lg.mask(light).reshape(N, P)
             # the bilinear base has no normal: a flat field (the offsets then carry the shadows)
             nrm = coef[:, :3].reshape(H, W, 3) if base.startswith("lambert") else np.dstack(
@@ -528,7 +534,7 @@ def fit_cbm(
                             residual_rgb=rr, shape=spec_shape, space=spec_space,
                             fill_unobserved=spec_fill, image_noise=noise, record=rec)
         _spec_recorded(st, "spec.final", rec)
-        diag["specular_pixels"] = int(spec.present.sum())
+        diag["specular_pixels"] = count(spec.present)
         if not spec_tint:
             # highlights are the light's colour: take them out before the diffuse chroma is measured, or
             # their tails pull the chroma of a dark, saturated material toward white
@@ -570,8 +576,8 @@ def fit_cbm(
     elif inp.global_ is not None:
         glob = fit_global(global_model, inp.global_, light, valid, color=global_color, cap=st.lookup("global_cap"))
         st.put("global_cap", glob.cap)
-        diag["global_fallback_biquadratic"] = int((glob.reason == 1).any(axis=-1).sum())
-        diag["global_zero"] = int((glob.reason == 2).all(axis=-1).sum())
+        diag["global_fallback_biquadratic"] = count((glob.reason == 1).any(axis=-1))
+        diag["global_zero"] = count((glob.reason == 2).all(axis=-1))
         diag["global_rank_deficient"] = bool(glob.rank_deficient)
     model = CbmModel(kind=kind, base=dbase, shadow=sh, specular=spec, global_=glob, params=params,
                      diagnostics=diag, stack=stack, stack_lit=stack_lit, stack_dirs=stack_dirs, channels=C,
