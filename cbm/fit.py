@@ -67,7 +67,8 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         return t.as_image() if as_image else t
 
     h, w, _ = inp.shape
-    rows = tile_rows(tile_pixels, w, h)
+    halo = spec.halo_for(opts)
+    rows = tile_rows(tile_pixels, w, h, halo)
     tiled = spec.tileable and rows < h
     bands = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)] if tiled else [(0, h)]
     # one progress scale over both stages: what prepare reports (its own steps), then the tiles
@@ -89,7 +90,6 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         one = spec.fit(part(inp), **opts)
         tile_progress(1, 1)
         return one
-    halo = spec.halo_for(opts)
 
     def fit_band(band: tuple[int, int]) -> FittedModel:
         r0, r1 = band
@@ -104,16 +104,24 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     return stitch(tiles, crops, (h, w))
 
 
-def tile_rows(tile_pixels: int, width: int, height: int) -> int:
-    """Rows per tile band: within the pixel budget (at least 1 row), and bands of equal size in a number
-    that the CPUs share evenly (3 bands on 2 CPUs would leave one idle a third of the time)."""
-    most = max(1, int(tile_pixels) // max(int(width), 1))
+# a band is at least this many times its context rows high: a wide image's thin bands would otherwise spend
+# most of their work on context (6000 px wide, 65536 px tiles: 10 rows + 2 x 3 context rows)
+MIN_ROWS_PER_HALO = 16
+
+
+def tile_rows(tile_pixels: int, width: int, height: int, halo: int = 0) -> int:
+    """Rows per tile band: within the pixel budget (at least 1 row, and at least ``MIN_ROWS_PER_HALO`` x
+    ``halo``: context costs at most 2 / 16 of the work), in bands of equal size in a number the CPUs share
+    evenly (3 bands on 2 CPUs would leave one idle a third of the time)."""
+    least = MIN_ROWS_PER_HALO * int(halo)
+    most = max(1, int(tile_pixels) // max(int(width), 1), least)
     if most >= height:
         return most
     cpus = available_cpus()
     n = -(-int(height) // most)
     n = -(-n // cpus) * cpus
-    return max(1, -(-int(height) // n))
+    balanced = max(1, -(-int(height) // n))
+    return balanced if balanced >= least else most
 
 
 def fit_model(inp: FitInput, kind: str, **opts: Any) -> Model:

@@ -81,13 +81,29 @@ def test_tile_rows_balance_the_cpus_within_the_budget(monkeypatch):
     r = tile_rows(170 * 384, 384, 384)  # 3 bands of 170 rows would leave a CPU idle: 4 of 96
     assert r == 96 and r * 384 <= 170 * 384
     assert tile_rows(1, 100, 7) == 1
+    # a wide image: bands stay high enough that context rows are a small part of the work
+    r = tile_rows(1 << 16, 6000, 4000, halo=3)
+    assert r >= 48 and r < 64
+    assert tile_rows(1 << 16, 1000, 120, halo=3) == 60  # 2 equal bands (the 48-row floor holds)
+    assert tile_rows(48 * 100, 100, 144, halo=3) == 48  # balancing to 4 bands of 36 would break the floor
+
+
+@pytest.fixture
+def thin_bands(monkeypatch):
+    """Let small test images be cut into bands only a few rows high (the product keeps bands >= 16 x their
+    context rows)."""
+    import cbm.fit as fit_mod
+
+    monkeypatch.setattr(fit_mod, "MIN_ROWS_PER_HALO", 1)
 
 
 @pytest.mark.parametrize("kind,separated", [("cbm", True), ("cbm-rti", False), ("cbm-logistic", True)])
-def test_tiled_fit_does_not_depend_on_the_tile_and_matches_the_whole_image_fit(kind, separated):
+def test_tiled_fit_does_not_depend_on_the_tile_and_matches_the_whole_image_fit(kind, separated, thin_bands):
     inp, truth = scene_input("stone", 48, seed=1, separated=separated)
     whole = fit(inp, kind, tile_pixels=1 << 30)
-    a = fit(inp, kind, tile_pixels=48 * 9)
+    totals: list[int] = []
+    a = fit(inp, kind, tile_pixels=48 * 9, progress=lambda d, t: totals.append(t))
+    assert totals[-1] >= 4  # it was tiled (bands of 9 rows + prepare's)
     b = fit(inp, kind, tile_pixels=48 * 14)
     ra, rb, rw = a.render(HELD), b.render(HELD), whole.render(HELD)
     assert np.isfinite(ra).all()
@@ -101,7 +117,7 @@ def test_tiled_fit_does_not_depend_on_the_tile_and_matches_the_whole_image_fit(k
         assert np.allclose(a.arrays()["shadow.height"], b.arrays()["shadow.height"], atol=1e-5)
 
 
-def test_tiled_height_field_sees_shadows_cast_across_tile_borders():
+def test_tiled_height_field_sees_shadows_cast_across_tile_borders(thin_bands):
     from rig.sim.scene import make_scene
 
     s = make_scene("cloth", size=(48, 48), seed=2)
@@ -121,17 +137,22 @@ def test_tiled_height_field_sees_shadows_cast_across_tile_borders():
 
 
 def test_tiled_cbm_memory_is_bounded_by_the_tile_not_the_image():
+    from rig.sim.scene import make_scene
+
     peaks, inputs = [], []
-    for size in (96, 160):
-        inp, _ = scene_input("cloth", size)
+    for rows in (96, 288):  # the same width, 3x the rows: the same tiles, three times as many
+        s = make_scene("cloth", size=(rows, 96), seed=0)  # (H, W)
+        d = np.stack([s.direct(x) for x in FIT])
+        assert d.shape[1:3] == (rows, 96)
+        inp = make_fit_input(FIT, d, np.stack([s.global_(x) for x in FIT]))
         tracemalloc.start()
-        fit(inp, "cbm", tile_pixels=size * 6)
+        fit(inp, "cbm", tile_pixels=96 * 48)
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
         inputs.append(inp.direct.nbytes + inp.global_.nbytes)
-    # 2.8x the pixels: the input grows by 1.8 inputs; the fit's working memory only by its per-pixel state
-    # (the model, 2 x N bits of labels, a height field), a fraction of that: the sample the image-wide
-    # scalars are recorded on and the tiles at work do not grow with the image
+    # the input grows by two inputs; the fit's working memory only by its per-pixel state (the model, 2 x N
+    # bits of labels, a height field), a fraction of that: the sample the image-wide scalars are recorded
+    # on and the tiles at work do not grow with the image
     assert peaks[1] - peaks[0] < 0.5 * (inputs[1] - inputs[0]), (peaks, inputs)
     assert peaks[1] < 1.5 * inputs[1], (peaks, inputs)
 
@@ -154,20 +175,20 @@ def test_rows_and_strided_views_carry_their_place():
 
 
 def test_progress_covers_prepare_and_tiles_and_ends_complete():
-    inp, _ = scene_input("stone", 40)
+    inp, _ = scene_input("stone", 100)
     seen: list[tuple[int, int]] = []
-    fit(inp, "cbm", tile_pixels=40 * 10, progress=lambda d, t: seen.append((d, t)))
+    fit(inp, "cbm", tile_pixels=100 * 10, progress=lambda d, t: seen.append((d, t)))  # bands of >= 48 rows
     assert seen[-1][0] == seen[-1][1]  # ends at 100%
     fractions = [d / t for d, t in seen]
     assert fractions == sorted(fractions) and len(seen) >= 4  # never goes back; prepare's tiles count too
     assert any(f <= 0.5 for f in fractions[:-1])
     seen.clear()
-    fit(inp, "ptm", tile_pixels=40 * 10, progress=lambda d, t: seen.append((d, t)))
+    fit(inp, "ptm", tile_pixels=100 * 10, progress=lambda d, t: seen.append((d, t)))
     # no prepare step: one call per tile, all on one scale
     assert [d for d, _ in seen] == list(range(1, len(seen) + 1)) and {t for _, t in seen} == {len(seen)}
 
 
-def test_tiled_diagnostics_count_each_pixel_once():
+def test_tiled_diagnostics_count_each_pixel_once(thin_bands):
     inp, _ = scene_input("glossy", 48, seed=0)
     whole = fit(inp, "cbm", tile_pixels=1 << 30).meta()["diagnostics"]
     tiled = fit(inp, "cbm", tile_pixels=48 * 8).meta()["diagnostics"]  # 6 bands, 3 context rows each side

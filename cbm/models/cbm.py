@@ -689,7 +689,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
     from cbm.fit import tile_rows
 
     H, W, _ = inp.shape
-    rows = tile_rows(tile_pixels, W, H)
+    rows = tile_rows(tile_pixels, W, H, tile_halo(o))
     if rows >= H:
         return None
     k = max(1, math.ceil(math.sqrt(H * W / SAMPLE_PIXELS)))
