@@ -221,7 +221,12 @@ def fit_specular(
     yy = (y * y).sum(1)
     # lights first, pixels contiguous: each operation below runs over a block of pixels at once
     yT, unlitT = np.ascontiguousarray(y.T), ~np.ascontiguousarray(lit[idx].T)
-    cap = peak_cap * peak[idx]
+    # a lobe centred away from every sample would need an unbounded eta to explain the residual: eta is
+    # capped at twice the largest highlight observed in the pixel's neighbourhood (the fall-off's pooling
+    # window). Specular reflectance is spatially coherent: where a neighbour's mirror direction met a light,
+    # its peak shows what this pixel's lobe may reach between the lights that sampled it
+    nb_peak = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest")
+    cap = (peak_cap * np.maximum(nb_peak.ravel()[idx], peak[idx])).astype(np.float32)
     qv = _coords(luv, space)
     mus = [_coords(mu[idx], space) for mu in cands]
 
@@ -239,8 +244,6 @@ def fit_specular(
                     S = _falloff(d2, float(dlt), shape)
                 sy = _sum_lights(np.multiply(S, yT[:, b], out=t))
                 ss = np.maximum(_sum_lights(np.multiply(S, S, out=t)), 1e-12)
-                # a lobe centred away from every sample would need an unbounded eta to explain the residual:
-                # never predict more than twice the largest highlight actually observed
                 eta = np.clip(sy / ss, 0.0, cap[b])
                 etas_x[ci, di, b] = eta
                 errs_x[ci, di, b] = yy[b] - 2 * eta * sy + eta * eta * ss

@@ -124,3 +124,27 @@ def test_unobserved_lobes_are_filled_from_neighbours_only_where_no_light_could_s
     np.testing.assert_allclose(filled.mu[:, 6:8], 0.0, atol=1e-5)
     # tilted pixels (sampled) keep their own fit
     np.testing.assert_allclose(filled.eta[:, :6], plain.eta[:, :6])
+
+
+def test_a_peak_between_the_lights_is_bounded_by_the_neighbours_highlights_not_its_own_samples():
+    # one material (the same height and fall-off everywhere), mirror directions sweeping across the image:
+    # pixels whose lobe centre meets a light show its true height; those between the lights only see its flank
+    l = dome(n_az=12, elevations=(20, 35, 50, 65, 80))
+    from cbm.specular import _DELTAS
+
+    eta, delta = 0.5, float(_DELTAS[np.argmin(np.abs(_DELTAS - 0.01))])  # a fall-off on the search grid
+    H, W = 9, 24
+    cols = np.linspace(-0.35, 0.35, W)
+    mus = np.stack(np.broadcast_arrays(cols[None, :], np.zeros((H, 1))), -1) + np.array([0.0, 0.05])
+    d2 = ((l[:, None, None, :2] - mus[None]) ** 2).sum(-1)
+    r = (eta * np.exp(-d2 / delta)).astype(np.float32)
+    own_peak = r.max(axis=0)
+    hidden = own_peak < 0.35 * eta  # a cap of twice the pixel's own samples would stop it at 0.7 of the height
+    assert hidden.sum() >= 10 and (~hidden).sum() >= 10
+    sp = fit_specular(r, np.ones_like(r), l, normals=None)
+    # where the lobe centre was found (the log-domain fit, exact on eq. 7 data), its least-squares height is
+    # the truth's, bounded only by the neighbours' highlights (which met the lights)
+    centred = np.linalg.norm(sp.mu - mus, axis=-1) < 0.01
+    ok = sp.present & hidden & centred
+    assert ok.sum() >= 6
+    np.testing.assert_allclose(sp.eta[ok], eta, rtol=0.2)
