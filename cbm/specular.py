@@ -16,7 +16,10 @@ The lobe is fitted to the *residual* of the direct luminance after the shadowed 
    ``delta`` (any narrow lobe fits one sample). Roughness is a material property and spatially coherent, so
    ``delta`` is chosen from a log grid by the fitting error *summed over a spatial neighbourhood* of
    detected pixels; the samples without highlight bound it from above.
-4. **Magnitude** ``eta``: closed-form least squares given ``mu`` and ``delta``, over all lit samples.
+4. **Magnitude** ``eta``: closed-form least squares given ``mu`` and ``delta``, over all lit samples, at most
+   ``peak_cap`` x the largest highlight detected in the same neighbourhood: a lobe centred between lights
+   must not extrapolate without bound, and a neighbour whose mirror direction met a light shows how high the
+   material's highlights go.
 
 4 coefficients per pixel (``mu_x, mu_y, eta, delta``), +3 with tint.
 """
