@@ -17,9 +17,9 @@ The lobe is fitted to the *residual* of the direct luminance after the shadowed 
    ``delta`` is chosen from a log grid by the fitting error *summed over a spatial neighbourhood* of
    detected pixels; the samples without highlight bound it from above.
 4. **Magnitude** ``eta``: closed-form least squares given ``mu`` and ``delta``, over all lit samples, at most
-   ``peak_cap`` x the largest highlight detected in the same neighbourhood: a lobe centred between lights
-   must not extrapolate without bound, and a neighbour whose mirror direction met a light shows how high the
-   material's highlights go.
+   ``peak_cap`` x the pixel's own largest highlight or the largest one detected in the same neighbourhood,
+   whichever is higher: a lobe centred between lights must not extrapolate without bound, and a neighbour
+   whose mirror direction met a light shows how high the material's highlights go.
 
 4 coefficients per pixel (``mu_x, mu_y, eta, delta``), +3 with tint.
 """
@@ -225,11 +225,12 @@ def fit_specular(
     # lights first, pixels contiguous: each operation below runs over a block of pixels at once
     yT, unlitT = np.ascontiguousarray(y.T), ~np.ascontiguousarray(lit[idx].T)
     # a lobe centred away from every sample would need an unbounded eta to explain the residual: eta is
-    # capped at twice the largest highlight observed in the pixel's neighbourhood (the fall-off's pooling
-    # window). Specular reflectance is spatially coherent: where a neighbour's mirror direction met a light,
-    # its peak shows what this pixel's lobe may reach between the lights that sampled it
+    # capped at twice the pixel's own largest highlight, or at the largest one detected in its neighbourhood
+    # (the fall-off's pooling window) where that is higher. Specular reflectance is spatially coherent:
+    # where a neighbour's mirror direction met a light, its peak shows how high this material's lobes go,
+    # including this pixel's, whose lights only sampled its flank
     nb_peak = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest")
-    cap = (peak_cap * np.maximum(nb_peak.ravel()[idx], peak[idx])).astype(np.float32)
+    cap = np.maximum(nb_peak.ravel()[idx], peak_cap * peak[idx]).astype(np.float32)
     qv = _coords(luv, space)
     mus = [_coords(mu[idx], space) for mu in cands]
 

@@ -144,7 +144,10 @@ def test_a_peak_between_the_lights_is_bounded_by_the_neighbours_highlights_not_i
     sp = fit_specular(r, np.ones_like(r), l, normals=None)
     # where the lobe centre was found (the log-domain fit, exact on eq. 7 data), its least-squares height is
     # the truth's, bounded only by the neighbours' highlights (which met the lights)
+    from scipy import ndimage
+
     centred = np.linalg.norm(sp.mu - mus, axis=-1) < 0.01
-    ok = sp.present & hidden & centred
+    seen_nearby = ndimage.maximum_filter(own_peak, size=7, mode="nearest") > 0.9 * eta  # a neighbour met a light
+    ok = sp.present & hidden & centred & seen_nearby
     assert ok.sum() >= 6
     np.testing.assert_allclose(sp.eta[ok], eta, rtol=0.2)
