@@ -195,3 +195,23 @@ def test_tiled_diagnostics_count_each_pixel_once(thin_bands):
     assert whole["specular_pixels"] > 500
     # tiles overlap by their context rows; their counts must not (sampled scalars may move a few pixels)
     assert abs(tiled["specular_pixels"] - whole["specular_pixels"]) <= 0.03 * whole["specular_pixels"]
+
+
+@pytest.mark.parametrize("kind", ["cbm", "cbm-rti", "cbm-logistic", "cbm-paper-class"])
+@pytest.mark.parametrize("lights", ["ring", "few", "hemisphere"])
+def test_degenerate_inputs_tiled_never_nan_and_counted_once(kind, lights, thin_bands):
+    from test_cbm_model import _degenerate, fit_set, held_out
+    from test_cbm_model import light as light_dir
+
+    l = {"ring": np.array([light_dir(a, 35) for a in range(0, 360, 30)]),
+         "few": np.array([light_dir(0, 40), light_dir(120, 60), light_dir(240, 30), light_dir(60, 80)]),
+         "hemisphere": fit_set()}[lights]
+    inp = _degenerate(l)  # 8 x 8: always dark, saturated, flat and half-masked pixels, zero global
+    totals: list[int] = []
+    m = fit(inp, kind, tile_pixels=8 * 2, progress=lambda d, t: totals.append(t))
+    assert totals[-1] >= 3  # bands of 2-3 rows
+    out = m.render(np.vstack([held_out(), light_dir(0, 90), light_dir(45, 5)]))
+    assert np.isfinite(out).all()
+    diag = m.meta()["diagnostics"]
+    assert diag["global_zero"] == 64  # every pixel once, whatever the bands' context rows
+    np.testing.assert_allclose(out[:, 0, 0], 0.0, atol=1e-6)  # never lit stays dark
