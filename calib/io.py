@@ -186,13 +186,11 @@ def read_json(path: str | os.PathLike[str], schema: str | None = None) -> dict[s
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such file")
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{p}: not JSON ({exc})") from None
-    if not isinstance(doc, dict) or (schema is not None and doc.get("schema") != schema):
-        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise InputError(f"{p}: schema: expected {schema!r}, got {got!r}")
+    from cbm.io.jsondoc import read_json_object
+
+    doc = read_json_object(p)
+    if schema is not None and doc.get("schema") != schema:
+        raise InputError(f"{p}: schema: expected {schema!r}, got {doc.get('schema')!r}")
     return doc
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from cbm.io.atomic import atomic_write_text
 from cbm.io.images import read_image, to_float, write_image
+from cbm.io.jsondoc import read_json_object
 from rig import __version__
 from rig.errors import SessionError
 from rig.patterns import PatternConfig
@@ -199,13 +200,9 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
         raise SessionError(f"{r}: no such session folder")
     if not mp.is_file():
         raise SessionError(f"{r}: not a session (no {MANIFEST})")
-    try:
-        m = json.loads(mp.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{mp}: unreadable manifest ({exc})") from None
-    if not isinstance(m, dict) or m.get("schema") != SCHEMA:
-        got = m.get("schema") if isinstance(m, dict) else m
-        raise SessionError(f"{mp}: schema: expected {SCHEMA!r}, got {got!r}")
+    m = read_json_object(mp, SessionError)
+    if m.get("schema") != SCHEMA:
+        raise SessionError(f"{mp}: schema: expected {SCHEMA!r}, got {m.get('schema')!r}")
     return m
 
 

@@ -28,6 +28,7 @@ import numpy as np
 from cbm import models as registry
 from cbm.errors import InputError
 from cbm.io.atomic import make_public
+from cbm.io.jsondoc import read_json_object
 from cbm.model import Model
 
 FORMAT = "cbm-model"
@@ -110,11 +111,8 @@ def read_header(path: str | os.PathLike[str]) -> dict[str, Any]:
     hp = p / HEADER
     if not hp.is_file():
         raise InputError(f"{p}: not a model folder (no {HEADER})")
-    try:
-        header = json.loads(hp.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{hp}: not valid JSON ({exc})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
+    header = read_json_object(hp)
+    if header.get("format") != FORMAT:
         raise InputError(f"{hp}: format is not {FORMAT!r}")
     if not isinstance(header.get("version"), int) or header["version"] > VERSION:
         raise InputError(f"{hp}: version {header.get('version')!r} is newer than this reader ({VERSION})")

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from cbm.errors import InputError
+from cbm.io.jsondoc import read_json_object
 
 if TYPE_CHECKING:
     from cbm.models import FittedModel
@@ -141,8 +142,8 @@ def read_relight_planes(folder: str | os.PathLike[str]) -> tuple[dict[str, Any],
     ip = d / "info.json"
     if not ip.is_file():
         raise InputError(f"{d}: not a Relight folder (no info.json)")
+    info = read_json_object(ip)
     try:
-        info = json.loads(ip.read_text(encoding="utf-8"))
         w, h, n = int(info["width"]), int(info["height"]), int(info["nplanes"])
         scale = np.asarray(info["materials"][0]["scale"], np.float64)
         bias = np.asarray(info["materials"][0]["bias"], np.float64)

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from cbm.errors import InputError
+from cbm.io.jsondoc import read_json_object
 
 DEFAULT_KINDS = ("cbm", "ptm", "hsh3")
 THUMB = 256
@@ -305,9 +306,9 @@ def session_summary(root: Path) -> dict[str, Any]:
     if not mp.is_file():
         return {}
     try:
-        m = json.loads(mp.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return {"warnings": [f"{mp}: unreadable manifest"]}
+        m = read_json_object(mp)
+    except InputError as exc:  # a report still comes out, saying why the capture summary is missing
+        return {"warnings": [str(exc)]}
     fields: dict[str, Any] = {"status": m.get("status", "?")}
     for key in ("exposure", "exposure_us", "camera", "rig", "created", "positions_file"):
         if key in m:
