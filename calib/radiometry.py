@@ -142,26 +142,28 @@ class Linearity:
 
 
 def _series_samples(series: np.ndarray, exposures: np.ndarray, dark: np.ndarray | None, n: int,
-                    level: float, low: float) -> tuple[np.ndarray, np.ndarray]:
+                    level: float, low: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(values (K, S), usable (K, S), exposures (K,)) of up to ``n`` evenly spread pixels that are neither dark
+    (``low``) nor clipped (``level``) at two exposures at least."""
     s = _stack(series, "exposure series")
     t = np.asarray(exposures, np.float64).reshape(-1)
     if len(t) != len(s) or len(t) < 2 or np.any(t <= 0):
         raise InputError(f"exposures: expected {len(s)} (>= 2) positive values, got {t.tolist()}")
     g = subtract_dark(s, dark).mean(axis=-1).reshape(len(s), -1)  # (K, P)
     idx = np.linspace(0, g.shape[1] - 1, min(n, g.shape[1])).astype(np.int64)
-    return g[:, idx].astype(np.float64), t
+    g = g[:, idx].astype(np.float64)
+    ok = (g > low) & (g < level)
+    cols = ok.sum(axis=0) >= 2
+    if cols.sum() < 10:
+        raise InputError("exposure series: too few pixels that are neither dark nor clipped at two exposures")
+    return g[:, cols], ok[:, cols], t
 
 
 def linearity(series: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | None = None,
               tolerance: float = 0.02, level: float = CLIP_LEVEL, low: float = 0.01,
               samples: int = 4000) -> Linearity:
     """Check that frames of one static view at several exposures scale with the exposure."""
-    g, t = _series_samples(series, exposures, dark, samples, level, low)
-    ok = (g > low) & (g < level)
-    cols = ok.sum(axis=0) >= 2
-    if cols.sum() < 10:
-        raise InputError("exposure series: too few pixels that are neither dark nor clipped at two exposures")
-    g, ok = g[:, cols], ok[:, cols]
+    g, ok, t = _series_samples(series, exposures, dark, samples, level, low)
     lg, lt = np.log(np.where(ok, g, 1.0)), np.log(t)[:, None]
     # shared exponent, one intercept per pixel: centre each pixel's samples, then one slope
     cnt = ok.sum(axis=0)
@@ -173,7 +175,7 @@ def linearity(series: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | N
     k = (g * t[:, None] * ok).sum(axis=0) / (t[:, None] ** 2 * ok).sum(axis=0)
     rel = np.where(ok, np.abs(g - k * t[:, None]) / np.maximum(k * t[:, None], 1e-12), 0.0).max(axis=0)
     dev = float(np.median(rel))
-    return Linearity(beta, dev, abs(beta - 1) < tolerance and dev < tolerance, int(cols.sum()))
+    return Linearity(beta, dev, abs(beta - 1) < tolerance and dev < tolerance, int(g.shape[1]))
 
 
 @dataclass(frozen=True)
@@ -203,12 +205,7 @@ def fit_response(series: np.ndarray, exposures: np.ndarray, *, knots: int = 33, 
                  low: float = 0.002) -> ResponseCurve:
     """Fit the inverse response g(v) = ln E + ln t (Debevec & Malik) on `knots` piecewise-linear knots over
     [0, 1], a second-difference smoothness term, g(1) = 0 (linear value 1 at full scale)."""
-    g, t = _series_samples(series, exposures, dark, samples, level, low)
-    ok = (g > low) & (g < level)
-    cols = ok.sum(axis=0) >= 2
-    if cols.sum() < 10:
-        raise InputError("exposure series: too few pixels that are neither dark nor clipped at two exposures")
-    g, ok = g[:, cols], ok[:, cols]
+    g, ok, t = _series_samples(series, exposures, dark, samples, level, low)
     kk, p = g.shape
     x = np.linspace(0.0, 1.0, knots)
     rows, cols_i, vals, rhs = [], [], [], []

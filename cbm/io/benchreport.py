@@ -75,6 +75,11 @@ def pareto_png(summary: Sequence[dict[str, Any]], path: str | os.PathLike[str], 
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
+    return _save(plt, fig, path, dpi)
+
+
+def _save(plt: Any, fig: Any, path: str | os.PathLike[str], dpi: int) -> Path:
+    """Write ``fig`` to ``path`` (its folder made if missing) and free it."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(p, dpi=dpi)
@@ -112,11 +117,7 @@ def sweep_png(name: str, rows: Sequence[dict[str, Any]], kinds: Sequence[str], p
     _sweep_axes(ax, name, rows, kinds)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=dpi)
-    plt.close(fig)
-    return p
+    return _save(plt, fig, path, dpi)
 
 
 def stability_grid_png(sweeps: dict[str, list[dict[str, Any]]], kinds: Sequence[str],
@@ -134,8 +135,4 @@ def stability_grid_png(sweeps: dict[str, list[dict[str, Any]]], kinds: Sequence[
     handles, labels = axes.ravel()[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(kinds), fontsize=8)
     fig.tight_layout(rect=(0, 0.05, 1, 1))
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=dpi)
-    plt.close(fig)
-    return p
+    return _save(plt, fig, path, dpi)
