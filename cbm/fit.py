@@ -70,14 +70,14 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
     halo = spec.halo_for(opts)
     rows = tile_rows(tile_pixels, w, h, halo)
     tiled = spec.tileable and rows < h
-    bands = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)] if tiled else [(0, h)]
+    windows = tile_windows(h, rows if tiled else h, halo)
     # one progress scale over both stages: what prepare reports (its own steps), then the tiles
     done_before = [0]
 
     def prepare_progress(done: int, total: int) -> None:
         done_before[0] = total
         if progress is not None:
-            progress(done, total + len(bands))
+            progress(done, total + len(windows))
 
     if spec.prepare is not None:  # sees the input as given; samples it sparsely or tile by tile
         opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), progress=prepare_progress, **opts))
@@ -91,17 +91,23 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         tile_progress(1, 1)
         return one
 
-    def fit_band(band: tuple[int, int]) -> FittedModel:
-        r0, r1 = band
-        a0 = max(0, r0 - halo)
-        t = part(inp.rows(a0, min(h, r1 + halo)))
-        return spec.fit(dataclasses.replace(t, core=(r0 - a0, r1 - a0)), **opts)
+    crops = [(r0 - a0, r1 - a0) for a0, _, r0, r1 in windows]
+
+    def fit_band(i: int) -> FittedModel:
+        a0, a1 = windows[i][:2]
+        return spec.fit(dataclasses.replace(part(inp.rows(a0, a1)), core=crops[i]), **opts)
 
     # tiles are independent: fitted on parallel threads (their own steps then run serially), so memory is
     # bounded by (threads x tile)
-    tiles = parallel_map(fit_band, bands, tile_progress)
-    crops = [(r0 - max(0, r0 - halo), r1 - max(0, r0 - halo)) for r0, r1 in bands]
+    tiles = parallel_map(fit_band, range(len(windows)), tile_progress)
     return stitch(tiles, crops, (h, w))
+
+
+def tile_windows(height: int, rows: int, halo: int) -> list[tuple[int, int, int, int]]:
+    """Per band of ``rows`` rows: ``(a0, a1, r0, r1)``, its own rows [r0, r1) and the window [a0, a1) with
+    ``halo`` rows of context each side that it is fitted on."""
+    return [(max(0, r0 - halo), min(height, r0 + rows + halo), r0, min(height, r0 + rows))
+            for r0 in range(0, height, max(1, rows))]
 
 
 # a band is at least this many times its context rows high: a wide image's thin bands would otherwise spend

@@ -348,6 +348,20 @@ def _direct_state(lum: np.ndarray, light: np.ndarray, base: str, labels: str, va
     return lit, fitw, coef
 
 
+def _refines_base(specular: bool, refine_base: int, labels: str, base: str, shadow: str) -> bool:
+    """Whether the base is refitted around a first lobe: highlights bias the normals of a lambertian base
+    fitted with ratio labels (the interpolation variant stores the direct images instead)."""
+    return bool(specular and refine_base and labels == "ratio" and base.startswith("lambert") and shadow != "interp")
+
+
+def _height_normals(base: str, coef: np.ndarray, H: int, W: int) -> np.ndarray:
+    """(H, W, 3) normals the height field is integrated from: the lambertian base's (unnormalized) ``k``; the
+    bilinear base has none, so a flat field (the per-pixel offsets then carry the shadows)."""
+    if base.startswith("lambert"):
+        return coef[:, :3].reshape(H, W, 3)
+    return np.dstack([np.zeros((H, W, 2)), np.ones((H, W, 1))])
+
+
 @dataclass(frozen=True, eq=False)
 class CbmPrepared:
     """What a tiled CBM fit shares between its tiles, made once on the whole image (:func:`prepare_cbm`).
@@ -425,9 +439,8 @@ def fit_cbm(
     if prepared is not None and prepared.coef is not None:  # fitted before tiling (height-field variants)
         lit, fitw, coef = prepared.state(r0, r0 + H, N)
     else:
-        refine = bool(specular and refine_base and labels == "ratio" and base.startswith("lambert")
-                      and shadow != "interp")
-        lit, fitw, coef = _direct_state(lum, light, base, labels, valid, refine, refine_base, H, W, st)
+        lit, fitw, coef = _direct_state(lum, light, base, labels, valid, _refines_base(specular, refine_base, labels,
+                                        base, shadow), refine_base, H, W, st)
     # per-pixel counts over the tile's own rows only (not its context rows, which the next tile owns)
     c0, c1 = inp.core if inp.core is not None else (0, H)
 
@@ -475,9 +488,6 @@ def fit_cbm(
                 diag["shadow_always_lit"] = count(reason == 1)
                 diag["shadow_never_lit"] = count(reason == 2)
                 return lg, lg.mask(light).reshape(N, P)
-            # the bilinear base has no normal: a flat field (the offsets then carry the shadows)
-            nrm = coef[:, :3].reshape(H, W, 3) if base.startswith("lambert") else np.dstack(
-                [np.zeros((H, W, 2)), np.ones((H, W, 1))])
             if prepared is not None and prepared.height is not None:
                 # a tile: the height field, its scale and softness are the whole image's; offsets per pixel
                 hp = prepared.height
@@ -493,7 +503,8 @@ def fit_cbm(
                 params["height_scale"] = hs.scale
                 params["shadow_softness"] = hs.softness
                 return hs, height_visibility(th, off, el, hs.scale, hs.softness)
-            hs = fit_height_shadow(nrm, t.reshape(N, H, W), wt.reshape(N, H, W), light)
+            hs = fit_height_shadow(_height_normals(base, coef, H, W), t.reshape(N, H, W), wt.reshape(N, H, W),
+                                   light)
             params["height_scale"] = hs.scale
             params["shadow_softness"] = hs.softness
             return hs, hs.mask(light).reshape(N, P)
@@ -686,7 +697,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
     Memory: the input, O(H W) per-pixel state (3 coefficients, 2 x N bits, the height) and the tiles at work.
     ``progress(done, total)`` is called as the base's tiles complete.
     """
-    from cbm.fit import tile_rows
+    from cbm.fit import tile_rows, tile_windows
 
     H, W, _ = inp.shape
     rows = tile_rows(tile_pixels, W, H, tile_halo(o))
@@ -701,7 +712,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
     base = str(o.get("base", "lambert"))
     labels = str(o.get("labels", "ratio"))
     refine_base = int(o.get("refine_base", 1))
-    refine = bool(o.get("specular", True) and refine_base and labels == "ratio" and base.startswith("lambert"))
+    refine = _refines_base(bool(o.get("specular", True)), refine_base, labels, base, "height")
     light = np.asarray(inp.light_dirs, np.float32)
     N = inp.n_lights
     # the base's scalars on the sample; those of later steps need the height field, so come further down
@@ -710,14 +721,13 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
     _, _, coef_k = _direct_state(lum_k, light, base, labels, sample.valid_or_none(), refine, refine_base, hk, wk,
                                  st)
     st.put("floor.shadow", _ratio_floor(eval_base(base, coef_k, light).T))
-    st.put("global_cap", _global_cap(inp, str(o.get("global_color", "rgb"))))
-    st.put("plain_cap", 2.0 * max(_band_max(inp.direct), 1e-6))
-    halo = tile_halo(o)
-    bands = [(r0, min(H, r0 + rows)) for r0 in range(0, H, rows)]
+    if inp.global_ is not None:
+        st.put("global_cap", _global_cap(inp, str(o.get("global_color", "rgb"))))
+    elif o.get("plain_global"):
+        st.put("plain_cap", 2.0 * max(_band_max(inp.direct), 1e-6))
 
-    def band_state(band: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        r0, r1 = band
-        a0, a1 = max(0, r0 - halo), min(H, r1 + halo)
+    def band_state(window: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a0, a1, r0, r1 = window
         t = inp.rows(a0, a1)
         h = a1 - a0
         lum = luminance(finite(np.asarray(t.direct, np.float32))).reshape(N, -1)
@@ -730,13 +740,12 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
 
         return coef[c0:c1].reshape(r1 - r0, W, -1), pack(lit), pack(fitw)
 
-    parts = parallel_map(band_state, bands, progress)
+    parts = parallel_map(band_state, tile_windows(H, rows, tile_halo(o)), progress)
     coef = np.concatenate([p[0] for p in parts])
     lit_b = np.concatenate([p[1] for p in parts])
     fitw_b = np.concatenate([p[2] for p in parts])
     del parts
-    nrm = coef[..., :3] if base.startswith("lambert") else np.dstack([np.zeros((H, W, 2)), np.ones((H, W, 1))])
-    height = integrate_normals(nrm)
+    height = integrate_normals(_height_normals(base, coef.reshape(H * W, -1), H, W))
     # the two image-wide scalars at full resolution on evenly spread rows (whole rows: marching is per row)
     n_rows = int(min(H, max(16, math.ceil(SCALAR_SAMPLE_PIXELS / W))))
     rs = np.unique(np.linspace(0, H - 1, n_rows).round().astype(int))
@@ -774,24 +783,20 @@ def march_floors(el: np.ndarray, scale: float, softness: float) -> list[float]:
     return [float(np.degrees(np.arctan(np.tan(x) / max(scale, 1e-6)))) for x in low]
 
 
-def _band_max(a: np.ndarray, rows: int = 64) -> float:
-    """Largest finite value of an (N, H, W, C) stack, visited in row bands (no full-size temporary)."""
+def _band_max(a: np.ndarray, of: Callable[[np.ndarray], np.ndarray] | None = None, rows: int = 64) -> float:
+    """Largest finite value of an (N, H, W, C) stack (or of ``of`` of it, e.g. its luminance), visited in row
+    bands (no full-size temporary)."""
     m = 0.0
     for r0 in range(0, a.shape[1], rows):
-        m = max(m, float(finite(np.asarray(a[:, r0 : r0 + rows], np.float32)).max(initial=0.0)))
+        band = finite(np.asarray(a[:, r0 : r0 + rows], np.float32))
+        m = max(m, float((band if of is None else of(band)).max(initial=0.0)))
     return m
 
 
 def _global_cap(inp: FitInput, color: str) -> float:
     """:func:`fit_global`'s render cap for the whole image (twice its largest fitted value)."""
-    if inp.global_ is None:
-        return 1.0
-    if color == "rgb":
-        top = _band_max(inp.global_)
-    else:
-        top = max((float(luminance(finite(np.asarray(inp.global_[:, r0 : r0 + 64], np.float32))).max(initial=0.0))
-                   for r0 in range(0, inp.shape[0], 64)), default=0.0)
-    return float(2.0 * max(top, 1e-6))
+    assert inp.global_ is not None
+    return float(2.0 * max(_band_max(inp.global_, None if color == "rgb" else luminance), 1e-6))
 
 
 def _make_prepare(name: str, defaults: dict[str, Any]) -> Any:
