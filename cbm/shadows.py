@@ -458,11 +458,10 @@ def _march(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: 
     """:func:`tan_horizon` into ``best`` of the rows ``rows`` (the first of a consecutive band, or scattered
     row indices) with heights ``h`` (rows, W), from the whole field edge-padded by ``pad`` (``hp``)."""
     H, W = h.shape
-    band = isinstance(rows, int)
     # a band: the horizontal interpolation of rows r0 + 1.. is that of rows r0.. one row on, done once on
     # H + 1 rows; scattered rows: the two rows each sample needs are gathered (the same arithmetic)
     hx = np.empty((H + 1, W), np.float32)
-    hx2 = hx[1:] if band else np.empty((H, W), np.float32)
+    hx2 = hx[1:] if isinstance(rows, int) else np.empty((H, W), np.float32)
     tmp = np.empty((H + 1, W), np.float32)
     s = np.empty((H, W), np.float32)
     t = 1.0
@@ -474,23 +473,20 @@ def _march(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: 
             c0, r0 = pad + round(ox), pad + round(oy)
             src = hp[r0 + rows : r0 + rows + H] if isinstance(rows, int) else hp[r0 + rows]
             np.subtract(src[:, c0 : c0 + W], h, out=s)
-            s *= np.float32(1.0 / t)
-            np.maximum(best, s, out=best)
-            t += max(1.0, math.floor(t / 16.0))
-            continue
-        ix, iy = math.floor(ox), math.floor(oy)
-        fx, fy = np.float32(ox - ix), np.float32(oy - iy)
-        c0 = pad + ix
-        if isinstance(rows, int):
-            r0 = pad + rows + iy
-            _lerp_columns(hp[r0 : r0 + H + 1], c0, W, fx, hx, tmp)
         else:
-            _lerp_columns(hp[pad + iy + rows], c0, W, fx, hx[:H], tmp[:H])
-            _lerp_columns(hp[pad + iy + 1 + rows], c0, W, fx, hx2, tmp[:H])
-        np.multiply(hx[:H], 1 - fy, out=s)
-        np.multiply(hx2, fy, out=tmp[:H])
-        s += tmp[:H]  # the bilinear sample
-        s -= h
+            ix, iy = math.floor(ox), math.floor(oy)
+            fx, fy = np.float32(ox - ix), np.float32(oy - iy)
+            c0 = pad + ix
+            if isinstance(rows, int):
+                r0 = pad + rows + iy
+                _lerp_columns(hp[r0 : r0 + H + 1], c0, W, fx, hx, tmp)
+            else:
+                _lerp_columns(hp[pad + iy + rows], c0, W, fx, hx[:H], tmp[:H])
+                _lerp_columns(hp[pad + iy + 1 + rows], c0, W, fx, hx2, tmp[:H])
+            np.multiply(hx[:H], 1 - fy, out=s)
+            np.multiply(hx2, fy, out=tmp[:H])
+            s += tmp[:H]  # the bilinear sample
+            s -= h
         s *= np.float32(1.0 / t)
         np.maximum(best, s, out=best)
         t += max(1.0, math.floor(t / 16.0))
