@@ -9,7 +9,8 @@ into the encoding of the inputs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -126,58 +127,41 @@ class FitInput:
         return None if bool(v.all()) else v
 
     # --- slicing ------------------------------------------------------------------------------------
+    def _cut(self, index: Any, **changes: Any) -> FitInput:
+        """The same input with every per-sample array (N, H, W, ...) indexed by ``index`` (views where numpy
+        gives them), and the fields in ``changes`` replaced."""
+
+        def cut(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[index]
+
+        return replace(self, direct=self.direct[index], global_=cut(self.global_), valid=cut(self.valid),
+                       reasons=cut(self.reasons), **changes)
+
     def rows(self, start: int, stop: int) -> FitInput:
         """The band of image rows [start, stop) (views, no copy)."""
-        return FitInput(
-            light_dirs=self.light_dirs,
-            direct=self.direct[:, start:stop],
-            global_=None if self.global_ is None else self.global_[:, start:stop],
-            valid=None if self.valid is None else self.valid[:, start:stop],
-            encoding=self.encoding,
-            names=self.names,
-            reasons=None if self.reasons is None else self.reasons[:, start:stop],
-            row0=self.row0 + int(start),
-        )
+        return self._cut((slice(None), slice(start, stop)), row0=self.row0 + int(start), core=None)
 
     def strided(self, step: int) -> FitInput:
         """Every ``step``-th row and column (views, no copy): a sparse sample of the image for image-wide
         statistics (``row0`` 0: its rows are not a band of the image)."""
         k = max(1, int(step))
-        return FitInput(
-            light_dirs=self.light_dirs,
-            direct=self.direct[:, ::k, ::k],
-            global_=None if self.global_ is None else self.global_[:, ::k, ::k],
-            valid=None if self.valid is None else self.valid[:, ::k, ::k],
-            encoding=self.encoding,
-            names=self.names,
-            reasons=None if self.reasons is None else self.reasons[:, ::k, ::k],
-        )
+        return self._cut((slice(None), slice(None, None, k), slice(None, None, k)), row0=0, core=None)
 
     def lights(self, index: np.ndarray | slice | list[int]) -> FitInput:
         """A subset of the lights (e.g. to hold some out for evaluation)."""
         idx = np.arange(self.n_lights)[index]
-        return FitInput(
-            light_dirs=np.asarray(self.light_dirs)[idx],
-            direct=self.direct[idx],
-            global_=None if self.global_ is None else self.global_[idx],
-            valid=None if self.valid is None else self.valid[idx],
-            encoding=self.encoding,
-            names=tuple(self.names[i] for i in idx) if self.names else (),
-            reasons=None if self.reasons is None else self.reasons[idx],
-            row0=self.row0,
-        )
+        return self._cut(idx, light_dirs=np.asarray(self.light_dirs)[idx],
+                         names=tuple(self.names[i] for i in idx) if self.names else ())
 
     def with_components(self, direct: np.ndarray, global_: np.ndarray | None) -> FitInput:
         """Same lights, mask, reasons and encoding; other images (e.g. one component as plain input)."""
-        return FitInput(self.light_dirs, direct, global_, self.valid, self.encoding, self.names, self.reasons,
-                        self.row0)
+        return replace(self, direct=direct, global_=global_)
 
     def as_image(self) -> FitInput:
         """Plain-RTI view: the sum direct + global as the only stack, masked by :meth:`total_valid`."""
         if self.global_ is None:
             return self
-        return FitInput(self.light_dirs, self.total(), None, self.total_valid(), self.encoding, self.names,
-                        row0=self.row0)
+        return replace(self, direct=self.total(), global_=None, valid=self.total_valid(), reasons=None)
 
 
 def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarray | None = None,
