@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from cbm import models  # noqa: E402
 from cbm.data import FitInput, make_fit_input  # noqa: E402
+from cbm.errors import InputError  # noqa: E402
 from cbm.evaluate import compare  # noqa: E402
 from cbm.fit import fit_model  # noqa: E402
 
@@ -252,6 +253,17 @@ def boxplot(results: list[dict[str, Any]], scenes: list[str], kinds: list[str], 
     plt.close(fig)
 
 
+def _sizes(text: str) -> list[int]:
+    """``--tiling``: comma-separated image sizes, each at least 8 px."""
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 8:
+        raise argparse.ArgumentTypeError(f"expected comma-separated sizes >= 8 (e.g. 256,512), got {text!r}")
+    return sizes
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=128)
@@ -264,17 +276,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--separated", action="store_true", help="also fit on separated simulated captures")
     ap.add_argument("--no-cost", action="store_true")
     ap.add_argument("--memory", action="store_true", help="also trace peak memory of each fit (slower)")
-    ap.add_argument("--tiling", default="", metavar="SIZES",
+    ap.add_argument("--tiling", type=_sizes, default=[], metavar="SIZES",
                     help="only compare tiled and whole-image fits at these sizes (e.g. 256,512), stone")
     ap.add_argument("--tile-pixels", type=int, default=1 << 16)
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     kinds = [k for k in args.models.split(",") if k] or models.names()
+    try:
+        for k in kinds:
+            models.get(k)
+    except InputError as exc:
+        ap.error(f"--models: {exc}")
     if models.failed_modules():
         print(f"warning: model modules failed to import: {models.failed_modules()}")
     if args.tiling:
         print(f"Tiled ({args.tile_pixels} px) vs whole-image fits, stone, {args.lights} lights, 8 held out:")
-        trows = tiling(kinds, [int(x) for x in args.tiling.split(",")], args.lights, args.seed, args.tile_pixels)
+        trows = tiling(kinds, args.tiling, args.lights, args.seed, args.tile_pixels)
         with open(OUT / "models_tiling.csv", "w", newline="") as f:
             dw = csv.DictWriter(f, fieldnames=list(trows[0]))
             dw.writeheader()

@@ -1,0 +1,40 @@
+"""bench/models.py: its argument errors, and the tiled-vs-whole comparison it reports."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench_models():
+    spec = importlib.util.spec_from_file_location("bench_models_script", ROOT / "bench" / "models.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_models_script"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("argv,what", [(["--tiling", "abc"], "--tiling"), (["--tiling", "4"], "--tiling"),
+                                       (["--models", "nosuch", "--no-cost"], "unknown model kind 'nosuch'")])
+def test_bad_arguments_exit_2_with_one_line(bench_models, capsys, argv, what):
+    with pytest.raises(SystemExit) as e:
+        bench_models.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert what in err and "Traceback" not in err
+
+
+def test_tiling_rows_compare_tiled_and_whole_fits(bench_models):
+    rows = bench_models.tiling(["ptm", "cbm"], [80], 12, 0, tile_pixels=80 * 8)
+    assert [r["kind"] for r in rows] == ["ptm", "cbm"]
+    for r in rows:
+        # the same held-out error either way (sampled image-wide scalars move CBM by well under 1%)
+        assert abs(r["tiled_rmse"] - r["whole_rmse"]) <= 0.01 * r["whole_rmse"] + 1e-6, r
+        assert r["tiled_peak_mb"] < r["whole_peak_mb"], r
