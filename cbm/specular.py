@@ -33,7 +33,7 @@ from scipy import ndimage
 
 from cbm.direct_base import finite, masked_median_mad, parallel_map, percentile_high, weighted_lstsq
 
-__all__ = ["SpecularLobe", "fit_specular", "mirror_direction"]
+__all__ = ["SpecularLobe", "fit_microfacet", "fit_specular", "mirror_direction"]
 
 _DELTAS = np.geomspace(2e-3, 0.5, 12).astype(np.float32)
 
@@ -53,6 +53,11 @@ class SpecularLobe:
     def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
         """Highlight luminance (M, H, W)."""
         l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+        front = l[:, 2] > 0
+        if self.space == "normal":
+            c = np.einsum("mk,hwk->mhw", half_vectors(l), lobe_normals(self.mu))
+            s = self.eta[None] * microfacet_falloff(c, np.maximum(self.delta, 1e-6)[None], TAILS[self.shape])
+            return (s if front.all() else np.where(front[:, None, None], s, 0.0)).astype(np.float32, copy=False)
         q = _coords(l[:, :2], self.space)
         m = _coords(self.mu.reshape(-1, 2), self.space).reshape(self.mu.shape)
         du = q[:, 0][:, None, None] - m[None, ..., 0]
@@ -82,8 +87,78 @@ def mirror_direction(normals: np.ndarray) -> np.ndarray:
     return r
 
 
-SHAPES = ("gaussian", "cauchy")
-SPACES = ("light", "half")
+SHAPES = ("gaussian", "cauchy")  # eq. 7's lobe in light or half-vector coordinates
+SPACES = ("light", "half", "normal")
+# microfacet distributions around the normal (space "normal") and their tail exponents in
+# :func:`microfacet_falloff`: Trowbridge-Reitz / GGX and Beckmann
+TAILS = {"ggx": 2.0, "beckmann": float("inf")}
+# the narrowest lobe its fall-off grid holds (``delta`` ~ the squared slope roughness: GGX alpha 0.022);
+# the broadest is set by the light set (:func:`microfacet_deltas`)
+MICROFACET_DELTA_MIN = 2.5e-4
+MICROFACET_STEPS = 16
+
+
+def light_spacing_deg(light_dirs: np.ndarray) -> float:
+    """Median angle (degrees) from each light above the horizon to its nearest neighbour."""
+    l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    l = l[l[:, 2] > 0]
+    if len(l) < 2:
+        return 90.0
+    l = l / np.linalg.norm(l, axis=1, keepdims=True)
+    cos = np.clip(l @ l.T, -1.0, 1.0)
+    np.fill_diagonal(cos, -1.0)
+    return float(np.median(np.degrees(np.arccos(cos.max(axis=1)))))
+
+
+def microfacet_deltas(light_dirs: np.ndarray, steps: int = MICROFACET_STEPS) -> np.ndarray:
+    """The lobe-width grid for a light set: log-spaced from :data:`MICROFACET_DELTA_MIN` to the width whose
+    1/e half-width in light directions is the light spacing (a half-vector angle of half of it, ``delta =
+    tan^2``). A broader lobe is sampled by several lights at once: it is smooth in the light direction, the
+    base's and the global model's domain, and a lobe that broad competes with them for any smooth misfit
+    (light the separation left in the direct part, interreflection) and predicts unseen lights worse."""
+    top = float(np.tan(np.radians(min(light_spacing_deg(light_dirs), 120.0) / 2.0)) ** 2)
+    top = max(top, 4.0 * MICROFACET_DELTA_MIN)
+    return np.geomspace(MICROFACET_DELTA_MIN, top, steps).astype(np.float32)
+
+
+def half_vectors(light_dirs: np.ndarray) -> np.ndarray:
+    """Unit half vectors ``normalize(l + v)`` (M, 3) of light directions (M, 3), view ``v = (0, 0, 1)``."""
+    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
+    l = l / np.maximum(np.linalg.norm(l, axis=-1, keepdims=True), 1e-12)
+    h = l + np.array([0.0, 0.0, 1.0], np.float32)
+    return (h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def lobe_normals(mu: np.ndarray) -> np.ndarray:
+    """Unit normals (..., 3) from the ``(nx, ny)`` a microfacet lobe stores (``nz >= 0``)."""
+    mu = np.asarray(mu, dtype=np.float32)
+    nz = np.sqrt(np.clip(1.0 - (mu**2).sum(-1, keepdims=True), 0.0, 1.0))
+    return np.concatenate([mu, nz], axis=-1)
+
+
+def _tan2_invc4(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``tan^2`` and ``1 / c^4`` of the angle whose cosine is ``c`` (clipped to [1e-3, 1])."""
+    c2 = np.square(np.clip(c, 1e-3, 1.0))
+    return (1.0 - c2) / c2, 1.0 / np.square(c2)
+
+
+def _falloff_t2(t2: np.ndarray, inv_c4: np.ndarray, delta: np.ndarray | float, gamma: float) -> np.ndarray:
+    """:func:`microfacet_falloff` from ``tan^2`` and ``1 / c^4``; gamma 2 without a power."""
+    if np.isinf(gamma):
+        return np.exp(t2 * (-1.0 / np.asarray(delta))) * inv_c4
+    if gamma == 2.0:
+        z = 1.0 + t2 * (0.5 / np.asarray(delta))
+        return inv_c4 / (z * z)
+    return np.power(1.0 + t2 / (gamma * np.asarray(delta)), -gamma) * inv_c4
+
+
+def microfacet_falloff(c: np.ndarray, delta: np.ndarray | float, gamma: float) -> np.ndarray:
+    """A microfacet distribution of the angle between normal and half vector (``c`` its cosine), 1 at
+    ``c = 1``: ``(1 + tan^2 / (gamma delta))^-gamma / c^4``, the generalized Trowbridge-Reitz family
+    (Burley 2012): ``gamma = 2`` is GGX with ``alpha^2 = 2 delta`` (Walter et al. 2007), ``gamma = inf``
+    Beckmann ``exp(-tan^2 / delta) / c^4`` with ``m^2 = delta``. Near the peak both fall as
+    ``1 - tan^2 / delta``; they differ in the tails, which a sparse light set samples most."""
+    return _falloff_t2(*_tan2_invc4(c), delta, gamma)
 
 
 def _coords(uv: np.ndarray, space: str) -> np.ndarray:
@@ -174,25 +249,7 @@ def fit_specular(
     P = H * W
     l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
     luv = l[:, :2]
-    r = R.reshape(N, P).T  # (P, N)
-    w = np.clip(finite(lit_weight.reshape(N, P).T), 0.0, 1.0)
-    lit = w > 0.5
-    med, mad = masked_median_mad(r, lit, axis=1)
-    sigma_pix = 1.4826 * mad
-    # a percentile does not depend on the order of the values: gather them in memory order (lights first)
-    if image_noise is None:
-        lit_abs = np.abs(R.reshape(N, P)[lit.T])
-        scale = percentile_high(lit_abs, 99) if lit_abs.size else 0.0
-        sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
-    else:
-        sigma_img, scale = (float(v) for v in image_noise)
-    if record is not None:
-        record.update(noise=sigma_img, scale=scale)
-    sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
-    rc = np.where(lit, r - med[:, None], 0.0)
-    peak = rc.max(axis=1, initial=0.0)
-    present = peak > k_sigma * sigma
-    sig = lit & (rc > 2.0 * sigma[:, None]) & present[:, None]
+    lit, rc, sigma, peak, present, sig = _detect(R, lit_weight, k_sigma, image_noise, record)
     # candidate 1: residual-weighted centroid of the significant samples
     ws = np.where(sig, rc, 0.0) ** 2
     tot = ws.sum(1)
@@ -299,21 +356,228 @@ def fit_specular(
         eta = np.where(unseen, eta_n, eta)
         delta = np.where(unseen, del_n, delta).astype(np.float32)
         present = present | unseen
-    tint = None
-    if residual_rgb is not None:
-        rr = np.moveaxis(np.nan_to_num(residual_rgb).reshape(N, P, -1), 0, 1)  # (P, N, C)
-        wt = np.where(sig, rc, 0.0)
-        num = np.einsum("pn,pnc->pc", wt, rr)
-        den = (wt * np.where(sig, rc, 0.0)).sum(1)
-        C = rr.shape[-1]
-        tint = np.where(den[:, None] > 1e-12, num / np.maximum(den, 1e-12)[:, None], np.ones(C))
-        tint = np.clip(tint, 0.0, 10.0).astype(np.float32).reshape(H, W, C)
     return SpecularLobe(
         mu=mu.astype(np.float32).reshape(H, W, 2),
         eta=eta.astype(np.float32).reshape(H, W),
         delta=delta.astype(np.float32).reshape(H, W),
-        tint=tint,
+        tint=_tint(residual_rgb, sig, rc, H, W),
         present=present.reshape(H, W),
         shape=shape,
         space=space,
     )
+
+
+def _detect(R: np.ndarray, lit_weight: np.ndarray, k_sigma: float, image_noise: tuple[float, float] | None,
+            record: dict[str, float] | None) -> tuple[np.ndarray, ...]:
+    """Highlight detection on the residual ``R`` (N, H, W): ``lit`` (P, N) bool, the median-centred residual
+    ``rc`` (P, N) (0 where unlit), the noise level ``sigma`` (P,), the ``peak`` (P,), ``present`` (P,) and
+    the significant samples ``sig`` (P, N)."""
+    N, H, W = R.shape
+    P = H * W
+    r = R.reshape(N, P).T  # (P, N)
+    w = np.clip(finite(lit_weight.reshape(N, P).T), 0.0, 1.0)
+    lit = w > 0.5
+    med, mad = masked_median_mad(r, lit, axis=1)
+    sigma_pix = 1.4826 * mad
+    # a percentile does not depend on the order of the values: gather them in memory order (lights first)
+    if image_noise is None:
+        lit_abs = np.abs(R.reshape(N, P)[lit.T])
+        scale = percentile_high(lit_abs, 99) if lit_abs.size else 0.0
+        sigma_img = float(np.median(sigma_pix[np.isfinite(sigma_pix)])) if P else 0.0
+    else:
+        sigma_img, scale = (float(v) for v in image_noise)
+    if record is not None:
+        record.update(noise=sigma_img, scale=scale)
+    sigma = np.maximum(np.maximum(sigma_pix, sigma_img), 1e-4 * max(scale, 1e-6))
+    rc = np.where(lit, r - med[:, None], 0.0)
+    peak = rc.max(axis=1, initial=0.0)
+    present = peak > k_sigma * sigma
+    sig = lit & (rc > 2.0 * sigma[:, None]) & present[:, None]
+    return lit, rc, sigma, peak, present, sig
+
+
+def _tint(residual_rgb: np.ndarray | None, sig: np.ndarray, rc: np.ndarray, H: int, W: int) -> np.ndarray | None:
+    """Per-pixel highlight colour (H, W, C) from the significant samples' RGB residual, or None."""
+    if residual_rgb is None:
+        return None
+    N = sig.shape[1]
+    rr = np.moveaxis(np.nan_to_num(residual_rgb).reshape(N, H * W, -1), 0, 1)  # (P, N, C)
+    wt = np.where(sig, rc, 0.0)
+    num = np.einsum("pn,pnc->pc", wt, rr)
+    den = (wt * wt).sum(1)
+    C = rr.shape[-1]
+    tint = np.where(den[:, None] > 1e-12, num / np.maximum(den, 1e-12)[:, None], np.ones(C))
+    return np.clip(tint, 0.0, 10.0).astype(np.float32).reshape(H, W, C)
+
+
+def fit_microfacet(
+    residual: np.ndarray,
+    lit: np.ndarray,
+    visibility: np.ndarray,
+    light_dirs: np.ndarray,
+    base_coef: np.ndarray,
+    features: np.ndarray,
+    shape: str = "ggx",
+    residual_rgb: np.ndarray | None = None,
+    k_sigma: float = 6.0,
+    window: int = 7,
+    deltas: np.ndarray | None = None,
+    image_noise: tuple[float, float] | None = None,
+    record: dict[str, float] | None = None,
+) -> tuple[SpecularLobe, np.ndarray]:
+    """A microfacet lobe around the surface normal, fitted jointly with a correction of the base.
+
+    ``residual`` (N, H, W): the direct luminance less the shadowed base ``vis * (k . X)``; ``lit`` (N, H, W)
+    bool; ``visibility`` (N, H, W) the shadow term ``vis``; ``base_coef`` (P, F) the lambertian base (its
+    first three terms ``k``, along the normal) and ``features`` (N, F) its design at the lights.
+
+    Per pixel the model is ``residual ~ vis (dk . X + eta D(n . h))`` over the lit samples, with ``D`` the
+    ``shape``'s distribution (:func:`microfacet_falloff`, width ``delta``) of the angle between the normal
+    ``n`` and the half vector ``h``: linear in the base correction ``dk`` and the peak ``eta``, ``dk``
+    eliminated in closed form (Schur complement). A base fitted around the highlights has taken up part of
+    their tails, which a lobe fitted to its residual alone would miss.
+
+    The material -- width and peak -- is shared by the detected pixels of a ``window`` x ``window``
+    neighbourhood (spatially coherent, while each pixel sees its highlight in one to three images at most):
+    ``delta`` minimizes the error summed over them with the pooled ``eta``, refined between the values of the
+    grid (:func:`microfacet_deltas`) by a parabola in ``log delta``. ``eta`` is the pooled MAP estimate under
+    a prior of the scale of the largest highlight detected in the window, so a lobe the lights barely sample
+    shrinks toward nothing instead of extrapolating without bound. Each pixel keeps its own normal and base
+    correction; the lobe is refitted once around the normal of the corrected base, which the highlights'
+    tails no longer bias.
+
+    Why around the normal: the peak direction of a highlight is the mirror direction of the view about the
+    normal, and the normal is known from the diffuse shading under every light. Eq. 7's per-pixel peak,
+    fitted from the few samples that show the highlight, is uncertain by a fraction of the light spacing,
+    and the least-squares answer to an uncertain position is a blurred, lowered lobe at unseen lights.
+    Assumed: a distant camera looking straight down (``v = (0, 0, 1)``), as the light directions are
+    assumed the same at every pixel.
+
+    Returns the lobe (``space="normal"``, ``mu`` the normal's ``(nx, ny)``) and ``dk`` (P, F), 0 where no
+    highlight is detected.
+    """
+    if shape not in TAILS:
+        raise ValueError(f"unknown microfacet distribution {shape!r}; expected one of {sorted(TAILS)}")
+    tail = TAILS[shape]
+    grid = microfacet_deltas(light_dirs) if deltas is None else np.asarray(deltas, dtype=np.float32)
+    R = finite(np.asarray(residual, dtype=np.float32))
+    N, H, W = R.shape
+    P = H * W
+    X64 = np.asarray(features, dtype=np.float64).reshape(N, -1)
+    F = X64.shape[1]
+    X32 = X64.astype(np.float32)
+    XX32 = np.einsum("nf,ng->nfg", X32, X32).reshape(N, F * F)  # outer products of the design
+    Vf = np.clip(finite(np.asarray(visibility, np.float32).reshape(N, P)), 0.0, 1.0)
+    front = np.asarray(light_dirs, np.float32).reshape(-1, 3)[:, 2] > 0
+    Lf = np.asarray(lit, bool).reshape(N, P) & (Vf > 0) & front[:, None]
+    _, rc, sigma, peak, present, sig = _detect(R, Lf.reshape(N, H, W).astype(np.float32), k_sigma, image_noise,
+                                               record)
+    coef = finite(np.asarray(base_coef, np.float64).reshape(P, -1))
+    hv = half_vectors(light_dirs)
+    Rf = R.reshape(N, P)
+    idx = np.flatnonzero(present)
+    nd = len(grid)
+    e0 = np.zeros(idx.size)
+    q = np.zeros((idx.size, F))
+    a_x = np.zeros((nd, idx.size), np.float32)
+    cc_x = np.zeros((nd, idx.size), np.float32)
+    blocks = [slice(b0, min(idx.size, b0 + 4096)) for b0 in range(0, idx.size, 4096)]
+
+    def unit(k: np.ndarray) -> np.ndarray:
+        k = k[:, :3].copy()
+        k[:, 2] = np.maximum(np.abs(k[:, 2]), 1e-9)
+        return k / np.linalg.norm(k, axis=-1, keepdims=True)
+
+    n = unit(coef[idx])  # (detected, 3)
+
+    def setup(b: slice) -> tuple[np.ndarray, ...]:
+        px = idx[b]
+        v = Vf[:, px] * Lf[:, px]  # (N, B) float32: the shadow term where a sample counts
+        y = Rf[:, px] * Lf[:, px]
+        G = ((v * v).T @ XX32).astype(np.float64).reshape(-1, F, F)
+        G += (1e-4 * np.trace(G, axis1=1, axis2=2) / F + 1e-12)[:, None, None] * np.eye(F)
+        Gi = np.linalg.inv(G)
+        g = ((v * y).T @ X32).astype(np.float64)  # (B, F)
+        qb = np.einsum("bfg,bg->bf", Gi, g)
+        t2, ic4 = _tan2_invc4(hv @ n[b].T.astype(np.float32))  # (N, B), angle between normal and half vector
+        ic4 *= v
+        return v, y, Gi, g, qb, t2, ic4
+
+    def stats(t2: np.ndarray, vc4: np.ndarray, v: np.ndarray, y: np.ndarray, Gi: np.ndarray, qb: np.ndarray,
+              dlt: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per pixel: err(eta) = e0 - 2 eta a + eta^2 cc, and dk(eta) = q - eta Gu."""
+        S = _falloff_t2(t2, vc4, np.asarray(dlt, np.float32), tail)  # the shadowed lobe at the samples
+        u = ((v * S).T @ X32).astype(np.float64)  # (B, F)
+        Gu = np.einsum("bfg,bg->bf", Gi, u)
+        a = np.einsum("nb,nb->b", S, y, dtype=np.float64) - (u * qb).sum(1)
+        cc = np.maximum(np.einsum("nb,nb->b", S, S, dtype=np.float64) - (u * Gu).sum(1), 1e-12)
+        return a, cc, Gu
+
+    def scan(b: slice) -> None:
+        v, y, Gi, g, qb, t2, vc4 = setup(b)
+        q[b] = qb
+        e0[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
+        for di, dlt in enumerate(grid):
+            a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(dlt))
+
+    parallel_map(scan, blocks)
+
+    def pool(x: np.ndarray) -> np.ndarray:
+        img = np.zeros(P)
+        img[idx] = x
+        return ndimage.uniform_filter(img.reshape(H, W), size=window, mode="nearest").ravel()[idx]
+
+    # MAP peak: prior eta ~ N(0, tau^2), tau the largest highlight detected in the window, noise the pixels'
+    # own level; pooled sums are window means, so the prior enters divided by the detected pixels' count
+    cnt = pool(np.ones(idx.size)) * window * window
+    tau = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest")
+    lam = pool(sigma[idx].astype(np.float64) ** 2) / (
+        np.maximum(cnt, 1.0) * np.maximum(tau.ravel()[idx].astype(np.float64), 1e-12) ** 2)
+
+    def pooled_eta(A: np.ndarray, C: np.ndarray) -> np.ndarray:
+        return np.clip(A / np.maximum(C + lam, 1e-12), 0.0, None)
+
+    E0 = pool(e0)
+    perr = np.empty((nd, idx.size))
+    for k in range(nd):
+        A, C = pool(a_x[k]), pool(cc_x[k])
+        et = pooled_eta(A, C)
+        perr[k] = E0 - 2 * et * A + et * et * C
+    # the width of least pooled error, refined by the vertex of the parabola through its neighbours
+    di = np.argmin(perr, axis=0)
+    lo, hi = np.clip(di - 1, 0, nd - 1), np.clip(di + 1, 0, nd - 1)
+    el, em, eh = (np.take_along_axis(perr, j[None], 0)[0] for j in (lo, di, hi))
+    curv = el - 2 * em + eh
+    step = np.where((di > 0) & (di < nd - 1) & (curv > 0), 0.5 * (el - eh) / np.where(curv > 0, curv, 1.0), 0.0)
+    lg = np.log(grid.astype(np.float64))
+    d_px = np.exp(lg[di] + np.clip(step, -0.5, 0.5) * (lg[1] - lg[0] if nd > 1 else 0.0))
+    a_f = np.zeros(idx.size)
+    cc_f = np.zeros(idx.size)
+    gu_f = np.zeros((idx.size, F))
+
+    def final(b: slice) -> None:
+        v, y, Gi, _, qb, t2, vc4 = setup(b)
+        a_f[b], cc_f[b], gu_f[b] = stats(t2, vc4, v, y, Gi, qb, d_px[b][None])
+
+    parallel_map(final, blocks)
+    eta_d = pooled_eta(pool(a_f), pool(cc_f))
+    # the base corrected for the highlights' tails has better normals than the one the lobe was centred on:
+    # the lobe is refitted once around them, with the width just chosen
+    n = unit(coef[idx] + (q - eta_d[:, None] * gu_f))
+    parallel_map(final, blocks)
+    eta_d = pooled_eta(pool(a_f), pool(cc_f))
+    eta = np.zeros(P, np.float32)
+    eta[idx] = eta_d
+    dk = np.zeros((P, F), np.float32)
+    dk[idx] = q - eta_d[:, None] * gu_f
+    delta = np.full(P, grid[nd // 2], np.float32)
+    delta[idx] = d_px
+    normals = unit(coef)
+    normals[idx] = n
+    present = present & (eta > 0)
+    dk[~present] = 0.0
+    eta[~present] = 0.0
+    lobe = SpecularLobe(mu=normals[:, :2].astype(np.float32).reshape(H, W, 2), eta=eta.reshape(H, W),
+                        delta=delta.reshape(H, W), tint=_tint(residual_rgb, sig, rc, H, W),
+                        present=present.reshape(H, W), shape=shape, space="normal")
+    return lobe, dk

@@ -161,11 +161,20 @@ def _pack_cbm(m: Any, name: str) -> dict[str, Any]:
     if m.specular is not None:
         sp = m.specular
         mu = np.asarray(sp.mu, np.float64)
-        u["spec_mu"] = pl.add("mu_x", mu[..., 0])
-        pl.add("mu_y", mu[..., 1])
-        pl.add("eta", np.asarray(sp.eta, np.float64))
-        pl.add("delta", np.maximum(np.asarray(sp.delta, np.float64), 1e-6))
-        u["spec_shape"] = {"gaussian": 0, "cauchy": 1}[sp.shape]
+        if sp.space == "normal":
+            # a narrow lobe moves by a visible amount for a normal 8 bits would round: 16-bit normal
+            # planes and log width
+            u["spec_mu"] = pl.add16("n_x", mu[..., 0])
+            pl.add16("n_y", mu[..., 1])
+            pl.add("eta", np.asarray(sp.eta, np.float64))
+            pl.add16("log_delta", np.log(np.maximum(np.asarray(sp.delta, np.float64), 1e-6)))
+            u["spec_shape"] = {"ggx": 2, "beckmann": 3}[sp.shape]
+        else:
+            u["spec_mu"] = pl.add("mu_x", mu[..., 0])
+            pl.add("mu_y", mu[..., 1])
+            pl.add("eta", np.asarray(sp.eta, np.float64))
+            pl.add("delta", np.maximum(np.asarray(sp.delta, np.float64), 1e-6))
+            u["spec_shape"] = {"gaussian": 0, "cauchy": 1}[sp.shape]
         u["spec_tint"] = -1
         if sp.tint is not None:
             t = np.asarray(sp.tint, np.float64)

@@ -125,16 +125,21 @@ class AutoModel:
         h, w, c = self.shape
         lum = self.base.luminance(l).reshape(len(l), h * w)
         sel = np.asarray(self.select).ravel()
+        mask = np.ones((len(l), h * w), np.float32)  # the shadow term, where kept
         if isinstance(self.shadow, LogisticShadow):
             idx = np.flatnonzero(sel & SHADOW_BIT)
-            lum[:, idx] *= self.shadow.mask(l)[:, 0]
+            mask[:, idx] = self.shadow.mask(l)[:, 0]
         elif isinstance(self.shadow, HeightShadow):
             idx = np.flatnonzero(sel & SHADOW_BIT)
-            lum[:, idx] *= self.shadow.mask(l).reshape(len(l), h * w)[:, idx]
+            mask[:, idx] = self.shadow.mask(l).reshape(len(l), h * w)[:, idx]
+        lum *= mask
         out = lum[..., None] * np.asarray(self.base.chroma).reshape(1, h * w, c)
         if self.specular is not None:
             idx = np.flatnonzero(sel & SPEC_BIT)
-            out[:, idx] += self.specular.luminance(l)[:, 0, :, None]
+            spec = self.specular.luminance(l)[:, 0, :]
+            if self.specular.space == "normal":  # shadowed with the base, as the full model renders it
+                spec = spec * mask[:, idx]
+            out[:, idx] += spec[..., None]
         return out.reshape(len(l), h, w, c).astype(np.float32)
 
     def render_global(self, light_dirs: np.ndarray) -> np.ndarray:
@@ -387,6 +392,8 @@ def fit_auto(
     b = base.luminance(light).reshape(n, p)
     m = np.ones((n, p), np.float32) if sh is None else sh.mask(light).reshape(n, p)
     s = np.zeros((n, p), np.float32) if spec is None else spec.luminance(light).reshape(n, p)
+    if spec is not None and spec.space == "normal":  # a lobe around the normal is shadowed with the base
+        s = s * m
 
     def sse(pred: np.ndarray) -> np.ndarray:
         return (((lum - pred) ** 2) * vw).sum(axis=0, dtype=np.float64)
@@ -442,7 +449,7 @@ def fit_auto(
     if spec is not None and keep_spec.any():
         lobe = SpecularLobe(mu=_row(spec.mu.reshape(p, 2)[keep_spec]), eta=_row(spec.eta.ravel()[keep_spec]),
                             delta=_row(spec.delta.ravel()[keep_spec]), tint=None,
-                            present=_row(np.ones(int(keep_spec.sum()), bool)))
+                            present=_row(np.ones(int(keep_spec.sum()), bool)), shape=spec.shape, space=spec.space)
     plain = None  # plain RTI input: the global term the variant fitted jointly with the base, kept as is
     if inp.global_ is None and full.global_ is not None:
         plain = (f"{full.global_.kind}-{'rgb' if full.global_.chroma is None else 'lrgb'}", full.global_)
@@ -488,6 +495,8 @@ def fit_auto(
     params = dict(folds=folds, tile=tile, rel_tol=rel_tol, tolerance=tolerance, global_floor=global_floor,
                   direct_variant=direct_variant,
                   base=base.kind, force_shadow=force_shadow, force_specular=force_specular)
+    if lobe is not None:
+        params.update(spec_shape=lobe.shape, spec_space=lobe.space)
     return AutoModel(base=base, select=select.reshape(h, w), shadow=shadow, specular=lobe,
                      candidates=tuple(names), globals_=globals_, params=params, diagnostics=diag)
 
@@ -514,7 +523,8 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> AutoModel:
     if "spec.params" in arrays:
         sp = np.asarray(arrays["spec.params"], np.float32)
         lobe = SpecularLobe(mu=_row(sp[:, :2]), eta=_row(sp[:, 2]), delta=_row(sp[:, 3]), tint=None,
-                            present=_row(np.ones(len(sp), bool)))
+                            present=_row(np.ones(len(sp), bool)), shape=str(p.get("spec_shape", "gaussian")),
+                            space=str(p.get("spec_space", "light")))
     globals_: dict[int, GlobalModel] = {}
     for j, name in enumerate(names):
         key = f"global.{name}.coef"

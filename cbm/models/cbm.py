@@ -84,29 +84,31 @@ from cbm.shadows import (
     tan_horizon,
     threshold_labels,
 )
-from cbm.specular import SpecularLobe, fit_specular
+from cbm.specular import SHAPES, TAILS, SpecularLobe, fit_microfacet, fit_specular
 
 __all__ = ["CbmModel", "fit_cbm", "VARIANTS"]
 
+# ours: a GGX lobe around the normal, fitted with a correction of the base (cbm.specular.fit_microfacet)
+_LOBE = dict(spec_space="normal", spec_shape="ggx")
 # options of each registered variant
 VARIANTS: dict[str, dict[str, Any]] = {
-    "cbm": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine"),
+    "cbm": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine", **_LOBE),
     "cbm-compact": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine",
-                        global_color="lrgb"),
+                        global_color="lrgb", **_LOBE),
     "cbm-rti": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine",
-                    plain_global=True),
+                    plain_global=True, **_LOBE),
     "cbm-logistic": dict(shadow="logistic", labels="ratio", base="lambert", specular=True,
-                         global_model="cosine"),
+                         global_model="cosine", **_LOBE),
     "cbm-paper-class": dict(shadow="classifier", labels="threshold", base="bilinear", specular=True,
                             global_model="gaussian", use_normals=False),
     "cbm-paper-interp": dict(shadow="interp", labels="threshold", base="bilinear", specular=False,
                              global_model="gaussian"),
     "cbm-gaussian": dict(shadow="height", labels="ratio", base="lambert", specular=True,
-                         global_model="gaussian"),
+                         global_model="gaussian", **_LOBE),
     "cbm-biquadratic": dict(shadow="height", labels="ratio", base="lambert", specular=True,
-                            global_model="biquadratic"),
+                            global_model="biquadratic", **_LOBE),
     "cbm-paraboloid": dict(shadow="height", labels="ratio", base="lambert", specular=True,
-                           global_model="paraboloid"),
+                           global_model="paraboloid", **_LOBE),
 }
 
 
@@ -129,14 +131,15 @@ class CbmModel:
     ambient: np.ndarray | None = None  # (H, W): fraction of the base left in cast shadow (plain RTI input)
 
     # ---- rendering ------------------------------------------------------------------------------------
-    def shadow_mask(self, light_dirs: np.ndarray) -> np.ndarray:
-        """(M, H, W) shadow mask of the direct component (1 where no shadow term)."""
+    def shadow_mask(self, light_dirs: np.ndarray, ambient: bool = True) -> np.ndarray:
+        """(M, H, W) shadow mask of the direct component (1 where no shadow term); ``ambient=False``: the
+        cast-shadow visibility alone, without the light a plain-RTI fit found left in shadow."""
         l = check_light_dirs(light_dirs)
         if isinstance(self.shadow, ClassifierShadow):
             return self.shadow.mask(l, soft=bool(self.params.get("soft_mask", True)))
         if isinstance(self.shadow, LogisticShadow | HeightShadow):
             v = self.shadow.mask(l)
-            if self.ambient is not None:
+            if ambient and self.ambient is not None:
                 v = v + (1.0 - v) * self.ambient[None]
             return v
         assert self.base is not None
@@ -153,7 +156,10 @@ class CbmModel:
         lum = self.base.luminance(l) * self.shadow_mask(l)
         out = lum[..., None] * self.base.chroma[None]
         if self.specular is not None:
-            out = out + self.specular.render(l, out.shape[-1])
+            spec = self.specular.render(l, out.shape[-1])
+            if self.specular.space == "normal":  # fitted as vis * D: a highlight needs the light to arrive
+                spec *= self.shadow_mask(l, ambient=False)[..., None]
+            out = out + spec
         return out.astype(np.float32)
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
@@ -426,6 +432,9 @@ def fit_cbm(
     """
     if base not in BASES:
         raise ValueError(f"base must be one of {sorted(BASES)}, got {base!r}")
+    if (spec_space == "normal") != (spec_shape in TAILS):
+        raise ValueError(f"spec_shape {spec_shape!r} does not go with spec_space {spec_space!r}: the lobe around the "
+                         f"normal takes one of {sorted(TAILS)}, eq. 7's (light, half) one of {list(SHAPES)}")
     if global_model not in GLOBAL_MODELS:
         raise ValueError(f"global_model must be one of {sorted(GLOBAL_MODELS)}, got {global_model!r}")
     light = np.asarray(inp.light_dirs, np.float32)
@@ -541,15 +550,29 @@ def fit_cbm(
         if spec_tint:
             rr = direct - (vis * pred)[..., None].reshape(N, H, W, 1) * chroma.reshape(1, H, W, C)
         noise, rec = _spec_noise(st, "spec.final")
-        spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
-                            residual_rgb=rr, shape=spec_shape, space=spec_space,
-                            fill_unobserved=spec_fill, image_noise=noise, record=rec)
+        if spec_space == "normal":
+            if normals is None:
+                raise ValueError("spec_space='normal' needs a lambertian base and use_normals")
+            spec, dk = fit_microfacet(resid.reshape(N, H, W), lit.reshape(N, H, W), vis.reshape(N, H, W), light,
+                                      coef, base_features(base, light), shape=spec_shape, residual_rgb=rr,
+                                      image_noise=noise, record=rec)
+            # the base corrected for the highlights' tails (fitted jointly with the lobe)
+            coef = coef + dk
+            pred = eval_base(base, coef, light).T
+            dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=dbase.chroma)
+        else:
+            spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
+                                residual_rgb=rr, shape=spec_shape, space=spec_space,
+                                fill_unobserved=spec_fill, image_noise=noise, record=rec)
         _spec_recorded(st, "spec.final", rec)
         diag["specular_pixels"] = count(spec.present)
+        spec_fit = spec.luminance(light).reshape(N, P)  # the lobe at the fit lights, as rendered
+        if spec.space == "normal":
+            spec_fit = spec_fit * vis
         if not spec_tint:
             # highlights are the light's colour: take them out before the diffuse chroma is measured, or
             # their tails pull the chroma of a dark, saturated material toward white
-            S = spec.luminance(light).reshape(N, P)
+            S = spec_fit
             chroma = fit_chroma(rgb - S.T[..., None], lum.T - S.T, fitw.T.astype(np.float32))
             dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=chroma.reshape(H, W, C))
     glob = None
@@ -563,7 +586,7 @@ def fit_cbm(
         # The two are told apart only by the shadowed samples; elsewhere the ridge gives the light to the
         # direct term. Luminance first (k, g_lum), then per channel the chroma and g_c with k fixed.
         Lw = light.astype(np.float64)
-        S = spec.luminance(light).reshape(N, P) if spec is not None else np.zeros((N, P), np.float32)
+        S = spec_fit if spec is not None else np.zeros((N, P), np.float32)
         wv = np.broadcast_to((Lw[:, 2] > 0)[:, None], (N, P)).astype(np.float32)
         if valid is not None:
             wv = wv * valid.reshape(N, P)
