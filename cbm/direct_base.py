@@ -18,6 +18,7 @@ Shapes: light directions ``(N, 3)``; per-pixel data flattened to ``(P, N)``; coe
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 from collections.abc import Callable, Sequence
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 __all__ = [
     "LUMA",
@@ -82,12 +84,21 @@ def parallel_map(fn: Callable[[T], R], items: Sequence[T],
         finally:
             _pool_worker.active = False
 
-    with ThreadPoolExecutor(workers) as ex:
+    # one BLAS thread per worker: each worker's matrix products would otherwise start a BLAS thread per
+    # CPU of their own, and the oversubscribed CPUs cost more than the products gain (a CBM fit at 384 px
+    # on 2 CPUs: 1.45 s -> 1.2 s)
+    with _blas_controller().limit(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as ex:
         for r in ex.map(run, items):
             out.append(r)
             if progress is not None:
                 progress(len(out), len(items))
     return out
+
+
+@functools.cache
+def _blas_controller() -> ThreadpoolController:
+    """The process's native thread pools (inspected once: the libraries loaded do not change)."""
+    return ThreadpoolController()
 
 
 def available_cpus() -> int:

@@ -424,6 +424,7 @@ def fit_microfacet(
     deltas: np.ndarray | None = None,
     image_noise: tuple[float, float] | None = None,
     record: dict[str, float] | None = None,
+    passes: int = 2,
 ) -> tuple[SpecularLobe, np.ndarray]:
     """A microfacet lobe around the surface normal, fitted jointly with a correction of the base.
 
@@ -443,8 +444,8 @@ def fit_microfacet(
     grid (:func:`microfacet_deltas`) by a parabola in ``log delta``. ``eta`` is the pooled MAP estimate under
     a prior of the scale of the largest highlight detected in the window, so a lobe the lights barely sample
     shrinks toward nothing instead of extrapolating without bound. Each pixel keeps its own normal and base
-    correction; the lobe is refitted once around the normal of the corrected base, which the highlights'
-    tails no longer bias.
+    correction. ``passes`` > 1: the fit is repeated around the normals of the corrected base, which the
+    highlights' tails no longer bias (a tilt of 0.7 degrees broadens the chosen lobe by 20%).
 
     Why around the normal: the peak direction of a highlight is the mirror direction of the view about the
     normal, and the normal is known from the diffuse shading under every light. Eq. 7's per-pixel peak,
@@ -470,8 +471,9 @@ def fit_microfacet(
     Vf = np.clip(finite(np.asarray(visibility, np.float32).reshape(N, P)), 0.0, 1.0)
     front = np.asarray(light_dirs, np.float32).reshape(-1, 3)[:, 2] > 0
     Lf = np.asarray(lit, bool).reshape(N, P) & (Vf > 0) & front[:, None]
-    _, rc, sigma, peak, present, sig = _detect(R, Lf.reshape(N, H, W).astype(np.float32), k_sigma, image_noise,
-                                               record)
+    # detection as fit_specular's on the same residual and weights (so a tiled fit can replay the noise levels
+    # recorded with it on the image's sample)
+    _, rc, sigma, peak, present, sig = _detect(R, (Vf * Lf).reshape(N, H, W), k_sigma, image_noise, record)
     coef = finite(np.asarray(base_coef, np.float64).reshape(P, -1))
     hv = half_vectors(light_dirs)
     Rf = R.reshape(N, P)
@@ -520,8 +522,6 @@ def fit_microfacet(
         for di, dlt in enumerate(grid):
             a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(dlt))
 
-    parallel_map(scan, blocks)
-
     def pool(x: np.ndarray) -> np.ndarray:
         img = np.zeros(P)
         img[idx] = x
@@ -537,35 +537,39 @@ def fit_microfacet(
     def pooled_eta(A: np.ndarray, C: np.ndarray) -> np.ndarray:
         return np.clip(A / np.maximum(C + lam, 1e-12), 0.0, None)
 
-    E0 = pool(e0)
-    perr = np.empty((nd, idx.size))
-    for k in range(nd):
-        A, C = pool(a_x[k]), pool(cc_x[k])
-        et = pooled_eta(A, C)
-        perr[k] = E0 - 2 * et * A + et * et * C
-    # the width of least pooled error, refined by the vertex of the parabola through its neighbours
-    di = np.argmin(perr, axis=0)
-    lo, hi = np.clip(di - 1, 0, nd - 1), np.clip(di + 1, 0, nd - 1)
-    el, em, eh = (np.take_along_axis(perr, j[None], 0)[0] for j in (lo, di, hi))
-    curv = el - 2 * em + eh
-    step = np.where((di > 0) & (di < nd - 1) & (curv > 0), 0.5 * (el - eh) / np.where(curv > 0, curv, 1.0), 0.0)
     lg = np.log(grid.astype(np.float64))
-    d_px = np.exp(lg[di] + np.clip(step, -0.5, 0.5) * (lg[1] - lg[0] if nd > 1 else 0.0))
     a_f = np.zeros(idx.size)
     cc_f = np.zeros(idx.size)
     gu_f = np.zeros((idx.size, F))
+    d_px = np.zeros(idx.size)
 
     def final(b: slice) -> None:
         v, y, Gi, _, qb, t2, vc4 = setup(b)
         a_f[b], cc_f[b], gu_f[b] = stats(t2, vc4, v, y, Gi, qb, d_px[b][None])
 
-    parallel_map(final, blocks)
-    eta_d = pooled_eta(pool(a_f), pool(cc_f))
-    # the base corrected for the highlights' tails has better normals than the one the lobe was centred on:
-    # the lobe is refitted once around them, with the width just chosen
-    n = unit(coef[idx] + (q - eta_d[:, None] * gu_f))
-    parallel_map(final, blocks)
-    eta_d = pooled_eta(pool(a_f), pool(cc_f))
+    eta_d = np.zeros(idx.size)
+    for it in range(passes):
+        if it:
+            # the base corrected for the highlights' tails has better normals than the one the lobe was
+            # centred on (a tilt of 0.7 deg broadens the chosen lobe by 20%): fitted again around them
+            n = unit(coef[idx] + (q - eta_d[:, None] * gu_f))
+        parallel_map(scan, blocks)
+        E0 = pool(e0)
+        perr = np.empty((nd, idx.size))
+        for k in range(nd):
+            A, C = pool(a_x[k]), pool(cc_x[k])
+            et = pooled_eta(A, C)
+            perr[k] = E0 - 2 * et * A + et * et * C
+        # the width of least pooled error, refined by the vertex of the parabola through its neighbours
+        di = np.argmin(perr, axis=0)
+        lo, hi = np.clip(di - 1, 0, nd - 1), np.clip(di + 1, 0, nd - 1)
+        el, em, eh = (np.take_along_axis(perr, j[None], 0)[0] for j in (lo, di, hi))
+        curv = el - 2 * em + eh
+        step = np.where((di > 0) & (di < nd - 1) & (curv > 0), 0.5 * (el - eh) / np.where(curv > 0, curv, 1.0),
+                        0.0)
+        d_px[:] = np.exp(lg[di] + np.clip(step, -0.5, 0.5) * (lg[1] - lg[0] if nd > 1 else 0.0))
+        parallel_map(final, blocks)
+        eta_d = pooled_eta(pool(a_f), pool(cc_f))
     eta = np.zeros(P, np.float32)
     eta[idx] = eta_d
     dk = np.zeros((P, F), np.float32)
