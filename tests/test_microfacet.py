@@ -173,3 +173,100 @@ def test_the_cbm_highlight_needs_the_light_to_arrive():
     direct = m.render_direct(low)
     base = (m.base.luminance(low) * m.shadow_mask(low))[..., None] * m.base.chroma[None]
     np.testing.assert_allclose(direct - base, (spec * vis)[..., None] * np.ones(3), atol=1e-5)
+
+
+def perspective_ggx(l: np.ndarray, n: np.ndarray, alpha: float, camera: tuple[float, float, float]) -> np.ndarray:
+    """GGX (M, H, W) seen from a pinhole camera (column, row, height in pixels), written directly."""
+    h, w = n.shape[:2]
+    r, c = np.mgrid[:h, :w].astype(np.float64)
+    v = np.stack([camera[0] - c, r - camera[1], np.full(r.shape, camera[2])], -1)
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    hv = l[:, None, None, :] + v[None]
+    hv /= np.linalg.norm(hv, axis=-1, keepdims=True)
+    cth = np.clip((hv * n[None]).sum(-1), 0.0, 1.0)
+    a2 = alpha * alpha
+    return (a2 / (cth * cth * (a2 - 1) + 1)) ** 2
+
+
+@pytest.mark.parametrize("truth", ["ggx-distant", "beckmann-distant", "ggx-camera"])
+def test_distribution_and_camera_are_chosen_from_the_data(truth):
+    from cbm.specular import camera_above_centre, choose_lobe
+
+    h = w = 40
+    n = bumpy_normals(h, w, 4)
+    k = 0.4 * n.reshape(-1, 3)
+    l = fib_dome(30, seed=4)
+    alpha = 0.1
+    if truth == "beckmann-distant":
+        hv = l + np.array([0.0, 0.0, 1.0])
+        hv /= np.linalg.norm(hv, axis=-1, keepdims=True)
+        c = np.clip(np.einsum("mk,hwk->mhw", hv, n), 1e-3, 1.0)
+        spec = np.exp(-(1 - c * c) / (c * c) / alpha**2) / c**4
+    elif truth == "ggx-camera":
+        spec = perspective_ggx(l, n, alpha, camera_above_centre(2.0, (h, w)))
+    else:
+        spec = ggx(l, n, alpha)
+    resid = (0.5 * spec).astype(np.float32)
+    ones = np.ones_like(resid)
+    shape, height = choose_lobe(resid, ones > 0, ones, l, k, base_features("lambert", l), np.arange(h),
+                                np.arange(w), (h, w))
+    assert shape == ("beckmann" if truth.startswith("beckmann") else "ggx")
+    if truth == "ggx-camera":
+        assert height == pytest.approx(2.0, rel=0.2)
+    else:
+        assert np.isinf(height)
+
+
+def test_camera_option_is_checked_and_a_fixed_camera_is_used():
+    from cbm.data import FitInput
+    from cbm.models import get
+    from rig.sim.scene import make_scene
+
+    s = make_scene("glossy", (24, 24), seed=1)
+    l = fib_dome(30)
+    inp = FitInput(light_dirs=l, direct=np.stack([s.direct(x) for x in l]),
+                   global_=np.stack([s.global_(x) for x in l]))
+    for bad in ("near", -1.0, 0):
+        with pytest.raises(ValueError, match="spec_camera"):
+            get("cbm").fit(inp, spec_camera=bad)
+    with pytest.raises(ValueError, match="spec_shape"):
+        get("cbm").fit(inp, spec_shape="gaussian")  # eq. 7's shape, not a distribution around the normal
+    m = get("cbm").fit(inp, spec_camera=3.0, spec_shape="beckmann")
+    assert m.specular.shape == "beckmann" and m.specular.camera == (11.5, 11.5, 72.0)
+    assert m.params["spec_camera"] == [11.5, 11.5, 72.0]
+
+
+def test_a_camera_fit_is_the_same_in_tiles_and_survives_the_model_file(tmp_path):
+    from cbm.data import make_fit_input
+    from cbm.fit import fit_model, tile_rows
+    from cbm.io.modelfile import load_model, save_model
+    from cbm.models.cbm import VARIANTS, tile_halo
+    from cbm.specular import camera_above_centre
+    from rig.sim.scene import make_scene
+
+    s = make_scene("glossy", (120, 40), seed=2)
+    n = s.normals
+    cam = camera_above_centre(2.0, (120, 40))
+    l = fib_dome(30, seed=1)
+    spec = 0.6 * 0.55 * perspective_ggx(l, n, 0.1, cam)
+    vis = np.stack([s.visibility(x) for x in l])
+    d = np.stack([s.direct(x) for x in l])
+    d = d - (0.6 * vis * s.ks * np.stack([s.specular_lobe(x) for x in l]))[..., None] + (vis * spec)[..., None]
+    inp = make_fit_input(l, d.astype(np.float32), np.stack([s.global_(x) for x in l]))
+    whole = fit_model(inp, "cbm", tile_pixels=1 << 20)
+    tiled = fit_model(inp, "cbm", tile_pixels=40 * 48)
+    assert tile_rows(40 * 48, 40, 120, tile_halo(VARIANTS["cbm"])) < 120  # really in bands
+    assert whole.fitted.specular.camera is not None
+    assert whole.fitted.specular.camera[2] == pytest.approx(80.0, rel=0.25)  # 2 widths of 40 px
+    assert tiled.fitted.specular.camera == whole.fitted.specular.camera
+    test = fib_dome(12, 20, 80, seed=9)
+    truth = np.stack([s.global_(x) for x in test]) + (
+        np.stack([s.direct(x) for x in test])
+        - (0.6 * np.stack([s.visibility(x) * s.ks * s.specular_lobe(x) for x in test]))[..., None]
+        + (np.stack([s.visibility(x) for x in test]) * 0.6 * 0.55 * perspective_ggx(test, n, 0.1, cam))[..., None])
+    e_whole = np.sqrt(((whole.render(test, encoded=False) - truth) ** 2).mean())
+    e_tiled = np.sqrt(((tiled.render(test, encoded=False) - truth) ** 2).mean())
+    assert e_tiled < 1.1 * e_whole
+    save_model(tiled, tmp_path / "m")
+    back = load_model(tmp_path / "m")
+    np.testing.assert_allclose(back.render(test, encoded=False), tiled.render(test, encoded=False), atol=1e-5)

@@ -169,6 +169,8 @@ def _pack_cbm(m: Any, name: str) -> dict[str, Any]:
             pl.add("eta", np.asarray(sp.eta, np.float64))
             pl.add16("log_delta", np.log(np.maximum(np.asarray(sp.delta, np.float64), 1e-6)))
             u["spec_shape"] = {"ggx": 2, "beckmann": 3}[sp.shape]
+            cam = sp.camera if sp.camera is not None else (0.0, 0.0, 0.0)
+            u["cam_x"], u["cam_y"], u["cam_h"] = (float(x) for x in cam)
         else:
             u["spec_mu"] = pl.add("mu_x", mu[..., 0])
             pl.add("mu_y", mu[..., 1])

@@ -84,12 +84,38 @@ from cbm.shadows import (
     tan_horizon,
     threshold_labels,
 )
-from cbm.specular import SHAPES, TAILS, SpecularLobe, fit_microfacet, fit_specular
+from cbm.specular import (
+    CAMERA_WIDTHS,
+    SHAPES,
+    TAILS,
+    SpecularLobe,
+    camera_above_centre,
+    choose_lobe,
+    fit_microfacet,
+    fit_specular,
+)
 
 __all__ = ["CbmModel", "fit_cbm", "VARIANTS"]
 
-# ours: a GGX lobe around the normal, fitted with a correction of the base (cbm.specular.fit_microfacet)
-_LOBE = dict(spec_space="normal", spec_shape="ggx")
+# ours: a microfacet lobe around the normal, fitted with a correction of the base (cbm.specular.fit_microfacet),
+# its distribution (GGX or Beckmann) and the camera's height chosen from the data (cbm.specular.choose_lobe)
+_LOBE = dict(spec_space="normal", spec_shape="auto", spec_camera="auto")
+LOBE_SAMPLE_PIXELS = 4096  # pixels the lobe's distribution and camera are chosen on
+
+
+def _camera_option(value: str | float) -> float | None:
+    """``spec_camera``: "auto" (None: chosen from the data), "distant" (inf) or a height in image widths."""
+    if value == "auto":
+        return None
+    if value == "distant":
+        return float("inf")
+    try:
+        h = float(value)
+    except (TypeError, ValueError):
+        h = float("nan")
+    if not h > 0:
+        raise ValueError(f"spec_camera must be 'auto', 'distant' or a camera height in image widths > 0, got {value!r}")
+    return h
 # options of each registered variant
 VARIANTS: dict[str, dict[str, Any]] = {
     "cbm": dict(shadow="height", labels="ratio", base="lambert", specular=True, global_model="cosine", **_LOBE),
@@ -417,6 +443,7 @@ def fit_cbm(
     spec_shape: str = "gaussian",
     spec_space: str = "light",
     spec_fill: bool = False,
+    spec_camera: str | float = "auto",
     ambient: bool = False,
     plain_global: bool = False,
     kind: str = "cbm",
@@ -432,9 +459,11 @@ def fit_cbm(
     """
     if base not in BASES:
         raise ValueError(f"base must be one of {sorted(BASES)}, got {base!r}")
-    if (spec_space == "normal") != (spec_shape in TAILS):
+    if (spec_space == "normal") != (spec_shape in (*TAILS, "auto")):
         raise ValueError(f"spec_shape {spec_shape!r} does not go with spec_space {spec_space!r}: the lobe around the "
-                         f"normal takes one of {sorted(TAILS)}, eq. 7's (light, half) one of {list(SHAPES)}")
+                         f"normal takes 'auto' or one of {sorted(TAILS)}, eq. 7's (light, half) one of "
+                         f"{list(SHAPES)}")
+    camera_widths = _camera_option(spec_camera)
     if global_model not in GLOBAL_MODELS:
         raise ValueError(f"global_model must be one of {sorted(GLOBAL_MODELS)}, got {global_model!r}")
     light = np.asarray(inp.light_dirs, np.float32)
@@ -553,9 +582,28 @@ def fit_cbm(
         if spec_space == "normal":
             if normals is None:
                 raise ValueError("spec_space='normal' needs a lambertian base and use_normals")
+            image_shape = tuple(st.get("image_shape", lambda: (H, W)))
+            feats = base_features(base, light)
+            shape_c: str = spec_shape
+            height_c: float = float("inf") if camera_widths is None else camera_widths
+            if spec_shape == "auto" or camera_widths is None:
+                # the distribution and the camera: image-wide, chosen on a sample (a tile replays the image's)
+                def choose() -> tuple[str, float]:
+                    k = max(1, math.ceil(math.sqrt(P / LOBE_SAMPLE_PIXELS)))
+                    sub = (slice(None), slice(None, None, k), slice(None, None, k))
+                    return choose_lobe(resid.reshape(N, H, W)[sub], lit.reshape(N, H, W)[sub],
+                                       vis.reshape(N, H, W)[sub], light, coef.reshape(H, W, -1)[::k, ::k].reshape(
+                                           -1, coef.shape[-1]), feats, r0 + np.arange(0, H, k), np.arange(0, W, k),
+                                       image_shape, shapes=tuple(TAILS) if spec_shape == "auto" else (spec_shape,),
+                                       cameras=CAMERA_WIDTHS if camera_widths is None else (camera_widths,),
+                                       image_noise=noise)
+
+                shape_c, height_c = st.get("spec.lobe", choose)
+            camera = camera_above_centre(height_c, image_shape)
+            params.update(spec_shape=shape_c, spec_camera=None if camera is None else [float(x) for x in camera])
             spec, dk = fit_microfacet(resid.reshape(N, H, W), lit.reshape(N, H, W), vis.reshape(N, H, W), light,
-                                      coef, base_features(base, light), shape=spec_shape, residual_rgb=rr,
-                                      image_noise=noise, record=rec)
+                                      coef, feats, shape=str(shape_c), residual_rgb=rr, image_noise=noise,
+                                      record=rec, camera=camera, rows=r0 + np.arange(H))
             # the base corrected for the highlights' tails (fitted jointly with the lobe)
             coef = coef + dk
             pred = eval_base(base, coef, light).T
@@ -667,7 +715,8 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
         spec = SpecularLobe(mu=np.asarray(arrays["spec.mu"]), eta=np.asarray(arrays["spec.eta"]),
                             delta=np.asarray(arrays["spec.delta"]), tint=arrays.get("spec.tint"),
                             present=np.asarray(arrays["spec.present"]), shape=p.get("spec_shape", "gaussian"),
-                            space=p.get("spec_space", "light"))
+                            space=p.get("spec_space", "light"),
+                            camera=None if p.get("spec_camera") is None else tuple(p["spec_camera"]))
     glob = None
     if "global.coef" in arrays:
         glob = GlobalModel(kind=p["global_model"], coef=np.asarray(arrays["global.coef"]),
@@ -731,6 +780,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
     sample = inp.strided(k)
     if o.get("shadow") != "height":  # purely per-pixel variants: every scalar recorded by fitting the sample
         fit_cbm(sample, kind=kind, **o, _stats=st)
+        st.values["image_shape"] = (H, W)  # the sample's is smaller (the lobe's camera is in image widths)
         return CbmPrepared(stats=st.values)
     base = str(o.get("base", "lambert"))
     labels = str(o.get("labels", "ratio"))
@@ -792,6 +842,17 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
         S = lum_s.shape[1]
         fit_specular((lum_s - vis * pred_s).reshape(N, S, 1), (vis * lit_s).reshape(N, S, 1), light, record=rec)
         _spec_recorded(st, "spec.final", rec)
+        st.put("image_shape", (H, W))
+        shape_o, cam_o = str(o.get("spec_shape", "gaussian")), _camera_option(o.get("spec_camera", "auto"))
+        if o.get("spec_space") == "normal" and (shape_o == "auto" or cam_o is None):
+            cols = np.arange(W)[cs]
+            grid = (N, len(rs), len(cols))
+            st.put("spec.lobe", choose_lobe(
+                (lum_s - vis * pred_s).reshape(grid), lit_s.reshape(grid) > 0.5, vis.reshape(grid), light,
+                np.ascontiguousarray(coef[rs][:, cs]).reshape(-1, coef.shape[-1]), base_features(base, light), rs,
+                cols, (H, W), shapes=tuple(TAILS) if shape_o == "auto" else (shape_o,),
+                cameras=CAMERA_WIDTHS if cam_o is None else (cam_o,),
+                image_noise=(float(rec["noise"]), float(rec["scale"]))))
     return CbmPrepared(stats=st.values, coef=coef, lit=lit_b, fitw=fitw_b, height=height, scale=scale,
                        softness=softness)
 
