@@ -162,7 +162,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "abl-class-ratio-lambert": dict(REGISTERED["cbm"], shadow="classifier"),
     "abl-logistic-biquad-feat": dict(REGISTERED["cbm-logistic"], shadow_features="biquadratic"),
     "abl-logistic-spatial": dict(REGISTERED["cbm-logistic"], spatial=0.1),
-    "abl-bilinear-base": dict(REGISTERED["cbm"], base="bilinear"),
+    "abl-bilinear-base": dict(REGISTERED["cbm"], base="bilinear", spec_space="light", spec_shape="gaussian"),
     "abl-no-refine": dict(REGISTERED["cbm"], refine_base=0),
     "abl-no-specular": dict(REGISTERED["cbm"], specular=False),
     # the paper's eq. 7 lobe (per-pixel peak in light coordinates; the default until the microfacet lobe)

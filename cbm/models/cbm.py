@@ -7,14 +7,16 @@ Registered variants (see docs/decisions/cbm-models.md for the study behind the d
 ======================  ===========================================================================================
 ``cbm``                 ours: height-field horizon shadows (normals of the lambertian base integrated to a height
                         field, horizons marched, scale/softness/per-pixel offset fitted to the captured shadows),
-                        lambertian base, eq. 7 lobe centred by the normal's mirror direction, cosine global
-                        per channel. 30 numbers per pixel (2 + 3 + 3 + 4 + 18).
+                        lambertian base, a microfacet lobe around the normal (GGX or Beckmann, width and peak
+                        pooled over the material, the base corrected jointly; distribution and camera height
+                        chosen from the data: ``cbm.specular.fit_microfacet``), cosine global per channel.
+                        30 numbers per pixel (2 + 3 + 3 + 4 + 18).
 ``cbm-compact``         ``cbm`` with a luminance x chroma global: 21 per pixel.
 ``cbm-rti``             ``cbm`` for plain RTI images (no separation): + a linear global term fitted jointly
                         with the base (21 per pixel); on separated input identical to ``cbm``.
 ``cbm-logistic``        ours, purely per pixel: horizon-logistic shadow (6) instead of the height field.
 ``cbm-paper-class``     the paper literally: threshold labels, Algorithm 1 classifier + distance soft mask,
-                        bilinear eq. 6 base, eq. 7 lobe, Gaussian eq. 8 global.
+                        bilinear eq. 6 base, eq. 7 lobe (per-pixel peak direction), Gaussian eq. 8 global.
 ``cbm-paper-interp``    the paper's interpolation (Sec. 2.1.1, eqs. 1-3) of the stored direct images, eq. 8 global.
 ``cbm-gaussian``,       ``cbm`` with the paper's global models, eq. 8 / 9 / 10.
 ``cbm-biquadratic``,
