@@ -457,6 +457,8 @@ def fit_microfacet(
     image_noise: tuple[float, float] | None = None,
     record: dict[str, float] | None = None,
     passes: int = 2,
+    fill: bool = True,
+    refine_normals: bool = True,
     camera: tuple[float, float, float] | None = None,
     rows: np.ndarray | None = None,
     cols: np.ndarray | None = None,
@@ -523,7 +525,7 @@ def fit_microfacet(
     q = np.zeros((idx.size, F))
     a_x = np.zeros((nd, idx.size), np.float32)
     cc_x = np.zeros((nd, idx.size), np.float32)
-    blocks = [slice(b0, min(idx.size, b0 + 4096)) for b0 in range(0, idx.size, 4096)]
+    blocks = [slice(b0, min(idx.size, b0 + BLOCK)) for b0 in range(0, idx.size, BLOCK)]
 
     def unit(k: np.ndarray) -> np.ndarray:
         k = k[:, :3].copy()
@@ -532,8 +534,8 @@ def fit_microfacet(
 
     n = unit(coef[idx])  # (detected, 3)
 
-    def setup(b: slice) -> tuple[np.ndarray, ...]:
-        px = idx[b]
+    def setup(px: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The design of pixels ``px`` (B,) with normals ``nrm`` (B, 3)."""
         v = Vf[:, px] * Lf[:, px]  # (N, B) float32: the shadow term where a sample counts
         y = Rf[:, px] * Lf[:, px]
         G = ((v * v).T @ XX32).astype(np.float64).reshape(-1, F, F)
@@ -541,8 +543,8 @@ def fit_microfacet(
         Gi = np.linalg.inv(G)
         g = ((v * y).T @ X32).astype(np.float64)  # (B, F)
         qb = np.einsum("bfg,bg->bf", Gi, g)
-        vb = None if views is None else views[idx[b]]
-        t2, ic4 = _tan2_invc4(half_cosines(L, n[b], vb))  # (N, B), angle between normal and half vector
+        vb = None if views is None else views[px]
+        t2, ic4 = _tan2_invc4(half_cosines(L, nrm, vb))  # (N, B), angle between normal and half vector
         ic4 *= v
         return v, y, Gi, g, qb, t2, ic4
 
@@ -557,16 +559,20 @@ def fit_microfacet(
         return a, cc, Gu
 
     def scan(b: slice) -> None:
-        v, y, Gi, g, qb, t2, vc4 = setup(b)
+        v, y, Gi, g, qb, t2, vc4 = setup(idx[b], n[b])
         q[b] = qb
         e0[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
         for di, dlt in enumerate(grid):
             a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(dlt))
 
-    def pool(x: np.ndarray) -> np.ndarray:
+    def pool_image(x: np.ndarray) -> np.ndarray:
+        """The window means (P,) of a quantity of the detected pixels (0 elsewhere)."""
         img = np.zeros(P)
         img[idx] = x
-        return ndimage.uniform_filter(img.reshape(H, W), size=window, mode="nearest").ravel()[idx]
+        return ndimage.uniform_filter(img.reshape(H, W), size=window, mode="nearest").ravel()
+
+    def pool(x: np.ndarray) -> np.ndarray:
+        return pool_image(x)[idx]
 
     # MAP peak: prior eta ~ N(0, tau^2), tau the largest highlight detected in the window, noise the pixels'
     # own level; pooled sums are window means, so the prior enters divided by the detected pixels' count
@@ -585,7 +591,7 @@ def fit_microfacet(
     d_px = np.zeros(idx.size)
 
     def final(b: slice) -> None:
-        v, y, Gi, _, qb, t2, vc4 = setup(b)
+        v, y, Gi, _, qb, t2, vc4 = setup(idx[b], n[b])
         a_f[b], cc_f[b], gu_f[b] = stats(t2, vc4, v, y, Gi, qb, d_px[b][None])
 
     eta_d = np.zeros(idx.size)
@@ -612,6 +618,50 @@ def fit_microfacet(
         parallel_map(final, blocks)
         A, C = pool(a_f), pool(cc_f)
         eta_d = pooled_eta(A, C)
+    if refine_normals and idx.size:
+        # the normal, refined by the highlight: a narrow lobe moves across the image with the normal, so the
+        # highlight samples pin it where the diffuse shading leaves it uncertain (shadowed pixels, few lit
+        # samples). MAP by Gauss-Newton steps on the tilt t in the tangent plane, the material fixed:
+        # minimize |y - vis (dk . X) - eta S(n + t)|^2 + |t|^2 |k|^2 / tr(G^-1), the prior being the base's
+        # normal with the covariance its lambertian fit gives it (the noise level cancels).
+        dk_d = q - eta_d[:, None] * gu_f
+        eps = 2e-3
+
+        def refine(b: slice) -> None:
+            px = idx[b]
+            v, y, Gi, _, _, _, _ = setup(px, n[b])
+            r0 = y - v * (dk_d[b].astype(np.float32) @ X32.T).T  # the residual less the base correction
+            kk = coef[px, :3] + dk_d[b, :3]
+            prec = (kk * kk).sum(1) / np.maximum(np.trace(Gi, axis1=1, axis2=2), 1e-12)  # prior precision
+            nb = n[b].astype(np.float64)
+            e1 = np.cross(nb, np.where(np.abs(nb[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+            e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+            e2 = np.cross(nb, e1)
+            t = np.zeros((len(px), 2))
+            vb = None if views is None else views[px]
+            et = eta_d[b][None].astype(np.float32)
+            dl = d_px[b][None].astype(np.float32)
+
+            def lobe_at(m: np.ndarray) -> np.ndarray:
+                m = m / np.linalg.norm(m, axis=1, keepdims=True)
+                t2, ic4 = _tan2_invc4(half_cosines(L, m.astype(np.float32), vb))
+                return et * _falloff_t2(t2, ic4 * v, dl, tail)
+
+            for _ in range(2):
+                m0 = nb + t[:, :1] * e1 + t[:, 1:] * e2
+                s0 = lobe_at(m0)
+                J = np.stack([(lobe_at(m0 + eps * e) - s0) / eps for e in (e1, e2)], axis=-1)  # (N, B, 2)
+                res = r0 - s0
+                JtJ = np.einsum("nbi,nbj->bij", J, J, dtype=np.float64) + prec[:, None, None] * np.eye(2)
+                Jtr = np.einsum("nbi,nb->bi", J, res, dtype=np.float64) - prec[:, None] * t
+                t = t + np.clip(np.linalg.solve(JtJ, Jtr[..., None])[..., 0], -0.02, 0.02)
+            m = nb + t[:, :1] * e1 + t[:, 1:] * e2
+            n[b] = (m / np.linalg.norm(m, axis=1, keepdims=True)).astype(n.dtype)
+
+        parallel_map(refine, blocks)
+        parallel_map(final, blocks)
+        A, C = pool(a_f), pool(cc_f)
+        eta_d = pooled_eta(A, C)
     if record is not None:
         record["fit_err"] = float((pool(e0) - 2 * eta_d * A + eta_d * eta_d * C).sum()) if idx.size else 0.0
     eta = np.zeros(P, np.float32)
@@ -625,12 +675,44 @@ def fit_microfacet(
     present = present & (eta > 0)
     dk[~present] = 0.0
     eta[~present] = 0.0
+    if fill and idx.size:
+        # a pixel of the material whose highlight fell between the lights showed too little to be detected:
+        # it takes the neighbourhood's material around its own normal unless its samples contradict that
+        # (the lobe would raise its error by more than 4 noise variances: sampled, and not there). Holes in
+        # a highlight are edges the truth does not have.
+        frac = pool_image(np.ones(idx.size))
+        cand = np.flatnonzero(~present & (frac >= 0.25))
+        if cand.size:
+            A_i, C_i = pool_image(a_f)[cand], pool_image(cc_f)[cand]
+            tau_c = np.maximum(tau.ravel()[cand].astype(np.float64), 1e-12)
+            lam_c = pool_image(sigma[idx].astype(np.float64) ** 2)[cand] / (
+                np.maximum(frac[cand] * window * window, 1.0) * tau_c**2)
+            eta_c = np.clip(A_i / np.maximum(C_i + lam_c, 1e-12), 0.0, None)
+            d_c = np.exp(pool_image(np.log(d_px))[cand] / frac[cand])
+            n_c = normals[cand].astype(np.float64)
+            a_c = np.zeros(cand.size)
+            cc_c = np.zeros(cand.size)
+            gu_c = np.zeros((cand.size, F))
+
+            def check(b: slice) -> None:
+                v, y, Gi, _, qb, t2, vc4 = setup(cand[b], n_c[b])
+                a_c[b], cc_c[b], gu_c[b] = stats(t2, vc4, v, y, Gi, qb, d_c[b][None])
+
+            parallel_map(check, [slice(b0, min(cand.size, b0 + BLOCK)) for b0 in range(0, cand.size, BLOCK)])
+            ok = (eta_c > 0) & (eta_c * eta_c * cc_c - 2 * eta_c * a_c <= 4.0 * sigma[cand].astype(np.float64) ** 2)
+            sel = cand[ok]
+            eta[sel] = eta_c[ok]
+            delta[sel] = d_c[ok]
+            dk[sel] = -eta_c[ok, None] * gu_c[ok]
+            present[sel] = True
     lobe = SpecularLobe(mu=normals[:, :2].astype(np.float32).reshape(H, W, 2), eta=eta.reshape(H, W),
                         delta=delta.reshape(H, W), tint=_tint(residual_rgb, sig, rc, H, W),
                         present=present.reshape(H, W), shape=shape, space="normal",
                         camera=None if views is None else camera, row0=int(rows[0]) if len(rows) else 0)
     return lobe, dk
 
+
+BLOCK = 2048  # pixels a microfacet step works on at once (its (lights, pixels) temporaries follow it)
 
 # camera heights (in image widths) a lobe's view is chosen from: distant, then nearer
 CAMERA_WIDTHS = (np.inf, 16.0, 8.0, 4.0, 2.0, 1.0)
@@ -662,7 +744,8 @@ def choose_lobe(residual: np.ndarray, lit: np.ndarray, visibility: np.ndarray, l
     def err(shape: str, h: float) -> float:
         rec: dict[str, float] = {}
         fit_microfacet(residual, lit, visibility, light_dirs, base_coef, features, shape=shape, passes=1,
-                       image_noise=image_noise, record=rec, camera=cam(h), rows=rows, cols=cols)
+                       fill=False, refine_normals=False, image_noise=image_noise, record=rec, camera=cam(h),
+                       rows=rows, cols=cols)
         return rec["fit_err"]
 
     errs = {(sh, h): err(sh, h) for sh in shapes for h in heights}

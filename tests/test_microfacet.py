@@ -270,3 +270,52 @@ def test_a_camera_fit_is_the_same_in_tiles_and_survives_the_model_file(tmp_path)
     save_model(tiled, tmp_path / "m")
     back = load_model(tmp_path / "m")
     np.testing.assert_allclose(back.render(test, encoded=False), tiled.render(test, encoded=False), atol=1e-5)
+
+
+def test_highlights_between_the_lights_are_filled_but_a_matte_patch_stays_matte():
+    h = w = 40
+    n = bumpy_normals(h, w, 5)
+    k = 0.4 * n.reshape(-1, 3)
+    l = fib_dome(24, seed=5)  # sparse: many highlights fall between the lights
+    eta = np.full((h, w), 0.5)
+    eta[14:26, 14:26] = 0.0  # a matte patch inside the glossy material
+    spec = eta[None] * ggx(l, n, 0.06)
+    resid = (spec + np.random.default_rng(3).normal(0, 0.003, spec.shape)).astype(np.float32)
+    ones = np.ones_like(resid)
+    args = (resid, ones > 0, ones, l, k, base_features("lambert", l))
+    plain, _ = fit_microfacet(*args, fill=False)
+    filled, _ = fit_microfacet(*args)
+    glossy = eta > 0
+    assert filled.present[glossy].mean() > plain.present[glossy].mean() + 0.02
+    core = np.zeros_like(glossy)
+    core[16:24, 16:24] = True  # the patch's inside (its rim shares windows with the glossy pixels)
+    assert not filled.present[core].any()
+    test = fib_dome(60, 20, 85, seed=8)
+    truth = eta[None] * ggx(test, n, 0.06)
+    err = [np.sqrt(((m.luminance(test) - truth) ** 2).mean()) for m in (plain, filled)]
+    assert err[1] < 0.9 * err[0], err
+
+
+def test_the_highlight_refines_a_noisy_normal():
+    h = w = 32
+    n = bumpy_normals(h, w, 6)
+    rng = np.random.default_rng(2)
+    noisy = n + rng.normal(0, 0.015, n.shape)  # ~1 degree of per-pixel normal noise
+    noisy /= np.linalg.norm(noisy, axis=-1, keepdims=True)
+    l = fib_dome(30, seed=6)
+    k_true = 0.4 * n.reshape(-1, 3)
+    resid = (0.5 * ggx(l, n, 0.08)).astype(np.float32)
+    # the base residual is exact (the diffuse part subtracted with the true k); only the lobe's normal is noisy
+    ones = np.ones_like(resid)
+    k_noisy = 0.4 * noisy.reshape(-1, 3)
+    feats = base_features("lambert", l)
+    plain, _ = fit_microfacet(resid - (np.clip(l @ k_true.T, 0, None) - np.clip(l @ k_noisy.T, 0, None)).reshape(
+        resid.shape), ones > 0, ones, l, k_noisy, feats, refine_normals=False)
+    refined, _ = fit_microfacet(resid - (np.clip(l @ k_true.T, 0, None) - np.clip(l @ k_noisy.T, 0, None)).reshape(
+        resid.shape), ones > 0, ones, l, k_noisy, feats)
+
+    def err(lobe) -> float:
+        m = np.concatenate([lobe.mu, np.sqrt(1 - (lobe.mu**2).sum(-1, keepdims=True))], axis=-1)
+        return float(np.median(np.degrees(np.arccos(np.clip((m * n).sum(-1), -1, 1)))[lobe.present]))
+
+    assert err(refined) < 0.6 * err(plain), (err(refined), err(plain))
