@@ -562,8 +562,8 @@ def fit_microfacet(
         v, y, Gi, g, qb, t2, vc4 = setup(idx[b], n[b])
         q[b] = qb
         e0[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
-        for di, dlt in enumerate(grid):
-            a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(dlt))
+        for di in active:
+            a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(grid[di]))
 
     def pool_image(x: np.ndarray) -> np.ndarray:
         """The window means (P,) of a quantity of the detected pixels (0 elsewhere)."""
@@ -595,15 +595,19 @@ def fit_microfacet(
         a_f[b], cc_f[b], gu_f[b] = stats(t2, vc4, v, y, Gi, qb, d_px[b][None])
 
     eta_d = np.zeros(idx.size)
+    active = list(range(nd))  # the widths scanned (a later pass: those around the ones chosen before)
+    di = np.zeros(idx.size, np.int64)
     for it in range(passes):
         if it:
             # the base corrected for the highlights' tails has better normals than the one the lobe was
             # centred on (a tilt of 0.7 deg broadens the chosen lobe by 20%): fitted again around them
             n = unit(coef[idx] + (q - eta_d[:, None] * gu_f))
+            if idx.size:
+                active = list(range(max(0, int(di.min()) - 2), min(nd, int(di.max()) + 3)))
         parallel_map(scan, blocks)
         E0 = pool(e0)
-        perr = np.empty((nd, idx.size))
-        for k in range(nd):
+        perr = np.full((nd, idx.size), np.inf)
+        for k in active:
             A, C = pool(a_x[k]), pool(cc_x[k])
             et = pooled_eta(A, C)
             perr[k] = E0 - 2 * et * A + et * et * C
@@ -612,8 +616,9 @@ def fit_microfacet(
         lo, hi = np.clip(di - 1, 0, nd - 1), np.clip(di + 1, 0, nd - 1)
         el, em, eh = (np.take_along_axis(perr, j[None], 0)[0] for j in (lo, di, hi))
         curv = el - 2 * em + eh
-        step = np.where((di > 0) & (di < nd - 1) & (curv > 0), 0.5 * (el - eh) / np.where(curv > 0, curv, 1.0),
-                        0.0)
+        inner = (di > 0) & (di < nd - 1) & np.isfinite(el) & np.isfinite(eh) & (curv > 0)
+        with np.errstate(invalid="ignore"):
+            step = np.where(inner, 0.5 * (el - eh) / np.where(inner, curv, 1.0), 0.0)
         d_px[:] = np.exp(lg[di] + np.clip(step, -0.5, 0.5) * (lg[1] - lg[0] if nd > 1 else 0.0))
         parallel_map(final, blocks)
         A, C = pool(a_f), pool(cc_f)
@@ -647,7 +652,7 @@ def fit_microfacet(
                 t2, ic4 = _tan2_invc4(half_cosines(L, m.astype(np.float32), vb))
                 return et * _falloff_t2(t2, ic4 * v, dl, tail)
 
-            for _ in range(2):
+            for _ in range(GN_STEPS):
                 m0 = nb + t[:, :1] * e1 + t[:, 1:] * e2
                 s0 = lobe_at(m0)
                 J = np.stack([(lobe_at(m0 + eps * e) - s0) / eps for e in (e1, e2)], axis=-1)  # (N, B, 2)
@@ -713,6 +718,7 @@ def fit_microfacet(
 
 
 BLOCK = 2048  # pixels a microfacet step works on at once (its (lights, pixels) temporaries follow it)
+GN_STEPS = 2  # Gauss-Newton steps of the normal refinement (1: random-light glossy RMSE +17%)
 
 # camera heights (in image widths) a lobe's view is chosen from: distant, then nearer
 CAMERA_WIDTHS = (np.inf, 16.0, 8.0, 4.0, 2.0, 1.0)
@@ -741,26 +747,36 @@ def choose_lobe(residual: np.ndarray, lit: np.ndarray, visibility: np.ndarray, l
     def cam(h: float) -> tuple[float, float, float] | None:
         return camera_above_centre(h, image_shape)
 
+    coarse = microfacet_deltas(light_dirs, MICROFACET_STEPS // 2)  # every other width: a ranking only
+
     def err(shape: str, h: float) -> float:
         rec: dict[str, float] = {}
         fit_microfacet(residual, lit, visibility, light_dirs, base_coef, features, shape=shape, passes=1,
                        fill=False, refine_normals=False, image_noise=image_noise, record=rec, camera=cam(h),
-                       rows=rows, cols=cols)
+                       rows=rows, cols=cols, deltas=coarse)
         return rec["fit_err"]
 
-    errs = {(sh, h): err(sh, h) for sh in shapes for h in heights}
-    shape, h = min(errs, key=lambda k: errs[k])
+    # the distribution for the first camera, the camera for that distribution, then the distribution again
+    # for that camera (misplaced highlights favour the wrong tails: a near camera fitted as distant chose
+    # Beckmann on a GGX surface)
+    errs = {(sh, heights[0]): err(sh, heights[0]) for sh in shapes}
+    shape = min(errs, key=lambda k: errs[k])[0]
+    errs.update({(shape, h): err(shape, h) for h in heights[1:]})
+    shape, h = min((k for k in errs if k[0] == shape), key=lambda k: errs[k])
     i = heights.index(h)
     if 0 < i < len(heights) - 1 and np.isfinite(heights[i - 1]):
-        # a parabola in 1 / height through the neighbours (evenly spaced in log height: use the log)
+        # a parabola through the neighbours, in log height (the heights are evenly spaced in it)
         xs = np.log([heights[i - 1], h, heights[i + 1]])
         e = np.array([errs[(shape, heights[i - 1])], errs[(shape, h)], errs[(shape, heights[i + 1])]])
         curv = e[0] - 2 * e[1] + e[2]
         if curv > 0:
             step = float(np.clip(0.5 * (e[0] - e[2]) / curv, -0.5, 0.5))
-            h2 = float(np.exp(xs[1] + step * (xs[2] - xs[1]) if step > 0 else xs[1] - step * (xs[0] - xs[1])))
-            if err(shape, h2) < errs[(shape, h)]:
+            h2 = float(np.exp(xs[1] + step * (xs[2] - xs[1])))
+            errs[(shape, h2)] = err(shape, h2)
+            if errs[(shape, h2)] < errs[(shape, h)]:
                 h = h2
+    errs.update({(sh, h): err(sh, h) for sh in shapes if (sh, h) not in errs})
+    shape = min((k for k in errs if k[1] == h), key=lambda k: errs[k])[0]
     return shape, float(h)
 
 
