@@ -117,10 +117,11 @@ def read_seconds(stack: np.ndarray, tmp: Path, tag: str, repeat: int = 3) -> flo
     return float(best)
 
 
-def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False) -> list[dict[str, Any]]:
+def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False,
+         scene: str = "stone") -> list[dict[str, Any]]:
     lf = dome(n)
     lh = heldout(2, seed)
-    data = scene_data("stone", size, seed, lf, lh)
+    data = scene_data(scene, size, seed, lf, lh)
     inp: FitInput = data["true"]
     rows = []
     with tempfile.TemporaryDirectory() as td:
@@ -133,7 +134,7 @@ def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False) -
         if fit_s < 5.0:  # fast fits are noisy: best of two
             fit_s = min(fit_s, _timed_fit(inp, kind))
         read_s = t_full if spec.input == "image" else t_comp
-        row = {"kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
+        row = {"scene": scene, "kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
                "reads": "N full images" if spec.input == "image" else "2N components", "ratio": fit_s / read_s}
         if memory:  # a separate, traced run: tracemalloc slows allocation down
             import tracemalloc
@@ -268,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--cost-size", type=int, default=384)
+    ap.add_argument("--cost-scenes", type=lambda t: [x for x in t.split(",") if x], default=["stone"],
+                    help="scenes the fitting cost is measured on (glossy: a highlight at every pixel)")
     ap.add_argument("--lights", type=int, default=30)
     ap.add_argument("--held", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
@@ -287,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
             models.get(k)
     except InputError as exc:
         ap.error(f"--models: {exc}")
+    bad = [sc for sc in args.cost_scenes if sc not in SCENES]
+    if bad or not args.cost_scenes:
+        ap.error(f"--cost-scenes: expected a comma list from {','.join(SCENES)}, got {bad or 'nothing'}")
     if models.failed_modules():
         print(f"warning: model modules failed to import: {models.failed_modules()}")
     if args.tiling:
@@ -350,18 +356,19 @@ def main(argv: list[str] | None = None) -> int:
                       + " ".join(f"{sc}={v:.2f}" for sc, v in zip(rich, rel, strict=True)))
     global_table(scenes, args.size, args.seed, lf, lh)
     if not args.no_cost:
-        rows = cost(kinds, args.cost_size, args.lights, args.seed, args.memory)
+        rows = [r for sc in args.cost_scenes for r in cost(kinds, args.cost_size, args.lights, args.seed,
+                                                             args.memory, sc)]
         with open(OUT / "models_cost.csv", "w", newline="") as f:
             dw = csv.DictWriter(f, fieldnames=list(rows[0]))
             dw.writeheader()
             dw.writerows(rows)
-        print(f"\nFitting cost at {args.cost_size}x{args.cost_size}, {args.lights} lights (stone), "
+        print(f"\nFitting cost at {args.cost_size}x{args.cost_size}, {args.lights} lights, "
               "vs reading the inputs once (16-bit PNG):")
         for r in rows:
             mem = (f"  peak {r['peak_mb']:6.0f} MB (input {r['input_mb']:.0f}, model {r['model_mb']:.0f})"
                    if "peak_mb" in r else "")
-            print(f"  {r['kind']:18s} fit {r['fit_s']:7.3f}s  read {r['read_s']:6.3f}s ({r['reads']})  "
-                  f"ratio {r['ratio']:5.2f}{mem}")
+            print(f"  {r['scene']:7s} {r['kind']:18s} fit {r['fit_s']:7.3f}s  read {r['read_s']:6.3f}s "
+                  f"({r['reads']})  ratio {r['ratio']:5.2f}{mem}")
     print(f"\nwrote {OUT / 'models.csv'}, {OUT / 'models_boxplot.png'}"
           + ("" if args.no_cost else f", {OUT / 'models_cost.csv'}"))
     return 0

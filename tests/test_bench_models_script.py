@@ -22,7 +22,8 @@ def bench_models():
 
 
 @pytest.mark.parametrize("argv,what", [(["--tiling", "abc"], "--tiling"), (["--tiling", "4"], "--tiling"),
-                                       (["--models", "nosuch", "--no-cost"], "unknown model kind 'nosuch'")])
+                                       (["--models", "nosuch", "--no-cost"], "unknown model kind 'nosuch'"),
+                                       (["--cost-scenes", "marble"], "--cost-scenes")])
 def test_bad_arguments_exit_2_with_one_line(bench_models, capsys, argv, what):
     with pytest.raises(SystemExit) as e:
         bench_models.main(argv)
