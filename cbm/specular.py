@@ -523,9 +523,15 @@ def fit_microfacet(
     nd = len(grid)
     e0 = np.zeros(idx.size)
     q = np.zeros((idx.size, F))
-    a_x = np.zeros((nd, idx.size), np.float32)
-    cc_x = np.zeros((nd, idx.size), np.float32)
     blocks = [slice(b0, min(idx.size, b0 + BLOCK)) for b0 in range(0, idx.size, BLOCK)]
+    # the width is chosen on window sums, so half the pixels (a checkerboard) give them as well as all do:
+    # the scan over the width grid runs on those, the fits at the chosen width on every pixel
+    pr_, pc_ = np.divmod(idx + (0 if rows.size == 0 else int(rows[0])) * W, W)
+    sub = np.flatnonzero((pr_ + pc_) % 2 == 0) if idx.size > SCAN_ALL_BELOW else np.arange(idx.size)
+    e0s = np.zeros(sub.size)
+    a_x = np.zeros((nd, sub.size), np.float32)
+    cc_x = np.zeros((nd, sub.size), np.float32)
+    sblocks = [slice(b0, min(sub.size, b0 + BLOCK)) for b0 in range(0, sub.size, BLOCK)]
 
     def unit(k: np.ndarray) -> np.ndarray:
         k = k[:, :3].copy()
@@ -559,9 +565,8 @@ def fit_microfacet(
         return a, cc, Gu
 
     def scan(b: slice) -> None:
-        v, y, Gi, g, qb, t2, vc4 = setup(idx[b], n[b])
-        q[b] = qb
-        e0[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
+        v, y, Gi, g, qb, t2, vc4 = setup(idx[sub[b]], n[sub[b]])
+        e0s[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
         for di in active:
             a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(grid[di]))
 
@@ -574,6 +579,12 @@ def fit_microfacet(
     def pool(x: np.ndarray) -> np.ndarray:
         return pool_image(x)[idx]
 
+    def pool_sub(x: np.ndarray) -> np.ndarray:
+        """Window means at the detected pixels of a quantity of the scanned ones."""
+        img = np.zeros(P)
+        img[idx[sub]] = x
+        return ndimage.uniform_filter(img.reshape(H, W), size=window, mode="nearest").ravel()[idx]
+
     # MAP peak: prior eta ~ N(0, tau^2), tau the largest highlight detected in the window, noise the pixels'
     # own level; pooled sums are window means, so the prior enters divided by the detected pixels' count
     cnt = pool(np.ones(idx.size)) * window * window
@@ -581,8 +592,12 @@ def fit_microfacet(
     lam = pool(sigma[idx].astype(np.float64) ** 2) / (
         np.maximum(cnt, 1.0) * np.maximum(tau.ravel()[idx].astype(np.float64), 1e-12) ** 2)
 
-    def pooled_eta(A: np.ndarray, C: np.ndarray) -> np.ndarray:
+    def pooled_eta(A: np.ndarray, C: np.ndarray, lam: np.ndarray = lam) -> np.ndarray:
         return np.clip(A / np.maximum(C + lam, 1e-12), 0.0, None)
+
+    lam_sub = pool_sub(sigma[idx[sub]].astype(np.float64) ** 2) / (
+        np.maximum(pool_sub(np.ones(sub.size)) * window * window, 1.0)
+        * np.maximum(tau.ravel()[idx].astype(np.float64), 1e-12) ** 2)
 
     lg = np.log(grid.astype(np.float64))
     a_f = np.zeros(idx.size)
@@ -591,7 +606,9 @@ def fit_microfacet(
     d_px = np.zeros(idx.size)
 
     def final(b: slice) -> None:
-        v, y, Gi, _, qb, t2, vc4 = setup(idx[b], n[b])
+        v, y, Gi, g, qb, t2, vc4 = setup(idx[b], n[b])
+        q[b] = qb
+        e0[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
         a_f[b], cc_f[b], gu_f[b] = stats(t2, vc4, v, y, Gi, qb, d_px[b][None])
 
     eta_d = np.zeros(idx.size)
@@ -604,12 +621,12 @@ def fit_microfacet(
             n = unit(coef[idx] + (q - eta_d[:, None] * gu_f))
             if idx.size:
                 active = list(range(max(0, int(di.min()) - 2), min(nd, int(di.max()) + 3)))
-        parallel_map(scan, blocks)
-        E0 = pool(e0)
+        parallel_map(scan, sblocks)
+        E0 = pool_sub(e0s)
         perr = np.full((nd, idx.size), np.inf)
         for k in active:
-            A, C = pool(a_x[k]), pool(cc_x[k])
-            et = pooled_eta(A, C)
+            A, C = pool_sub(a_x[k]), pool_sub(cc_x[k])
+            et = pooled_eta(A, C, lam_sub)
             perr[k] = E0 - 2 * et * A + et * et * C
         # the width of least pooled error, refined by the vertex of the parabola through its neighbours
         di = np.argmin(perr, axis=0)
@@ -718,6 +735,7 @@ def fit_microfacet(
 
 
 BLOCK = 2048  # pixels a microfacet step works on at once (its (lights, pixels) temporaries follow it)
+SCAN_ALL_BELOW = 2048  # fewer detected pixels than this: the width grid is scanned on all of them
 GN_STEPS = 2  # Gauss-Newton steps of the normal refinement (1: random-light glossy RMSE +17%)
 
 # camera heights (in image widths) a lobe's view is chosen from: distant, then nearer
