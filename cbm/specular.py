@@ -482,7 +482,10 @@ def fit_microfacet(
     a prior of the scale of the largest highlight detected in the window, so a lobe the lights barely sample
     shrinks toward nothing instead of extrapolating without bound. Each pixel keeps its own normal and base
     correction. ``passes`` > 1: the fit is repeated around the normals of the corrected base, which the
-    highlights' tails no longer bias (a tilt of 0.7 degrees broadens the chosen lobe by 20%).
+    highlights' tails no longer bias (a tilt of 0.7 degrees broadens the chosen lobe by 20%). ``fill``:
+    undetected pixels of the material (their highlight fell between the lights) take the window's material
+    unless their samples contradict it. ``refine_normals``: each detected pixel's normal is refined by its
+    highlight (MAP Gauss-Newton on the tilt, the lambertian fit's covariance as the prior).
 
     Why around the normal: the peak direction of a highlight is the mirror direction of the view about the
     normal, and the normal is known from the diffuse shading under every light. Eq. 7's per-pixel peak,
