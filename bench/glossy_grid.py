@@ -32,6 +32,7 @@ import models as bench_models  # noqa: E402
 from cbm.data import make_fit_input  # noqa: E402
 from cbm.evaluate import compare  # noqa: E402
 from cbm.fit import fit_model  # noqa: E402
+from cbm.io.benchreport import write_csv  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 BAND = (0.85, 1.15)
@@ -119,11 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"  {sc:7s} {size:4d} seed {seed} {ls:5s} {inp:4s} rmse {r['rmse']:7.3f} "
                               f"sharpness {r['sharpness']:5.2f}{vs}", flush=True)
                         rows.append(r)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with open(args.out, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(rows, args.out)
     print(f"\n{args.model}: per scene, mean held-out RMSE (8-bit) and cases with sharpness in {BAND[0]}-{BAND[1]}")
     for sc in args.scenes:
         rs = [r for r in rows if r["scene"] == sc]

@@ -18,7 +18,6 @@ Writes bench/out/lobe_robustness.csv and prints a table (8-bit RMSE units).
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -35,6 +34,7 @@ import glossy_grid  # noqa: E402
 from cbm.data import make_fit_input  # noqa: E402
 from cbm.evaluate import compare  # noqa: E402
 from cbm.fit import fit_model  # noqa: E402
+from cbm.io.benchreport import write_csv  # noqa: E402
 from rig.sim.scene import Scene, make_scene  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
@@ -128,11 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         for seed in a.seeds:
             for lights in a.lights:
                 rows += run(lobe, a.size, seed, lights, a.camera)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    with open(a.out, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(rows, a.out)
     print(f"glossy scene, {a.size} px, seeds {a.seeds}, lights {a.lights}: mean held-out RMSE (8-bit) / "
           "sharpness range")
     print(f"{'true lobe':<12}" + "".join(f"{m:>26}" for m in MODELS))

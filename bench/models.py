@@ -39,6 +39,7 @@ from cbm.data import FitInput, make_fit_input  # noqa: E402
 from cbm.errors import InputError  # noqa: E402
 from cbm.evaluate import compare  # noqa: E402
 from cbm.fit import fit_model  # noqa: E402
+from cbm.io.benchreport import write_csv  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
@@ -297,11 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: model modules failed to import: {models.failed_modules()}")
     if args.tiling:
         print(f"Tiled ({args.tile_pixels} px) vs whole-image fits, stone, {args.lights} lights, 8 held out:")
-        trows = tiling(kinds, args.tiling, args.lights, args.seed, args.tile_pixels)
-        with open(OUT / "models_tiling.csv", "w", newline="") as f:
-            dw = csv.DictWriter(f, fieldnames=list(trows[0]))
-            dw.writeheader()
-            dw.writerows(trows)
+        write_csv(tiling(kinds, args.tiling, args.lights, args.seed, args.tile_pixels), OUT / "models_tiling.csv")
         print(f"wrote {OUT / 'models_tiling.csv'}")
         return 0
     scenes = [s for s in args.scenes.split(",") if s]
@@ -358,10 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_cost:
         rows = [r for sc in args.cost_scenes for r in cost(kinds, args.cost_size, args.lights, args.seed,
                                                              args.memory, sc)]
-        with open(OUT / "models_cost.csv", "w", newline="") as f:
-            dw = csv.DictWriter(f, fieldnames=list(rows[0]))
-            dw.writeheader()
-            dw.writerows(rows)
+        write_csv(rows, OUT / "models_cost.csv")
         print(f"\nFitting cost at {args.cost_size}x{args.cost_size}, {args.lights} lights, "
               "vs reading the inputs once (16-bit PNG):")
         for r in rows:

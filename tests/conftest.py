@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -28,3 +30,16 @@ def run_cli(prog: str, *args: str, env: dict[str, str] | None = None, cwd: Path 
     e.pop("CBM_RIG_DEBUG", None)
     return subprocess.run([sys.executable, "-m", prog, *args], capture_output=True, text=True, env=e,
                           cwd=cwd, timeout=timeout)
+
+
+def load_bench(script: str) -> ModuleType:
+    """A bench/ script imported as a module (bench/ on the path, for the scripts that import each other)."""
+    if str(ROOT / "bench") not in sys.path:
+        sys.path.insert(0, str(ROOT / "bench"))
+    name = f"bench_script_{Path(script).stem}"
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / script)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod

@@ -3,24 +3,14 @@ the lobe whose camera is chosen from the data beats both the distant-camera lobe
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import load_bench
 
 
 @pytest.fixture(scope="module")
 def lobe_bench():
-    sys.path.insert(0, str(ROOT / "bench"))
-    spec = importlib.util.spec_from_file_location("bench_lobe_script", ROOT / "bench" / "lobe_robustness.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_lobe_script"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("lobe_robustness.py")
 
 
 @pytest.mark.parametrize("argv", [["--lobes", "phong"], ["--lights", "ring"], ["--camera", "0"]])

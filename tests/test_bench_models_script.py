@@ -2,23 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import load_bench
 
 
 @pytest.fixture(scope="module")
 def bench_models():
-    spec = importlib.util.spec_from_file_location("bench_models_script", ROOT / "bench" / "models.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_models_script"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("models.py")
 
 
 @pytest.mark.parametrize("argv,what", [(["--tiling", "abc"], "--tiling"), (["--tiling", "4"], "--tiling"),
