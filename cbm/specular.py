@@ -56,19 +56,18 @@ class SpecularLobe:
     def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
         """Highlight luminance (M, H, W)."""
         l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
-        front = l[:, 2] > 0
         if self.space == "normal":
             H, W = self.mu.shape[:2]
             n = lobe_normals(self.mu).reshape(-1, 3)
             v = view_dirs(self.camera, np.arange(H) + self.row0, np.arange(W))
             c = half_cosines(l, n, v).reshape(len(l), H, W)
             s = self.eta[None] * microfacet_falloff(c, np.maximum(self.delta, 1e-6)[None], TAILS[self.shape])
-            return (s if front.all() else np.where(front[:, None, None], s, 0.0)).astype(np.float32, copy=False)
-        q = _coords(l[:, :2], self.space)
-        m = _coords(self.mu.reshape(-1, 2), self.space).reshape(self.mu.shape)
-        du = q[:, 0][:, None, None] - m[None, ..., 0]
-        dv = q[:, 1][:, None, None] - m[None, ..., 1]
-        s = self.eta[None] * _falloff(du * du + dv * dv, np.maximum(self.delta[None], 1e-6), self.shape)
+        else:
+            q = _coords(l[:, :2], self.space)
+            m = _coords(self.mu.reshape(-1, 2), self.space).reshape(self.mu.shape)
+            du = q[:, 0][:, None, None] - m[None, ..., 0]
+            dv = q[:, 1][:, None, None] - m[None, ..., 1]
+            s = self.eta[None] * _falloff(du * du + dv * dv, np.maximum(self.delta[None], 1e-6), self.shape)
         front = l[:, 2] > 0
         return (s if front.all() else np.where(front[:, None, None], s, 0.0)).astype(np.float32, copy=False)
 
@@ -747,13 +746,13 @@ CAMERA_WIDTHS = (np.inf, 16.0, 8.0, 4.0, 2.0, 1.0)
 
 def choose_lobe(residual: np.ndarray, lit: np.ndarray, visibility: np.ndarray, light_dirs: np.ndarray,
                 base_coef: np.ndarray, features: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-                image_shape: tuple[int, int], shapes: tuple[str, ...] = tuple(TAILS),
-                cameras: tuple[float, ...] | None = CAMERA_WIDTHS,
+                image_shape: tuple[int, int], shape: str = "auto", camera_widths: float | None = None,
                 image_noise: tuple[float, float] | None = None) -> tuple[str, float]:
     """The distribution and the camera of a microfacet lobe, by the pooled training error of
     :func:`fit_microfacet` (one pass) on a sample of the image: ``residual`` etc. as there, at image ``rows``
-    x ``cols`` of an image of ``image_shape`` (H, W). ``cameras``: heights above the image centre in image
-    widths to try (inf: distant), the best refined by a parabola in log height; None: distant only.
+    x ``cols`` of an image of ``image_shape`` (H, W). ``shape``: "auto" (each of :data:`TAILS`) or the one
+    to keep; ``camera_widths``: None (the heights :data:`CAMERA_WIDTHS` above the image centre, in image
+    widths, inf distant, the best refined by a parabola in log height) or the one to keep.
     Returns the distribution and the camera height in image widths (inf: distant), the camera above the
     image centre.
 
@@ -763,7 +762,8 @@ def choose_lobe(residual: np.ndarray, lit: np.ndarray, visibility: np.ndarray, l
     (held-out glossy RMSE 4.3 against 0.67 with the camera known); the tails of the distribution decide the
     peak extrapolated from the samples that only met the flank (a Beckmann surface fitted with GGX: 2.6
     against 1.0)."""
-    heights = [np.inf] if not cameras else list(cameras)
+    shapes = tuple(TAILS) if shape == "auto" else (shape,)
+    heights = list(CAMERA_WIDTHS) if camera_widths is None else [camera_widths]
 
     def cam(h: float) -> tuple[float, float, float] | None:
         return camera_above_centre(h, image_shape)

@@ -87,7 +87,6 @@ from cbm.shadows import (
     threshold_labels,
 )
 from cbm.specular import (
-    CAMERA_WIDTHS,
     SHAPES,
     TAILS,
     SpecularLobe,
@@ -596,9 +595,7 @@ def fit_cbm(
                     return choose_lobe(resid.reshape(N, H, W)[sub], lit.reshape(N, H, W)[sub],
                                        vis.reshape(N, H, W)[sub], light, coef.reshape(H, W, -1)[::k, ::k].reshape(
                                            -1, coef.shape[-1]), feats, r0 + np.arange(0, H, k), np.arange(0, W, k),
-                                       image_shape, shapes=tuple(TAILS) if spec_shape == "auto" else (spec_shape,),
-                                       cameras=CAMERA_WIDTHS if camera_widths is None else (camera_widths,),
-                                       image_noise=noise)
+                                       image_shape, spec_shape, camera_widths, image_noise=noise)
 
                 shape_c, height_c = st.get("spec.lobe", choose)
             camera = camera_above_centre(height_c, image_shape)
@@ -608,7 +605,6 @@ def fit_cbm(
                                       record=rec, camera=camera, rows=r0 + np.arange(H))
             # the base corrected for the highlights' tails (fitted jointly with the lobe)
             coef = coef + dk
-            pred = eval_base(base, coef, light).T
             dbase = DirectBase(kind=base, coef=coef.reshape(H, W, -1), chroma=dbase.chroma)
         else:
             spec = fit_specular(resid.reshape(N, H, W), (vis * lit).reshape(N, H, W), light, normals=normals,
@@ -852,9 +848,7 @@ def prepare_cbm(inp: FitInput, *, tile_pixels: int, kind: str = "cbm",
             st.put("spec.lobe", choose_lobe(
                 (lum_s - vis * pred_s).reshape(grid), lit_s.reshape(grid) > 0.5, vis.reshape(grid), light,
                 np.ascontiguousarray(coef[rs][:, cs]).reshape(-1, coef.shape[-1]), base_features(base, light), rs,
-                cols, (H, W), shapes=tuple(TAILS) if shape_o == "auto" else (shape_o,),
-                cameras=CAMERA_WIDTHS if cam_o is None else (cam_o,),
-                image_noise=(float(rec["noise"]), float(rec["scale"]))))
+                cols, (H, W), shape_o, cam_o, image_noise=(float(rec["noise"]), float(rec["scale"]))))
     return CbmPrepared(stats=st.values, coef=coef, lit=lit_b, fitw=fitw_b, height=height, scale=scale,
                        softness=softness)
 
