@@ -8,11 +8,14 @@ Images are numpy arrays (H, W, C), integer (uint8/uint16) as the camera delivers
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from contextlib import ExitStack
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from rig.errors import CapabilityError
 from rig.patterns import Pattern
 
 
@@ -68,6 +71,45 @@ class Camera(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
+class ExposureControl(Protocol):
+    """A camera that can change its exposure between frames (exposure brackets need one)."""
+
+    def set_exposure_scale(self, scale: float) -> None:
+        """Exposure `scale` times the configured one, in effect from the next frame."""
+
+
+# capability name (as a plan states its needs, `Plan.requires()`) -> (device, Protocol, why a plan needs it)
+CAPABILITIES: dict[str, tuple[str, type, str]] = {
+    "exposure_control": ("camera", ExposureControl, "exposure brackets change the exposure between frames"),
+}
+
+
+def check_capabilities(rig: Rig, needs: Iterable[str]) -> None:
+    """Raise `CapabilityError` unless the rig's devices satisfy every capability in `needs`.
+
+    Parameters
+    ----------
+    rig : Rig
+        The rig the plan will run on (connected or not: only types are checked, no I/O happens).
+    needs : iterable of str
+        Capability names, keys of `CAPABILITIES` (what `Plan.requires()` returns).
+
+    Raises
+    ------
+    CapabilityError
+        Naming the device, its driver class and the capability it lacks, before anything moves.
+    """
+    for name in needs:
+        if name not in CAPABILITIES:
+            raise ValueError(f"unknown capability {name!r}; expected one of {', '.join(CAPABILITIES)}")
+        kind, proto, why = CAPABILITIES[name]
+        dev = getattr(rig, kind)
+        if not isinstance(dev, proto):
+            raise CapabilityError(f"the {kind} ({type(dev).__name__}) has no {name.replace('_', ' ')}, "
+                                  f"which the plan needs ({why})")
+
+
 @dataclass(frozen=True)
 class Rig:
     """The three devices of a rig, plus a human-readable description of where they came from."""
@@ -82,5 +124,11 @@ class Rig:
             dev.connect()
 
     def close(self) -> None:
-        for dev in (self.projector, self.arm, self.camera):
-            dev.close()
+        """Close every device (projector, arm, camera), even when one of them raises.
+
+        Once all devices were closed, the last error raised is re-raised, with any earlier one chained as
+        its ``__context__``; so a failing projector cannot leave the arm's port open.
+        """
+        with ExitStack() as stack:
+            for dev in (self.camera, self.arm, self.projector):  # exit order: projector, arm, camera
+                stack.callback(dev.close)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 
 class RigError(Exception):
     """Base of all rig errors."""
@@ -11,11 +13,31 @@ class ConfigError(RigError):
     """A config or positions file is invalid. The message names file, line and field."""
 
 
-class DeviceError(RigError):
-    """A device failed. Carries the command that was sent and the reply, when there was one."""
+class CapabilityError(ConfigError):
+    """The plan needs a device capability (e.g. exposure control) that the rig's device lacks."""
 
-    def __init__(self, message: str, *, command: str | None = None, reply: str | None = None) -> None:
+
+DeviceKind = Literal["arm", "camera", "projector"]
+
+
+class DeviceError(RigError):
+    """A device failed.
+
+    Parameters
+    ----------
+    message : str
+        One line a user can act on.
+    device : {"arm", "camera", "projector"}, optional
+        Which device failed. Drivers set it; the sequencer fills it in from the step that failed when a
+        device left it unset. Fault recovery chooses what to reopen from it.
+    command, reply : str, optional
+        The command that was sent and the reply, when there was one.
+    """
+
+    def __init__(self, message: str, *, device: DeviceKind | None = None, command: str | None = None,
+                 reply: str | None = None) -> None:
         super().__init__(message)
+        self.device: DeviceKind | None = device
         self.command = command
         self.reply = reply
 

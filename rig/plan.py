@@ -56,6 +56,30 @@ class Step:
 
 
 @dataclass(frozen=True)
+class StepGroup:
+    """Steps done together and retried together after a device fault.
+
+    `frame` is the frame the group captures (None for a move or a settle); `retry` the steps a retry
+    runs instead of `steps` (empty: the same steps again).
+    """
+
+    steps: tuple[Step, ...]
+    frame: FrameSpec | None
+    retry: tuple[Step, ...] = ()
+
+    @property
+    def retry_steps(self) -> tuple[Step, ...]:
+        return self.retry or self.steps
+
+    def describe(self) -> str:
+        """What the group does, for messages: ``move to p03`` or ``frame 12 (frames/p03/white.tif)``."""
+        if self.frame is not None:
+            return f"frame {self.frame.index} ({self.frame.file})"
+        s = self.steps[0]
+        return f"move to {s.args['position']}" if s.kind == "move" else str(s).strip()
+
+
+@dataclass(frozen=True)
 class Plan:
     positions: tuple[ResolvedPosition, ...]
     patterns: PatternConfig
@@ -83,24 +107,45 @@ class Plan:
     def frames_of(self, position_name: str) -> list[FrameSpec]:
         return [f for f in self.frames() if f.position is not None and f.position.name == position_name]
 
-    def steps(self, start: int = 0) -> Iterator[tuple[Step, FrameSpec | None]]:
-        """The plan's actions from frame `start` on (a resume starts mid-plan, at a move)."""
+    def requires(self) -> frozenset[str]:
+        """Device capabilities the plan needs (`rig.devices.CAPABILITIES` names), checked on the rig
+        before anything moves: ``exposure_control`` for an exposure bracket."""
+        return frozenset({"exposure_control"} if len(self.exposures) > 1 else ())
+
+    def groups(self, start: int = 0) -> Iterator[StepGroup]:
+        """The plan's actions from frame `start` on, in the groups a device fault retries.
+
+        A resume starts mid-plan, at a move. Each position opens with a ``move`` group and a ``settle``
+        group; then one group per frame: ``show`` and ``flush`` when the frame changes the pattern (the
+        first frame of a bracket, or the first frame done at all), then ``capture``. A retry after a fault
+        runs the group's `retry` steps, which always show the pattern again (the recovery may have reset
+        the projector) and flush.
+        """
         current: str | None = None
+        first = True
         for f in self.frames()[start:]:
             name = f.position.name if f.position is not None else None
             if f.position is not None and name != current:
                 p = f.position
-                yield Step("move", {"position": p.name, "azimuth": p.azimuth, "elevation": p.elevation}), None
-                yield Step("settle", {"seconds": p.settle_s}), None
+                yield StepGroup((Step("move", {"position": p.name, "azimuth": p.azimuth,
+                                               "elevation": p.elevation}),), None)
+                yield StepGroup((Step("settle", {"seconds": p.settle_s}),), None)
             current = name
-            if not (f.bracketed and f.exposure != self.exposures[0]):  # a bracket shares one pattern change
-                yield Step("show", {"pattern": f.pattern.id}), f
-                if self.flush:
-                    yield Step("flush", {"frames": self.flush}), f
+            show = (Step("show", {"pattern": f.pattern.id}),
+                    *((Step("flush", {"frames": self.flush}),) if self.flush else ()))
             args: dict[str, Any] = {"frame": f.index, "file": f.file, "average": self.average}
             if f.bracketed:
                 args["exposure"] = f.exposure
-            yield Step("capture", args), f
+            capture = Step("capture", args)
+            changes = first or not (f.bracketed and f.exposure != self.exposures[0])  # a bracket shares a show
+            yield StepGroup((*show, capture) if changes else (capture,), f, retry=(*show, capture))
+            first = False
+
+    def steps(self, start: int = 0) -> Iterator[tuple[Step, FrameSpec | None]]:
+        """The plan's actions from frame `start` on, one by one (for listing and dry runs)."""
+        for g in self.groups(start):
+            for step in g.steps:
+                yield step, g.frame
 
     def describe(self) -> dict[str, Any]:
         return {"flush": self.flush, "average": self.average, "ambient": self.ambient,

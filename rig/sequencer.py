@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from rig.devices import Rig
-from rig.errors import DeviceError, RigError
-from rig.plan import FrameSpec
+from rig.devices import ExposureControl, Rig, check_capabilities
+from rig.errors import DeviceError, DeviceKind, RigError
+from rig.plan import FrameSpec, Step, StepGroup
 from rig.session import SessionWriter
 
 log = logging.getLogger(__name__)
@@ -55,10 +55,42 @@ def _default_recover(rig: Rig, err: DeviceError) -> None:
             dev.connect()
 
 
+# which device each step kind drives: a fault a device left unattributed is blamed on it
+_STEP_DEVICE: dict[str, DeviceKind] = {"move": "arm", "show": "projector", "flush": "camera", "capture": "camera"}
+
+
 class Sequencer:
+    """Does a plan's steps on a rig into a session: one handler per step kind, retries per step group.
+
+    The plan (`Plan.groups`) is the one place that says what happens and in which order, including when a
+    pattern is shown again; the sequencer only dispatches each step to its device. Capabilities the plan
+    needs (`Plan.requires`) are checked here, before any device is touched.
+
+    Parameters
+    ----------
+    rig : Rig
+        The devices, connected.
+    writer : SessionWriter
+        The session being written (its plan is the one done; a resumed writer starts mid-plan).
+    sleep : callable, optional
+        Waits the settle times (a simulated rig passes a no-op).
+    on_position_done : callable, optional
+        Called with the position name ("" for the ambient frames) and its frames once they are all captured.
+    retry : RetryPolicy, optional
+        How device faults are retried.
+    progress : bool
+        Show a progress bar.
+
+    Raises
+    ------
+    CapabilityError
+        When the rig lacks a capability the plan needs.
+    """
+
     def __init__(self, rig: Rig, writer: SessionWriter, *, sleep: Callable[[float], None] = time.sleep,
                  on_position_done: PositionDone | None = None, retry: RetryPolicy | None = None,
                  progress: bool = True) -> None:
+        check_capabilities(rig, writer.plan.requires())
         self.rig = rig
         self.writer = writer
         self.sleep = sleep
@@ -66,104 +98,102 @@ class Sequencer:
         self.retry = retry or RetryPolicy()
         self.progress = progress
         self._retries = 0
-        self._shown: object = None
-
-    def _with_retry(self, what: str, fn: Callable[[], None], reposition: tuple[float, float] | None) -> None:
-        attempt = 0
-        while True:
-            try:
-                fn()
-                return
-            except DeviceError as err:
-                attempt += 1
-                self._retries += 1
-                if attempt > self.retry.max_retries:
-                    raise CaptureAborted(
-                        f"{what}: {err} (gave up after {self.retry.max_retries} retries)") from err
-                log.warning("%s failed (%s); recovering, retry %d of %d", what, err, attempt,
-                            self.retry.max_retries)
-                self._shown = None  # after a fault, show the pattern again
-                try:
-                    (self.retry.recover or _default_recover)(self.rig, err)
-                    if reposition is not None:
-                        self.rig.arm.move_to(*reposition)
-                except DeviceError as err2:  # a rig that cannot recover is not retried blind
-                    raise CaptureAborted(f"{what}: {err}; recovery failed: {err2}") from err2
+        self._handlers: dict[str, Callable[[Step, FrameSpec | None], None]] = {
+            "move": self._move, "settle": self._settle, "show": self._show, "flush": self._flush,
+            "capture": self._capture}
+        self._position: tuple[float, float] | None = None  # where the arm was last sent
+        self._pending: dict[str, np.ndarray] = {}  # frames of the current position (or the ambient ones)
+        self._frames: list[FrameSpec] = []
+        self._bar: Callable[[FrameSpec], None] = lambda spec: None
+        self._last = 0.0  # time.monotonic() when the last frame was stored
 
     def run(self) -> CaptureResult:
         w = self.writer
         plan = w.plan
-        frames = plan.frames()
-        t0 = time.monotonic()
-        last = t0
-        pending: dict[str, np.ndarray] = {}
-        pending_amb: dict[str, np.ndarray] = {}
-        current_pos: tuple[float, float] | None = None
+        self._frames = plan.frames()
+        t0 = self._last = time.monotonic()
         start = w.done
         try:
-            with _progress(self.progress, len(frames), start, len(plan.positions)) as bar:
-                for step, spec in plan.steps(start):
-                    if step.kind == "move":
-                        target = (float(step.args["azimuth"]), float(step.args["elevation"]))
-                        self._with_retry(f"move to {step.args['position']}",
-                                         lambda t=target: self.rig.arm.move_to(*t), None)  # type: ignore[misc]
-                        current_pos = target
-                        pending = self._already_captured(step.args["position"])
-                    elif step.kind == "settle":
-                        self.sleep(float(step.args["seconds"]))
-                    elif step.kind == "capture":
-                        assert spec is not None
-                        img = self._capture(spec, current_pos)
-                        w.write_frame(spec, img)
-                        last = time.monotonic()
-                        bar(spec)
-                        if spec.position is None:
-                            pending_amb[spec.frame_id] = img
-                            if self.on_position_done is not None and spec.index == self._last_of_position(
-                                    frames, spec).index:
-                                self.on_position_done("", pending_amb)
-                        else:
-                            pending[spec.frame_id] = img
-                            if spec.index == self._last_of_position(frames, spec).index:
-                                if self.on_position_done is not None:
-                                    self.on_position_done(spec.position.name, pending)
-                                pending = {}
-                    # show/flush happen inside _capture so that a retry redoes them
+            with _progress(self.progress, len(self._frames), start, len(plan.positions)) as bar:
+                self._bar = bar
+                for group in plan.groups(start):
+                    self._run_group(group)
             w.set_status("complete")
-        except KeyboardInterrupt:
-            self._stop_safely()
-            w.set_status("incomplete")
-            raise
-        except Exception:
+        except BaseException:  # Ctrl-C included: leave the rig safe and the session resumable
             self._stop_safely()
             w.set_status("incomplete")
             raise
         finally:
             w.close()
         self._stop_safely()
-        return CaptureResult(w.done - start, len(frames), time.monotonic() - t0, last, self._retries)
+        return CaptureResult(w.done - start, len(self._frames), time.monotonic() - t0, self._last, self._retries)
 
-    def _capture(self, spec: FrameSpec, pos: tuple[float, float] | None) -> np.ndarray:
-        out: list[np.ndarray] = []
-        plan = self.writer.plan
+    def _run_group(self, group: StepGroup) -> None:
+        """Do a group's steps; after a device fault recover the rig and do its retry steps, a bounded number
+        of times."""
+        steps, attempt = group.steps, 0
+        while True:
+            try:
+                for step in steps:
+                    self._do(step, group.frame)
+                return
+            except DeviceError as err:
+                attempt += 1
+                self._retries += 1
+                what = group.describe()
+                if attempt > self.retry.max_retries:
+                    raise CaptureAborted(
+                        f"{what}: {err} (gave up after {self.retry.max_retries} retries)") from err
+                log.warning("%s failed (%s); recovering, retry %d of %d", what, err, attempt,
+                            self.retry.max_retries)
+                try:
+                    (self.retry.recover or _default_recover)(self.rig, err)
+                    if group.frame is not None and self._position is not None:
+                        self.rig.arm.move_to(*self._position)  # back where the frame is taken
+                except DeviceError as err2:  # a rig that cannot recover is not retried blind
+                    raise CaptureAborted(f"{what}: {err}; recovery failed: {err2}") from err2
+                steps = group.retry_steps
+
+    def _do(self, step: Step, spec: FrameSpec | None) -> None:
+        try:
+            self._handlers[step.kind](step, spec)
+        except DeviceError as err:
+            if err.device is None and step.kind in _STEP_DEVICE:
+                err.device = _STEP_DEVICE[step.kind]
+            raise
+
+    # ---- one handler per step kind
+    def _move(self, step: Step, spec: FrameSpec | None) -> None:
+        target = (float(step.args["azimuth"]), float(step.args["elevation"]))
+        self.rig.arm.move_to(*target)
+        self._position = target
+        self._pending = self._already_captured(str(step.args["position"]))
+
+    def _settle(self, step: Step, spec: FrameSpec | None) -> None:
+        self.sleep(float(step.args["seconds"]))
+
+    def _show(self, step: Step, spec: FrameSpec | None) -> None:
+        assert spec is not None and spec.pattern.id == step.args["pattern"]
+        self.rig.projector.show(spec.pattern)
+
+    def _flush(self, step: Step, spec: FrameSpec | None) -> None:
+        self.rig.camera.flush(int(step.args["frames"]))
+
+    def _capture(self, step: Step, spec: FrameSpec | None) -> None:
+        assert spec is not None
         cam = self.rig.camera
-
-        def once() -> None:
-            if spec.exposure == plan.exposures[0] or self._shown != spec.pattern:
-                self.rig.projector.show(spec.pattern)
-                if plan.flush:
-                    cam.flush(plan.flush)
-                self._shown = spec.pattern
-            if spec.bracketed:
-                set_exposure = getattr(cam, "set_exposure_scale", None)
-                if set_exposure is None:
-                    raise CaptureAborted(f"the camera ({cam.info().driver}) cannot change its exposure; "
-                                         "exposure brackets need one that can")
-                set_exposure(spec.exposure)
-            out.append(cam.capture(plan.average))
-
-        self._with_retry(f"frame {spec.index} ({spec.file})", once, pos)
-        return out[-1]
+        if "exposure" in step.args:
+            assert isinstance(cam, ExposureControl)  # checked against the plan in __init__
+            cam.set_exposure_scale(float(step.args["exposure"]))
+        img = cam.capture(int(step.args["average"]))
+        self.writer.write_frame(spec, img)
+        self._last = time.monotonic()
+        self._bar(spec)
+        self._pending[spec.frame_id] = img  # the ambient frames come first, before any move
+        if spec.index == self._last_of_position(self._frames, spec).index:
+            if self.on_position_done is not None:
+                self.on_position_done(spec.position.name if spec.position is not None else "", self._pending)
+            self._pending = {}
 
     def _already_captured(self, position: str) -> dict[str, np.ndarray]:
         """Frames of this position captured before a resume (read back, so the fit sees all of them)."""

@@ -52,15 +52,15 @@ def make_camera(cfg: CameraConfig, *, arm: Arm, projector: Projector) -> Camera:
 def recover_rig(rig: Rig, err: DeviceError) -> None:
     """The sequencer's recovery hook (`RetryPolicy.recover`) after a device fault.
 
-    A camera fault reopens the camera only. Anything else recovers the arm (`GrblArm.recover`: reopen the
-    link if it broke, hold, soft reset, then re-home or unlock and verify the position; other arms are
-    closed and reconnected) and reconnects the camera; the projector is left as is (the sequencer shows the
-    pattern again). Raises when recovery fails; the sequencer then stops cleanly.
+    A camera fault (``err.device == "camera"``) reopens the camera only. Anything else recovers the arm
+    (`GrblArm.recover`: reopen the link if it broke, hold, soft reset, then re-home or unlock and verify
+    the position; other arms are closed and reconnected) and reconnects the camera; the projector is left
+    as is (the sequencer shows the pattern again). Raises when recovery fails; the sequencer then stops
+    cleanly.
     """
     from rig.drivers.grbl import GrblArm
 
-    source = str(err).split(":", 1)[0]
-    if "camera" not in source:
+    if err.device != "camera":
         if isinstance(rig.arm, GrblArm):
             rig.arm.recover()
         else:

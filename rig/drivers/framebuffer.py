@@ -38,7 +38,8 @@ def _read(folder: Path, name: str) -> str:
     try:
         return (folder / name).read_text().strip()
     except OSError as exc:
-        raise DeviceError(f"projector: cannot read {folder / name}: {exc.strerror or exc}") from None
+        raise DeviceError(f"projector: cannot read {folder / name}: {exc.strerror or exc}",
+                          device="projector") from None
 
 
 def read_geometry(folder: str | Path) -> FbGeometry:
@@ -57,11 +58,13 @@ def read_geometry(folder: str | Path) -> FbGeometry:
         bpp = int(_read(f, "bits_per_pixel"))
         stride = int(_read(f, "stride"))
     except ValueError as exc:
-        raise DeviceError(f"projector: unreadable framebuffer geometry in {f}: {exc}") from None
+        raise DeviceError(f"projector: unreadable framebuffer geometry in {f}: {exc}", device="projector") from None
     if bpp not in (8, 16, 24, 32):
-        raise DeviceError(f"projector: {bpp} bits per pixel in {f} is not supported (8, 16, 24, 32)")
+        raise DeviceError(f"projector: {bpp} bits per pixel in {f} is not supported (8, 16, 24, 32)",
+                          device="projector")
     if stride < w * bpp // 8:
-        raise DeviceError(f"projector: stride {stride} in {f} is shorter than a row ({w} px x {bpp} bpp)")
+        raise DeviceError(f"projector: stride {stride} in {f} is shorter than a row ({w} px x {bpp} bpp)",
+                          device="projector")
     return FbGeometry(w, h, bpp, stride, f"sysfs {f}")
 
 
@@ -116,35 +119,38 @@ class FramebufferProjector:
         if g is not None:
             stride = g.stride or g.width * g.bits_per_pixel // 8
             if stride < g.width * g.bits_per_pixel // 8:
-                raise DeviceError(f"projector: configured stride {stride} is shorter than a row")
+                raise DeviceError(f"projector: configured stride {stride} is shorter than a row", device="projector")
             self.geometry = FbGeometry(g.width, g.height, g.bits_per_pixel, stride, "config")
         else:
             self.geometry = read_geometry(self.sysfs_folder)
         try:
             self._fd = os.open(self.config.device, os.O_RDWR)
         except OSError as exc:
-            raise DeviceError(f"projector: cannot open {self.config.device}: {exc.strerror or exc}") from None
+            raise DeviceError(f"projector: cannot open {self.config.device}: {exc.strerror or exc}",
+                              device="projector") from None
         self.dark()
 
     def _write(self, data: bytes) -> None:
         try:
             n = os.pwrite(self._fd, data, 0)
         except OSError as exc:
-            raise DeviceError(f"projector: write to {self.config.device} failed: {exc.strerror or exc}") from None
+            raise DeviceError(f"projector: write to {self.config.device} failed: {exc.strerror or exc}",
+                              device="projector") from None
         if n != len(data):
-            raise DeviceError(f"projector: short write to {self.config.device} ({n} of {len(data)} bytes)")
+            raise DeviceError(f"projector: short write to {self.config.device} ({n} of {len(data)} bytes)",
+                              device="projector")
         self.writes += 1
 
     def frame_bytes(self, pattern: Pattern) -> bytes:
         g = self.geometry
         if g is None:
-            raise DeviceError("projector: not connected (call connect() first)")
+            raise DeviceError("projector: not connected (call connect() first)", device="projector")
         order = "rgb" if self.config.pixel_format == "rgb" else "bgr"
         return pack(pattern.image(g.width, g.height), g.bits_per_pixel, g.stride, order)
 
     def show(self, pattern: Pattern) -> None:
         if self._fd < 0:
-            raise DeviceError("projector: not connected (call connect() first)")
+            raise DeviceError("projector: not connected (call connect() first)", device="projector")
         self._write(self.frame_bytes(pattern))
         self._pattern = pattern
 
@@ -216,14 +222,14 @@ def measure_latency(
                 raise DeviceError(
                     f"projector latency: white and black differ by {abs(after - level):.0f} of "
                     f"{full:.0f}; is the projector on and aimed at the sample?"
-                )
+                , device="projector")
             mid = (level + after) / 2
             k = next(i for i, m in enumerate(means) if (m > mid) == (after > level))
             if k == max_frames - 1:
                 raise DeviceError(
                     f"projector latency: the camera took {k} frames to follow a change; "
                     f"raise max_frames above {max_frames}"
-                )
+                , device="projector")
             worst = max(worst, k)
             level = after
     projector.show(BLACK)

@@ -154,25 +154,25 @@ def _floats(text: str, raw: str) -> tuple[float, ...]:
     try:
         return tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise ProtocolError(f"arm: bad number in status report {raw!r}", reply=raw) from None
+        raise ProtocolError(f"arm: bad number in status report {raw!r}", reply=raw, device="arm") from None
 
 
 def parse_status(raw: str) -> StatusReport:
     """Parse one status report line; `ProtocolError` when it is not a GRBL 1.1 report."""
     if not (raw.startswith("<") and raw.endswith(">")):
-        raise ProtocolError(f"arm: not a status report: {raw!r}", reply=raw)
+        raise ProtocolError(f"arm: not a status report: {raw!r}", reply=raw, device="arm")
     parts = raw[1:-1].split("|")
     state, _, sub = parts[0].partition(":")
     if state not in STATES:
-        raise ProtocolError(f"arm: unknown state {state!r} in status report {raw!r}", reply=raw)
+        raise ProtocolError(f"arm: unknown state {state!r} in status report {raw!r}", reply=raw, device="arm")
     fields: dict[str, str] = {}
     for p in parts[1:]:
         k, sep, v = p.partition(":")
         if not sep:
-            raise ProtocolError(f"arm: bad field {p!r} in status report {raw!r}", reply=raw)
+            raise ProtocolError(f"arm: bad field {p!r} in status report {raw!r}", reply=raw, device="arm")
         fields[k] = v
     if ("MPos" in fields) == ("WPos" in fields):
-        raise ProtocolError(f"arm: status report needs exactly one of MPos/WPos: {raw!r}", reply=raw)
+        raise ProtocolError(f"arm: status report needs exactly one of MPos/WPos: {raw!r}", reply=raw, device="arm")
     feed = spindle = None
     if "FS" in fields:
         fs = _floats(fields["FS"], raw)
@@ -182,7 +182,7 @@ def parse_status(raw: str) -> StatusReport:
     bf = _floats(fields["Bf"], raw) if "Bf" in fields else None
     ov = _floats(fields["Ov"], raw) if "Ov" in fields else None
     if sub and not sub.isdigit():
-        raise ProtocolError(f"arm: bad substate in status report {raw!r}", reply=raw)
+        raise ProtocolError(f"arm: bad substate in status report {raw!r}", reply=raw, device="arm")
     return StatusReport(
         state=state,
         substate=int(sub) if sub else None,
@@ -275,6 +275,7 @@ class GrblArm:
                     f"arm: no reply to {command!r} from {self._port()} within the timeout",
                     command=command,
                     reply=partial or None,
+                    device="arm",
                 )
             self._fill(command)
 
@@ -322,7 +323,7 @@ class GrblArm:
             if reply.startswith(("[", "$")):
                 info.append(reply)
                 continue
-            raise ProtocolError(f"arm: unexpected reply {reply!r} to {line!r}", command=line, reply=reply)
+            raise ProtocolError(f"arm: unexpected reply {reply!r} to {line!r}", command=line, reply=reply, device="arm")
 
     def status(self) -> StatusReport:
         """One real-time status report (`?`)."""
@@ -336,7 +337,7 @@ class GrblArm:
                 return st
             if self._push(reply, "?"):
                 continue
-            raise ProtocolError(f"arm: unexpected reply {reply!r} to '?'", command="?", reply=reply)
+            raise ProtocolError(f"arm: unexpected reply {reply!r} to '?'", command="?", reply=reply, device="arm")
 
     def _wait_banner(self, timeout_s: float) -> str | None:
         deadline = self._clock() + timeout_s
@@ -370,6 +371,7 @@ class GrblArm:
                     f"arm: controller on {self._port()} is locked in Alarm; set unlock_on_connect or home_on_connect",
                     command="?",
                     reply=st.raw,
+                    device="arm",
                 )
             self.command("$X")
         self._connected = True
@@ -412,7 +414,8 @@ class GrblArm:
         if banner is None:
             banner = self._soft_reset()
         if banner is None:
-            raise DeviceTimeout(f"arm: no GRBL banner from {self._port()}, even after a soft reset", command="0x18")
+            raise DeviceTimeout(f"arm: no GRBL banner from {self._port()}, even after a soft reset", command="0x18",
+                                device="arm")
         self.banner = banner
         self._target = None
 
@@ -428,6 +431,7 @@ class GrblArm:
                 raise LimitError(
                     f"arm: {name} {v} deg outside soft limits [{axis.min_deg}, {axis.max_deg}]",
                     command=f"move_to({azimuth_deg}, {elevation_deg})",
+                    device="arm",
                 )
         return {
             c.azimuth.axis: c.azimuth.to_controller(azimuth_deg),
@@ -447,6 +451,7 @@ class GrblArm:
                 f"arm: position on {self._port()} is not known after a fault; home it (recovery.rehome"
                 " or home_on_connect) before moving",
                 command=cmd,
+                device="arm",
             )
         target = self._controller_target(azimuth_deg, elevation_deg)
         self._target = None
@@ -470,17 +475,19 @@ class GrblArm:
         while True:
             st = self.status()
             if st.state == "Alarm":
-                raise DeviceError(f"arm: controller in Alarm during {cmd!r}", command=cmd, reply=st.raw)
+                raise DeviceError(f"arm: controller in Alarm during {cmd!r}", command=cmd, reply=st.raw, device="arm")
             count = count + 1 if st.state == "Idle" and self._at(st, target) else 0
             if count >= needed:
                 return
             if st.state == "Idle" and not self._at(st, target):
-                raise DeviceError(f"arm: controller Idle away from the target of {cmd!r}", command=cmd, reply=st.raw)
+                raise DeviceError(f"arm: controller Idle away from the target of {cmd!r}", command=cmd, reply=st.raw,
+                                  device="arm")
             if self._clock() >= deadline:
                 raise DeviceTimeout(
                     f"arm: move {cmd!r} not complete within {self.config.timeouts.move_s}s",
                     command=cmd,
                     reply=st.raw,
+                    device="arm",
                 )
             self._sleep(self.config.poll_interval_s)
 
@@ -521,7 +528,8 @@ class GrblArm:
         else:
             banner = self._soft_reset()
             if banner is None:
-                raise DeviceTimeout(f"arm: no GRBL banner from {self._port()} after a soft reset", command="0x18")
+                raise DeviceTimeout(f"arm: no GRBL banner from {self._port()} after a soft reset", command="0x18",
+                                    device="arm")
             self.banner = banner
             self._target = None
         if self.config.recovery.rehome:
@@ -529,7 +537,8 @@ class GrblArm:
             self._position_lost = False
             return
         if self._position_lost:
-            raise DeviceError(f"arm: position on {self._port()} lost (alarm); set recovery.rehome to home instead")
+            raise DeviceError(f"arm: position on {self._port()} lost (alarm); set recovery.rehome to home instead",
+                              device="arm")
         st = self.status()
         if st.state == "Alarm":
             self.command("$X")
@@ -539,6 +548,7 @@ class GrblArm:
             raise DeviceError(
                 f"arm: position on {self._port()} unknown after reconnecting; set recovery.rehome to home instead",
                 reply=st.raw,
+                device="arm",
             )
         a, b = before.work_position(self._wco), st.work_position(self._wco)
         if any(abs(x - y) > self.config.tolerance for x, y in zip(a, b, strict=False)):
@@ -546,6 +556,7 @@ class GrblArm:
             raise DeviceError(
                 f"arm: position changed over the reset ({before.raw} -> {st.raw}); set recovery.rehome to home instead",
                 reply=st.raw,
+                device="arm",
             )
 
     def _hold(self) -> StatusReport:
@@ -559,7 +570,7 @@ class GrblArm:
             if st.state not in ("Run", "Jog", "Home") and not (st.state == "Hold" and st.substate == 1):
                 return st
             if self._clock() >= deadline:
-                raise DeviceTimeout("arm: axes still moving after a feed hold", command="!", reply=st.raw)
+                raise DeviceTimeout("arm: axes still moving after a feed hold", command="!", reply=st.raw, device="arm")
             self._sleep(self.config.poll_interval_s)
 
     def controller_settings(self) -> dict[int, float]:
@@ -615,5 +626,5 @@ def open_transport(port: str, baudrate: int = 115200) -> Transport:
     try:
         t: Transport = serial.serial_for_url(port, baudrate=baudrate, timeout=0.02, do_not_open=True)
     except ValueError as exc:
-        raise DeviceError(f"arm: bad port {port!r}: {exc}") from exc
+        raise DeviceError(f"arm: bad port {port!r}: {exc}", device="arm") from exc
     return t

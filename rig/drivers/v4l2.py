@@ -135,7 +135,8 @@ class V4l2Camera:
         cap = self._open_capture(dev)
         if not cap.isOpened():
             cap.release()
-            raise DeviceError(f"camera: cannot open {dev} through V4L2 (missing device, busy, or no permission)")
+            raise DeviceError(f"camera: cannot open {dev} through V4L2 (missing device, busy, or no permission)",
+                              device="camera")
         self._cap = cap
         planned = self._planned()
         for _name, prop, value in planned:
@@ -153,7 +154,7 @@ class V4l2Camera:
             msg = f"camera {dev}: driver clamped or ignored settings: " + "; ".join(self.mismatches)
             if self.config.on_mismatch == "fail":
                 self.close()
-                raise DeviceError(msg)
+                raise DeviceError(msg, device="camera")
             log.warning("%s", msg)
         if self.fourcc == "MJPG":
             log.warning("camera %s: MJPG is lossy 8-bit compression; prefer YUYV or Y16 for radiometry", dev)
@@ -176,20 +177,21 @@ class V4l2Camera:
         configured number of frames discarded, since queued frames still carry the old exposure."""
         c = self.config
         if c.exposure_us is None:
-            raise DeviceError("camera: exposure brackets need a manual exposure (set camera.exposure_us)")
+            raise DeviceError("camera: exposure brackets need a manual exposure (set camera.exposure_us)",
+                              device="camera")
         cap = self._require()
         asked = c.exposure_us * scale / c.exposure_unit_us
         cap.set(CAP_PROP_EXPOSURE, asked)
         got = cap.get(CAP_PROP_EXPOSURE)
         if not self._same(CAP_PROP_EXPOSURE, asked, got):
             raise DeviceError(f"camera {c.device}: exposure x{scale:g}: asked {asked:g}, driver gave {got:g} "
-                              "(outside the camera's range or the frame interval)")
+                              "(outside the camera's range or the frame interval)", device="camera")
         if c.discard:
             self.flush(c.discard)
 
     def _require(self) -> VideoCaptureLike:
         if self._cap is None:
-            raise DeviceError("camera: not connected (call connect() first)")
+            raise DeviceError("camera: not connected (call connect() first)", device="camera")
         return self._cap
 
     def flush(self, n: int) -> None:
@@ -209,6 +211,7 @@ class V4l2Camera:
                     raise DeviceTimeout(
                         f"camera {self.config.device}: {failures} failed grabs in a row while discarding stale frames",
                         command="grab",
+                        device="camera",
                     )
 
     def _note_timestamp(self, cap: VideoCaptureLike) -> bool:
@@ -245,6 +248,7 @@ class V4l2Camera:
                     f"camera {self.config.device}: {why} {failures} times in a row "
                     f"(bound read_retries={self.config.read_retries})",
                     command="read",
+                    device="camera",
                 )
 
     def _convert(self, frame: np.ndarray) -> np.ndarray:
@@ -254,6 +258,7 @@ class V4l2Camera:
             raise ProtocolError(
                 f"camera {c.device}: frame is {frame.shape[1]}x{frame.shape[0]}, configured {c.width}x{c.height}",
                 command="read",
+                device="camera",
             )
         if self.fourcc in SIXTEEN_BIT:
             if frame.dtype != np.uint16:
@@ -261,12 +266,14 @@ class V4l2Camera:
                     f"camera {c.device}: {self.fourcc.strip()} frame arrived as {frame.dtype}, "
                     "expected uint16 (the driver ignored CONVERT_RGB=0?)",
                     command="read",
+                    device="camera",
                 )
             img = frame.reshape(frame.shape[0], frame.shape[1], 1)
             shift = 16 - SIXTEEN_BIT[self.fourcc]
             return (img << shift) if shift else img.copy()
         if frame.dtype != np.uint8:
-            raise ProtocolError(f"camera {c.device}: frame arrived as {frame.dtype}, expected uint8", command="read")
+            raise ProtocolError(f"camera {c.device}: frame arrived as {frame.dtype}, expected uint8", command="read",
+                                device="camera")
         if frame.ndim == 2:
             return frame[:, :, None].copy()
         if self.fourcc in ("GREY", "Y8  ", "Y800"):
@@ -284,7 +291,8 @@ class V4l2Camera:
         for _ in range(average - 1):
             f = self._read_one()
             if f.shape != first.shape:
-                raise ProtocolError(f"camera {self.config.device}: frame shape changed {first.shape} -> {f.shape}")
+                raise ProtocolError(f"camera {self.config.device}: frame shape changed {first.shape} -> {f.shape}",
+                                    device="camera")
             acc += f
         return np.rint(acc / average).astype(first.dtype)
 

@@ -38,7 +38,7 @@ class SimArm:
         lo, hi = self._limits
         if not (lo <= elevation_deg <= hi) or not np.isfinite(azimuth_deg):
             raise LimitError(f"sim arm: elevation {elevation_deg} outside [{lo}, {hi}]",
-                             command=f"move {azimuth_deg} {elevation_deg}")
+                             command=f"move {azimuth_deg} {elevation_deg}", device="arm")
         if self.speed_deg_s:
             daz = abs((azimuth_deg - self._pos[0] + 180) % 360 - 180)
             dist = max(daz, abs(elevation_deg - self._pos[1]))
@@ -116,13 +116,13 @@ class SimCamera:
     def set_exposure_scale(self, scale: float) -> None:
         """Exposure relative to the configured one (for exposure brackets)."""
         if not (np.isfinite(scale) and scale > 0):
-            raise DeviceError(f"sim camera: exposure scale must be positive, got {scale}")
+            raise DeviceError(f"sim camera: exposure scale must be positive, got {scale}", device="camera")
         self.exposure_scale = float(scale)
 
     def capture(self, average: int = 1) -> np.ndarray:
         pattern = self.projector.current()
         if pattern is None:
-            raise DeviceError("sim camera: projector shows nothing (call show() first)")
+            raise DeviceError("sim camera: projector shows nothing (call show() first)", device="camera")
         pos = self.arm.position()
         l = light_dir(*pos)
         if self._coords_key != pos:

@@ -345,7 +345,7 @@ class CalibCamera(SimCamera):
 
         pattern = self.projector.current()
         if pattern is None:
-            raise DeviceError("sim camera: projector shows nothing (call show() first)")
+            raise DeviceError("sim camera: projector shows nothing (call show() first)", device="camera")
         l, _, sd = self._truth()
         key = tuple(np.round(l, 12).tolist())
         if self._cc.key != key:
