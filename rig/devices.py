@@ -8,6 +8,7 @@ Images are numpy arrays (H, W, C), integer (uint8/uint16) as the camera delivers
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -17,6 +18,8 @@ import numpy as np
 
 from rig.errors import CapabilityError
 from rig.patterns import Pattern
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -126,9 +129,23 @@ class Rig:
     def close(self) -> None:
         """Close every device (projector, arm, camera), even when one of them raises.
 
-        Once all devices were closed, the last error raised is re-raised, with any earlier one chained as
-        its ``__context__``; so a failing projector cannot leave the arm's port open.
+        Each close runs as an `ExitStack` callback, so a failing or interrupted close (Ctrl-C included)
+        cannot leave the others open (the arm's port above all). Once all were closed, the first error
+        is raised; later ones are logged and added to it as notes.
         """
+        errors: list[Exception] = []
         with ExitStack() as stack:
-            for dev in (self.camera, self.arm, self.projector):  # exit order: projector, arm, camera
-                stack.callback(dev.close)
+            for dev in (self.camera, self.arm, self.projector):  # callbacks run last in, first out
+                stack.callback(_close_noting, dev, errors)
+        if errors:
+            for later in errors[1:]:
+                log.warning("while closing the rig: %s", later)
+                errors[0].add_note(f"also while closing the rig: {later}")
+            raise errors[0]
+
+
+def _close_noting(dev: Arm | Projector | Camera, errors: list[Exception]) -> None:
+    try:
+        dev.close()
+    except Exception as exc:  # noqa: BLE001 - kept, and raised once every device was closed
+        errors.append(exc)

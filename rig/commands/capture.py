@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rig:
         from dataclasses import replace
 
-        from rig.config import build_rig, load_rig_config, retry_policy
+        from rig.config import build_rig, discard_frames, load_rig_config, retry_policy
 
         cfg = load_rig_config(args.rig)
         rig = build_rig(cfg)
@@ -142,10 +142,14 @@ def run(args: argparse.Namespace) -> int:
                                 "light_dirs_source": ["arm_model"] * len(dirs),
                                 "arm": {"file": str(args.arm_calibration), "model": arm_model.to_dict()}}
     out = Path(args.out or now_name())
+    from rig.devices import check_capabilities
     from rig.session import SessionWriter
 
+    check_capabilities(rig, plan.requires())  # e.g. brackets on a camera without exposure control
     rig.connect()  # before the session folder exists: a rig that is not there leaves nothing behind
     try:
+        if args.rig:  # projector latency (`settle_frames: null`): measured now, on the connected rig
+            plan = replace(plan, flush=max(plan.flush, discard_frames(rig, cfg)))
         extra["rig"] = rig_snapshot(rig)
         writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
     except BaseException:

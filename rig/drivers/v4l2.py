@@ -89,10 +89,10 @@ class V4l2Camera:
     driver = "v4l2"
 
     def __init__(
-        self, config: V4l2CameraConfig, *, open_capture: Callable[[str | int], VideoCaptureLike] = _open_cv2
+        self, config: V4l2CameraConfig, *, open_capture: Callable[[str | int], VideoCaptureLike] | None = None
     ) -> None:
         self.config = config
-        self._open_capture = open_capture
+        self._open_capture = open_capture or _open_cv2  # looked up now: tests may stand in for OpenCV
         self._cap: VideoCaptureLike | None = None
         self.fourcc = (config.fourcc + "    ")[:4]
         self.readback: dict[str, float | str] = {}
