@@ -26,9 +26,8 @@ sys.path.insert(0, str(ROOT))
 from cbm.data import make_fit_input  # noqa: E402
 from cbm.models.cbm import VARIANTS as REGISTERED  # noqa: E402
 from cbm.models.cbm import TrueShadowOracle, fit_cbm  # noqa: E402
+from cbm.scenes import SHADOW_RICH  # noqa: E402
 from rig.sim.scene import light_dir, make_scene  # noqa: E402
-
-SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
 
 
 def fit_lights() -> np.ndarray:

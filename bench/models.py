@@ -40,10 +40,9 @@ from cbm.errors import InputError  # noqa: E402
 from cbm.evaluate import compare  # noqa: E402
 from cbm.fit import fit_model  # noqa: E402
 from cbm.io.benchreport import write_csv  # noqa: E402
+from cbm.scenes import SCENES, SHADOW_RICH  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
-SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
-SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
 
 
 def dome(n: int, el_min: float = 15.0, el_max: float = 85.0) -> np.ndarray:

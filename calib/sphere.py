@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from cbm.colour import grey
 from cbm.errors import InputError
 
 # reason codes of a rejected frame (stable: they are written to the calibration JSON)
@@ -148,13 +149,6 @@ class Highlight:
     saturated_px: int = 0
 
 
-def luminance(img: np.ndarray) -> np.ndarray:
-    """(H, W) float32 grey of an (H, W) or (H, W, C) image (channel mean; non-finite -> 0)."""
-    a = np.asarray(img, np.float32)
-    g = a if a.ndim == 2 else a.mean(axis=2)
-    return np.where(np.isfinite(g), g, 0.0).astype(np.float32)
-
-
 # ---- outline ---------------------------------------------------------------------------------------------
 def find_spheres(summary: np.ndarray, count: int = 1, *, min_radius_px: float = 6.0,
                  min_circularity: float = 0.8, shape: str = "auto") -> list[SphereOutline]:
@@ -162,7 +156,7 @@ def find_spheres(summary: np.ndarray, count: int = 1, *, min_radius_px: float = 
 
     Raises SphereNotFound when fewer than `count` circular blobs are found or refinement fails.
     """
-    g = luminance(summary)
+    g = grey(summary)
     h, w = g.shape
     if not np.isfinite(g).all() or float(g.max() - g.min()) <= 0:
         raise SphereNotFound("no sphere found: the summary image is flat")
@@ -218,7 +212,7 @@ def edge_points(gray: np.ndarray, guess: SphereOutline, *, span: float = 0.25,
 
     `local`: the guess is already close (< 1 px): levels from bands 2.5-6 px either side of the edge, so
     that slow shading of the background does not shift the half level."""
-    g = luminance(gray)
+    g = grey(gray)
     r0 = guess.radius
     n_ang = int(np.clip(2 * np.pi * r0 / 1.0, 48, 1440))
     theta = np.linspace(0, 2 * np.pi, n_ang, endpoint=False)
@@ -358,7 +352,7 @@ def _box(o: SphereOutline, shape: tuple[int, int], margin: float = 2.0) -> tuple
 def find_highlight(frame: np.ndarray, outline: SphereOutline, params: HighlightParams | None = None) -> Highlight:
     """The highlight of one frame (H, W[, C]) on one sphere, or a rejection with its reason."""
     p = params or HighlightParams()
-    g = luminance(frame)
+    g = grey(frame)
     x0, y0, x1, y1 = _box(outline, g.shape)
     if x1 - x0 < 3 or y1 - y0 < 3:
         return Highlight(False, SPHERE_NOT_VISIBLE, "sphere outline lies outside the frame")
@@ -539,7 +533,7 @@ def summary_image(frames: Sequence[np.ndarray | None]) -> np.ndarray:
     for f in frames:  # a running maximum: frames may be read lazily, one at a time
         if f is None:
             continue
-        g = luminance(f)
+        g = grey(f)
         if out is None:
             out = g.copy()
         elif g.shape != out.shape:

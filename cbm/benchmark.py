@@ -32,8 +32,9 @@ from cbm.data import FitInput, make_fit_input
 from cbm.evaluate import compare
 from cbm.fit import fit_model
 from cbm.model import Model
+from cbm.scenes import SCENES
 
-DEFAULT_SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
+DEFAULT_SCENES = SCENES
 SWEEP_METHODS = ("ptm", "hsh3", "rbf", "cbm", "auto")
 FLOOR = 1.0 / 255.0
 RENDER_PIXELS = 1 << 20

@@ -29,6 +29,8 @@ from typing import TypeVar
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
+from cbm.colour import REC709, luminance
+
 __all__ = [
     "LUMA",
     "BASES",
@@ -47,8 +49,7 @@ __all__ = [
     "DirectBase",
 ]
 
-# Rec. 709 luma weights: luminance of linear RGB. Single-channel input uses weight 1.
-LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+LUMA = REC709  # Rec. 709 luma weights (cbm.colour): luminance of linear RGB
 
 BASES = {"bilinear": 3, "lambert": 3, "lambert4": 4}
 
@@ -165,16 +166,6 @@ def masked_median_mad(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> tuple[n
     np.abs(xs, out=xs)
     xs.sort(axis=-1)
     return med, _sorted_median(xs, n)
-
-
-def luminance(x: np.ndarray) -> np.ndarray:
-    """Luminance of ``(..., C)`` linear values, C = 3 or 1, as ``(...)`` float32."""
-    x = np.asarray(x, dtype=np.float32)
-    if x.shape[-1] == 1:
-        return x[..., 0]
-    if x.shape[-1] != 3:
-        raise ValueError(f"expected C = 1 or 3 channels, got shape {x.shape}")
-    return np.einsum("...c,c->...", x, LUMA).astype(np.float32)
 
 
 def base_features(kind: str, light_dirs: np.ndarray) -> np.ndarray:

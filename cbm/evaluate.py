@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from cbm.colour import luminance_or_mean
+
 OUTLIER_WHISKER = 1.5
 
 
@@ -87,15 +89,9 @@ def ssim(pred: np.ndarray, truth: np.ndarray, sigma: float = 1.5, data_range: fl
     return float(np.mean(num / den))
 
 
-def _luma(a: np.ndarray) -> np.ndarray:
-    if a.shape[-1] == 3:
-        return a @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    return a.mean(axis=-1)
-
-
 def gradient_energy(img: np.ndarray) -> float:
     """Sum of squared forward differences of the luminance, over rows and columns."""
-    y = _luma(_stack(img))
+    y = luminance_or_mean(_stack(img))
     return float((np.diff(y, axis=1) ** 2).sum() + (np.diff(y, axis=2) ** 2).sum())
 
 

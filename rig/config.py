@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from cbm.scenes import SceneName
 from rig.devices import Rig
 from rig.yamlconf import load_yaml_model
 
@@ -177,7 +178,7 @@ class V4l2CameraConfig(_CameraBase):
 
 class SimCameraConfig(_CameraBase):
     driver: Literal["sim"]
-    scene: Literal["stone", "cloth", "sponge", "glossy", "matte"] = "stone"
+    scene: SceneName = "stone"
     size: tuple[int, int] = Field(default=(48, 64), description="(height, width) in pixels")
     seed: int = 0
     noise: bool = True

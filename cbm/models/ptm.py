@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from cbm.colour import luminance_or_mean
 from cbm.data import FitInput
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
 TERMS = ("u2", "v2", "uv", "u", "v", "1")
 LEVELS = ("full", "azimuthal", "linear", "constant", "no_data")
-REC709 = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def ptm_basis(light_dirs: np.ndarray) -> np.ndarray:
@@ -44,14 +44,6 @@ def ptm_fallbacks() -> list[np.ndarray]:
     const = np.zeros((6, 1))
     const[5, 0] = 1.0
     return [azim, lin, const]
-
-
-def luminance(img: np.ndarray) -> np.ndarray:
-    """(..., C) -> (...) Rec. 709 luminance of linear RGB (C = 3), the channel itself for C = 1, else mean."""
-    c = img.shape[-1]
-    if c == 3:
-        return np.asarray(img, np.float32) @ REC709
-    return np.asarray(img, np.float32).mean(axis=-1)
 
 
 def _solve(inp: FitInput, values: np.ndarray, rcond: float, ridge: float,
@@ -124,7 +116,7 @@ def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 
                  max_variance: float | None = DEFAULT_MAX_VARIANCE) -> PtmModel:
     """LRGB PTM: a luminance polynomial times a per-pixel colour."""
     img = inp.total()
-    lum = luminance(img)  # (N, H, W)
+    lum = luminance_or_mean(img)  # (N, H, W)
     coef, level = _solve(inp, lum[..., None], rcond, ridge, max_variance)
     wts = np.ones(lum.shape, np.float32) if inp.valid is None else inp.valid.astype(np.float32)
     num = np.einsum("nhw,nhwc->hwc", wts * lum, img)

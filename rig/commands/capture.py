@@ -6,9 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from cbm.scenes import SCENES
 from rig.errors import ConfigError
-
-SCENES = ("stone", "cloth", "sponge", "glossy", "matte")  # rig.sim.scene.SCENES, without importing cv2 here
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

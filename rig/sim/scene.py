@@ -29,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
+from cbm.scenes import SCENES
 
 
 def light_dir(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
