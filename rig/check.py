@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from rig.config import GrblArmConfig, RigConfig, V4l2CameraConfig
-from rig.devices import Arm, Camera, Projector
+from rig.devices import Arm, Camera, Projector, SettingsReadback
 from rig.errors import RigError
 
 Status = Literal["ok", "differs", "FAIL"]
@@ -84,7 +84,8 @@ def check_rig(config: RigConfig) -> list[CheckRow]:
 
     rows.append(_check_one("camera", config.camera.driver,
                            lambda: make_camera(cam_cfg, arm=SimArm(), projector=SimProjector()),
-                           lambda d: list(getattr(d, "mismatches", [])), strict=strict))
+                           lambda d: list(d.mismatches) if isinstance(d, SettingsReadback) else [],
+                           strict=strict))
     return rows
 
 

@@ -82,6 +82,14 @@ class ExposureControl(Protocol):
         """Exposure `scale` times the configured one, in effect from the next frame."""
 
 
+@runtime_checkable
+class SettingsReadback(Protocol):
+    """A device that reads its settings back after connecting and lists what differs from its config
+    (`rig check` shows them)."""
+
+    mismatches: list[str]
+
+
 # capability name (as a plan states its needs, `Plan.requires()`) -> (device, Protocol, why a plan needs it)
 CAPABILITIES: dict[str, tuple[str, type, str]] = {
     "exposure_control": ("camera", ExposureControl, "exposure brackets change the exposure between frames"),
