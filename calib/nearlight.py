@@ -35,7 +35,21 @@ class NearLight:
 
 
 def sphere_centre(outline: SphereOutline, shape: tuple[int, int], height: float | None = None) -> np.ndarray:
-    """World centre of a sphere seen in the orthographic view (resting on the sample: height = radius)."""
+    """World centre of a sphere seen in the orthographic view.
+
+    Parameters
+    ----------
+    outline : SphereOutline
+        The sphere's outline in the image (pixels).
+    shape : (int, int)
+        The image's (H, W).
+    height : float, optional
+        Height of the centre above the sample plane; default the radius (a sphere resting on the sample).
+
+    Returns
+    -------
+    ndarray, shape (3,), float64
+    """
     h, w = shape
     z = outline.radius if height is None else height
     return np.array([outline.cx - w / 2, -(outline.cy - h / 2), z], np.float64)
@@ -43,14 +57,44 @@ def sphere_centre(outline: SphereOutline, shape: tuple[int, int], height: float 
 
 def highlight_point(outline: SphereOutline, uv: tuple[float, float], shape: tuple[int, int],
                     height: float | None = None) -> np.ndarray:
-    """World point X = C + r N of a highlight at image point `uv`."""
+    """World point X = C + r N of a highlight.
+
+    Parameters
+    ----------
+    outline : SphereOutline
+        The sphere's outline.
+    uv : (float, float)
+        The highlight's image point (pixels).
+    shape : (int, int)
+        The image's (H, W).
+    height : float, optional
+        Height of the sphere's centre (see `sphere_centre`).
+
+    Returns
+    -------
+    ndarray, shape (3,), float64
+    """
     xy = outline.normalized(np.array([uv]))[0]
     nz = np.sqrt(max(1.0 - float(xy @ xy), 0.0))
     return sphere_centre(outline, shape, height) + outline.radius * np.array([xy[0], xy[1], nz])
 
 
 def triangulate(origins: np.ndarray, dirs: np.ndarray, *, min_angle_deg: float = 0.2) -> NearLight:
-    """Least-squares meeting point of rays (S, 3) origins and (S, 3) directions (S >= 2)."""
+    """Least-squares meeting point of rays.
+
+    Parameters
+    ----------
+    origins, dirs : ndarray, shape (S, 3)
+        Ray origins and directions (need not be unit); S >= 2.
+    min_angle_deg : float
+        Rays closer to parallel than this do not fix a point.
+
+    Returns
+    -------
+    NearLight
+        ``ok`` False with reason ``too_few_spheres`` (S < 2) or ``parallel_rays``; else the point and the
+        rms distance of the rays to it.
+    """
     o = np.asarray(origins, np.float64).reshape(-1, 3)
     d = np.asarray(dirs, np.float64).reshape(-1, 3)
     if len(o) < 2:
@@ -70,7 +114,24 @@ def triangulate(origins: np.ndarray, dirs: np.ndarray, *, min_angle_deg: float =
 
 def triangulate_lights(cal: LightCalibration, shape: tuple[int, int], heights: list[float] | None = None,
                        min_angle_deg: float = 0.2) -> list[NearLight]:
-    """One light position per frame of a calibration with two or more spheres (orthographic view)."""
+    """One light position per frame of a calibration with two or more spheres (orthographic view).
+
+    Parameters
+    ----------
+    cal : LightCalibration
+        Sphere outlines and per-frame highlights and directions.
+    shape : (int, int)
+        The image's (H, W).
+    heights : list of float, optional
+        Height of each sphere's centre (default: each radius).
+    min_angle_deg : float
+        See `triangulate`.
+
+    Returns
+    -------
+    list of NearLight
+        One per frame, in frame order; frames with fewer than two usable highlights are not ok.
+    """
     out = []
     for f in cal.frames:
         origins, dirs = [], []
@@ -93,14 +154,39 @@ def _sample_points(shape: tuple[int, int]) -> np.ndarray:
 
 
 def pixel_directions(position: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W, 3) float32 unit direction from every sample pixel (on the plane z = 0) to the light."""
+    """Unit direction from every sample pixel (on the plane z = 0) to a light.
+
+    Parameters
+    ----------
+    position : ndarray, shape (3,)
+        The light's world position.
+    shape : (int, int)
+        The image's (H, W).
+
+    Returns
+    -------
+    ndarray, shape (H, W, 3), float32
+    """
     d = np.asarray(position, np.float64)[None, None, :] - _sample_points(shape)
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
 
 
 def falloff(position: np.ndarray, shape: tuple[int, int], reference: np.ndarray | None = None) -> np.ndarray:
-    """(H, W) float32 1/d^2 irradiance of a point light relative to the `reference` point (default the
-    sample centre): 1 there, > 1 nearer the light."""
+    """1/d^2 irradiance of a point light over the sample, relative to a reference point.
+
+    Parameters
+    ----------
+    position : ndarray, shape (3,)
+        The light's world position.
+    shape : (int, int)
+        The image's (H, W).
+    reference : ndarray, shape (3,), optional
+        Where the falloff is 1 (default the sample centre); it is > 1 nearer the light.
+
+    Returns
+    -------
+    ndarray, shape (H, W), float32
+    """
     p = np.asarray(position, np.float64)
     ref = np.zeros(3) if reference is None else np.asarray(reference, np.float64)
     d2 = ((p[None, None, :] - _sample_points(shape)) ** 2).sum(axis=-1)
@@ -108,8 +194,26 @@ def falloff(position: np.ndarray, shape: tuple[int, int], reference: np.ndarray 
 
 
 def correct_falloff(stack: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """Divide (N, H, W, C) frames by each light's 1/d^2 falloff: the images a distant light of the centre's
-    irradiance would give (what a per-light model with one direction per image expects)."""
+    """Divide frames by each light's 1/d^2 falloff.
+
+    The result is what a distant light of the centre's irradiance would give: what a model with one light
+    direction per image expects.
+
+    Parameters
+    ----------
+    stack : ndarray, shape (N, H, W, C)
+    positions : ndarray, shape (N, 3)
+        Each frame's light position.
+
+    Returns
+    -------
+    ndarray, shape (N, H, W, C), float32
+
+    Raises
+    ------
+    ValueError
+        When the shapes do not match.
+    """
     s = np.asarray(stack, np.float32)
     pos = np.asarray(positions, np.float64).reshape(-1, 3)
     if s.ndim != 4 or len(pos) != s.shape[0]:

@@ -152,9 +152,30 @@ class Highlight:
 # ---- outline ---------------------------------------------------------------------------------------------
 def find_spheres(summary: np.ndarray, count: int = 1, *, min_radius_px: float = 6.0,
                  min_circularity: float = 0.8, shape: str = "auto") -> list[SphereOutline]:
-    """Find `count` sphere outlines in a summary image (H, W[, C]); largest first by area.
+    """Find sphere outlines in a summary image.
 
-    Raises SphereNotFound when fewer than `count` circular blobs are found or refinement fails.
+    Parameters
+    ----------
+    summary : ndarray, shape (H, W) or (H, W, C)
+        An image in which the spheres stand out (e.g. `summary_image` of the frames).
+    count : int
+        How many spheres to find.
+    min_radius_px : float
+        Smaller blobs are ignored.
+    min_circularity : float
+        Blobs filling less than this fraction of their enclosing circle are ignored.
+    shape : {"auto", "circle", "ellipse"}
+        The outline model (see `refine_outline`).
+
+    Returns
+    -------
+    list of SphereOutline
+        `count` outlines, largest first by area, refined to sub-pixel accuracy.
+
+    Raises
+    ------
+    SphereNotFound
+        When fewer than `count` circular blobs are found or refinement fails.
     """
     g = grey(summary)
     h, w = g.shape
@@ -200,7 +221,13 @@ def find_spheres(summary: np.ndarray, count: int = 1, *, min_radius_px: float = 
 
 
 def find_sphere(summary: np.ndarray, **kw: object) -> SphereOutline:
-    """The one sphere in a summary image (see find_spheres)."""
+    """The one sphere in a summary image: ``find_spheres(summary, 1, **kw)[0]``.
+
+    Raises
+    ------
+    SphereNotFound
+        As `find_spheres`.
+    """
     return find_spheres(summary, 1, **kw)[0]  # type: ignore[arg-type]
 
 
@@ -296,8 +323,29 @@ def _ellipse_distance(p: np.ndarray, o: SphereOutline) -> np.ndarray:
 
 def refine_outline(gray: np.ndarray, guess: SphereOutline, *, shape: str = "auto",
                    iterations: int = 4) -> SphereOutline:
-    """Sub-pixel outline from radial profiles around `guess` (circle, ellipse, or auto = ellipse only when
-    it is clearly not a circle). Raises SphereNotFound when too few edge points are found."""
+    """Sub-pixel outline from radial profiles around a guess.
+
+    Parameters
+    ----------
+    gray : ndarray, shape (H, W) or (H, W, C)
+    guess : SphereOutline
+        A rough outline (from `find_spheres` or given by hand).
+    shape : {"auto", "circle", "ellipse"}
+        The outline model; ``auto`` fits an ellipse only where it is clearly not a circle.
+    iterations : int
+        Refinement passes (each re-samples the profiles around the last outline).
+
+    Returns
+    -------
+    SphereOutline
+
+    Raises
+    ------
+    SphereNotFound
+        When too few edge points are found.
+    ValueError
+        For an unknown `shape`.
+    """
     if shape not in ("auto", "circle", "ellipse"):
         raise ValueError(f"shape: expected 'auto', 'circle' or 'ellipse', got {shape!r}")
     source = guess.source if guess.source == "auto" else "manual+refined"
@@ -350,7 +398,21 @@ def _box(o: SphereOutline, shape: tuple[int, int], margin: float = 2.0) -> tuple
 
 
 def find_highlight(frame: np.ndarray, outline: SphereOutline, params: HighlightParams | None = None) -> Highlight:
-    """The highlight of one frame (H, W[, C]) on one sphere, or a rejection with its reason."""
+    """The highlight of one frame on one sphere.
+
+    Parameters
+    ----------
+    frame : ndarray, shape (H, W) or (H, W, C)
+    outline : SphereOutline
+    params : HighlightParams, optional
+        Detection thresholds (defaults when omitted).
+
+    Returns
+    -------
+    Highlight
+        Its sub-pixel position, or ``ok`` False with the reason for the rejection (never raises for a
+        frame without a usable highlight).
+    """
     p = params or HighlightParams()
     g = grey(frame)
     x0, y0, x1, y1 = _box(outline, g.shape)

@@ -12,6 +12,16 @@ if TYPE_CHECKING:
 
 
 def make_arm(cfg: ArmConfig) -> Arm:
+    """The arm a config section describes (``driver: grbl`` or ``sim``), not yet connected (no I/O).
+
+    Parameters
+    ----------
+    cfg : ArmConfig
+
+    Returns
+    -------
+    Arm
+    """
     if cfg.driver == "grbl":
         from rig.drivers.grbl import GrblArm, open_transport
 
@@ -26,6 +36,16 @@ def make_arm(cfg: ArmConfig) -> Arm:
 
 
 def make_projector(cfg: ProjectorConfig) -> Projector:
+    """The projector a config section describes (``driver: framebuffer`` or ``sim``), not yet connected.
+
+    Parameters
+    ----------
+    cfg : ProjectorConfig
+
+    Returns
+    -------
+    Projector
+    """
     if cfg.driver == "framebuffer":
         from rig.drivers.framebuffer import FramebufferProjector
 
@@ -36,6 +56,18 @@ def make_projector(cfg: ProjectorConfig) -> Projector:
 
 
 def make_camera(cfg: CameraConfig, *, arm: Arm, projector: Projector) -> Camera:
+    """The camera a config section describes (``driver: v4l2`` or ``sim``), not yet connected.
+
+    Parameters
+    ----------
+    cfg : CameraConfig
+    arm, projector : Arm, Projector
+        The rig's other devices: a simulated camera renders the scene as they light it.
+
+    Returns
+    -------
+    Camera
+    """
     if cfg.driver == "v4l2":
         from rig.drivers.v4l2 import V4l2Camera
 

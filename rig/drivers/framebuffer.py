@@ -205,8 +205,31 @@ def measure_latency(
 
     Alternates black -> white -> black `repeats` times; after each change reads `max_frames` frames and
     finds the first whose mean crossed halfway from the previous level to the new one (the last frame).
-    Raises when white and black differ by less than `min_contrast` of full scale (projector off, not
-    aimed at the sample, or covered).
+    Leaves the projector showing black.
+
+    Parameters
+    ----------
+    projector : Projector
+        Connected; it must light what the camera sees.
+    camera : Camera
+        Connected.
+    max_frames : int
+        Frames read after each change; a latency of ``max_frames - 1`` or more is an error.
+    repeats : int
+        Black/white cycles; the worst latency seen is returned.
+    min_contrast : float
+        Least white-black difference, as a fraction of the camera's full scale.
+
+    Returns
+    -------
+    int
+        Frames to discard after each pattern change.
+
+    Raises
+    ------
+    DeviceError
+        When white and black differ by less than `min_contrast` (projector off, not aimed at the sample,
+        or covered) or the camera takes too many frames to follow.
     """
     full = float(2**camera.bit_depth - 1)
     worst = 0
