@@ -83,6 +83,15 @@ class ExposureControl(Protocol):
 
 
 @runtime_checkable
+class ConfiguredCapabilities(Protocol):
+    """A device whose capabilities depend on its configuration (a V4L2 camera changes its exposure only
+    when a manual exposure is configured): `check_capabilities` asks it besides checking its type."""
+
+    def missing_capability(self, name: str) -> str | None:
+        """Why the device, as configured, lacks capability `name`; None when it has it."""
+
+
+@runtime_checkable
 class SettingsReadback(Protocol):
     """A device that reads its settings back after connecting and lists what differs from its config
     (`rig check` shows them)."""
@@ -109,7 +118,8 @@ def check_capabilities(rig: Rig, needs: Iterable[str]) -> None:
     Raises
     ------
     CapabilityError
-        Naming the device, its driver class and the capability it lacks, before anything moves.
+        Naming the device, its driver class and the capability it lacks (by type, or as configured:
+        `ConfiguredCapabilities`), before anything moves.
     """
     for name in needs:
         if name not in CAPABILITIES:
@@ -119,6 +129,9 @@ def check_capabilities(rig: Rig, needs: Iterable[str]) -> None:
         if not isinstance(dev, proto):
             raise CapabilityError(f"the {kind} ({type(dev).__name__}) has no {name.replace('_', ' ')}, "
                                   f"which the plan needs ({why})")
+        if isinstance(dev, ConfiguredCapabilities) and (reason := dev.missing_capability(name)) is not None:
+            raise CapabilityError(f"the {kind} ({type(dev).__name__}) has no {name.replace('_', ' ')} as "
+                                  f"configured ({reason}), which the plan needs ({why})")
 
 
 @dataclass(frozen=True)

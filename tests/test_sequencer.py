@@ -204,6 +204,18 @@ def test_brackets_on_a_camera_without_exposure_control_fail_before_the_arm_moves
         check_capabilities(rig, ["teleport"])
 
 
+def test_a_v4l2_camera_changes_its_exposure_only_with_a_manual_exposure() -> None:
+    def v4l2_rig(**camera: Any) -> Rig:
+        arm, proj = SimArm(), SimProjector()
+        cfg = V4l2CameraConfig.model_validate({"driver": "v4l2", **camera})
+        return Rig(arm, proj, V4l2Camera(cfg, open_capture=lambda d: pytest.fail("no I/O in a check")))
+
+    needs = plan(exposures=(1.0, 4.0)).requires()
+    with pytest.raises(CapabilityError, match=r"no exposure control as configured \(set camera.exposure_us"):
+        check_capabilities(v4l2_rig(), needs)
+    check_capabilities(v4l2_rig(exposure_us=10000), needs)
+
+
 # ---------------------------------------------------------------------------------------- GRBL on a pty
 RATE = 600000.0
 

@@ -172,6 +172,12 @@ class V4l2Camera:
     def bit_depth(self) -> int:
         return 16 if self.fourcc in SIXTEEN_BIT else 8
 
+    def missing_capability(self, name: str) -> str | None:
+        """`rig.devices.ConfiguredCapabilities`: exposure control needs a manual exposure."""
+        if name == "exposure_control" and self.config.exposure_us is None:
+            return "set camera.exposure_us: exposure brackets need a manual exposure"
+        return None
+
     def set_exposure_scale(self, scale: float) -> None:
         """Exposure `scale` times the configured `exposure_us` (exposure brackets); read back, then the
         configured number of frames discarded, since queued frames still carry the old exposure."""
