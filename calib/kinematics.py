@@ -32,7 +32,18 @@ PARAMS = ("az0_deg", "el0_deg", "tilt_x_deg", "tilt_y_deg", "distance")
 
 
 def direction(az_deg: np.ndarray, el_deg: np.ndarray) -> np.ndarray:
-    """(N, 3) unit vectors for azimuth/elevation arrays in degrees (project convention)."""
+    """Unit vectors for azimuths and elevations (project convention: azimuth counter-clockwise from +x,
+    elevation from the sample plane).
+
+    Parameters
+    ----------
+    az_deg, el_deg : array_like, shape (N,)
+        Degrees.
+
+    Returns
+    -------
+    ndarray, shape (N, 3), float64
+    """
     az, el = np.radians(np.asarray(az_deg, np.float64)), np.radians(np.asarray(el_deg, np.float64))
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
 
@@ -123,12 +134,30 @@ def fit_arm(commanded: np.ndarray, measured: np.ndarray, *, valid: np.ndarray | 
 
     Parameters
     ----------
-    commanded : (N, 2) commanded (azimuth, elevation) in degrees
-    measured : (N, 3) measured directions (one sphere), or (S, N, 3) from S spheres at `points`
-    valid : (N,) or (S, N) bool, False where a measurement was rejected
-    points : (S, 3) where each sphere sees the light (world units); None = at the pivot
-    fit_tilt : fit the turntable axis tilt (else fixed at 0)
-    fit_distance : fit the projector distance; None = when `points` are away from the pivot
+    commanded : ndarray, shape (N, 2)
+        Commanded (azimuth, elevation) in degrees.
+    measured : ndarray, shape (N, 3) or (S, N, 3)
+        Measured light directions, from one sphere or from S spheres at `points`.
+    valid : ndarray of bool, shape (N,) or (S, N), optional
+        False where a measurement was rejected.
+    points : ndarray, shape (S, 3), optional
+        Where each sphere sees the light (world units); default at the pivot.
+    fit_tilt : bool
+        Fit the turntable axis tilt (else fixed at 0).
+    fit_distance : bool, optional
+        Fit the projector distance; default: when `points` are away from the pivot.
+    initial : ArmModel, optional
+        Starting values (default: no offsets).
+
+    Returns
+    -------
+    ArmFit
+        The model, per-measurement residuals and standard errors.
+
+    Raises
+    ------
+    ValueError
+        When the shapes of `measured`, `valid` or `points` do not match `commanded`.
     """
     c = np.asarray(commanded, np.float64).reshape(-1, 2)
     m = np.asarray(measured, np.float64)

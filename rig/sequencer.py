@@ -108,6 +108,18 @@ class Sequencer:
         self._last = 0.0  # time.monotonic() when the last frame was stored
 
     def run(self) -> CaptureResult:
+        """Do the rest of the plan (from the writer's first missing frame); the session ends complete.
+
+        Returns
+        -------
+        CaptureResult
+
+        Raises
+        ------
+        CaptureAborted
+            When a fault outlasts its retries or recovery fails; the rig is left safe (projector dark,
+            arm parked) and the session incomplete and resumable. Ctrl-C does the same and re-raises.
+        """
         w = self.writer
         plan = w.plan
         self._frames = plan.frames()
