@@ -55,7 +55,23 @@ def list_lp(path: str | os.PathLike[str]) -> FrameList:
 
 
 def read_frame(path: str | os.PathLike[str]) -> np.ndarray:
-    """A frame as linear float32 (H, W, C), full scale 1 (8-bit sRGB files are decoded)."""
+    """Read a frame as linear values.
+
+    Parameters
+    ----------
+    path : path-like
+        An image file; 8-bit sRGB files are decoded to linear.
+
+    Returns
+    -------
+    ndarray, shape (H, W, C), float32
+        Full scale 1.
+
+    Raises
+    ------
+    InputError
+        When the file cannot be read as an image.
+    """
     from cbm.io.images import image_encoding, read_image, srgb_to_linear, to_float
 
     img = to_float(read_image(path))
@@ -117,7 +133,21 @@ def write_float_image(path: str | os.PathLike[str], img: np.ndarray) -> None:
 
 
 def read_stack(frames: FrameList) -> np.ndarray:
-    """(N, H, W, C) float32 linear frames; an unreadable or differently sized frame is an InputError."""
+    """Read every frame of a list (see `read_frame`).
+
+    Parameters
+    ----------
+    frames : FrameList
+
+    Returns
+    -------
+    ndarray, shape (N, H, W, C), float32
+
+    Raises
+    ------
+    InputError
+        When a frame is unreadable or the frames differ in size.
+    """
     imgs = [read_frame(p) for p in frames.paths]
     shapes = {i.shape for i in imgs}
     if len(shapes) != 1:
@@ -183,6 +213,23 @@ def write_json(path: str | os.PathLike[str], doc: dict[str, Any]) -> None:
 
 
 def read_json(path: str | os.PathLike[str], schema: str | None = None) -> dict[str, Any]:
+    """Read a calibration JSON document (lights, arm, radiometry).
+
+    Parameters
+    ----------
+    path : path-like
+    schema : str, optional
+        The document's expected ``schema`` field (e.g. `ARM_SCHEMA`).
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    InputError
+        When the file is missing, is not a JSON object, or has another schema.
+    """
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such file")
