@@ -36,11 +36,12 @@ from calib.nearlight import sphere_centre  # noqa: E402
 from calib.sphere import angle_deg, calibrate_lights  # noqa: E402
 from cbm.data import make_fit_input  # noqa: E402
 from cbm.fit import fit  # noqa: E402
-from rig.patterns import WHITE  # noqa: E402
-from rig.positions import hemisphere  # noqa: E402
-from rig.sim.capture import SimOptics  # noqa: E402
-from rig.sim.scene import light_dir, make_scene  # noqa: E402
-from rig.sim.sphere import ArmOffsets, MirrorSphere, Props, calib_rig, sphere_frames  # noqa: E402
+from cbm.lights import hemisphere  # noqa: E402
+from cbm.patterns import WHITE  # noqa: E402
+from cbm.synth.capture import SimOptics  # noqa: E402
+from cbm.synth.scene import light_dir, make_scene  # noqa: E402
+from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props, sphere_frames  # noqa: E402
+from rig.sim.calib_rig import calib_rig  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 

@@ -16,13 +16,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig.capture import no_sleep, rig_from_simulation, run_capture, simulation_spec
-from rig.patterns import PatternConfig
-from rig.plan import Plan
-from rig.positions import hemisphere, parse_positions, positions_yaml
-from rig.session import SessionWriter
-from rig.sim.capture import SimOptics, projector_coords, simulate_frame
-from rig.sim.scene import light_dir, make_scene
+from cbm.io.session import SessionWriter
+from cbm.lights import hemisphere
+from cbm.patterns import PatternConfig
+from cbm.plan import Plan
+from cbm.synth.capture import SimOptics, projector_coords, simulate_frame
+from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.spec import simulation_spec
+from rig.capture import no_sleep, rig_from_simulation, run_capture
+from rig.positions import parse_positions, positions_yaml
 
 OUT = Path(__file__).resolve().parent / "out"
 

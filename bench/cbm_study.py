@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 from cbm.data import make_fit_input  # noqa: E402
 from cbm.models.cbm import VARIANTS as REGISTERED  # noqa: E402
 from cbm.models.cbm import TrueShadowOracle, fit_cbm  # noqa: E402
-from rig.sim.scene import light_dir, make_scene  # noqa: E402
+from cbm.synth.scene import light_dir, make_scene  # noqa: E402
 
 SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
 
@@ -142,14 +142,14 @@ def metrics(pred: np.ndarray, truth: np.ndarray, vis: np.ndarray, spec: np.ndarr
 
 
 def true_specular(scene: Any, l: np.ndarray) -> np.ndarray:
-    """The highlight part of the simulator's direct component (H, W), as in rig.sim.scene.Scene.direct."""
+    """The highlight part of the simulator's direct component (H, W), as in cbm.synth.scene.Scene.direct."""
     return (scene.exposure * scene.visibility(l) * scene.ks * scene.specular_lobe(l)
             * (scene.cosine(l) > 0)).astype(np.float32)
 
 
 def separated(scene: Any, lights: np.ndarray, seed: int) -> Any:
     """FitInput from simulated checkerboard captures separated by cbm.separation (realistic noise/bias)."""
-    from rig.sim.capture import separated_captures
+    from cbm.synth.capture import separated_captures
 
     c = separated_captures(scene, lights, seed=seed)
     return make_fit_input(lights, c.direct, c.global_, c.valid)

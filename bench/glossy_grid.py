@@ -45,8 +45,8 @@ def light_sets(name: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_case(model: str, scene: str, size: int, seed: int, lights: str, inp: str) -> dict[str, Any]:
-    from rig.sim.capture import separated_captures
-    from rig.sim.scene import make_scene
+    from cbm.synth.capture import separated_captures
+    from cbm.synth.scene import make_scene
 
     s = make_scene(scene, size=(size, size), seed=seed)
     lf, lh = light_sets(lights, seed)
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from cbm import models
     from cbm.errors import InputError
-    from rig.sim.scene import SCENES
+    from cbm.synth.scene import SCENES
 
     try:
         models.get(args.model)

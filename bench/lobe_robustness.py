@@ -35,7 +35,7 @@ from cbm.data import make_fit_input  # noqa: E402
 from cbm.evaluate import compare  # noqa: E402
 from cbm.fit import fit_model  # noqa: E402
 from cbm.io.benchreport import write_csv  # noqa: E402
-from rig.sim.scene import Scene, make_scene  # noqa: E402
+from cbm.synth.scene import Scene, make_scene  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 LOBES = ("ggx", "beckmann", "two-lobe", "perspective")

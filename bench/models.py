@@ -65,7 +65,7 @@ def heldout(n: int, seed: int, el_min: float = 20.0, el_max: float = 75.0) -> np
 
 
 def scene_data(name: str, size: int, seed: int, lf: np.ndarray, lh: np.ndarray) -> dict[str, Any]:
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene(name, size=(size, size), seed=seed)
     d = np.stack([s.direct(x) for x in lf]).astype(np.float32)
@@ -76,7 +76,7 @@ def scene_data(name: str, size: int, seed: int, lf: np.ndarray, lh: np.ndarray) 
 
 
 def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
-    from rig.sim.capture import separated_captures
+    from cbm.synth.capture import separated_captures
 
     c = separated_captures(scene, lf, seed=seed)
     return make_fit_input(lf, c.direct, c.global_, c.valid, reasons=c.reasons)
@@ -200,7 +200,7 @@ def global_table(scenes: list[str], size: int, seed: int, lf: np.ndarray, lh: np
         from cbm.global_ import fit_global
     except ImportError:
         return
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     kinds = ("gaussian", "biquadratic", "paraboloid")
     rows = []

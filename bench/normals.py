@@ -25,13 +25,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cbm.lights import hemisphere  # noqa: E402
 from cbm.normals import angular_error_deg, photometric_stereo  # noqa: E402
-from rig.positions import hemisphere  # noqa: E402
-from rig.sim.scene import SCENES, light_dir, make_scene  # noqa: E402
+from cbm.synth.scene import SCENES, light_dir, make_scene  # noqa: E402
 
 
 def separated(scene, lights: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
-    from rig.sim.capture import separated_captures
+    from cbm.synth.capture import separated_captures
 
     c = separated_captures(scene, lights, seed=seed)
     return c.direct, c.full, c.valid

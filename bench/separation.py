@@ -36,10 +36,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cbm.io.images import read_image, to_float, write_image  # noqa: E402
+from cbm.patterns import Pattern, PatternConfig  # noqa: E402
 from cbm.separation import separate  # noqa: E402
-from rig.patterns import Pattern, PatternConfig  # noqa: E402
-from rig.sim.capture import SimOptics, SimStack, projector_coords, simulate_frame, simulate_stack  # noqa: E402
-from rig.sim.scene import SCENES, Scene, light_dir, make_scene  # noqa: E402
+from cbm.synth.capture import SimOptics, SimStack, projector_coords, simulate_frame, simulate_stack  # noqa: E402
+from cbm.synth.scene import SCENES, Scene, light_dir, make_scene  # noqa: E402
 
 OUT = ROOT / "bench" / "out"
 TARGET_DIRECT, TARGET_GLOBAL = 0.03, 0.06

@@ -24,9 +24,9 @@ sys.path.insert(0, str(ROOT))
 
 from cbm.data import FitInput  # noqa: E402
 from cbm.io.viewer import browser_bench, find_browser, write_viewer  # noqa: E402
+from cbm.lights import hemisphere  # noqa: E402
 from cbm.models import get  # noqa: E402
-from rig.positions import hemisphere  # noqa: E402
-from rig.sim.scene import light_dir, make_scene  # noqa: E402
+from cbm.synth.scene import light_dir, make_scene  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,46 +20,35 @@ All functions take float32 images (full scale 1) and return float32; no files, n
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.linalg import lsqr
 
 from cbm.errors import InputError
+from cbm.radiometry import (
+    CLIP_LEVEL,
+    ResponseCurve,
+    apply_flat,
+    frame_stack,
+    merge_brackets,
+    subtract_dark,
+)
 
-CLIP_LEVEL = 0.999  # a frame value at or above this (full scale 1) is taken as clipped
-
-
-def _stack(frames: np.ndarray | list[np.ndarray], name: str) -> np.ndarray:
-    s = np.asarray(frames, np.float32)
-    if s.ndim == 3:
-        s = s[None]
-    if s.ndim != 4 or s.shape[0] == 0:
-        raise InputError(f"{name}: expected (K, H, W, C) frames, got shape {s.shape}")
-    return s
+__all__ = ["CLIP_LEVEL", "ResponseCurve", "apply_flat", "merge_brackets", "subtract_dark"]  # the apply side, from cbm
 
 
 def dark_frame(frames: np.ndarray | list[np.ndarray]) -> np.ndarray:
     """(H, W, C) mean of dark frames (K, H, W, C) (median when there are 3 or more: hot pixels/cosmics)."""
-    s = _stack(frames, "dark frames")
+    s = frame_stack(frames, "dark frames")
     return (np.median(s, axis=0) if len(s) >= 3 else s.mean(axis=0)).astype(np.float32)
-
-
-def subtract_dark(frame: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
-    f = np.asarray(frame, np.float32)
-    if dark is None:
-        return f
-    if dark.shape != f.shape[-3:]:
-        raise InputError(f"dark frame {dark.shape} does not match frame {f.shape}")
-    return (f - dark).astype(np.float32)
 
 
 def flat_field(white: np.ndarray | list[np.ndarray], dark: np.ndarray | None = None,
                centre_frac: float = 0.1, min_gain: float = 0.05) -> np.ndarray:
     """(H, W, C) gain from frames of a uniform white target, 1 at the image centre (mean over the central
     `centre_frac` of each side); gains below `min_gain` (dead pixels, outside the target) are set to 1."""
-    s = _stack(white, "white reference frames")
+    s = frame_stack(white, "white reference frames")
     w = subtract_dark(s.mean(axis=0), dark)
     h, ww = w.shape[:2]
     dh, dw = max(1, int(h * centre_frac / 2)), max(1, int(ww * centre_frac / 2))
@@ -68,16 +57,6 @@ def flat_field(white: np.ndarray | list[np.ndarray], dark: np.ndarray | None = N
         raise InputError("white reference: the image centre is black (no target, or no light)")
     g = w / ref
     return np.where(g >= min_gain, g, 1.0).astype(np.float32)
-
-
-def apply_flat(frame: np.ndarray, flat: np.ndarray | None, dark: np.ndarray | None = None) -> np.ndarray:
-    """(frame - dark) / flat, for one frame (H, W, C) or a stack (N, H, W, C)."""
-    f = subtract_dark(frame, dark)
-    if flat is None:
-        return f
-    if flat.shape != f.shape[-3:]:
-        raise InputError(f"flat field {flat.shape} does not match frame {f.shape}")
-    return (f / flat).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -96,33 +75,8 @@ def saturation(frame: np.ndarray, level: float = CLIP_LEVEL) -> Saturation:
 
 def saturation_per_frame(frames: np.ndarray, level: float = CLIP_LEVEL) -> np.ndarray:
     """(N,) clipped fraction of each frame of an (N, H, W, C) stack."""
-    s = _stack(frames, "frames")
+    s = frame_stack(frames, "frames")
     return (s >= level).any(axis=-1).mean(axis=(1, 2))
-
-
-def merge_brackets(frames: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | None = None,
-                   response: ResponseCurve | None = None, level: float = CLIP_LEVEL,
-                   low: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
-    """Merge an exposure bracket (K, H, W, C) at relative exposures (K,) into one linear frame.
-
-    Returns (H, W, C) float32 in units of the exposure-1 frame, and (H, W) bool valid (False where every
-    exposure clipped: those pixels hold the shortest exposure's value, to be treated as missing)."""
-    s = _stack(frames, "bracket")
-    t = np.asarray(exposures, np.float64).reshape(-1)
-    if len(t) != len(s) or np.any(~np.isfinite(t)) or np.any(t <= 0):
-        raise InputError(f"exposures: expected {len(s)} positive values, got {t.tolist()}")
-    clipped = (s >= level).any(axis=-1, keepdims=True)
-    lin = s if response is None else response.linearize(s)
-    lin = subtract_dark(lin, dark)
-    w = np.where(clipped | (s < low), 0.0, t[:, None, None, None]).astype(np.float32)
-    # values below `low` carry little signal but are kept when nothing better exists
-    w_low = np.where(clipped, 0.0, 1e-6 * t[:, None, None, None]).astype(np.float32)
-    w = w + w_low
-    num = (w * lin / t[:, None, None, None].astype(np.float32)).sum(axis=0)
-    den = w.sum(axis=0)
-    k0 = int(np.argmin(t))
-    out = np.where(den > 0, num / np.maximum(den, 1e-30), lin[k0] / np.float32(t[k0]))
-    return out.astype(np.float32), (den[..., 0] > 0)
 
 
 @dataclass(frozen=True)
@@ -145,7 +99,7 @@ def _series_samples(series: np.ndarray, exposures: np.ndarray, dark: np.ndarray 
                     level: float, low: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(values (K, S), usable (K, S), exposures (K,)) of up to ``n`` evenly spread pixels that are neither dark
     (``low``) nor clipped (``level``) at two exposures at least."""
-    s = _stack(series, "exposure series")
+    s = frame_stack(series, "exposure series")
     t = np.asarray(exposures, np.float64).reshape(-1)
     if len(t) != len(s) or len(t) < 2 or np.any(t <= 0):
         raise InputError(f"exposures: expected {len(s)} (>= 2) positive values, got {t.tolist()}")
@@ -176,28 +130,6 @@ def linearity(series: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | N
     rel = np.where(ok, np.abs(g - k * t[:, None]) / np.maximum(k * t[:, None], 1e-12), 0.0).max(axis=0)
     dev = float(np.median(rel))
     return Linearity(beta, dev, abs(beta - 1) < tolerance and dev < tolerance, int(g.shape[1]))
-
-
-@dataclass(frozen=True)
-class ResponseCurve:
-    """Inverse camera response: frame value v in [0, 1] -> linear value, 1 at v = 1 (monotone)."""
-
-    values: np.ndarray  # (K,) increasing frame values
-    linear: np.ndarray  # (K,) linear values
-
-    def linearize(self, frames: np.ndarray) -> np.ndarray:
-        f = np.asarray(frames, np.float32)
-        return np.interp(f, self.values, self.linear).astype(np.float32)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"values": np.round(self.values, 6).tolist(), "linear": np.round(self.linear, 6).tolist()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ResponseCurve:
-        v, lin = np.asarray(d["values"], np.float64), np.asarray(d["linear"], np.float64)
-        if v.shape != lin.shape or v.ndim != 1 or len(v) < 2 or np.any(np.diff(v) <= 0) or np.any(np.diff(lin) < 0):
-            raise InputError("response curve: expected increasing 'values' and non-decreasing 'linear' lists")
-        return cls(v, lin)
 
 
 def fit_response(series: np.ndarray, exposures: np.ndarray, *, knots: int = 33, smooth: float = 10.0,
@@ -273,7 +205,7 @@ def ambient_stats(ambient: np.ndarray, white: np.ndarray | None = None) -> dict[
 def patch_gains(frames: np.ndarray, box: tuple[int, int, int, int], dark: np.ndarray | None = None
                 ) -> np.ndarray:
     """(N, C) mean value of a white reference patch (u0, v0, u1, v1) in each frame (light intensity x cos)."""
-    s = subtract_dark(_stack(frames, "frames"), dark)
+    s = subtract_dark(frame_stack(frames, "frames"), dark)
     u0, v0, u1, v1 = box
     if not (0 <= u0 < u1 <= s.shape[2] and 0 <= v0 < v1 <= s.shape[1]):
         raise InputError(f"white patch box {box} is outside the {s.shape[2]}x{s.shape[1]} frame")

@@ -1,7 +1,7 @@
 """Speed against accuracy, and where each method breaks: the library behind ``cbm bench``.
 
 Arrays in, rows (dicts) out: no files, no printing, no simulator import. Scenes come through a
-:class:`SceneSource` the caller hands in (``cbm.commands.bench`` adapts ``rig.sim``), so this module stays
+:class:`SceneSource` the caller hands in (``cbm.commands.bench`` adapts ``cbm.synth``), so this module stays
 inside the ``cbm`` package boundary and is usable from an installed package.
 
 **Speed vs accuracy** (:func:`run_method`): fit on the dataset's lights, render its held-out lights, compare with
@@ -46,7 +46,7 @@ class SceneLike(Protocol):
 
 
 class SceneSource(Protocol):
-    """Where simulated scenes and captures come from (``rig.sim`` behind ``cbm.commands.bench``)."""
+    """Where simulated scenes and captures come from (``cbm.synth`` behind ``cbm.commands.bench``)."""
 
     def scene(self, name: str, size: int, seed: int, **overrides: Any) -> SceneLike: ...
 

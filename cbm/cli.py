@@ -12,10 +12,4 @@ from cbm.errors import CbmError
 def main(argv: Sequence[str] | None = None) -> int:
     user_errors: tuple[type[BaseException], ...] = (CbmError, FileNotFoundError, IsADirectoryError,
                                                      NotADirectoryError, PermissionError)
-    try:
-        from rig.errors import RigError  # the CLI may read sessions through rig
-
-        user_errors += (RigError,)
-    except ImportError:  # pragma: no cover
-        pass
     return run_cli("cbm", __doc__ or "", commands, argv, user_errors)

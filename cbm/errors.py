@@ -8,3 +8,7 @@ class CbmError(Exception):
 
 class InputError(CbmError, ValueError):
     """Bad input; the message names the file/field and what was expected."""
+
+
+class SessionError(CbmError):
+    """A session folder is missing, corrupt or does not match what was asked (the CLIs exit 2)."""

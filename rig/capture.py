@@ -6,33 +6,21 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from typing import Any
 
+from cbm.io.session import SessionWriter, atomic_write_text
+from cbm.plan import Plan
+from cbm.synth.spec import simulation_from_spec
 from rig.devices import Rig
-from rig.errors import SessionError
 from rig.fitting import LiveFitter
-from rig.plan import Plan
 from rig.sequencer import CaptureResult, RetryPolicy, Sequencer
-from rig.session import SessionWriter, atomic_write_text
-from rig.sim.capture import SimOptics
 from rig.sim.devices import sim_rig
-from rig.sim.scene import make_scene
 
 MODEL_NAME = "model.cbm"
 
 
-def simulation_spec(scene: str, seed: int, size: tuple[int, int], optics: SimOptics) -> dict[str, Any]:
-    return {"scene": scene, "seed": seed, "size": list(size), "optics": asdict(optics)}
-
-
 def rig_from_simulation(spec: dict[str, Any]) -> Rig:
-    try:
-        fields: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in spec["optics"].items()}
-        optics = SimOptics(**fields)
-        scene = make_scene(spec["scene"], tuple(spec["size"]), int(spec["seed"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise SessionError(f"manifest simulation section is unusable ({exc})") from None
+    scene, optics = simulation_from_spec(spec)
     return sim_rig(scene, optics=optics, seed=int(spec["seed"]))
 
 
@@ -52,12 +40,13 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
     plan: Plan = writer.plan
     fitter = None
     if fit:
-        from rig.fitting import lit_fraction_source
+        from cbm.io.session_components import lit_fraction_source, radiometric_correction
 
         fitter = LiveFitter({p.name: p.light_dir for p in plan.positions},
                             [p.id for p in plan.patterns.patterns()], model=fit,
                             lit_of=lit_fraction_source(writer.manifest, plan.patterns.patterns()),
-                            fit_light_dirs=_calibrated_dirs(writer.manifest, plan), exposures=plan.exposures)
+                            fit_light_dirs=_calibrated_dirs(writer.manifest, plan), exposures=plan.exposures,
+                            correct=radiometric_correction(writer.manifest))
         amb = [f for f in plan.frames() if f.position is None]
         if amb and all(f.index < writer.done for f in amb):  # resumed after the ambient frame(s)
             from cbm.io.images import read_image

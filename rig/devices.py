@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from rig.patterns import Pattern
+from cbm.patterns import Pattern
 
 
 @dataclass(frozen=True)

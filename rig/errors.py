@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from cbm.errors import SessionError  # the session format lives in cbm.io.session
+
+__all__ = ["ConfigError", "DeviceError", "DeviceTimeout", "LimitError", "ProtocolError", "ReplayError",
+           "RigError", "SessionError"]
+
 
 class RigError(Exception):
     """Base of all rig errors."""
@@ -30,10 +35,6 @@ class ProtocolError(DeviceError):
 
 class LimitError(DeviceError):
     """A request was outside the device's limits. Never clipped silently."""
-
-
-class SessionError(RigError):
-    """A session folder is missing, corrupt or does not match what was asked."""
 
 
 class ReplayError(RigError):

@@ -18,6 +18,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from cbm.lights import ResolvedPosition
 from rig.errors import ConfigError
 from rig.yamlconf import format_validation_error, parse_yaml_with_lines
 
@@ -80,23 +81,6 @@ class PositionsFile(BaseModel):
     positions: list[Position]
 
 
-class ResolvedPosition(BaseModel):
-    """A position as the plan uses it: a name, angles, the unit light direction and the settle time."""
-
-    model_config = ConfigDict(frozen=True)
-
-    index: int
-    name: str
-    azimuth: float
-    elevation: float
-    settle_s: float
-
-    @property
-    def light_dir(self) -> np.ndarray:
-        az, el = math.radians(self.azimuth), math.radians(self.elevation)
-        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-
-
 def find_positions_file(path: str | Path) -> Path:
     """`path` if it exists; else, for a bare file name, the copy shipped with the package."""
     p = Path(path)
@@ -154,24 +138,6 @@ def parse_positions(text: str, name: str = "<positions>") -> list[ResolvedPositi
         raise ConfigError(f"{name}:{lines.get(('positions',), 1)}: positions: expected at least "
                           f"{MIN_POSITIONS} positions (the smallest model has {MIN_POSITIONS} coefficients), "
                           f"got {len(out)}")
-    return out
-
-
-def hemisphere(count: int, min_elevation: float = 15.0, max_elevation: float = 80.0,
-               offset: float = 0.0) -> list[tuple[float, float]]:
-    """`count` (azimuth, elevation) pairs spread evenly over the band of the hemisphere between the two
-    elevations: a Fibonacci spiral, equal-area in z = sin(elevation), the golden angle between successive
-    azimuths, so every light has its own elevation (no single ring) and neighbours differ in azimuth."""
-    if count < 1:
-        raise ValueError("count must be positive")
-    if not (0 < min_elevation <= max_elevation <= 90):
-        raise ValueError("need 0 < min_elevation <= max_elevation <= 90")
-    z0, z1 = math.sin(math.radians(min_elevation)), math.sin(math.radians(max_elevation))
-    golden = 180.0 * (3.0 - math.sqrt(5.0))
-    out = []
-    for i in range(count):
-        z = z0 + (z1 - z0) * (i + 0.5) / count
-        out.append((round((offset + i * golden) % 360.0, 3), round(math.degrees(math.asin(z)), 3)))
     return out
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbm.io.session import SessionData
+from cbm.patterns import BLACK, Pattern
 from rig.devices import DeviceInfo, Rig
 from rig.errors import ReplayError
-from rig.patterns import BLACK, Pattern
-from rig.session import SessionData
 
 
 class ReplayArm:

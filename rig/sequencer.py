@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from cbm.io.session import SessionWriter
+from cbm.plan import FrameSpec
 from rig.devices import Rig
 from rig.errors import DeviceError, RigError
-from rig.plan import FrameSpec
-from rig.session import SessionWriter
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,8 @@ from types import ModuleType
 
 import pytest
 
-from rig.positions import hemisphere, positions_yaml
+from cbm.lights import hemisphere
+from rig.positions import positions_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 

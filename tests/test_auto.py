@@ -14,7 +14,7 @@ from cbm.models.cbm import VARIANTS
 
 
 def sim_input(name: str, size: int = 32, n: int = 24, seed: int = 0, **over):
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene(name, size=(size, size), seed=seed, **over)
     l = hemisphere(n + 4, seed=seed)

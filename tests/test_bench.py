@@ -68,7 +68,7 @@ def test_bench_on_an_lp_dataset_holds_lights_out(tmp_path, capsys):
 
     from cbm.io.images import write_image
     from cbm.io.lp import write_lp
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("glossy", size=(16, 16), seed=1)
     l = hemisphere(20, seed=4)

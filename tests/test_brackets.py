@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.session import read_session
-from rig.sim.scene import make_scene
+from cbm.io.session import read_session
+from cbm.synth.scene import make_scene
 from tests.conftest import run_cli
 from tests.test_session import files_of
 
@@ -19,7 +19,8 @@ ARGS = ["--size", "32", "--scene", "glossy", "--seed", "3", "--no-progress", "--
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     d = tmp_path_factory.mktemp("br")
-    from rig.positions import hemisphere, positions_yaml
+    from cbm.lights import hemisphere
+    from rig.positions import positions_yaml
 
     pos = d / "pos.yaml"
     pos.write_text(positions_yaml(hemisphere(6), settle_s=0.0))
@@ -45,7 +46,7 @@ def test_bracketed_session_stores_every_exposure_and_merges_them(sessions: tuple
     assert np.median(short[ok] / long_[ok]) == pytest.approx(0.25, rel=0.05)
     merged = s.frame(where, "white")
     clipped_plain = p.frame(where, "white") >= 0.999
-    from rig.sim.scene import light_dir
+    from cbm.synth.scene import light_dir
 
     pos = next(q for q in s.plan.positions if q.name == where)
     truth = 5 * make_scene("glossy", (32, 32), 3).full(light_dir(pos.azimuth, pos.elevation))
@@ -56,8 +57,8 @@ def test_bracketed_session_stores_every_exposure_and_merges_them(sessions: tuple
 
 
 def test_bracket_separation_masks_fewer_saturated_pixels_and_is_accurate(sessions: tuple[Path, Path, Path]) -> None:
-    from rig.fitting import session_components
-    from rig.sim.scene import light_dir
+    from cbm.io.session_components import session_components
+    from cbm.synth.scene import light_dir
 
     _, plain, br = sessions
     a, b = session_components(read_session(plain)), session_components(read_session(br))

@@ -12,15 +12,17 @@ import pytest
 from calib.sphere import angle_deg
 from cbm.io.images import write_image
 from cbm.io.lp import read_lp
+from cbm.io.session import read_session
+from cbm.lights import ResolvedPosition, hemisphere
+from cbm.patterns import PatternConfig
+from cbm.plan import Plan
+from cbm.synth.capture import SimOptics
+from cbm.synth.scene import make_scene
+from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props, sphere_frames
 from rig.cli import main
-from rig.patterns import PatternConfig
-from rig.plan import Plan
-from rig.positions import ResolvedPosition, hemisphere, load_positions, positions_yaml
+from rig.positions import load_positions, positions_yaml
 from rig.sequencer import Sequencer
-from rig.session import read_session
-from rig.sim.capture import SimOptics
-from rig.sim.scene import make_scene
-from rig.sim.sphere import ArmOffsets, MirrorSphere, Props, calib_rig, sphere_frames
+from rig.sim.calib_rig import calib_rig
 
 SIZE = (64, 64)
 OFFSETS = ArmOffsets(az0_deg=2.0, el0_deg=-1.0, tilt_x_deg=0.8, tilt_y_deg=-0.5)
@@ -35,7 +37,7 @@ def _capture(root: Path, props: Props, offsets: ArmOffsets = OFFSETS) -> Path:
     pos = tuple(ResolvedPosition(index=i, name=f"p{i:02d}", azimuth=a, elevation=e, settle_s=0.0)
                 for i, (a, e) in enumerate(CMD))
     plan = Plan(pos, PatternConfig(square=16), ambient=True)
-    from rig.session import SessionWriter
+    from cbm.io.session import SessionWriter
 
     w = SessionWriter.create(root, plan, {})
     Sequencer(rig, w, sleep=lambda s: None, progress=False).run()
@@ -158,10 +160,10 @@ def test_two_spheres_and_a_near_light_give_positions(tmp_path: Path):
 
 def test_flat_and_linearity_commands(session: Path, tmp_path: Path):
     from cbm.io.images import read_image
-    from rig.patterns import OFF, WHITE
-    from rig.sim.capture import radiance
-    from rig.sim.scene import light_dir
-    from rig.sim.sphere import white_card
+    from cbm.patterns import OFF, WHITE
+    from cbm.synth.capture import radiance
+    from cbm.synth.scene import light_dir
+    from cbm.synth.sphere import white_card
 
     l = light_dir(0, 60)
     props = Props(vignetting=0.3, psf_px=0.0)

@@ -10,10 +10,11 @@ import pytest
 
 from calib.kinematics import ArmModel, fit_arm
 from calib.sphere import angle_deg, calibrate_lights
-from rig.patterns import WHITE
-from rig.positions import hemisphere
-from rig.sim.scene import make_scene
-from rig.sim.sphere import ArmOffsets, MirrorSphere, Props, calib_rig
+from cbm.lights import hemisphere
+from cbm.patterns import WHITE
+from cbm.synth.scene import make_scene
+from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props
+from rig.sim.calib_rig import calib_rig
 
 CMD = np.array(hemisphere(20, 15, 80))
 TRUE = ArmOffsets(az0_deg=1.5, el0_deg=-0.8, tilt_x_deg=0.6, tilt_y_deg=-0.4, distance_px=900.0)

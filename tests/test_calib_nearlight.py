@@ -6,8 +6,8 @@ import numpy as np
 
 from calib.nearlight import PARALLEL_RAYS, correct_falloff, falloff, pixel_directions, triangulate, triangulate_lights
 from calib.sphere import angle_deg, calibrate_lights
-from rig.sim.scene import light_dir, make_scene
-from rig.sim.sphere import MirrorSphere, Props, sphere_frames
+from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.sphere import MirrorSphere, Props, sphere_frames
 
 SIZE = (96, 96)
 

@@ -20,10 +20,10 @@ from calib.radiometry import (
     saturation_per_frame,
 )
 from cbm.errors import InputError
-from rig.patterns import OFF, WHITE
-from rig.sim.capture import SimOptics, radiance, simulate_stack
-from rig.sim.scene import light_dir, make_scene
-from rig.sim.sphere import Props, WhitePatch, composite, sphere_frames, white_card
+from cbm.patterns import OFF, WHITE
+from cbm.synth.capture import SimOptics, radiance, simulate_stack
+from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.sphere import Props, WhitePatch, composite, sphere_frames, white_card
 
 SIZE = (48, 48)
 L = light_dir(30, 50)
@@ -89,7 +89,7 @@ def test_bracket_merge_recovers_clipped_highlights():
     sig, _ = radiance(sc, l, WHITE, SimOptics())
     sig = sig * (1.5 / sig.max())  # the brightest pixel at 1.5x full scale at exposure 1
     t = np.array([0.25, 1.0, 4.0])
-    from rig.sim.capture import expose
+    from cbm.synth.capture import expose
 
     frames = np.stack([expose(sig, SimOptics(gain=float(k)), np.random.default_rng(i)).astype(np.float32) / 65535
                        for i, k in enumerate(t)])

@@ -22,11 +22,11 @@ from calib.sphere import (
     reflect,
     summary_image,
 )
-from rig.patterns import OFF
-from rig.positions import hemisphere
-from rig.sim.capture import SimOptics
-from rig.sim.scene import light_dir, make_scene
-from rig.sim.sphere import MirrorSphere, PinholeView, Props, composite, sphere_frames
+from cbm.lights import hemisphere
+from cbm.patterns import OFF
+from cbm.synth.capture import SimOptics
+from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.sphere import MirrorSphere, PinholeView, Props, composite, sphere_frames
 
 SIZE = (96, 96)
 SPHERE = MirrorSphere((45.4, 50.7), 26.3)

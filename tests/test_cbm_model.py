@@ -30,7 +30,7 @@ def held_out() -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def cloth():
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("cloth", size=(48, 48), seed=0)
     lf, lt = fit_set(), held_out()

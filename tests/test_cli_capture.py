@@ -60,7 +60,7 @@ def test_arm_calibration_records_calibrated_directions_used_by_the_fit(positions
     import numpy as np
 
     from calib.kinematics import ArmModel
-    from rig.session import read_session
+    from cbm.io.session import read_session
 
     arm = ArmModel(az0_deg=3.0, el0_deg=-2.0)
     (tmp_path / "arm.json").write_text(json.dumps({"schema": "cbm-rig.calib-arm/1", "model": arm.to_dict()}))

@@ -174,7 +174,7 @@ def test_mixed_rig_real_arm_on_the_emulator_with_simulated_camera() -> None:
     rig.connect()
     try:
         rig.arm.move_to(30.0, 60.0)
-        rig.projector.show(__import__("rig.patterns", fromlist=["WHITE"]).WHITE)
+        rig.projector.show(__import__("cbm.patterns", fromlist=["WHITE"]).WHITE)
         img = rig.camera.capture()
         assert img.shape == (16, 16, 3) and img.dtype.kind == "u" and img.max() > 0
         recover_rig(rig, DeviceError("arm: test"))

@@ -28,7 +28,7 @@ HELD = np.array([light(a, e) for a, e in ((11, 22), (101, 22), (191, 22), (34, 4
 
 
 def scene_input(name: str, size: int, seed: int = 0, separated: bool = True):
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene(name, size=(size, size), seed=seed)
     d = np.stack([s.direct(x) for x in FIT])
@@ -118,7 +118,7 @@ def test_tiled_fit_does_not_depend_on_the_tile_and_matches_the_whole_image_fit(k
 
 
 def test_tiled_height_field_sees_shadows_cast_across_tile_borders(thin_bands):
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("cloth", size=(48, 48), seed=2)
     d = np.stack([s.direct(x) for x in FIT])
@@ -137,7 +137,7 @@ def test_tiled_height_field_sees_shadows_cast_across_tile_borders(thin_bands):
 
 
 def test_tiled_cbm_memory_is_bounded_by_the_tile_not_the_image():
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     peaks, inputs = [], []
     for rows in (96, 288):  # the same width, 3x the rows: the same tiles, three times as many

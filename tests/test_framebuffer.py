@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cbm.patterns import Pattern
 from rig.config import FramebufferProjectorConfig, Geometry, V4l2CameraConfig
 from rig.devices import Projector
 from rig.drivers.framebuffer import FramebufferProjector, measure_latency, pack, read_geometry
 from rig.drivers.testing import FakeVideoCapture
 from rig.drivers.v4l2 import V4l2Camera
 from rig.errors import DeviceError
-from rig.patterns import Pattern
 
 
 def fake_fb(tmp_path: Path, w: int, h: int, bpp: int, stride: int, modes: str | None = None) -> tuple[Path, Path]:

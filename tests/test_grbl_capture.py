@@ -10,6 +10,12 @@ from pathlib import Path
 
 import pytest
 
+from cbm.io.session import SessionWriter, read_manifest
+from cbm.lights import hemisphere
+from cbm.patterns import PatternConfig
+from cbm.plan import Plan
+from cbm.synth.capture import SimOptics
+from cbm.synth.scene import make_scene
 from rig.capture import no_sleep, run_capture
 from rig.config import ArmTimeouts, AxisConfig, GrblArmConfig, RecoveryConfig
 from rig.devices import Rig
@@ -18,14 +24,9 @@ from rig.drivers.grbl import GrblArm, open_transport
 from rig.drivers.grbl_emulator import GrblEmulator, parse_faults
 from rig.drivers.pty_link import PtyLink
 from rig.errors import DeviceTimeout
-from rig.patterns import PatternConfig
-from rig.plan import Plan
-from rig.positions import hemisphere, parse_positions, positions_yaml
+from rig.positions import parse_positions, positions_yaml
 from rig.sequencer import CaptureAborted, RetryPolicy
-from rig.session import SessionWriter, read_manifest
-from rig.sim.capture import SimOptics
 from rig.sim.devices import SimCamera, SimProjector, sim_rig
-from rig.sim.scene import make_scene
 
 RATE = 600000.0
 SCENE = make_scene("stone", (16, 16), seed=3)

@@ -26,7 +26,7 @@ def test_object_read_and_bad_documents_named(tmp_path):
 
 def test_session_manifest_that_is_not_an_object(tmp_path):
     from cbm.io.report import session_summary
-    from rig.session import SessionError, read_manifest
+    from cbm.io.session import SessionError, read_manifest
 
     (tmp_path / "manifest.json").write_text("[]", encoding="utf-8")
     with pytest.raises(SessionError, match="expected a JSON object"):

@@ -158,7 +158,7 @@ def test_width_grid_follows_the_light_spacing():
 def test_the_cbm_highlight_needs_the_light_to_arrive():
     from cbm.data import FitInput
     from cbm.models import get
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("glossy", (40, 40), seed=0, relief=2.5)
     l = fib_dome(30)
@@ -220,7 +220,7 @@ def test_distribution_and_camera_are_chosen_from_the_data(truth):
 def test_camera_option_is_checked_and_a_fixed_camera_is_used():
     from cbm.data import FitInput
     from cbm.models import get
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("glossy", (24, 24), seed=1)
     l = fib_dome(30)
@@ -242,7 +242,7 @@ def test_a_camera_fit_is_the_same_in_tiles_and_survives_the_model_file(tmp_path)
     from cbm.io.modelfile import load_model, save_model
     from cbm.models.cbm import VARIANTS, tile_halo
     from cbm.specular import camera_above_centre
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("glossy", (120, 40), seed=2)
     n = s.normals

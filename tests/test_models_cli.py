@@ -95,8 +95,8 @@ def test_render_and_eval_open_a_ptm_file_directly(tmp_path, capsys) -> None:  # 
     from cbm.io.images import read_image
     from cbm.io.lp import write_lp
     from cbm.io.modelfile import save_model
-    from rig.positions import hemisphere
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.lights import hemisphere
+    from cbm.synth.scene import light_dir, make_scene
 
     sc = make_scene("matte", (16, 24), 1)
     l = np.array([light_dir(a, e) for a, e in hemisphere(20)])

@@ -18,7 +18,7 @@ BASELINES = ["ptm", "ptm-lrgb", "hsh2", "hsh3", "rbf"]
 
 
 def scene_input(n: int = 16, size: int = 16, seed: int = 0) -> tuple[FitInput, np.ndarray]:
-    from rig.sim.scene import make_scene
+    from cbm.synth.scene import make_scene
 
     s = make_scene("stone", size=(size, size), seed=seed)
     l = hemisphere(n + 3, seed=seed)

@@ -123,8 +123,8 @@ def test_encodings() -> None:
 
 
 def test_simulator_direct_component_beats_full_images() -> None:
-    from rig.positions import hemisphere
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.lights import hemisphere
+    from cbm.synth.scene import light_dir, make_scene
 
     l = np.array([light_dir(a, e) for a, e in hemisphere(30, 15, 80)])
     sc = make_scene("cloth", (48, 48), seed=0)

@@ -12,8 +12,8 @@ import pytest
 from cbm.cli import main
 from cbm.io.images import linear_to_srgb, read_image, srgb_to_linear, write_image
 from cbm.io.lp import write_lp
-from rig.positions import hemisphere
-from rig.sim.scene import light_dir, make_scene
+from cbm.lights import hemisphere
+from cbm.synth.scene import light_dir, make_scene
 
 
 @pytest.fixture(scope="module")

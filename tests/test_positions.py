@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cbm.lights import hemisphere
 from rig.errors import ConfigError
-from rig.positions import MIN_POSITIONS, hemisphere, load_positions, parse_positions, positions_yaml
+from rig.positions import MIN_POSITIONS, load_positions, parse_positions, positions_yaml
 from tests.conftest import run_cli
 
 

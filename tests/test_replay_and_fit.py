@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.positions import hemisphere, positions_yaml
+from cbm.lights import hemisphere
+from rig.positions import positions_yaml
 from tests.conftest import run_cli
 from tests.test_session import files_of
 
@@ -68,9 +69,9 @@ def test_live_fitted_model_relights_close_to_the_truth(session: tuple[Path, Path
     """The live-fitted CBM model vs the simulator's truth at an unseen light, and against PTM."""
     from cbm.fit import fit_model
     from cbm.io.modelfile import load_model
-    from rig.fitting import session_components
-    from rig.session import read_session
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.io.session import read_session
+    from cbm.io.session_components import session_components
+    from cbm.synth.scene import light_dir, make_scene
 
     _, s = session
     scene = make_scene("stone", (40, 40), 2)
@@ -96,8 +97,8 @@ def test_recorded_flat_field_and_dark_are_applied_before_separation(session: tup
     import shutil
 
     from cbm.io.images import write_image
-    from rig.fitting import session_components
-    from rig.session import read_session
+    from cbm.io.session import read_session
+    from cbm.io.session_components import session_components
 
     _, s = session
     s2 = tmp_path / "S"

@@ -9,7 +9,7 @@ import pytest
 from cbm import separation as sep
 from cbm.errors import InputError
 from cbm.io.images import linear_to_srgb
-from rig.patterns import PatternConfig
+from cbm.patterns import PatternConfig
 
 
 def rel(est: np.ndarray, true: np.ndarray) -> float:
@@ -45,8 +45,8 @@ def synth(shape: tuple[int, int] = (48, 40), b: float = 0.03, noise: float = 0.0
 
 
 def sim(name: str = "stone", el: float = 60.0, size: int = 64, **optics: object):
-    from rig.sim.capture import SimOptics, simulate_stack
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.synth.capture import SimOptics, simulate_stack
+    from cbm.synth.scene import light_dir, make_scene
 
     scene = make_scene(name, (size, size), seed=0)
     return simulate_stack(scene, light_dir(30.0, el), PatternConfig(square=8, step=4).patterns(), seed=0,
@@ -271,8 +271,8 @@ def test_coarse_checker_warning_on_sub_checker_scattering() -> None:
 
 
 def _jittered(jitter_deg: float):
-    from rig.sim.capture import SimOptics, projector_coords, simulate_frame
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.synth.capture import SimOptics, projector_coords, simulate_frame
+    from cbm.synth.scene import light_dir, make_scene
 
     scene = make_scene("stone", (64, 64), seed=0)
     ss = sim("stone")

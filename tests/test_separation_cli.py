@@ -13,7 +13,7 @@ import pytest
 from cbm.cli import main
 from cbm.io.images import read_image, write_image
 from cbm.io.lp import read_lp
-from rig.patterns import PatternConfig
+from cbm.patterns import PatternConfig
 
 
 def rel(est: np.ndarray, true: np.ndarray) -> float:
@@ -26,8 +26,8 @@ def to16(x: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def lp_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
-    from rig.sim.capture import simulate_stack
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.synth.capture import simulate_stack
+    from cbm.synth.scene import light_dir, make_scene
 
     root = tmp_path_factory.mktemp("lpcap")
     scene = make_scene("stone", (48, 48), seed=1)
@@ -99,8 +99,8 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureF
 
 def test_srgb_folders_are_linearized_and_reported(tmp_path: Path) -> None:
     from cbm.io.images import linear_to_srgb
-    from rig.sim.capture import simulate_stack
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.synth.capture import simulate_stack
+    from cbm.synth.scene import light_dir, make_scene
 
     ss = simulate_stack(make_scene("matte", (32, 32), seed=0), light_dir(0, 60),
                         PatternConfig(square=8, step=4).patterns(), seed=0)
@@ -117,7 +117,8 @@ def test_srgb_folders_are_linearized_and_reported(tmp_path: Path) -> None:
 
 
 def test_simulated_session_uses_lstsq(tmp_path: Path) -> None:
-    from rig.positions import hemisphere, positions_yaml
+    from cbm.lights import hemisphere
+    from rig.positions import positions_yaml
     from tests.conftest import run_cli
 
     pos = tmp_path / "pos.yaml"

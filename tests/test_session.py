@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.session import read_session
+from cbm.io.session import read_session
 from tests.conftest import run_cli
 
 ARGS = ["--size", "32", "--no-progress", "--seed", "5", "--scene", "cloth"]
@@ -28,7 +28,8 @@ def files_of(root: Path) -> dict[str, bytes]:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     d = tmp_path_factory.mktemp("ref")
-    from rig.positions import hemisphere, positions_yaml
+    from cbm.lights import hemisphere
+    from rig.positions import positions_yaml
 
     pos = d / "pos.yaml"
     pos.write_text(positions_yaml(hemisphere(6), settle_s=0.0))
@@ -141,10 +142,11 @@ def test_ctrl_c_leaves_session_resumable(reference: tuple[Path, Path], tmp_path:
 
 
 def test_calibration_recorded_during_a_capture_survives_the_final_manifest_write(tmp_path: Path) -> None:
-    from rig.patterns import PatternConfig
-    from rig.plan import Plan
-    from rig.positions import hemisphere, parse_positions, positions_yaml
-    from rig.session import SessionWriter, atomic_write_text, read_manifest
+    from cbm.io.session import SessionWriter, atomic_write_text, read_manifest
+    from cbm.lights import hemisphere
+    from cbm.patterns import PatternConfig
+    from cbm.plan import Plan
+    from rig.positions import parse_positions, positions_yaml
 
     plan = Plan(tuple(parse_positions(positions_yaml(hemisphere(6)))), PatternConfig())
     w = SessionWriter.create(tmp_path / "S", plan, {"simulation": None})

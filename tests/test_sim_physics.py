@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig.patterns import BLACK, OFF, WHITE, PatternConfig
-from rig.sim.capture import SimOptics, lit_fraction, radiance, simulate_frame, simulate_stack
-from rig.sim.scene import SCENES, Scene, light_dir, make_scene
+from cbm.patterns import BLACK, OFF, WHITE, PatternConfig
+from cbm.synth.capture import SimOptics, lit_fraction, radiance, simulate_frame, simulate_stack
+from cbm.synth.scene import SCENES, Scene, light_dir, make_scene
 
 NOISELESS = SimOptics(noise=False, bit_depth=16)
 

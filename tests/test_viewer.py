@@ -25,9 +25,9 @@ LIGHTS = np.array([[0.3, 0.2, np.sqrt(1 - 0.13)], [-0.5, 0.4, np.sqrt(1 - 0.41)]
 @pytest.fixture(scope="module")
 def models() -> dict[str, object]:
     from cbm.data import FitInput
+    from cbm.lights import hemisphere
     from cbm.models import get
-    from rig.positions import hemisphere
-    from rig.sim.scene import light_dir, make_scene
+    from cbm.synth.scene import light_dir, make_scene
 
     l = np.array([light_dir(a, e) for a, e in hemisphere(30, 15, 80)])
     sc = make_scene("sponge", (32, 40), seed=0)  # deep pits: cast shadows at low lights

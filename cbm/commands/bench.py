@@ -34,23 +34,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 class SimSource:
-    """`cbm.benchmark.SceneSource` over the rig simulator (imported lazily: the CLI may use rig)."""
+    """`cbm.benchmark.SceneSource` over the simulator's physics, `cbm.synth` (imported lazily)."""
 
     def scene(self, name: str, size: int, seed: int, **overrides: Any) -> Any:
-        from rig.sim.scene import make_scene
+        from cbm.synth.scene import make_scene
 
         return make_scene(name, size=(size, size), seed=seed, **overrides)
 
     def lights(self, count: int, min_elevation: float, max_elevation: float) -> np.ndarray:
-        from rig.positions import hemisphere
-        from rig.sim.scene import light_dir
+        from cbm.lights import hemisphere
+        from cbm.synth.scene import light_dir
 
         return np.array([light_dir(a, e) for a, e in hemisphere(count, min_elevation, max_elevation)])
 
     def separated(self, scene: Any, light_dirs: np.ndarray, *, black_level: float, defocus_px: float,
                   seed: int) -> Any:
         from cbm.data import make_fit_input
-        from rig.sim.capture import SimOptics, separated_captures
+        from cbm.synth.capture import SimOptics, separated_captures
 
         c = separated_captures(scene, light_dirs, seed=seed, known_lit_fraction=False,
                                optics=SimOptics(black_level=black_level, defocus_px=defocus_px))
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     scenes = list(bm.DEFAULT_SCENES) if args.scenes is None and not args.lp else []
     for s in args.scenes or []:
         scenes += [x for x in s.split(",") if x]
-    from rig.sim.scene import SCENES
+    from cbm.synth.scene import SCENES
 
     unknown = [s for s in scenes if s not in SCENES]
     if unknown:

@@ -148,38 +148,22 @@ def _lp_lights(path: Path) -> list[Light]:
 
 
 def _session_lights(root: Path, method: str) -> list[Light]:
-    from rig.session import read_session
+    """A session's positions through the one owner of session -> corrected frames (the recorded dark, flat
+    field and response curve applied, the simulated rig's lit fractions when known)."""
+    from cbm.io.session import read_session
+    from cbm.io.session_components import SessionFrames
 
-    session = read_session(root, require_complete=True)
-    ambient_frame: list[np.ndarray | None] = []
-
-    def ambient() -> np.ndarray | None:  # one frame for the session, read once
-        if not ambient_frame:
-            ambient_frame.append(session.ambient())
-        return ambient_frame[0]
-
-    lit_of = _simulated_lit_fractions(session) if method != "maxmin" else None
+    src = SessionFrames(read_session(root, require_complete=True), method)
     used: set[str] = set()
     lights = []
-    for pos in session.plan.positions:
-        def load(pos: Any = pos) -> dict[str, Any]:
-            out: dict[str, Any] = {"stack": session.stack(pos.name), "notes": [], "ambient": ambient()}
-            for key in ("white", "black"):
-                if session.has(pos.name, key):
-                    out[key] = session.frame(pos.name, key)
-            if lit_of is not None:
-                out["lit_fraction"] = lit_of(np.asarray(pos.light_dir, np.float64))
-            return out
+    for i, name in enumerate(src.names):
+        def load(i: int = i) -> dict[str, Any]:
+            p = src.position(i)
+            return {"stack": p.stack, "white": p.white, "black": p.black, "ambient": p.ambient,
+                    "lit_fraction": p.lit_fraction, "notes": []}
 
-        lights.append(Light(_safe_name(pos.name, used), np.asarray(pos.light_dir, np.float64), load))
+        lights.append(Light(_safe_name(name, used), np.asarray(src.light_dirs[i], np.float64), load))
     return lights
-
-
-def _simulated_lit_fractions(session: Any) -> Callable[[np.ndarray], np.ndarray] | None:
-    """The rig's projector-camera mapping when known (see rig.fitting.lit_fraction_source)."""
-    from rig.fitting import lit_fraction_source
-
-    return lit_fraction_source(session.manifest, session.plan.patterns.patterns())
 
 
 # ---- separation and output ---------------------------------------------------------------------------------

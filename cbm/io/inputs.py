@@ -6,8 +6,8 @@
 - an ``.lp`` whose entries are *folders* of pattern frames (``white.*``, ``black.*``, optional ``off.*``
   and the shifted checkerboards, all other images in the folder): each folder is separated with
   ``cbm.separation.separate``;
-- a session folder (``rig`` capture): read with ``rig.session.read_session`` and separated per position
-  (``rig.fitting.session_components`` when present);
+- a session folder (``rig`` capture): read with ``cbm.io.session.read_session`` and separated per position
+  by ``cbm.io.session_components.session_components`` (the recorded dark, flat and response applied);
 - the output folder of ``cbm separate`` (``direct.lp``, ``global.lp``, ``mask/<name>.png`` reason bits,
   0 = valid): the components as they were separated.
 
@@ -95,8 +95,8 @@ def read_lp_input(lp_path: str | os.PathLike[str], black_level: float | None = N
 
 def read_session_input(root: str | os.PathLike[str], black_level: float | None = None) -> FitInput:
     """A FitInput from a rig session folder, separated per position."""
-    from rig.fitting import session_components
-    from rig.session import read_session
+    from cbm.io.session import read_session
+    from cbm.io.session_components import session_components
 
     session = read_session(Path(root), require_complete=True)
     inp = session_components(session, black_level=black_level).fit_input()

@@ -151,7 +151,7 @@ def _fit_session_arm(res: _Measured, args: argparse.Namespace) -> tuple[Any, np.
 def _apply(args: argparse.Namespace) -> int:
     from calib.io import ARM_SCHEMA, read_json
     from calib.kinematics import ArmModel
-    from rig.session import read_session
+    from cbm.io.session import read_session
 
     model = ArmModel.from_dict(read_json(args.arm, ARM_SCHEMA)["model"])
     s = read_session(args.session)
@@ -180,7 +180,7 @@ def _positions(args: argparse.Namespace) -> int:
            "positions": [{"name": p.name, "azimuth": round(float(a), 4), "elevation": round(float(e), 4),
                           "settle_s": p.settle_s} for p, (a, e) in zip(pos, cmd, strict=True)]}
     head = f"# arm commands for the light directions of {args.positions} (arm model {args.arm})\n"
-    from rig.session import atomic_write_text
+    from cbm.io.session import atomic_write_text
 
     atomic_write_text(Path(args.out), head + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
     print(f"rig calib positions: {len(pos)} arm commands -> {args.out}")
@@ -188,7 +188,7 @@ def _positions(args: argparse.Namespace) -> int:
 
 
 def _radiometry(args: argparse.Namespace) -> int:
-    from rig.session import read_session
+    from cbm.io.session import read_session
 
     rad = _session_radiometry(read_session(args.session))
     if not args.no_manifest:
@@ -265,7 +265,7 @@ def _linearity(args: argparse.Namespace) -> int:
 
 
 def _record_radiometry(session_root: Path, values: dict[str, Any], force: bool) -> None:
-    from rig.session import read_session
+    from cbm.io.session import read_session
 
     s = read_session(session_root)
     rad = dict(s.manifest.get("calibration", {}).get("radiometry") or {})
@@ -330,7 +330,7 @@ def _parse_floats(text: str, n: int, what: str) -> list[float]:
 def _measure_lights(args: argparse.Namespace) -> _Measured:
     from calib.io import LazyFrames, list_folder, list_lp
     from calib.sphere import HighlightParams, Intrinsics, SphereOutline, calibrate_lights
-    from rig.session import MANIFEST, read_session
+    from cbm.io.session import MANIFEST, read_session
 
     src: Path = args.frames if hasattr(args, "frames") else args.session
     session = None
@@ -410,7 +410,7 @@ def _write_lights(args: argparse.Namespace, res: _Measured) -> int:
 
 def _record(session: Any, calibration: dict[str, Any], force: bool) -> None:
     """Merge `calibration` into the session manifest's "calibration" (atomic rewrite)."""
-    from rig.session import MANIFEST, atomic_write_text, read_manifest
+    from cbm.io.session import MANIFEST, atomic_write_text, read_manifest
 
     root = Path(session.root)
     m = read_manifest(root)

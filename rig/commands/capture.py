@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rig.errors import ConfigError
 
-SCENES = ("stone", "cloth", "sponge", "glossy", "matte")  # rig.sim.scene.SCENES, without importing cv2 here
+SCENES = ("stone", "cloth", "sponge", "glossy", "matte")  # cbm.synth.scene.SCENES, without importing cv2 here
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -71,11 +71,12 @@ def _brackets(text: str | None) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
-    from rig.patterns import PatternConfig
-    from rig.plan import Plan
+    from cbm.patterns import PatternConfig
+    from cbm.plan import Plan
+    from cbm.synth.capture import SimOptics
+    from cbm.synth.spec import simulation_spec
+    from rig.capture import now_name, rig_from_simulation, rig_snapshot
     from rig.positions import load_positions
-    from rig.sim.capture import SimOptics
 
     if args.resume:
         return _resume(args)
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
                                 "light_dirs_source": ["arm_model"] * len(dirs),
                                 "arm": {"file": str(args.arm_calibration), "model": arm_model.to_dict()}}
     out = Path(args.out or now_name())
-    from rig.session import SessionWriter
+    from cbm.io.session import SessionWriter
 
     rig.connect()  # before the session folder exists: a rig that is not there leaves nothing behind
     try:
@@ -185,8 +186,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
 
 
 def _resume(args: argparse.Namespace) -> int:
+    from cbm.io.session import SessionWriter, read_manifest
     from rig.capture import no_sleep, rig_from_simulation
-    from rig.session import SessionWriter, read_manifest
 
     root = Path(args.resume)
     m = read_manifest(root)

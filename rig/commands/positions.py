@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from cbm.lights import hemisphere
 from rig.errors import ConfigError
-from rig.positions import hemisphere, load_positions, positions_yaml
+from rig.positions import load_positions, positions_yaml
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

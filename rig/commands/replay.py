@@ -22,10 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    from cbm.io.session import SessionWriter, read_session, sha256_file
     from rig.capture import no_sleep, rig_snapshot, run_capture
     from rig.replay import replay_rig
     from rig.sequencer import CaptureAborted
-    from rig.session import SessionWriter, read_session, sha256_file
 
     src = read_session(args.session, require_complete=True)
     plan = src.plan

@@ -40,9 +40,9 @@ def make_camera(cfg: CameraConfig, *, arm: Arm, projector: Projector) -> Camera:
         from rig.drivers.v4l2 import V4l2Camera
 
         return V4l2Camera(cfg)
-    from rig.sim.capture import SimOptics
+    from cbm.synth.capture import SimOptics
+    from cbm.synth.scene import make_scene
     from rig.sim.devices import SimCamera
-    from rig.sim.scene import make_scene
 
     scene = make_scene(cfg.scene, size=cfg.size, seed=cfg.seed)
     # SimCamera renders whatever arm/projector it is given: a real arm's reported position works too

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from cbm.patterns import BLACK, WHITE, Pattern
 from rig.config import FramebufferProjectorConfig
 from rig.devices import Camera, DeviceInfo, Projector
 from rig.errors import DeviceError
-from rig.patterns import BLACK, WHITE, Pattern
 
 
 @dataclass(frozen=True)

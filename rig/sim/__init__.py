@@ -1,2 +1,3 @@
-"""The built-in simulated rig: a physically based scene (rig.sim.scene), the capture physics that turns a
-projected pattern into a camera frame (rig.sim.capture), and simulated devices (rig.sim.devices)."""
+"""The built-in simulated rig's devices (rig.sim.devices, rig.sim.calib_rig). The physics they render with,
+the scene and the capture of a projected pattern by a camera, is `cbm.synth` (the ground truth of cbm and
+calib, reachable by benchmarks without importing rig)."""

@@ -10,11 +10,11 @@ from dataclasses import asdict
 
 import numpy as np
 
+from cbm.patterns import Pattern
+from cbm.synth.capture import SimOptics, projector_coords, simulate_frame
+from cbm.synth.scene import Scene, light_dir
 from rig.devices import DeviceInfo
 from rig.errors import DeviceError, LimitError
-from rig.patterns import Pattern
-from rig.sim.capture import SimOptics, projector_coords, simulate_frame
-from rig.sim.scene import Scene, light_dir
 
 
 class SimArm:
@@ -74,7 +74,7 @@ class SimProjector:
         self.shown.append(pattern.id)
 
     def dark(self) -> None:
-        from rig.patterns import BLACK
+        from cbm.patterns import BLACK
 
         self.show(BLACK)
 

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rig.patterns import Pattern
-from rig.sim.scene import Scene, az_el
+from cbm.patterns import Pattern
+from cbm.synth.scene import Scene, az_el
 
 
 @dataclass(frozen=True)
@@ -133,16 +133,22 @@ def expose(signal: np.ndarray, optics: SimOptics, rng: np.random.Generator | Non
     return np.round(q * np.float32(65535.0 / levels)).astype(np.uint16)
 
 
+def expose_mean(signal: np.ndarray, optics: SimOptics, seed: int, l: np.ndarray, pattern_id: str,
+                average: int = 1) -> np.ndarray:
+    """The uint16 frame of `signal`: one exposure, or the rounded mean of `average` independent ones."""
+    if average <= 1:
+        return expose(signal, optics, frame_seed(seed, l, pattern_id, 0))
+    acc = np.zeros(signal.shape, np.float64)
+    for r in range(average):
+        acc += expose(signal, optics, frame_seed(seed, l, pattern_id, r))
+    return np.round(acc / average).astype(np.uint16)
+
+
 def simulate_frame(scene: Scene, l: np.ndarray, pattern: Pattern, optics: SimOptics, seed: int,
                    average: int = 1, coords: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The uint16 (H, W, 3) frame a camera records for one light direction and pattern."""
     sig, _ = radiance(scene, l, pattern, optics, coords)
-    if average <= 1:
-        return expose(sig, optics, frame_seed(seed, l, pattern.id, 0))
-    acc = np.zeros(sig.shape, np.float64)
-    for r in range(average):
-        acc += expose(sig, optics, frame_seed(seed, l, pattern.id, r))
-    return np.round(acc / average).astype(np.uint16)
+    return expose_mean(sig, optics, seed, l, pattern.id, average)
 
 
 @dataclass(frozen=True)
@@ -162,7 +168,7 @@ class SimStack:
 def simulate_stack(scene: Scene, l: np.ndarray, patterns: list[Pattern], seed: int = 0,
                    optics: SimOptics | None = None, average: int = 1) -> SimStack:
     """Frames of all `patterns` from light direction l, plus white/black/ambient frames and the truth."""
-    from rig.patterns import BLACK, OFF, WHITE
+    from cbm.patterns import BLACK, OFF, WHITE
 
     optics = optics or SimOptics()
     coords = projector_coords(scene, l, optics)
@@ -194,8 +200,8 @@ def separated_captures(scene: Scene, light_dirs: np.ndarray, *, seed: int = 0, o
                        known_lit_fraction: bool = True) -> SeparatedCaptures:
     """Capture (8 shifted 8 px checkerboards) and separate at every light; light i draws noise with seed + i.
     `known_lit_fraction` gives separation the projector-camera mapping (least squares), else max/min."""
+    from cbm.patterns import PatternConfig
     from cbm.separation import separate
-    from rig.patterns import PatternConfig
 
     pats = PatternConfig(square=8).patterns()
     ds, gs, vs, rs, fs = [], [], [], [], []

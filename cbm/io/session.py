@@ -25,16 +25,16 @@ from typing import Any
 
 import numpy as np
 
+from cbm import __version__
+from cbm.errors import SessionError
 from cbm.io.atomic import atomic_write_text
 from cbm.io.images import read_image, to_float, write_image
 from cbm.io.jsondoc import read_json_object
-from rig import __version__
-from rig.errors import SessionError
-from rig.patterns import PatternConfig
-from rig.plan import FrameSpec, Plan
-from rig.positions import ResolvedPosition
+from cbm.lights import ResolvedPosition
+from cbm.patterns import PatternConfig
+from cbm.plan import FrameSpec, Plan
 
-SCHEMA = "cbm-rig.session/1"
+SCHEMA = "cbm-cbm.io.session/1"
 MANIFEST = "manifest.json"
 JOURNAL = "journal.jsonl"
 
@@ -213,7 +213,7 @@ def merge_exposures(raw: dict[str, np.ndarray], pattern_ids: list[str], exposure
     where every exposure clipped, the pixel stays at full scale so separation masks it as saturated)."""
     if len(exposures) <= 1:
         return {p: to_float(raw[p]) for p in pattern_ids if p in raw}
-    from calib.radiometry import merge_brackets
+    from cbm.radiometry import merge_brackets
 
     out: dict[str, np.ndarray] = {}
     for p in pattern_ids:

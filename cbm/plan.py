@@ -12,8 +12,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from rig.patterns import BLACK, OFF, WHITE, Pattern, PatternConfig
-from rig.positions import ResolvedPosition
+from cbm.lights import ResolvedPosition
+from cbm.patterns import BLACK, OFF, WHITE, Pattern, PatternConfig
 
 
 @dataclass(frozen=True)

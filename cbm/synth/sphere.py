@@ -2,7 +2,7 @@
 composited into a simulated frame before the camera's noise, plus an arm whose true light direction
 differs from the commanded one by known offsets.
 
-It is a compositing step on the noise-free radiance of `rig.sim.capture.radiance`, so a test or a camera
+It is a compositing step on the noise-free radiance of `cbm.synth.capture.radiance`, so a test or a camera
 can apply it to any scene: `render_frame` is `simulate_frame` with the props added, and `CalibCamera` is a
 `SimCamera` that renders them (and the arm offsets) during a simulated capture.
 
@@ -20,17 +20,15 @@ and the sample is not reflected in it (a stand lifts it clear; both are second-o
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from rig.patterns import WHITE, Pattern
-from rig.sim.capture import SimOptics, emitted_fraction, expose, frame_seed, projector_coords, radiance
-from rig.sim.devices import SimArm, SimCamera, SimProjector
-from rig.sim.scene import Scene, light_dir
+from cbm.patterns import WHITE, Pattern
+from cbm.synth.capture import SimOptics, emitted_fraction, expose_mean, radiance
+from cbm.synth.scene import Scene, light_dir
 
 
 @dataclass(frozen=True)
@@ -269,15 +267,10 @@ def composite(signal: np.ndarray, scene: Scene, l: np.ndarray, emitted: np.ndarr
 def render_frame(scene: Scene, l: np.ndarray, pattern: Pattern, optics: SimOptics, seed: int, props: Props,
                  *, light_position: np.ndarray | None = None, average: int = 1,
                  coords: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """`rig.sim.capture.simulate_frame` with the props composited before the camera: uint16 (H, W, 3)."""
+    """`cbm.synth.capture.simulate_frame` with the props composited before the camera: uint16 (H, W, 3)."""
     sig, lit = radiance(scene, l, pattern, optics, coords)
     sig = composite(sig, scene, l, emitted_fraction(pattern, lit, optics), props, optics, light_position)
-    if average <= 1:
-        return expose(sig, optics, frame_seed(seed, l, pattern.id, 0))
-    acc = np.zeros(sig.shape, np.float64)
-    for rep in range(average):
-        acc += expose(sig, optics, frame_seed(seed, l, pattern.id, rep))
-    return np.round(acc / average).astype(np.uint16)
+    return expose_mean(sig, optics, seed, l, pattern.id, average)
 
 
 def sphere_frames(scene: Scene, light_dirs: np.ndarray, props: Props, *, optics: SimOptics | None = None,
@@ -298,77 +291,3 @@ def white_card(shape: tuple[int, int] | int, albedo: float = 0.9) -> Scene:
     return Scene(name="white_card", height=np.zeros((hh, ww), np.float32),
                  albedo=np.full((hh, ww, 3), albedo, np.float32), ks=np.zeros((hh, ww), np.float32),
                  roughness=np.full((hh, ww), 0.5, np.float32))
-
-
-class OffsetArm(SimArm):
-    """A simulated arm that reports the commanded angles but lights from `offsets.light_dir(...)`."""
-
-    def __init__(self, offsets: ArmOffsets, **kw: object) -> None:
-        super().__init__(**kw)  # type: ignore[arg-type]
-        self.offsets = offsets
-
-    def true_light_dir(self, at: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0)) -> np.ndarray:
-        return self.offsets.light_dir(*self.position(), at=at)
-
-
-@dataclass
-class _CoordCache:
-    key: tuple[float, ...] | None = None
-    coords: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
-
-
-class CalibCamera(SimCamera):
-    """A SimCamera that renders the props, lit from the arm's *true* direction (arm offsets applied).
-
-    The hook this subclass stands in for (see docs/decisions/calibration.md): SimCamera taking a
-    `light_of(position) -> l` and a `compositor(signal, l, emitted) -> signal` applied before `expose`."""
-
-    def __init__(self, scene: Scene, arm: SimArm, projector: SimProjector, *, props: Props,
-                 optics: SimOptics | None = None, seed: int = 0) -> None:
-        super().__init__(scene, arm, projector, optics=optics, seed=seed)
-        self.props = props
-        self._cc = _CoordCache()
-
-    def _truth(self) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray]]:
-        pos = self.arm.position()
-        if isinstance(self.arm, OffsetArm):
-            off = self.arm.offsets
-            l = off.light_dir(*pos)
-            lp = off.light_position(*pos)
-            sd = [off.light_dir(*pos, at=s.center_world(self.scene.shape)) for s in self.props.spheres]
-            return l, lp, sd
-        l = light_dir(*pos)
-        return l, None, [l for _ in self.props.spheres]
-
-    def capture(self, average: int = 1) -> np.ndarray:
-        from rig.errors import DeviceError
-
-        pattern = self.projector.current()
-        if pattern is None:
-            raise DeviceError("sim camera: projector shows nothing (call show() first)")
-        l, _, sd = self._truth()
-        key = tuple(np.round(l, 12).tolist())
-        if self._cc.key != key:
-            self._cc = _CoordCache(key, projector_coords(self.scene, l, self.optics))
-        self.captures += 1
-        sig, lit = radiance(self.scene, l, pattern, self.optics, self._cc.coords)
-        # near light: each sphere sees the light from its own position; the sample uses the centre's
-        sig = composite(sig, self.scene, l, emitted_fraction(pattern, lit, self.optics), self.props,
-                        self.optics, None, sd)
-        if average <= 1:
-            return expose(sig, self.optics, frame_seed(self.seed, l, pattern.id, 0))
-        acc = np.zeros(sig.shape, np.float64)
-        for rep in range(average):
-            acc += expose(sig, self.optics, frame_seed(self.seed, l, pattern.id, rep))
-        return np.round(acc / average).astype(np.uint16)
-
-
-def calib_rig(scene: Scene, props: Props, *, offsets: ArmOffsets | None = None, optics: SimOptics | None = None,
-              seed: int = 0, sleep: Callable[[float], None] = time.sleep):
-    """A simulated rig with calibration props in view and (optionally) an arm that misses its commands."""
-    from rig.devices import Rig
-
-    arm = OffsetArm(offsets or ArmOffsets(), sleep=sleep)
-    proj = SimProjector()
-    cam = CalibCamera(scene, arm, proj, props=props, optics=optics, seed=seed)
-    return Rig(arm, proj, cam, description=f"simulated calibration rig (scene {scene.name}, seed {seed})")
