@@ -24,6 +24,7 @@ case "${1:-}" in
     venv dev
     .venv/bin/ruff check rig cbm calib tests bench
     .venv/bin/mypy
+    .venv/bin/python tests/import_contract.py
     .venv/bin/python -m pytest -q
     ;;
   *)
