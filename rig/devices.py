@@ -16,8 +16,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from cbm.patterns import Pattern
 from rig.errors import CapabilityError
-from rig.patterns import Pattern
 
 log = logging.getLogger(__name__)
 

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from cbm.io.session import SessionWriter
+from cbm.plan import FrameSpec, Step, StepGroup
 from rig.devices import ExposureControl, Rig, check_capabilities
 from rig.errors import DeviceError, DeviceKind, RigError
-from rig.plan import FrameSpec, Step, StepGroup
-from rig.session import SessionWriter
 
 log = logging.getLogger(__name__)
 

@@ -8,14 +8,14 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
+from cbm.patterns import WHITE
+from cbm.synth.scene import make_scene
 from rig.config import V4l2CameraConfig
 from rig.devices import Camera, ConfiguredCapabilities, ExposureControl, SettingsReadback
 from rig.drivers.testing import FakeVideoCapture
 from rig.drivers.v4l2 import V4l2Camera
 from rig.errors import DeviceError
-from rig.patterns import WHITE
 from rig.sim.devices import SimArm, SimCamera, SimProjector
-from rig.sim.scene import make_scene
 
 
 def _sim() -> Camera:

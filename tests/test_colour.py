@@ -36,9 +36,9 @@ def test_grey_is_the_channel_mean_with_non_finite_values_zeroed() -> None:
 
 
 def test_one_scene_list_everywhere() -> None:
+    from cbm.synth.scene import make_scene
     from rig.commands.capture import register
     from rig.config import SimCameraConfig
-    from rig.sim.scene import make_scene
 
     assert set(SHADOW_RICH) < set(SCENES) and "matte" not in SHADOW_RICH
     for name in SCENES:

@@ -12,6 +12,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cbm.io.session import SessionWriter
+from cbm.lights import hemisphere
+from cbm.patterns import Pattern, PatternConfig
+from cbm.plan import Plan
+from cbm.synth.scene import make_scene
 from rig.capture import no_sleep
 from rig.cli import main as rig_main
 from rig.config import ArmTimeouts, AxisConfig, FramebufferProjectorConfig, GrblArmConfig, RigConfig, V4l2CameraConfig
@@ -24,13 +29,9 @@ from rig.drivers.pty_link import PtyLink
 from rig.drivers.testing import FakeVideoCapture
 from rig.drivers.v4l2 import V4l2Camera
 from rig.errors import CapabilityError, DeviceError
-from rig.patterns import Pattern, PatternConfig
-from rig.plan import Plan
-from rig.positions import hemisphere, parse_positions, positions_yaml
+from rig.positions import parse_positions, positions_yaml
 from rig.sequencer import RetryPolicy, Sequencer
-from rig.session import SessionWriter
 from rig.sim.devices import SimArm, SimCamera, SimProjector
-from rig.sim.scene import make_scene
 
 SCENE = make_scene("stone", (8, 8), seed=1)
 POSITIONS = tuple(parse_positions(positions_yaml(hemisphere(6), settle_s=0.25)))

@@ -70,11 +70,12 @@ def _brackets(text: str | None) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
-    from rig.patterns import PatternConfig
-    from rig.plan import Plan
+    from cbm.patterns import PatternConfig
+    from cbm.plan import Plan
+    from cbm.synth.capture import SimOptics
+    from cbm.synth.spec import simulation_spec
+    from rig.capture import now_name, rig_from_simulation, rig_snapshot
     from rig.positions import load_positions
-    from rig.sim.capture import SimOptics
 
     if args.resume:
         return _resume(args)
@@ -141,8 +142,8 @@ def run(args: argparse.Namespace) -> int:
                                 "light_dirs_source": ["arm_model"] * len(dirs),
                                 "arm": {"file": str(args.arm_calibration), "model": arm_model.to_dict()}}
     out = Path(args.out or now_name())
+    from cbm.io.session import SessionWriter
     from rig.devices import check_capabilities
-    from rig.session import SessionWriter
 
     check_capabilities(rig, plan.requires())  # e.g. brackets on a camera without exposure control
     rig.connect()  # before the session folder exists: a rig that is not there leaves nothing behind
@@ -188,8 +189,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
 
 
 def _resume(args: argparse.Namespace) -> int:
+    from cbm.io.session import SessionWriter, read_manifest
     from rig.capture import no_sleep, rig_from_simulation
-    from rig.session import SessionWriter, read_manifest
 
     root = Path(args.resume)
     m = read_manifest(root)
