@@ -45,7 +45,8 @@ def test_a_long_function_is_found_wherever_it_is(tmp_path: Path) -> None:
     (tmp_path / "rig").mkdir()
     (tmp_path / "rig" / "a.py").write_text(f"def short():\n    return 1\n\n\ndef long():\n{body}")
     (tmp_path / "cbm" / "sub").mkdir(parents=True)
-    (tmp_path / "cbm" / "sub" / "b.py").write_text(f"class K:\n    def method(self):\n{body.replace('    ', '        ')}")
+    nested = body.replace("    ", "        ")
+    (tmp_path / "cbm" / "sub" / "b.py").write_text(f"class K:\n    def method(self):\n{nested}")
     (tmp_path / "calib").mkdir()
     assert long_functions(tmp_path) == {"rig/a.py::long": LIMIT + 1, "cbm/sub/b.py::method": LIMIT + 1}
     doc = f"# x\n{SECTION}\n- `rig/a.py::long`: a reason\n\n## Next\n- `cbm/sub/b.py::method`\n"
