@@ -39,15 +39,50 @@ __all__ = ["CLIP_LEVEL", "ResponseCurve", "apply_flat", "merge_brackets", "subtr
 
 
 def dark_frame(frames: np.ndarray | list[np.ndarray]) -> np.ndarray:
-    """(H, W, C) mean of dark frames (K, H, W, C) (median when there are 3 or more: hot pixels/cosmics)."""
+    """The dark frame: the mean of dark frames, or their median when there are 3 or more (hot pixels, cosmics).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (K, H, W, C) or (H, W, C), or a list of (H, W, C)
+        Float frames taken with the lens capped (or the light off).
+
+    Returns
+    -------
+    ndarray, shape (H, W, C), float32
+
+    Raises
+    ------
+    InputError
+        When the frames are not a (K, H, W, C) stack.
+    """
     s = frame_stack(frames, "dark frames")
     return (np.median(s, axis=0) if len(s) >= 3 else s.mean(axis=0)).astype(np.float32)
 
 
 def flat_field(white: np.ndarray | list[np.ndarray], dark: np.ndarray | None = None,
                centre_frac: float = 0.1, min_gain: float = 0.05) -> np.ndarray:
-    """(H, W, C) gain from frames of a uniform white target, 1 at the image centre (mean over the central
-    `centre_frac` of each side); gains below `min_gain` (dead pixels, outside the target) are set to 1."""
+    """The flat field: the per-pixel gain seen on a uniform white target, 1 at the image centre.
+
+    Parameters
+    ----------
+    white : ndarray, shape (K, H, W, C) or (H, W, C), or a list of (H, W, C)
+        Float frames of the white target (averaged).
+    dark : ndarray, shape (H, W, C), optional
+        Subtracted first.
+    centre_frac : float
+        The reference is the mean over the central `centre_frac` of each side.
+    min_gain : float
+        Gains below this (dead pixels, outside the target) are set to 1.
+
+    Returns
+    -------
+    ndarray, shape (H, W, C), float32
+
+    Raises
+    ------
+    InputError
+        When the frames are not a stack, or the image centre is black.
+    """
     s = frame_stack(white, "white reference frames")
     w = subtract_dark(s.mean(axis=0), dark)
     h, ww = w.shape[:2]
@@ -68,6 +103,20 @@ class Saturation:
 
 
 def saturation(frame: np.ndarray, level: float = CLIP_LEVEL) -> Saturation:
+    """Clipped pixels of one frame.
+
+    Parameters
+    ----------
+    frame : ndarray, shape (H, W) or (H, W, C)
+        Float values, full scale 1.
+    level : float
+        Values at or above it count as clipped (in any channel).
+
+    Returns
+    -------
+    Saturation
+        The (H, W) mask and the clipped fraction.
+    """
     f = np.asarray(frame, np.float32)
     m = np.asarray((f >= level).any(axis=-1) if f.ndim == 3 else f >= level)
     return Saturation(m, float(m.mean()))
@@ -116,7 +165,32 @@ def _series_samples(series: np.ndarray, exposures: np.ndarray, dark: np.ndarray 
 def linearity(series: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | None = None,
               tolerance: float = 0.02, level: float = CLIP_LEVEL, low: float = 0.01,
               samples: int = 4000) -> Linearity:
-    """Check that frames of one static view at several exposures scale with the exposure."""
+    """Check that frames of one static view at several exposures scale with the exposure.
+
+    Parameters
+    ----------
+    series : ndarray, shape (K, H, W, C)
+        The same view at K >= 2 exposures.
+    exposures : ndarray, shape (K,)
+        Positive exposure times (any unit).
+    dark : ndarray, shape (H, W, C), optional
+        Subtracted first.
+    tolerance : float
+        Largest deviation of the exponent from 1, and of the values from proportionality, still called linear.
+    level, low : float
+        Values at or above `level` (clipped) or at or below `low` (dark) are not used.
+    samples : int
+        Pixels used, evenly spread.
+
+    Returns
+    -------
+    Linearity
+
+    Raises
+    ------
+    InputError
+        When the exposures do not match the series, or too few pixels are usable at two exposures.
+    """
     g, ok, t = _series_samples(series, exposures, dark, samples, level, low)
     lg, lt = np.log(np.where(ok, g, 1.0)), np.log(t)[:, None]
     # shared exponent, one intercept per pixel: centre each pixel's samples, then one slope
@@ -135,8 +209,38 @@ def linearity(series: np.ndarray, exposures: np.ndarray, *, dark: np.ndarray | N
 def fit_response(series: np.ndarray, exposures: np.ndarray, *, knots: int = 33, smooth: float = 10.0,
                  dark: np.ndarray | None = None, samples: int = 2000, level: float = CLIP_LEVEL,
                  low: float = 0.002) -> ResponseCurve:
-    """Fit the inverse response g(v) = ln E + ln t (Debevec & Malik) on `knots` piecewise-linear knots over
-    [0, 1], a second-difference smoothness term, g(1) = 0 (linear value 1 at full scale)."""
+    """Fit the camera's inverse response from an exposure series (Debevec & Malik).
+
+    g(v) = ln E + ln t on `knots` piecewise-linear knots over [0, 1], with a second-difference smoothness
+    term and g(1) = 0 (linear value 1 at full scale); mid-range values weigh most.
+
+    Parameters
+    ----------
+    series : ndarray, shape (K, H, W, C)
+        The same view at K >= 2 exposures.
+    exposures : ndarray, shape (K,)
+        Positive exposure times.
+    knots : int
+        Knots of the curve.
+    smooth : float
+        Weight of the smoothness term.
+    dark : ndarray, shape (H, W, C), optional
+        Subtracted first.
+    samples : int
+        Pixels used, evenly spread.
+    level, low : float
+        Clipped and dark limits of the values used.
+
+    Returns
+    -------
+    ResponseCurve
+        Monotone; maps a camera value to a linear value.
+
+    Raises
+    ------
+    InputError
+        As `linearity`.
+    """
     g, ok, t = _series_samples(series, exposures, dark, samples, level, low)
     kk, p = g.shape
     x = np.linspace(0.0, 1.0, knots)
@@ -177,8 +281,30 @@ def fit_response(series: np.ndarray, exposures: np.ndarray, *, knots: int = 33, 
 
 def black_level(white: np.ndarray, black: np.ndarray, ambient: np.ndarray | None = None,
                 min_signal: float = 0.05) -> tuple[float, np.ndarray]:
-    """Projector black level b from full-white and full-black frames (H, W, C) (and the ambient frame):
-    the median over well-lit, unclipped pixels of (black - ambient) / (white - ambient); also per channel."""
+    """The projector's black level b: how much light it leaks when showing black.
+
+    The median over well-lit, unclipped pixels of (black - ambient) / (white - ambient).
+
+    Parameters
+    ----------
+    white, black : ndarray, shape (H, W, C)
+        Frames under the projector's full white and full black.
+    ambient : ndarray, shape (H, W, C), optional
+        The projector-off frame (default: none).
+    min_signal : float
+        Pixels whose white - ambient is not above this, or whose white is clipped, are not used.
+
+    Returns
+    -------
+    b : float
+    per_channel : ndarray, shape (C,)
+        NaN for a channel without a usable pixel.
+
+    Raises
+    ------
+    InputError
+        When fewer than 10 pixels are usable.
+    """
     w = np.asarray(white, np.float32)
     b = np.asarray(black, np.float32)
     a = np.zeros_like(w) if ambient is None else np.asarray(ambient, np.float32)
