@@ -359,3 +359,47 @@ def test_rig_capture_measures_projector_latency_at_connect(tmp_path: Path, monke
         want = f.pattern.image(W, H)
         stale += not np.array_equal(got[..., 0], want)
     assert (stale == 0) == fresh
+
+
+class InterruptingCamera(SimCamera):
+    """Ctrl-C during capture number `at` (1-based)."""
+
+    def __init__(self, scene: Any, arm: SimArm, projector: SimProjector, at: int) -> None:
+        super().__init__(scene, arm, projector, seed=1)
+        self.at, self.calls_made = at, 0
+
+    def capture(self, average: int = 1) -> np.ndarray:
+        self.calls_made += 1
+        if self.calls_made == self.at:
+            raise KeyboardInterrupt
+        return super().capture(average)
+
+
+def test_a_capture_interrupted_mid_bracket_resumes_to_the_identical_session(tmp_path: Path) -> None:
+    """The resumed plan starts at the second exposure of a bracket, on a fresh rig whose projector shows
+    nothing: the plan's first group shows the pattern, so the frames equal an uninterrupted capture's."""
+    from rig.sim.devices import sim_rig
+
+    p = plan(flush=1, exposures=(1.0, 0.5))
+    files = lambda root: {str(f.relative_to(root)): f.read_bytes()  # noqa: E731
+                          for f in sorted((root / "frames").rglob("*.tif"))}
+    ref = tmp_path / "ref"
+    rig = sim_rig(SCENE, seed=1)
+    rig.connect()
+    Sequencer(rig, SessionWriter.create(ref, p, {"simulation": None}), sleep=no_sleep, progress=False).run()
+    arm, proj = SimArm(), SimProjector()
+    at = 6  # the ambient bracket (2), white (2), then the second exposure of black
+    assert p.frames()[at - 1].exposure == 0.5 and p.frames()[at - 1].pattern.id == "black"
+    rig = Rig(arm, proj, InterruptingCamera(SCENE, arm, proj, at))
+    rig.connect()
+    root = tmp_path / "S"
+    with pytest.raises(KeyboardInterrupt):
+        Sequencer(rig, SessionWriter.create(root, p, {"simulation": None}), sleep=no_sleep, progress=False).run()
+    writer, notes = SessionWriter.open_for_resume(root)
+    assert notes == [] and writer.done == at - 1
+    fresh = sim_rig(SCENE, seed=1)
+    fresh.connect()
+    assert fresh.projector.current() is None
+    # no retries: a missing show would fail at once instead of being repaired by a retry's show
+    Sequencer(fresh, writer, sleep=no_sleep, progress=False, retry=RetryPolicy(max_retries=0)).run()
+    assert files(root) == files(ref) and len(files(ref)) == len(p.frames())
