@@ -49,6 +49,16 @@ def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Call
                 progress: bool, retry: RetryPolicy | None = None,
                 report: bool = False, connected: bool = False) -> tuple[CaptureResult, dict[str, Any] | None]:
     """Capture the rest of `writer`'s plan on `rig`; with `fit`, separate as positions complete and fit."""
+    try:
+        return _capture_and_fit(rig, writer, fit=fit, sleep=sleep, progress=progress, retry=retry, report=report,
+                                connected=connected)
+    finally:
+        writer.release()  # the session's lock is held until the model and report are written too
+
+
+def _capture_and_fit(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Callable[[float], None],
+                     progress: bool, retry: RetryPolicy | None, report: bool, connected: bool
+                     ) -> tuple[CaptureResult, dict[str, Any] | None]:
     plan: Plan = writer.plan
     fitter = None
     if fit:

@@ -71,6 +71,12 @@ def _brackets(text: str | None) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.session import cli_guard
+
+    return cli_guard(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
     from rig.patterns import PatternConfig
     from rig.plan import Plan
@@ -142,8 +148,11 @@ def run(args: argparse.Namespace) -> int:
                                 "light_dirs_source": ["arm_model"] * len(dirs),
                                 "arm": {"file": str(args.arm_calibration), "model": arm_model.to_dict()}}
     out = Path(args.out or now_name())
-    from rig.session import SessionWriter
+    from rig.session import SessionWriter, check_position_names
 
+    check_position_names(plan, str(args.positions))  # before the arm moves
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; choose another --out")
     rig.connect()  # before the session folder exists: a rig that is not there leaves nothing behind
     try:
         extra["rig"] = rig_snapshot(rig)
@@ -172,6 +181,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
         print(f"rig: capture stopped: {exc}; session incomplete, resume with: rig capture --resume "
               f"{writer.root}", file=sys.stderr)
         return 1
+    finally:
+        writer.release()
     print(f"rig: session {writer.root}: {writer.done} frames at {len(writer.plan.positions)} positions "
           f"({result.frames_written} captured now, {result.seconds:.1f} s)")
     if summary is not None:
@@ -186,27 +197,33 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
 
 def _resume(args: argparse.Namespace) -> int:
     from rig.capture import no_sleep, rig_from_simulation
-    from rig.session import SessionWriter, read_manifest
+    from rig.session import SessionWriter
 
     root = Path(args.resume)
-    m = read_manifest(root)
-    if m.get("status") == "complete":
-        print(f"rig: {root} is already complete")
-        return 0
-    writer, notes = SessionWriter.open_for_resume(root)
+    writer, notes = SessionWriter.open_for_resume(root)  # locks it and verifies every journaled frame
     for n in notes:
         print(f"rig: resume: {n}", file=sys.stderr)
+    m = writer.manifest
+    total = len(writer.plan.frames())
+    if m.get("status") == "complete" and writer.done == total:
+        writer.release()
+        print(f"rig: {root} is already complete ({total} frames verified against the journal)")
+        return 0
     retry = None
-    if m.get("simulation"):
-        rig = rig_from_simulation(m["simulation"])
-        sleep = None if args.realtime else no_sleep
-    else:
-        from rig.config import RigConfig, build_rig, load_rig_config, retry_policy
+    try:
+        if m.get("simulation"):
+            rig = rig_from_simulation(m["simulation"])
+            sleep = None if args.realtime else no_sleep
+        else:
+            from rig.config import RigConfig, build_rig, load_rig_config, retry_policy
 
-        cfg = load_rig_config(args.rig) if args.rig else RigConfig.model_validate(m["rig_config"])
-        rig = build_rig(cfg)
-        retry = retry_policy(cfg)
-        sleep = None
+            cfg = load_rig_config(args.rig) if args.rig else RigConfig.model_validate(m["rig_config"])
+            rig = build_rig(cfg)
+            retry = retry_policy(cfg)
+            sleep = None
+    except BaseException:
+        writer.release()
+        raise
     print(f"rig: resuming {root} at frame {writer.done} of {len(writer.plan.frames())} ({rig.description})",
           flush=True)
     return _capture(rig, writer, args, sleep, retry)

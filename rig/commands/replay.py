@@ -22,12 +22,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    from rig.session import cli_guard
+
+    return cli_guard(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     from rig.capture import no_sleep, rig_snapshot, run_capture
     from rig.replay import replay_rig
     from rig.sequencer import CaptureAborted
-    from rig.session import SessionWriter, read_session, sha256_file
+    from rig.session import SessionError, SessionWriter, read_session, sha256_file, verify_session
 
-    src = read_session(args.session, require_complete=True)
+    src = read_session(args.session, require_complete=True)  # holds the source's shared lock from here on
+    check = verify_session(src.root, lock=False)
+    if not check.ok:
+        raise SessionError(f"{src.root}: the recording is damaged ({len(check.problems)} problem(s), first: "
+                           f"{check.problems[0]}); list them with: rig verify {src.root}")
     plan = src.plan
     if args.positions:
         from dataclasses import replace
@@ -40,13 +50,17 @@ def run(args: argparse.Namespace) -> int:
     extra = {k: v for k, v in src.manifest.items() if k in ("simulation", "rig_config", "calibration")}
     extra["rig"] = rig_snapshot(rig)
     extra["replay_of"] = str(src.root)
-    writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite)
+    again = f"rig replay {src.root} --out {out} --overwrite"
+    writer = SessionWriter.create(out, plan, extra, overwrite=args.overwrite, source=src.root, purpose="replay",
+                                  resume_hint=again)
     try:
         result, summary = run_capture(rig, writer, fit=args.model if args.fit else None, sleep=no_sleep,
                                       progress=not args.no_progress)
     except CaptureAborted as exc:
         cause = exc.__cause__
         raise ReplayError(str(cause) if isinstance(cause, ReplayError) else str(exc)) from None
+    finally:
+        writer.release()
     same = all(sha256_file(out / f.file) == sha256_file(src.root / f.file) for f in plan.frames())
     print(f"rig: replayed {result.frames_written} frames into {out}: "
           f"{'identical to' if same else 'DIFFERENT from'} {src.root}")
