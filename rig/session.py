@@ -368,7 +368,9 @@ class SessionWriter:
     removes the staging file, leaves the journal as it was, and raises `SessionWriteError`.
     """
 
-    encode: Callable[..., None] = staticmethod(write_image)  # the frame encoder (a seam for fault tests)
+    # the frame encoder and the journal's write(2): seams for fault-injection tests (a disk that fills up)
+    encode: Callable[..., None] = staticmethod(write_image)
+    journal_write: Callable[[int, memoryview], int] = staticmethod(os.write)
 
     def __init__(self, root: Path, manifest: dict[str, Any], plan: Plan, done: int,
                  lock: SessionLock | None = None, resume_hint: str | None = None) -> None:
@@ -536,6 +538,8 @@ class SessionWriter:
         try:
             self._append(line)
         except OSError as exc:
+            with contextlib.suppress(OSError):  # whole, but not journaled: resume retakes it anyway
+                path.unlink()
             self.failed = exc
             raise SessionWriteError(self._failure(spec, exc)) from None
         self.done += 1
@@ -566,7 +570,7 @@ class SessionWriter:
         try:
             view = memoryview(line)
             while view:
-                n = os.write(fd, view)
+                n = self.journal_write(fd, view)
                 if n <= 0:
                     raise OSError(errno.EIO, "journal write made no progress")
                 view = view[n:]
