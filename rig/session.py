@@ -475,7 +475,9 @@ class SessionWriter:
                 atomic_write_text(r / MANIFEST, json.dumps(m, indent=1))
                 notes.append(f"the session was marked complete but frames {good}-{len(frames) - 1} need "
                              "retaking; repairing it")
-            if good != len(lines) or torn:
+            if not jpath.is_file():
+                notes.append(f"{JOURNAL} missing; retaking every frame")
+            if good != len(lines) or torn or not jpath.is_file():
                 kept = b"".join(raw + b"\n" for raw in lines[:good])
                 atomic_write_bytes(jpath, kept)
             frames_dir = r / "frames"

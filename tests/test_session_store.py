@@ -298,6 +298,15 @@ def test_verify_names_the_damage_and_resume_repairs_it(reference: Path, copy: Pa
     assert files_of(copy) == files_of(reference)
 
 
+def test_a_lost_journal_is_named_and_resume_retakes_every_frame(reference: Path, copy: Path) -> None:
+    (copy / "journal.jsonl").unlink()
+    r = run_cli("rig", "verify", str(copy))
+    assert r.returncode == 2 and "journal.jsonl: missing" in r.stderr
+    r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress")
+    assert r.returncode == 0 and "journal.jsonl missing; retaking every frame" in r.stderr
+    assert files_of(copy) == files_of(reference)
+
+
 def test_flipped_bytes_are_refused_by_replay_and_fit(copy: Path, tmp_path: Path) -> None:
     bad = damage(copy, "flip")
     r = run_cli("rig", "replay", str(copy), "--out", str(tmp_path / "R"), "--no-progress")
