@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from cbm.io.session import SessionWriter
+from cbm.lights import hemisphere
 from cbm.patterns import PatternConfig
 from cbm.plan import Plan
-from cbm.lights import hemisphere
 from rig.positions import parse_positions, positions_yaml
 
 OUT = Path(__file__).resolve().parent / "out"
