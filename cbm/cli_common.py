@@ -1,11 +1,21 @@
 """The command-line frame shared by `rig` and `cbm`: subcommands live one per module in a `commands`
 package, each exposing `register(subparsers)`, which adds a parser whose `handler(args) -> int` is set with
-`set_defaults(handler=...)`. User errors print one line and exit 2; nothing prints a traceback unless
-CBM_RIG_DEBUG=1."""
+`set_defaults(handler=...)`.
+
+The one error path of both tools (nothing prints a traceback unless CBM_RIG_DEBUG=1):
+
+- bad input (the user's errors, ``InputError``, ``ConfigError``, a missing file): one line, exit 2;
+- the environment (disk full, read-only, no permission, an I/O error; ``EnvironmentFailure`` or any other
+  OSError): one line naming the target file, what to do and how to continue (the error's ``hint``), exit 1;
+- stdout closed by its reader (``rig ... | head``): quiet, exit 1;
+- Ctrl-C: exit 130; a bug: one line "internal error", exit 1.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import importlib
 import logging
 import os
@@ -13,6 +23,8 @@ import pkgutil
 import sys
 from collections.abc import Sequence
 from types import ModuleType
+
+from cbm.errors import EnvironmentFailure, remedy
 
 
 class _Parser(argparse.ArgumentParser):
@@ -32,19 +44,71 @@ def run_cli(prog: str, description: str, commands_pkg: ModuleType, argv: Sequenc
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format=f"{prog}: %(message)s")
     try:
-        return int(args.handler(args) or 0)
+        rc = int(args.handler(args) or 0)
+        sys.stdout.flush()  # here, not at exit: a reader that went away is then answered below
+        return rc
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError as exc:
+        if os.environ.get("CBM_RIG_DEBUG"):
+            raise
+        if exc.filename is None:  # our stdout's reader went away (`| head`): nothing to say, nobody to say it to
+            _silence_stdout()
+            return 1
+        return _environment_error(prog, exc)
+    except OSError as exc:
+        if os.environ.get("CBM_RIG_DEBUG"):
+            raise
+        return _environment_error(prog, exc) if is_environment(exc) else _user_error(prog, exc)
     except user_errors as exc:
         if os.environ.get("CBM_RIG_DEBUG"):
             raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"{prog}: error: {msg}", file=sys.stderr)
-        return 2
+        return _user_error(prog, exc)
     except Exception as exc:  # a bug, not the user's fault: still one line, and a way to see more
         if os.environ.get("CBM_RIG_DEBUG"):
             raise
         print(f"{prog}: internal error: {type(exc).__name__}: {exc} (set CBM_RIG_DEBUG=1 for the traceback)",
               file=sys.stderr)
         return 1
+
+
+def is_environment(exc: OSError) -> bool:
+    """Whether an OSError is the machine's failure (exit 1), not the user's (a missing file, a folder where
+    a file was expected, a name too long: exit 2)."""
+    if isinstance(exc, EnvironmentFailure):
+        return True
+    return not (isinstance(exc, FileNotFoundError | IsADirectoryError | NotADirectoryError | FileExistsError)
+                or exc.errno == errno.ENAMETOOLONG)
+
+
+def _say(line: str) -> None:
+    with contextlib.suppress(OSError):  # stderr itself may be gone
+        print(line, file=sys.stderr)
+
+
+def _user_error(prog: str, exc: BaseException) -> int:
+    msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    _say(f"{prog}: error: {msg}")
+    return 2
+
+
+def _environment_error(prog: str, exc: OSError) -> int:
+    if isinstance(exc, EnvironmentFailure):
+        what = str(exc)
+    else:
+        target = exc.filename if exc.filename is not None else "output"
+        what = f"cannot access {target}: {exc.strerror or exc}"
+    fix = remedy(exc)
+    then = getattr(exc, "hint", None) or "run the command again"
+    _say(f"{prog}: error: {what}; {fix + ', then ' if fix else ''}{then}")
+    return 1
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush does not report the broken pipe."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        fd = sys.stdout.fileno()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)

@@ -19,7 +19,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from rig.errors import ConfigError
-from rig.yamlconf import format_validation_error, parse_yaml_with_lines
+from rig.yamlconf import format_validation_error, parse_yaml_with_lines, read_yaml_text
 
 MIN_POSITIONS = 6  # PTM, the smallest model, has 6 coefficients per pixel
 
@@ -111,11 +111,7 @@ def find_positions_file(path: str | Path) -> Path:
 
 def load_positions(path: str | Path) -> list[ResolvedPosition]:
     p = find_positions_file(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read: {exc}") from None
-    return parse_positions(text, str(p))
+    return parse_positions(read_yaml_text(p), str(p))
 
 
 def parse_positions(text: str, name: str = "<positions>") -> list[ResolvedPosition]:
@@ -129,32 +125,71 @@ def parse_positions(text: str, name: str = "<positions>") -> list[ResolvedPositi
         raise ConfigError(format_validation_error(exc, data, lines, name)) from None
     out: list[ResolvedPosition] = []
     seen: dict[str, int] = {}
-    dirs: list[np.ndarray] = []
     for i, pos in enumerate(pf.positions):
         line = lines.get(("positions", i), 1)
         az, el = pos.az_el()
         nm = pos.name or f"p{i:02d}"
-        if not nm.replace("_", "").replace("-", "").replace(".", "").isalnum() or not nm.isascii():
-            raise ConfigError(f"{name}:{line}: positions[{i}].name: expected letters, digits, '-', '_' or "
-                              f"'.', got {nm!r}")
-        if nm in seen:
+        problem = name_problem(nm)
+        if problem:
+            raise ConfigError(f"{name}:{line}: positions[{i}].name: {problem}")
+        if nm.lower() in seen:  # case-insensitive: P00 and p00 are one folder on macOS and Windows
             raise ConfigError(f"{name}:{line}: positions[{i}].name: duplicate of "
-                              f"positions[{seen[nm]}] ({nm!r})")
-        seen[nm] = i
-        rp = ResolvedPosition(index=i, name=nm, azimuth=az, elevation=el,
-                              settle_s=pos.settle_s if pos.settle_s is not None else pf.settle_s)
-        d = rp.light_dir
-        for j, dj in enumerate(dirs):
-            if float(np.degrees(np.arccos(np.clip(d @ dj, -1, 1)))) < 0.05:
-                raise ConfigError(f"{name}:{line}: positions[{i}]: duplicate position (same direction as "
-                                  f"positions[{j}])")
-        dirs.append(d)
-        out.append(rp)
+                              f"positions[{seen[nm.lower()]}] ({nm!r})")
+        seen[nm.lower()] = i
+        out.append(ResolvedPosition(index=i, name=nm, azimuth=az, elevation=el,
+                                    settle_s=pos.settle_s if pos.settle_s is not None else pf.settle_s))
+    dup = _first_duplicate_direction(np.array([p.light_dir for p in out]).reshape(-1, 3))
+    if dup is not None:
+        i, j = dup
+        raise ConfigError(f"{name}:{lines.get(('positions', i), 1)}: positions[{i}]: duplicate position (same "
+                          f"direction as positions[{j}])")
     if len(out) < MIN_POSITIONS:
         raise ConfigError(f"{name}:{lines.get(('positions',), 1)}: positions: expected at least "
                           f"{MIN_POSITIONS} positions (the smallest model has {MIN_POSITIONS} coefficients), "
                           f"got {len(out)}")
     return out
+
+
+MAX_NAME_LENGTH = 64
+DUPLICATE_DEG = 0.05  # two positions closer than this are one light
+_WINDOWS_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
+
+
+def name_problem(nm: str) -> str | None:
+    """Why ``nm`` cannot name a position (it names the position's frame folder), or None.
+
+    A name is 1..64 ASCII letters, digits, '-', '_' or '.', starting with a letter, digit or '_' (not '.'
+    or '-': hidden files, command-line options), and is no Windows device name (CON, NUL, COM1...)."""
+    if len(nm) > MAX_NAME_LENGTH:
+        return f"expected at most {MAX_NAME_LENGTH} characters (it names a folder), got {len(nm)}"
+    if not nm.isascii() or not nm.replace("_", "").replace("-", "").replace(".", "").isalnum():
+        return f"expected letters, digits, '-', '_' or '.', got {nm!r}"
+    if not (nm[0].isalnum() or nm[0] == "_"):
+        return f"expected a name starting with a letter, digit or '_', got {nm!r}"
+    if nm.split(".")[0].lower() in _WINDOWS_RESERVED:
+        return f"expected a name that is not a device name on Windows, got {nm!r}"
+    return None
+
+
+def _first_duplicate_direction(dirs: np.ndarray) -> tuple[int, int] | None:
+    """The first position (in file order) whose direction is within `DUPLICATE_DEG` of an earlier one, and
+    that earlier one (the first such): ``(i, j)`` with j < i, or None. A k-d tree over the unit vectors
+    finds the close pairs in O(N log N) (10 000 positions in milliseconds, not minutes)."""
+    if len(dirs) < 2:
+        return None
+    from scipy.spatial import cKDTree
+
+    chord = 2.0 * math.sin(math.radians(DUPLICATE_DEG) / 2.0)
+    pairs = cKDTree(dirs).query_pairs(chord, output_type="ndarray")
+    best: tuple[int, int] | None = None
+    for a, b in pairs:
+        j, i = (int(a), int(b)) if a < b else (int(b), int(a))
+        # the chord radius is exact up to rounding; confirm with the angle the old check used
+        if float(np.degrees(np.arccos(np.clip(dirs[i] @ dirs[j], -1, 1)))) >= DUPLICATE_DEG:
+            continue
+        if best is None or (i, j) < best:
+            best = (i, j)
+    return best
 
 
 def hemisphere(count: int, min_elevation: float = 15.0, max_elevation: float = 80.0,

@@ -7,6 +7,10 @@
 
 Further errors follow on the next lines (the CLI prints only the first). Duplicate keys, which PyYAML
 silently accepts, are errors too.
+
+Input is bounded: a file is read only if it is a regular file of at most `MAX_YAML_BYTES`, and the data it
+expands to (aliases included: a "billion laughs" alias bomb) is cut at `MAX_NODES` values, of which at most
+`MAX_ALIAS_NODES` may come from aliases, and at `MAX_DEPTH` levels of nesting.
 """
 
 from __future__ import annotations
@@ -18,9 +22,16 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from cbm.io.bounded import read_bytes_bounded
 from rig.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
+
+MAX_YAML_BYTES = 8 * 1024 * 1024  # 10 000 positions take 0.5 MB
+MAX_NODES = 2_000_000
+MAX_ALIAS_NODES = 100_000
+MAX_DEPTH = 100
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser when built: 3x faster
 
 Loc = tuple[int | str, ...]
 
@@ -28,13 +39,19 @@ Loc = tuple[int | str, ...]
 def load_yaml_model(path: str | Path, model: type[M]) -> M:
     """Read `path` and validate it as `model`; raises `ConfigError("file:line: field: ...")`."""
     p = Path(path)
+    return parse_yaml_model(read_yaml_text(p), model, name=str(p))
+
+
+def read_yaml_text(path: str | Path) -> str:
+    """The text of a YAML file: a regular UTF-8 file of at most `MAX_YAML_BYTES`, else `ConfigError`."""
+    p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = read_bytes_bounded(p, MAX_YAML_BYTES, "YAML file", ConfigError)
+        return raw.decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+    except (IsADirectoryError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: cannot read: {exc}") from None
-    return parse_yaml_model(text, model, name=str(p))
 
 
 def parse_yaml_model(text: str, model: type[M], name: str = "<string>") -> M:
@@ -51,7 +68,9 @@ def parse_yaml_model(text: str, model: type[M], name: str = "<string>") -> M:
 def parse_yaml_with_lines(text: str, name: str = "<string>") -> tuple[Any, dict[Loc, int]]:
     """Parse YAML into plain Python data plus a map from key path to 1-based line number."""
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = yaml.compose(text, Loader=_LOADER)
+    except RecursionError:
+        raise ConfigError(f"{name}: invalid YAML: nested more than the parser can follow") from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark is not None else 1
@@ -63,7 +82,7 @@ def parse_yaml_with_lines(text: str, name: str = "<string>") -> tuple[Any, dict[
         return None, lines
     loader = yaml.SafeLoader("")
     try:
-        return _build(node, (), lines, loader, name), lines
+        return _Builder(lines, loader, name).build(node, ()), lines
     except yaml.MarkedYAMLError as exc:  # e.g. an unknown tag (!foo, !!python/object) or a bare '='
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark is not None else 1
@@ -74,32 +93,59 @@ def parse_yaml_with_lines(text: str, name: str = "<string>") -> tuple[Any, dict[
         loader.dispose()
 
 
-def _build(node: yaml.Node, loc: Loc, lines: dict[Loc, int], loader: yaml.SafeLoader, name: str) -> Any:
-    lines.setdefault(loc, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode):
-        out: dict[Any, Any] = {}
-        for knode, vnode in node.value:
-            key = loader.construct_object(knode, deep=True)
-            if isinstance(key, list | dict):
-                raise ConfigError(
-                    f"{name}:{knode.start_mark.line + 1}: {_dotted(loc) or '<top>'}: "
-                    "expected a plain key, got a collection"
-                )
-            if key in out:
-                raise ConfigError(
-                    f"{name}:{knode.start_mark.line + 1}: {_dotted((*loc, key))}: duplicate key"
-                )
-            sub = (*loc, key)
-            lines[sub] = knode.start_mark.line + 1
-            out[key] = _build(vnode, sub, lines, loader, name)
-        return out
-    if isinstance(node, yaml.SequenceNode):
-        items = []
-        for i, item in enumerate(node.value):
-            lines[(*loc, i)] = item.start_mark.line + 1
-            items.append(_build(item, (*loc, i), lines, loader, name))
-        return items
-    return loader.construct_object(node, deep=True)
+class _Builder:
+    """Plain data from a composed YAML node graph, with the line of every key path, within the limits."""
+
+    def __init__(self, lines: dict[Loc, int], loader: yaml.SafeLoader, name: str) -> None:
+        self.lines, self.loader, self.name = lines, loader, name
+        self.seen: set[int] = set()
+        self.nodes = 0
+        self.aliased = 0
+
+    def _count(self, node: yaml.Node, loc: Loc) -> None:
+        line = node.start_mark.line + 1
+        self.nodes += 1
+        if id(node) in self.seen:  # a node met again is an alias's expansion
+            self.aliased += 1
+            if self.aliased > MAX_ALIAS_NODES:
+                raise ConfigError(f"{self.name}:{line}: {_dotted(loc) or '<top>'}: aliases expand to more than "
+                                  f"{MAX_ALIAS_NODES} values (an alias bomb?); write the values out")
+        else:
+            self.seen.add(id(node))
+        if self.nodes > MAX_NODES:
+            raise ConfigError(f"{self.name}:{line}: more than {MAX_NODES} values; too large for a config file")
+        if len(loc) > MAX_DEPTH:
+            raise ConfigError(f"{self.name}:{line}: nested more than {MAX_DEPTH} levels deep "
+                              "(a recursive alias?)")
+
+    def build(self, node: yaml.Node, loc: Loc) -> Any:
+        self._count(node, loc)
+        lines, loader, name = self.lines, self.loader, self.name
+        lines.setdefault(loc, node.start_mark.line + 1)
+        if isinstance(node, yaml.MappingNode):
+            out: dict[Any, Any] = {}
+            for knode, vnode in node.value:
+                if isinstance(knode, yaml.MappingNode | yaml.SequenceNode):
+                    raise ConfigError(
+                        f"{name}:{knode.start_mark.line + 1}: {_dotted(loc) or '<top>'}: "
+                        "expected a plain key, got a collection"
+                    )
+                key = loader.construct_object(knode, deep=True)
+                if key in out:
+                    raise ConfigError(
+                        f"{name}:{knode.start_mark.line + 1}: {_dotted((*loc, key))}: duplicate key"
+                    )
+                sub = (*loc, key)
+                lines[sub] = knode.start_mark.line + 1
+                out[key] = self.build(vnode, sub)
+            return out
+        if isinstance(node, yaml.SequenceNode):
+            items = []
+            for i, item in enumerate(node.value):
+                lines[(*loc, i)] = item.start_mark.line + 1
+                items.append(self.build(item, (*loc, i)))
+            return items
+        return loader.construct_object(node, deep=True)
 
 
 def _dotted(loc: Sequence[int | str]) -> str:

@@ -9,6 +9,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from cbm.errors import as_environment_failure
+
 
 def fsync_dir(path: str | os.PathLike[str]) -> None:
     with contextlib.suppress(OSError):
@@ -41,9 +43,19 @@ def make_public(path: str | os.PathLike[str], directory: bool = False) -> None:
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file, fsync, rename, folder fsync).
+
+    Raises
+    ------
+    EnvironmentFailure
+        Disk full, read-only folder, no permission...: names ``path``, never the temporary file.
+    """
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    except OSError as exc:
+        raise as_environment_failure(p, exc) from exc
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -52,6 +64,8 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, p)
         fsync_dir(p.parent)
+    except OSError as exc:
+        raise as_environment_failure(p, exc) from exc
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

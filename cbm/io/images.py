@@ -6,13 +6,14 @@ image under the final name.
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from cbm.errors import InputError
+from cbm.errors import InputError, as_environment_failure
 from cbm.io.atomic import make_public
 
 
@@ -52,7 +53,7 @@ def image_encoding(path: str | os.PathLike[str]) -> str:
     oiio = _oiio()
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise InputError(f"{path}: not a readable image")
+        raise InputError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
     try:
         spec = inp.spec()
         cs = str(spec.get_string_attribute("oiio:ColorSpace", "")).lower()
@@ -65,49 +66,105 @@ def image_encoding(path: str | os.PathLike[str]) -> str:
 
 
 def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = True,
-                compression: str | None = None) -> None:
+                compression: str | None = None, verify: bool = True) -> None:
     """Write (H, W[, C]) uint8/uint16/float32 atomically. The format comes from the extension.
 
     compression: e.g. "none" (TIFF: fastest), "zip", "lzw"; None = the format's default (EXR: zip).
+    verify: read the temporary file back before renaming it into place (the same size; the same pixels where
+    the format stores the array's type losslessly): an encoder that hits a full disk may report success and leave a short file.
     Files carry no timestamp, so the same pixels always give the same bytes.
+
+    Raises
+    ------
+    EnvironmentFailure
+        The file could not be written (disk full, read-only folder, no permission); names ``path``, never
+        the temporary file.
     """
-    oiio = _oiio()
     p = Path(path)
     a = np.ascontiguousarray(img)
     if a.ndim == 2:
         a = a[:, :, None]
     if a.dtype not in (np.uint8, np.uint16, np.float32, np.float16):
         a = a.astype(np.float32)
-    fmt = {np.dtype(np.uint8): oiio.UINT8, np.dtype(np.uint16): oiio.UINT16,
-           np.dtype(np.float16): oiio.HALF}.get(a.dtype, oiio.FLOAT)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
-    os.close(fd)
+    if p.is_dir():
+        raise InputError(f"{p}: is a folder; expected an image file name")
     try:
-        out = oiio.ImageOutput.create(tmp)
-        if out is None:
-            raise InputError(f"{p}: no image writer for '{p.suffix}'")
-        spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
-        if compression is not None:
-            spec.attribute("compression", compression)
-        elif p.suffix.lower() == ".exr":
-            spec.attribute("compression", "zip")
-        spec.attribute("DateTime", "")
-        spec.attribute("Software", "cbm-rig")
-        if not out.open(tmp, spec):
-            raise InputError(f"{p}: cannot write ({out.geterror().strip()})")
-        ok = out.write_image(a)
-        out.close()
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
+        os.close(fd)
+    except OSError as exc:
+        raise as_environment_failure(p, exc) from exc
+    try:
+        _encode(tmp, a, p, compression)
+        if verify:
+            _verify(tmp, a, p)
         make_public(tmp)
-        if not ok:
-            raise InputError(f"{p}: write failed")
         if fsync:
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
         os.replace(tmp, p)
+    except OSError as exc:
+        raise as_environment_failure(p, exc) from exc
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _disk_error(folder: Path, what: str) -> OSError:
+    """An encoder's failure as an OSError: ENOSPC when the folder's file system is full, else EIO."""
+    try:
+        st = os.statvfs(folder)
+        full = st.f_bavail * st.f_frsize < (1 << 16) or (st.f_files > 0 and st.f_favail == 0)
+    except OSError:
+        full = False
+    code = errno.ENOSPC if full else errno.EIO
+    return OSError(code, f"{os.strerror(code)} ({what})" if what else os.strerror(code))
+
+
+def _encode(tmp: str, a: np.ndarray, target: Path, compression: str | None) -> None:
+    """Encode ``a`` into the file ``tmp`` with the writer of ``target``'s extension; every result checked."""
+    oiio = _oiio()
+    fmt = {np.dtype(np.uint8): oiio.UINT8, np.dtype(np.uint16): oiio.UINT16,
+           np.dtype(np.float16): oiio.HALF}.get(a.dtype, oiio.FLOAT)
+    out = oiio.ImageOutput.create(tmp)
+    if out is None:
+        raise InputError(f"{target}: no image writer for '{target.suffix}'")
+    spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
+    if compression is not None:
+        spec.attribute("compression", compression)
+    elif target.suffix.lower() == ".exr":
+        spec.attribute("compression", "zip")
+    spec.attribute("DateTime", "")
+    spec.attribute("Software", "cbm-rig")
+    if not out.open(tmp, spec):
+        raise _disk_error(target.parent, out.geterror().strip())
+    ok = bool(out.write_image(a))
+    ok = bool(out.close()) and ok
+    if not ok:
+        raise _disk_error(target.parent, out.geterror().strip())
+
+
+def _verify(tmp: str, a: np.ndarray, target: Path) -> None:
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(tmp)
+    back = None
+    if inp is not None:
+        try:
+            spec = inp.spec()
+            fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
+            back = inp.read_image(0, 0, 0, spec.nchannels, fmt)
+        finally:
+            inp.close()
+    if back is None:
+        oiio.geterror()  # clear it: OIIO prints errors left unread at exit
+        raise _disk_error(target.parent, "the file written does not read back")
+    back = np.asarray(back)
+    if back.size != a.size:
+        raise _disk_error(target.parent, "the file written reads back short")
+    # pixel for pixel where the format stores the array's own type (a float written to PNG is quantized)
+    native = back.dtype == a.dtype and target.suffix.lower() not in (".jpg", ".jpeg")
+    if native and not np.array_equal(back.reshape(a.shape), a, equal_nan=True):
+        raise _disk_error(target.parent, "the file written reads back different")
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:

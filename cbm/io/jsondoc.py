@@ -9,14 +9,21 @@ from pathlib import Path
 from typing import Any
 
 from cbm.errors import InputError
+from cbm.io.bounded import read_bytes_bounded
+
+MAX_JSON_BYTES = 256 * 1024 * 1024  # a session manifest of a long capture is a few MB; this is no JSON of ours
 
 
-def read_json_object(path: str | os.PathLike[str], error: type[Exception] = InputError) -> dict[str, Any]:
+def read_json_object(path: str | os.PathLike[str], error: type[Exception] = InputError,
+                     max_bytes: int = MAX_JSON_BYTES) -> dict[str, Any]:
     """The JSON object in ``path``; ``error`` ("FILE: not valid JSON (...)" / "FILE: expected a JSON object")
-    when the file is not UTF-8 JSON or holds another JSON value. The caller checks that the file exists."""
+    when the file is not UTF-8 JSON, holds another JSON value, is not a regular file or is larger than
+    ``max_bytes``. The caller checks that the file exists."""
     p = Path(path)
     try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
+        doc = json.loads(read_bytes_bounded(p, max_bytes, "JSON file", error).decode("utf-8"))
+    except RecursionError:
+        raise error(f"{p}: not valid JSON (nested too deeply)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise error(f"{p}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict):

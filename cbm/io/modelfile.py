@@ -16,17 +16,18 @@ Writes are atomic: the folder is built under a temporary name beside the target 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
 import tempfile
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
 import numpy as np
 
 from cbm import models as registry
-from cbm.errors import InputError
+from cbm.errors import InputError, as_environment_failure
 from cbm.io.atomic import make_public
 from cbm.io.jsondoc import read_json_object
 from cbm.model import Model
@@ -54,7 +55,17 @@ def _file_name(name: str, used: set[str]) -> str:
 
 
 def save_model(model: Model, path: str | os.PathLike[str]) -> Path:
-    """Write ``model`` as a model folder at ``path`` (replacing an existing model folder there)."""
+    """Write ``model`` as a model folder at ``path`` (replacing an existing model folder there).
+
+    Raises `EnvironmentFailure` naming ``path`` when the disk is full or the folder is not writable (the
+    temporary folder is removed; an existing model at ``path`` stays as it was)."""
+    try:
+        return _save_model(model, path)
+    except OSError as exc:
+        raise as_environment_failure(path, exc) from exc
+
+
+def _save_model(model: Model, path: str | os.PathLike[str]) -> Path:
     target = Path(path)
     if target.exists() and not (target / HEADER).is_file():
         raise InputError(f"{target}: exists and is not a model folder (no {HEADER}); refusing to replace it")
@@ -105,13 +116,17 @@ def save_model(model: Model, path: str | os.PathLike[str]) -> Path:
     return target
 
 
+MAX_HEADER_BYTES = 64 * 1024 * 1024  # light_dirs of 100 000 lights and generous meta; a bigger one is not ours
+
+
 def read_header(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The parsed, checked ``model.json`` of a model folder."""
+    """The parsed, checked ``model.json`` of a model folder: every field the loader uses is checked here,
+    before any array is opened (shape, arrays' files, dtypes and shapes)."""
     p = Path(path)
     hp = p / HEADER
     if not hp.is_file():
         raise InputError(f"{p}: not a model folder (no {HEADER})")
-    header = read_json_object(hp)
+    header = read_json_object(hp, max_bytes=MAX_HEADER_BYTES)
     if header.get("format") != FORMAT:
         raise InputError(f"{hp}: format is not {FORMAT!r}")
     if not isinstance(header.get("version"), int) or header["version"] > VERSION:
@@ -119,37 +134,147 @@ def read_header(path: str | os.PathLike[str]) -> dict[str, Any]:
     for key in ("kind", "shape", "encoding", "light_dirs", "meta", "arrays"):
         if key not in header:
             raise InputError(f"{hp}: missing field {key!r}")
+    shape = header["shape"]
+    if (not isinstance(shape, list) or len(shape) != 3 or not all(_count(v) for v in shape)
+            or not all(v > 0 for v in shape) or not 1 <= shape[2] <= 4):
+        raise InputError(f"{hp}: shape: expected [H, W, C] with H, W > 0 and C in 1..4, got {_short(shape)}")
+    if not isinstance(header["meta"], dict):
+        raise InputError(f"{hp}: meta: expected an object, got {_short(header['meta'])}")
+    arrays = header["arrays"]
+    if not isinstance(arrays, dict) or not arrays:
+        raise InputError(f"{hp}: arrays: expected an object naming at least one array, got {_short(arrays)}")
+    for name, e in arrays.items():
+        _check_entry(hp, name, e)
+    shared = header["meta"].get("shared_arrays", [])
+    per_pixel = [e["shape"][:2] for n, e in arrays.items() if not (isinstance(shared, list) and n in shared)]
+    if shape[:2] not in per_pixel:
+        raise InputError(f"{hp}: shape: {shape[0]}x{shape[1]} pixels, but no array has that size "
+                         f"(arrays: {_short({n: e['shape'] for n, e in arrays.items()})})")
     return header
+
+
+def _count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _check_entry(hp: Path, name: str, e: Any) -> None:
+    where = f"{hp}: arrays.{name}"
+    if not isinstance(e, dict) or not {"file", "dtype", "shape"} <= set(e):
+        raise InputError(f"{where}: expected {{file, dtype, shape}}, got {_short(e)}")
+    f = e["file"]
+    win = PureWindowsPath(str(f))
+    if (not isinstance(f, str) or not f or f.startswith("/") or win.drive or win.is_absolute()
+            or "\\" in f or ".." in PurePosixPath(f).parts or "\0" in f):
+        raise InputError(f"{where}.file: expected a relative file name inside the model folder, got {_short(f)}")
+    shape = e["shape"]
+    if not isinstance(shape, list) or len(shape) > 8 or not all(_count(v) for v in shape):
+        raise InputError(f"{where}.shape: expected a list of sizes, got {_short(shape)}")
+    try:
+        dt = np.dtype(str(e["dtype"])) if isinstance(e["dtype"], str) else None
+    except TypeError:
+        dt = None
+    if dt is None or dt.kind not in "biuf" or dt.hasobject or dt.fields is not None or dt.subdtype is not None:
+        raise InputError(f"{where}.dtype: expected a numeric dtype such as '<f4', got {_short(e['dtype'])}")
+
+
+def _array_file(folder: Path, hp: Path, name: str, e: dict[str, Any]) -> Path:
+    """The array's file, confined to the model folder (a symlink that leads out of it is refused)."""
+    fp = folder / str(e["file"])
+    root = folder.resolve()
+    try:
+        real = fp.resolve(strict=True)
+    except (OSError, RuntimeError):  # missing, or a symlink loop
+        raise InputError(f"{fp}: array file of {name!r} missing") from None
+    if not real.is_relative_to(root):
+        raise InputError(f"{hp}: arrays.{name}.file: {e['file']!r} leads outside the model folder (to {real})")
+    if not real.is_file():
+        raise InputError(f"{fp}: array file of {name!r} is not a regular file")
+    return fp
+
+
+def _check_npy(fp: Path, name: str, e: dict[str, Any]) -> None:
+    """The .npy's own header against model.json and against the file's size, before numpy allocates or
+    maps anything: a header claiming 100000 x 100000 pixels in a small file is refused here."""
+    want_dtype, want_shape = np.dtype(e["dtype"]), tuple(int(v) for v in e["shape"])
+    try:
+        with open(fp, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                raise ValueError(f"unsupported .npy version {version}")
+            offset = f.tell()
+    except (ValueError, OSError, SyntaxError, EOFError) as exc:
+        raise InputError(f"{fp}: not a readable .npy ({str(exc).splitlines()[0][:120]})") from None
+    if tuple(shape) != want_shape or dtype != want_dtype or dtype.str != e["dtype"]:
+        raise InputError(f"{fp}: {dtype.str} {list(shape)} but header says {e['dtype']} {e['shape']}")
+    if fortran and len(shape) > 1:
+        raise InputError(f"{fp}: Fortran-order array; the model file stores C order")
+    need = int(np.prod(want_shape, dtype=np.int64)) * want_dtype.itemsize
+    have = fp.stat().st_size - offset
+    if have != need:
+        raise InputError(f"{fp}: {have} bytes of data for {e['dtype']} {e['shape']} ({need} bytes): "
+                         "truncated or not this array")
 
 
 def load_arrays(path: str | os.PathLike[str], header: dict[str, Any],
                 mmap: bool = True) -> dict[str, np.ndarray]:
-    """The arrays of a model folder (read-only memory maps when ``mmap``), checked against the header."""
+    """The arrays of a model folder (read-only memory maps when ``mmap``), checked against the header
+    (:func:`read_header`'s checks, then each file's place, .npy header and size) before any is loaded."""
     p = Path(path)
-    out: dict[str, np.ndarray] = {}
+    hp = p / HEADER
+    files = {}
     for name, e in header["arrays"].items():
-        fp = p / str(e["file"])
-        if not fp.is_file():
-            raise InputError(f"{fp}: array file of {name!r} missing")
+        _check_entry(hp, name, e)
+        fp = _array_file(p, hp, name, e)
+        _check_npy(fp, name, e)
+        files[name] = fp
+    out: dict[str, np.ndarray] = {}
+    for name, fp in files.items():
         try:
-            a = np.load(fp, mmap_mode="r" if mmap else None, allow_pickle=False)
-        except ValueError as exc:
-            raise InputError(f"{fp}: not a readable .npy ({exc})") from None
-        if list(a.shape) != list(e["shape"]) or a.dtype.str != e["dtype"]:
-            raise InputError(f"{fp}: {a.dtype.str} {list(a.shape)} but header says {e['dtype']} {e['shape']}")
-        out[name] = a
+            out[name] = np.load(fp, mmap_mode="r" if mmap else None, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise InputError(f"{fp}: not a readable .npy ({str(exc).splitlines()[0][:120]})") from None
     return out
 
 
 def load_model(path: str | os.PathLike[str], mmap: bool = True) -> Model:
     """Load a model folder written by :func:`save_model`."""
     header = read_header(path)
+    hp = Path(path) / HEADER
+    dirs = header["light_dirs"]
+    if not isinstance(dirs, list) or not all(
+            isinstance(d, list) and len(d) == 3 and all(_finite(v) for v in d) for d in dirs):
+        raise InputError(f"{hp}: light_dirs: expected a list of [x, y, z], got {_short(dirs)}")
+    names = header.get("names", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise InputError(f"{hp}: names: expected a list of strings, got {_short(names)}")
+    if header["encoding"] not in ("linear", "srgb"):
+        raise InputError(f"{hp}: encoding: expected 'linear' or 'srgb', got {_short(header['encoding'])}")
+    info = header.get("info", {})
+    if not isinstance(info, dict):
+        raise InputError(f"{hp}: info: expected an object, got {_short(info)}")
     arrays = load_arrays(path, header, mmap)
     meta = header["meta"]
-    fitted = registry.load(meta, arrays)
+    try:
+        fitted = registry.load(meta, arrays)
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        # the model's own loader met a meta or an array it does not expect: the file's fault, not a bug
+        raise InputError(f"{hp}: meta: not a valid {_short(meta.get('kind'))} model "
+                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:100] if str(exc) else ''})") from None
     shape = tuple(int(x) for x in header["shape"])
-    if len(shape) != 3:
-        raise InputError(f"{path}/{HEADER}: shape must be [H, W, C], got {header['shape']}")
-    return Model(fitted, np.asarray(header["light_dirs"], np.float64).reshape(-1, 3),
-                 (shape[0], shape[1], shape[2]), str(header["encoding"]),
-                 tuple(str(n) for n in header.get("names", [])), dict(header.get("info", {})))
+    return Model(fitted, np.asarray(dirs, np.float64).reshape(-1, 3),
+                 (shape[0], shape[1], shape[2]), str(header["encoding"]), tuple(names), dict(info))
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
