@@ -24,7 +24,7 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from cbm.errors import EnvironmentFailure, remedy
+from cbm.errors import EnvironmentFailure, add_hint, remedy
 
 
 class _Parser(argparse.ArgumentParser):
@@ -93,7 +93,26 @@ def _user_error(prog: str, exc: BaseException) -> int:
     return 2
 
 
+def _first_failure(exc: OSError) -> OSError:
+    """The environment failure that started it: a full disk that fails a frame also fails the cleanup that
+    records the stop (a manifest write), and the frame is what the user needs to hear about."""
+    first, seen = exc, {id(exc)}
+    above: BaseException = exc
+    cur = exc.__context__
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        worded = cur is above.__cause__  # `raise ... from cur`: the same failure, worded above
+        if (not worded and isinstance(cur, OSError) and is_environment(cur) and cur.errno == exc.errno
+                and (isinstance(cur, EnvironmentFailure) or cur.filename is not None)):
+            first = cur
+        above, cur = cur, cur.__context__
+    if first is not exc and getattr(exc, "hint", None):
+        add_hint(first, exc.hint)  # type: ignore[attr-defined]
+    return first
+
+
 def _environment_error(prog: str, exc: OSError) -> int:
+    exc = _first_failure(exc)
     if isinstance(exc, EnvironmentFailure):
         what = str(exc)
     else:

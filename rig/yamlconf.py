@@ -197,6 +197,16 @@ def format_validation_error(exc: ValidationError, data: Any, lines: Mapping[Loc,
     return "\n".join(msgs)
 
 
+def option_error(exc: ValidationError, options: Mapping[str, str]) -> str:
+    """The first validation error of a model built from command-line options, as one line
+    ``--step: expected a value greater than or equal to 1, got 0``; ``options`` maps field names to the
+    options that set them (a rule across fields names them all: ``--square/--step: ...``)."""
+    err = exc.errors(include_url=False)[0]
+    field = str(err["loc"][0]) if err["loc"] else ""
+    opt = options.get(field) or "/".join(options.values())
+    return f"{opt}: {_describe(err, True)}"
+
+
 def _describe(err: Any, exists: bool) -> str:
     etype, msg, value = err["type"], err["msg"], err.get("input")
     ctx = err.get("ctx", {})

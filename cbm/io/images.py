@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -71,7 +72,8 @@ def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = 
 
     compression: e.g. "none" (TIFF: fastest), "zip", "lzw"; None = the format's default (EXR: zip).
     verify: read the temporary file back before renaming it into place (the same size; the same pixels where
-    the format stores the array's type losslessly): an encoder that hits a full disk may report success and leave a short file.
+    the format stores the array's type losslessly): an encoder that hits a full disk may report success and
+    leave a short file.
     Files carry no timestamp, so the same pixels always give the same bytes.
 
     Raises
@@ -118,6 +120,8 @@ def _disk_error(folder: Path, what: str) -> OSError:
     except OSError:
         full = False
     code = errno.ENOSPC if full else errno.EIO
+    # a full disk says it all; else the encoder's words help (its temporary's name does not)
+    what = "" if full else re.sub(r"\S*\.[^/\s]+\.[a-z0-9_]{8}\.[A-Za-z0-9]+\S*", "the temporary file", what)
     return OSError(code, f"{os.strerror(code)} ({what})" if what else os.strerror(code))
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from cbm.errors import InputError
 from cbm.io.atomic import atomic_write_text
+from cbm.io.bounded import read_bytes_bounded
 
 INTENSITIES_NAME = "light_intensities.txt"
 MAX_LIGHTS = 100_000  # more rows than any capture; a bigger count is a corrupt file, not a capture
@@ -69,12 +70,11 @@ def _parse_number(tok: str) -> float | None:
 
 
 def _read_text(path: Path) -> list[str]:
-    if not path.is_file():
+    if not path.exists():
         raise InputError(f"{path}: no such file")
-    size = path.stat().st_size
-    if size > MAX_FILE_BYTES:
-        raise InputError(f"{path}: {size} bytes is too large for a light-position file")
-    raw = path.read_bytes()
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; expected a light-position file")
+    raw = read_bytes_bounded(path, MAX_FILE_BYTES, "light-position file")
     if raw.startswith(b"\xef\xbb\xbf"):
         raw = raw[3:]
     if b"\x00" in raw:

@@ -70,6 +70,32 @@ def _brackets(text: str | None) -> tuple[float, ...]:
     return ex
 
 
+def check_before_capture(args: argparse.Namespace) -> None:
+    """Everything about the options that can be checked before the rig connects and the arm moves:
+    the model kind of --fit, the pattern options, an --out that is a file. ConfigError (exit 2) otherwise."""
+    from pydantic import ValidationError
+
+    from rig.patterns import PatternConfig
+    from rig.yamlconf import option_error
+
+    if args.fit:
+        from cbm import models
+        from cbm.errors import InputError
+
+        try:
+            models.get(args.model)
+        except InputError as exc:
+            raise ConfigError(f"--model: {exc}") from None
+    if not args.resume:
+        try:
+            PatternConfig(square=args.square, step=args.step)
+        except ValidationError as exc:
+            raise ConfigError(option_error(exc, {"square": "--square", "step": "--step"})) from None
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; expected a new or session folder")
+
+
 def run(args: argparse.Namespace) -> int:
     from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
     from rig.patterns import PatternConfig
@@ -77,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.positions import load_positions
     from rig.sim.capture import SimOptics
 
+    check_before_capture(args)
     if args.resume:
         return _resume(args)
     if not args.positions:
@@ -89,10 +116,7 @@ def run(args: argparse.Namespace) -> int:
     if not (0.0 <= args.black_level < 1.0):
         raise ConfigError(f"--black-level: expected 0 <= b < 1, got {args.black_level}")
     positions = load_positions(args.positions)
-    try:
-        patterns = PatternConfig(square=args.square, step=args.step)
-    except ValueError as exc:
-        raise ConfigError(f"--square/--step: {str(exc).splitlines()[-1].strip()}") from None
+    patterns = PatternConfig(square=args.square, step=args.step)  # checked in check_before_capture
     plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
                 frame_format=args.frame_format, exposures=_brackets(args.brackets))
     retry = None
@@ -157,13 +181,15 @@ def run(args: argparse.Namespace) -> int:
 def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # type: ignore[no-untyped-def]
     import time
 
+    from cbm.errors import hint_on_error
     from rig.capture import run_capture
     from rig.sequencer import CaptureAborted
 
     try:
-        result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
-                                      sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
-                                      report=not getattr(args, "no_report", True), connected=connected)
+        with hint_on_error(f"continue with: rig capture --resume {writer.root}"):  # disk full, read-only...
+            result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
+                                          sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
+                                          report=not getattr(args, "no_report", True), connected=connected)
     except KeyboardInterrupt:
         print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
               f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)
