@@ -37,6 +37,11 @@ def run(args: argparse.Namespace) -> int:
     from cbm.io.modelfile import save_model
 
     inp = read_input(args.input, args.black_level)
+    from cbm.lightcheck import light_set_warnings
+
+    warnings = light_set_warnings(inp.light_dirs, inp.names)
+    for w in warnings:
+        print(f"cbm: warning: {w}", file=sys.stderr)
     kind = args.model
     if kind == "cbm" and inp.global_ is None:
         # plain RTI images (no separation): the variant that fits a global term jointly with the base
@@ -52,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
             model = fit_model(inp, kind, components=args.components,
                               progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
+    model.info["warnings"] = warnings
     path = save_model(model, args.out)
     fb = model.diagnostics.get("fallback_pixels")
     logging.getLogger("cbm").info("fitted %s in %.2fs%s", model.kind, model.info["fit_seconds"],

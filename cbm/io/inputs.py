@@ -16,6 +16,7 @@ Saturated samples (>= 0.998 full scale in integer inputs) are marked invalid.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import numpy as np
 from cbm.data import FitInput, make_fit_input
 from cbm.errors import InputError
 from cbm.io.images import image_encoding, read_image, srgb_to_linear, to_float
+from cbm.lightcheck import pixel_warnings
 
 IMAGE_EXT = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".exr")
 SATURATION = 0.998
@@ -37,7 +39,12 @@ def read_stack(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, str]:
     imgs: list[np.ndarray] = []
     valid: list[np.ndarray] = []
     for p in paths:
+        if image_encoding(p) != enc:  # refused, not guessed: see docs/decisions/inputs.md
+            raise InputError(f"{p}: {image_encoding(p)}-encoded, but {paths[0].name} is {enc}: one capture's "
+                             "images must share one encoding (convert them alike)")
         raw = read_image(p)
+        for w in pixel_warnings(p.name, raw):
+            logging.getLogger("cbm").warning("warning: %s", w)
         if imgs and raw.shape != imgs[0].shape:
             raise InputError(f"{p}: image is {raw.shape}, the first one was {imgs[0].shape}")
         f = to_float(raw)
@@ -133,6 +140,6 @@ def read_input(path: str | os.PathLike[str], black_level: float | None = None) -
         return read_separated_input(p)
     if p.is_dir():
         return read_session_input(p, black_level)
-    if p.is_file():
+    if p.exists():  # a file, or a device or pipe that the .lp reader refuses in one line
         return read_lp_input(p, black_level)
     raise InputError(f"{p}: no such .lp file or session folder")
