@@ -128,7 +128,7 @@ def parse_positions(text: str, name: str = "<positions>") -> list[ResolvedPositi
     for i, pos in enumerate(pf.positions):
         line = lines.get(("positions", i), 1)
         az, el = pos.az_el()
-        nm = pos.name or f"p{i:02d}"
+        nm = pos.name if pos.name is not None else f"p{i:02d}"
         problem = name_problem(nm)
         if problem:
             raise ConfigError(f"{name}:{line}: positions[{i}].name: {problem}")
@@ -160,6 +160,8 @@ def name_problem(nm: str) -> str | None:
 
     A name is 1..64 ASCII letters, digits, '-', '_' or '.', starting with a letter, digit or '_' (not '.'
     or '-': hidden files, command-line options), and is no Windows device name (CON, NUL, COM1...)."""
+    if not nm:
+        return "expected a name (leave the key out for the default pNN), got ''"
     if len(nm) > MAX_NAME_LENGTH:
         return f"expected at most {MAX_NAME_LENGTH} characters (it names a folder), got {len(nm)}"
     if not nm.isascii() or not nm.replace("_", "").replace("-", "").replace(".", "").isalnum():

@@ -296,7 +296,7 @@ def read_session(root: str | Path, require_complete: bool = False) -> SessionDat
     jpath = r / JOURNAL
     if not jpath.is_file():
         raise SessionError(f"{r}: no {JOURNAL}")
-    lines = jpath.read_text(encoding="utf-8").splitlines()
+    lines = jpath.read_text(encoding="utf-8", errors="replace").splitlines()  # bad bytes: a bad line below
     for n, raw in enumerate(lines):
         try:
             e = json.loads(raw)

@@ -21,6 +21,7 @@ import os
 import re
 import shutil
 import tempfile
+import tokenize
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
@@ -211,8 +212,10 @@ def _check_npy(fp: Path, name: str, e: dict[str, Any]) -> None:
             else:
                 raise ValueError(f"unsupported .npy version {version}")
             offset = f.tell()
-    except (ValueError, OSError, SyntaxError, EOFError) as exc:
-        raise InputError(f"{fp}: not a readable .npy ({str(exc).splitlines()[0][:120]})") from None
+    except (ValueError, OSError, SyntaxError, EOFError, TypeError, KeyError, RecursionError,
+            tokenize.TokenError) as exc:  # numpy parses the header with tokenize and ast.literal_eval
+        raise InputError(f"{fp}: not a readable .npy ({type(exc).__name__}: "
+                         f"{(str(exc).splitlines() or [''])[0][:120]})") from None
     if tuple(shape) != want_shape or dtype != want_dtype or dtype.str != e["dtype"]:
         raise InputError(f"{fp}: {dtype.str} {list(shape)} but header says {e['dtype']} {e['shape']}")
     if fortran and len(shape) > 1:
