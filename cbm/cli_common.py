@@ -24,7 +24,7 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from cbm.errors import EnvironmentFailure, add_hint, remedy
+from cbm.errors import CbmError, EnvironmentFailure, add_hint, remedy
 
 
 class _Parser(argparse.ArgumentParser):
@@ -88,7 +88,11 @@ def _say(line: str) -> None:
 
 
 def _user_error(prog: str, exc: BaseException) -> int:
-    msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if isinstance(exc, OSError) and exc.strerror and not isinstance(exc, CbmError):
+        # "[Errno 17] File exists: 'x'" as "x: File exists"; a rename names its target, not the temporary
+        msg = f"{exc.filename2 or exc.filename or 'output'}: {exc.strerror}"
+    else:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     _say(f"{prog}: error: {msg}")
     return 2
 
@@ -116,7 +120,7 @@ def _environment_error(prog: str, exc: OSError) -> int:
     if isinstance(exc, EnvironmentFailure):
         what = str(exc)
     else:
-        target = exc.filename if exc.filename is not None else "output"
+        target = exc.filename2 or exc.filename or "standard output"  # print() raises without a file name
         what = f"cannot access {target}: {exc.strerror or exc}"
     fix = remedy(exc)
     then = getattr(exc, "hint", None) or "run the command again"
