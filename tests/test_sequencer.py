@@ -393,8 +393,10 @@ def test_a_capture_interrupted_mid_bracket_resumes_to_the_identical_session(tmp_
     rig = Rig(arm, proj, InterruptingCamera(SCENE, arm, proj, at))
     rig.connect()
     root = tmp_path / "S"
+    first = SessionWriter.create(root, p, {"simulation": None})
     with pytest.raises(KeyboardInterrupt):
-        Sequencer(rig, SessionWriter.create(root, p, {"simulation": None}), sleep=no_sleep, progress=False).run()
+        Sequencer(rig, first, sleep=no_sleep, progress=False).run()
+    first.release()  # the session's lock, as the capture command frees it on exit
     writer, notes = SessionWriter.open_for_resume(root)
     assert notes == [] and writer.done == at - 1
     fresh = sim_rig(SCENE, seed=1)

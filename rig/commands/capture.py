@@ -69,7 +69,39 @@ def _brackets(text: str | None) -> tuple[float, ...]:
     return ex
 
 
+def check_before_capture(args: argparse.Namespace) -> None:
+    """Everything about the options that can be checked before the rig connects and the arm moves:
+    the model kind of --fit, the pattern options, an --out that is a file. ConfigError (exit 2) otherwise."""
+    from pydantic import ValidationError
+
+    from cbm.patterns import PatternConfig
+    from rig.yamlconf import option_error
+
+    if args.fit:
+        from cbm import models
+        from cbm.errors import InputError
+
+        try:
+            models.get(args.model)
+        except InputError as exc:
+            raise ConfigError(f"--model: {exc}") from None
+    if not args.resume:
+        try:
+            PatternConfig(square=args.square, step=args.step)
+        except ValidationError as exc:
+            raise ConfigError(option_error(exc, {"square": "--square", "step": "--step"})) from None
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; expected a new or session folder")
+
+
 def run(args: argparse.Namespace) -> int:
+    from cbm.io.session import cli_guard
+
+    return cli_guard(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     from cbm.patterns import PatternConfig
     from cbm.plan import Plan
     from cbm.synth.capture import SimOptics
@@ -77,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.capture import now_name, rig_from_simulation, rig_snapshot
     from rig.positions import load_positions
 
+    check_before_capture(args)
     if args.resume:
         return _resume(args)
     if not args.positions:
@@ -89,10 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if not (0.0 <= args.black_level < 1.0):
         raise ConfigError(f"--black-level: expected 0 <= b < 1, got {args.black_level}")
     positions = load_positions(args.positions)
-    try:
-        patterns = PatternConfig(square=args.square, step=args.step)
-    except ValueError as exc:
-        raise ConfigError(f"--square/--step: {str(exc).splitlines()[-1].strip()}") from None
+    patterns = PatternConfig(square=args.square, step=args.step)  # checked in check_before_capture
     plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
                 frame_format=args.frame_format, exposures=_brackets(args.brackets))
     retry = None
@@ -142,10 +172,13 @@ def run(args: argparse.Namespace) -> int:
                                 "light_dirs_source": ["arm_model"] * len(dirs),
                                 "arm": {"file": str(args.arm_calibration), "model": arm_model.to_dict()}}
     out = Path(args.out or now_name())
-    from cbm.io.session import SessionWriter
+    from cbm.io.session import SessionWriter, check_position_names
     from rig.devices import check_capabilities
 
+    check_position_names(plan, str(args.positions))  # before the arm moves
     check_capabilities(rig, plan.requires())  # e.g. brackets on a camera without exposure control
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder; choose another --out")
     rig.connect()  # before the session folder exists: a rig that is not there leaves nothing behind
     try:
         if args.rig:  # projector latency (`settle_frames: null`): measured now, on the connected rig
@@ -161,13 +194,15 @@ def run(args: argparse.Namespace) -> int:
 def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # type: ignore[no-untyped-def]
     import time
 
+    from cbm.errors import hint_on_error
     from rig.capture import run_capture
     from rig.sequencer import CaptureAborted
 
     try:
-        result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
-                                      sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
-                                      report=not getattr(args, "no_report", True), connected=connected)
+        with hint_on_error(f"continue with: rig capture --resume {writer.root}"):  # disk full, read-only...
+            result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
+                                          sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
+                                          report=not getattr(args, "no_report", True), connected=connected)
     except KeyboardInterrupt:
         print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
               f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)
@@ -176,6 +211,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
         print(f"rig: capture stopped: {exc}; session incomplete, resume with: rig capture --resume "
               f"{writer.root}", file=sys.stderr)
         return 1
+    finally:
+        writer.release()
     print(f"rig: session {writer.root}: {writer.done} frames at {len(writer.plan.positions)} positions "
           f"({result.frames_written} captured now, {result.seconds:.1f} s)")
     if summary is not None:
@@ -189,28 +226,34 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
 
 
 def _resume(args: argparse.Namespace) -> int:
-    from cbm.io.session import SessionWriter, read_manifest
+    from cbm.io.session import SessionWriter
     from rig.capture import no_sleep, rig_from_simulation
 
     root = Path(args.resume)
-    m = read_manifest(root)
-    if m.get("status") == "complete":
-        print(f"rig: {root} is already complete")
-        return 0
-    writer, notes = SessionWriter.open_for_resume(root)
+    writer, notes = SessionWriter.open_for_resume(root)  # locks it and verifies every journaled frame
     for n in notes:
         print(f"rig: resume: {n}", file=sys.stderr)
+    m = writer.manifest
+    total = len(writer.plan.frames())
+    if m.get("status") == "complete" and writer.done == total:
+        writer.release()
+        print(f"rig: {root} is already complete ({total} frames verified against the journal)")
+        return 0
     retry = None
-    if m.get("simulation"):
-        rig = rig_from_simulation(m["simulation"])
-        sleep = None if args.realtime else no_sleep
-    else:
-        from rig.config import RigConfig, build_rig, load_rig_config, retry_policy
+    try:
+        if m.get("simulation"):
+            rig = rig_from_simulation(m["simulation"])
+            sleep = None if args.realtime else no_sleep
+        else:
+            from rig.config import RigConfig, build_rig, load_rig_config, retry_policy
 
-        cfg = load_rig_config(args.rig) if args.rig else RigConfig.model_validate(m["rig_config"])
-        rig = build_rig(cfg)
-        retry = retry_policy(cfg)
-        sleep = None
+            cfg = load_rig_config(args.rig) if args.rig else RigConfig.model_validate(m["rig_config"])
+            rig = build_rig(cfg)
+            retry = retry_policy(cfg)
+            sleep = None
+    except BaseException:
+        writer.release()
+        raise
     print(f"rig: resuming {root} at frame {writer.done} of {len(writer.plan.frames())} ({rig.description})",
           flush=True)
     return _capture(rig, writer, args, sleep, retry)
