@@ -1,0 +1,407 @@
+"""``validated``: the default fit. Every candidate model is scored on lights it did not see, and each region of
+the image gets the one that predicted them best (docs/decisions/validated-fit.md).
+
+1. **Candidates**: the CBM variant that fits the input (``cbm`` on components, ``cbm-rti`` on plain images
+   where registered) and the classic models ``ptm``, ``hsh3``, ``rbf``, fitted through the registry with the
+   options of :func:`candidate_options` (the one place they are read from).
+2. **Folds spread over the dome** (:func:`dome_folds`): lights in bands of ``folds`` by elevation, each band
+   dealt one light per fold, the azimuths of a band matched to the folds so that each fold's lights stay far
+   apart: no fold is all grazing or all from one side.
+3. **Cheap held-out error**: the K fold fits of every candidate run on a strided sample of the pixels (every
+   ``stride``-th row and column, ``stride`` >= 3: a ninth of the pixels or fewer) with (K-1)/K of the lights,
+   in parallel; each scores its held-out lights in the encoding the error is seen in (sRGB values for sRGB
+   inputs, linear values for linear ones). Costs about what one full CBM fit costs at most.
+4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each tile takes the
+   candidate with the least (ties: the earlier candidate, CBM first). Summing per tile and taking the least
+   means the selection's CV error is never above any single candidate's.
+5. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
+   their renders weighted by the choice map box-filtered over ``blend`` pixels (a partition of unity), so a
+   tile border never shows a seam and a tile's interior renders exactly as its chosen model.
+
+The model file stores the parts (prefixed ``NAME.``), ``choice`` (tiles_y, tiles_x) uint8 (index into
+``params.candidates``) and ``cv_rmse`` (tiles_y, tiles_x, J) float32: each candidate's held-out RMSE per
+tile in the scoring encoding (0..1). See docs/decisions/model-file.md.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cbm import models as registry
+from cbm.data import FitInput
+from cbm.errors import InputError
+from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
+
+__all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weights", "candidate_options",
+           "default_candidates", "summary_line"]
+
+CLASSIC = ("ptm", "hsh3", "rbf")
+FOLDS = 4
+TILE = 16
+MIN_STRIDE = 4
+SAMPLE_PIXELS = 1 << 14  # pixels the fold fits see at most (the stride grows past MIN_STRIDE beyond this)
+MIN_LIGHTS_PER_FOLD = 3
+
+# fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
+# sRGB inputs goes here once it is registered)
+CANDIDATE_OPTIONS: dict[str, dict[str, Any]] = {}
+
+
+def candidate_options(kind: str, inp: FitInput) -> dict[str, Any]:
+    """Fit options the selector passes to candidate ``kind`` for ``inp`` (the same for the folds and the refit)."""
+    return dict(CANDIDATE_OPTIONS.get(kind, {}))
+
+
+def default_candidates(inp: FitInput) -> list[str]:
+    """The CBM variant that fits ``inp`` first, then the classic models that are registered."""
+    known = registry.names()
+    cbm = "cbm-rti" if inp.global_ is None and "cbm-rti" in known else "cbm"
+    return [k for k in (cbm, *CLASSIC) if k in known]
+
+
+def dome_folds(light_dirs: np.ndarray, folds: int) -> np.ndarray:
+    """Fold index (0..folds-1) per light, every fold a spread-out subset of the dome.
+
+    Lights are taken by elevation, highest first, in bands of ``folds``; each band gives one light to every
+    fold, the assignment within a band chosen (of the ``folds!`` ones, or greedily past 6 folds) to maximize
+    the smallest angle between a light and the lights its fold already holds.
+    """
+    l = np.asarray(light_dirs, np.float64)
+    n = len(l)
+    k = max(1, int(folds))
+    order = np.argsort(-l[:, 2], kind="stable")
+    fold = np.full(n, -1, np.int64)
+    members: list[list[int]] = [[] for _ in range(k)]
+
+    def gap(i: int, f: int) -> float:  # smallest angle (as 1 - cos) from light i to fold f's lights
+        if not members[f]:
+            return 2.0
+        return float(np.min(1.0 - l[members[f]] @ l[i]))
+
+    for b0 in range(0, n, k):
+        band = [int(i) for i in order[b0:b0 + k]]
+        g = np.array([[gap(i, f) for f in range(k)] for i in band])
+        best: list[int] = []
+        if k <= 6:
+            best = list(max(itertools.permutations(range(k), len(band)),
+                            key=lambda p: (min(g[a, f] for a, f in enumerate(p)),
+                                           sum(g[a, f] for a, f in enumerate(p)))))
+        else:
+            free = list(range(k))
+            for a in range(len(band)):
+                f = max(free, key=lambda f, a=a: float(g[a, f]))
+                best.append(f)
+                free.remove(f)
+        for a, f in enumerate(best):
+            fold[band[a]] = f
+            members[f].append(band[a])
+    return fold
+
+
+def _box(a: np.ndarray, width: int, axis: int) -> np.ndarray:
+    """Mean over a centred window of ``width`` (odd) along ``axis``, edges replicated."""
+    r = width // 2
+    if r <= 0:
+        return a
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (r + 1, r)
+    c = np.cumsum(np.pad(a, pad, mode="edge"), axis=axis, dtype=np.float64)
+    n = a.shape[axis]
+    hi = np.take(c, np.arange(width, width + n), axis=axis)
+    lo = np.take(c, np.arange(0, n), axis=axis)
+    return (hi - lo) / width
+
+
+def pixel_choice(choice: np.ndarray, tile: int, hw: tuple[int, int]) -> np.ndarray:
+    """(tiles_y, tiles_x) choice -> (H, W) the candidate index at every pixel."""
+    h, w = hw
+    return np.asarray(choice)[np.arange(h) // tile][:, np.arange(w) // tile]
+
+
+def blend_weights(choice: np.ndarray, tile: int, hw: tuple[int, int], n: int, blend: int) -> np.ndarray:
+    """(n, H, W) float32 weights: the one-hot pixel choice box-filtered over ``blend`` pixels (odd).
+
+    They sum to 1 at every pixel, and are exactly one-hot where the choice does not change within
+    ``blend // 2`` pixels."""
+    idx = pixel_choice(choice, tile, hw)
+    out = np.zeros((n, *hw), np.float32)
+    for j in np.unique(idx):
+        w = (idx == j).astype(np.float64)
+        out[int(j)] = _box(_box(w, blend, 0), blend, 1)
+    return out
+
+
+class ValidatedModel:
+    """Per-region models chosen by held-out error, rendered as their blend (see the module docstring).
+
+    Parameters
+    ----------
+    parts : dict name -> FittedModel
+        The chosen candidates, refitted on all lights (only those that won some tile).
+    candidates : list of str
+        Every candidate scored; ``choice`` indexes it.
+    choice : (tiles_y, tiles_x) uint8
+    cv_rmse : (tiles_y, tiles_x, J) float32
+        Held-out RMSE of each candidate per tile, in the scoring encoding.
+    shape : (H, W, C)
+    params, diagnostics : dict
+    """
+
+    kind = "validated"
+
+    def __init__(self, parts: dict[str, FittedModel], candidates: list[str], choice: np.ndarray,
+                 cv_rmse: np.ndarray, shape: tuple[int, int, int], params: dict[str, Any],
+                 diagnostics: dict[str, Any]):
+        self.parts = dict(parts)
+        self.candidates = list(candidates)
+        self.choice = np.asarray(choice, np.uint8)
+        self.cv_rmse = np.asarray(cv_rmse, np.float32)
+        self.shape = tuple(int(x) for x in shape)
+        self.params = dict(params)
+        self.diagnostics = dict(diagnostics)
+        missing = {self.candidates[int(j)] for j in np.unique(self.choice)} - set(self.parts)
+        if missing:
+            raise InputError(f"validated model: the choice map names {sorted(missing)} but no such part is stored")
+        self._weights: np.ndarray | None = None
+
+    @property
+    def tile(self) -> int:
+        return int(self.params["tile"])
+
+    def weights(self) -> np.ndarray:
+        """(J, H, W) blend weights of the candidates (zero for those never chosen)."""
+        if self._weights is None:
+            h, w, _ = self.shape
+            self._weights = blend_weights(self.choice, self.tile, (h, w), len(self.candidates),
+                                          int(self.params["blend"]))
+        return self._weights
+
+    def pixel_choice(self) -> np.ndarray:
+        """(H, W) index into ``candidates`` of the model each pixel's tile chose."""
+        h, w, _ = self.shape
+        return pixel_choice(self.choice, self.tile, (h, w))
+
+    def won(self) -> dict[str, float]:
+        """Fraction of the image's pixels each chosen candidate won, largest first."""
+        idx = self.pixel_choice()
+        frac = {self.candidates[int(j)]: float((idx == j).mean()) for j in np.unique(idx)}
+        return dict(sorted(frac.items(), key=lambda kv: -kv[1]))
+
+    def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
+               combine: bool = False) -> np.ndarray:
+        l = check_light_dirs(light_dirs)
+        wts = self.weights()
+        out: np.ndarray | None = None
+        for name, m in self.parts.items():
+            wj = wts[self.candidates.index(name)]
+            r = m.render(l) * wj[None, :, :, None]
+            out = r if out is None else out + r
+        assert out is not None
+        return apply_intensities(out, intensities, combine)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a: dict[str, np.ndarray] = {"choice": self.choice, "cv_rmse": self.cv_rmse}
+        a.update({f"{name}.{k}": v for name, m in self.parts.items() for k, v in m.arrays().items()})
+        return a
+
+    def meta(self) -> dict[str, Any]:
+        pm = {name: m.meta() for name, m in self.parts.items()}
+        comps: list[str] = []
+        for m in pm.values():
+            comps += [c for c in m.get("components", []) if c not in comps]
+        params = {**self.params, "candidates": self.candidates, "parts": pm, "shape": list(self.shape)}
+        diag = {**self.diagnostics, "won": {k: round(v, 6) for k, v in self.won().items()},
+                "parts": {name: m.get("diagnostics", {}) for name, m in pm.items()}}
+        return {
+            "kind": self.kind,
+            "params": params,
+            "diagnostics": diag,
+            "components": comps,
+            "n_coefficients": int(sum(int(m.get("n_coefficients", 0)) for m in pm.values())),
+            "shared_arrays": ["choice", "cv_rmse"] + [f"{name}.{k}" for name, m in pm.items()
+                                                     for k in m.get("shared_arrays", [])],
+        }
+
+
+def summary_line(model: Any) -> str:
+    """One line: how much of the image each model won, and how it was validated."""
+    fitted = getattr(model, "fitted", model)
+    if not isinstance(fitted, ValidatedModel):
+        return f"{getattr(fitted, 'kind', '?')}: one model for the whole image"
+    won = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fitted.won().items())
+    p = fitted.params
+    if not p.get("cv", True):
+        return f"validated: {won} of pixels (too few lights to hold any out: {p.get('lights')} lights)"
+    return f"validated: {won} of pixels ({p['folds']}-fold CV over {p['lights']} lights)"
+
+
+def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel:
+    p = dict(meta.get("params", {}))
+    pm = p.pop("parts")
+    candidates = [str(x) for x in p.pop("candidates")]
+    shape = tuple(int(x) for x in p.pop("shape"))
+    diag = dict(meta.get("diagnostics", {}))
+    part_diag = diag.pop("parts", {})
+    diag.pop("won", None)
+    parts: dict[str, FittedModel] = {}
+    for name, m in pm.items():
+        sub = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(name + ".")}
+        m = dict(m)
+        if name in part_diag:
+            m["diagnostics"] = part_diag[name]
+        parts[name] = registry.load(m, sub)
+    if len(shape) != 3:
+        raise InputError(f"validated model: params.shape must be [H, W, C], got {list(shape)}")
+    return ValidatedModel(parts, candidates, np.asarray(arrays["choice"]), np.asarray(arrays["cv_rmse"]),
+                          (shape[0], shape[1], shape[2]), p, diag)
+
+
+# ---- fitting --------------------------------------------------------------------------------------------
+def _encode(x: np.ndarray, encoding: str) -> np.ndarray:
+    from cbm.model import linear_to_srgb
+
+    return linear_to_srgb(x) if encoding == "srgb" else np.asarray(x, np.float32)
+
+
+def cv_sample_stride(h: int, w: int) -> int:
+    """Rows and columns between the pixels the fold fits see: at least ``MIN_STRIDE``, more past
+    ``SAMPLE_PIXELS`` sampled pixels."""
+    return max(MIN_STRIDE, math.ceil(math.sqrt(h * w / SAMPLE_PIXELS)))
+
+
+def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str, tile: int,
+                 stride: int, tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
+    """Squared held-out error of ``kind`` on fold ``k``, summed per tile: (tiles_y, tiles_x) float64."""
+    from cbm.fit import fit
+
+    train, test = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
+    m = fit(sample.lights(train), kind, **opts)
+    held = sample.lights(test)
+    pred = _encode(m.render(held.light_dirs), encoding)
+    truth = _encode(held.total(), encoding)
+    err = ((pred - truth) ** 2).sum(axis=-1)  # (n_test, hs, ws)
+    v = held.total_valid()
+    if v is not None:
+        err = err * v
+    px = err.sum(axis=0, dtype=np.float64)
+    hs, ws = px.shape
+    ty = (np.arange(hs) * stride) // tile
+    tx = (np.arange(ws) * stride) // tile
+    out = np.zeros(tiles, np.float64)
+    np.add.at(out, (ty[:, None], tx[None, :]), px)
+    return out
+
+
+def _fold_counts(sample: FitInput, stride: int, tile: int, tiles: tuple[int, int], channels: int) -> np.ndarray:
+    """Held-out values per tile (every light is held out once): (tiles_y, tiles_x)."""
+    v = sample.total_valid()
+    n, hs, ws, _ = sample.direct.shape
+    px = np.full((hs, ws), float(n)) if v is None else v.sum(axis=0).astype(np.float64)
+    out = np.zeros(tiles, np.float64)
+    np.add.at(out, (((np.arange(hs) * stride) // tile)[:, None], ((np.arange(ws) * stride) // tile)[None, :]),
+              px * channels)
+    return out
+
+
+def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | None = None, folds: int = FOLDS,
+                  tile: int = TILE, blend: int | None = None, stride: int | None = None,
+                  tile_pixels: int | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> ValidatedModel:
+    """Fit the validated default model (see the module docstring).
+
+    Parameters
+    ----------
+    inp : FitInput
+    candidates : list of str, optional
+        Registered kinds to choose from (default :func:`default_candidates`); the first wins ties.
+    folds : int
+        Folds of lights (fewer when there are fewer than ``MIN_LIGHTS_PER_FOLD`` lights per fold).
+    tile : int
+        Region size in pixels (square tiles); at least twice the sample stride.
+    blend : int, optional
+        Width in pixels of the box filter that blends regions (odd; default ``tile // 2 + 1``).
+    stride : int, optional
+        Sample stride of the fold fits (default :func:`cv_sample_stride`).
+    tile_pixels : int, optional
+        Passed to ``cbm.fit.fit`` for the refits (memory bound).
+    progress : callable (done, total), optional
+    """
+    from cbm.direct_base import parallel_map
+    from cbm.fit import DEFAULT_TILE_PIXELS, fit
+
+    cands = list(candidates) if candidates else default_candidates(inp)
+    for c in cands:
+        if c == "validated":
+            raise InputError("validated: a candidate cannot be 'validated' itself")
+        registry.get(c)
+    if len(cands) > 255:
+        raise InputError("validated: at most 255 candidates")
+    h, w, ch = inp.shape
+    n = inp.n_lights
+    s = int(stride) if stride else cv_sample_stride(h, w)
+    t = max(int(tile), 2 * s)
+    b = int(blend) if blend is not None else t // 2 + 1
+    b = max(1, b | 1)
+    k = min(int(folds), n // MIN_LIGHTS_PER_FOLD)
+    tiles = (-(-h // t), -(-w // t))
+    tp = int(tile_pixels or DEFAULT_TILE_PIXELS)
+    encoding = inp.encoding
+    params: dict[str, Any] = dict(folds=k, tile=t, blend=b, stride=s, lights=n, score_encoding=encoding,
+                                  cv=k >= 2)
+    jobs_cv = [(c, f) for f in range(k) for c in cands] if k >= 2 else []
+    done = [0]
+    total = [len(jobs_cv) + len(cands)]
+
+    def tick(*_: Any) -> None:
+        done[0] += 1
+        if progress is not None:
+            progress(min(done[0], total[0]), total[0])
+
+    diag: dict[str, Any] = {}
+    if k < 2:  # too few lights to hold any out: the CBM variant alone
+        choice = np.zeros(tiles, np.uint8)
+        cv = np.zeros((*tiles, len(cands)), np.float32)
+        params["fold_of_light"] = []
+    else:
+        fold = dome_folds(inp.light_dirs, k)
+        params["fold_of_light"] = [int(x) for x in fold]
+        sample = inp.strided(s)
+
+        def job(cf: tuple[str, int]) -> np.ndarray:
+            c, f = cf
+            e = _fold_errors(sample, c, fold, f, encoding, t, s, tiles, candidate_options(c, inp))
+            tick()
+            return e
+
+        errs = parallel_map(job, jobs_cv)
+        sse = np.zeros((len(cands), *tiles), np.float64)
+        for (c, _), e in zip(jobs_cv, errs, strict=True):
+            sse[cands.index(c)] += e
+        cnt = _fold_counts(sample, s, t, tiles, ch)
+        choice = np.argmin(sse, axis=0).astype(np.uint8)  # first minimum: earlier candidates win ties
+        cv = np.sqrt(sse / np.maximum(cnt, 1.0)[None]).transpose(1, 2, 0).astype(np.float32)
+        total_cnt = max(float(cnt.sum()), 1.0)
+        best = np.take_along_axis(sse, choice[None].astype(np.int64), 0)[0]
+        diag["cv_rmse"] = {**{c: float(np.sqrt(sse[j].sum() / total_cnt)) for j, c in enumerate(cands)},
+                           "validated": float(np.sqrt(best.sum() / total_cnt))}
+    chosen = [cands[int(j)] for j in np.unique(choice)]
+    total[0] = len(jobs_cv) + len(chosen)
+    parts: dict[str, FittedModel] = {}
+    for c in chosen:
+        parts[c] = fit(inp, c, tile_pixels=tp, **candidate_options(c, inp))
+        tick()
+    return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag)
+
+
+def _fit(inp: FitInput, **opts: Any) -> ValidatedModel:
+    return fit_validated(inp, **opts)
+
+
+register("validated", _fit, _load, input="components", tileable=False,
+         description="the default: each region gets the candidate (cbm, ptm, hsh3, rbf) with the least "
+                     "held-out error (K-fold over the lights), refitted on all lights, regions blended")
