@@ -8,10 +8,12 @@ import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fit", help="fit a model (ptm, ptm-lrgb, hsh2, hsh3, rbf, cbm...) to a capture")
+    p = sub.add_parser("fit", help="fit a model (validated by default; ptm, hsh3, rbf, cbm...) to a capture")
     p.add_argument("input", help="a session folder, an .lp of images or of pattern folders, or the output "
                    "folder of `cbm separate`")
-    p.add_argument("--model", default="cbm", help="model kind (see `cbm fit --list`); default cbm")
+    p.add_argument("--model", default="validated",
+                   help="model kind (see `cbm fit --list`); default validated: each region gets the candidate "
+                        "(cbm, ptm, hsh3, rbf) that best predicts held-out lights")
     p.add_argument("--out", help="model folder to write")
     p.add_argument("--black-level", type=float, default=None, help="projector black level b (0..1)")
     p.add_argument("--components", choices=("total", "separate"), default="total",
@@ -56,5 +58,9 @@ def run(args: argparse.Namespace) -> int:
     fb = model.diagnostics.get("fallback_pixels")
     logging.getLogger("cbm").info("fitted %s in %.2fs%s", model.kind, model.info["fit_seconds"],
                                   f"; fallbacks {fb}" if fb else "")
+    if model.kind == "validated":
+        from cbm.models.validated import summary_line
+
+        print(summary_line(model), file=sys.stderr)
     print(path)
     return 0

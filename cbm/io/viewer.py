@@ -8,7 +8,9 @@ formulas as the Python renderers:
 
 - PTM (``ptm``, ``ptm-lrgb``) and HSH (``hsh2``, ``hsh3``) bases;
 - CBM (``cbm.models.cbm.CbmModel``) with a lambert/lambert4/bilinear base, height-field horizon shadows or
-  none, the eq. 7 lobe (Gaussian or Cauchy), and a cosine/linear/biquadratic/paraboloid/Gaussian global model.
+  none, the eq. 7 lobe (Gaussian or Cauchy), and a cosine/linear/biquadratic/paraboloid/Gaussian global model;
+- a validated model (``cbm.models.validated``): the part that won the most pixels among those above, with its
+  choice map as a layer the page lays over the render ("choice map" toggle, legend with each model's share).
 
 Up to two models side by side (e.g. PTM next to CBM). `pack_model` is what the page gets, as plain arrays,
 so that a test can check the packing without a browser.
@@ -87,6 +89,10 @@ def pack_model(model: Any, name: str = "model") -> dict[str, Any]:
     inner = getattr(fitted, "inner", None)
     if inner is not None:  # a DecodedModel (sRGB file): the viewer shows the file's values, as RTIViewer does
         fitted = inner
+    from cbm.models.validated import ValidatedModel
+
+    if isinstance(fitted, ValidatedModel):
+        return _pack_validated(fitted, name)
     if isinstance(fitted, PtmModel | HshModel):
         return _pack_linear(fitted, name)
     from cbm.models.cbm import CbmModel
@@ -211,6 +217,42 @@ def _pack_cbm(m: Any, name: str) -> dict[str, Any]:
             pl.add(f"greason{ch}", reason[..., ch])
         u["global_reason_k"] = int(reason.shape[2])
     return _describe(name, str(m.kind), pl, u)
+
+
+# colours of the choice-map layer, by candidate index (the report uses the same)
+CHOICE_COLORS = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
+                 (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5))
+
+
+def _pack_validated(m: Any, name: str) -> dict[str, Any]:
+    """A validated model: its largest part the page can render (CBM, PTM or HSH), plus the choice map as a
+    layer the page can lay over the render (``choice``: tile size, map, candidate names, colours, shares)."""
+    won = m.won()
+    supported = [k for k in won if _renderable(m.parts[k])]
+    if not supported:
+        raise InputError(f"viewer: none of the validated model's parts ({', '.join(won)}) can be shown "
+                         "(PTM, HSH, CBM)")
+    shown = supported[0]
+    d = pack_model(m.parts[shown], name)
+    d["kind"] = f"validated, showing {shown}"
+    ty, tx = m.choice.shape
+    d["choice"] = {"tile": int(m.tile), "tiles": [int(ty), int(tx)], "names": list(m.candidates),
+                   "map_b64": base64.b64encode(np.ascontiguousarray(m.choice, np.uint8).tobytes()).decode("ascii"),
+                   "colors": [list(CHOICE_COLORS[j % len(CHOICE_COLORS)]) for j in range(len(m.candidates))],
+                   "won": {k: round(v, 4) for k, v in won.items()}, "shown": shown}
+    return d
+
+
+def _renderable(part: Any) -> bool:
+    from cbm.models.cbm import CbmModel
+    from cbm.models.hsh import HshModel
+    from cbm.models.ptm import PtmModel
+    from cbm.shadows import HeightShadow
+
+    if isinstance(part, PtmModel | HshModel):
+        return True
+    return (isinstance(part, CbmModel) and part.stack is None and part.base is not None
+            and (part.shadow is None or isinstance(part.shadow, HeightShadow)))
 
 
 def _describe(name: str, kind: str, pl: _Planes, u: dict[str, Any]) -> dict[str, Any]:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -37,14 +38,14 @@ from cbm.data import FitInput
 from cbm.errors import InputError
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
-__all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weights", "candidate_options",
+__all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weight", "part_box", "candidate_options",
            "default_candidates", "summary_line"]
 
 CLASSIC = ("ptm", "hsh3", "rbf")
 FOLDS = 4
 TILE = 16
 MIN_STRIDE = 4
-SAMPLE_PIXELS = 1 << 14  # pixels the fold fits see at most (the stride grows past MIN_STRIDE beyond this)
+SAMPLE_PIXELS = 1 << 12  # pixels the fold fits see at most (the stride grows past MIN_STRIDE beyond this)
 MIN_LIGHTS_PER_FOLD = 3
 
 # fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
@@ -94,7 +95,7 @@ def dome_folds(light_dirs: np.ndarray, folds: int) -> np.ndarray:
         else:
             free = list(range(k))
             for a in range(len(band)):
-                f = max(free, key=lambda f, a=a: float(g[a, f]))
+                f = free[int(np.argmax(g[a, free]))]
                 best.append(f)
                 free.remove(f)
         for a, f in enumerate(best):
@@ -123,17 +124,24 @@ def pixel_choice(choice: np.ndarray, tile: int, hw: tuple[int, int]) -> np.ndarr
     return np.asarray(choice)[np.arange(h) // tile][:, np.arange(w) // tile]
 
 
-def blend_weights(choice: np.ndarray, tile: int, hw: tuple[int, int], n: int, blend: int) -> np.ndarray:
-    """(n, H, W) float32 weights: the one-hot pixel choice box-filtered over ``blend`` pixels (odd).
+def blend_weight(choice: np.ndarray, tile: int, hw: tuple[int, int], j: int, blend: int) -> np.ndarray:
+    """(H, W) float32 weight of candidate ``j``: where the pixel choice is ``j``, box-filtered over ``blend``
+    pixels (odd). The weights of all candidates sum to 1 at every pixel, and are exactly 1 or 0 where the
+    choice does not change within ``blend // 2`` pixels."""
+    w = (pixel_choice(choice, tile, hw) == j).astype(np.float64)
+    return _box(_box(w, blend, 0), blend, 1).astype(np.float32)
 
-    They sum to 1 at every pixel, and are exactly one-hot where the choice does not change within
-    ``blend // 2`` pixels."""
-    idx = pixel_choice(choice, tile, hw)
-    out = np.zeros((n, *hw), np.float32)
-    for j in np.unique(idx):
-        w = (idx == j).astype(np.float64)
-        out[int(j)] = _box(_box(w, blend, 0), blend, 1)
-    return out
+
+def part_box(choice: np.ndarray, tile: int, hw: tuple[int, int], j: int, blend: int) -> tuple[int, int, int, int]:
+    """(r0, r1, c0, c1): the pixels where candidate ``j`` has a nonzero blend weight (its tiles grown by
+    ``blend // 2``), clipped to the image."""
+    ty, tx = np.nonzero(np.asarray(choice) == j)
+    if not len(ty):
+        return 0, 0, 0, 0
+    h, w = hw
+    r = blend // 2
+    return (max(0, int(ty.min()) * tile - r), min(h, (int(ty.max()) + 1) * tile + r),
+            max(0, int(tx.min()) * tile - r), min(w, (int(tx.max()) + 1) * tile + r))
 
 
 class ValidatedModel:
@@ -142,7 +150,9 @@ class ValidatedModel:
     Parameters
     ----------
     parts : dict name -> FittedModel
-        The chosen candidates, refitted on all lights (only those that won some tile).
+        The chosen candidates, refitted on all lights (only those that won some tile), each over its box
+        ``params["boxes"][name]`` = (r0, r1, c0, c1) of the image (the whole image for CBM variants; the
+        pixels where it has weight for per-pixel models).
     candidates : list of str
         Every candidate scored; ``choice`` indexes it.
     choice : (tiles_y, tiles_x) uint8
@@ -167,19 +177,25 @@ class ValidatedModel:
         missing = {self.candidates[int(j)] for j in np.unique(self.choice)} - set(self.parts)
         if missing:
             raise InputError(f"validated model: the choice map names {sorted(missing)} but no such part is stored")
-        self._weights: np.ndarray | None = None
+        self._weights: dict[str, np.ndarray] = {}
 
     @property
     def tile(self) -> int:
         return int(self.params["tile"])
 
-    def weights(self) -> np.ndarray:
-        """(J, H, W) blend weights of the candidates (zero for those never chosen)."""
-        if self._weights is None:
+    def box(self, name: str) -> tuple[int, int, int, int]:
+        """(r0, r1, c0, c1) of the image that part ``name`` covers."""
+        b = self.params.get("boxes", {}).get(name)
+        h, w, _ = self.shape
+        return (0, h, 0, w) if b is None else (int(b[0]), int(b[1]), int(b[2]), int(b[3]))
+
+    def weight(self, name: str) -> np.ndarray:
+        """(H, W) blend weight of candidate ``name`` (zero where it was not chosen)."""
+        if name not in self._weights:
             h, w, _ = self.shape
-            self._weights = blend_weights(self.choice, self.tile, (h, w), len(self.candidates),
-                                          int(self.params["blend"]))
-        return self._weights
+            self._weights[name] = blend_weight(self.choice, self.tile, (h, w), self.candidates.index(name),
+                                               int(self.params["blend"]))
+        return self._weights[name]
 
     def pixel_choice(self) -> np.ndarray:
         """(H, W) index into ``candidates`` of the model each pixel's tile chose."""
@@ -195,13 +211,12 @@ class ValidatedModel:
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
         l = check_light_dirs(light_dirs)
-        wts = self.weights()
-        out: np.ndarray | None = None
+        h, w, c = self.shape
+        out = np.zeros((len(l), h, w, c), np.float32)
         for name, m in self.parts.items():
-            wj = wts[self.candidates.index(name)]
-            r = m.render(l) * wj[None, :, :, None]
-            out = r if out is None else out + r
-        assert out is not None
+            r0, r1, c0, c1 = self.box(name)
+            wj = self.weight(name)[r0:r1, c0:c1]
+            out[:, r0:r1, c0:c1] += m.render(l) * wj[None, :, :, None]
         return apply_intensities(out, intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -344,7 +359,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     h, w, ch = inp.shape
     n = inp.n_lights
     s = int(stride) if stride else cv_sample_stride(h, w)
-    t = max(int(tile), 2 * s)
+    t = max(int(tile), 4 * s) if tile == TILE else max(int(tile), 2 * s)
     b = int(blend) if blend is not None else t // 2 + 1
     b = max(1, b | 1)
     k = min(int(folds), n // MIN_LIGHTS_PER_FOLD)
@@ -392,10 +407,29 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     chosen = [cands[int(j)] for j in np.unique(choice)]
     total[0] = len(jobs_cv) + len(chosen)
     parts: dict[str, FittedModel] = {}
+    boxes: dict[str, list[int]] = {}
     for c in chosen:
-        parts[c] = fit(inp, c, tile_pixels=tp, **candidate_options(c, inp))
+        # per-pixel models are refitted only where they have weight; a CBM variant on the whole image (its
+        # height field integrates the whole surface)
+        box = part_box(choice, t, (h, w), cands.index(c), b) if registry.get(c).input == "image" else (0, h, 0, w)
+        part = inp if box == (0, h, 0, w) else _crop(inp, box)
+        parts[c] = fit(part, c, tile_pixels=tp, **candidate_options(c, inp))
+        boxes[c] = list(box)
         tick()
+    params["boxes"] = boxes
     return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag)
+
+
+def _crop(inp: FitInput, box: tuple[int, int, int, int]) -> FitInput:
+    """The pixels [r0, r1) x [c0, c1) of ``inp`` (views)."""
+    r0, r1, c0, c1 = box
+    ix = (slice(None), slice(r0, r1), slice(c0, c1))
+
+    def cut(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else a[ix]
+
+    return replace(inp, direct=inp.direct[ix], global_=cut(inp.global_), valid=cut(inp.valid),
+                   reasons=cut(inp.reasons), row0=0, core=None)
 
 
 def _fit(inp: FitInput, **opts: Any) -> ValidatedModel:

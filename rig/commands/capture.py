@@ -36,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--arm-calibration", metavar="ARM_JSON",
                    help="arm model from `rig calib arm`: record calibrated light directions in the session")
     p.add_argument("--fit", action="store_true", help="separate while capturing and fit a model at the end")
-    p.add_argument("--model", default="cbm", help="model kind for --fit (default cbm; see `cbm fit x --list`)")
+    p.add_argument("--model", default="validated",
+                   help="model kind for --fit (default validated; see `cbm fit x --list`)")
     p.add_argument("--no-report", action="store_true", help="with --fit: skip the HTML report (report.html)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
