@@ -21,7 +21,7 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     pos = d / "pos.yaml"
     pos.write_text(positions_yaml(hemisphere(12), settle_s=0.0))
     r = run_cli("rig", "capture", "--positions", str(pos), "--out", str(d / "S"), "--size", "40", "--scene",
-                "stone", "--seed", "2", "--no-progress", "--fit")
+                "stone", "--seed", "2", "--no-progress", "--fit", "--model", "cbm")
     assert r.returncode == 0, r.stderr
     assert "ready" in r.stdout and "after the last frame" in r.stdout
     return pos, d / "S"

@@ -8,9 +8,10 @@ the image gets the one that predicted them best (docs/decisions/validated-fit.md
    dealt one light per fold, the azimuths of a band matched to the folds so that each fold's lights stay far
    apart: no fold is all grazing or all from one side.
 3. **Cheap held-out error**: the K fold fits of every candidate run on a strided sample of the pixels (every
-   ``stride``-th row and column, ``stride`` >= 3: a ninth of the pixels or fewer) with (K-1)/K of the lights,
-   in parallel; each scores its held-out lights in the encoding the error is seen in (sRGB values for sRGB
-   inputs, linear values for linear ones). Costs about what one full CBM fit costs at most.
+   ``stride``-th row and column: a 16th of the pixels from 128 px on) with (K-1)/K of the lights, in
+   parallel; each scores its held-out lights in the encoding the error is seen in (sRGB values for sRGB
+   inputs, linear values for linear ones). With K = 4 they cost about 4 x 3/4 x 1/16 of a CBM fit, plus
+   the fixed costs of a fit.
 4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each tile takes the
    candidate with the least (ties: the earlier candidate, CBM first). Summing per tile and taking the least
    means the selection's CV error is never above any single candidate's.
@@ -26,7 +27,6 @@ tile in the scoring encoding (0..1). See docs/decisions/model-file.md.
 from __future__ import annotations
 
 import itertools
-import math
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -44,8 +44,7 @@ __all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weight", "par
 CLASSIC = ("ptm", "hsh3", "rbf")
 FOLDS = 4
 TILE = 16
-MIN_STRIDE = 4
-SAMPLE_PIXELS = 1 << 12  # pixels the fold fits see at most (the stride grows past MIN_STRIDE beyond this)
+MAX_STRIDE = 4  # the fold fits see every 4th row and column of an image of 128 px or more
 MIN_LIGHTS_PER_FOLD = 3
 
 # fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
@@ -284,9 +283,9 @@ def _encode(x: np.ndarray, encoding: str) -> np.ndarray:
 
 
 def cv_sample_stride(h: int, w: int) -> int:
-    """Rows and columns between the pixels the fold fits see: at least ``MIN_STRIDE``, more past
-    ``SAMPLE_PIXELS`` sampled pixels."""
-    return max(MIN_STRIDE, math.ceil(math.sqrt(h * w / SAMPLE_PIXELS)))
+    """Rows and columns between the pixels the fold fits see: ``min(H, W) // 32``, between 1 and
+    ``MAX_STRIDE`` (a small image is validated at full resolution; from 128 px on, a 16th of the pixels)."""
+    return int(np.clip(min(h, w) // 32, 1, MAX_STRIDE))
 
 
 def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str, tile: int,
@@ -378,6 +377,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
             progress(min(done[0], total[0]), total[0])
 
     diag: dict[str, Any] = {}
+    prefit: dict[str, FittedModel] = {}
     if k < 2:  # too few lights to hold any out: the CBM variant alone
         choice = np.zeros(tiles, np.uint8)
         cv = np.zeros((*tiles, len(cands)), np.float32)
@@ -387,16 +387,26 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         params["fold_of_light"] = [int(x) for x in fold]
         sample = inp.strided(s)
 
-        def job(cf: tuple[str, int]) -> np.ndarray:
+        # an image of one tile: the first candidate's refit (almost always needed) runs beside the fold fits,
+        # which keeps both CPUs busy through its serial steps; a tiled refit parallelizes its tiles itself
+        early = (cands[0] if h * w <= tp and registry.get(cands[0]).input == "components" else None)
+
+        def job(cf: tuple[str, int]) -> np.ndarray | FittedModel:
             c, f = cf
+            if f < 0:
+                m = fit(inp, c, tile_pixels=tp, **candidate_options(c, inp))
+                tick()
+                return m
             e = _fold_errors(sample, c, fold, f, encoding, t, s, tiles, candidate_options(c, inp))
             tick()
             return e
 
-        errs = parallel_map(job, jobs_cv)
+        out = parallel_map(job, ([(early, -1)] if early else []) + jobs_cv)
+        if early:
+            prefit[early] = out.pop(0)  # type: ignore[assignment]
         sse = np.zeros((len(cands), *tiles), np.float64)
-        for (c, _), e in zip(jobs_cv, errs, strict=True):
-            sse[cands.index(c)] += e
+        for (c, _), e in zip(jobs_cv, out, strict=True):
+            sse[cands.index(c)] += np.asarray(e)
         cnt = _fold_counts(sample, s, t, tiles, ch)
         choice = np.argmin(sse, axis=0).astype(np.uint8)  # first minimum: earlier candidates win ties
         cv = np.sqrt(sse / np.maximum(cnt, 1.0)[None]).transpose(1, 2, 0).astype(np.float32)
@@ -412,10 +422,13 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         # per-pixel models are refitted only where they have weight; a CBM variant on the whole image (its
         # height field integrates the whole surface)
         box = part_box(choice, t, (h, w), cands.index(c), b) if registry.get(c).input == "image" else (0, h, 0, w)
-        part = inp if box == (0, h, 0, w) else _crop(inp, box)
-        parts[c] = fit(part, c, tile_pixels=tp, **candidate_options(c, inp))
+        if c in prefit:
+            parts[c] = prefit[c]
+        else:
+            part = inp if box == (0, h, 0, w) else _crop(inp, box)
+            parts[c] = fit(part, c, tile_pixels=tp, **candidate_options(c, inp))
+            tick()
         boxes[c] = list(box)
-        tick()
     params["boxes"] = boxes
     return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag)
 

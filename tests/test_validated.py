@@ -1,0 +1,303 @@
+"""`validated`, the default fit: held-out error per region picks the model; the choice map is stored, rendered,
+shown."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbm.data import FitInput, make_fit_input
+from cbm.fit import fit, fit_model
+from cbm.io.modelfile import load_model, save_model
+from cbm.models.validated import (
+    ValidatedModel,
+    blend_weight,
+    default_candidates,
+    dome_folds,
+    part_box,
+    summary_line,
+)
+
+CLASSIC = {"ptm", "hsh3", "rbf"}
+
+
+def dome(n: int) -> np.ndarray:
+    """bench/models.py's fit set: a Fibonacci hemisphere, 15-85 degrees elevation."""
+    from tests.conftest import load_bench
+
+    return np.asarray(load_bench("models.py").dome(n))
+
+
+def held_lights(n: int = 8, seed: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    az = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(np.sin(np.deg2rad(20)), np.sin(np.deg2rad(75)), n)
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
+
+
+def odd_shadows(l: np.ndarray, size: int = 32, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A flat plane whose shadowing is random per pixel but smooth in l (a logistic of lx, ly): no height
+    field casts it (on a plane the horizon is the same at every azimuth). Direct, global (N, H, W, 3)."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(0.0, 3.0, (3, size, size))
+    albedo = 0.3 + 0.5 * rng.uniform(size=(size, size, 3))
+    vis = 1.0 / (1.0 + np.exp(-(a[0][None] + a[1][None] * l[:, 0, None, None] + a[2][None] * l[:, 1, None, None])))
+    d = (albedo[None] * (l[:, 2, None, None] * vis)[..., None]).astype(np.float32)
+    g = np.broadcast_to(0.03 * albedo[None] * (0.5 + 0.5 * l[:, 2, None, None, None]), d.shape).astype(np.float32)
+    return d, g
+
+
+def stone(l: np.ndarray, size: int = 64, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    from rig.sim.scene import make_scene
+
+    s = make_scene("stone", size=(size, size), seed=seed)
+    return (np.stack([s.direct(x) for x in l]).astype(np.float32),
+            np.stack([s.global_(x) for x in l]).astype(np.float32))
+
+
+def half_and_half(l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """64 x 64: the stone's left half beside a plane with shadows no height field casts on the right."""
+    d, g = stone(l)
+    od, og = odd_shadows(l, size=64, seed=5)
+    d[:, :, 32:], g[:, :, 32:] = od[:, :, 32:], og[:, :, 32:]
+    return d, g
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+
+
+def split(make, n: int = 30, **kw) -> tuple[FitInput, np.ndarray, np.ndarray]:
+    lf, lh = dome(n), held_lights()
+    d, g = make(np.concatenate([lf, lh]), **kw)
+    return make_fit_input(lf, d[:n], g[:n]), lh, d[n:] + g[n:]
+
+
+@pytest.fixture(scope="module")
+def odd():
+    inp, lh, truth = split(odd_shadows)
+    return inp, lh, truth, fit(inp, "validated")
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    inp, lh, truth = split(half_and_half)
+    return inp, lh, truth, fit_model(inp, "validated")
+
+
+@pytest.fixture(scope="module")
+def on_stone():
+    inp, lh, truth = split(stone)
+    return inp, lh, truth, fit(inp, "validated")
+
+
+# ---- folds ------------------------------------------------------------------------------------------------
+def _spread(l: np.ndarray, fold: np.ndarray, k: int) -> tuple[float, float]:
+    """Worst fold: (its elevation span / the set's, |mean of its (lx, ly)| / mean |(lx, ly)|)."""
+    span = np.ptp(l[:, 2])
+    r = np.linalg.norm(l[:, :2], axis=1).mean()
+    worst_span = min(np.ptp(l[fold == f, 2]) / span for f in range(k))
+    worst_side = max(np.linalg.norm(l[fold == f, :2].mean(axis=0)) / r for f in range(k))
+    return float(worst_span), float(worst_side)
+
+
+def test_folds_are_spread_over_the_dome():
+    l = dome(30)
+    fold = dome_folds(l, 4)
+    assert sorted(np.bincount(fold, minlength=4)) == [7, 7, 8, 8]
+    span, side = _spread(l, fold, 4)
+    assert span > 0.75  # every fold reaches from near the top to near the lowest lights: none all grazing
+    assert side < 0.35  # and none from one side of the dome
+    # the same measures fail for folds that are one-sided (by azimuth quadrant) or all grazing (by elevation)
+    quad = (np.floor((np.arctan2(l[:, 1], l[:, 0]) + np.pi) / (np.pi / 2)).astype(int)) % 4
+    assert _spread(l, quad, 4)[1] > 0.6
+    by_el = np.argsort(np.argsort(-l[:, 2])) * 4 // 30
+    assert _spread(l, by_el, 4)[0] < 0.5
+
+
+def test_folds_of_a_ring_alternate_around_it():
+    az = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    l = np.stack([0.7 * np.cos(az), 0.7 * np.sin(az), np.full(12, np.sqrt(1 - 0.49))], axis=1)
+    fold = dome_folds(l, 4)
+    assert sorted(np.bincount(fold)) == [3, 3, 3, 3]
+    for f in range(4):  # each fold: three lights 120 degrees apart, none two neighbours
+        assert np.linalg.norm(l[fold == f, :2].mean(axis=0)) < 1e-6
+
+
+# ---- blending ---------------------------------------------------------------------------------------------
+def test_blend_is_a_partition_of_unity_exact_inside_tiles_and_leaves_no_seam():
+    choice = np.array([[0, 1, 1], [2, 0, 1]], np.uint8)
+    hw, tile, b = (32, 44), 16, 9
+    w = np.stack([blend_weight(choice, tile, hw, j, b) for j in range(3)])
+    np.testing.assert_allclose(w.sum(axis=0), 1.0, atol=1e-6)
+    assert w[0, 4:12, 4:12].min() == 1.0 and w[0, 4:12, 20:28].max() == 0.0  # tile interiors: one model
+    assert w[1, 4:12, 36:].min() == 1.0  # the partial last column of tiles too
+    # two models whose renders differ by 1: the blend ramps across the border, one step of 1/b per pixel
+    # (a hard switch would jump by 1)
+    render = w[1] * 1.0 + w[0] * 0.0 + w[2] * 0.0
+    assert np.abs(np.diff(render[:16], axis=1)).max() <= 1.0 / b + 1e-6
+    box = part_box(choice, tile, hw, 2, b)
+    assert box == (12, 32, 0, 20)
+    assert w[2][: box[0]].max() == 0.0 and w[2][:, box[3]:].max() == 0.0
+
+
+# ---- the choice -------------------------------------------------------------------------------------------
+def test_picks_a_classic_model_where_shadows_are_not_a_height_fields(odd):
+    inp, lh, truth, m = odd
+    assert isinstance(m, ValidatedModel)
+    won = m.won()
+    assert sum(v for k, v in won.items() if k in CLASSIC) >= 0.9, won
+    single = {c: rmse(fit(inp, c).render(lh), truth) for c in default_candidates(inp)}
+    assert single["cbm"] > 1.3 * min(single[c] for c in CLASSIC)  # the surface is one CBM gets wrong
+    assert rmse(m.render(lh), truth) <= 1.03 * min(single.values()), single
+
+
+def test_picks_cbm_on_the_simulator_stone(on_stone):
+    inp, lh, truth, m = on_stone
+    won = m.won()
+    assert won.get("cbm", 0.0) >= 0.6, won
+    single = {c: rmse(fit(inp, c).render(lh), truth) for c in default_candidates(inp)}
+    assert min(single, key=lambda c: single[c]) == "cbm"
+    assert rmse(m.render(lh), truth) <= 1.05 * min(single.values()), single
+
+
+def test_per_region_cbm_on_the_stone_half_classic_on_the_other(mixed):
+    inp, lh, truth, model = mixed
+    m = model.fitted
+    assert {"cbm"} < set(m.parts) and set(m.parts) - {"cbm"} <= CLASSIC
+    idx = m.pixel_choice()
+    left, right = idx[:, :32], idx[:, 32:]
+    assert (left == 0).mean() >= 0.75  # candidate 0 is cbm
+    assert (right != 0).mean() >= 0.75
+    single = {c: rmse(fit(inp, c).render(lh), truth) for c in default_candidates(inp)}
+    v = rmse(m.render(lh), truth)
+    assert v < 0.5 * single["cbm"] and v < single["hsh3"] and v < single["ptm"], single
+    # rbf alone is 15% better here: 4-fold CV scores fits on 3/4 of the lights, which costs an interpolating
+    # model more than the others (docs/decisions/validated-fit.md, "Known limits")
+    assert v <= 1.25 * min(single.values()), single
+
+
+def test_cross_validated_error_never_above_any_single_candidate(odd, on_stone):
+    for _, _, _, m in (odd, on_stone):
+        cv = m.diagnostics["cv_rmse"]
+        assert cv["validated"] <= min(v for k, v in cv.items() if k != "validated") + 1e-12
+        # per tile: the chosen candidate's error is the least
+        chosen = np.take_along_axis(m.cv_rmse, m.choice[..., None].astype(int), axis=2)[..., 0]
+        assert np.all(chosen <= m.cv_rmse.min(axis=2) + 1e-7)
+
+
+def test_scored_in_the_encoding_the_error_is_seen_in():
+    """sRGB input: each candidate's CV error is the RMSE of sRGB-encoded values, recomputed here for ptm."""
+    from cbm.model import linear_to_srgb
+
+    lf = dome(24)
+    d, g = odd_shadows(lf, size=16, seed=4)
+    inp = make_fit_input(lf, d + g, None, encoding="srgb")
+    m = fit(inp, "validated", candidates=["ptm", "hsh3"])
+    assert m.params["score_encoding"] == "srgb" and m.params["stride"] == 1
+    fold = np.asarray(m.params["fold_of_light"])
+    sq, count = 0.0, 0
+    for f in range(m.params["folds"]):
+        p = fit(inp.lights(np.flatnonzero(fold != f)), "ptm").render(lf[fold == f])
+        e = linear_to_srgb(p) - linear_to_srgb(inp.direct[fold == f])
+        sq, count = sq + float((e.astype(np.float64) ** 2).sum()), count + e.size
+    assert m.diagnostics["cv_rmse"]["ptm"] == pytest.approx(np.sqrt(sq / count), rel=1e-5)
+    lin = fit(make_fit_input(lf, d + g, None), "validated", candidates=["ptm", "hsh3"])
+    assert lin.diagnostics["cv_rmse"]["ptm"] < 0.8 * m.diagnostics["cv_rmse"]["ptm"]  # linear errors are smaller
+
+
+def test_too_few_lights_to_hold_out_fits_the_cbm_variant_alone():
+    lf = dome(5)
+    d, g = odd_shadows(lf, size=12)
+    m = fit(make_fit_input(lf, d, g), "validated")
+    assert list(m.parts) == ["cbm"] and not m.params["cv"]
+    assert summary_line(m) == "validated: cbm 100% of pixels (too few lights to hold any out: 5 lights)"
+
+
+# ---- the model file, render, viewer, CLI -----------------------------------------------------------------
+def test_choice_map_survives_the_model_file_and_render_is_the_parts_blend(mixed, tmp_path):
+    _, lh, _, model = mixed
+    path = save_model(model, tmp_path / "v.cbm")
+    header = json.loads((path / "model.json").read_text())
+    assert header["kind"] == "validated" and header["meta"]["params"]["candidates"][0] == "cbm"
+    assert header["arrays"]["choice"]["shape"] == [4, 4] and header["arrays"]["cv_rmse"]["shape"] == [4, 4, 4]
+    back = load_model(path)
+    assert isinstance(back.fitted, ValidatedModel)
+    np.testing.assert_array_equal(np.asarray(back.fitted.choice), model.fitted.choice)
+    np.testing.assert_array_equal(np.asarray(back.fitted.cv_rmse), model.fitted.cv_rmse)
+    assert back.fitted.won() == model.fitted.won()
+    a, b = model.render(lh), back.render(lh)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    # where a part has all the weight the render is that part's render; elsewhere the weighted sum
+    v = back.fitted
+    total = np.zeros_like(a)
+    for name, part in v.parts.items():
+        r0, r1, c0, c1 = v.box(name)
+        full = np.zeros_like(a)
+        full[:, r0:r1, c0:c1] = back.__class__(part, back.light_dirs, (r1 - r0, c1 - c0, 3), back.encoding).render(lh)
+        wt = v.weight(name)
+        total += full * wt[None, :, :, None]
+        inside = wt == 1.0
+        assert inside.any()
+        np.testing.assert_allclose(b[:, inside], full[:, inside], atol=1e-6)
+    np.testing.assert_allclose(b, total, atol=1e-5)
+
+
+def test_viewer_export_carries_the_choice_map(mixed, tmp_path):
+    import base64
+
+    from cbm.io.viewer import pack_model, write_viewer
+
+    m = mixed[3].fitted
+    d = pack_model(m, "v")
+    c = d["choice"]
+    assert c["names"] == m.candidates and c["tile"] == m.tile and c["shown"] == next(iter(m.won()))
+    got = np.frombuffer(base64.b64decode(c["map_b64"]), np.uint8).reshape(c["tiles"])
+    np.testing.assert_array_equal(got, m.choice)
+    page = write_viewer(tmp_path / "view", [("v", m)]).read_text()
+    assert 'id="c_choice"' in page and c["map_b64"] in page
+
+
+def test_cbm_fit_defaults_to_validated_and_the_other_commands_take_it(tmp_path, capsys):
+    from cbm.cli import main
+    from cbm.io.images import write_image
+    from cbm.io.lp import write_lp
+
+    lf, lh = dome(24), held_lights(4)
+    d, g = odd_shadows(np.concatenate([lf, lh]), size=16, seed=2)
+    names = [f"i{i:02d}.png" for i in range(28)]
+    for i, nm in enumerate(names):
+        write_image(tmp_path / nm, np.round(np.clip(d[i] + g[i], 0, 1) * 65535).astype(np.uint16))
+    write_lp(tmp_path / "fit.lp", names[:24], lf)
+    write_lp(tmp_path / "held.lp", names[24:], lh)
+    assert main(["fit", str(tmp_path / "fit.lp"), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if x.startswith("validated: "))
+    assert line.endswith("of pixels (4-fold CV over 24 lights)")
+    assert load_model(tmp_path / "m").kind == "validated"
+    assert main(["eval", str(tmp_path / "m"), "--lp", str(tmp_path / "held.lp"), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["kind"] == "validated" and res["rmse"] < 0.05
+    assert main(["render", str(tmp_path / "m"), "--light", "0.2", "0.1", "0.97", "--out",
+                 str(tmp_path / "one.png")]) == 0
+    assert main(["export", str(tmp_path / "m"), "--format", "ptm", "--out", str(tmp_path / "m.ptm")]) == 0
+    assert (tmp_path / "m.ptm").stat().st_size > 0
+    assert main(["fit", str(tmp_path / "fit.lp"), "--model", "ptm", "--out", str(tmp_path / "p")]) == 0
+    assert load_model(tmp_path / "p").kind == "ptm"  # an explicit --model fits that model alone
+
+
+def test_rig_capture_fit_defaults_to_validated(tmp_path: Path):
+    from rig.positions import hemisphere, positions_yaml
+    from tests.conftest import run_cli
+
+    pos = tmp_path / "pos.yaml"
+    pos.write_text(positions_yaml(hemisphere(12), settle_s=0.0))
+    r = run_cli("rig", "capture", "--positions", str(pos), "--out", str(tmp_path / "S"), "--size", "24",
+                "--scene", "stone", "--no-progress", "--fit", "--no-report")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "S" / "fit-summary.json").read_text())["model_kind"] == "validated"
+    assert load_model(tmp_path / "S" / "model.cbm").kind == "validated"
