@@ -301,3 +301,30 @@ def test_rig_capture_fit_defaults_to_validated(tmp_path: Path):
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "S" / "fit-summary.json").read_text())["model_kind"] == "validated"
     assert load_model(tmp_path / "S" / "model.cbm").kind == "validated"
+
+
+def test_report_shows_the_choice_map(mixed, tmp_path):
+    import base64
+    import io
+    import re
+
+    from cbm.cli import main
+    from cbm.io.viewer import CHOICE_COLORS
+
+    model = mixed[3]
+    save_model(model, tmp_path / "v.cbm")
+    assert main(["report", str(tmp_path / "v.cbm"), "--out", str(tmp_path / "r.html")]) == 0
+    page = (tmp_path / "r.html").read_text()
+    assert ">Validated fit: which model each region chose</h2>" in page
+    assert summary_line(model) in page
+    for name, share in model.fitted.won().items():
+        assert f"{name}</td><td>{100 * share:.1f} %</td>" in page
+    # the map image: each pixel in its region's model colour
+    import matplotlib.pyplot as plt
+
+    uri = re.search(r'<img src="data:image/png;base64,([^"]+)" alt="choice map', page)
+    assert uri is not None
+    img = plt.imread(io.BytesIO(base64.b64decode(uri.group(1))))[..., :3]
+    pal = np.array(CHOICE_COLORS[:len(model.fitted.candidates)])
+    got = np.argmin(((img[:, :, None, :] - pal[None, None]) ** 2).sum(-1), axis=-1)
+    np.testing.assert_array_equal(got, model.fitted.pixel_choice())

@@ -9,7 +9,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("report", help="one HTML page: capture summary, components, held-out renders, errors")
     p.add_argument("source", help="a rig session, an INPUT (.lp, cbm separate output) or a MODEL")
     p.add_argument("--out", required=True, help="report .html file")
-    p.add_argument("--kinds", default="cbm,ptm,hsh3", help="models to fit and compare (comma-separated)")
+    p.add_argument("--kinds", default="validated,cbm,ptm,hsh3",
+                   help="models to fit and compare (comma-separated)")
     p.set_defaults(handler=run)
 
 

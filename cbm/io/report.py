@@ -6,8 +6,9 @@ Sections, each shown when its data exists (and said to be missing when not):
 1. capture summary: the light positions on the hemisphere (polar plot, held-out ones marked), image size,
    encoding, exposure and warnings from the session manifest, separation validity;
 2. components: direct and global of a few positions side by side;
-3. held out: every 5th light is held out, the models (default ``cbm``, ``ptm``, ``hsh3``) are fitted on the
-   rest; renders beside the captured truth with absolute-error heat maps;
+3. held out: every 5th light is held out, the models (default ``validated``, ``cbm``, ``ptm``, ``hsh3``) are
+   fitted on the rest; renders beside the captured truth with absolute-error heat maps; for a validated model
+   its choice map (which model each region chose, and the cross-validated error per region);
 4. the paper's Fig. 9 boxplot of per-pixel absolute errors (8-bit units) per model;
 5. model size (coefficients per pixel, bytes per pixel) and the speed / accuracy chart (fit time and render
    throughput against held-out RMSE).
@@ -31,7 +32,7 @@ import numpy as np
 from cbm.errors import InputError
 from cbm.io.jsondoc import read_json_object
 
-DEFAULT_KINDS = ("cbm", "ptm", "hsh3")
+DEFAULT_KINDS = ("validated", "cbm", "ptm", "hsh3")
 THUMB = 256
 
 
@@ -132,6 +133,48 @@ def _figure_grid(items: list[tuple[str, str]]) -> str:
     return f'<div class="grid">{cells}</div>'
 
 
+def choice_map_uri(fitted: Any) -> str:
+    """PNG data URI of a validated model's choice map: each pixel in the colour of its region's model."""
+    import matplotlib.pyplot as plt
+
+    from cbm.io.viewer import CHOICE_COLORS
+
+    idx = fitted.pixel_choice()
+    step = max(1, int(np.ceil(max(idx.shape) / THUMB)))
+    pal = np.array([CHOICE_COLORS[j % len(CHOICE_COLORS)] for j in range(len(fitted.candidates))], np.float32)
+    buf = io.BytesIO()
+    plt.imsave(buf, pal[idx[::step, ::step]], format="png")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def choice_section(fitted: Any) -> str:
+    """The section for a validated model: its choice map, each model's share and cross-validated error, and
+    the chosen model's held-out error per region (a heat map)."""
+    from cbm.io.viewer import CHOICE_COLORS
+
+    won = fitted.won()
+    cv = fitted.diagnostics.get("cv_rmse", {})
+    rows = []
+    for j, name in enumerate(fitted.candidates):
+        col = ",".join(str(int(255 * x)) for x in CHOICE_COLORS[j % len(CHOICE_COLORS)])
+        sw = f'<span style="display:inline-block;width:12px;height:12px;background:rgb({col})"></span>'
+        rows.append([f"{sw} {html.escape(name)}", f"{100 * won.get(name, 0.0):.1f} %",
+                     f"{255 * cv[name]:.2f}" if name in cv else "n/a"])
+    if "validated" in cv:
+        rows.append(["the choice", "100 %", f"{255 * cv['validated']:.2f}"])
+    from cbm.models.validated import summary_line
+
+    chosen = np.take_along_axis(np.asarray(fitted.cv_rmse), np.asarray(fitted.choice)[..., None].astype(int),
+                                axis=2)[..., 0]
+    per_px = chosen[np.arange(fitted.shape[0]) // fitted.tile][:, np.arange(fitted.shape[1]) // fitted.tile]
+    items = [("choice map (one colour per model)", choice_map_uri(fitted)),
+             (f"cross-validated RMSE of the chosen model per region, 0 to {255 * float(per_px.max()):.1f} / 255",
+              _heat_uri(per_px, float(per_px.max())))]
+    tab = _table(rows, ["model", "pixels won", f"{fitted.params.get('score_encoding', '')} CV RMSE (8-bit)"])
+    return (f"<p>{html.escape(summary_line(fitted))}; regions of {fitted.tile} x {fitted.tile} px, blended over "
+            f"{fitted.params.get('blend')} px.</p>" + _figure_grid(items) + tab)
+
+
 def report_for_input(inp: Any, *, title: str, summary: dict[str, Any] | None = None,
                      kinds: tuple[str, ...] = DEFAULT_KINDS, every: int = 5) -> str:
     """The report page for captured data (a `cbm.data.FitInput`): held-out evaluation of `kinds`."""
@@ -196,7 +239,7 @@ def report_for_input(inp: Any, *, title: str, summary: dict[str, Any] | None = N
             results.append({"kind": kind, "error": f"{type(exc).__name__}: {exc}"})
             continue
         res = compare(pred, truth)
-        results.append({"kind": kind, "pred": pred, "res": res, "fit_s": fit_s,
+        results.append({"kind": kind, "pred": pred, "res": res, "fit_s": fit_s, "fitted": m.fitted,
                         "mpix_s": len(held_dirs) * h * w / max(render_s, 1e-9) / 1e6,
                         "ncoef": float(m.meta.get("n_coefficients", 0)),
                         "bytes_pp": float(sum(np.asarray(a).nbytes for a in m.fitted.arrays().values())) / (h * w),
@@ -221,6 +264,10 @@ def report_for_input(inp: Any, *, title: str, summary: dict[str, Any] | None = N
         body += "<ul>" + "".join(f'<li class="warn">{html.escape(r["kind"])}: {html.escape(r["error"])}</li>'
                                  for r in errs) + "</ul>"
     parts.append(_section("Renders at held-out lights", body, "heldout"))
+    for r in ok:
+        if r["kind"] == "validated":
+            parts.append(_section("Validated fit: which model each region chose", choice_section(r["fitted"]),
+                                  "choice"))
     # 4. boxplot
     if ok:
         fig, ax = _figure(1.6 + 1.2 * len(ok), 3.4)
@@ -281,6 +328,9 @@ def report_for_model(model: Any, *, title: str) -> str:
                           "components"))
     parts.append(_section("Renders", _figure_grid(items) + _missing(
         "no held-out truth: run `cbm report` on the session or input to compare with captured images"), "heldout"))
+    if model.kind == "validated":
+        parts.append(_section("Validated fit: which model each region chose", choice_section(model.fitted),
+                              "choice"))
     diag = html.escape(json.dumps(model.diagnostics, indent=1, default=str)[:4000])
     parts.append(_section("Model size and diagnostics", f"<pre>{diag}</pre>", "size"))
     return _page(title, parts)
