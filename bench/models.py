@@ -13,7 +13,7 @@ Measured: held-out RMSE (x255: 8-bit units), |error| p50/p75/p99 and boxplot out
 SSIM, RMSE inside true cast shadows (visibility < 0.5), sharpness ratio, coefficients per pixel, fit time,
 render throughput, and the fitting cost ratio: fit seconds / seconds to read the inputs once from disk
 (N full images for single-stack baselines, 2N component images for component models; 16-bit PNG), at
-``--cost-size``.
+``--cost-size``; and what the validated default costs against the ``cbm`` fit alone (budget 2x).
 
 Writes bench/out/models.csv, bench/out/models_cost.csv and bench/out/models_boxplot.png (``--tiling``:
 bench/out/models_tiling.csv).
@@ -132,7 +132,7 @@ def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False,
     for kind in kinds:
         spec = models.get(kind)
         fit_s = _timed_fit(inp, kind)
-        if fit_s < 5.0:  # fast fits are noisy: best of two
+        if fit_s < 5.0 or kind in ("cbm", "validated"):  # noisy (and the ratio of these two is budgeted): best of two
             fit_s = min(fit_s, _timed_fit(inp, kind))
         read_s = t_full if spec.input == "image" else t_comp
         row = {"scene": scene, "kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
@@ -148,6 +148,15 @@ def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False,
             row["input_mb"] = 2 * inp.direct.nbytes / 1e6
         rows.append(row)
     return rows
+
+
+def validated_ratio(rows: list[dict[str, Any]]) -> None:
+    """The validated default's fit seconds over the ``cbm`` fit's on the same scene (``vs_cbm`` on the
+    validated row): its budget is 2x."""
+    for r in rows:
+        ref = next((x for x in rows if x["scene"] == r["scene"] and x["kind"] == "cbm"), None)
+        if r["kind"] == "validated" and ref is not None:
+            r["vs_cbm"] = r["fit_s"] / ref["fit_s"]
 
 
 def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: int) -> list[dict[str, Any]]:
@@ -355,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_cost:
         rows = [r for sc in args.cost_scenes for r in cost(kinds, args.cost_size, args.lights, args.seed,
                                                              args.memory, sc)]
+        validated_ratio(rows)
         write_csv(rows, OUT / "models_cost.csv")
         print(f"\nFitting cost at {args.cost_size}x{args.cost_size}, {args.lights} lights, "
               "vs reading the inputs once (16-bit PNG):")
@@ -363,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
                    if "peak_mb" in r else "")
             print(f"  {r['scene']:7s} {r['kind']:18s} fit {r['fit_s']:7.3f}s  read {r['read_s']:6.3f}s "
                   f"({r['reads']})  ratio {r['ratio']:5.2f}{mem}")
+        for r in rows:
+            if "vs_cbm" in r:
+                print(f"  {r['scene']:7s} validated costs {r['vs_cbm']:.2f} x the cbm fit on the same input "
+                      "(budget: 2x)")
     print(f"\nwrote {OUT / 'models.csv'}, {OUT / 'models_boxplot.png'}"
           + ("" if args.no_cost else f", {OUT / 'models_cost.csv'}"))
     return 0
