@@ -86,7 +86,7 @@ def odd():
 @pytest.fixture(scope="module")
 def mixed():
     inp, lh, truth = split(half_and_half)
-    return inp, lh, truth, fit_model(inp, "validated")
+    return inp, lh, truth, fit_model(inp, "validated", sample_fraction=1.0)  # every tile scored
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +198,7 @@ def test_scored_in_the_encoding_the_error_is_seen_in():
     d, g = odd_shadows(lf, size=16, seed=4)
     inp = make_fit_input(lf, d + g, None, encoding="srgb")
     m = fit(inp, "validated", candidates=["ptm", "hsh3"])
-    assert m.params["score_encoding"] == "srgb" and m.params["stride"] == 1
+    assert m.params["score_encoding"] == "srgb" and m.params["sample_fraction"] == 1.0  # a 16 px image: all of it
     fold = np.asarray(m.params["fold_of_light"])
     sq, count = 0.0, 0
     for f in range(m.params["folds"]):
@@ -328,3 +328,26 @@ def test_report_shows_the_choice_map(mixed, tmp_path):
     pal = np.array(CHOICE_COLORS[:len(model.fitted.candidates)])
     got = np.argmin(((img[:, :, None, :] - pal[None, None]) ** 2).sum(-1), axis=-1)
     np.testing.assert_array_equal(got, model.fitted.pixel_choice())
+
+
+def test_fold_fits_see_spread_full_resolution_blocks_and_unsampled_tiles_take_the_nearest_choice(tmp_path):
+    from cbm.models.validated import sample_blocks
+
+    corners = sample_blocks(384, 384, 32, 1 / 16)
+    assert len(corners) == 9 and len(set(corners)) == 9
+    pts = np.array(corners) / 32
+    gaps = np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1)) + 1e9 * np.eye(9)
+    assert gaps.min(axis=1).min() >= 3.0  # spread: no two sampled blocks within 3 blocks of each other
+    assert sample_blocks(20, 40, 32, 0.5) == [(0, 0)]  # smaller than a block: the whole image
+    # on an image of 4 blocks, 2 are seen; every other tile has the choice and CV errors of its nearest
+    inp, lh, _ = split(half_and_half)
+    m = fit(inp, "validated", sample_fraction=0.5)
+    assert m.sampled.mean() == 0.5 and m.params["sample_fraction"] == 0.5
+    ys, xs = np.nonzero(m.sampled)
+    for y, x in zip(*np.nonzero(~m.sampled), strict=True):
+        d = (ys - y) ** 2 + (xs - x) ** 2
+        near = d == d.min()
+        assert any(m.choice[y, x] == m.choice[a, b] and np.array_equal(m.cv_rmse[y, x], m.cv_rmse[a, b])
+                   for a, b in zip(ys[near], xs[near], strict=True))
+    back = load_model(save_model(fit_model(inp, "validated", sample_fraction=0.5), tmp_path / "s.cbm"))
+    np.testing.assert_array_equal(back.fitted.sampled, m.sampled)

@@ -7,26 +7,30 @@ the image gets the one that predicted them best (docs/decisions/validated-fit.md
 2. **Folds spread over the dome** (:func:`dome_folds`): lights in bands of ``folds`` by elevation, each band
    dealt one light per fold, the azimuths of a band matched to the folds so that each fold's lights stay far
    apart: no fold is all grazing or all from one side.
-3. **Cheap held-out error**: the K fold fits of every candidate run on a strided sample of the pixels (every
-   ``stride``-th row and column: a 16th of the pixels from 128 px on) with (K-1)/K of the lights, in
-   parallel; each scores its held-out lights in the encoding the error is seen in (sRGB values for sRGB
-   inputs, linear values for linear ones). With K = 4 they cost about 4 x 3/4 x 1/16 of a CBM fit, plus
-   the fixed costs of a fit.
-4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each tile takes the
-   candidate with the least (ties: the earlier candidate, CBM first). Summing per tile and taking the least
-   means the selection's CV error is never above any single candidate's.
+3. **Cheap held-out error**: the K fold fits of every candidate run on a sample of the image at full
+   resolution (a CBM's shadows and highlights are pixel-scale: a strided sample makes it a coarser, harder
+   surface): a 16th of its ``block`` x ``block`` squares (2 x 2 tiles), spread by farthest-point
+   sampling and laid side by side in a mosaic, with (K-1)/K of the lights, in parallel. Each scores its
+   held-out lights in the encoding the error is seen in (sRGB values for sRGB inputs, linear values for
+   linear ones). With K = 4 they cost about 4 x 3/4 x 1/16 of a CBM fit, plus the fixed costs of a fit.
+4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each sampled tile
+   takes the candidate with the least (ties: the earlier candidate, CBM first), so the selection's CV error
+   is never above any single candidate's; a tile outside the sample takes the choice of the nearest sampled
+   tile.
 5. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
    their renders weighted by the choice map box-filtered over ``blend`` pixels (a partition of unity), so a
    tile border never shows a seam and a tile's interior renders exactly as its chosen model.
 
 The model file stores the parts (prefixed ``NAME.``), ``choice`` (tiles_y, tiles_x) uint8 (index into
-``params.candidates``) and ``cv_rmse`` (tiles_y, tiles_x, J) float32: each candidate's held-out RMSE per
-tile in the scoring encoding (0..1). See docs/decisions/model-file.md.
+``params.candidates``), ``cv_rmse`` (tiles_y, tiles_x, J) float32: each candidate's held-out RMSE per
+tile in the scoring encoding (0..1), and ``cv_sampled`` (tiles_y, tiles_x) uint8: 1 where the fold fits
+saw the tile (elsewhere both are the nearest sampled tile's). See docs/decisions/model-file.md.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -44,7 +48,9 @@ __all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weight", "par
 CLASSIC = ("ptm", "hsh3", "rbf")
 FOLDS = 4
 TILE = 16
-MAX_STRIDE = 4  # the fold fits see every 4th row and column of an image of 128 px or more
+SAMPLE_FRACTION = 1 / 16  # of the image's blocks the fold fits see (at full resolution)
+MIN_SAMPLE_PIXELS = 2048  # ... but at least this many pixels (small images)
+FOLD_TILE_PIXELS = 8192  # tile size of the fold fits
 MIN_LIGHTS_PER_FOLD = 3
 
 # fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
@@ -159,17 +165,21 @@ class ValidatedModel:
         Held-out RMSE of each candidate per tile, in the scoring encoding.
     shape : (H, W, C)
     params, diagnostics : dict
+    sampled : (tiles_y, tiles_x) bool, optional
+        Tiles the fold fits saw; the others took the choice and errors of the nearest one that was (all True
+        when omitted).
     """
 
     kind = "validated"
 
     def __init__(self, parts: dict[str, FittedModel], candidates: list[str], choice: np.ndarray,
                  cv_rmse: np.ndarray, shape: tuple[int, int, int], params: dict[str, Any],
-                 diagnostics: dict[str, Any]):
+                 diagnostics: dict[str, Any], sampled: np.ndarray | None = None):
         self.parts = dict(parts)
         self.candidates = list(candidates)
         self.choice = np.asarray(choice, np.uint8)
         self.cv_rmse = np.asarray(cv_rmse, np.float32)
+        self.sampled = np.ones(self.choice.shape, bool) if sampled is None else np.asarray(sampled, bool)
         self.shape = tuple(int(x) for x in shape)
         self.params = dict(params)
         self.diagnostics = dict(diagnostics)
@@ -219,7 +229,8 @@ class ValidatedModel:
         return apply_intensities(out, intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        a: dict[str, np.ndarray] = {"choice": self.choice, "cv_rmse": self.cv_rmse}
+        a: dict[str, np.ndarray] = {"choice": self.choice, "cv_rmse": self.cv_rmse,
+                                    "cv_sampled": self.sampled.astype(np.uint8)}
         a.update({f"{name}.{k}": v for name, m in self.parts.items() for k, v in m.arrays().items()})
         return a
 
@@ -237,7 +248,7 @@ class ValidatedModel:
             "diagnostics": diag,
             "components": comps,
             "n_coefficients": int(sum(int(m.get("n_coefficients", 0)) for m in pm.values())),
-            "shared_arrays": ["choice", "cv_rmse"] + [f"{name}.{k}" for name, m in pm.items()
+            "shared_arrays": ["choice", "cv_rmse", "cv_sampled"] + [f"{name}.{k}" for name, m in pm.items()
                                                      for k in m.get("shared_arrays", [])],
         }
 
@@ -271,8 +282,9 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel
         parts[name] = registry.load(m, sub)
     if len(shape) != 3:
         raise InputError(f"validated model: params.shape must be [H, W, C], got {list(shape)}")
+    sampled = arrays.get("cv_sampled")
     return ValidatedModel(parts, candidates, np.asarray(arrays["choice"]), np.asarray(arrays["cv_rmse"]),
-                          (shape[0], shape[1], shape[2]), p, diag)
+                          (shape[0], shape[1], shape[2]), p, diag, None if sampled is None else np.asarray(sampled) > 0)
 
 
 # ---- fitting --------------------------------------------------------------------------------------------
@@ -282,19 +294,81 @@ def _encode(x: np.ndarray, encoding: str) -> np.ndarray:
     return linear_to_srgb(x) if encoding == "srgb" else np.asarray(x, np.float32)
 
 
-def cv_sample_stride(h: int, w: int) -> int:
-    """Rows and columns between the pixels the fold fits see: ``min(H, W) // 32``, between 1 and
-    ``MAX_STRIDE`` (a small image is validated at full resolution; from 128 px on, a 16th of the pixels)."""
-    return int(np.clip(min(h, w) // 32, 1, MAX_STRIDE))
+def sample_blocks(h: int, w: int, block: int, fraction: float) -> list[tuple[int, int]]:
+    """Top-left corners of the full ``block`` x ``block`` squares the fold fits see: about ``fraction`` of
+    them (at least one), spread over the image by farthest-point sampling from the centre. An image smaller
+    than a block is one block (its whole self)."""
+    nby, nbx = h // block, w // block
+    if nby == 0 or nbx == 0:
+        return [(0, 0)]
+    yy, xx = np.mgrid[0:nby, 0:nbx]
+    pts = np.stack([yy.ravel(), xx.ravel()], axis=1).astype(np.float64)
+    want = int(min(len(pts), max(1, round(fraction * len(pts)))))
+    d = ((pts - pts.mean(axis=0)) ** 2).sum(axis=1)
+    pick = [int(np.argmin(d))]
+    d = ((pts - pts[pick[0]]) ** 2).sum(axis=1)
+    while len(pick) < want:
+        i = int(np.argmax(d))
+        pick.append(i)
+        d = np.minimum(d, ((pts - pts[i]) ** 2).sum(axis=1))
+    return sorted((int(pts[i, 0]) * block, int(pts[i, 1]) * block) for i in pick)
 
 
-def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str, tile: int,
-                 stride: int, tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
+def _mosaic(inp: FitInput, corners: list[tuple[int, int]], block: int) -> tuple[FitInput, int]:
+    """The blocks side by side in a near-square mosaic (full resolution), the last row's empty slots
+    filled by repeating the first blocks (scored once). Returns the mosaic and its number of columns."""
+    h, w, _ = inp.shape
+    if corners == [(0, 0)] and (h < block or w < block):
+        return inp, 1
+    cols = int(math.ceil(math.sqrt(len(corners))))
+    rows = -(-len(corners) // cols)
+    slots = [corners[i % len(corners)] for i in range(rows * cols)]
+
+    def tile_up(a: np.ndarray | None) -> np.ndarray | None:
+        if a is None:
+            return None
+        cut = [a[:, y:y + block, x:x + block] for y, x in slots]
+        return np.concatenate([np.concatenate(cut[r * cols:(r + 1) * cols], axis=2) for r in range(rows)], axis=1)
+
+    d = tile_up(np.asarray(inp.direct))
+    assert d is not None
+    return replace(inp, direct=d, global_=tile_up(inp.global_), valid=tile_up(inp.valid),
+                   reasons=tile_up(inp.reasons), row0=0, core=None), cols
+
+
+def _tile_index(corners: list[tuple[int, int]], cols: int, block: int, tile: int,
+                shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """For each mosaic pixel (rows, columns), the image tile it belongs to; -1 for repeated slots."""
+    mh, mw = shape
+    ty = np.full((mh, mw), -1, np.int64)
+    tx = np.full((mh, mw), -1, np.int64)
+    r = np.arange(min(block, mh))
+    c = np.arange(min(block, mw))
+    for i, (y, x) in enumerate(corners):
+        sy, sx = (i // cols) * block, (i % cols) * block
+        ty[sy:sy + len(r), sx:sx + len(c)] = ((y + r) // tile)[:, None]
+        tx[sy:sy + len(r), sx:sx + len(c)] = ((x + c) // tile)[None, :]
+    return ty, tx
+
+
+def _per_tile(px: np.ndarray, index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int]) -> np.ndarray:
+    """Sum of a per-mosaic-pixel value (hs, ws) per image tile, repeated slots left out."""
+    ty, tx = index
+    ok = ty >= 0
+    out = np.zeros(tiles, np.float64)
+    np.add.at(out, (ty[ok], tx[ok]), np.asarray(px, np.float64)[ok])
+    return out
+
+
+def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str,
+                 index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
     """Squared held-out error of ``kind`` on fold ``k``, summed per tile: (tiles_y, tiles_x) float64."""
     from cbm.fit import fit
 
     train, test = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
-    m = fit(sample.lights(train), kind, **opts)
+    # tiled, so that a CBM's image-wide scalars are chosen on a sparse sample as in a large image's fit (a
+    # whole-image fit chooses them on every pixel: 2.9 s against 1.3 s on a 160 x 128 mosaic)
+    m = fit(sample.lights(train), kind, tile_pixels=FOLD_TILE_PIXELS, **opts)
     held = sample.lights(test)
     pred = _encode(m.render(held.light_dirs), encoding)
     truth = _encode(held.total(), encoding)
@@ -302,29 +376,29 @@ def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding
     v = held.total_valid()
     if v is not None:
         err = err * v
-    px = err.sum(axis=0, dtype=np.float64)
-    hs, ws = px.shape
-    ty = (np.arange(hs) * stride) // tile
-    tx = (np.arange(ws) * stride) // tile
-    out = np.zeros(tiles, np.float64)
-    np.add.at(out, (ty[:, None], tx[None, :]), px)
-    return out
+    return _per_tile(err.sum(axis=0, dtype=np.float64), index, tiles)
 
 
-def _fold_counts(sample: FitInput, stride: int, tile: int, tiles: tuple[int, int], channels: int) -> np.ndarray:
+def _fold_counts(sample: FitInput, index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int],
+                 channels: int) -> np.ndarray:
     """Held-out values per tile (every light is held out once): (tiles_y, tiles_x)."""
     v = sample.total_valid()
     n, hs, ws, _ = sample.direct.shape
     px = np.full((hs, ws), float(n)) if v is None else v.sum(axis=0).astype(np.float64)
-    out = np.zeros(tiles, np.float64)
-    np.add.at(out, (((np.arange(hs) * stride) // tile)[:, None], ((np.arange(ws) * stride) // tile)[None, :]),
-              px * channels)
-    return out
+    return _per_tile(px * channels, index, tiles)
+
+
+def _spread(sampled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every tile, the (row, column) of the nearest sampled tile."""
+    from scipy.ndimage import distance_transform_edt
+
+    _, ind = distance_transform_edt(~sampled, return_indices=True)
+    return ind[0], ind[1]
 
 
 def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | None = None, folds: int = FOLDS,
-                  tile: int = TILE, blend: int | None = None, stride: int | None = None,
-                  tile_pixels: int | None = None,
+                  tile: int = TILE, blend: int | None = None, block: int | None = None,
+                  sample_fraction: float | None = None, tile_pixels: int | None = None,
                   progress: Callable[[int, int], None] | None = None) -> ValidatedModel:
     """Fit the validated default model (see the module docstring).
 
@@ -336,11 +410,14 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     folds : int
         Folds of lights (fewer when there are fewer than ``MIN_LIGHTS_PER_FOLD`` lights per fold).
     tile : int
-        Region size in pixels (square tiles); at least twice the sample stride.
+        Region size in pixels (square tiles).
     blend : int, optional
         Width in pixels of the box filter that blends regions (odd; default ``tile // 2 + 1``).
-    stride : int, optional
-        Sample stride of the fold fits (default :func:`cv_sample_stride`).
+    block : int, optional
+        Side of the full-resolution squares the fold fits see (default 2 tiles).
+    sample_fraction : float, optional
+        Fraction of the blocks they see (default ``SAMPLE_FRACTION``, or enough for ``MIN_SAMPLE_PIXELS``
+        pixels on small images); 1 = the whole image.
     tile_pixels : int, optional
         Passed to ``cbm.fit.fit`` for the refits (memory bound).
     progress : callable (done, total), optional
@@ -357,15 +434,18 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         raise InputError("validated: at most 255 candidates")
     h, w, ch = inp.shape
     n = inp.n_lights
-    s = int(stride) if stride else cv_sample_stride(h, w)
-    t = max(int(tile), 4 * s) if tile == TILE else max(int(tile), 2 * s)
+    t = max(1, int(tile))
+    bs = int(block) if block else 2 * t
+    bs = max(t, bs // t * t)  # whole tiles
+    frac = (float(sample_fraction) if sample_fraction is not None
+            else max(SAMPLE_FRACTION, min(1.0, MIN_SAMPLE_PIXELS / max(h * w, 1))))
     b = int(blend) if blend is not None else t // 2 + 1
     b = max(1, b | 1)
     k = min(int(folds), n // MIN_LIGHTS_PER_FOLD)
     tiles = (-(-h // t), -(-w // t))
     tp = int(tile_pixels or DEFAULT_TILE_PIXELS)
     encoding = inp.encoding
-    params: dict[str, Any] = dict(folds=k, tile=t, blend=b, stride=s, lights=n, score_encoding=encoding,
+    params: dict[str, Any] = dict(folds=k, tile=t, blend=b, block=bs, lights=n, score_encoding=encoding,
                                   cv=k >= 2)
     jobs_cv = [(c, f) for f in range(k) for c in cands] if k >= 2 else []
     done = [0]
@@ -378,14 +458,23 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
 
     diag: dict[str, Any] = {}
     prefit: dict[str, FittedModel] = {}
+    sampled = np.ones(tiles, bool)
     if k < 2:  # too few lights to hold any out: the CBM variant alone
         choice = np.zeros(tiles, np.uint8)
         cv = np.zeros((*tiles, len(cands)), np.float32)
         params["fold_of_light"] = []
+        params["sample_fraction"] = 0.0
     else:
         fold = dome_folds(inp.light_dirs, k)
         params["fold_of_light"] = [int(x) for x in fold]
-        sample = inp.strided(s)
+        corners = sample_blocks(h, w, bs, frac)
+        sample, cols = _mosaic(inp, corners, bs)
+        if sample is inp:  # the whole image
+            yy, xx = np.mgrid[0:h, 0:w]
+            index = (yy // t, xx // t)
+        else:
+            index = _tile_index(corners, cols, bs, t, sample.shape[:2])
+        params["sample_fraction"] = round(float((index[0] >= 0).sum()) / (h * w), 6)
 
         # an image of one tile: the first candidate's refit (almost always needed) runs beside the fold fits,
         # which keeps both CPUs busy through its serial steps; a tiled refit parallelizes its tiles itself
@@ -397,7 +486,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
                 m = fit(inp, c, tile_pixels=tp, **candidate_options(c, inp))
                 tick()
                 return m
-            e = _fold_errors(sample, c, fold, f, encoding, t, s, tiles, candidate_options(c, inp))
+            e = _fold_errors(sample, c, fold, f, encoding, index, tiles, candidate_options(c, inp))
             tick()
             return e
 
@@ -407,13 +496,17 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         sse = np.zeros((len(cands), *tiles), np.float64)
         for (c, _), e in zip(jobs_cv, out, strict=True):
             sse[cands.index(c)] += np.asarray(e)
-        cnt = _fold_counts(sample, s, t, tiles, ch)
-        choice = np.argmin(sse, axis=0).astype(np.uint8)  # first minimum: earlier candidates win ties
-        cv = np.sqrt(sse / np.maximum(cnt, 1.0)[None]).transpose(1, 2, 0).astype(np.float32)
+        cnt = _fold_counts(sample, index, tiles, ch)
+        sampled = cnt > 0
         total_cnt = max(float(cnt.sum()), 1.0)
+        choice = np.argmin(sse, axis=0).astype(np.uint8)  # first minimum: earlier candidates win ties
         best = np.take_along_axis(sse, choice[None].astype(np.int64), 0)[0]
         diag["cv_rmse"] = {**{c: float(np.sqrt(sse[j].sum() / total_cnt)) for j, c in enumerate(cands)},
                            "validated": float(np.sqrt(best.sum() / total_cnt))}
+        cv = np.sqrt(sse / np.maximum(cnt, 1.0)[None]).transpose(1, 2, 0).astype(np.float32)
+        if not sampled.all():  # a tile no fold fit saw takes the choice (and errors) of the nearest one that did
+            iy, ix = _spread(sampled)
+            choice, cv = choice[iy, ix], cv[iy, ix]
     chosen = [cands[int(j)] for j in np.unique(choice)]
     total[0] = len(jobs_cv) + len(chosen)
     parts: dict[str, FittedModel] = {}
@@ -430,7 +523,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
             tick()
         boxes[c] = list(box)
     params["boxes"] = boxes
-    return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag)
+    return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag, sampled)
 
 
 def _crop(inp: FitInput, box: tuple[int, int, int, int]) -> FitInput:
