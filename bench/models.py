@@ -97,6 +97,10 @@ def run_one(kind: str, inp: FitInput, lh: np.ndarray, truth: np.ndarray, shadow:
                abs_err=np.abs(pred - truth).ravel())
     fb = m.diagnostics.get("fallback_pixels")
     res["fallbacks"] = "" if not fb else ";".join(f"{k}={v}" for k, v in fb.items() if k != "full")
+    if kind == "validated":  # which model each region chose
+        from cbm.models.validated import summary_line
+
+        res["choice"] = summary_line(m)
     return res
 
 
@@ -323,12 +327,12 @@ def main(argv: list[str] | None = None) -> int:
                 r = run_one(k, inp, lh, data["truth"], data["shadow"])
                 r.update(scene=sc, input=tag)
                 results.append(r)
-                print(f"  {sc:7s} {tag:4s} {k:18s} rmse {255 * r['rmse']:6.2f}  fit {r['fit_s']:6.2f}s",
-                      flush=True)
+                print(f"  {sc:7s} {tag:4s} {k:18s} rmse {255 * r['rmse']:6.2f}  fit {r['fit_s']:6.2f}s"
+                      + (f"  {r['choice']}" if "choice" in r else ""), flush=True)
 
     cols = ["scene", "input", "kind", "rmse", "psnr", "p50", "p75", "p99", "outliers", "outlier_fraction",
             "ssim", "shadow_rmse", "shadow_fraction", "sharpness", "n_coefficients", "fit_s", "render_mpix_s",
-            "fallbacks"]
+            "fallbacks", "choice"]
     with open(OUT / "models.csv", "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(cols)

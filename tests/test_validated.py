@@ -330,7 +330,7 @@ def test_report_shows_the_choice_map(mixed, tmp_path):
     np.testing.assert_array_equal(got, model.fitted.pixel_choice())
 
 
-def test_fold_fits_see_spread_full_resolution_blocks_and_unsampled_tiles_take_the_nearest_choice(tmp_path):
+def test_fold_fits_see_spread_full_resolution_blocks_and_unsampled_tiles_are_estimated(tmp_path):
     from cbm.models.validated import sample_blocks
 
     corners = sample_blocks(384, 384, 32, 1 / 16)
@@ -339,15 +339,15 @@ def test_fold_fits_see_spread_full_resolution_blocks_and_unsampled_tiles_take_th
     gaps = np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1)) + 1e9 * np.eye(9)
     assert gaps.min(axis=1).min() >= 3.0  # spread: no two sampled blocks within 3 blocks of each other
     assert sample_blocks(20, 40, 32, 0.5) == [(0, 0)]  # smaller than a block: the whole image
-    # on an image of 4 blocks, 2 are seen; every other tile has the choice and CV errors of its nearest
+    # on an image of 4 blocks, 2 are seen; every other tile's errors are estimated from those around it, and
+    # it takes the least of them; the estimate between two samples lies between their errors
     inp, lh, _ = split(half_and_half)
     m = fit(inp, "validated", sample_fraction=0.5)
     assert m.sampled.mean() == 0.5 and m.params["sample_fraction"] == 0.5
-    ys, xs = np.nonzero(m.sampled)
-    for y, x in zip(*np.nonzero(~m.sampled), strict=True):
-        d = (ys - y) ** 2 + (xs - x) ** 2
-        near = d == d.min()
-        assert any(m.choice[y, x] == m.choice[a, b] and np.array_equal(m.cv_rmse[y, x], m.cv_rmse[a, b])
-                   for a, b in zip(ys[near], xs[near], strict=True))
+    un = ~m.sampled
+    np.testing.assert_array_equal(m.choice[un], np.argmin(m.cv_rmse[un], axis=-1))
+    lo = m.cv_rmse[m.sampled].min(axis=0)
+    hi = m.cv_rmse[m.sampled].max(axis=0)
+    assert np.all(m.cv_rmse[un] >= lo - 1e-6) and np.all(m.cv_rmse[un] <= hi + 1e-6)
     back = load_model(save_model(fit_model(inp, "validated", sample_fraction=0.5), tmp_path / "s.cbm"))
     np.testing.assert_array_equal(back.fitted.sampled, m.sampled)

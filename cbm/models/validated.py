@@ -15,8 +15,8 @@ the image gets the one that predicted them best (docs/decisions/validated-fit.md
    linear ones). With K = 4 they cost about 4 x 3/4 x 1/16 of a CBM fit, plus the fixed costs of a fit.
 4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each sampled tile
    takes the candidate with the least (ties: the earlier candidate, CBM first), so the selection's CV error
-   is never above any single candidate's; a tile outside the sample takes the choice of the nearest sampled
-   tile.
+   is never above any single candidate's; a tile outside the sample takes the candidate with the least error
+   estimated from the sampled tiles around it (a normalized Gaussian average, as wide as their spacing).
 5. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
    their renders weighted by the choice map box-filtered over ``blend`` pixels (a partition of unity), so a
    tile border never shows a seam and a tile's interior renders exactly as its chosen model.
@@ -24,7 +24,8 @@ the image gets the one that predicted them best (docs/decisions/validated-fit.md
 The model file stores the parts (prefixed ``NAME.``), ``choice`` (tiles_y, tiles_x) uint8 (index into
 ``params.candidates``), ``cv_rmse`` (tiles_y, tiles_x, J) float32: each candidate's held-out RMSE per
 tile in the scoring encoding (0..1), and ``cv_sampled`` (tiles_y, tiles_x) uint8: 1 where the fold fits
-saw the tile (elsewhere both are the nearest sampled tile's). See docs/decisions/model-file.md.
+saw the tile (elsewhere the errors are estimated from the sampled tiles around it). See
+docs/decisions/model-file.md.
 """
 
 from __future__ import annotations
@@ -166,8 +167,8 @@ class ValidatedModel:
     shape : (H, W, C)
     params, diagnostics : dict
     sampled : (tiles_y, tiles_x) bool, optional
-        Tiles the fold fits saw; the others took the choice and errors of the nearest one that was (all True
-        when omitted).
+        Tiles the fold fits saw; the others' errors are estimated from the sampled tiles around them (all
+        True when omitted).
     """
 
     kind = "validated"
@@ -388,12 +389,19 @@ def _fold_counts(sample: FitInput, index: tuple[np.ndarray, np.ndarray], tiles: 
     return _per_tile(px * channels, index, tiles)
 
 
-def _spread(sampled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For every tile, the (row, column) of the nearest sampled tile."""
-    from scipy.ndimage import distance_transform_edt
+def _interpolate(sse: np.ndarray, cnt: np.ndarray, sampled: np.ndarray) -> np.ndarray:
+    """Mean squared held-out error (J, tiles_y, tiles_x) at every tile from the sampled tiles': a normalized
+    Gaussian average over tiles (width: the mean spacing of the sampled tiles), falling back to the
+    image-wide mean far from any sample."""
+    from scipy.ndimage import gaussian_filter
 
-    _, ind = distance_transform_edt(~sampled, return_indices=True)
-    return ind[0], ind[1]
+    sigma = max(1.0, float(np.sqrt(sampled.size / max(int(sampled.sum()), 1))))
+    den = gaussian_filter(np.where(sampled, cnt, 0.0), sigma, mode="constant") + 1e-3 * cnt.sum() / sampled.size
+    out = np.empty(sse.shape, np.float64)
+    for j in range(len(sse)):
+        num = gaussian_filter(np.where(sampled, sse[j], 0.0), sigma, mode="constant")
+        out[j] = (num + 1e-3 * sse[j].sum() / sampled.size) / den
+    return out
 
 
 def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | None = None, folds: int = FOLDS,
@@ -503,10 +511,12 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         best = np.take_along_axis(sse, choice[None].astype(np.int64), 0)[0]
         diag["cv_rmse"] = {**{c: float(np.sqrt(sse[j].sum() / total_cnt)) for j, c in enumerate(cands)},
                            "validated": float(np.sqrt(best.sum() / total_cnt))}
-        cv = np.sqrt(sse / np.maximum(cnt, 1.0)[None]).transpose(1, 2, 0).astype(np.float32)
-        if not sampled.all():  # a tile no fold fit saw takes the choice (and errors) of the nearest one that did
-            iy, ix = _spread(sampled)
-            choice, cv = choice[iy, ix], cv[iy, ix]
+        mse = sse / np.maximum(cnt, 1.0)[None]
+        if not sampled.all():  # a tile no fold fit saw: its errors estimated from the sampled tiles around it
+            est = _interpolate(sse, cnt, sampled)
+            mse = np.where(sampled[None], mse, est)
+            choice = np.where(sampled, choice, np.argmin(est, axis=0)).astype(np.uint8)
+        cv = np.sqrt(mse).transpose(1, 2, 0).astype(np.float32)
     chosen = [cands[int(j)] for j in np.unique(choice)]
     total[0] = len(jobs_cv) + len(chosen)
     parts: dict[str, FittedModel] = {}
