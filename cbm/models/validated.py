@@ -1,0 +1,557 @@
+"""``validated``: the default fit. Every candidate model is scored on lights it did not see, and each region of
+the image gets the one that predicted them best (docs/decisions/validated-fit.md).
+
+1. **Candidates**: the CBM variant that fits the input (``cbm`` on components, ``cbm-rti`` on plain images
+   where registered) and the classic models ``ptm``, ``hsh3``, ``rbf``, fitted through the registry with the
+   options of :func:`candidate_options` (the one place they are read from).
+2. **Folds spread over the dome** (:func:`dome_folds`): lights in bands of ``folds`` by elevation, each band
+   dealt one light per fold, the azimuths of a band matched to the folds so that each fold's lights stay far
+   apart: no fold is all grazing or all from one side.
+3. **Cheap held-out error**: the K fold fits of every candidate run on a sample of the image at full
+   resolution (a CBM's shadows and highlights are pixel-scale: a strided sample makes it a coarser, harder
+   surface): a 16th of its ``block`` x ``block`` squares (2 x 2 tiles), spread by farthest-point
+   sampling and laid side by side in a mosaic, with (K-1)/K of the lights, in parallel. Each scores its
+   held-out lights in the encoding the error is seen in (sRGB values for sRGB inputs, linear values for
+   linear ones). With K = 4 they cost about 4 x 3/4 x 1/16 of a CBM fit, plus the fixed costs of a fit.
+4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each sampled tile
+   takes the candidate with the least (ties: the earlier candidate, CBM first), so the selection's CV error
+   is never above any single candidate's; a tile outside the sample takes the candidate with the least error
+   estimated from the sampled tiles around it (a normalized Gaussian average, as wide as their spacing).
+5. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
+   their renders weighted by the choice map box-filtered over ``blend`` pixels (a partition of unity), so a
+   tile border never shows a seam and a tile's interior renders exactly as its chosen model.
+
+The model file stores the parts (prefixed ``NAME.``), ``choice`` (tiles_y, tiles_x) uint8 (index into
+``params.candidates``), ``cv_rmse`` (tiles_y, tiles_x, J) float32: each candidate's held-out RMSE per
+tile in the scoring encoding (0..1), and ``cv_sampled`` (tiles_y, tiles_x) uint8: 1 where the fold fits
+saw the tile (elsewhere the errors are estimated from the sampled tiles around it). See
+docs/decisions/model-file.md.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from cbm import models as registry
+from cbm.data import FitInput
+from cbm.errors import InputError
+from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
+
+__all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weight", "part_box", "candidate_options",
+           "default_candidates", "summary_line"]
+
+CLASSIC = ("ptm", "hsh3", "rbf")
+FOLDS = 4
+TILE = 16
+SAMPLE_FRACTION = 1 / 16  # of the image's blocks the fold fits see (at full resolution)
+MIN_SAMPLE_PIXELS = 2048  # ... but at least this many pixels (small images)
+FOLD_TILE_PIXELS = 8192  # tile size of the fold fits
+MIN_LIGHTS_PER_FOLD = 3
+
+# fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
+# sRGB inputs goes here once it is registered)
+CANDIDATE_OPTIONS: dict[str, dict[str, Any]] = {}
+
+
+def candidate_options(kind: str, inp: FitInput) -> dict[str, Any]:
+    """Fit options the selector passes to candidate ``kind`` for ``inp`` (the same for the folds and the refit)."""
+    return dict(CANDIDATE_OPTIONS.get(kind, {}))
+
+
+def default_candidates(inp: FitInput) -> list[str]:
+    """The CBM variant that fits ``inp`` first, then the classic models that are registered."""
+    known = registry.names()
+    cbm = "cbm-rti" if inp.global_ is None and "cbm-rti" in known else "cbm"
+    return [k for k in (cbm, *CLASSIC) if k in known]
+
+
+def dome_folds(light_dirs: np.ndarray, folds: int) -> np.ndarray:
+    """Fold index (0..folds-1) per light, every fold a spread-out subset of the dome.
+
+    Lights are taken by elevation, highest first, in bands of ``folds``; each band gives one light to every
+    fold, the assignment within a band chosen (of the ``folds!`` ones, or greedily past 6 folds) to maximize
+    the smallest angle between a light and the lights its fold already holds.
+    """
+    l = np.asarray(light_dirs, np.float64)
+    n = len(l)
+    k = max(1, int(folds))
+    order = np.argsort(-l[:, 2], kind="stable")
+    fold = np.full(n, -1, np.int64)
+    members: list[list[int]] = [[] for _ in range(k)]
+
+    def gap(i: int, f: int) -> float:  # smallest angle (as 1 - cos) from light i to fold f's lights
+        if not members[f]:
+            return 2.0
+        return float(np.min(1.0 - l[members[f]] @ l[i]))
+
+    for b0 in range(0, n, k):
+        band = [int(i) for i in order[b0:b0 + k]]
+        g = np.array([[gap(i, f) for f in range(k)] for i in band])
+        best: list[int] = []
+        if k <= 6:
+            best = list(max(itertools.permutations(range(k), len(band)),
+                            key=lambda p: (min(g[a, f] for a, f in enumerate(p)),
+                                           sum(g[a, f] for a, f in enumerate(p)))))
+        else:
+            free = list(range(k))
+            for a in range(len(band)):
+                f = free[int(np.argmax(g[a, free]))]
+                best.append(f)
+                free.remove(f)
+        for a, f in enumerate(best):
+            fold[band[a]] = f
+            members[f].append(band[a])
+    return fold
+
+
+def _box(a: np.ndarray, width: int, axis: int) -> np.ndarray:
+    """Mean over a centred window of ``width`` (odd) along ``axis``, edges replicated."""
+    r = width // 2
+    if r <= 0:
+        return a
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (r + 1, r)
+    c = np.cumsum(np.pad(a, pad, mode="edge"), axis=axis, dtype=np.float64)
+    n = a.shape[axis]
+    hi = np.take(c, np.arange(width, width + n), axis=axis)
+    lo = np.take(c, np.arange(0, n), axis=axis)
+    return (hi - lo) / width
+
+
+def pixel_choice(choice: np.ndarray, tile: int, hw: tuple[int, int]) -> np.ndarray:
+    """(tiles_y, tiles_x) choice -> (H, W) the candidate index at every pixel."""
+    h, w = hw
+    return np.asarray(choice)[np.arange(h) // tile][:, np.arange(w) // tile]
+
+
+def blend_weight(choice: np.ndarray, tile: int, hw: tuple[int, int], j: int, blend: int) -> np.ndarray:
+    """(H, W) float32 weight of candidate ``j``: where the pixel choice is ``j``, box-filtered over ``blend``
+    pixels (odd). The weights of all candidates sum to 1 at every pixel, and are exactly 1 or 0 where the
+    choice does not change within ``blend // 2`` pixels."""
+    w = (pixel_choice(choice, tile, hw) == j).astype(np.float64)
+    return _box(_box(w, blend, 0), blend, 1).astype(np.float32)
+
+
+def part_box(choice: np.ndarray, tile: int, hw: tuple[int, int], j: int, blend: int) -> tuple[int, int, int, int]:
+    """(r0, r1, c0, c1): the pixels where candidate ``j`` has a nonzero blend weight (its tiles grown by
+    ``blend // 2``), clipped to the image."""
+    ty, tx = np.nonzero(np.asarray(choice) == j)
+    if not len(ty):
+        return 0, 0, 0, 0
+    h, w = hw
+    r = blend // 2
+    return (max(0, int(ty.min()) * tile - r), min(h, (int(ty.max()) + 1) * tile + r),
+            max(0, int(tx.min()) * tile - r), min(w, (int(tx.max()) + 1) * tile + r))
+
+
+class ValidatedModel:
+    """Per-region models chosen by held-out error, rendered as their blend (see the module docstring).
+
+    Parameters
+    ----------
+    parts : dict name -> FittedModel
+        The chosen candidates, refitted on all lights (only those that won some tile), each over its box
+        ``params["boxes"][name]`` = (r0, r1, c0, c1) of the image (the whole image for CBM variants; the
+        pixels where it has weight for per-pixel models).
+    candidates : list of str
+        Every candidate scored; ``choice`` indexes it.
+    choice : (tiles_y, tiles_x) uint8
+    cv_rmse : (tiles_y, tiles_x, J) float32
+        Held-out RMSE of each candidate per tile, in the scoring encoding.
+    shape : (H, W, C)
+    params, diagnostics : dict
+    sampled : (tiles_y, tiles_x) bool, optional
+        Tiles the fold fits saw; the others' errors are estimated from the sampled tiles around them (all
+        True when omitted).
+    """
+
+    kind = "validated"
+
+    def __init__(self, parts: dict[str, FittedModel], candidates: list[str], choice: np.ndarray,
+                 cv_rmse: np.ndarray, shape: tuple[int, int, int], params: dict[str, Any],
+                 diagnostics: dict[str, Any], sampled: np.ndarray | None = None):
+        self.parts = dict(parts)
+        self.candidates = list(candidates)
+        self.choice = np.asarray(choice, np.uint8)
+        self.cv_rmse = np.asarray(cv_rmse, np.float32)
+        self.sampled = np.ones(self.choice.shape, bool) if sampled is None else np.asarray(sampled, bool)
+        self.shape = tuple(int(x) for x in shape)
+        self.params = dict(params)
+        self.diagnostics = dict(diagnostics)
+        missing = {self.candidates[int(j)] for j in np.unique(self.choice)} - set(self.parts)
+        if missing:
+            raise InputError(f"validated model: the choice map names {sorted(missing)} but no such part is stored")
+        self._weights: dict[str, np.ndarray] = {}
+
+    @property
+    def tile(self) -> int:
+        return int(self.params["tile"])
+
+    def box(self, name: str) -> tuple[int, int, int, int]:
+        """(r0, r1, c0, c1) of the image that part ``name`` covers."""
+        b = self.params.get("boxes", {}).get(name)
+        h, w, _ = self.shape
+        return (0, h, 0, w) if b is None else (int(b[0]), int(b[1]), int(b[2]), int(b[3]))
+
+    def weight(self, name: str) -> np.ndarray:
+        """(H, W) blend weight of candidate ``name`` (zero where it was not chosen)."""
+        if name not in self._weights:
+            h, w, _ = self.shape
+            self._weights[name] = blend_weight(self.choice, self.tile, (h, w), self.candidates.index(name),
+                                               int(self.params["blend"]))
+        return self._weights[name]
+
+    def pixel_choice(self) -> np.ndarray:
+        """(H, W) index into ``candidates`` of the model each pixel's tile chose."""
+        h, w, _ = self.shape
+        return pixel_choice(self.choice, self.tile, (h, w))
+
+    def won(self) -> dict[str, float]:
+        """Fraction of the image's pixels each chosen candidate won, largest first."""
+        idx = self.pixel_choice()
+        frac = {self.candidates[int(j)]: float((idx == j).mean()) for j in np.unique(idx)}
+        return dict(sorted(frac.items(), key=lambda kv: -kv[1]))
+
+    def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
+               combine: bool = False) -> np.ndarray:
+        l = check_light_dirs(light_dirs)
+        h, w, c = self.shape
+        out = np.zeros((len(l), h, w, c), np.float32)
+        for name, m in self.parts.items():
+            r0, r1, c0, c1 = self.box(name)
+            wj = self.weight(name)[r0:r1, c0:c1]
+            out[:, r0:r1, c0:c1] += m.render(l) * wj[None, :, :, None]
+        return apply_intensities(out, intensities, combine)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a: dict[str, np.ndarray] = {"choice": self.choice, "cv_rmse": self.cv_rmse,
+                                    "cv_sampled": self.sampled.astype(np.uint8)}
+        a.update({f"{name}.{k}": v for name, m in self.parts.items() for k, v in m.arrays().items()})
+        return a
+
+    def meta(self) -> dict[str, Any]:
+        pm = {name: m.meta() for name, m in self.parts.items()}
+        comps: list[str] = []
+        for m in pm.values():
+            comps += [c for c in m.get("components", []) if c not in comps]
+        params = {**self.params, "candidates": self.candidates, "parts": pm, "shape": list(self.shape)}
+        diag = {**self.diagnostics, "won": {k: round(v, 6) for k, v in self.won().items()},
+                "parts": {name: m.get("diagnostics", {}) for name, m in pm.items()}}
+        return {
+            "kind": self.kind,
+            "params": params,
+            "diagnostics": diag,
+            "components": comps,
+            "n_coefficients": int(sum(int(m.get("n_coefficients", 0)) for m in pm.values())),
+            "shared_arrays": ["choice", "cv_rmse", "cv_sampled"] + [f"{name}.{k}" for name, m in pm.items()
+                                                     for k in m.get("shared_arrays", [])],
+        }
+
+
+def summary_line(model: Any) -> str:
+    """One line: how much of the image each model won, and how it was validated."""
+    fitted = getattr(model, "fitted", model)
+    if not isinstance(fitted, ValidatedModel):
+        return f"{getattr(fitted, 'kind', '?')}: one model for the whole image"
+    won = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fitted.won().items())
+    p = fitted.params
+    if not p.get("cv", True):
+        return f"validated: {won} of pixels (too few lights to hold any out: {p.get('lights')} lights)"
+    return f"validated: {won} of pixels ({p['folds']}-fold CV over {p['lights']} lights)"
+
+
+def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel:
+    p = dict(meta.get("params", {}))
+    pm = p.pop("parts")
+    candidates = [str(x) for x in p.pop("candidates")]
+    shape = tuple(int(x) for x in p.pop("shape"))
+    diag = dict(meta.get("diagnostics", {}))
+    part_diag = diag.pop("parts", {})
+    diag.pop("won", None)
+    parts: dict[str, FittedModel] = {}
+    for name, m in pm.items():
+        sub = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(name + ".")}
+        m = dict(m)
+        if name in part_diag:
+            m["diagnostics"] = part_diag[name]
+        parts[name] = registry.load(m, sub)
+    if len(shape) != 3:
+        raise InputError(f"validated model: params.shape must be [H, W, C], got {list(shape)}")
+    sampled = arrays.get("cv_sampled")
+    return ValidatedModel(parts, candidates, np.asarray(arrays["choice"]), np.asarray(arrays["cv_rmse"]),
+                          (shape[0], shape[1], shape[2]), p, diag, None if sampled is None else np.asarray(sampled) > 0)
+
+
+# ---- fitting --------------------------------------------------------------------------------------------
+def _encode(x: np.ndarray, encoding: str) -> np.ndarray:
+    from cbm.model import linear_to_srgb
+
+    return linear_to_srgb(x) if encoding == "srgb" else np.asarray(x, np.float32)
+
+
+def sample_blocks(h: int, w: int, block: int, fraction: float) -> list[tuple[int, int]]:
+    """Top-left corners of the full ``block`` x ``block`` squares the fold fits see: about ``fraction`` of
+    them (at least one), spread over the image by farthest-point sampling from the centre. An image smaller
+    than a block is one block (its whole self)."""
+    nby, nbx = h // block, w // block
+    if nby == 0 or nbx == 0:
+        return [(0, 0)]
+    yy, xx = np.mgrid[0:nby, 0:nbx]
+    pts = np.stack([yy.ravel(), xx.ravel()], axis=1).astype(np.float64)
+    want = int(min(len(pts), max(1, round(fraction * len(pts)))))
+    d = ((pts - pts.mean(axis=0)) ** 2).sum(axis=1)
+    pick = [int(np.argmin(d))]
+    d = ((pts - pts[pick[0]]) ** 2).sum(axis=1)
+    while len(pick) < want:
+        i = int(np.argmax(d))
+        pick.append(i)
+        d = np.minimum(d, ((pts - pts[i]) ** 2).sum(axis=1))
+    return sorted((int(pts[i, 0]) * block, int(pts[i, 1]) * block) for i in pick)
+
+
+def _mosaic(inp: FitInput, corners: list[tuple[int, int]], block: int) -> tuple[FitInput, int]:
+    """The blocks side by side in a near-square mosaic (full resolution), the last row's empty slots
+    filled by repeating the first blocks (scored once). Returns the mosaic and its number of columns."""
+    h, w, _ = inp.shape
+    if corners == [(0, 0)] and (h < block or w < block):
+        return inp, 1
+    cols = int(math.ceil(math.sqrt(len(corners))))
+    rows = -(-len(corners) // cols)
+    slots = [corners[i % len(corners)] for i in range(rows * cols)]
+
+    def tile_up(a: np.ndarray | None) -> np.ndarray | None:
+        if a is None:
+            return None
+        cut = [a[:, y:y + block, x:x + block] for y, x in slots]
+        return np.concatenate([np.concatenate(cut[r * cols:(r + 1) * cols], axis=2) for r in range(rows)], axis=1)
+
+    d = tile_up(np.asarray(inp.direct))
+    assert d is not None
+    return replace(inp, direct=d, global_=tile_up(inp.global_), valid=tile_up(inp.valid),
+                   reasons=tile_up(inp.reasons), row0=0, core=None), cols
+
+
+def _tile_index(corners: list[tuple[int, int]], cols: int, block: int, tile: int,
+                shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """For each mosaic pixel (rows, columns), the image tile it belongs to; -1 for repeated slots."""
+    mh, mw = shape
+    ty = np.full((mh, mw), -1, np.int64)
+    tx = np.full((mh, mw), -1, np.int64)
+    r = np.arange(min(block, mh))
+    c = np.arange(min(block, mw))
+    for i, (y, x) in enumerate(corners):
+        sy, sx = (i // cols) * block, (i % cols) * block
+        ty[sy:sy + len(r), sx:sx + len(c)] = ((y + r) // tile)[:, None]
+        tx[sy:sy + len(r), sx:sx + len(c)] = ((x + c) // tile)[None, :]
+    return ty, tx
+
+
+def _per_tile(px: np.ndarray, index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int]) -> np.ndarray:
+    """Sum of a per-mosaic-pixel value (hs, ws) per image tile, repeated slots left out."""
+    ty, tx = index
+    ok = ty >= 0
+    out = np.zeros(tiles, np.float64)
+    np.add.at(out, (ty[ok], tx[ok]), np.asarray(px, np.float64)[ok])
+    return out
+
+
+def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str,
+                 index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
+    """Squared held-out error of ``kind`` on fold ``k``, summed per tile: (tiles_y, tiles_x) float64."""
+    from cbm.fit import fit
+
+    train, test = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
+    # tiled, so that a CBM's image-wide scalars are chosen on a sparse sample as in a large image's fit (a
+    # whole-image fit chooses them on every pixel: 2.9 s against 1.3 s on a 160 x 128 mosaic)
+    m = fit(sample.lights(train), kind, tile_pixels=FOLD_TILE_PIXELS, **opts)
+    held = sample.lights(test)
+    pred = _encode(m.render(held.light_dirs), encoding)
+    truth = _encode(held.total(), encoding)
+    err = ((pred - truth) ** 2).sum(axis=-1)  # (n_test, hs, ws)
+    v = held.total_valid()
+    if v is not None:
+        err = err * v
+    return _per_tile(err.sum(axis=0, dtype=np.float64), index, tiles)
+
+
+def _fold_counts(sample: FitInput, index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int],
+                 channels: int) -> np.ndarray:
+    """Held-out values per tile (every light is held out once): (tiles_y, tiles_x)."""
+    v = sample.total_valid()
+    n, hs, ws, _ = sample.direct.shape
+    px = np.full((hs, ws), float(n)) if v is None else v.sum(axis=0).astype(np.float64)
+    return _per_tile(px * channels, index, tiles)
+
+
+def _interpolate(sse: np.ndarray, cnt: np.ndarray, sampled: np.ndarray) -> np.ndarray:
+    """Mean squared held-out error (J, tiles_y, tiles_x) at every tile from the sampled tiles': a normalized
+    Gaussian average over tiles (width: the mean spacing of the sampled tiles), falling back to the
+    image-wide mean far from any sample."""
+    from scipy.ndimage import gaussian_filter
+
+    sigma = max(1.0, float(np.sqrt(sampled.size / max(int(sampled.sum()), 1))))
+    den = gaussian_filter(np.where(sampled, cnt, 0.0), sigma, mode="constant") + 1e-3 * cnt.sum() / sampled.size
+    out = np.empty(sse.shape, np.float64)
+    for j in range(len(sse)):
+        num = gaussian_filter(np.where(sampled, sse[j], 0.0), sigma, mode="constant")
+        out[j] = (num + 1e-3 * sse[j].sum() / sampled.size) / den
+    return out
+
+
+def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | None = None, folds: int = FOLDS,
+                  tile: int = TILE, blend: int | None = None, block: int | None = None,
+                  sample_fraction: float | None = None, tile_pixels: int | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> ValidatedModel:
+    """Fit the validated default model (see the module docstring).
+
+    Parameters
+    ----------
+    inp : FitInput
+    candidates : list of str, optional
+        Registered kinds to choose from (default :func:`default_candidates`); the first wins ties.
+    folds : int
+        Folds of lights (fewer when there are fewer than ``MIN_LIGHTS_PER_FOLD`` lights per fold).
+    tile : int
+        Region size in pixels (square tiles).
+    blend : int, optional
+        Width in pixels of the box filter that blends regions (odd; default ``tile // 2 + 1``).
+    block : int, optional
+        Side of the full-resolution squares the fold fits see (default 2 tiles).
+    sample_fraction : float, optional
+        Fraction of the blocks they see (default ``SAMPLE_FRACTION``, or enough for ``MIN_SAMPLE_PIXELS``
+        pixels on small images); 1 = the whole image.
+    tile_pixels : int, optional
+        Passed to ``cbm.fit.fit`` for the refits (memory bound).
+    progress : callable (done, total), optional
+    """
+    from cbm.direct_base import parallel_map
+    from cbm.fit import DEFAULT_TILE_PIXELS, fit
+
+    cands = list(candidates) if candidates else default_candidates(inp)
+    for c in cands:
+        if c == "validated":
+            raise InputError("validated: a candidate cannot be 'validated' itself")
+        registry.get(c)
+    if len(cands) > 255:
+        raise InputError("validated: at most 255 candidates")
+    h, w, ch = inp.shape
+    n = inp.n_lights
+    t = max(1, int(tile))
+    bs = int(block) if block else 2 * t
+    bs = max(t, bs // t * t)  # whole tiles
+    frac = (float(sample_fraction) if sample_fraction is not None
+            else max(SAMPLE_FRACTION, min(1.0, MIN_SAMPLE_PIXELS / max(h * w, 1))))
+    b = int(blend) if blend is not None else t // 2 + 1
+    b = max(1, b | 1)
+    k = min(int(folds), n // MIN_LIGHTS_PER_FOLD)
+    tiles = (-(-h // t), -(-w // t))
+    tp = int(tile_pixels or DEFAULT_TILE_PIXELS)
+    encoding = inp.encoding
+    params: dict[str, Any] = dict(folds=k, tile=t, blend=b, block=bs, lights=n, score_encoding=encoding,
+                                  cv=k >= 2)
+    jobs_cv = [(c, f) for f in range(k) for c in cands] if k >= 2 else []
+    done = [0]
+    total = [len(jobs_cv) + len(cands)]
+
+    def tick(*_: Any) -> None:
+        done[0] += 1
+        if progress is not None:
+            progress(min(done[0], total[0]), total[0])
+
+    diag: dict[str, Any] = {}
+    prefit: dict[str, FittedModel] = {}
+    sampled = np.ones(tiles, bool)
+    if k < 2:  # too few lights to hold any out: the CBM variant alone
+        choice = np.zeros(tiles, np.uint8)
+        cv = np.zeros((*tiles, len(cands)), np.float32)
+        params["fold_of_light"] = []
+        params["sample_fraction"] = 0.0
+    else:
+        fold = dome_folds(inp.light_dirs, k)
+        params["fold_of_light"] = [int(x) for x in fold]
+        corners = sample_blocks(h, w, bs, frac)
+        sample, cols = _mosaic(inp, corners, bs)
+        if sample is inp:  # the whole image
+            yy, xx = np.mgrid[0:h, 0:w]
+            index = (yy // t, xx // t)
+        else:
+            index = _tile_index(corners, cols, bs, t, sample.shape[:2])
+        params["sample_fraction"] = round(float((index[0] >= 0).sum()) / (h * w), 6)
+
+        # an image of one tile: the first candidate's refit (almost always needed) runs beside the fold fits,
+        # which keeps both CPUs busy through its serial steps; a tiled refit parallelizes its tiles itself
+        early = (cands[0] if h * w <= tp and registry.get(cands[0]).input == "components" else None)
+
+        def job(cf: tuple[str, int]) -> np.ndarray | FittedModel:
+            c, f = cf
+            if f < 0:
+                m = fit(inp, c, tile_pixels=tp, **candidate_options(c, inp))
+                tick()
+                return m
+            e = _fold_errors(sample, c, fold, f, encoding, index, tiles, candidate_options(c, inp))
+            tick()
+            return e
+
+        out = parallel_map(job, ([(early, -1)] if early else []) + jobs_cv)
+        if early:
+            prefit[early] = out.pop(0)  # type: ignore[assignment]
+        sse = np.zeros((len(cands), *tiles), np.float64)
+        for (c, _), e in zip(jobs_cv, out, strict=True):
+            sse[cands.index(c)] += np.asarray(e)
+        cnt = _fold_counts(sample, index, tiles, ch)
+        sampled = cnt > 0
+        total_cnt = max(float(cnt.sum()), 1.0)
+        choice = np.argmin(sse, axis=0).astype(np.uint8)  # first minimum: earlier candidates win ties
+        best = np.take_along_axis(sse, choice[None].astype(np.int64), 0)[0]
+        diag["cv_rmse"] = {**{c: float(np.sqrt(sse[j].sum() / total_cnt)) for j, c in enumerate(cands)},
+                           "validated": float(np.sqrt(best.sum() / total_cnt))}
+        mse = sse / np.maximum(cnt, 1.0)[None]
+        if not sampled.all():  # a tile no fold fit saw: its errors estimated from the sampled tiles around it
+            est = _interpolate(sse, cnt, sampled)
+            mse = np.where(sampled[None], mse, est)
+            choice = np.where(sampled, choice, np.argmin(est, axis=0)).astype(np.uint8)
+        cv = np.sqrt(mse).transpose(1, 2, 0).astype(np.float32)
+    chosen = [cands[int(j)] for j in np.unique(choice)]
+    total[0] = len(jobs_cv) + len(chosen)
+    parts: dict[str, FittedModel] = {}
+    boxes: dict[str, list[int]] = {}
+    for c in chosen:
+        # per-pixel models are refitted only where they have weight; a CBM variant on the whole image (its
+        # height field integrates the whole surface)
+        box = part_box(choice, t, (h, w), cands.index(c), b) if registry.get(c).input == "image" else (0, h, 0, w)
+        if c in prefit:
+            parts[c] = prefit[c]
+        else:
+            part = inp if box == (0, h, 0, w) else _crop(inp, box)
+            parts[c] = fit(part, c, tile_pixels=tp, **candidate_options(c, inp))
+            tick()
+        boxes[c] = list(box)
+    params["boxes"] = boxes
+    return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag, sampled)
+
+
+def _crop(inp: FitInput, box: tuple[int, int, int, int]) -> FitInput:
+    """The pixels [r0, r1) x [c0, c1) of ``inp`` (views)."""
+    r0, r1, c0, c1 = box
+    ix = (slice(None), slice(r0, r1), slice(c0, c1))
+
+    def cut(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else a[ix]
+
+    return replace(inp, direct=inp.direct[ix], global_=cut(inp.global_), valid=cut(inp.valid),
+                   reasons=cut(inp.reasons), row0=0, core=None)
+
+
+def _fit(inp: FitInput, **opts: Any) -> ValidatedModel:
+    return fit_validated(inp, **opts)
+
+
+register("validated", _fit, _load, input="components", tileable=False,
+         description="the default: each region gets the candidate (cbm, ptm, hsh3, rbf) with the least "
+                     "held-out error (K-fold over the lights), refitted on all lights, regions blended")
