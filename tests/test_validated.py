@@ -52,10 +52,7 @@ def odd_shadows(l: np.ndarray, size: int = 32, seed: int = 0) -> tuple[np.ndarra
 
 
 def stone(l: np.ndarray, size: int = 64, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    try:  # the simulator's physics live in cbm.synth once the one-way-graph move is in
-        from cbm.synth.scene import make_scene
-    except ImportError:
-        from rig.sim.scene import make_scene  # type: ignore[no-redef]
+    from cbm.synth.scene import make_scene
 
     s = make_scene("stone", size=(size, size), seed=seed)
     return (np.stack([s.direct(x) for x in l]).astype(np.float32),
@@ -294,13 +291,9 @@ def test_cbm_fit_defaults_to_validated_and_the_other_commands_take_it(tmp_path, 
 
 
 def test_rig_capture_fit_defaults_to_validated(tmp_path: Path):
+    from cbm.lights import hemisphere
     from rig.positions import positions_yaml
     from tests.conftest import run_cli
-
-    try:
-        from cbm.lights import hemisphere
-    except ImportError:
-        from rig.positions import hemisphere  # type: ignore[no-redef]
 
     pos = tmp_path / "pos.yaml"
     pos.write_text(positions_yaml(hemisphere(12), settle_s=0.0))
