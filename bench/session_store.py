@@ -10,13 +10,13 @@ bench/out/session_store.csv.
 from __future__ import annotations
 
 import argparse
-import csv
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from cbm.io.benchreport import write_csv
 from rig.patterns import PatternConfig
 from rig.plan import Plan
 from rig.positions import hemisphere, parse_positions, positions_yaml
@@ -54,15 +54,11 @@ def main() -> None:
             t = per_frame(size, args.frames, fmt)
             rows.append({"format": fmt, "size": size, "frames": args.frames, "ms_per_frame": round(1e3 * t, 2),
                          "MB_per_s": round(size * size * 6 / t / 1e6, 1)})
-    with open(OUT / "session_store.csv", "w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=list(rows[0]))
-        wr.writeheader()
-        wr.writerows(rows)
-    keys = list(rows[0])
-    print(" ".join(f"{k:>12s}" for k in keys))
+    path = write_csv(rows, OUT / "session_store.csv")
+    print(f"{'format':>6s} {'size':>5s} {'ms/frame':>9s} {'MB/s':>6s}")
     for r in rows:
-        print(" ".join(f"{str(r[k]):>12s}" for k in keys))
-
+        print(f"{r['format']:>6s} {r['size']:5d} {r['ms_per_frame']:9.2f} {r['MB_per_s']:6.1f}")
+    print(f"# {args.frames} frames per row; {path}")
 
 if __name__ == "__main__":
     main()
