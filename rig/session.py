@@ -269,13 +269,17 @@ def check_position_names(plan: Plan, where: str) -> None:
 
 
 def session_symlinks(root: Path) -> list[str]:
-    """Paths (relative to `root`) of the symbolic links inside a session folder; none are allowed."""
-    links: list[str] = []
-    for dirpath, dirnames, filenames in os.walk(root):  # never follows links into other folders
-        for name in (*dirnames, *filenames):
-            full = Path(dirpath) / name
-            if full.is_symlink():
-                links.append(str(full.relative_to(root)))
+    """Paths (relative to `root`) of the symbolic links among a session's own files (manifest, journal, lock,
+    frames/ and everything in it); none are allowed. What else lies in the folder (a model, a report) is
+    not the store's."""
+    links = [name for name in (MANIFEST, JOURNAL, LOCK, "frames") if (root / name).is_symlink()]
+    frames = root / "frames"
+    if frames.is_dir() and not frames.is_symlink():
+        for dirpath, dirnames, filenames in os.walk(frames):  # never follows links into other folders
+            for name in (*dirnames, *filenames):
+                full = Path(dirpath) / name
+                if full.is_symlink():
+                    links.append(str(full.relative_to(root)))
     return sorted(links)
 
 
@@ -598,9 +602,9 @@ class SessionWriter:
             with contextlib.suppress(OSError):
                 if shutil.disk_usage(self.root).free < max(1 << 20, 4 * nbytes):
                     reason = f"{os.strerror(errno.ENOSPC)} ({reason})"
+        kept = f"the session is intact up to frame {self.done - 1}" if self.done else "no frame is stored yet"
         return (f"{self.root}: could not store frame {spec.index} ({spec.file}): {reason}; nothing of it was "
-                f"kept and the session is intact up to frame {self.done - 1}. Free space (or fix the disk), "
-                f"then continue with: {self.resume_hint}")
+                f"kept and {kept}. Free space (or fix the disk), then continue with: {self.resume_hint}")
 
     def set_status(self, status: str, **extra: Any) -> None:
         # re-read first: a calibration recorded into the manifest meanwhile must not be lost
