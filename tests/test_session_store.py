@@ -227,6 +227,32 @@ def test_disk_full_at_frame_n_then_resume_gives_the_identical_session(
     assert files_of(out) == files_of(reference)
 
 
+def test_disk_full_when_the_manifest_says_complete_then_resume_completes_it(
+        reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import rig.session
+    from rig.cli import main
+
+    real = rig.session.atomic_write_text
+
+    def full_at_the_end(path: Path, text: str, encoding: str = "utf-8") -> Path:
+        if '"status": "complete"' in text:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(path, text, encoding)
+
+    monkeypatch.setattr(rig.session, "atomic_write_text", full_at_the_end)
+    out = tmp_path / "S"
+    rc = main(["capture", "--positions", str(positions(tmp_path)), "--out", str(out), *ARGS])
+    line = one_line(capsys.readouterr().err)
+    assert rc == 1 and "could not record the session as complete in manifest.json (No space left" in line
+    assert line.endswith(f"rig capture --resume {out}")
+    assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
+    monkeypatch.undo()
+    r = run_cli("rig", "capture", "--resume", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
+    assert files_of(out) == files_of(reference)
+
+
 @pytest.fixture
 def small_tmpfs(tmp_path: Path) -> Iterator[Path]:
     mnt = tmp_path / "disk"
