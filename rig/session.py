@@ -30,7 +30,7 @@ import signal
 import stat
 import sys
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -385,6 +385,7 @@ class SessionWriter:
         self.lock = lock
         self.resume_hint = resume_hint or f"rig capture --resume {root}"
         self.failed: BaseException | None = None
+        self.holes: list[int] = []  # journaled frames found damaged, before good ones: `repairer` retakes them
         try:
             self._journal: int | None = os.open(root / JOURNAL, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW
                                                 | os.O_CLOEXEC)
@@ -447,10 +448,10 @@ class SessionWriter:
 
     @classmethod
     def open_for_resume(cls, root: str | Path, resume_hint: str | None = None) -> tuple[SessionWriter, list[str]]:
-        """Lock the session and verify every journaled frame; returns the writer positioned at the first
-        frame that is missing or bad (the end, when all are good), and notes on what was dropped (torn
-        journal lines, missing or corrupt frames). A complete session with a bad frame becomes incomplete
-        again and is repaired from that frame on."""
+        """Lock the session and verify every journaled frame; returns the writer positioned after the last
+        good journaled frame (the end, when all are good), with `holes`: the damaged frames before it, which
+        `repairer` retakes; and notes on what was dropped or found (torn journal lines, missing or corrupt
+        frames). A complete session with a damaged frame becomes incomplete until it is repaired."""
         r = Path(root)
         read_manifest(r)  # a clear error for a folder that is not a session, before a lock file appears
         lock = SessionLock.acquire(r, exclusive=True, purpose="resume")
@@ -464,21 +465,26 @@ class SessionWriter:
             notes: list[str] = []
             jpath = r / JOURNAL
             lines, torn = _journal_lines(jpath)
-            good = 0
-            for n, file, bad in _checked_lines(r, lines, frames):
-                if bad is not None:
-                    notes.append(f"journal line {n + 1} {bad}; dropped with all after it" if file is None else
-                                 f"frame {file} {bad} (missing or corrupt); retaking it and all after it")
+            good, bad = 0, []
+            for n, file, why in _checked_lines(r, lines, frames):
+                if file is None:
+                    notes.append(f"journal line {n + 1} {why}; dropped with all after it")
                     break
                 good += 1
+                if why is not None:
+                    bad.append(n)
+                    notes.append(f"frame {file} {why} (missing or corrupt); retaking it")
             else:
                 if torn:
                     notes.append(f"journal line {len(lines) + 1} torn (crash while writing it); dropped")
-            if good < len(frames) and m.get("status") == "complete":
+            while bad and bad[-1] == good - 1:  # damage at the end: dropped, the capture retakes it in order
+                bad.pop()
+                good -= 1
+            if (good < len(frames) or bad) and m.get("status") == "complete":
                 m["status"] = "incomplete"
                 atomic_write_text(r / MANIFEST, json.dumps(m, indent=1))
-                notes.append(f"the session was marked complete but frames {good}-{len(frames) - 1} need "
-                             "retaking; repairing it")
+                notes.append(f"the session was marked complete but {len(bad) + len(frames) - good} frame(s) "
+                             "need retaking; repairing it")
             if not jpath.is_file():
                 notes.append(f"{JOURNAL} missing; retaking every frame")
             if good != len(lines) or torn or not jpath.is_file():
@@ -488,7 +494,9 @@ class SessionWriter:
             for stray in frames_dir.glob("*/.*") if frames_dir.is_dir() else ():  # temporaries cut short
                 if stray.is_file():
                     stray.unlink(missing_ok=True)
-            return cls(r, m, plan, good, lock, resume_hint), notes
+            w = cls(r, m, plan, good, lock, resume_hint)
+            w.holes = bad
+            return w, notes
 
     def _frame_folder(self, folder: Path) -> None:
         """Make frames/<position>/ (fsyncing each new directory entry), refusing symbolic links."""
@@ -506,9 +514,27 @@ class SessionWriter:
     def write_frame(self, spec: FrameSpec, img: np.ndarray) -> None:
         if spec.index != self.done:
             raise SessionError(f"{self.root}: frame {spec.index} written out of order (expected {self.done})")
+        _crash_point("before-frame", spec.index)
+        path, line = self._put(spec, img)
+        _crash_point("after-frame", spec.index)
+        if os.environ.get("CBM_RIG_CRASH_AT") == f"mid-journal:{spec.index}":
+            assert self._journal is not None
+            os.write(self._journal, line[: len(line) // 2])
+            os.fsync(self._journal)
+            _crash_point("mid-journal", spec.index)
+        try:
+            self._append(line)
+        except OSError as exc:
+            with contextlib.suppress(OSError):  # whole, but not journaled: resume retakes it anyway
+                path.unlink()
+            self.failed = exc
+            raise SessionWriteError(self._failure(spec, exc)) from None
+        self.done += 1
+
+    def _put(self, spec: FrameSpec, img: np.ndarray) -> tuple[Path, bytes]:
+        """Store one frame at its final name, verified; returns its path and its journal line."""
         if self.failed is not None:
             raise SessionError(f"{self.root}: frame {spec.index} after a failed write") from self.failed
-        _crash_point("before-frame", spec.index)
         path = self.root / spec.file
         staged = path.with_name(f".{path.stem}.staged{path.suffix}")
         try:
@@ -532,23 +558,31 @@ class SessionWriter:
         except BaseException:
             self._discard(staged)
             raise
-        _crash_point("after-frame", spec.index)
         entry = {"i": spec.index, "position": spec.key[0], "pattern": spec.key[1], "file": spec.file,
                  "sha256": digest, "bytes": size, "shape": list(img.shape), "dtype": str(img.dtype)}
-        line = (json.dumps(entry, separators=(",", ":")) + "\n").encode()
-        if os.environ.get("CBM_RIG_CRASH_AT") == f"mid-journal:{spec.index}":
-            assert self._journal is not None
-            os.write(self._journal, line[: len(line) // 2])
-            os.fsync(self._journal)
-            _crash_point("mid-journal", spec.index)
+        return path, (json.dumps(entry, separators=(",", ":")) + "\n").encode()
+
+    def repairer(self) -> _Repair:
+        """A writer for the sequencer that retakes the positions holding `holes` and replaces just those
+        frames and their journal lines (the position's other frames are captured again and dropped)."""
+        return _Repair(self)
+
+    def _replace_line(self, spec: FrameSpec, img: np.ndarray) -> None:
+        """Retake one journaled frame: store it verified, then rewrite the journal with its new line."""
+        _, line = self._put(spec, img)
+        jpath = self.root / JOURNAL
         try:
-            self._append(line)
+            lines = jpath.read_bytes().split(b"\n")
+            lines[spec.index] = line.rstrip(b"\n")
+            atomic_write_bytes(jpath, b"\n".join(lines))
+            if self._journal is not None:  # the rewrite is a new file: append to that one from now on
+                os.close(self._journal)
+            self._journal = os.open(jpath, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
+            self._journal_size = os.fstat(self._journal).st_size
         except OSError as exc:
-            with contextlib.suppress(OSError):  # whole, but not journaled: resume retakes it anyway
-                path.unlink()
             self.failed = exc
             raise SessionWriteError(self._failure(spec, exc)) from None
-        self.done += 1
+        self.holes.remove(spec.index)
 
     def _store(self, staged: Path, img: np.ndarray) -> tuple[str, int]:
         """Encode `img` to `staged`, fsynced, then read it back: the SHA-256 and size of the bytes on disk,
@@ -644,6 +678,42 @@ class SessionWriter:
             self.close()
         if self.lock is not None:
             self.lock.release()
+
+
+class _Repair(SessionWriter):
+    """The sequencer's writer while `SessionWriter.repairer` retakes damaged frames: its plan holds only the
+    positions (and the ambient frame) with holes; the status, journal and lock stay the main writer's."""
+
+    def __init__(self, main: SessionWriter) -> None:  # no journal of its own, so no super().__init__
+        frames = main.plan.frames()
+        holes = [frames[i] for i in main.holes]
+        names = {f.position.name for f in holes if f.position is not None}
+        self.main = main
+        self.root, self.manifest, self.resume_hint = main.root, main.manifest, main.resume_hint
+        self.plan = replace(main.plan, positions=tuple(p for p in main.plan.positions if p.name in names),
+                            ambient=any(f.position is None for f in holes))
+        self.done, self.lock, self.failed, self.holes = 0, None, None, []
+        self._journal = None
+        self._by_key = {f.key: f for f in frames}
+        self.repaired: list[str] = []
+
+    def write_frame(self, spec: FrameSpec, img: np.ndarray) -> None:
+        if spec.index != self.done:
+            raise SessionError(f"{self.root}: frame {spec.index} written out of order (expected {self.done})")
+        orig = self._by_key[spec.key]
+        if orig.index in self.main.holes:
+            self.main._replace_line(orig, img)
+            self.repaired.append(orig.file)
+        self.done += 1
+
+    def set_status(self, status: str, **extra: Any) -> None:
+        """The main writer decides the status once the rest is captured."""
+
+    def close(self) -> None:
+        """The journal is the main writer's."""
+
+    def release(self) -> None:
+        """The lock is the main writer's."""
 
 
 class _ReadBackError(Exception):

@@ -312,16 +312,41 @@ def damage(s: Path, kind: str) -> str:
     return str(e["file"])
 
 
+def inodes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_ino for p in (root / "frames").rglob("*.tif")}
+
+
 @pytest.mark.parametrize("kind", ["flip", "delete", "truncate", "torn-journal"])
 def test_verify_names_the_damage_and_resume_repairs_it(reference: Path, copy: Path, kind: str) -> None:
     bad = damage(copy, kind)
+    before = inodes(copy)
     r = run_cli("rig", "verify", str(copy))
     assert r.returncode == 2 and bad in r.stderr and "Traceback" not in r.stderr
     r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress")
     assert r.returncode == 0, r.stderr
     assert "already complete" not in r.stdout
+    if kind != "torn-journal":  # a damaged frame before good ones: its position is retaken, one file replaced
+        assert f"repaired {bad}" in r.stdout and "by retaking 10 frames" in r.stdout
+    after = inodes(copy)
+    rewritten = {k for k in after if before.get(k) != after[k]}
+    assert rewritten == ({"frames/p05/checker_07.tif"} if kind == "torn-journal" else {bad})
     assert run_cli("rig", "verify", str(copy)).returncode == 0
     assert files_of(copy) == files_of(reference)
+
+
+def test_resume_repairs_damage_in_two_positions_and_finishes_the_rest(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "S"
+    r = run_cli("rig", "capture", "--positions", str(positions(tmp_path)), "--out", str(out), *ARGS,
+                env={"CBM_RIG_CRASH_AT": "before-frame:45"})
+    assert r.returncode == -signal.SIGKILL
+    for i in (0, 12, 33):  # the ambient frame, p01, p03
+        f = out / str(journal_entry(out, i)["file"])
+        f.write_bytes(f.read_bytes()[::-1])
+    r = run_cli("rig", "capture", "--resume", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "repairing 3 damaged frame(s)" in r.stdout and "by retaking 21 frames" in r.stdout
+    assert "resuming" in r.stdout and "at frame 45 of 61" in r.stdout
+    assert files_of(out) == files_of(reference)
 
 
 def test_a_lost_journal_is_named_and_resume_retakes_every_frame(reference: Path, copy: Path) -> None:

@@ -163,14 +163,15 @@ def _run(args: argparse.Namespace) -> int:
     return _capture(rig, writer, args, sleep, retry, connected=True)
 
 
-def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # type: ignore[no-untyped-def]
+def _capture(rig, writer, args, sleep, retry=None, connected=False, fit=True,  # type: ignore[no-untyped-def]
+             quiet=False) -> int:
     import time
 
     from rig.capture import run_capture
     from rig.sequencer import CaptureAborted
 
     try:
-        result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
+        result, summary = run_capture(rig, writer, fit=args.model if args.fit and fit else None,
                                       sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
                                       report=not getattr(args, "no_report", True), connected=connected)
     except KeyboardInterrupt:
@@ -183,6 +184,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
         return 1
     finally:
         writer.release()
+    if quiet:
+        return 0
     print(f"rig: session {writer.root}: {writer.done} frames at {len(writer.plan.positions)} positions "
           f"({result.frames_written} captured now, {result.seconds:.1f} s)")
     if summary is not None:
@@ -224,6 +227,22 @@ def _resume(args: argparse.Namespace) -> int:
     except BaseException:
         writer.release()
         raise
+    if writer.holes:
+        rep = writer.repairer()
+        print(f"rig: repairing {len(writer.holes)} damaged frame(s) of {root} by retaking "
+              f"{len(rep.plan.frames())} frames ({rig.description})", flush=True)
+        rc = _capture(rig, rep, args, sleep, retry, fit=False, quiet=True)
+        if rc != 0:
+            return rc
+        more = f" and {len(rep.repaired) - 3} more" if len(rep.repaired) > 3 else ""
+        print(f"rig: repaired {', '.join(rep.repaired[:3])}{more}")
+        if writer.done == total:
+            writer.set_status("complete")
+            writer.release()
+            print(f"rig: {root} is complete again ({total} frames)")
+            if args.fit:
+                print(f"rig: no model fitted after a repair alone; fit with: cbm fit {root}")
+            return 0
     print(f"rig: resuming {root} at frame {writer.done} of {len(writer.plan.frames())} ({rig.description})",
           flush=True)
     return _capture(rig, writer, args, sleep, retry)
