@@ -358,6 +358,19 @@ def test_a_lost_journal_is_named_and_resume_retakes_every_frame(reference: Path,
     assert files_of(copy) == files_of(reference)
 
 
+def test_a_kill_during_a_repair_leaves_it_repairable(reference: Path, copy: Path) -> None:
+    f = copy / str(journal_entry(copy, 12)["file"])
+    f.write_bytes(b"\0" * f.stat().st_size)
+    r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress", env={"CBM_RIG_CRASH_AT": "mid-frame:12"})
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    assert json.loads((copy / "manifest.json").read_text())["status"] == "incomplete"
+    assert list(copy.glob("frames/p01/.*"))  # the killed write's temporary
+    r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress")
+    assert r.returncode == 0 and "repaired frames/p01/black.tif" in r.stdout, r.stderr
+    assert run_cli("rig", "verify", str(copy)).returncode == 0
+    assert files_of(copy) == files_of(reference)
+
+
 def test_flipped_bytes_are_refused_by_replay_and_fit(copy: Path, tmp_path: Path) -> None:
     bad = damage(copy, "flip")
     r = run_cli("rig", "replay", str(copy), "--out", str(tmp_path / "R"), "--no-progress")
