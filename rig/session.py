@@ -9,11 +9,12 @@
 
 Every frame file and the manifest are written atomically (temporary file, fsync, rename); a frame is read
 back and compared with what was captured before it gets its final name, and its journal line is appended and
-fsynced only after it is in place. After a crash at any instant, `open_for_resume` keeps the longest prefix
-of journal lines whose frames exist with matching checksums, truncates the rest, and the capture continues
-at the first missing frame. Frames are deterministic, so the finished session is identical to an
-uninterrupted one. Readers check each frame's size and SHA-256 against the journal as they load it.
-Symbolic links inside a session are refused. docs/decisions/session.md gives the fsync discipline.
+fsynced only after it is in place. After a crash at any instant, `open_for_resume` keeps the journal lines
+whose frames exist with matching checksums, truncates after the last good one, and the capture continues
+there; damaged frames before it are retaken by revisiting their positions (`SessionWriter.repairer`).
+Frames are deterministic, so the finished session is identical to an uninterrupted one. Readers check each
+frame's size and SHA-256 against the journal as they load it. Symbolic links inside a session are refused.
+docs/decisions/session.md gives the fsync discipline.
 """
 
 from __future__ import annotations
@@ -168,6 +169,26 @@ class SessionLock:
 
     @classmethod
     def acquire(cls, root: str | Path, *, exclusive: bool, purpose: str) -> SessionLock:
+        """Take the session's lock without waiting.
+
+        Parameters
+        ----------
+        root : str or Path
+            The session folder (it must exist).
+        exclusive : bool
+            True for a writer, False for a reader.
+        purpose : str
+            What the writer does (capture, resume, replay), recorded for the message another process gets.
+
+        Returns
+        -------
+        SessionLock
+
+        Raises
+        ------
+        SessionBusy
+            Someone holds a conflicting lock; the message names the session and the holders' pids.
+        """
         r = Path(root)
         path = r / LOCK
         key = _folder_key(r)
@@ -765,9 +786,23 @@ class Verification:
 
 
 def verify_session(root: str | Path, lock: bool = True) -> Verification:
-    """Check every frame of a session against its journal: missing, size, SHA-256, journal lines that do
-    not match the plan (torn, unreadable, duplicate, out of order), files in frames/ the journal does not
-    name, symbolic links anywhere, and frames the plan has that are not journaled."""
+    """Check every frame of a session against its journal.
+
+    Parameters
+    ----------
+    root : str or Path
+        The session folder.
+    lock : bool
+        Hold the session's shared lock while checking (False when the caller already holds a lock).
+
+    Returns
+    -------
+    Verification
+        The problems found, one line each: frames missing, of the wrong size or SHA-256; journal lines torn,
+        unreadable, duplicated, out of order or not matching the plan; files in frames/ the journal does not
+        name; symbolic links; frames of the plan not journaled (or, for an incomplete session, how to
+        finish it).
+    """
     r = Path(root)
     m = read_manifest(r)
     plan = plan_from_manifest(m, str(r))
