@@ -94,7 +94,7 @@ def _user_error(prog: str, exc: BaseException) -> int:
     else:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     _say(f"{prog}: error: {msg}")
-    return 2
+    return int(getattr(exc, "exit_code", 2))  # a busy session or a failed session write: 1 (the environment)
 
 
 def _first_failure(exc: OSError) -> OSError:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import cbm.io.session
 from cbm.io.session import SessionError, SessionLock, SessionWriter, read_session, verify_session
 from tests.conftest import run_cli
 
@@ -228,6 +229,31 @@ def test_disk_full_at_frame_n_then_resume_gives_the_identical_session(
     assert files_of(out) == files_of(reference)
 
 
+def test_disk_full_when_the_manifest_says_complete_then_resume_completes_it(
+        reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.cli import main
+
+    real = cbm.io.session.atomic_write_text
+
+    def full_at_the_end(path: Path, text: str, encoding: str = "utf-8") -> Path:
+        if '"status": "complete"' in text:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(path, text, encoding)
+
+    monkeypatch.setattr(cbm.io.session, "atomic_write_text", full_at_the_end)
+    out = tmp_path / "S"
+    rc = main(["capture", "--positions", str(positions(tmp_path)), "--out", str(out), *ARGS])
+    line = one_line(capsys.readouterr().err)
+    assert rc == 1 and "could not record the session as complete in manifest.json (No space left" in line
+    assert line.endswith(f"rig capture --resume {out}")
+    assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
+    monkeypatch.undo()
+    r = run_cli("rig", "capture", "--resume", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
+    assert files_of(out) == files_of(reference)
+
+
 @pytest.fixture
 def small_tmpfs(tmp_path: Path) -> Iterator[Path]:
     mnt = tmp_path / "disk"
@@ -287,16 +313,41 @@ def damage(s: Path, kind: str) -> str:
     return str(e["file"])
 
 
+def inodes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_ino for p in (root / "frames").rglob("*.tif")}
+
+
 @pytest.mark.parametrize("kind", ["flip", "delete", "truncate", "torn-journal"])
 def test_verify_names_the_damage_and_resume_repairs_it(reference: Path, copy: Path, kind: str) -> None:
     bad = damage(copy, kind)
+    before = inodes(copy)
     r = run_cli("rig", "verify", str(copy))
     assert r.returncode == 2 and bad in r.stderr and "Traceback" not in r.stderr
     r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress")
     assert r.returncode == 0, r.stderr
     assert "already complete" not in r.stdout
+    if kind != "torn-journal":  # a damaged frame before good ones: its position is retaken, one file replaced
+        assert f"repaired {bad}" in r.stdout and "by retaking 10 frames" in r.stdout
+    after = inodes(copy)
+    rewritten = {k for k in after if before.get(k) != after[k]}
+    assert rewritten == ({"frames/p05/checker_07.tif"} if kind == "torn-journal" else {bad})
     assert run_cli("rig", "verify", str(copy)).returncode == 0
     assert files_of(copy) == files_of(reference)
+
+
+def test_resume_repairs_damage_in_two_positions_and_finishes_the_rest(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "S"
+    r = run_cli("rig", "capture", "--positions", str(positions(tmp_path)), "--out", str(out), *ARGS,
+                env={"CBM_RIG_CRASH_AT": "before-frame:45"})
+    assert r.returncode == -signal.SIGKILL
+    for i in (0, 12, 33):  # the ambient frame, p01, p03
+        f = out / str(journal_entry(out, i)["file"])
+        f.write_bytes(f.read_bytes()[::-1])
+    r = run_cli("rig", "capture", "--resume", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "repairing 3 damaged frame(s)" in r.stdout and "by retaking 21 frames" in r.stdout
+    assert "resuming" in r.stdout and "at frame 45 of 61" in r.stdout
+    assert files_of(out) == files_of(reference)
 
 
 def test_a_lost_journal_is_named_and_resume_retakes_every_frame(reference: Path, copy: Path) -> None:
@@ -305,6 +356,19 @@ def test_a_lost_journal_is_named_and_resume_retakes_every_frame(reference: Path,
     assert r.returncode == 2 and "journal.jsonl: missing" in r.stderr
     r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress")
     assert r.returncode == 0 and "journal.jsonl missing; retaking every frame" in r.stderr
+    assert files_of(copy) == files_of(reference)
+
+
+def test_a_kill_during_a_repair_leaves_it_repairable(reference: Path, copy: Path) -> None:
+    f = copy / str(journal_entry(copy, 12)["file"])
+    f.write_bytes(b"\0" * f.stat().st_size)
+    r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress", env={"CBM_RIG_CRASH_AT": "mid-frame:12"})
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    assert json.loads((copy / "manifest.json").read_text())["status"] == "incomplete"
+    assert list(copy.glob("frames/p01/.*"))  # the killed write's temporary
+    r = run_cli("rig", "capture", "--resume", str(copy), "--no-progress")
+    assert r.returncode == 0 and "repaired frames/p01/black.tif" in r.stdout, r.stderr
+    assert run_cli("rig", "verify", str(copy)).returncode == 0
     assert files_of(copy) == files_of(reference)
 
 
