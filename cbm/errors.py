@@ -59,6 +59,9 @@ class EnvironmentFailure(CbmError, OSError):
     def __str__(self) -> str:
         return f"cannot {self.action} {self.target}: {self.strerror}"
 
+    def __reduce__(self):  # type: ignore[no-untyped-def]  # pickles (worker processes) with its own signature
+        return (type(self), (self.target, OSError(self.errno, self.strerror), self.action, self.hint))
+
 
 def remedy(exc: OSError) -> str:
     """What to do about an environment error, from its errno ('' when there is nothing specific)."""

@@ -211,9 +211,7 @@ def test_positions_that_are_not_a_small_regular_file_fail_fast(tmp_path: Path, t
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     if target == "fifo":
         path = tmp_path / "pos.fifo"
-        os.mkfifo(path)
-        # opened read-only a FIFO blocks until a writer comes: give it one that writes forever-ish
-        fd = os.open(path, os.O_RDWR | os.O_NONBLOCK)
+        os.mkfifo(path)  # no writer: a blocking open would wait for one forever
     elif target == "big":
         path = tmp_path / "big.yaml"
         with open(path, "wb") as f:
@@ -223,11 +221,7 @@ def test_positions_that_are_not_a_small_regular_file_fail_fast(tmp_path: Path, t
         path.mkdir()
     else:
         path = Path(target)
-    try:
-        assert rig_main(["capture", "--positions", str(path), "--dry-run"]) == 2
-    finally:
-        if target == "fifo":
-            os.close(fd)
+    assert rig_main(["capture", "--positions", str(path), "--dry-run"]) == 2
     line = _one_error(capsys, "rig")
     assert str(path) in line
 

@@ -20,10 +20,14 @@ def read_bytes_bounded(path: str | os.PathLike[str], max_bytes: int, what: str =
     still cut at ``max_bytes + 1`` and refused.
     """
     p = Path(path)
-    with open(p, "rb") as f:  # open first, then look at what was opened: no race with a swapped path
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise error(f"{p}: not a regular file (a device, pipe or folder); expected a {what}")
+    # open first, then look at what was opened (no race with a swapped path); non-blocking, so that a FIFO
+    # without a writer is refused instead of waited for (it changes nothing for a regular file)
+    fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise error(f"{p}: not a regular file (a device, pipe or folder); expected a {what}")
+    with os.fdopen(fd, "rb") as f:
         if st.st_size > max_bytes:
             raise error(f"{p}: {st.st_size} bytes is more than a {what} may hold ({max_bytes} bytes)")
         data = f.read(max_bytes + 1)
