@@ -49,13 +49,9 @@ def light_set_warnings(light_dirs: np.ndarray, names: Sequence[str] = ()) -> lis
         return ["no lights"]
     n = np.linalg.norm(d, axis=1, keepdims=True)
     d = d / np.where(n > 0, n, 1.0)
-    below = np.flatnonzero(d[:, 2] <= 0.0)
-    if below.size:
-        first = int(below[0])
-        label = names[first] if len(names) == len(d) else f"light {first}"
-        el = float(np.degrees(np.arcsin(np.clip(d[first, 2], -1, 1))))
-        out.append(f"{below.size} of {len(d)} lights below the horizon (first: {label}, elevation {el:.1f} deg): "
-                   "they cannot light a surface that faces the camera")
+    below = horizon_warning(d, names)
+    if below:
+        out.append(below)
     k = distinct_directions(d)
     if k < PTM_TERMS:
         out.append(f"rank-deficient light set: {k} distinct light direction{'s' if k != 1 else ''} "
@@ -72,6 +68,20 @@ def light_set_warnings(light_dirs: np.ndarray, names: Sequence[str] = ()) -> lis
         out.append("degenerate light set: all light directions lie in one plane through the surface point; "
                    "the surface normal is not determined")
     return out
+
+
+def horizon_warning(light_dirs: np.ndarray, names: Sequence[str] = ()) -> str | None:
+    """A sentence when some lights (N, 3) are at or below the horizon (z <= 0), else None."""
+    d = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    below = np.flatnonzero(d[:, 2] <= 0.0)
+    if not below.size:
+        return None
+    first = int(below[0])
+    label = names[first] if len(names) == len(d) else f"light {first}"
+    n = float(np.linalg.norm(d[first])) or 1.0
+    el = float(np.degrees(np.arcsin(np.clip(d[first, 2] / n, -1, 1))))
+    return (f"{below.size} of {len(d)} lights below the horizon (first: {label}, elevation {el:.1f} deg): "
+            "they cannot light a surface that faces the camera")
 
 
 def pixel_warnings(name: str, img: np.ndarray) -> list[str]:

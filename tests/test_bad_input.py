@@ -391,3 +391,29 @@ def test_an_lp_mixing_srgb_and_linear_images_is_refused(tmp_path: Path,
     line = _one_error(capsys, "cbm")
     assert "i07.png: linear-encoded, but i00.png is srgb" in line
     assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "-1", "inf"])
+def test_render_refuses_non_finite_or_negative_intensities(model_dir: Path, tmp_path: Path, value: str,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    assert cbm_main(["render", str(model_dir), "--light", "0", "0", "1", "--intensity", value,
+                     "--out", str(tmp_path / "r.png")]) == 2
+    assert "--intensity: expected a finite intensity >= 0" in _one_error(capsys, "cbm")
+    assert not (tmp_path / "r.png").exists()
+
+
+def test_render_warns_about_a_light_below_the_horizon(model_dir: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    assert cbm_main(["render", str(model_dir), "--light", "0.5", "0", "-0.5", "--out", str(tmp_path / "r.png")]) == 0
+    err = capsys.readouterr().err
+    assert "cbm: warning: 1 of 1 lights below the horizon (first: light 0, elevation -45.0 deg)" in err
+
+
+def test_oserrors_of_the_users_making_name_the_target(model_dir: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "f").write_text("x")
+    assert cbm_main(["export", str(model_dir), "--format", "relight", "--out", str(tmp_path / "f")]) == 2
+    assert _one_error(capsys, "cbm") == f"cbm: error: {tmp_path / 'f'}: File exists"
+    (tmp_path / "d").mkdir()
+    assert cbm_main(["export", str(model_dir), "--format", "ptm", "--out", str(tmp_path / "d")]) == 2
+    assert _one_error(capsys, "cbm") == f"cbm: error: {tmp_path / 'd'}: Is a directory"  # not the temporary

@@ -255,3 +255,16 @@ def test_render_into_a_really_read_only_folder(model_dir: Path, tmp_path: Path,
                                         "writable folder, then run the command again")
     finally:
         subprocess.run(["umount", str(ro)], check=False)
+
+
+def test_environment_failure_carries_its_hint_through_pickling_and_blocks() -> None:
+    import pickle
+
+    from cbm.errors import hint_on_error
+
+    with pytest.raises(OSError) as e, hint_on_error("continue with: rig capture --resume S"):
+        raise EnvironmentFailure("S/frames/p00/white.tif", OSError(errno.ENOSPC, "No space left on device"))
+    back = pickle.loads(pickle.dumps(e.value))
+    assert isinstance(back, EnvironmentFailure) and back.errno == errno.ENOSPC
+    assert (str(back), back.hint) == ("cannot write S/frames/p00/white.tif: No space left on device",
+                                      "continue with: rig capture --resume S")

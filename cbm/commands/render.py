@@ -35,7 +35,11 @@ def run(args: argparse.Namespace) -> int:
         if args.intensity:
             if len(args.intensity) != len(lights):
                 raise InputError(f"--intensity given {len(args.intensity)} times for {len(lights)} --light")
+            bad = [v for v in args.intensity if not (np.isfinite(v) and v >= 0)]
+            if bad:
+                raise InputError(f"--intensity: expected a finite intensity >= 0, got {bad[0]}")
             k = np.asarray(args.intensity, np.float32)
+        _warn_below_horizon(lights)
         out = Path(args.out)
         fmt = args.format or out.suffix.lstrip(".").lower() or "png"
         img = render_for_file(model, lights, fmt, k, combine=len(lights) > 1 or k is not None)[0]
@@ -45,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from cbm.io.lp import read_lp
 
     lp = read_lp(args.lp, intensities=False)
+    _warn_below_horizon(lp.directions, lp.names)
     fmt = args.format or "png"
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -53,3 +58,14 @@ def run(args: argparse.Namespace) -> int:
         write_image(folder / f"{Path(name.replace(chr(92), '/')).stem}.{fmt}", img)
     print(folder)
     return 0
+
+
+
+def _warn_below_horizon(lights, names=()) -> None:  # type: ignore[no-untyped-def]
+    import sys
+
+    from cbm.lightcheck import horizon_warning
+
+    w = horizon_warning(lights, names)
+    if w:
+        print(f"cbm: warning: {w}", file=sys.stderr)
