@@ -417,3 +417,29 @@ def test_oserrors_of_the_users_making_name_the_target(model_dir: Path, tmp_path:
     (tmp_path / "d").mkdir()
     assert cbm_main(["export", str(model_dir), "--format", "ptm", "--out", str(tmp_path / "d")]) == 2
     assert _one_error(capsys, "cbm") == f"cbm: error: {tmp_path / 'd'}: Is a directory"  # not the temporary
+
+
+def test_a_truncated_png_is_one_line_even_on_the_real_stderr(tmp_path: Path) -> None:
+    """libpng prints 'libpng error: ...' on file descriptor 2 itself; held while decoding, it no longer
+    comes before the CLI's own line (a real process: the in-process tests only see sys.stderr)."""
+    from conftest import run_cli
+
+    lp = _lp_set(tmp_path / "set", _lights(8))
+    p = tmp_path / "set" / "i03.png"
+    p.write_bytes(p.read_bytes()[:60])
+    r = run_cli("cbm", "fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "m"))
+    assert r.returncode == 2
+    assert r.stderr.splitlines() == [f"cbm: error: {p}: not a readable image (Read error: hit end of file in "
+                                     "png reader)"]
+
+
+def test_npy_headers_numpy_would_repair_or_choke_on_are_refused(model_dir: Path, tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """Found by tests/test_cli_fuzz.py: a newline inside the .npy header (numpy's Python-2 repair, a
+    UserWarning) and a duplicated header start (tokenize.TokenError) were internal errors."""
+    p = model_dir / "level.npy"
+    raw = p.read_bytes()
+    for bad in (raw[:69] + b"\n" + raw[69:], raw[:11] + raw[:11] + raw[11:]):
+        p.write_bytes(bad)
+        assert _render(model_dir, tmp_path / "x.png") == 2
+        assert "level.npy: not a readable .npy" in _one_error(capsys, "cbm")

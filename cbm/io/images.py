@@ -6,10 +6,14 @@ image under the final name.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import re
+import sys
 import tempfile
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -24,23 +28,67 @@ def _oiio():  # imported lazily: `import cbm` must stay light
     return oiio
 
 
+@contextlib.contextmanager
+def _native_stderr_held() -> Iterator[None]:
+    """Hold what the native decoders print on file descriptor 2 (libpng's "libpng error: ..." lines) while
+    the block runs; print it afterwards, unless the block raises InputError, whose one line says it all."""
+    with _STDERR_LOCK:  # fd 2 is one per process: threads swap it one at a time
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError):  # no fd 2 to hold
+            saved = -1
+        if saved < 0:
+            yield
+            return
+        with _held_into(saved):
+            yield
+
+
+_STDERR_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def _held_into(saved: int) -> Iterator[None]:
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        failed = False
+        try:
+            yield
+        except InputError:
+            failed = True
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if not failed and os.fstat(held.fileno()).st_size:
+                held.seek(0)
+                with contextlib.suppress(OSError):
+                    os.write(2, held.read())
+
+
+def _first_line(text: str) -> str:
+    return next((line.strip() for line in text.splitlines() if line.strip()), "")
+
+
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an image as (H, W, C) in its stored dtype (uint8, uint16 or float32)."""
     oiio = _oiio()
     p = str(path)
     if not os.path.isfile(p):
         raise InputError(f"{p}: no such image file")
-    inp = oiio.ImageInput.open(p)
-    if inp is None:
-        raise InputError(f"{p}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
-    try:
-        spec = inp.spec()
-        fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
-        arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
-        if arr is None:
-            raise InputError(f"{p}: truncated or corrupt image ({inp.geterror().strip()})")
-    finally:
-        inp.close()
+    with _native_stderr_held():
+        inp = oiio.ImageInput.open(p)
+        if inp is None:
+            raise InputError(f"{p}: not a readable image ({_first_line(oiio.geterror()) or 'unknown format'})")
+        try:
+            spec = inp.spec()
+            fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
+            arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
+            if arr is None:
+                raise InputError(f"{p}: truncated or corrupt image ({_first_line(inp.geterror())})")
+        finally:
+            inp.close()
     arr = np.asarray(arr)
     if arr.ndim == 2:
         arr = arr[:, :, None]
@@ -52,15 +100,16 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
 def image_encoding(path: str | os.PathLike[str]) -> str:
     """'srgb' for 8-bit JPEG/PNG that declare (or default to) sRGB, else 'linear'."""
     oiio = _oiio()
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise InputError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
-    try:
-        spec = inp.spec()
-        cs = str(spec.get_string_attribute("oiio:ColorSpace", "")).lower()
-        is8 = spec.format.basetype == oiio.UINT8
-    finally:
-        inp.close()
+    with _native_stderr_held():
+        inp = oiio.ImageInput.open(str(path))
+        if inp is None:
+            raise InputError(f"{path}: not a readable image ({_first_line(oiio.geterror()) or 'unknown format'})")
+        try:
+            spec = inp.spec()
+            cs = str(spec.get_string_attribute("oiio:ColorSpace", "")).lower()
+            is8 = spec.format.basetype == oiio.UINT8
+        finally:
+            inp.close()
     if "linear" in cs:
         return "linear"
     return "srgb" if is8 else "linear"

@@ -22,6 +22,7 @@ import re
 import shutil
 import tempfile
 import tokenize
+import warnings
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
@@ -203,7 +204,8 @@ def _check_npy(fp: Path, name: str, e: dict[str, Any]) -> None:
     maps anything: a header claiming 100000 x 100000 pixels in a small file is refused here."""
     want_dtype, want_shape = np.dtype(e["dtype"]), tuple(int(v) for v in e["shape"])
     try:
-        with open(fp, "rb") as f:
+        with open(fp, "rb") as f, warnings.catch_warnings():
+            warnings.simplefilter("error")  # numpy's "created on Python 2" header repair: not a file of ours
             version = np.lib.format.read_magic(f)
             if version == (1, 0):
                 shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
@@ -212,7 +214,7 @@ def _check_npy(fp: Path, name: str, e: dict[str, Any]) -> None:
             else:
                 raise ValueError(f"unsupported .npy version {version}")
             offset = f.tell()
-    except (ValueError, OSError, SyntaxError, EOFError, TypeError, KeyError, RecursionError,
+    except (ValueError, OSError, SyntaxError, EOFError, TypeError, KeyError, RecursionError, UserWarning,
             tokenize.TokenError) as exc:  # numpy parses the header with tokenize and ast.literal_eval
         raise InputError(f"{fp}: not a readable .npy ({type(exc).__name__}: "
                          f"{(str(exc).splitlines() or [''])[0][:120]})") from None
