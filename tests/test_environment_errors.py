@@ -170,6 +170,12 @@ def test_capture_into_a_full_disk_names_the_frame_and_the_resume_command(positio
                          f"rig capture --resume {out}")
     monkeypatch.undo()
     assert rig_main(["capture", "--resume", str(out), "--no-progress"]) == 0  # space is back
+    ref = tmp_path / "ref"
+    assert rig_main(["capture", "--positions", str(positions8), "--out", str(ref), "--size", "16",
+                     "--no-progress"]) == 0
+    frames = sorted(p.relative_to(ref) for p in ref.glob("frames/*/*"))
+    assert frames == sorted(p.relative_to(out) for p in out.glob("frames/*/*"))
+    assert all((out / f).read_bytes() == (ref / f).read_bytes() for f in frames)  # byte-identical
     capsys.readouterr()
 
 
