@@ -194,6 +194,13 @@ def _first_duplicate_direction(dirs: np.ndarray) -> tuple[int, int] | None:
     return best
 
 
+def light_set_warnings(positions: list[ResolvedPosition]) -> list[str]:
+    """`cbm.lightcheck.light_set_warnings` for a plan's positions: said before the capture, not after it."""
+    from cbm.lightcheck import light_set_warnings as check
+
+    return check(np.array([p.light_dir for p in positions]).reshape(-1, 3), [p.name for p in positions])
+
+
 def hemisphere(count: int, min_elevation: float = 15.0, max_elevation: float = 80.0,
                offset: float = 0.0) -> list[tuple[float, float]]:
     """`count` (azimuth, elevation) pairs spread evenly over the band of the hemisphere between the two

@@ -443,3 +443,15 @@ def test_npy_headers_numpy_would_repair_or_choke_on_are_refused(model_dir: Path,
         p.write_bytes(bad)
         assert _render(model_dir, tmp_path / "x.png") == 2
         assert "level.npy: not a readable .npy" in _one_error(capsys, "cbm")
+
+
+def test_a_single_ring_of_positions_is_warned_before_the_capture(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    p = tmp_path / "ring.yaml"
+    p.write_text(positions_yaml([(i * 30.0, 40.0) for i in range(12)]))
+    for argv in (["positions", "check", str(p)], ["capture", "--positions", str(p), "--dry-run"]):
+        assert rig_main(argv) == 0
+        err = capsys.readouterr().err
+        assert "rig: warning: degenerate light set: the 12 directions give a PTM design of rank 5" in err
+    assert rig_main(["positions", "check", "hemisphere30.yaml"]) == 0
+    assert "warning" not in capsys.readouterr().err

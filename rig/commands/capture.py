@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.capture import now_name, rig_from_simulation, rig_snapshot, simulation_spec
     from rig.patterns import PatternConfig
     from rig.plan import Plan
-    from rig.positions import load_positions
+    from rig.positions import light_set_warnings, load_positions
     from rig.sim.capture import SimOptics
 
     check_before_capture(args)
@@ -116,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     if not (0.0 <= args.black_level < 1.0):
         raise ConfigError(f"--black-level: expected 0 <= b < 1, got {args.black_level}")
     positions = load_positions(args.positions)
+    for w in light_set_warnings(positions):
+        print(f"rig: warning: {w}", file=sys.stderr)
     patterns = PatternConfig(square=args.square, step=args.step)  # checked in check_before_capture
     plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
                 frame_format=args.frame_format, exposures=_brackets(args.brackets))
@@ -201,6 +203,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
     print(f"rig: session {writer.root}: {writer.done} frames at {len(writer.plan.positions)} positions "
           f"({result.frames_written} captured now, {result.seconds:.1f} s)")
     if summary is not None:
+        for w in summary["warnings"]:
+            print(f"rig: warning: {w}", file=sys.stderr)
         print(f"rig: model {summary['model']} ({summary['model_kind']}) ready "
               f"{summary['ready_after_last_frame_s']:.2f} s after the last frame; masked "
               f"{100 * summary['masked_fraction']:.2f}% of pixels; warnings: "

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from rig.errors import ConfigError
-from rig.positions import hemisphere, load_positions, positions_yaml
+from rig.positions import hemisphere, light_set_warnings, load_positions, positions_yaml
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -36,5 +37,7 @@ def _check(args: argparse.Namespace) -> int:
     ps = load_positions(args.file)
     for p in ps:
         print(f"{p.name:>8s}  azimuth {p.azimuth:8.3f}  elevation {p.elevation:7.3f}  settle {p.settle_s:g} s")
+    for w in light_set_warnings(ps):
+        print(f"rig: warning: {w}", file=sys.stderr)
     print(f"{len(ps)} positions OK")
     return 0
