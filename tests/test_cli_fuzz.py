@@ -95,9 +95,9 @@ def seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     for n in names:
         write_image(lp / n, (rng.random((5, 4, 3)) * 200 + 20).astype(np.uint8))
     write_lp(lp / "s.lp", names, dirs)
-    assert cbm_main(["fit", str(lp / "s.lp"), "--model", "ptm", "--out", str(root / "model"),
-                     "--no-progress"]) == 0
     with contextlib.redirect_stdout(io.StringIO()):
+        assert cbm_main(["fit", str(lp / "s.lp"), "--model", "ptm", "--out", str(root / "model"),
+                         "--no-progress"]) == 0
         assert rig_main(["capture", "--positions", str(root / "pos.yaml"), "--out", str(root / "session"),
                          "--size", "8", "--square", "2", "--no-ambient", "--no-progress"]) == 0
     return {"pos": root / "pos.yaml", "rig": root / "rig.yaml", "lp": lp, "model": root / "model",
