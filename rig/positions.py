@@ -178,6 +178,13 @@ def _first_duplicate_direction(dirs: np.ndarray) -> tuple[int, int] | None:
     return best
 
 
+def light_set_warnings(positions: list[ResolvedPosition]) -> list[str]:
+    """`cbm.lightcheck.light_set_warnings` for a plan's positions: said before the capture, not after it."""
+    from cbm.lightcheck import light_set_warnings as check
+
+    return check(np.array([p.light_dir for p in positions]).reshape(-1, 3), [p.name for p in positions])
+
+
 def positions_yaml(pairs: list[tuple[float, float]], settle_s: float = 0.5, prefix: str = "p") -> str:
     doc = {"settle_s": settle_s,
            "positions": [{"name": f"{prefix}{i:02d}", "azimuth": az, "elevation": el}

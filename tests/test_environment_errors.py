@@ -171,6 +171,12 @@ def test_capture_into_a_full_disk_names_the_frame_and_the_resume_command(positio
     assert line.endswith(f"then continue with: rig capture --resume {out}")
     monkeypatch.undo()
     assert rig_main(["capture", "--resume", str(out), "--no-progress"]) == 0  # space is back
+    ref = tmp_path / "ref"
+    assert rig_main(["capture", "--positions", str(positions8), "--out", str(ref), "--size", "16",
+                     "--no-progress"]) == 0
+    frames = sorted(p.relative_to(ref) for p in ref.glob("frames/*/*"))
+    assert frames == sorted(p.relative_to(out) for p in out.glob("frames/*/*"))
+    assert all((out / f).read_bytes() == (ref / f).read_bytes() for f in frames)  # byte-identical
     capsys.readouterr()
 
 
@@ -256,3 +262,16 @@ def test_render_into_a_really_read_only_folder(model_dir: Path, tmp_path: Path,
                                         "writable folder, then run the command again")
     finally:
         subprocess.run(["umount", str(ro)], check=False)
+
+
+def test_environment_failure_carries_its_hint_through_pickling_and_blocks() -> None:
+    import pickle
+
+    from cbm.errors import hint_on_error
+
+    with pytest.raises(OSError) as e, hint_on_error("continue with: rig capture --resume S"):
+        raise EnvironmentFailure("S/frames/p00/white.tif", OSError(errno.ENOSPC, "No space left on device"))
+    back = pickle.loads(pickle.dumps(e.value))
+    assert isinstance(back, EnvironmentFailure) and back.errno == errno.ENOSPC
+    assert (str(back), back.hint) == ("cannot write S/frames/p00/white.tif: No space left on device",
+                                      "continue with: rig capture --resume S")
