@@ -441,6 +441,297 @@ def _tint(residual_rgb: np.ndarray | None, sig: np.ndarray, rc: np.ndarray, H: i
     return np.clip(tint, 0.0, 10.0).astype(np.float32).reshape(H, W, C)
 
 
+# ---- the microfacet fit in steps (arrays in, arrays out; fit_microfacet runs them in order) --------------
+@dataclass(frozen=True)
+class MicrofacetSamples:
+    """What every step of :func:`fit_microfacet` reads: per light and pixel the residual ``R`` (N, P), the
+    clipped shadow term ``V`` (N, P) and the samples that count ``lit`` (N, P) (lit, unshadowed, light in
+    front); the base's design ``X`` (N, F) and its outer products ``XX`` (N, F * F) (float32), the lights
+    (N, 3), the view directions (P, 3) or None (distant camera), the distribution's tail exponent and the
+    image shape (H, W)."""
+
+    R: np.ndarray
+    V: np.ndarray
+    lit: np.ndarray
+    X: np.ndarray
+    XX: np.ndarray
+    lights: np.ndarray
+    views: np.ndarray | None
+    tail: float
+    hw: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class PixelDesign:
+    """The lobe-independent part of the per-pixel least squares of pixels ``px`` (B,): the weights ``v``
+    (N, B), the targets ``y`` (N, B), the inverse normal matrix of the base correction ``Gi`` (B, F, F), its
+    right-hand side ``g`` (B, F), the base-only solution ``q`` (B, F) and, for the normals given, ``tan^2``
+    and ``vis / c^4`` of the angle between normal and half vector (N, B)."""
+
+    v: np.ndarray
+    y: np.ndarray
+    Gi: np.ndarray
+    g: np.ndarray
+    q: np.ndarray
+    t2: np.ndarray
+    vc4: np.ndarray
+
+
+def microfacet_samples(residual: np.ndarray, lit: np.ndarray, visibility: np.ndarray, light_dirs: np.ndarray,
+                       features: np.ndarray, shape: str, camera: tuple[float, float, float] | None,
+                       rows: np.ndarray, cols: np.ndarray) -> MicrofacetSamples:
+    """The inputs of :func:`fit_microfacet` as its steps read them (non-finite values as 0)."""
+    if shape not in TAILS:
+        raise ValueError(f"unknown microfacet distribution {shape!r}; expected one of {sorted(TAILS)}")
+    R = finite(np.asarray(residual, dtype=np.float32))
+    N, H, W = R.shape
+    P = H * W
+    X32 = np.asarray(features, dtype=np.float64).reshape(N, -1).astype(np.float32)
+    F = X32.shape[1]
+    XX32 = np.einsum("nf,ng->nfg", X32, X32).reshape(N, F * F)  # outer products of the design
+    Vf = np.clip(finite(np.asarray(visibility, np.float32).reshape(N, P)), 0.0, 1.0)
+    front = np.asarray(light_dirs, np.float32).reshape(-1, 3)[:, 2] > 0
+    Lf = np.asarray(lit, bool).reshape(N, P) & (Vf > 0) & front[:, None]
+    return MicrofacetSamples(R.reshape(N, P), Vf, Lf, X32, XX32, np.asarray(light_dirs, np.float32).reshape(-1, 3),
+                             view_dirs(camera, rows, cols), TAILS[shape], (H, W))
+
+
+def unit_normals(k: np.ndarray) -> np.ndarray:
+    """Unit normals (P, 3) along the first three base coefficients ``k`` (P, F), facing the camera."""
+    k = k[:, :3].copy()
+    k[:, 2] = np.maximum(np.abs(k[:, 2]), 1e-9)
+    return k / np.linalg.norm(k, axis=-1, keepdims=True)
+
+
+def pixel_design(s: MicrofacetSamples, px: np.ndarray, normals: np.ndarray) -> PixelDesign:
+    """The least squares of pixels ``px`` (B,) with unit ``normals`` (B, 3), before a lobe width is chosen."""
+    F = s.X.shape[1]
+    v = s.V[:, px] * s.lit[:, px]  # (N, B) float32: the shadow term where a sample counts
+    y = s.R[:, px] * s.lit[:, px]
+    G = ((v * v).T @ s.XX).astype(np.float64).reshape(-1, F, F)
+    G += (1e-4 * np.trace(G, axis1=1, axis2=2) / F + 1e-12)[:, None, None] * np.eye(F)
+    Gi = np.linalg.inv(G)
+    g = ((v * y).T @ s.X).astype(np.float64)  # (B, F)
+    qb = np.einsum("bfg,bg->bf", Gi, g)
+    vb = None if s.views is None else s.views[px]
+    t2, ic4 = _tan2_invc4(half_cosines(s.lights, normals, vb))  # (N, B), angle between normal and half vector
+    ic4 *= v
+    return PixelDesign(v, y, Gi, g, qb, t2, ic4)
+
+
+def base_error(d: PixelDesign) -> np.ndarray:
+    """Per pixel (B,) the squared error of the base correction alone (no lobe)."""
+    return np.einsum("nb,nb->b", d.y, d.y, dtype=np.float64) - (d.g * d.q).sum(1)
+
+
+def lobe_stats(s: MicrofacetSamples, d: PixelDesign,
+               delta: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, for lobe width ``delta`` (scalar or (1, B)): ``a``, ``cc`` (B,) of the error
+    ``err(eta) = e0 - 2 eta a + eta^2 cc`` and ``Gu`` (B, F) of the base correction ``dk(eta) = q - eta Gu``."""
+    S = _falloff_t2(d.t2, d.vc4, np.asarray(delta, np.float32), s.tail)  # the shadowed lobe at the samples
+    u = ((d.v * S).T @ s.X).astype(np.float64)  # (B, F)
+    Gu = np.einsum("bfg,bg->bf", d.Gi, u)
+    a = np.einsum("nb,nb->b", S, d.y, dtype=np.float64) - (u * d.q).sum(1)
+    cc = np.maximum(np.einsum("nb,nb->b", S, S, dtype=np.float64) - (u * Gu).sum(1), 1e-12)
+    return a, cc, Gu
+
+
+def _blocks(n: int) -> list[slice]:
+    return [slice(b0, min(n, b0 + BLOCK)) for b0 in range(0, n, BLOCK)]
+
+
+def scan_widths(s: MicrofacetSamples, px: np.ndarray, normals: np.ndarray, grid: np.ndarray,
+                active: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The base-only error ``e0`` (B,) of pixels ``px`` and ``a``, ``cc`` (len(grid), B) float32 at each
+    ``active`` width of the grid (0 at the others), in blocks of :data:`BLOCK` pixels on parallel threads."""
+    e0 = np.zeros(px.size)
+    a = np.zeros((len(grid), px.size), np.float32)
+    cc = np.zeros((len(grid), px.size), np.float32)
+
+    def block(b: slice) -> None:
+        d = pixel_design(s, px[b], normals[b])
+        e0[b] = base_error(d)
+        for di in active:
+            a[di, b], cc[di, b], _ = lobe_stats(s, d, float(grid[di]))
+
+    parallel_map(block, _blocks(px.size))
+    return e0, a, cc
+
+
+def fit_widths(s: MicrofacetSamples, px: np.ndarray, normals: np.ndarray,
+               delta: np.ndarray) -> tuple[np.ndarray, ...]:
+    """At each pixel's own width ``delta`` (B,): the base-only solution ``q`` (B, F) and error ``e0`` (B,),
+    and ``a``, ``cc`` (B,), ``Gu`` (B, F) of :func:`lobe_stats`."""
+    F = s.X.shape[1]
+    q, gu = np.zeros((px.size, F)), np.zeros((px.size, F))
+    e0, a, cc = np.zeros(px.size), np.zeros(px.size), np.zeros(px.size)
+
+    def block(b: slice) -> None:
+        d = pixel_design(s, px[b], normals[b])
+        q[b] = d.q
+        e0[b] = base_error(d)
+        a[b], cc[b], gu[b] = lobe_stats(s, d, delta[b][None])
+
+    parallel_map(block, _blocks(px.size))
+    return q, e0, a, cc, gu
+
+
+def window_mean(x: np.ndarray, px: np.ndarray, hw: tuple[int, int], window: int) -> np.ndarray:
+    """The ``window`` x ``window`` means (H * W,) of a quantity ``x`` of pixels ``px`` (0 at the others)."""
+    img = np.zeros(hw[0] * hw[1])
+    img[px] = x
+    return ndimage.uniform_filter(img.reshape(hw), size=window, mode="nearest").ravel()
+
+
+def eta_prior(sigma2: np.ndarray, px: np.ndarray, at: np.ndarray, tau: np.ndarray, hw: tuple[int, int],
+              window: int) -> np.ndarray:
+    """The weight (len(at),) of the MAP peak's prior ``eta ~ N(0, tau^2)`` at pixels ``at``, pooled over the
+    pixels ``px`` with noise variances ``sigma2``: pooled sums are window means, so the prior enters
+    divided by the pooled pixels' count; ``tau`` (H * W,) the largest highlight detected in the window."""
+    cnt = window_mean(np.ones(px.size), px, hw, window)[at] * window * window
+    return window_mean(sigma2, px, hw, window)[at] / (
+        np.maximum(cnt, 1.0) * np.maximum(tau[at].astype(np.float64), 1e-12) ** 2)
+
+
+def pooled_eta(A: np.ndarray, C: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """The pooled MAP peak from the window means ``A``, ``C`` of ``a``, ``cc`` and the prior weight."""
+    return np.clip(A / np.maximum(C + lam, 1e-12), 0.0, None)
+
+
+def pick_widths(perr: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, from the pooled error at each width of the grid (len(grid), B; inf where not scanned): the
+    index of the least one and the width refined by the vertex of the parabola through its neighbours in
+    ``log delta`` (at most half a grid step)."""
+    nd = len(grid)
+    lg = np.log(grid.astype(np.float64))
+    di = np.argmin(perr, axis=0)
+    lo, hi = np.clip(di - 1, 0, nd - 1), np.clip(di + 1, 0, nd - 1)
+    el, em, eh = (np.take_along_axis(perr, j[None], 0)[0] for j in (lo, di, hi))
+    curv = el - 2 * em + eh
+    inner = (di > 0) & (di < nd - 1) & np.isfinite(el) & np.isfinite(eh) & (curv > 0)
+    with np.errstate(invalid="ignore"):
+        step = np.where(inner, 0.5 * (el - eh) / np.where(inner, curv, 1.0), 0.0)
+    return di, np.exp(lg[di] + np.clip(step, -0.5, 0.5) * (lg[1] - lg[0] if nd > 1 else 0.0))
+
+
+def refine_normals_by_highlight(s: MicrofacetSamples, px: np.ndarray, normals: np.ndarray, k: np.ndarray,
+                                eta: np.ndarray, delta: np.ndarray, dk: np.ndarray) -> np.ndarray:
+    """Normals (B, 3) of pixels ``px`` refined by their highlight, the material (``eta``, ``delta`` (B,)) and
+    the base correction ``dk`` (B, F) fixed; ``k`` (B, 3) the corrected base's normal terms.
+
+    A narrow lobe moves across the image with the normal, so the highlight samples pin it where the diffuse
+    shading leaves it uncertain (shadowed pixels, few lit samples). MAP by :data:`GN_STEPS` Gauss-Newton
+    steps on the tilt t in the tangent plane: minimize ``|y - vis (dk . X) - eta S(n + t)|^2 + |t|^2 |k|^2 /
+    tr(G^-1)``, the prior being the base's normal with the covariance its lambertian fit gives it (the noise
+    level cancels)."""
+    out = normals.copy()
+    eps = 2e-3
+
+    def block(b: slice) -> None:
+        nb = normals[b].astype(np.float64)
+        d = pixel_design(s, px[b], normals[b])
+        v = d.v
+        r0 = d.y - v * (dk[b].astype(np.float32) @ s.X.T).T  # the residual less the base correction
+        prec = (k[b] * k[b]).sum(1) / np.maximum(np.trace(d.Gi, axis1=1, axis2=2), 1e-12)  # prior precision
+        e1 = np.cross(nb, np.where(np.abs(nb[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(nb, e1)
+        t = np.zeros((nb.shape[0], 2))
+        vb = None if s.views is None else s.views[px[b]]
+        et = eta[b][None].astype(np.float32)
+        dl = delta[b][None].astype(np.float32)
+
+        def lobe_at(m: np.ndarray) -> np.ndarray:
+            m = m / np.linalg.norm(m, axis=1, keepdims=True)
+            t2, ic4 = _tan2_invc4(half_cosines(s.lights, m.astype(np.float32), vb))
+            return et * _falloff_t2(t2, ic4 * v, dl, s.tail)
+
+        for _ in range(GN_STEPS):
+            m0 = nb + t[:, :1] * e1 + t[:, 1:] * e2
+            s0 = lobe_at(m0)
+            J = np.stack([(lobe_at(m0 + eps * e) - s0) / eps for e in (e1, e2)], axis=-1)  # (N, B, 2)
+            res = r0 - s0
+            JtJ = np.einsum("nbi,nbj->bij", J, J, dtype=np.float64) + prec[:, None, None] * np.eye(2)
+            Jtr = np.einsum("nbi,nb->bi", J, res, dtype=np.float64) - prec[:, None] * t
+            t = t + np.clip(np.linalg.solve(JtJ, Jtr[..., None])[..., 0], -0.02, 0.02)
+        m = nb + t[:, :1] * e1 + t[:, 1:] * e2
+        out[b] = (m / np.linalg.norm(m, axis=1, keepdims=True)).astype(out.dtype)
+
+    parallel_map(block, _blocks(px.size))
+    return out
+
+
+def fill_undetected(s: MicrofacetSamples, idx: np.ndarray, present: np.ndarray, a: np.ndarray, cc: np.ndarray,
+                    delta: np.ndarray, sigma: np.ndarray, tau: np.ndarray, normals: np.ndarray,
+                    window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of the material whose highlight fell between the lights (too little to be detected): each
+    takes the neighbourhood's material (pooled over the detected pixels ``idx`` with ``a``, ``cc``,
+    ``delta``) around its own normal, unless its samples contradict that (the lobe would raise its error by
+    more than 4 noise variances: sampled, and not there); holes in a highlight are edges the truth does not
+    have. ``present`` (P,) the pixels with a lobe, ``sigma`` (P,) their noise levels, ``tau`` (P,) the
+    window's largest highlight, ``normals`` (P, 3). Returns the pixels filled and their ``eta``, ``delta``
+    and base correction ``dk`` (len, F)."""
+    hw = s.hw
+    frac = window_mean(np.ones(idx.size), idx, hw, window)
+    cand = np.flatnonzero(~present & (frac >= 0.25))
+    F = s.X.shape[1]
+    if not cand.size:
+        return cand, np.zeros(0), np.zeros(0, np.float32), np.zeros((0, F))
+    lam_c = eta_prior(sigma[idx].astype(np.float64) ** 2, idx, cand, tau, hw, window)
+    eta_c = pooled_eta(window_mean(a, idx, hw, window)[cand], window_mean(cc, idx, hw, window)[cand], lam_c)
+    d_c = np.exp(window_mean(np.log(delta), idx, hw, window)[cand] / frac[cand])
+    _, _, a_c, cc_c, gu_c = fit_widths(s, cand, normals[cand].astype(np.float64), d_c)
+    ok = (eta_c > 0) & (eta_c * eta_c * cc_c - 2 * eta_c * a_c <= 4.0 * sigma[cand].astype(np.float64) ** 2)
+    return cand[ok], eta_c[ok], d_c[ok], -eta_c[ok, None] * gu_c[ok]
+
+
+def fit_material(s: MicrofacetSamples, coef: np.ndarray, idx: np.ndarray, sub: np.ndarray, grid: np.ndarray,
+                 lam: np.ndarray, lam_sub: np.ndarray, passes: int, refine_normals: bool,
+                 window: int) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...], np.ndarray]:
+    """The pooled material (width and peak) of the detected pixels ``idx`` and their normals: ``passes``
+    scans of the width grid (on the pixels ``idx[sub]``) then fits at the chosen widths (on all), each pass
+    after the first around the normals of the corrected base; then, with ``refine_normals``, the normals
+    refined by the highlights and the fit repeated. ``lam``, ``lam_sub``: the peak's prior weight
+    (:func:`eta_prior`) pooled over ``idx`` and ``idx[sub]``. Returns the normals (D, 3), the widths (D,),
+    :func:`fit_widths`' arrays at them and the pooled peaks (D,)."""
+    H, W = s.hw
+    nd = len(grid)
+
+    def pool(x: np.ndarray, px: np.ndarray = idx) -> np.ndarray:
+        return window_mean(x, px, (H, W), window)[idx]
+
+    n = unit_normals(coef[idx])  # (detected, 3)
+    F = coef.shape[1]
+    q, gu_f, eta_d = np.zeros((idx.size, F)), np.zeros((idx.size, F)), np.zeros(idx.size)
+    active = list(range(nd))  # the widths scanned (a later pass: those around the ones chosen before)
+    di = np.zeros(idx.size, np.int64)
+    for it in range(passes):
+        if it:
+            # the base corrected for the highlights' tails has better normals than the one the lobe was
+            # centred on (a tilt of 0.7 deg broadens the chosen lobe by 20%): fitted again around them
+            n = unit_normals(coef[idx] + (q - eta_d[:, None] * gu_f))
+            if idx.size:
+                active = list(range(max(0, int(di.min()) - 2), min(nd, int(di.max()) + 3)))
+        e0s, a_x, cc_x = scan_widths(s, idx[sub], n[sub], grid, active)
+        E0 = pool(e0s, idx[sub])
+        perr = np.full((nd, idx.size), np.inf)
+        for k in active:
+            A, C = pool(a_x[k], idx[sub]), pool(cc_x[k], idx[sub])
+            et = pooled_eta(A, C, lam_sub)
+            perr[k] = E0 - 2 * et * A + et * et * C
+        di, d_px = pick_widths(perr, grid)
+        q, e0, a_f, cc_f, gu_f = fit_widths(s, idx, n, d_px)
+        A, C = pool(a_f), pool(cc_f)
+        eta_d = pooled_eta(A, C, lam)
+    if refine_normals and idx.size:
+        dk_d = q - eta_d[:, None] * gu_f
+        n = refine_normals_by_highlight(s, idx, n, coef[idx, :3] + dk_d[:, :3], eta_d, d_px, dk_d)
+        q, e0, a_f, cc_f, gu_f = fit_widths(s, idx, n, d_px)
+        A, C = pool(a_f), pool(cc_f)
+        eta_d = pooled_eta(A, C, lam)
+    return n, d_px, (q, e0, a_f, cc_f, gu_f), eta_d
+
+
 def fit_microfacet(
     residual: np.ndarray,
     lit: np.ndarray,
@@ -498,241 +789,53 @@ def fit_microfacet(
     highlight is detected; ``record`` receives the noise levels and ``fit_err``, the pooled squared error
     of the final fit summed over the detected pixels (what :func:`choose_lobe` compares).
     """
-    if shape not in TAILS:
-        raise ValueError(f"unknown microfacet distribution {shape!r}; expected one of {sorted(TAILS)}")
-    tail = TAILS[shape]
-    grid = microfacet_deltas(light_dirs) if deltas is None else np.asarray(deltas, dtype=np.float32)
-    R = finite(np.asarray(residual, dtype=np.float32))
-    N, H, W = R.shape
+    N, H, W = np.shape(residual)
     P = H * W
-    X64 = np.asarray(features, dtype=np.float64).reshape(N, -1)
-    F = X64.shape[1]
-    X32 = X64.astype(np.float32)
-    XX32 = np.einsum("nf,ng->nfg", X32, X32).reshape(N, F * F)  # outer products of the design
-    Vf = np.clip(finite(np.asarray(visibility, np.float32).reshape(N, P)), 0.0, 1.0)
-    front = np.asarray(light_dirs, np.float32).reshape(-1, 3)[:, 2] > 0
-    Lf = np.asarray(lit, bool).reshape(N, P) & (Vf > 0) & front[:, None]
-    # detection as fit_specular's on the same residual and weights (so a tiled fit can replay the noise levels
-    # recorded with it on the image's sample)
-    _, rc, sigma, peak, present, sig = _detect(R, (Vf * Lf).reshape(N, H, W), k_sigma, image_noise, record)
-    coef = finite(np.asarray(base_coef, np.float64).reshape(P, -1))
-    L = np.asarray(light_dirs, np.float32).reshape(-1, 3)
     rows = np.arange(H) if rows is None else np.asarray(rows)
     cols = np.arange(W) if cols is None else np.asarray(cols)
-    views = view_dirs(camera, rows, cols)
-    Rf = R.reshape(N, P)
+    s = microfacet_samples(residual, lit, visibility, light_dirs, features, shape, camera, rows, cols)
+    grid = microfacet_deltas(light_dirs) if deltas is None else np.asarray(deltas, dtype=np.float32)
+    # detection as fit_specular's on the same residual and weights (so a tiled fit can replay the noise levels
+    # recorded with it on the image's sample)
+    _, rc, sigma, peak, present, sig = _detect(s.R.reshape(N, H, W), (s.V * s.lit).reshape(N, H, W), k_sigma,
+                                               image_noise, record)
+    coef = finite(np.asarray(base_coef, np.float64).reshape(P, -1))
     idx = np.flatnonzero(present)
     nd = len(grid)
-    e0 = np.zeros(idx.size)
-    q = np.zeros((idx.size, F))
-    blocks = [slice(b0, min(idx.size, b0 + BLOCK)) for b0 in range(0, idx.size, BLOCK)]
     # the width is chosen on window sums, so half the pixels (a checkerboard) give them as well as all do:
     # the scan over the width grid runs on those, the fits at the chosen width on every pixel
     pr_, pc_ = np.divmod(idx + (0 if rows.size == 0 else int(rows[0])) * W, W)
     sub = np.flatnonzero((pr_ + pc_) % 2 == 0) if idx.size > SCAN_ALL_BELOW else np.arange(idx.size)
-    e0s = np.zeros(sub.size)
-    a_x = np.zeros((nd, sub.size), np.float32)
-    cc_x = np.zeros((nd, sub.size), np.float32)
-    sblocks = [slice(b0, min(sub.size, b0 + BLOCK)) for b0 in range(0, sub.size, BLOCK)]
+    tau = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest").ravel()
+    sigma2 = sigma.astype(np.float64) ** 2
+    lam = eta_prior(sigma2[idx], idx, idx, tau, (H, W), window)
+    lam_sub = eta_prior(sigma2[idx[sub]], idx[sub], idx, tau, (H, W), window)
 
-    def unit(k: np.ndarray) -> np.ndarray:
-        k = k[:, :3].copy()
-        k[:, 2] = np.maximum(np.abs(k[:, 2]), 1e-9)
-        return k / np.linalg.norm(k, axis=-1, keepdims=True)
-
-    n = unit(coef[idx])  # (detected, 3)
-
-    def setup(px: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The design of pixels ``px`` (B,) with normals ``nrm`` (B, 3)."""
-        v = Vf[:, px] * Lf[:, px]  # (N, B) float32: the shadow term where a sample counts
-        y = Rf[:, px] * Lf[:, px]
-        G = ((v * v).T @ XX32).astype(np.float64).reshape(-1, F, F)
-        G += (1e-4 * np.trace(G, axis1=1, axis2=2) / F + 1e-12)[:, None, None] * np.eye(F)
-        Gi = np.linalg.inv(G)
-        g = ((v * y).T @ X32).astype(np.float64)  # (B, F)
-        qb = np.einsum("bfg,bg->bf", Gi, g)
-        vb = None if views is None else views[px]
-        t2, ic4 = _tan2_invc4(half_cosines(L, nrm, vb))  # (N, B), angle between normal and half vector
-        ic4 *= v
-        return v, y, Gi, g, qb, t2, ic4
-
-    def stats(t2: np.ndarray, vc4: np.ndarray, v: np.ndarray, y: np.ndarray, Gi: np.ndarray, qb: np.ndarray,
-              dlt: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per pixel: err(eta) = e0 - 2 eta a + eta^2 cc, and dk(eta) = q - eta Gu."""
-        S = _falloff_t2(t2, vc4, np.asarray(dlt, np.float32), tail)  # the shadowed lobe at the samples
-        u = ((v * S).T @ X32).astype(np.float64)  # (B, F)
-        Gu = np.einsum("bfg,bg->bf", Gi, u)
-        a = np.einsum("nb,nb->b", S, y, dtype=np.float64) - (u * qb).sum(1)
-        cc = np.maximum(np.einsum("nb,nb->b", S, S, dtype=np.float64) - (u * Gu).sum(1), 1e-12)
-        return a, cc, Gu
-
-    def scan(b: slice) -> None:
-        v, y, Gi, g, qb, t2, vc4 = setup(idx[sub[b]], n[sub[b]])
-        e0s[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
-        for di in active:
-            a_x[di, b], cc_x[di, b], _ = stats(t2, vc4, v, y, Gi, qb, float(grid[di]))
-
-    def pool_image(x: np.ndarray) -> np.ndarray:
-        """The window means (P,) of a quantity of the detected pixels (0 elsewhere)."""
-        img = np.zeros(P)
-        img[idx] = x
-        return ndimage.uniform_filter(img.reshape(H, W), size=window, mode="nearest").ravel()
-
-    def pool(x: np.ndarray) -> np.ndarray:
-        return pool_image(x)[idx]
-
-    def pool_sub(x: np.ndarray) -> np.ndarray:
-        """Window means at the detected pixels of a quantity of the scanned ones."""
-        img = np.zeros(P)
-        img[idx[sub]] = x
-        return ndimage.uniform_filter(img.reshape(H, W), size=window, mode="nearest").ravel()[idx]
-
-    # MAP peak: prior eta ~ N(0, tau^2), tau the largest highlight detected in the window, noise the pixels'
-    # own level; pooled sums are window means, so the prior enters divided by the detected pixels' count
-    cnt = pool(np.ones(idx.size)) * window * window
-    tau = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest")
-    lam = pool(sigma[idx].astype(np.float64) ** 2) / (
-        np.maximum(cnt, 1.0) * np.maximum(tau.ravel()[idx].astype(np.float64), 1e-12) ** 2)
-
-    def pooled_eta(A: np.ndarray, C: np.ndarray, lam: np.ndarray = lam) -> np.ndarray:
-        return np.clip(A / np.maximum(C + lam, 1e-12), 0.0, None)
-
-    lam_sub = pool_sub(sigma[idx[sub]].astype(np.float64) ** 2) / (
-        np.maximum(pool_sub(np.ones(sub.size)) * window * window, 1.0)
-        * np.maximum(tau.ravel()[idx].astype(np.float64), 1e-12) ** 2)
-
-    lg = np.log(grid.astype(np.float64))
-    a_f = np.zeros(idx.size)
-    cc_f = np.zeros(idx.size)
-    gu_f = np.zeros((idx.size, F))
-    d_px = np.zeros(idx.size)
-
-    def final(b: slice) -> None:
-        v, y, Gi, g, qb, t2, vc4 = setup(idx[b], n[b])
-        q[b] = qb
-        e0[b] = np.einsum("nb,nb->b", y, y, dtype=np.float64) - (g * qb).sum(1)
-        a_f[b], cc_f[b], gu_f[b] = stats(t2, vc4, v, y, Gi, qb, d_px[b][None])
-
-    eta_d = np.zeros(idx.size)
-    active = list(range(nd))  # the widths scanned (a later pass: those around the ones chosen before)
-    di = np.zeros(idx.size, np.int64)
-    for it in range(passes):
-        if it:
-            # the base corrected for the highlights' tails has better normals than the one the lobe was
-            # centred on (a tilt of 0.7 deg broadens the chosen lobe by 20%): fitted again around them
-            n = unit(coef[idx] + (q - eta_d[:, None] * gu_f))
-            if idx.size:
-                active = list(range(max(0, int(di.min()) - 2), min(nd, int(di.max()) + 3)))
-        parallel_map(scan, sblocks)
-        E0 = pool_sub(e0s)
-        perr = np.full((nd, idx.size), np.inf)
-        for k in active:
-            A, C = pool_sub(a_x[k]), pool_sub(cc_x[k])
-            et = pooled_eta(A, C, lam_sub)
-            perr[k] = E0 - 2 * et * A + et * et * C
-        # the width of least pooled error, refined by the vertex of the parabola through its neighbours
-        di = np.argmin(perr, axis=0)
-        lo, hi = np.clip(di - 1, 0, nd - 1), np.clip(di + 1, 0, nd - 1)
-        el, em, eh = (np.take_along_axis(perr, j[None], 0)[0] for j in (lo, di, hi))
-        curv = el - 2 * em + eh
-        inner = (di > 0) & (di < nd - 1) & np.isfinite(el) & np.isfinite(eh) & (curv > 0)
-        with np.errstate(invalid="ignore"):
-            step = np.where(inner, 0.5 * (el - eh) / np.where(inner, curv, 1.0), 0.0)
-        d_px[:] = np.exp(lg[di] + np.clip(step, -0.5, 0.5) * (lg[1] - lg[0] if nd > 1 else 0.0))
-        parallel_map(final, blocks)
-        A, C = pool(a_f), pool(cc_f)
-        eta_d = pooled_eta(A, C)
-    if refine_normals and idx.size:
-        # the normal, refined by the highlight: a narrow lobe moves across the image with the normal, so the
-        # highlight samples pin it where the diffuse shading leaves it uncertain (shadowed pixels, few lit
-        # samples). MAP by Gauss-Newton steps on the tilt t in the tangent plane, the material fixed:
-        # minimize |y - vis (dk . X) - eta S(n + t)|^2 + |t|^2 |k|^2 / tr(G^-1), the prior being the base's
-        # normal with the covariance its lambertian fit gives it (the noise level cancels).
-        dk_d = q - eta_d[:, None] * gu_f
-        eps = 2e-3
-
-        def refine(b: slice) -> None:
-            px = idx[b]
-            v, y, Gi, _, _, _, _ = setup(px, n[b])
-            r0 = y - v * (dk_d[b].astype(np.float32) @ X32.T).T  # the residual less the base correction
-            kk = coef[px, :3] + dk_d[b, :3]
-            prec = (kk * kk).sum(1) / np.maximum(np.trace(Gi, axis1=1, axis2=2), 1e-12)  # prior precision
-            nb = n[b].astype(np.float64)
-            e1 = np.cross(nb, np.where(np.abs(nb[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
-            e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-            e2 = np.cross(nb, e1)
-            t = np.zeros((len(px), 2))
-            vb = None if views is None else views[px]
-            et = eta_d[b][None].astype(np.float32)
-            dl = d_px[b][None].astype(np.float32)
-
-            def lobe_at(m: np.ndarray) -> np.ndarray:
-                m = m / np.linalg.norm(m, axis=1, keepdims=True)
-                t2, ic4 = _tan2_invc4(half_cosines(L, m.astype(np.float32), vb))
-                return et * _falloff_t2(t2, ic4 * v, dl, tail)
-
-            for _ in range(GN_STEPS):
-                m0 = nb + t[:, :1] * e1 + t[:, 1:] * e2
-                s0 = lobe_at(m0)
-                J = np.stack([(lobe_at(m0 + eps * e) - s0) / eps for e in (e1, e2)], axis=-1)  # (N, B, 2)
-                res = r0 - s0
-                JtJ = np.einsum("nbi,nbj->bij", J, J, dtype=np.float64) + prec[:, None, None] * np.eye(2)
-                Jtr = np.einsum("nbi,nb->bi", J, res, dtype=np.float64) - prec[:, None] * t
-                t = t + np.clip(np.linalg.solve(JtJ, Jtr[..., None])[..., 0], -0.02, 0.02)
-            m = nb + t[:, :1] * e1 + t[:, 1:] * e2
-            n[b] = (m / np.linalg.norm(m, axis=1, keepdims=True)).astype(n.dtype)
-
-        parallel_map(refine, blocks)
-        parallel_map(final, blocks)
-        A, C = pool(a_f), pool(cc_f)
-        eta_d = pooled_eta(A, C)
+    n, d_px, (q, e0, a_f, cc_f, gu_f), eta_d = fit_material(s, coef, idx, sub, grid, lam, lam_sub, passes,
+                                                            refine_normals, window)
+    A, C = (window_mean(x, idx, (H, W), window)[idx] for x in (a_f, cc_f))
+    F = coef.shape[1]
     if record is not None:
-        record["fit_err"] = float((pool(e0) - 2 * eta_d * A + eta_d * eta_d * C).sum()) if idx.size else 0.0
+        E0 = window_mean(e0, idx, (H, W), window)[idx]
+        record["fit_err"] = float((E0 - 2 * eta_d * A + eta_d * eta_d * C).sum()) if idx.size else 0.0
     eta = np.zeros(P, np.float32)
     eta[idx] = eta_d
     dk = np.zeros((P, F), np.float32)
     dk[idx] = q - eta_d[:, None] * gu_f
     delta = np.full(P, grid[nd // 2], np.float32)
     delta[idx] = d_px
-    normals = unit(coef)
+    normals = unit_normals(coef)
     normals[idx] = n
     present = present & (eta > 0)
     dk[~present] = 0.0
     eta[~present] = 0.0
     if fill and idx.size:
-        # a pixel of the material whose highlight fell between the lights showed too little to be detected:
-        # it takes the neighbourhood's material around its own normal unless its samples contradict that
-        # (the lobe would raise its error by more than 4 noise variances: sampled, and not there). Holes in
-        # a highlight are edges the truth does not have.
-        frac = pool_image(np.ones(idx.size))
-        cand = np.flatnonzero(~present & (frac >= 0.25))
-        if cand.size:
-            A_i, C_i = pool_image(a_f)[cand], pool_image(cc_f)[cand]
-            tau_c = np.maximum(tau.ravel()[cand].astype(np.float64), 1e-12)
-            lam_c = pool_image(sigma[idx].astype(np.float64) ** 2)[cand] / (
-                np.maximum(frac[cand] * window * window, 1.0) * tau_c**2)
-            eta_c = np.clip(A_i / np.maximum(C_i + lam_c, 1e-12), 0.0, None)
-            d_c = np.exp(pool_image(np.log(d_px))[cand] / frac[cand])
-            n_c = normals[cand].astype(np.float64)
-            a_c = np.zeros(cand.size)
-            cc_c = np.zeros(cand.size)
-            gu_c = np.zeros((cand.size, F))
-
-            def check(b: slice) -> None:
-                v, y, Gi, _, qb, t2, vc4 = setup(cand[b], n_c[b])
-                a_c[b], cc_c[b], gu_c[b] = stats(t2, vc4, v, y, Gi, qb, d_c[b][None])
-
-            parallel_map(check, [slice(b0, min(cand.size, b0 + BLOCK)) for b0 in range(0, cand.size, BLOCK)])
-            ok = (eta_c > 0) & (eta_c * eta_c * cc_c - 2 * eta_c * a_c <= 4.0 * sigma[cand].astype(np.float64) ** 2)
-            sel = cand[ok]
-            eta[sel] = eta_c[ok]
-            delta[sel] = d_c[ok]
-            dk[sel] = -eta_c[ok, None] * gu_c[ok]
-            present[sel] = True
+        sel, eta_s, delta_s, dk_s = fill_undetected(s, idx, present, a_f, cc_f, d_px, sigma, tau, normals, window)
+        eta[sel], delta[sel], dk[sel], present[sel] = eta_s, delta_s, dk_s, True
     lobe = SpecularLobe(mu=normals[:, :2].astype(np.float32).reshape(H, W, 2), eta=eta.reshape(H, W),
                         delta=delta.reshape(H, W), tint=_tint(residual_rgb, sig, rc, H, W),
                         present=present.reshape(H, W), shape=shape, space="normal",
-                        camera=None if views is None else camera, row0=int(rows[0]) if len(rows) else 0)
+                        camera=None if s.views is None else camera, row0=int(rows[0]) if len(rows) else 0)
     return lobe, dk
 
 

@@ -1,0 +1,138 @@
+"""The steps of cbm.specular.fit_microfacet, each alone: the closed-form per-pixel least squares, the width
+pick, the window pooling and the peak's prior, the fill of undetected pixels and the normal refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbm.direct_base import base_features
+from cbm.specular import (
+    TAILS,
+    fill_undetected,
+    fit_widths,
+    half_cosines,
+    lobe_stats,
+    microfacet_falloff,
+    microfacet_samples,
+    pick_widths,
+    pixel_design,
+    pooled_eta,
+    refine_normals_by_highlight,
+    scan_widths,
+    unit_normals,
+    window_mean,
+)
+
+
+def dome(n: int) -> np.ndarray:
+    k = np.arange(n) + 0.5
+    z = np.sin(np.radians(15)) + (np.sin(np.radians(85)) - np.sin(np.radians(15))) * k / n
+    az = np.pi * (1 + 5**0.5) * k
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
+
+
+def scene(normals: np.ndarray, eta: float, delta: float, dk: np.ndarray, shape: str = "ggx", n: int = 60):
+    """Residuals ``dk . X + eta D(n . h)`` of pixels with ``normals`` (P, 3), unshadowed, all lit."""
+    L = dome(n)
+    X = base_features("lambert", L).astype(np.float64)
+    c = half_cosines(L, normals.astype(np.float32), None)  # (N, P)
+    S = microfacet_falloff(c, delta, TAILS[shape])
+    R = (X @ dk.T + eta * S).astype(np.float32)  # (N, P)
+    P = normals.shape[0]
+    ones = np.ones((n, 1, P), np.float32)
+    s = microfacet_samples(R.reshape(n, 1, P), ones > 0, ones, L, X, shape, None, np.arange(1), np.arange(P))
+    return s, L
+
+
+def test_closed_form_recovers_peak_and_base_correction_at_the_true_width() -> None:
+    nrm = unit_normals(np.array([[0.1, -0.05, 1.0], [-0.2, 0.1, 1.0]]))
+    dk = np.array([[0.02, -0.01, 0.03], [0.0, 0.01, -0.02]])
+    s, _ = scene(nrm, eta=0.8, delta=0.01, dk=dk)
+    d = pixel_design(s, np.arange(2), nrm)
+    a, cc, gu = lobe_stats(s, d, 0.01)
+    eta = a / cc
+    np.testing.assert_allclose(eta, 0.8, rtol=1e-3)
+    np.testing.assert_allclose(d.q - eta[:, None] * gu, dk, atol=2e-3)
+    # a wrong width fits worse: err(eta*) = e0 - a^2 / cc is least at the true one
+    e0 = np.einsum("nb,nb->b", d.y, d.y, dtype=np.float64) - (d.g * d.q).sum(1)
+    errs = []
+    for w in (0.003, 0.01, 0.03):
+        a, cc, _ = lobe_stats(s, d, w)
+        errs.append(e0 - a * a / cc)
+    assert np.all(errs[1] < errs[0]) and np.all(errs[1] < errs[2])
+    assert np.all(np.abs(errs[1]) < 1e-4 * e0)
+
+
+def test_scan_gives_the_single_width_stats_and_zero_where_not_active() -> None:
+    nrm = unit_normals(np.array([[0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [0.05, 0.05, 1.0]]))
+    s, _ = scene(nrm, eta=0.5, delta=0.02, dk=np.zeros((3, 3)))
+    grid = np.array([0.005, 0.01, 0.02, 0.04], np.float32)
+    e0, a, cc = scan_widths(s, np.arange(3), nrm, grid, active=[1, 2])
+    assert np.all(a[[0, 3]] == 0) and np.all(cc[[0, 3]] == 0)
+    q, e0w, aw, ccw, _ = fit_widths(s, np.arange(3), nrm, np.full(3, 0.02))
+    np.testing.assert_allclose(a[2], aw, rtol=1e-6)
+    np.testing.assert_allclose(cc[2], ccw, rtol=1e-6)
+    np.testing.assert_array_equal(e0, e0w)
+
+
+def test_pick_widths_refines_to_the_parabola_vertex() -> None:
+    grid = np.geomspace(1e-3, 1e-1, 9).astype(np.float32)
+    lg = np.log(grid.astype(np.float64))
+    true = [lg[3] + 0.3 * (lg[1] - lg[0]), lg[5] - 0.2 * (lg[1] - lg[0])]
+    perr = np.stack([(lg - t) ** 2 for t in true], axis=1)
+    perr[0, 0] = np.inf  # a width not scanned
+    di, d = pick_widths(perr, grid)
+    assert list(di) == [3, 5]
+    np.testing.assert_allclose(np.log(d), true, atol=1e-9)
+    # at the edge of the grid no vertex is taken
+    di, d = pick_widths(((lg - lg[0] + 1.0) ** 2)[:, None], grid)
+    assert di[0] == 0
+    np.testing.assert_allclose(d[0], float(grid[0]), rtol=1e-12)
+
+
+def test_window_mean_and_pooled_eta() -> None:
+    px = np.array([0, 12, 24])  # two corners and the centre of a 5 x 5 image
+    m = window_mean(np.array([9.0, 18.0, 27.0]), px, (5, 5), 3)
+    assert m.shape == (25,)
+    np.testing.assert_allclose(m[12], 2.0)  # only the centre pixel (18) in its 3 x 3 window
+    np.testing.assert_allclose(m[0], 4.0)  # the edge repeats: the corner counts 4 times in its window
+    np.testing.assert_allclose(m[6], (9.0 + 18.0) / 9)
+    np.testing.assert_allclose(pooled_eta(np.array([2.0, -1.0]), np.array([1.0, 1.0]), np.array([1.0, 0.0])),
+                               [1.0, 0.0])
+
+
+def test_fill_takes_the_material_unless_the_samples_contradict_it() -> None:
+    H, W = 5, 5
+    P = H * W
+    nrm = unit_normals(np.tile([[0.05, 0.02, 1.0]], (P, 1)))
+    eta, delta = 0.6, 0.01
+    n = 60
+    L = dome(n)
+    X = base_features("lambert", L).astype(np.float64)
+    S = microfacet_falloff(half_cosines(L, nrm.astype(np.float32), None), delta, TAILS["ggx"])
+    R = (eta * S).astype(np.float32)
+    R[:, 12] = 0.0  # the centre shows no highlight where the material's lobe would be bright: contradicted
+    ones = np.ones((n, H, W), np.float32)
+    s = microfacet_samples(R.reshape(n, H, W), ones > 0, ones, L, X, "ggx", None, np.arange(H), np.arange(W))
+    idx = np.array([p for p in range(P) if p not in (6, 12)])  # 6 and 12 were not detected
+    _, _, a, cc, _ = fit_widths(s, idx, nrm[idx], np.full(idx.size, delta))
+    present = np.zeros(P, bool)
+    present[idx] = True
+    sel, eta_s, d_s, dk_s = fill_undetected(s, idx, present, a, cc, np.full(idx.size, delta),
+                                            np.full(P, 1e-3, np.float32), np.full(P, eta, np.float32), nrm, 3)
+    assert list(sel) == [6]
+    np.testing.assert_allclose(eta_s, eta, rtol=0.05)
+    np.testing.assert_allclose(d_s, delta, rtol=1e-6)
+    assert dk_s.shape == (1, 3)
+
+
+def test_refine_moves_a_tilted_normal_toward_the_highlight() -> None:
+    true = unit_normals(np.array([[0.15, 0.05, 1.0]]))
+    s, _ = scene(true, eta=1.0, delta=0.004, dk=np.zeros((1, 3)))
+    start = unit_normals(np.array([[0.15 + 0.02, 0.05 - 0.015, 1.0]]))
+    k = start * 0.5  # a weakly determined base: the prior lets the highlight move the normal
+    out = refine_normals_by_highlight(s, np.arange(1), start, k, np.ones(1), np.full(1, 0.004), np.zeros((1, 3)))
+    ang = lambda a, b: np.degrees(np.arccos(np.clip((a * b).sum(), -1, 1)))  # noqa: E731
+    assert ang(out[0], true[0]) < 0.5 * ang(start[0], true[0])
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, rtol=1e-9)
