@@ -549,7 +549,249 @@ def _looks_8bit(st: np.ndarray) -> bool:
     return bool(np.all(np.abs(q - np.round(q)) < 1e-3))
 
 
+# ---- the steps of separate (arrays in, arrays out) -----------------------------------------------------
+@dataclass(frozen=True)
+class ScreenedFrames:
+    """The frames of one light position as :func:`separate` reads them: non-finite samples zeroed (their
+    pixels flagged in ``reasons``), the ambient frame subtracted from the frames, their max/min/mean and the
+    white and black frames; the saturation level and where it is reached."""
+
+    stack: np.ndarray  # (K, H, W, C)
+    lmax: np.ndarray  # (H, W, C)
+    lmin: np.ndarray
+    lmean: np.ndarray
+    white: np.ndarray | None
+    black: np.ndarray | None
+    ambient: np.ndarray | None
+    reasons: np.ndarray  # (H, W) uint8: REASON_NONFINITE so far
+    sat_level: float  # inf: none
+    sat: np.ndarray | None  # (K, H, W, C) bool saturated samples, None when none can be
+    sat_px: np.ndarray  # (H, W) bool
+    white_sat: bool  # the white frame clips
+    white_ok: np.ndarray | None  # (H, W) bool: the white frame is below saturation
+    eight_bit: bool
+
+
+def screen_frames(st: np.ndarray, frames: dict[str, np.ndarray | None], saturation: float | None) -> ScreenedFrames:
+    """Non-finite samples, saturation and ambient light of the frames ``st`` (K, H, W, C) and the ``white``,
+    ``black`` and ``ambient`` frames (:class:`ScreenedFrames`); ``saturation`` as in :func:`separate`."""
+    k, h, w, c = st.shape
+    reasons = np.zeros((h, w), np.uint8)
+    # one pass each for max, min and mean; NaN/inf/absurd samples show in max/min, so clean input (the
+    # usual case) costs no extra pass, and ambient is subtracted from the per-pixel results, not re-reduced
+    lmax, lmin = st.max(axis=0), st.min(axis=0)
+    with np.errstate(invalid="ignore"):
+        clean = bool((np.abs(lmax) <= MAX_ABS).all() and (np.abs(lmin) <= MAX_ABS).all())
+    if not clean:
+        st, bad = _finite(st)
+        if bad is not None:
+            reasons[bad] |= REASON_NONFINITE
+        lmax, lmin = st.max(axis=0), st.min(axis=0)
+    frames = dict(frames)
+    for name, fr in frames.items():
+        if fr is not None:
+            frames[name], badf = _finite(fr)
+            if badf is not None:
+                reasons[badf] |= REASON_NONFINITE
+    wf, bf, af = frames["white"], frames["black"], frames["ambient"]
+
+    vmax = float(lmax.max())
+    if saturation is None:
+        sat_level = DEFAULT_SATURATION if vmax <= 1.0 + 1e-6 else np.inf
+    else:
+        sat_level = float(saturation)
+    sat = st >= sat_level if np.isfinite(sat_level) and vmax >= sat_level else None
+    sat_px = sat.any(axis=(0, 3)) if sat is not None else np.zeros((h, w), bool)
+    white_sat = wf is not None and np.isfinite(sat_level) and bool((wf >= sat_level).any())
+    white_ok = np.asarray((wf < sat_level).all(axis=-1)) if wf is not None and np.isfinite(sat_level) else None
+    eight_bit = _looks_8bit(st)
+
+    lmean = st.mean(axis=0)
+    if af is not None:
+        st = st - af[None]
+        lmax, lmin, lmean = lmax - af, lmin - af, lmean - af
+        wf = wf - af if wf is not None else None
+        bf = bf - af if bf is not None else None
+    return ScreenedFrames(st, lmax, lmin, lmean, wf, bf, af, reasons, sat_level, sat, sat_px, white_sat, white_ok,
+                          eight_bit)
+
+
+@dataclass(frozen=True)
+class SettleCheck:
+    """Whether the frames add up as a linear, settled capture does (:func:`_settle_check`'s numbers in
+    ``numbers``): ``pairs`` the complementary frame pairs, ``nonlinear``, ``moved`` (the structure of the
+    pair-sum differences) and ``unsettled``."""
+
+    pairs: list[tuple[int, int]]
+    numbers: dict[str, float]
+    nonlinear: bool
+    moved: float
+    unsettled: bool
+
+
+def settle_check(fr: ScreenedFrames) -> SettleCheck:
+    """The settle/linearity check: needs no estimate, and decides whether known lit fractions can be trusted."""
+    usable = ~fr.sat_px & ((fr.reasons & REASON_NONFINITE) == 0)
+    pairs = _complementary_pairs(fr.stack, fr.lmean) if fr.stack.shape[0] >= 4 else []
+    sc: dict[str, float] = {"complementary_pairs": float(len(pairs))}
+    sc.update(_settle_check(fr.stack, pairs, fr.white, fr.black, usable, fr.white_ok))
+    nonlinear = abs(sc.get("white_relative_bias", 0.0)) > NONLINEAR_LIMIT
+    moved = max(sc.get("pair_sum_corr", 0.0), sc.get("white_sum_corr", 0.0))
+    return SettleCheck(pairs, sc, nonlinear, moved, moved > SETTLE_CORR_LIMIT and not nonlinear)
+
+
+def given_noise(noise_sigma: Any, hw: tuple[int, int], quant_var: float) -> np.ndarray | None:
+    """The per-sample noise variance from a given ``noise_sigma`` (float or (H, W[, C])) plus the
+    quantization's, or None when none is given."""
+    if noise_sigma is None:
+        return None
+    sig_arr = np.asarray(noise_sigma, np.float32)
+    if sig_arr.ndim == 2:
+        sig_arr = sig_arr[..., None]
+    if sig_arr.ndim not in (0, 3) or (sig_arr.ndim == 3 and sig_arr.shape[:2] != hw):
+        raise InputError(f"noise_sigma must be a float or (H, W[, C]) array, got shape {sig_arr.shape}")
+    return np.square(np.nan_to_num(np.abs(sig_arr), nan=0.0, posinf=0.0)) + quant_var
+
+
+def solve_components(fr: ScreenedFrames, lit: np.ndarray | None, b: np.ndarray | float, settle: SettleCheck,
+                     given_var: np.ndarray | None, quant_var: float, prior: tuple[np.ndarray, np.ndarray],
+                     sigma_src: str) -> tuple[tuple[Any, float] | None, dict[str, np.ndarray] | None, str]:
+    """The noise model ``(var0, gain)`` (given, from complementary pair sums, or from the residuals of an
+    unweighted subsample fit) and, with known lit fractions, the weighted least squares over the whole
+    image, the max/min estimate ``prior`` giving the levels behind the weights. Returns the noise model
+    (None: none found), the least-squares arrays (None without lit fractions) and where the noise came from."""
+    st, sat = fr.stack, fr.sat
+    noise_model: tuple[Any, float] | None = None
+    if given_var is not None:
+        noise_model = (given_var, 0.0)
+    elif len(settle.pairs) >= 2 and not settle.unsettled:
+        usable = ~fr.sat_px & ((fr.reasons & REASON_NONFINITE) == 0)
+        nm = estimate_noise_from_pairs(st, settle.pairs, usable)
+        if nm is not None:
+            noise_model = (nm[0] + quant_var, nm[1])
+            sigma_src = "estimated (complementary pair sums)"
+    if lit is None:
+        return noise_model, None, sigma_src
+    if noise_model is None:
+        step = _subsample(st.shape, target=1 << 13)
+        sub = (slice(None), slice(None, None, step), slice(None, None, step))
+        b_sub = np.asarray(b)[sub[1:]] if np.ndim(b) == 3 else b
+        sat_sub = sat[sub] if sat is not None else None
+        ols = _lstsq(st[sub], lit[sub], b_sub, sat_sub)
+        nm = estimate_noise_model(st[sub], lit[sub], ols["direct"], ols["global_"], b_sub, sat_sub,
+                                  ols["solvable"])
+        if nm is not None:
+            noise_model = (nm[0] + quant_var, nm[1])
+            sigma_src = "estimated (least-squares residuals)"
+    if noise_model is not None:
+        return noise_model, _lstsq(st, lit, b, sat, noise_model, prior=prior), sigma_src
+    return noise_model, _lstsq(st, lit, b, sat), sigma_src
+
+
+def pixel_components(fr: ScreenedFrames, use: str, ls: dict[str, np.ndarray] | None, lit: np.ndarray | None,
+                     mm: tuple[np.ndarray, np.ndarray], noise_model: tuple[Any, float] | None,
+                     given_var: np.ndarray | None, sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Direct, global (finite, direct >= 0) and the reason bits (H, W) of every pixel, from the least
+    squares (``use`` "lstsq"; unsolvable samples keep the max/min value ``mm``: flagged, best effort) or from
+    max/min."""
+    reasons = fr.reasons.copy()
+    if use == "lstsq":
+        assert ls is not None and lit is not None
+        solv = ls["solvable"]
+        direct = np.where(solv, ls["direct"], mm[0])
+        global_ = np.where(solv, ls["global_"], mm[1])
+        finite_v = np.isfinite(ls["var_direct"])
+        var_d = np.where(finite_v, ls["var_direct"], 0.0)
+        if noise_model is None:  # unweighted: var_direct is in units of the sample variance
+            var_d = var_d * sigma**2
+        se = np.sqrt(var_d)
+        ill = (~solv).any(axis=-1) | (ls["n"] < 3).any(axis=-1)
+        low = ((direct <= 2.33 * se) | ~finite_v).all(axis=-1)
+        reasons[ill] |= REASON_ILL_CONDITIONED
+        reasons[low & ~ill] |= REASON_LOW_CONTRAST
+        reasons[fr.sat_px & ill] |= REASON_SATURATED  # saturated samples were dropped; fatal only here
+    else:
+        direct, global_ = mm
+        if given_var is not None:
+            var_hi = given_var
+        elif noise_model is not None:
+            var_hi = noise_model[0] + noise_model[1] * np.maximum(fr.lmax, 0.0)
+        else:
+            var_hi = np.asarray(sigma**2, np.float32)
+        rng_q99, _ = _noise_order_stats(fr.stack.shape[0])
+        low = ((fr.lmax - fr.lmin) <= rng_q99 * np.sqrt(var_hi)).all(axis=-1)
+        reasons[low] |= REASON_LOW_CONTRAST
+        reasons[fr.sat_px] |= REASON_SATURATED
+    if lit is not None:
+        lim = MIN_ALPHA_LIT[use]
+        reasons[lit.max(axis=0) < lim] |= REASON_NEVER_LIT
+        reasons[lit.min(axis=0) > 1.0 - lim] |= REASON_NEVER_DARK
+    direct = np.nan_to_num(np.maximum(direct, 0.0), nan=0.0, posinf=0.0).astype(np.float32)
+    global_ = np.nan_to_num(global_, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    return direct, global_, reasons
+
+
+def capture_warnings(fr: ScreenedFrames, settle: SettleCheck, use: str, fallback: str | None,
+                     ls: dict[str, np.ndarray] | None, lit: np.ndarray | None, b: np.ndarray | float,
+                     b_scalar: float, sigma: float,
+                     reasons: np.ndarray) -> tuple[list[str], list[str], dict[str, Any]]:
+    """The whole capture's failure conditions: (warning codes, sentences, the numbers behind them)."""
+    warnings: list[str] = []
+    codes: list[str] = []
+
+    def warn(code: str, text: str) -> None:
+        codes.append(code)
+        warnings.append(text)
+
+    diag: dict[str, Any] = {}
+    sc = settle.numbers
+    sat_frac = float(fr.sat_px.mean())
+    if sat_frac > 0 or fr.white_sat:
+        warn(WARN_SATURATION, f"saturation: {sat_frac:.2%} of pixels reach {fr.sat_level:.3g} of full scale in "
+             f"some frame{' (and the white frame clips)' if fr.white_sat else ''}; shorten the exposure"
+             + ("" if use == "lstsq" else "; those pixels are masked"))
+    if fr.eight_bit:
+        warn(WARN_NONLINEAR, "non-linear input: the frames are 8-bit (on a 1/255 grid); if they are sRGB "
+             "(JPEG, 8-bit PNG) linearize them first (cbm.io.images.srgb_to_linear), and prefer 16-bit raw")
+    diag.update(sc)
+    if settle.nonlinear and not fr.eight_bit:
+        warn(WARN_NONLINEAR, f"non-linear input: complementary checker frames sum to "
+             f"{sc['white_relative_bias']:+.1%} off white + black (0 for a linear camera): gamma-encoded "
+             "frames, or the exposure / projector brightness changed between frames")
+    if settle.unsettled:
+        which = ("the checker frames disagree with each other" if sc.get("pair_sum_corr", 0.0) > SETTLE_CORR_LIMIT
+                 else "the checker frames disagree with the white/black frames")
+        warn(WARN_UNSETTLED, f"arm not settled: {which} (complementary patterns do not add up to the same "
+             f"image; structure {settle.moved:.2f}, noise alone gives ~0); let the arm settle longer before "
+             "imaging" + ("; used max/min instead of the lit fractions" if fallback else ""))
+    hist = _level_histogram(fr.stack, fr.lmax, fr.lmin, sigma)
+    if hist is not None:
+        ratio = hist["mid"] / 2.7
+        diag.update({"level_mid": hist["mid"], "blur_ratio": ratio})
+        if ratio > BLUR_RATIO_LIMIT:
+            warn(WARN_BLUR, f"blur too large for the checker: edges take {hist['mid']:.0%} of the samples, "
+                 f"about sigma = {ratio:.2f} x the square (limit {BLUR_RATIO_LIMIT:.3f}); refocus the "
+                 "projector or use larger squares" + ("" if use == "lstsq" else "; max/min loses direct light"))
+    if ls is not None and lit is not None:
+        usable = ~fr.sat_px & ((fr.reasons & REASON_NONFINITE) == 0)
+        rho, amp = _model_residual_corr(fr.stack, lit, b, ls["direct"], ls["global_"], usable)
+        diag["residual_corr"], diag["residual_structure"] = rho, amp
+        if rho > COARSE_CORR_LIMIT and amp > COARSE_AMP_LIMIT and WARN_UNSETTLED not in codes:
+            warn(WARN_COARSE_CHECKER, f"checker too coarse for the global transport: the frames deviate from "
+                 f"the two-component model in a pattern-shaped way (structure {rho:.2f}); light scattered at "
+                 "the scale of a square is counted as direct -- use smaller squares")
+    low_frac = float(((reasons & REASON_LOW_CONTRAST) > 0).mean())
+    if low_frac > 0.5:
+        warn(WARN_LOW_CONTRAST, f"low contrast: {low_frac:.0%} of pixels show no pattern above the noise "
+             "(projector off, out of view, or exposure far too short?)")
+    if b_scalar > 0.1 and not settle.nonlinear:
+        warn(WARN_BLACK_LEVEL, f"projector black level {b_scalar:.3f} is high (> 0.1): separation noise is "
+             "amplified by 1 / (1 - b)")
+    return codes, warnings, diag
+
+
 # ---- main entry ------------------------------------------------------------------------------------------
+
 def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any = None,
              black_level: Any = None, lit_fraction: Any = None, method: str = "auto",
              saturation: float | None = None, noise_sigma: Any = None) -> Separation:
@@ -591,203 +833,42 @@ def separate(stack: Any, *, white: Any = None, black: Any = None, ambient: Any =
         raise InputError("method 'lstsq' needs lit_fraction, the (K, H, W) lit fraction of each pattern")
     use = "lstsq" if (method == "lstsq" or (method == "auto" and lit is not None)) else "maxmin"
     shape3 = (h, w, c)
-    frames = {n: _as_frame(x, n, shape3) for n, x in (("white", white), ("black", black), ("ambient", ambient))}
-
-    reasons = np.zeros((h, w), np.uint8)
-    # one pass each for max, min and mean; NaN/inf/absurd samples show in max/min, so clean input (the
-    # usual case) costs no extra pass, and ambient is subtracted from the per-pixel results, not re-reduced
-    lmax, lmin = st.max(axis=0), st.min(axis=0)
-    with np.errstate(invalid="ignore"):
-        clean = bool((np.abs(lmax) <= MAX_ABS).all() and (np.abs(lmin) <= MAX_ABS).all())
-    if not clean:
-        st, bad = _finite(st)
-        if bad is not None:
-            reasons[bad] |= REASON_NONFINITE
-        lmax, lmin = st.max(axis=0), st.min(axis=0)
-    for name, fr in frames.items():
-        if fr is not None:
-            frames[name], badf = _finite(fr)
-            if badf is not None:
-                reasons[badf] |= REASON_NONFINITE
-    wf, bf, af = frames["white"], frames["black"], frames["ambient"]
-
-    vmax = float(lmax.max())
-    if saturation is None:
-        sat_level = DEFAULT_SATURATION if vmax <= 1.0 + 1e-6 else np.inf
-    else:
-        sat_level = float(saturation)
-    sat = st >= sat_level if np.isfinite(sat_level) and vmax >= sat_level else None
-    sat_px = sat.any(axis=(0, 3)) if sat is not None else np.zeros((h, w), bool)
-    white_sat = wf is not None and np.isfinite(sat_level) and bool((wf >= sat_level).any())
-    white_ok = np.asarray((wf < sat_level).all(axis=-1)) if wf is not None and np.isfinite(sat_level) else None
-    eight_bit = _looks_8bit(st)
-    quant_var = (1.0 / 255.0) ** 2 / 12.0 if eight_bit else 0.0
-
-    lmean = st.mean(axis=0)
-    if af is not None:
-        st = st - af[None]
-        lmax, lmin, lmean = lmax - af, lmin - af, lmean - af
-        wf = wf - af if wf is not None else None
-        bf = bf - af if bf is not None else None
-
-    # the settle/linearity check needs no estimate, and decides whether known lit fractions can be trusted
-    usable = ~sat_px & ((reasons & REASON_NONFINITE) == 0)
-    pairs = _complementary_pairs(st, lmean) if k >= 4 else []
-    sc: dict[str, float] = {"complementary_pairs": float(len(pairs))}
-    sc.update(_settle_check(st, pairs, wf, bf, usable, white_ok))
-    nonlinear = abs(sc.get("white_relative_bias", 0.0)) > NONLINEAR_LIMIT
-    moved = max(sc.get("pair_sum_corr", 0.0), sc.get("white_sum_corr", 0.0))
-    unsettled = moved > SETTLE_CORR_LIMIT and not nonlinear
+    fr = screen_frames(st, {n: _as_frame(x, n, shape3) for n, x in (("white", white), ("black", black),
+                                                                      ("ambient", ambient))}, saturation)
+    quant_var = (1.0 / 255.0) ** 2 / 12.0 if fr.eight_bit else 0.0
+    settle = settle_check(fr)
     fallback = None
-    if use == "lstsq" and method == "auto" and unsettled:
+    if use == "lstsq" and method == "auto" and settle.unsettled:
         # lstsq trusts the lit fractions; frames that moved against them are better served by max/min
         use, fallback = "maxmin", "lstsq -> maxmin: the frames moved against the given lit fractions"
 
-    rng_q99, sd_min = _noise_order_stats(k)
-    given_var: Any = None
-    if noise_sigma is not None:
-        sig_arr = np.asarray(noise_sigma, np.float32)
-        if sig_arr.ndim == 2:
-            sig_arr = sig_arr[..., None]
-        if sig_arr.ndim not in (0, 3) or (sig_arr.ndim == 3 and sig_arr.shape[:2] != (h, w)):
-            raise InputError(f"noise_sigma must be a float or (H, W[, C]) array, got shape {sig_arr.shape}")
-        given_var = np.square(np.nan_to_num(np.abs(sig_arr), nan=0.0, posinf=0.0)) + quant_var
+    given_var = given_noise(noise_sigma, (h, w), quant_var)
+    if given_var is not None:
         sigma = float(np.sqrt(np.median(given_var)))
         sigma_src = "given"
     else:
         # the min image is the smoothest one; its noise is that of a min of K/2 samples
-        sigma = float(np.sqrt((estimate_noise_sigma(_band(lmin)) / max(sd_min, 1e-3)) ** 2 + quant_var))
+        sd_min = _noise_order_stats(k)[1]
+        sigma = float(np.sqrt((estimate_noise_sigma(_band(fr.lmin)) / max(sd_min, 1e-3)) ** 2 + quant_var))
         sigma_src = "estimated (min image)"
 
-    b, b_src = _black_level(black_level, wf, bf, sat_level, sigma, shape3)
+    b, b_src = _black_level(black_level, fr.white, fr.black, fr.sat_level, sigma, shape3)
     b_scalar = float(np.median(b)) if np.ndim(b) else float(b)
     info: dict[str, Any] = {"method": use, "method_fallback": fallback, "K": k, "black_level": b_scalar,
                             "black_level_source": b_src,
-                            "saturation": float(sat_level) if np.isfinite(sat_level) else None,
-                            "ambient_subtracted": af is not None}
-    noise_model: tuple[Any, float] | None = None
-
-    mm_direct, mm_global = _maxmin(lmax, lmin, b)
-    if given_var is not None:
-        noise_model = (given_var, 0.0)
-    elif len(pairs) >= 2 and not unsettled:
-        nm = estimate_noise_from_pairs(st, pairs, usable)
-        if nm is not None:
-            noise_model = (nm[0] + quant_var, nm[1])
-            sigma_src = "estimated (complementary pair sums)"
-    ls: dict[str, np.ndarray] | None = None
-    if lit is not None:
-        # weighted least squares over the whole image, the max/min estimate giving the levels behind the
-        # weights; without a pair-sum noise model, one from the residuals of an unweighted subsample fit
-        if noise_model is None:
-            step = _subsample(st.shape, target=1 << 13)
-            sub = (slice(None), slice(None, None, step), slice(None, None, step))
-            b_sub = np.asarray(b)[sub[1:]] if np.ndim(b) == 3 else b
-            sat_sub = sat[sub] if sat is not None else None
-            ols = _lstsq(st[sub], lit[sub], b_sub, sat_sub)
-            nm = estimate_noise_model(st[sub], lit[sub], ols["direct"], ols["global_"], b_sub, sat_sub,
-                                      ols["solvable"])
-            if nm is not None:
-                noise_model = (nm[0] + quant_var, nm[1])
-                sigma_src = "estimated (least-squares residuals)"
-        if noise_model is not None:
-            ls = _lstsq(st, lit, b, sat, noise_model, prior=(mm_direct, mm_global))
-        else:
-            ls = _lstsq(st, lit, b, sat)
+                            "saturation": float(fr.sat_level) if np.isfinite(fr.sat_level) else None,
+                            "ambient_subtracted": fr.ambient is not None}
+    mm = _maxmin(fr.lmax, fr.lmin, b)
+    noise_model, ls, sigma_src = solve_components(fr, lit, b, settle, given_var, quant_var, mm, sigma_src)
     if noise_model is not None and given_var is None:
-        sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(_sub(lmean)))))
+        sigma = float(np.sqrt(noise_model[0] + noise_model[1] * float(np.median(_sub(fr.lmean)))))
     info["noise_model"] = None if noise_model is None else {
         "var0": float(np.median(noise_model[0])), "gain": float(noise_model[1])}
-
-    if use == "lstsq":
-        assert ls is not None and lit is not None
-        # unsolvable samples (e.g. every lit frame saturated) keep the max/min value: flagged, best effort
-        solv = ls["solvable"]
-        direct = np.where(solv, ls["direct"], mm_direct)
-        global_ = np.where(solv, ls["global_"], mm_global)
-        finite_v = np.isfinite(ls["var_direct"])
-        var_d = np.where(finite_v, ls["var_direct"], 0.0)
-        if noise_model is None:  # unweighted: var_direct is in units of the sample variance
-            var_d = var_d * sigma**2
-        se = np.sqrt(var_d)
-        ill = (~solv).any(axis=-1) | (ls["n"] < 3).any(axis=-1)
-        low = ((direct <= 2.33 * se) | ~finite_v).all(axis=-1)
-        reasons[ill] |= REASON_ILL_CONDITIONED
-        reasons[low & ~ill] |= REASON_LOW_CONTRAST
-        reasons[sat_px & ill] |= REASON_SATURATED  # saturated samples were dropped; fatal only here
-    else:
-        direct, global_ = mm_direct, mm_global
-        if given_var is not None:
-            var_hi = given_var
-        elif noise_model is not None:
-            var_hi = noise_model[0] + noise_model[1] * np.maximum(lmax, 0.0)
-        else:
-            var_hi = np.asarray(sigma**2, np.float32)
-        low = ((lmax - lmin) <= rng_q99 * np.sqrt(var_hi)).all(axis=-1)
-        reasons[low] |= REASON_LOW_CONTRAST
-        reasons[sat_px] |= REASON_SATURATED
-    if lit is not None:
-        lim = MIN_ALPHA_LIT[use]
-        reasons[lit.max(axis=0) < lim] |= REASON_NEVER_LIT
-        reasons[lit.min(axis=0) > 1.0 - lim] |= REASON_NEVER_DARK
-
-    direct = np.nan_to_num(np.maximum(direct, 0.0), nan=0.0, posinf=0.0).astype(np.float32)
-    global_ = np.nan_to_num(global_, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    direct, global_, reasons = pixel_components(fr, use, ls, lit, mm, noise_model, given_var, sigma)
     valid = reasons == 0
-
-    # ---- whole-capture diagnostics -> warnings
-    warnings: list[str] = []
-    codes: list[str] = []
-
-    def warn(code: str, text: str) -> None:
-        codes.append(code)
-        warnings.append(text)
-
-    diag: dict[str, Any] = {}
-    sat_frac = float(sat_px.mean())
-    if sat_frac > 0 or white_sat:
-        warn(WARN_SATURATION, f"saturation: {sat_frac:.2%} of pixels reach {sat_level:.3g} of full scale in "
-             f"some frame{' (and the white frame clips)' if white_sat else ''}; shorten the exposure"
-             + ("" if use == "lstsq" else "; those pixels are masked"))
-    if eight_bit:
-        warn(WARN_NONLINEAR, "non-linear input: the frames are 8-bit (on a 1/255 grid); if they are sRGB "
-             "(JPEG, 8-bit PNG) linearize them first (cbm.io.images.srgb_to_linear), and prefer 16-bit raw")
-    diag.update(sc)
-    if nonlinear and not eight_bit:
-        warn(WARN_NONLINEAR, f"non-linear input: complementary checker frames sum to "
-             f"{sc['white_relative_bias']:+.1%} off white + black (0 for a linear camera): gamma-encoded "
-             "frames, or the exposure / projector brightness changed between frames")
-    if unsettled:
-        which = ("the checker frames disagree with each other" if sc.get("pair_sum_corr", 0.0) > SETTLE_CORR_LIMIT
-                 else "the checker frames disagree with the white/black frames")
-        warn(WARN_UNSETTLED, f"arm not settled: {which} (complementary patterns do not add up to the same "
-             f"image; structure {moved:.2f}, noise alone gives ~0); let the arm settle longer before imaging"
-             + ("; used max/min instead of the lit fractions" if fallback else ""))
-    hist = _level_histogram(st, lmax, lmin, sigma)
-    if hist is not None:
-        ratio = hist["mid"] / 2.7
-        diag.update({"level_mid": hist["mid"], "blur_ratio": ratio})
-        if ratio > BLUR_RATIO_LIMIT:
-            warn(WARN_BLUR, f"blur too large for the checker: edges take {hist['mid']:.0%} of the samples, "
-                 f"about sigma = {ratio:.2f} x the square (limit {BLUR_RATIO_LIMIT:.3f}); refocus the "
-                 "projector or use larger squares" + ("" if use == "lstsq" else "; max/min loses direct light"))
-    if ls is not None and lit is not None:
-        rho, amp = _model_residual_corr(st, lit, b, ls["direct"], ls["global_"], usable)
-        diag["residual_corr"], diag["residual_structure"] = rho, amp
-        if rho > COARSE_CORR_LIMIT and amp > COARSE_AMP_LIMIT and WARN_UNSETTLED not in codes:
-            warn(WARN_COARSE_CHECKER, f"checker too coarse for the global transport: the frames deviate from "
-                 f"the two-component model in a pattern-shaped way (structure {rho:.2f}); light scattered at "
-                 "the scale of a square is counted as direct -- use smaller squares")
-    low_frac = float(((reasons & REASON_LOW_CONTRAST) > 0).mean())
-    if low_frac > 0.5:
-        warn(WARN_LOW_CONTRAST, f"low contrast: {low_frac:.0%} of pixels show no pattern above the noise "
-             "(projector off, out of view, or exposure far too short?)")
-    if b_scalar > 0.1 and not nonlinear:
-        warn(WARN_BLACK_LEVEL, f"projector black level {b_scalar:.3f} is high (> 0.1): separation noise is "
-             "amplified by 1 / (1 - b)")
-
+    codes, warnings, diag = capture_warnings(fr, settle, use, fallback, ls, lit, b, b_scalar, sigma, reasons)
     info.update({"noise_sigma": float(sigma), "noise_sigma_source": sigma_src,
-                 "mask_fraction": float(1.0 - valid.mean()), "saturated_fraction": sat_frac,
+                 "mask_fraction": float(1.0 - valid.mean()), "saturated_fraction": float(fr.sat_px.mean()),
                  "reason_counts": {name: int(((reasons & bit) > 0).sum()) for bit, name in REASONS.items()},
                  "diagnostics": diag, "warning_codes": tuple(codes)})
     return Separation(direct=direct, global_=global_, valid=valid, reasons=reasons,
