@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cbm.data import make_fit_input  # noqa: E402
-from cbm.models.cbm import VARIANTS as REGISTERED  # noqa: E402
-from cbm.models.cbm import TrueShadowOracle, fit_cbm  # noqa: E402
+from cbm.models.cbm import fit_cbm  # noqa: E402
+from cbm.study import ABLATIONS, TrueShadowOracle  # noqa: E402
+from cbm.study import VARIANTS as REGISTERED  # noqa: E402
 from rig.sim.scene import light_dir, make_scene  # noqa: E402
 
 SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
@@ -156,25 +157,9 @@ def separated(scene: Any, lights: np.ndarray, seed: int) -> Any:
 
 
 # ---- variants -------------------------------------------------------------------------------------------
-VARIANTS: dict[str, dict[str, Any]] = {
-    # registered variants (cbm.models.cbm.VARIANTS), then ablations of the best one
-    **{k: dict(v) for k, v in REGISTERED.items()},
-    "abl-class-ratio-lambert": dict(REGISTERED["cbm"], shadow="classifier"),
-    "abl-logistic-biquad-feat": dict(REGISTERED["cbm-logistic"], shadow_features="biquadratic"),
-    "abl-logistic-spatial": dict(REGISTERED["cbm-logistic"], spatial=0.1),
-    "abl-bilinear-base": dict(REGISTERED["cbm"], base="bilinear", spec_space="light", spec_shape="gaussian"),
-    "abl-no-refine": dict(REGISTERED["cbm"], refine_base=0),
-    "abl-no-specular": dict(REGISTERED["cbm"], specular=False),
-    # the paper's eq. 7 lobe (per-pixel peak in light coordinates; the default until the microfacet lobe)
-    "abl-eq7-lobe": dict(REGISTERED["cbm"], spec_space="light", spec_shape="gaussian"),
-    "abl-cauchy-lobe": dict(REGISTERED["cbm"], spec_space="light", spec_shape="cauchy"),
-    "abl-halfvector-lobe": dict(REGISTERED["cbm"], spec_space="half", spec_shape="gaussian"),
-    "abl-fill-unseen-lobes": dict(REGISTERED["cbm"], spec_space="light", spec_shape="gaussian", spec_fill=True),
-    "abl-ggx-distant": dict(REGISTERED["cbm"], spec_shape="ggx", spec_camera="distant"),
-    "abl-linear-global": dict(REGISTERED["cbm"], global_model="linear"),
-    "abl-no-shadow": dict(REGISTERED["cbm"], shadow="none"),
-    "oracle-true-shadow": dict(REGISTERED["cbm"], shadow="true"),
-}
+# registered variants (the product's and the paper's: cbm.study.VARIANTS), then ablations of the best one
+# (cbm.study.ABLATIONS)
+VARIANTS: dict[str, dict[str, Any]] = {**{k: dict(v) for k, v in REGISTERED.items()}, **ABLATIONS}
 
 
 def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0,

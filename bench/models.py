@@ -34,6 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import cbm.study  # noqa: E402,F401  (registers the paper's variants: every registered model runs)
 from cbm import models  # noqa: E402
 from cbm.data import FitInput, make_fit_input  # noqa: E402
 from cbm.errors import InputError  # noqa: E402

@@ -612,8 +612,8 @@ def screen_frames(st: np.ndarray, frames: dict[str, np.ndarray | None], saturati
         lmax, lmin, lmean = lmax - af, lmin - af, lmean - af
         wf = wf - af if wf is not None else None
         bf = bf - af if bf is not None else None
-    return ScreenedFrames(st, lmax, lmin, lmean, wf, bf, af, reasons, sat_level, sat, sat_px, white_sat, white_ok,
-                          eight_bit)
+    return ScreenedFrames(st, lmax, lmin, lmean, wf, bf, af, reasons, sat_level, sat, np.asarray(sat_px), white_sat,
+                          white_ok, eight_bit)
 
 
 @dataclass(frozen=True)

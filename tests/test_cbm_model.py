@@ -9,7 +9,9 @@ import pytest
 from cbm import models
 from cbm.data import make_fit_input
 from cbm.fit import fit
-from cbm.models.cbm import VARIANTS, TrueShadowOracle, fit_cbm
+from cbm.models.cbm import VARIANTS, fit_cbm
+from cbm.study import VARIANTS as ALL_VARIANTS
+from cbm.study import TrueShadowOracle
 
 
 def light(az_deg: float, el_deg: float) -> np.ndarray:
@@ -138,7 +140,7 @@ def _degenerate(l: np.ndarray):
     return make_fit_input(l, d, np.zeros_like(d), valid)  # zero global
 
 
-@pytest.mark.parametrize("kind", list(VARIANTS))
+@pytest.mark.parametrize("kind", list(ALL_VARIANTS))  # the product's and the paper's
 @pytest.mark.parametrize("lights", ["ring", "few", "hemisphere"])
 def test_degenerate_inputs_never_nan_and_are_recorded(kind, lights):
     l = {"ring": np.array([light(a, 35) for a in range(0, 360, 30)]),

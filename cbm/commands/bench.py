@@ -75,6 +75,7 @@ def _progress(r: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import cbm.study  # noqa: F401  (registers the study's variants: cbm bench offers the paper's too)
     from cbm import benchmark as bm
     from cbm import models
     from cbm.errors import InputError

@@ -140,9 +140,24 @@ def names() -> list[str]:
     return [k for k, s in _REGISTRY.items() if s.listed]
 
 
+# study-only kinds (the paper's CBM variants) register when this package is imported: benches and `cbm bench`
+# import it, the product does not; ``get`` imports it on first use of a name it does not know (an old model
+# file, ``cbm fit --model cbm-paper-class``)
+STUDY_MODULE = "cbm.study"
+
+
+def _study() -> None:
+    try:
+        importlib.import_module(STUDY_MODULE)
+    except Exception as exc:  # reported with the unknown kind, as a broken model module is
+        _FAILED[STUDY_MODULE] = f"{type(exc).__name__}: {exc}"
+
+
 def get(name: str) -> ModelSpec:
     """The spec of a registered kind; InputError naming the known kinds otherwise."""
     _discover()
+    if name not in _REGISTRY:
+        _study()
     if name not in _REGISTRY:
         broken = f"; modules that failed to import: {sorted(_FAILED)}" if _FAILED else ""
         raise InputError(f"unknown model kind {name!r}; known: {', '.join(names())}{broken}")
