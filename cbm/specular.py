@@ -277,10 +277,42 @@ def fit_specular(
     grid = _DELTAS if deltas is None else np.asarray(deltas, dtype=np.float32)
     R = finite(np.asarray(residual, dtype=np.float32))
     N, H, W = R.shape
-    P = H * W
-    l = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)
-    luv = l[:, :2]
+    luv = np.asarray(light_dirs, dtype=np.float32).reshape(-1, 3)[:, :2]
     lit, rc, sigma, peak, present, sig = _detect(R, lit_weight, k_sigma, image_noise, record)
+    cands = peak_candidates(rc, sig, present, luv, normals)
+    # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are
+    # searched (the others keep eta = 0 and do not enter the pooling)
+    idx = np.flatnonzero(present)
+    # a lobe centred away from every sample would need an unbounded eta to explain the residual: eta is
+    # capped at twice the pixel's own largest highlight, or at the largest one detected in its neighbourhood
+    # (the fall-off's pooling window) where that is higher. Specular reflectance is spatially coherent:
+    # where a neighbour's mirror direction met a light, its peak shows how high this material's lobes go,
+    # including this pixel's, whose lights only sampled its flank
+    nb_peak = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest")
+    cap = np.maximum(nb_peak.ravel()[idx], peak_cap * peak[idx]).astype(np.float32)
+    errs_x, etas_x = search_lobes(np.where(lit, rc, 0.0)[idx], lit[idx], _coords(luv, space),
+                                  [_coords(mu[idx], space) for mu in cands], grid, cap, shape)
+    mu, eta, delta, present = pick_lobes(errs_x, etas_x, cands, present, grid, (H, W), window)
+    if fill_unobserved and normals is not None and present.any():
+        mu, eta, delta, present = fill_unseen_lobes(mu, eta, delta, present, normals, luv, (H, W), fill_window)
+    return SpecularLobe(
+        mu=mu.astype(np.float32).reshape(H, W, 2),
+        eta=eta.astype(np.float32).reshape(H, W),
+        delta=delta.astype(np.float32).reshape(H, W),
+        tint=_tint(residual_rgb, sig, rc, H, W),
+        present=present.reshape(H, W),
+        shape=shape,
+        space=space,
+    )
+
+
+def peak_candidates(rc: np.ndarray, sig: np.ndarray, present: np.ndarray, luv: np.ndarray,
+                    normals: np.ndarray | None) -> list[np.ndarray]:
+    """Candidate peak directions ``(lu, lv)`` (P, 2) of eq. 7's lobe, from the median-centred residual ``rc``
+    (P, N), the significant samples ``sig`` (P, N) and the detected pixels ``present`` (P,): the residual-
+    weighted centroid of the significant samples; eq. 7 fitted in the log domain (the centroid where it does
+    not curve down or lies far from every highlight sample); with ``normals`` (H, W, 3), the mirror direction."""
+    N = luv.shape[0]
     # candidate 1: residual-weighted centroid of the significant samples
     ws = np.where(sig, rc, 0.0) ** 2
     tot = ws.sum(1)
@@ -302,25 +334,22 @@ def fit_specular(
         muq[pix] = np.where(far[:, None], cen[pix], mq)
     cands.append(muq.astype(np.float32))
     if normals is not None:
-        cands.append(mirror_direction(np.asarray(normals).reshape(P, 3))[:, :2])
-    # error per (candidate, delta) of the least-squares eta, over lit samples; only detected pixels are
-    # searched (the others keep eta = 0 and do not enter the pooling)
-    idx = np.flatnonzero(present)
-    errs_x = np.zeros((len(cands), len(grid), idx.size), dtype=np.float32)  # of the detected pixels idx
+        cands.append(mirror_direction(np.asarray(normals).reshape(-1, 3))[:, :2])
+    return cands
+
+
+def search_lobes(y: np.ndarray, lit: np.ndarray, qv: np.ndarray, mus: list[np.ndarray], grid: np.ndarray,
+                 cap: np.ndarray, shape: str) -> tuple[np.ndarray, np.ndarray]:
+    """The least-squares peak ``eta`` (at most ``cap`` (D,)) and its squared error, per peak candidate, width
+    of the ``grid`` and pixel: (len(mus), len(grid), D) float32 each, for the lit residuals ``y`` (D, N)
+    (``lit`` (D, N)) of D pixels, the lights' and the candidates' lobe coordinates ``qv`` (N, 2) and ``mus``
+    (each (D, 2)); in blocks of pixels on parallel threads."""
+    D, N = y.shape
+    errs_x = np.zeros((len(mus), len(grid), D), dtype=np.float32)
     etas_x = np.zeros_like(errs_x)
-    y = np.where(lit, rc, 0.0)[idx]
     yy = (y * y).sum(1)
     # lights first, pixels contiguous: each operation below runs over a block of pixels at once
-    yT, unlitT = np.ascontiguousarray(y.T), ~np.ascontiguousarray(lit[idx].T)
-    # a lobe centred away from every sample would need an unbounded eta to explain the residual: eta is
-    # capped at twice the pixel's own largest highlight, or at the largest one detected in its neighbourhood
-    # (the fall-off's pooling window) where that is higher. Specular reflectance is spatially coherent:
-    # where a neighbour's mirror direction met a light, its peak shows how high this material's lobes go,
-    # including this pixel's, whose lights only sampled its flank
-    nb_peak = ndimage.maximum_filter(np.where(present, peak, 0.0).reshape(H, W), size=window, mode="nearest")
-    cap = np.maximum(nb_peak.ravel()[idx], peak_cap * peak[idx]).astype(np.float32)
-    qv = _coords(luv, space)
-    mus = [_coords(mu[idx], space) for mu in cands]
+    yT, unlitT = np.ascontiguousarray(y.T), ~np.ascontiguousarray(lit.T)
 
     def search(b: slice) -> None:  # fills errs_x, etas_x of the pixel block b
         t = np.empty((N, b.stop - b.start), dtype=np.float32)
@@ -341,7 +370,18 @@ def fit_specular(
                 errs_x[ci, di, b] = yy[b] - 2 * eta * sy + eta * eta * ss
 
     block = 16384
-    parallel_map(search, [slice(b0, min(idx.size, b0 + block)) for b0 in range(0, idx.size, block)])
+    parallel_map(search, [slice(b0, min(D, b0 + block)) for b0 in range(0, D, block)])
+    return errs_x, etas_x
+
+
+def pick_lobes(errs_x: np.ndarray, etas_x: np.ndarray, cands: list[np.ndarray], present: np.ndarray,
+               grid: np.ndarray, hw: tuple[int, int], window: int) -> tuple[np.ndarray, ...]:
+    """Per pixel the candidate of least error, and the width of least error pooled over the detected
+    neighbours (roughness is spatially coherent): ``mu`` (P, 2), ``eta``, ``delta`` (P,) and the pixels with
+    a lobe (P,), from :func:`search_lobes`' arrays of the detected pixels (``present`` (P,))."""
+    H, W = hw
+    P = H * W
+    idx = np.flatnonzero(present)
     # per pixel candidate (undetected pixels: all errors 0, candidate 0) and its errors / etas per delta
     best_cx = np.argmin(errs_x.min(axis=1), axis=0)
     best_c = np.zeros(P, dtype=best_cx.dtype)
@@ -364,38 +404,36 @@ def fit_specular(
     eta = np.take_along_axis(eta_c, best_d[None], 0)[0]
     delta = grid[best_d]
     present = present & (eta > 0)
-    eta = np.where(present, eta, 0.0)
-    if fill_unobserved and normals is not None and present.any():
-        # a highlight is only seen if some light fell inside the lobe; where none did (the mirror direction lies
-        # in a gap of the light set) the data are silent, not negative. Specular reflectance is a material
-        # property, spatially coherent: such pixels take the lobe (eta, delta) of the detected neighbours
-        # around their own mirror direction. Pixels whose lobe *was* sampled and showed nothing stay matte.
-        pres_f = present.reshape(H, W).astype(np.float32)
-        frac = ndimage.uniform_filter(pres_f, size=fill_window, mode="nearest")
-        with np.errstate(invalid="ignore", divide="ignore"):
-            eta_n = ndimage.uniform_filter(eta.reshape(H, W) * pres_f, size=fill_window, mode="nearest") / frac
-            ldel = np.log(np.maximum(delta, 1e-6)).reshape(H, W) * pres_f
-            del_n = np.exp(ndimage.uniform_filter(ldel, size=fill_window, mode="nearest") / frac)
-        mir = mirror_direction(np.asarray(normals).reshape(P, 3))
-        dmin = ((luv[None] - mir[:, None, :2]) ** 2).sum(-1)
-        dmin = np.where(mir[:, 2:3] > 0.05, dmin, 0.0).min(axis=1)  # mirror below the horizon: observed as 0
-        del_n, eta_n, frac = del_n.ravel(), eta_n.ravel(), frac.ravel()
-        # "sampled": some light where the neighbours' lobe is above a quarter of its peak
-        unseen = (dmin > np.log(4.0) * np.nan_to_num(del_n)) & ~present & (frac >= 0.25)
-        unseen &= np.isfinite(eta_n) & np.isfinite(del_n)
-        mu = np.where(unseen[:, None], mir[:, :2], mu)
-        eta = np.where(unseen, eta_n, eta)
-        delta = np.where(unseen, del_n, delta).astype(np.float32)
-        present = present | unseen
-    return SpecularLobe(
-        mu=mu.astype(np.float32).reshape(H, W, 2),
-        eta=eta.astype(np.float32).reshape(H, W),
-        delta=delta.astype(np.float32).reshape(H, W),
-        tint=_tint(residual_rgb, sig, rc, H, W),
-        present=present.reshape(H, W),
-        shape=shape,
-        space=space,
-    )
+    return mu, np.where(present, eta, 0.0), delta, present
+
+
+def fill_unseen_lobes(mu: np.ndarray, eta: np.ndarray, delta: np.ndarray, present: np.ndarray,
+                      normals: np.ndarray, luv: np.ndarray, hw: tuple[int, int],
+                      fill_window: int) -> tuple[np.ndarray, ...]:
+    """A highlight is only seen if some light fell inside the lobe; where none did (the mirror direction lies
+    in a gap of the light set) the data are silent, not negative. Specular reflectance is a material
+    property, spatially coherent: such pixels take the lobe (eta, delta) of the detected neighbours around
+    their own mirror direction (from ``normals``). Pixels whose lobe *was* sampled and showed nothing stay
+    matte. Returns ``mu``, ``eta``, ``delta`` and ``present`` with those pixels filled."""
+    H, W = hw
+    P = H * W
+    pres_f = present.reshape(H, W).astype(np.float32)
+    frac = ndimage.uniform_filter(pres_f, size=fill_window, mode="nearest")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        eta_n = ndimage.uniform_filter(eta.reshape(H, W) * pres_f, size=fill_window, mode="nearest") / frac
+        ldel = np.log(np.maximum(delta, 1e-6)).reshape(H, W) * pres_f
+        del_n = np.exp(ndimage.uniform_filter(ldel, size=fill_window, mode="nearest") / frac)
+    mir = mirror_direction(np.asarray(normals).reshape(P, 3))
+    dmin = ((luv[None] - mir[:, None, :2]) ** 2).sum(-1)
+    dmin = np.where(mir[:, 2:3] > 0.05, dmin, 0.0).min(axis=1)  # mirror below the horizon: observed as 0
+    del_n, eta_n, frac = del_n.ravel(), eta_n.ravel(), frac.ravel()
+    # "sampled": some light where the neighbours' lobe is above a quarter of its peak
+    unseen = (dmin > np.log(4.0) * np.nan_to_num(del_n)) & ~present & (frac >= 0.25)
+    unseen &= np.isfinite(eta_n) & np.isfinite(del_n)
+    mu = np.where(unseen[:, None], mir[:, :2], mu)
+    eta = np.where(unseen, eta_n, eta)
+    delta = np.where(unseen, del_n, delta).astype(np.float32)
+    return mu, eta, delta, present | unseen
 
 
 def _detect(R: np.ndarray, lit_weight: np.ndarray, k_sigma: float, image_noise: tuple[float, float] | None,

@@ -1,24 +1,30 @@
 """The steps of cbm.specular.fit_microfacet, each alone: the closed-form per-pixel least squares, the width
-pick, the window pooling and the peak's prior, the fill of undetected pixels and the normal refinement."""
+pick, the window pooling and the peak's prior, the fill of undetected pixels and the normal refinement; and
+those of fit_specular (eq. 7): the peak candidates, the search and pick, the fill of unsampled lobes."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cbm.direct_base import base_features
 from cbm.specular import (
     TAILS,
     fill_undetected,
+    fill_unseen_lobes,
     fit_widths,
     half_cosines,
     lobe_stats,
     microfacet_falloff,
     microfacet_samples,
+    peak_candidates,
+    pick_lobes,
     pick_widths,
     pixel_design,
     pooled_eta,
     refine_normals_by_highlight,
     scan_widths,
+    search_lobes,
     unit_normals,
     window_mean,
 )
@@ -136,3 +142,62 @@ def test_refine_moves_a_tilted_normal_toward_the_highlight() -> None:
     ang = lambda a, b: np.degrees(np.arccos(np.clip((a * b).sum(), -1, 1)))  # noqa: E731
     assert ang(out[0], true[0]) < 0.5 * ang(start[0], true[0])
     np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, rtol=1e-9)
+
+
+# ---- eq. 7's lobe (cbm.specular.fit_specular) in steps ---------------------------------------------------
+def eq7_residual(mu: np.ndarray, eta: float, delta: float, luv: np.ndarray) -> np.ndarray:
+    """(P, N) eq. 7 lobes around ``mu`` (P, 2) at the lights ``luv`` (N, 2)."""
+    return eta * np.exp(-((luv[None] - mu[:, None]) ** 2).sum(-1) / delta)
+
+
+def test_peak_candidates_recover_an_eq7_peak_from_its_samples() -> None:
+    luv = dome(60)[:, :2].astype(np.float32)
+    mu = np.array([[0.2, -0.1], [-0.3, 0.25]])
+    rc = eq7_residual(mu, 0.5, 0.08, luv).astype(np.float32)
+    sig = rc > 0.01
+    present = np.array([True, True])
+    cands = peak_candidates(rc, sig, present, luv, None)
+    assert len(cands) == 2  # centroid, log-domain fit (no normals: no mirror direction)
+    np.testing.assert_allclose(cands[1], mu, atol=1e-3)  # exact on eq. 7 data
+    assert np.all(np.linalg.norm(cands[0] - mu, axis=1) < 0.1)  # the centroid is near
+    normals = np.array([[0.1, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    assert len(peak_candidates(rc, sig, present, luv, normals)) == 3
+
+
+def test_search_and_pick_find_the_peak_and_width() -> None:
+    luv = dome(80)[:, :2].astype(np.float32)
+    H, W = 3, 3
+    mu = np.tile([[0.15, 0.05]], (H * W, 1))
+    grid = np.array([0.005, 0.02, 0.08], np.float32)
+    y = eq7_residual(mu, 0.7, 0.02, luv).astype(np.float32)
+    lit = np.ones_like(y, bool)
+    cands = [mu.astype(np.float32), np.zeros((H * W, 2), np.float32)]
+    errs, etas = search_lobes(y, lit, luv, cands, grid, np.full(H * W, 10.0, np.float32), "gaussian")
+    assert errs.shape == (2, 3, H * W)
+    np.testing.assert_allclose(etas[0, 1], 0.7, rtol=1e-4)
+    mu_p, eta, delta, present = pick_lobes(errs, etas, cands, np.ones(H * W, bool), grid, (H, W), 3)
+    np.testing.assert_allclose(mu_p, mu, atol=1e-7)
+    np.testing.assert_allclose(delta, 0.02)
+    np.testing.assert_allclose(eta, 0.7, rtol=1e-4)
+    assert present.all()
+    # the cap bounds the peak
+    _, etas = search_lobes(y, lit, luv, cands, grid, np.full(H * W, 0.3, np.float32), "gaussian")
+    assert etas.max() <= 0.3 + 1e-7
+
+
+def test_fill_gives_an_unsampled_lobe_the_neighbours_material() -> None:
+    H, W = 5, 5
+    P = H * W
+    n = np.tile([[0.0, 0.0, 1.0]], (P, 1))  # mirror direction straight up: (0, 0)
+    luv = np.array([[0.6, 0.0], [0.0, 0.6], [-0.6, 0.0], [0.0, -0.6]], np.float32)  # no light near the top
+    present = np.ones(P, bool)
+    present[12] = False
+    eta = np.where(present, 0.5, 0.0)
+    delta = np.full(P, 0.01, np.float32)
+    mu = np.zeros((P, 2))
+    mu2, eta2, delta2, present2 = fill_unseen_lobes(mu, eta, delta, present, n, luv, (H, W), 3)
+    assert present2[12] and eta2[12] == pytest.approx(0.5) and delta2[12] == pytest.approx(0.01)
+    # a light at the mirror direction that showed nothing: the pixel stays matte
+    luv_seen = np.vstack([luv, [[0.0, 0.0]]]).astype(np.float32)
+    _, eta3, _, present3 = fill_unseen_lobes(mu, eta, delta, present, n, luv_seen, (H, W), 3)
+    assert not present3[12] and eta3[12] == 0.0
