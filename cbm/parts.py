@@ -34,6 +34,7 @@ import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from numbers import Integral, Real
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -160,6 +161,12 @@ class CbmConfig:
             raise ValueError(f"global_model must be one of {sorted(GLOBAL_MODELS)}, got {self.global_model!r}")
         if self.labels not in LABELS:
             raise ValueError(f"labels must be one of {list(LABELS)}, got {self.labels!r}")
+        if isinstance(self.refine_base, bool) or not isinstance(self.refine_base, Integral) or self.refine_base < 0:
+            raise ValueError(f"refine_base must be an integer >= 0, got {self.refine_base!r}")
+        for name in ("prior", "spatial"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, Real) or not v >= 0:
+                raise ValueError(f"{name} must be a number >= 0, got {v!r}")
         shadow_model(self.shadow)  # unknown names fail here
 
     @classmethod
@@ -457,7 +464,19 @@ STUDY_MODULE = "cbm.study"  # registers the study's shadow models and variants w
 
 
 def register_shadow(model: ShadowFitter) -> ShadowFitter:
-    """Register a shadow model under ``model.name`` (re-registering replaces it)."""
+    """Register a shadow model under its name (re-registering replaces it).
+
+    Parameters
+    ----------
+    model : ShadowFitter
+        An instance with ``name``, ``halo``, ``height_field``, ``keeps_direct_images`` and ``fit(ctx)``
+        (:class:`ShadowModelBase` gives the defaults).
+
+    Returns
+    -------
+    ShadowFitter
+        ``model``.
+    """
     _SHADOWS[model.name] = model
     return model
 
@@ -468,8 +487,23 @@ def shadow_names() -> list[str]:
 
 
 def shadow_model(name: str) -> ShadowFitter:
-    """The shadow model registered as ``name``; a study model imports :mod:`cbm.study` on first use (the
-    product never imports it otherwise). ValueError for an unknown name."""
+    """The shadow model registered as ``name``.
+
+    Parameters
+    ----------
+    name : str
+        A registered name; a study model's imports :mod:`cbm.study` on first use (the product never imports
+        it otherwise).
+
+    Returns
+    -------
+    ShadowFitter
+
+    Raises
+    ------
+    ValueError
+        For an unknown name.
+    """
     if name not in _SHADOWS:
         importlib.import_module(STUDY_MODULE)
     if name not in _SHADOWS:

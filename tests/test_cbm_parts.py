@@ -59,6 +59,10 @@ def test_variant_configs_keep_their_options() -> None:
     (dict(global_model="cubic"), "global_model must be one of"),
     (dict(labels="otsu"), "labels must be one of"),
     (dict(shadow="raytraced"), "unknown shadow model 'raytraced'"),
+    (dict(refine_base=-1), "refine_base must be an integer >= 0"),
+    (dict(refine_base=1.5), "refine_base must be an integer >= 0"),
+    (dict(prior=-0.1), "prior must be a number >= 0"),
+    (dict(spatial=float("nan")), "spatial must be a number >= 0"),
     (dict(shadows="height"), r"unknown CBM option\(s\) \['shadows'\]"),
 ])
 def test_config_is_validated(options, match) -> None:
