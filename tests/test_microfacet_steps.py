@@ -201,3 +201,16 @@ def test_fill_gives_an_unsampled_lobe_the_neighbours_material() -> None:
     luv_seen = np.vstack([luv, [[0.0, 0.0]]]).astype(np.float32)
     _, eta3, _, present3 = fill_unseen_lobes(mu, eta, delta, present, n, luv_seen, (H, W), 3)
     assert not present3[12] and eta3[12] == 0.0
+
+
+def test_steps_give_one_pixel_what_they_give_it_among_many() -> None:
+    nrm = unit_normals(np.random.default_rng(3).normal([0, 0, 4], 0.5, (7, 3)))
+    s, _ = scene(nrm, eta=0.4, delta=0.01, dk=np.zeros((7, 3)))
+    grid = np.array([0.005, 0.01, 0.02], np.float32)
+    e0, a, cc = scan_widths(s, np.arange(7), nrm, grid, [0, 1, 2])
+    # float32 products summed by BLAS in blocks that depend on the number of pixels: equal to ~1e-5
+    for p in (0, 3, 6):
+        e1, a1, c1 = scan_widths(s, np.array([p]), nrm[p : p + 1], grid, [0, 1, 2])
+        np.testing.assert_allclose(e1[0], e0[p], rtol=1e-6)
+        np.testing.assert_allclose(a1[:, 0], a[:, p], rtol=1e-4)
+        np.testing.assert_allclose(c1[:, 0], cc[:, p], rtol=1e-4)
