@@ -54,7 +54,10 @@ def test_cbm_on_plain_images_fits_the_rti_variant_and_beats_ptm(rti_set: Path,
 
 def test_render_of_a_jpeg_set_is_srgb_encoded_like_its_inputs(rti_set: Path) -> None:
     model = rti_set / "ptm2.cbm"
-    assert main(["fit", str(rti_set / "fit.lp"), "--model", "ptm", "--out", str(model), "--no-progress"]) == 0
+    # the render file's encoding is under test, not the fit space: a PTM of the encoded values (the default on
+    # sRGB inputs) extrapolates to the zenith ~16% brighter on this simulator, whose physics is linear
+    assert main(["fit", str(rti_set / "fit.lp"), "--model", "ptm", "--out", str(model), "--no-progress",
+                 "--space", "linear"]) == 0
     l = light_dir(0, 90)
     out = rti_set / "r.png"
     assert main(["render", str(model), "--light", *map(str, l), "--out", str(out)]) == 0

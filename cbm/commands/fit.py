@@ -16,6 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--black-level", type=float, default=None, help="projector black level b (0..1)")
     p.add_argument("--components", choices=("total", "separate"), default="total",
                    help="baselines on separated input: fit direct+global (default) or each apart")
+    p.add_argument("--space", choices=("encoded", "linear"), default=None,
+                   help="baselines (ptm, hsh, rbf): fit the stored encoded values (default for 8-bit sRGB "
+                        "inputs, as RTIBuilder/Relight do) or linear values")
     p.add_argument("--list", action="store_true", help="list the model kinds and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=run)
@@ -36,6 +39,9 @@ def run(args: argparse.Namespace) -> int:
     from cbm.io.inputs import read_input
     from cbm.io.modelfile import save_model
 
+    space = {} if args.space is None else {"space": args.space}
+    if space and models.get(args.model).input != "image":
+        raise InputError(f"--space applies to the single-stack baselines (ptm, hsh, rbf), not {args.model!r}")
     inp = read_input(args.input, args.black_level)
     kind = args.model
     if kind == "cbm" and inp.global_ is None:
@@ -43,13 +49,13 @@ def run(args: argparse.Namespace) -> int:
         kind = "cbm-rti"
         print("cbm: input is not separated (plain images): fitting cbm-rti", file=sys.stderr)
     if args.no_progress or not sys.stderr.isatty():
-        model = fit_model(inp, kind, components=args.components)
+        model = fit_model(inp, kind, components=args.components, **space)
     else:
         from rich.progress import Progress
 
         with Progress(transient=True) as bar:
             task = bar.add_task(f"fitting {kind}", total=None)
-            model = fit_model(inp, kind, components=args.components,
+            model = fit_model(inp, kind, components=args.components, **space,
                               progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
     path = save_model(model, args.out)

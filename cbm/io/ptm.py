@@ -304,15 +304,17 @@ def ptm_channel_coefficients(model: FittedModel, *, encoding: str = "linear",
                              light_dirs: np.ndarray | None = None) -> np.ndarray:
     """Per-channel PTM coefficients (H, W, 3, 6), full scale 1.0, in .ptm term order (u^2, v^2, uv, u, v, 1).
 
-    A `cbm.models.ptm.PtmModel` in ``encoding="linear"`` is taken exactly (LRGB as luminance x colour). Any
-    other model, or ``encoding="srgb"`` (values as RTIViewer and Relight display them), is projected by least
-    squares onto the PTM basis from renders at `light_dirs` (default: 200 lights over the hemisphere above 10
-    degrees elevation), sRGB-encoded first when asked.
+    A `cbm.models.ptm.PtmModel` whose values are in ``encoding`` is taken exactly (LRGB as luminance x
+    colour): a linear-space PTM for ``"linear"``, an encoded-space PTM (`cbm.fitspace`, the default on sRGB
+    inputs) for ``"srgb"`` (values as RTIViewer and Relight display them). Any other model, or a PTM in the
+    other space, is projected by least squares onto the PTM basis from renders at `light_dirs` (default: 200
+    lights over the hemisphere above 10 degrees elevation), sRGB-encoded first when asked.
     """
+    from cbm.fitspace import values_encoding
     from cbm.models.ptm import PtmModel
 
     _check_encoding(encoding)
-    if isinstance(model, PtmModel) and encoding == "linear":
+    if isinstance(model, PtmModel) and encoding == values_encoding(model):
         if model.rgb is None:
             return _as_rgb(np.asarray(model.coef, np.float64)).transpose(0, 1, 3, 2)
         lum = np.asarray(model.coef, np.float64)[..., 0]
@@ -333,15 +335,17 @@ def ptm_from_model(model: FittedModel, *, fmt: str = "rgb", encoding: str = "lin
                    light_dirs: np.ndarray | None = None) -> PtmData:
     """A PTM file's content for any fitted model (see `ptm_channel_coefficients` for what is exact).
 
-    fmt : "rgb" (PTM_FORMAT_RGB) or "lrgb" (PTM_FORMAT_LRGB). An LRGB PtmModel written as LRGB in linear
-    encoding keeps its own luminance/colour split; otherwise LRGB is factored by `rgb_to_lrgb`.
+    fmt : "rgb" (PTM_FORMAT_RGB) or "lrgb" (PTM_FORMAT_LRGB). An LRGB PtmModel written as LRGB in the
+    encoding of its own values keeps its luminance/colour split; otherwise LRGB is factored by `rgb_to_lrgb`.
     """
+    from cbm.fitspace import values_encoding
     from cbm.models.ptm import PtmModel
 
     if fmt not in ("rgb", "lrgb"):
         raise InputError(f"PTM format must be 'rgb' or 'lrgb', got {fmt!r}")
     _check_encoding(encoding)
-    if fmt == "lrgb" and isinstance(model, PtmModel) and model.rgb is not None and encoding == "linear":
+    if (fmt == "lrgb" and isinstance(model, PtmModel) and model.rgb is not None
+            and encoding == values_encoding(model)):
         lum = np.asarray(model.coef, np.float64)[..., 0] * 255.0  # (H, W, 6)
         rgb = _as_rgb(np.asarray(model.rgb, np.float64))
         # the file's colour multiplier is at most 1 (byte / 255): move the per-pixel peak into luminance

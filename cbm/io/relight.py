@@ -38,8 +38,9 @@ def relight_planes(model: FittedModel, *, basis: str = "ptm", colorspace: str = 
                    ) -> tuple[np.ndarray, dict[str, Any]]:
     """Coefficient planes (H, W, P) float in full-scale-1 units in Relight's plane order, and the info fields.
 
-    PTM and HSH models in ``encoding="linear"`` are taken as they are; otherwise the model is projected onto
-    the basis from its renders (sRGB-encoded first when asked; see `cbm.transcode`).
+    PTM and HSH models whose values are in ``encoding`` (linear-space ones for "linear", encoded-space ones,
+    `cbm.fitspace`, for "srgb") are taken as they are; otherwise the model is projected onto the basis from
+    its renders (sRGB-encoded first when asked; see `cbm.transcode`).
     """
     from cbm.io.ptm import ptm_channel_coefficients, rgb_to_lrgb
 

@@ -166,16 +166,18 @@ def read_rti(path: str | os.PathLike[str]) -> RtiData:
 # --- conversion to and from the model objects ------------------------------------------------------------
 def hsh_channel_coefficients(model: FittedModel, *, order: int = 3, encoding: str = "linear",
                              light_dirs: np.ndarray | None = None) -> np.ndarray:
-    """HSH coefficients (H, W, 3, order^2), full scale 1.0: an `HshModel` of that order in
-    ``encoding="linear"`` exactly; anything else projected onto the HSH basis from renders at `light_dirs`
-    (default 200 lights over the hemisphere above 10 degrees), sRGB-encoded first for ``"srgb"``."""
+    """HSH coefficients (H, W, 3, order^2), full scale 1.0: an `HshModel` of that order whose values are in
+    ``encoding`` exactly (a linear-space HSH for ``"linear"``, an encoded-space one, `cbm.fitspace`, for
+    ``"srgb"``); anything else projected onto the HSH basis from renders at `light_dirs` (default 200 lights
+    over the hemisphere above 10 degrees), sRGB-encoded first for ``"srgb"``."""
+    from cbm.fitspace import values_encoding
     from cbm.models.hsh import THETA_MARGIN, HshModel, hsh_basis
 
     if encoding not in ("linear", "srgb"):
         raise InputError(f"encoding must be 'linear' or 'srgb', got {encoding!r}")
     if order not in (2, 3):
         raise InputError(f"HSH order must be 2 or 3, got {order}")
-    if isinstance(model, HshModel) and model.order == order and encoding == "linear":
+    if isinstance(model, HshModel) and model.order == order and encoding == values_encoding(model):
         coef = np.asarray(model.coef, np.float64)  # (H, W, T, C)
     else:
         from cbm.transcode import hemisphere_lights, project

@@ -7,6 +7,9 @@ of the RTI viewers, so coefficients can be exported to .rti unchanged. theta is 
 domain. Fallbacks for degenerate light sets: fewer lights than terms drop to order 2; a ring at one
 elevation cannot separate the theta-only terms, so the next fallback keeps the azimuthal ones (1, cos phi,
 sin phi, cos 2phi, sin 2phi), then (1, cos phi, sin phi); then the constant.
+
+Fit space (``space``, :mod:`cbm.fitspace`): sRGB inputs are fitted in their stored encoded values by
+default, as RTIBuilder and Relight do; ``space="linear"`` fits linear values.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
+from cbm.fitspace import fit_values, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -67,13 +71,14 @@ def hsh_fallbacks(order: int) -> tuple[list[np.ndarray], tuple[str, ...]]:
 
 @dataclass(frozen=True, eq=False)
 class HshModel:
-    """coef: (H, W, order^2, C); level: (H, W) uint8 fallback level."""
+    """coef: (H, W, order^2, C); level: (H, W) uint8 fallback level; space: "linear" or "encoded"."""
 
     coef: np.ndarray
     level: np.ndarray
     order: int
     params: dict[str, Any] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    space: str = "linear"
 
     @property
     def kind(self) -> str:
@@ -84,7 +89,7 @@ class HshModel:
         margin = float(self.params.get("theta_margin", THETA_MARGIN))
         b = hsh_basis(check_light_dirs(light_dirs), self.order, margin).astype(np.float32)
         out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
-        return apply_intensities(out, intensities, combine)
+        return apply_intensities(to_linear(out, self.space), intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"coef": self.coef, "level": self.level}
@@ -92,7 +97,8 @@ class HshModel:
     def meta(self) -> dict[str, Any]:
         return {
             "kind": self.kind,
-            "params": {"order": self.order, "levels": list(hsh_fallbacks(self.order)[1]), **self.params},
+            "params": {"order": self.order, "levels": list(hsh_fallbacks(self.order)[1]), **self.params,
+                       "space": self.space},
             "diagnostics": dict(self.diagnostics),
             "components": ["image"],
             "n_coefficients": int(self.coef.shape[2] * self.coef.shape[3]),
@@ -101,9 +107,14 @@ class HshModel:
 
 
 def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
-            theta_margin: float = THETA_MARGIN, max_variance: float | None = DEFAULT_MAX_VARIANCE) -> HshModel:
-    """HSH of the given order fitted to ``inp.total()`` per pixel and channel."""
-    img = inp.total()
+            theta_margin: float = THETA_MARGIN, max_variance: float | None = DEFAULT_MAX_VARIANCE,
+            space: str | None = None) -> HshModel:
+    """HSH of the given order fitted to ``inp.total()`` per pixel and channel.
+
+    space : "encoded", "linear" or None (default: "encoded" for sRGB inputs; see :mod:`cbm.fitspace`).
+    """
+    sp = resolve_space(space, inp.encoding)
+    img = fit_values(inp.total(), sp)
     n, h, w, c = img.shape
     valid = inp.valid_or_none()
     fallbacks, labels = hsh_fallbacks(order)
@@ -112,14 +123,15 @@ def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridg
                               max_variance)
     return HshModel(coef.reshape(h, w, order * order, c), level.reshape(h, w), order,
                     {"rcond": rcond, "ridge": ridge, "theta_margin": theta_margin, "max_variance": max_variance},
-                    {"fallback_pixels": level_counts(level, labels)})
+                    {"fallback_pixels": level_counts(level, labels)}, sp)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> HshModel:
     p = dict(meta.get("params", {}))
     order = int(p.pop("order"))
     p.pop("levels", None)
-    return HshModel(arrays["coef"], arrays["level"], order, p, meta.get("diagnostics", {}))
+    space = str(p.pop("space", "linear"))  # files before the option: linear
+    return HshModel(arrays["coef"], arrays["level"], order, p, meta.get("diagnostics", {}), space)
 
 
 def _fit2(inp: FitInput, **opts: Any) -> HshModel:

@@ -6,6 +6,10 @@
   6 + C numbers per pixel. Luminance is Rec. 709 Y of linear RGB; rgb is the least-squares colour scale
   ``sum_n L_n RGB_n / sum_n L_n^2`` over valid samples, so Y(rgb) is about 1.
 
+Fit space (``space``, :mod:`cbm.fitspace`): on 8-bit sRGB inputs the polynomial is fitted to the stored,
+sRGB-encoded values by default, as RTIBuilder and PTMfitter do (``space="linear"``: to linear values); the
+space is recorded in ``params`` and the model file, and ``render`` decodes encoded-space values to linear.
+
 Degenerate light sets fall back (``cbm.linear``): a ring at one elevation makes u^2 + v^2 constant, so
 u^2, v^2 and 1 are collinear; the fallback keeps the azimuthal terms (u^2 - v^2, uv, u, v, 1), then the
 linear (u, v, 1), then the constant. The level per pixel is stored (``level``) and counted in diagnostics.
@@ -19,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
+from cbm.fitspace import fit_values, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -69,7 +74,8 @@ def _solve(inp: FitInput, values: np.ndarray, rcond: float, ridge: float,
 class PtmModel:
     """RGB (``rgb is None``) or LRGB PTM.
 
-    coef: (H, W, 6, C) for RGB, (H, W, 6, 1) luminance for LRGB; rgb: (H, W, C) or None; level: (H, W) uint8.
+    coef: (H, W, 6, C) for RGB, (H, W, 6, 1) luminance for LRGB; rgb: (H, W, C) or None; level: (H, W) uint8;
+    space: "linear" or "encoded" (the polynomial's values are sRGB-encoded; see :mod:`cbm.fitspace`).
     """
 
     coef: np.ndarray
@@ -77,6 +83,7 @@ class PtmModel:
     rgb: np.ndarray | None = None
     params: dict[str, Any] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    space: str = "linear"
 
     @property
     def kind(self) -> str:  # type: ignore[override]
@@ -88,7 +95,7 @@ class PtmModel:
         out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
         if self.rgb is not None:
             out = out * self.rgb[None]
-        return apply_intensities(out, intensities, combine)
+        return apply_intensities(to_linear(out, self.space), intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
         a = {"coef": self.coef, "level": self.level}
@@ -100,7 +107,7 @@ class PtmModel:
         c = int(self.coef.shape[-1]) if self.rgb is None else int(self.rgb.shape[-1])
         return {
             "kind": self.kind,
-            "params": {"terms": list(TERMS), "levels": list(LEVELS), **self.params},
+            "params": {"terms": list(TERMS), "levels": list(LEVELS), **self.params, "space": self.space},
             "diagnostics": dict(self.diagnostics),
             "components": ["image"],
             "n_coefficients": 6 * c if self.rgb is None else 6 + c,
@@ -113,17 +120,22 @@ def _diag(level: np.ndarray) -> dict[str, Any]:
 
 
 def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
-            max_variance: float | None = DEFAULT_MAX_VARIANCE) -> PtmModel:
-    """RGB PTM of the images ``inp.total()``, one coefficient set per channel."""
-    coef, level = _solve(inp, inp.total(), rcond, ridge, max_variance)
+            max_variance: float | None = DEFAULT_MAX_VARIANCE, space: str | None = None) -> PtmModel:
+    """RGB PTM of the images ``inp.total()``, one coefficient set per channel.
+
+    space : "encoded", "linear" or None (default: "encoded" for sRGB inputs; see :mod:`cbm.fitspace`).
+    """
+    sp = resolve_space(space, inp.encoding)
+    coef, level = _solve(inp, fit_values(inp.total(), sp), rcond, ridge, max_variance)
     return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance},
-                    _diag(level))
+                    _diag(level), sp)
 
 
 def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
-                 max_variance: float | None = DEFAULT_MAX_VARIANCE) -> PtmModel:
-    """LRGB PTM: a luminance polynomial times a per-pixel colour."""
-    img = inp.total()
+                 max_variance: float | None = DEFAULT_MAX_VARIANCE, space: str | None = None) -> PtmModel:
+    """LRGB PTM: a luminance polynomial times a per-pixel colour (both in the fit ``space``)."""
+    sp = resolve_space(space, inp.encoding)
+    img = fit_values(inp.total(), sp)
     lum = luminance(img)  # (N, H, W)
     coef, level = _solve(inp, lum[..., None], rcond, ridge, max_variance)
     wts = np.ones(lum.shape, np.float32) if inp.valid is None else inp.valid.astype(np.float32)
@@ -134,12 +146,14 @@ def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 
     diag = _diag(level)
     diag["dark_pixels"] = int((~ok).sum())  # no luminance anywhere: colour set to white
     return PtmModel(coef, level, rgb, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance,
-                                       "luminance": "rec709"}, diag)
+                                       "luminance": "rec709"}, diag, sp)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> PtmModel:
-    params = {k: v for k, v in meta.get("params", {}).items() if k not in ("terms", "levels")}
-    return PtmModel(arrays["coef"], arrays["level"], arrays.get("rgb"), params, meta.get("diagnostics", {}))
+    params = {k: v for k, v in meta.get("params", {}).items() if k not in ("terms", "levels", "space")}
+    space = str(meta.get("params", {}).get("space", "linear"))  # files before the option: linear
+    return PtmModel(arrays["coef"], arrays["level"], arrays.get("rgb"), params, meta.get("diagnostics", {}),
+                    space)
 
 
 register("ptm", fit_ptm, _load, description="PTM RGB (Malzbender 2001), 6 coefficients per channel")

@@ -12,6 +12,10 @@ masked centres pinned to w = 0 (their row and column replaced by the identity) s
 The kernel width and smoothing are chosen once per image (``prepare``, before tiling) by leave-one-out
 cross-validation over a grid, with Rippa's closed form ``e_i = a_i / (A^-1)_ii``, on a subsample of pixels:
 no constant tuned to a scene. Stores (N + 3) C numbers per pixel: as many as the input, honestly counted.
+
+Fit space (``space``, :mod:`cbm.fitspace`): sRGB inputs are interpolated in their stored encoded values by
+default, as Relight does; ``space="linear"`` interpolates linear values. The leave-one-out choice of the
+width is made in the same space.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
+from cbm.fitspace import fit_values, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, level_counts
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -85,7 +90,7 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
     f = inp.direct[:, ::step, ::step].astype(np.float64)
     if inp.global_ is not None:
         f = f + inp.global_[:, ::step, ::step]
-    f = f.reshape(n, -1)
+    f = fit_values(f, resolve_space(opts.get("space"), inp.encoding)).astype(np.float64).reshape(n, -1)
     if inp.valid is not None:  # LOO on fully valid pixels only (the closed form assumes the shared system)
         keep = inp.valid[:, ::step, ::step].reshape(n, -1).all(axis=0)
         keep = np.repeat(keep, c)
@@ -111,7 +116,8 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
 
 @dataclass(frozen=True, eq=False)
 class RbfModel:
-    """centers: (N, 3); coef: (H, W, N + 3, C) = RBF weights then trend (1, u, v); level: (H, W)."""
+    """centers: (N, 3); coef: (H, W, N + 3, C) = RBF weights then trend (1, u, v); level: (H, W);
+    space: "linear" or "encoded" (see :mod:`cbm.fitspace`)."""
 
     centers: np.ndarray
     coef: np.ndarray
@@ -120,6 +126,7 @@ class RbfModel:
     params: dict[str, Any] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
     kind: str = "rbf"
+    space: str = "linear"
 
     def weights(self, light_dirs: np.ndarray) -> np.ndarray:
         l = check_light_dirs(light_dirs)
@@ -129,7 +136,7 @@ class RbfModel:
                combine: bool = False) -> np.ndarray:
         b = self.weights(light_dirs).astype(np.float32)
         out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
-        return apply_intensities(out, intensities, combine)
+        return apply_intensities(to_linear(out, self.space), intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"centers": self.centers, "coef": self.coef, "level": self.level}
@@ -138,7 +145,7 @@ class RbfModel:
         return {
             "kind": "rbf",
             "params": {"eps": self.eps, "kernel": "gaussian", "trend": ["1", "u", "v"],
-                       "levels": list(LEVELS), **self.params},
+                       "levels": list(LEVELS), **self.params, "space": self.space},
             "diagnostics": dict(self.diagnostics),
             "components": ["image"],
             "n_coefficients": int(self.coef.shape[2] * self.coef.shape[3]),
@@ -147,14 +154,19 @@ class RbfModel:
 
 
 def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None, loo_rmse: float = -1.0,
-            sample_pixels: int = 1024, max_variance: float | None = DEFAULT_MAX_VARIANCE) -> RbfModel:
-    """RBF interpolation of ``inp.total()``; eps/lam chosen by leave-one-out when not given."""
+            sample_pixels: int = 1024, max_variance: float | None = DEFAULT_MAX_VARIANCE,
+            space: str | None = None) -> RbfModel:
+    """RBF interpolation of ``inp.total()``; eps/lam chosen by leave-one-out when not given.
+
+    space : "encoded", "linear" or None (default: "encoded" for sRGB inputs; see :mod:`cbm.fitspace`).
+    """
+    sp = resolve_space(space, inp.encoding)
     if eps is None or lam is None:
-        chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels)
+        chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels, space=sp)
         eps, lam, loo_rmse = chosen["eps"], chosen["lam"], chosen["loo_rmse"]
     assert eps is not None and lam is not None
     l = np.asarray(inp.light_dirs, np.float64)
-    img = inp.total()
+    img = fit_values(inp.total(), sp)
     n, h, w, c = img.shape
     k = n + 3
     vals = img.reshape(n, h * w, c).astype(np.float64)
@@ -212,7 +224,7 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
             level[sl] = lev
     return RbfModel(l.astype(np.float32), coef.reshape(h, w, k, c), level.reshape(h, w), float(eps),
                     {"lam": float(lam), "loo_rmse": float(loo_rmse)},
-                    {"fallback_pixels": level_counts(level, LEVELS)})
+                    {"fallback_pixels": level_counts(level, LEVELS)}, space=sp)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> RbfModel:
@@ -220,7 +232,9 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> RbfModel:
     eps = float(p.pop("eps"))
     for key in ("kernel", "trend", "levels"):
         p.pop(key, None)
-    return RbfModel(arrays["centers"], arrays["coef"], arrays["level"], eps, p, meta.get("diagnostics", {}))
+    space = str(p.pop("space", "linear"))  # files before the option: linear
+    return RbfModel(arrays["centers"], arrays["coef"], arrays["level"], eps, p, meta.get("diagnostics", {}),
+                    space=space)
 
 
 def _prepare(inp: FitInput, *, tile_pixels: int = 0, progress: Any = None, **opts: Any) -> dict[str, Any]:

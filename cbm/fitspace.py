@@ -1,0 +1,70 @@
+"""The value space a single-stack baseline (PTM, HSH, RBF) is fitted in: ``"encoded"`` or ``"linear"``.
+
+RTIBuilder, PTMfitter and Relight fit their polynomials to the values the image files *store*: for 8-bit
+sRGB JPEGs, the sRGB-encoded values, not linear radiance. Their viewers evaluate the polynomial and show the
+result as it is (clamped to 0..255). The error people see is measured there too, so a baseline fitted in
+linear light and encoded afterwards is a weaker baseline than the one RTI users know (least squares in the
+wrong space: dark regions get too little weight, highlights too much).
+
+``FitInput`` arrays are always linear (``cbm.data``). A baseline in the ``"encoded"`` space therefore
+encodes the input's linear values back to what the files held (:func:`encode`), fits those, and its
+``render`` decodes the polynomial's value (clamped below at 0, as the viewers clamp) back to linear, so the
+model still satisfies the registry's contract (renders are linear) and ``Model.render(encoded=True)`` gives
+exactly ``clip(polynomial, 0, 1)``: what RTIViewer shows. Its coefficients are then the ones a ``.ptm`` or
+``.rti`` stores, unchanged (``cbm.io.ptm``, ``cbm.io.rti``).
+
+Default (:func:`resolve_space`): ``"encoded"`` for sRGB inputs, ``"linear"`` for linear inputs (for which the
+two are the same thing). ``space="linear"`` keeps the old behaviour, and the old numbers, on sRGB inputs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbm.errors import InputError
+
+SPACES = ("encoded", "linear")
+
+
+def resolve_space(space: str | None, encoding: str) -> str:
+    """The space a baseline is fitted in, for inputs stored in ``encoding`` ("linear" or "srgb").
+
+    ``None`` (or ``"auto"``) means the default: ``"encoded"`` for sRGB inputs, ``"linear"`` otherwise.
+    ``"encoded"`` on linear inputs is ``"linear"`` (the stored values are linear), so the recorded space says
+    what the coefficients hold: ``"encoded"`` = sRGB-encoded values, ``"linear"`` = linear values.
+    """
+    if space is None or space == "auto":
+        return "encoded" if encoding == "srgb" else "linear"
+    if space not in SPACES:
+        raise InputError(f"space: expected one of {', '.join(SPACES)} (or 'auto'), got {space!r}")
+    return space if encoding == "srgb" else "linear"
+
+
+def encode(linear: np.ndarray) -> np.ndarray:
+    """sRGB encoding (IEC 61966-2-1) of linear values, float32, not clipped above 1 (values above full
+    scale, e.g. after dividing by light intensities, keep growing along the same curve); negative -> 0."""
+    x = np.maximum(np.asarray(linear, np.float32), 0.0)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def decode(encoded: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`encode`: encoded values (clamped below at 0, as RTI viewers clamp) to linear,
+    float32, never NaN (non-finite values become 0)."""
+    x = np.maximum(np.nan_to_num(np.asarray(encoded, np.float32), nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)
+
+
+def values_encoding(model: object) -> str:
+    """The encoding of the values a baseline's coefficients produce ("srgb" for an encoded-space model,
+    "linear" otherwise, and for any model without a ``space``): what a .ptm/.rti can store unchanged."""
+    return "srgb" if getattr(model, "space", "linear") == "encoded" else "linear"
+
+
+def fit_values(images: np.ndarray, space: str) -> np.ndarray:
+    """The values a baseline fits: the linear ``images`` (N, H, W, C) themselves, or encoded."""
+    return encode(images) if space == "encoded" else np.asarray(images, np.float32)
+
+
+def to_linear(values: np.ndarray, space: str) -> np.ndarray:
+    """A baseline's raw evaluation (in its space) -> linear values (what ``render`` returns)."""
+    return decode(values) if space == "encoded" else values
