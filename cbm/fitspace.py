@@ -15,15 +15,30 @@ exactly ``clip(polynomial, 0, 1)``: what RTIViewer shows. Its coefficients are t
 
 Default (:func:`resolve_space`): ``"encoded"`` for sRGB inputs, ``"linear"`` for linear inputs (for which the
 two are the same thing). ``space="linear"`` keeps the old behaviour, and the old numbers, on sRGB inputs.
+
+Saturated samples (:func:`fit_input`): readers mark samples at full scale invalid, because a clipped value is
+not the radiance a physical model needs. In the encoded space a clipped value is a stored value like any
+other, and the RTI tools fit it (a highlight that saturates at the fit lights saturates at nearby held-out
+lights too, so dropping it makes the baseline worse where it is compared). So by default
+(``saturated=None``) an encoded-space fit uses the saturated samples and a linear-space fit masks them;
+``saturated="mask"`` or ``"fit"`` chooses.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cbm.errors import InputError
 
+if TYPE_CHECKING:
+    from cbm.data import FitInput
+
 SPACES = ("encoded", "linear")
+SATURATED = ("fit", "mask")
+FULL_SCALE = 0.998  # a stored value at or above this (any channel) is saturated (cbm.io.inputs.SATURATION)
 
 
 def resolve_space(space: str | None, encoding: str) -> str:
@@ -58,6 +73,25 @@ def values_encoding(model: object) -> str:
     """The encoding of the values a baseline's coefficients produce ("srgb" for an encoded-space model,
     "linear" otherwise, and for any model without a ``space``): what a .ptm/.rti can store unchanged."""
     return "srgb" if getattr(model, "space", "linear") == "encoded" else "linear"
+
+
+def resolve_saturated(saturated: str | None, space: str) -> str:
+    """What a fit in ``space`` does with saturated samples: "fit" them (encoded default) or "mask" them."""
+    if saturated is None:
+        return "fit" if space == "encoded" else "mask"
+    if saturated not in SATURATED:
+        raise InputError(f"saturated: expected one of {', '.join(SATURATED)}, got {saturated!r}")
+    return saturated
+
+
+def fit_input(inp: FitInput, space: str, saturated: str) -> FitInput:
+    """``inp`` with the samples the fit uses marked valid: with ``saturated="fit"``, invalid samples whose
+    stored value is at full scale in some channel count again (non-finite samples, stored as 0, stay out)."""
+    if saturated == "mask" or inp.valid is None or bool(inp.valid.all()):
+        return inp
+    stored = encode(inp.total()) if inp.encoding == "srgb" else inp.total()
+    clipped = np.asarray((stored >= FULL_SCALE).any(axis=-1))
+    return replace(inp, valid=inp.valid | clipped)
 
 
 def fit_values(images: np.ndarray, space: str) -> np.ndarray:

@@ -173,3 +173,30 @@ def test_cli_space_flag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert main(["fit", str(tmp_path / "a.lp"), "--model", "cbm", "--out", str(tmp_path / "c"),
                  "--space", "linear"]) == 2
     assert "--space" in capsys.readouterr().err
+
+
+def test_saturated_samples_are_fitted_in_the_encoded_space_and_masked_in_linear() -> None:
+    from cbm.fitspace import fit_input
+
+    l = _lights()
+    b = ptm_basis(l)
+    coef, enc = _encoded_poly(b, 6, seed=3)
+    enc[:4, 2, 3, :] = 1.0  # four lights clip one pixel at full scale (a highlight)
+    lin = srgb_to_linear(enc)
+    valid = ~(enc >= 0.998).any(axis=-1)  # as cbm.io.inputs marks them
+    valid[5, 0, 0] = False  # and one sample missing for another reason (stays missing)
+    inp = make_fit_input(l, lin, valid=valid, encoding="srgb")
+    used = fit_input(inp, "encoded", "fit").valid
+    assert used is not None and used[:4, 2, 3].all() and not used[5, 0, 0]
+    m = fit(inp, "ptm")
+    assert m.meta()["params"]["saturated"] == "fit"
+    # the clipped samples are data: the least-squares fit of all 30 stored values at that pixel
+    want = np.linalg.lstsq(b, enc[:, 2, 3, :], rcond=None)[0]
+    np.testing.assert_allclose(m.arrays()["coef"][2, 3], want, atol=2e-4)
+    masked = fit(inp, "ptm", saturated="mask")
+    keep = valid[:, 2, 3]
+    want_m = np.linalg.lstsq(b[keep], enc[keep, 2, 3, :], rcond=None)[0]
+    np.testing.assert_allclose(masked.arrays()["coef"][2, 3], want_m, atol=2e-4)
+    assert fit(inp, "hsh3", space="linear").meta()["params"]["saturated"] == "mask"
+    with pytest.raises(InputError, match="saturated"):
+        fit(inp, "ptm", saturated="keep")

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.fitspace import fit_values, resolve_space, to_linear
+from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -108,12 +108,15 @@ class HshModel:
 
 def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
             theta_margin: float = THETA_MARGIN, max_variance: float | None = DEFAULT_MAX_VARIANCE,
-            space: str | None = None) -> HshModel:
+            space: str | None = None, saturated: str | None = None) -> HshModel:
     """HSH of the given order fitted to ``inp.total()`` per pixel and channel.
 
     space : "encoded", "linear" or None (default: "encoded" for sRGB inputs; see :mod:`cbm.fitspace`).
+    saturated : "fit", "mask" or None (default: fit them in the encoded space, mask them in linear).
     """
     sp = resolve_space(space, inp.encoding)
+    sat = resolve_saturated(saturated, sp)
+    inp = fit_input(inp, sp, sat)
     img = fit_values(inp.total(), sp)
     n, h, w, c = img.shape
     valid = inp.valid_or_none()
@@ -122,7 +125,8 @@ def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridg
                               None if valid is None else valid.reshape(n, h * w), fallbacks, rcond, ridge,
                               max_variance)
     return HshModel(coef.reshape(h, w, order * order, c), level.reshape(h, w), order,
-                    {"rcond": rcond, "ridge": ridge, "theta_margin": theta_margin, "max_variance": max_variance},
+                    {"rcond": rcond, "ridge": ridge, "theta_margin": theta_margin, "max_variance": max_variance,
+                     "saturated": sat},
                     {"fallback_pixels": level_counts(level, labels)}, sp)
 
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.fitspace import fit_values, resolve_space, to_linear
+from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -120,21 +120,29 @@ def _diag(level: np.ndarray) -> dict[str, Any]:
 
 
 def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
-            max_variance: float | None = DEFAULT_MAX_VARIANCE, space: str | None = None) -> PtmModel:
+            max_variance: float | None = DEFAULT_MAX_VARIANCE, space: str | None = None,
+            saturated: str | None = None) -> PtmModel:
     """RGB PTM of the images ``inp.total()``, one coefficient set per channel.
 
     space : "encoded", "linear" or None (default: "encoded" for sRGB inputs; see :mod:`cbm.fitspace`).
+    saturated : "fit", "mask" or None (default: fit them in the encoded space, mask them in linear).
     """
     sp = resolve_space(space, inp.encoding)
+    sat = resolve_saturated(saturated, sp)
+    inp = fit_input(inp, sp, sat)
     coef, level = _solve(inp, fit_values(inp.total(), sp), rcond, ridge, max_variance)
-    return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance},
-                    _diag(level), sp)
+    return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance,
+                                        "saturated": sat}, _diag(level), sp)
 
 
 def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
-                 max_variance: float | None = DEFAULT_MAX_VARIANCE, space: str | None = None) -> PtmModel:
-    """LRGB PTM: a luminance polynomial times a per-pixel colour (both in the fit ``space``)."""
+                 max_variance: float | None = DEFAULT_MAX_VARIANCE, space: str | None = None,
+                 saturated: str | None = None) -> PtmModel:
+    """LRGB PTM: a luminance polynomial times a per-pixel colour (both in the fit ``space``; ``space`` and
+    ``saturated`` as in :func:`fit_ptm`)."""
     sp = resolve_space(space, inp.encoding)
+    sat = resolve_saturated(saturated, sp)
+    inp = fit_input(inp, sp, sat)
     img = fit_values(inp.total(), sp)
     lum = luminance(img)  # (N, H, W)
     coef, level = _solve(inp, lum[..., None], rcond, ridge, max_variance)
@@ -146,7 +154,7 @@ def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 
     diag = _diag(level)
     diag["dark_pixels"] = int((~ok).sum())  # no luminance anywhere: colour set to white
     return PtmModel(coef, level, rgb, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance,
-                                       "luminance": "rec709"}, diag, sp)
+                                       "luminance": "rec709", "saturated": sat}, diag, sp)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> PtmModel:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.fitspace import fit_values, resolve_space, to_linear
+from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, level_counts
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -87,12 +87,11 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
     n = len(l)
     h, w, c = inp.shape
     step = max(1, int(np.sqrt(h * w / max(1, sample_pixels))))
-    f = inp.direct[:, ::step, ::step].astype(np.float64)
-    if inp.global_ is not None:
-        f = f + inp.global_[:, ::step, ::step]
-    f = fit_values(f, resolve_space(opts.get("space"), inp.encoding)).astype(np.float64).reshape(n, -1)
-    if inp.valid is not None:  # LOO on fully valid pixels only (the closed form assumes the shared system)
-        keep = inp.valid[:, ::step, ::step].reshape(n, -1).all(axis=0)
+    sp = resolve_space(opts.get("space"), inp.encoding)
+    sub = fit_input(inp.strided(step), sp, resolve_saturated(opts.get("saturated"), sp))
+    f = fit_values(sub.total(), sp).astype(np.float64).reshape(n, -1)
+    if sub.valid is not None:  # LOO on fully valid pixels only (the closed form assumes the shared system)
+        keep = sub.valid.reshape(n, -1).all(axis=0)
         keep = np.repeat(keep, c)
         f = f[:, keep] if keep.any() else f
     eps_grid = [float(eps)] if eps is not None else [k * h0 for k in EPS_FACTORS]
@@ -155,16 +154,19 @@ class RbfModel:
 
 def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None, loo_rmse: float = -1.0,
             sample_pixels: int = 1024, max_variance: float | None = DEFAULT_MAX_VARIANCE,
-            space: str | None = None) -> RbfModel:
+            space: str | None = None, saturated: str | None = None) -> RbfModel:
     """RBF interpolation of ``inp.total()``; eps/lam chosen by leave-one-out when not given.
 
     space : "encoded", "linear" or None (default: "encoded" for sRGB inputs; see :mod:`cbm.fitspace`).
+    saturated : "fit", "mask" or None (default: fit them in the encoded space, mask them in linear).
     """
     sp = resolve_space(space, inp.encoding)
+    sat = resolve_saturated(saturated, sp)
     if eps is None or lam is None:
-        chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels, space=sp)
+        chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels, space=sp, saturated=sat)
         eps, lam, loo_rmse = chosen["eps"], chosen["lam"], chosen["loo_rmse"]
     assert eps is not None and lam is not None
+    inp = fit_input(inp, sp, sat)
     l = np.asarray(inp.light_dirs, np.float64)
     img = fit_values(inp.total(), sp)
     n, h, w, c = img.shape
@@ -223,7 +225,7 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
             coef[sl] = sol.astype(np.float32)
             level[sl] = lev
     return RbfModel(l.astype(np.float32), coef.reshape(h, w, k, c), level.reshape(h, w), float(eps),
-                    {"lam": float(lam), "loo_rmse": float(loo_rmse)},
+                    {"lam": float(lam), "loo_rmse": float(loo_rmse), "saturated": sat},
                     {"fallback_pixels": level_counts(level, LEVELS)}, space=sp)
 
 
