@@ -58,7 +58,8 @@ DEV_ITEMS = (2, 4, 5, 6, 8, 10)
 # above, PSNR dB, as measured in issue 15
 RELIGHT = {2: (29.32, 36.89, 27.40), 4: (18.43, 19.92, 22.96), 5: (30.46, 32.88, 27.13),
            6: (31.90, 39.95, 27.48), 8: (25.91, 31.35, 24.86), 10: (16.95, 19.08, 19.65)}
-DEFAULT_MODELS = ("ptm", "hsh2", "hsh3", "rbf", "ptm:linear", "hsh3:linear", "cbm-rti", "auto", "default")
+DEFAULT_MODELS = ("ptm", "ptm-lrgb", "hsh2", "hsh3", "rbf", "ptm:linear", "hsh3:linear", "rbf:linear", "cbm-rti",
+                  "auto", "cbm-logistic", "cbm-paper-class", "cbm-paper-interp", "default")
 SATURATION = 0.998  # as cbm.io.inputs: saturated integer samples are marked invalid
 REALRTI_EVERY, REALRTI_HELD = 6, 3
 DILIGENT_EVERY, DILIGENT_HELD = 8, 7
@@ -381,23 +382,24 @@ def table(rows: list[dict[str, Any]], names: list[str]) -> str:
         shown = [n for n in names if any(r["model"] == n for r in sub)]
         ref = ["rl-PTM", "rl-HSH", "rl-RBF", "ptm-rlPTM", "hsh3-rlHSH"] if ds == "RealRTI" else []
         lines.append(f"{ds} ({'PSNR dB, 8-bit sRGB' if metric == 'psnr' else 'RMSE x255 in the mask, linear'})")
-        lines.append(f"{'item':8s}" + "".join(f"{n:>13s}" for n in shown + ref))
+        wd = max([12, *(len(n) + 1 for n in shown + ref)])
+        lines.append(f"{'item':8s}" + "".join(f"{n:>{wd}s}" for n in shown + ref))
         items = list(dict.fromkeys(r["item"] for r in sub))
         for item in items:
             by = {r["model"]: r for r in sub if r["item"] == item}
-            cells = [f"{by[n][metric]:13.2f}" if n in by else f"{'':>13s}" for n in shown]
+            cells = [f"{by[n][metric]:{wd}.2f}" if n in by else " " * wd for n in shown]
             num = realrti_item_number(item)
             if ds == "RealRTI" and num in RELIGHT:
-                cells += [f"{v:13.2f}" for v in RELIGHT[num]]
+                cells += [f"{v:{wd}.2f}" for v in RELIGHT[num]]
                 for n in ("ptm", "hsh3"):
-                    cells.append(f"{by[n]['delta_relight']:+13.2f}" if n in by else f"{'':>13s}")
+                    cells.append(f"{by[n]['delta_relight']:+{wd}.2f}" if n in by else " " * wd)
             lines.append(f"{item:8s}" + "".join(cells))
         if len(items) > 1:
             mean = [np.mean([r[metric] for r in sub if r["model"] == n]) for n in shown]
-            cells = [f"{v:13.2f}" for v in mean]
+            cells = [f"{v:{wd}.2f}" for v in mean]
             if ds == "RealRTI" and all(realrti_item_number(i) in RELIGHT for i in items):
                 refs = np.array([RELIGHT[realrti_item_number(i) or 0] for i in items])
-                cells += [f"{v:13.2f}" for v in refs.mean(axis=0)]
+                cells += [f"{v:{wd}.2f}" for v in refs.mean(axis=0)]
             lines.append(f"{'mean':8s}" + "".join(cells))
         lines.append("")
     return "\n".join(lines)
