@@ -22,9 +22,12 @@ one line each; with none present the script prints one line and exits 0, so CI s
 Models: names from ``cbm.models`` (``ptm``, ``hsh3``, ``rbf``, ``cbm-rti``, ``auto``...); ``KIND:linear``
 or ``KIND:encoded`` for a baseline fitted in that space (``cbm.fitspace``; default: encoded for sRGB
 inputs); ``KIND+relight`` for a PTM/HSH whose coefficients then go through relight-cli's lossy plane
-storage (a diagnostic of the reference numbers); ``default``: whatever ``cbm fit`` without ``--model``
-does, run through the CLI itself on an .lp of the fit images. Decoded captures are cached as .npy beside
-the dataset (``.npy-cache/``).
+storage (a diagnostic of the reference numbers); ``KIND@linear`` for a model fitted to the 8-bit values
+taken as linear (no sRGB decoding: ``--response`` shows when a capture's files hold linear values);
+``default``: whatever ``cbm fit`` without ``--model`` does, run through the CLI itself on an .lp of the fit
+images. Decoded captures are cached as .npy beside the dataset (``.npy-cache/``).
+
+``--response`` adds the response study (:func:`response_study`, bench/out/real_response.csv).
 
 Writes bench/out/real.csv and, per item, bench/out/real_<dataset>_<item>.png (mean |error| over the held-out
 lights per model, the study in docs/decisions/real-captures.md).
@@ -33,6 +36,8 @@ lights per model, the study in docs/decisions/real-captures.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import sys
 import tempfile
@@ -167,24 +172,29 @@ def read_diligent_object(folder: Path) -> Capture:
     paths = [folder / n for n in names]
     stack = _cached_stack(paths, folder.parent / ".npy-cache" / f"{folder.name}.npy")
     m = read_image(folder / "mask.png")
-    mask = (m.reshape(m.shape[0], m.shape[1], -1) > 0).any(axis=-1)
+    mask = np.asarray((m.reshape(m.shape[0], m.shape[1], -1) > 0).any(axis=-1), bool)
     return Capture("DiLiGenT", folder.name, stack, dirs, tuple(names), np.arange(len(names)), "linear",
                    tuple(paths), inten, mask)
 
 
-def fit_input(cap: Capture, sel: np.ndarray) -> FitInput:
+def fit_input(cap: Capture, sel: np.ndarray, *, as_linear: bool = False) -> FitInput:
     """The FitInput ``cbm fit`` would read from an .lp of the selected images (see cbm.io.inputs): linear
-    float32, saturated samples invalid, divided by the light intensities when there are any."""
+    float32, saturated samples invalid, divided by the light intensities when there are any.
+
+    as_linear : take 8-bit values as linear (no sRGB decoding; the FitInput says "linear"), for captures whose
+    JPEGs hold radiometrically linear values (see :func:`response_study`).
+    """
     from cbm.io.images import srgb_to_linear, to_float
     from cbm.io.lp import apply_intensities
 
     raw = cap.images[sel]
     f = to_float(raw)
-    valid = ~(f >= SATURATION).any(axis=-1)
-    lin = srgb_to_linear(f) if cap.encoding == "srgb" else f
+    valid = np.asarray(~(f >= SATURATION).any(axis=-1), bool)
+    decode = cap.encoding == "srgb" and not as_linear
+    lin = srgb_to_linear(f) if decode else f
     inten = None if cap.intensities is None else cap.intensities[sel]
-    return make_fit_input(cap.light_dirs[sel], apply_intensities(lin, inten), None, valid, cap.encoding,
-                          [cap.names[i] for i in np.flatnonzero(sel)])
+    return make_fit_input(cap.light_dirs[sel], apply_intensities(lin, inten), None, valid,
+                          "srgb" if decode else "linear", [cap.names[i] for i in np.flatnonzero(sel)])
 
 
 def downscale(cap: Capture, scale: float) -> Capture:
@@ -207,7 +217,7 @@ def parse_model(name: str) -> tuple[str, dict[str, Any]]:
     name, _, stored = name.partition("+")
     if stored and (stored != "relight" or not name.startswith(("ptm", "hsh"))):
         raise InputError(f"--models: {name}+{stored}: only ptm/hsh models take the '+relight' suffix")
-    kind, _, space = name.partition(":")
+    kind, _, space = name.partition("@")[0].partition(":")
     if space and space not in ("linear", "encoded"):
         raise InputError(f"--models: {name!r}: the space after ':' must be 'linear' or 'encoded'")
     return kind, ({"space": space} if space else {})
@@ -262,7 +272,8 @@ def _fit_default(cap: Capture, sel: np.ndarray) -> Any:
         if cap.intensities is not None:
             np.savetxt(Path(td) / "light_intensities.txt", cap.intensities[idx])
         out = Path(td) / "model"
-        rc = cbm_main(["fit", str(lp), "--out", str(out), "--no-progress"])
+        with contextlib.redirect_stdout(io.StringIO()):  # the CLI prints the model path
+            rc = cbm_main(["fit", str(lp), "--out", str(out), "--no-progress"])
         if rc != 0:
             raise InputError(f"default: cbm fit exited {rc}")
         return load_model(out, mmap=False)
@@ -274,11 +285,16 @@ def fit_one(name: str, cap: Capture, sel: np.ndarray) -> tuple[Any, float]:
 
     t0 = time.perf_counter()
     base, _, stored = name.partition("+")
+    base, _, inp_as = base.partition("@")
+    if inp_as not in ("", "linear"):
+        raise InputError(f"--models: {name!r}: the input after '@' can only be 'linear'")
     if base == "default":
+        if inp_as:
+            raise InputError("--models: 'default' runs the CLI on the files as stored; no '@linear'")
         model = _fit_default(cap, sel)
     else:
         kind, opts = parse_model(base)
-        model = fit_model(fit_input(cap, sel), kind, **opts)
+        model = fit_model(fit_input(cap, sel, as_linear=bool(inp_as)), kind, **opts)
     if stored == "relight":
         model = relight_storage(model)
     return model, time.perf_counter() - t0
@@ -299,7 +315,7 @@ def score(cap: Capture, model: Any, held: np.ndarray) -> tuple[dict[str, float],
     truth = stored_truth(cap, held)
     pred = np.asarray(model.render(cap.light_dirs[held]), np.float32)
     if cap.encoding == "srgb":  # what an 8-bit render file holds (cbm.render.to_file_array)
-        pred = np.round(np.clip(pred, 0.0, 1.0) * 255.0) / 255.0
+        pred = (np.round(np.clip(pred, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
         per = [psnr(float(np.sqrt(np.mean((p - t) ** 2)))) for p, t in zip(pred, truth, strict=True)]
         r = float(np.sqrt(np.mean((pred - truth) ** 2)))
         out = {"psnr": psnr(r), "ssim": ssim(pred, truth), "rmse8": r * 255, "psnr_per_image": float(np.mean(per))}
@@ -434,6 +450,35 @@ def find_captures(root: Path, items: list[str] | None, reserved: bool,
     return out
 
 
+RESPONSES: tuple[float | str, ...] = (1.0, 1.6, "srgb", 2.2, 3.0)
+
+
+def response_study(cap: Capture, every: int, offset: int, lit: float = 0.06) -> dict[str, float]:
+    """Which response makes a capture's stored values behave like radiance: for each candidate (stored value
+    ``v`` -> ``v ** g``, or the sRGB decoding), a Lambertian term plus a constant (``b . l + c`` per pixel and
+    channel, fitted on the lit samples, stored value > ``lit``) is fitted at the fit lights and scored (PSNR,
+    8-bit stored values) at the held-out ones. The physics of CBM assumes the decoded values are radiance;
+    where g = 1 wins by dB, the files hold (nearly) linear values and sRGB decoding bends the cosine law."""
+    from cbm.io.images import linear_to_srgb, srgb_to_linear, to_float
+
+    held = cap.held_out(every, offset)
+    v = to_float(cap.images).astype(np.float32)
+    lf, lh = cap.light_dirs[~held], cap.light_dirs[held]
+    a, ah = np.c_[lf, np.ones(len(lf))], np.c_[lh, np.ones(len(lh))]
+    w = (v[~held].reshape(len(lf), -1) > lit).astype(np.float64)
+    ata = np.einsum("nk,np,nl->pkl", a, w, a) + 1e-6 * np.eye(4)
+    out: dict[str, float] = {}
+    for g in RESPONSES:
+        x = srgb_to_linear(v[~held]) if g == "srgb" else np.power(v[~held], float(g))
+        atb = np.einsum("nk,np,np->pk", a, w, x.reshape(len(lf), -1))
+        c = np.linalg.solve(ata, atb[..., None])[..., 0]
+        pred = np.clip(ah @ c.T, 0.0, 1.0).reshape(v[held].shape)
+        back = linear_to_srgb(pred) if g == "srgb" else np.power(pred, 1.0 / float(g))
+        r = float(np.sqrt(np.mean((np.round(back * 255) / 255 - v[held]) ** 2)))
+        out[f"lambert_g{g}"] = psnr(r)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", help="dataset cache (default $CBM_DATA or ~/.cache/cbm-rig/datasets)")
@@ -442,6 +487,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", type=float, default=1.0, help="downscale factor for quick runs (0 < s <= 1)")
     ap.add_argument("--reserved", action="store_true", help=argparse.SUPPRESS)  # independent evaluation only
     ap.add_argument("--no-maps", action="store_true", help="do not write the error-map PNGs")
+    ap.add_argument("--response", action="store_true",
+                    help="also the response study (Lambertian fit per response curve; bench/out/real_response.csv)")
     ap.add_argument("--out", default=str(OUT), help="output folder (default bench/out)")
     args = ap.parse_args(argv)
     try:
@@ -451,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
         from cbm import models
 
         for n in names:
-            if n != "default":
+            if n.partition("+")[0] != "default":
                 models.get(parse_model(n)[0])
         root = data_root(args.data)
         items = [s.strip() for s in args.items.split(",")] if args.items else None
@@ -466,15 +513,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench/real.py: no RealRTI or DiLiGenT captures under {root} (see README 'Real captures'); skipped")
         return 0
     rows: list[dict[str, Any]] = []
+    studies: list[dict[str, Any]] = []
     out = Path(args.out)
     for cap, every, offset in caps:
         cap = downscale(cap, args.scale)
         print(f"{cap.dataset} {cap.item}: {len(cap.index)} images {cap.images.shape[2]}x{cap.images.shape[1]}, "
               f"{int(cap.held_out(every, offset).sum())} held out")
-        r, maps = run_capture(cap, names, every, offset)
+        if args.response and cap.encoding == "srgb":
+            study = response_study(cap, every, offset)
+            studies.append({"dataset": cap.dataset, "item": cap.item, **study})
+            print(f"  {cap.item:8s} response: " + "  ".join(f"{k[8:]} {v:.2f}" for k, v in study.items()))
+        r, maps = run_capture(cap, names, every, offset) if names else ([], {})
         rows += r
         if maps and not args.no_maps:
             write_maps(cap, maps, out / f"real_{cap.dataset}_{cap.item}.png")
+    if studies:
+        print(write_csv(studies, out / "real_response.csv"))
     if rows:
         print()
         print(table(rows, names))

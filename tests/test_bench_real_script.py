@@ -122,3 +122,26 @@ def test_diligent_object_rmse_inside_the_mask(real, tmp_path: Path) -> None:
     assert by["ptm"]["held_lights"] == 3 and by["ptm"]["space"] == "linear"
     assert by["ptm"]["rmse8"] < 0.05  # exact PTM data after dividing by the intensities: 16-bit rounding
     assert by["rbf"]["rmse8"] > by["ptm"]["rmse8"]
+
+
+def test_response_study_finds_the_curve_the_files_were_written_with(real, tmp_path: Path) -> None:
+    n = 30
+    l = _lights(n)
+    rng = np.random.default_rng(3)
+    nrm = rng.normal(scale=0.15, size=(H, W, 3)) + [0, 0, 1]
+    nrm /= np.linalg.norm(nrm, axis=2, keepdims=True)
+    alb = rng.uniform(0.3, 0.8, (H, W, 3))
+    radiance = np.einsum("nk,hwk->nhw", l, nrm)[..., None] * alb[None] + 0.05
+    folder = tmp_path / "RealRTI" / "item2"
+    folder.mkdir(parents=True)
+    from cbm.io.images import linear_to_srgb
+
+    for written, expect in ((radiance, "lambert_g1.0"), (linear_to_srgb(radiance), "lambert_gsrgb")):
+        imgs = np.round(np.clip(written, 0, 1) * 255).astype(np.uint8)
+        cap = real.Capture("RealRTI", "item2", imgs, l, tuple(f"i{i}" for i in range(n)), np.arange(n), "srgb", ())
+        study = real.response_study(cap, 6, 3)
+        assert max(study, key=study.get) == expect, study
+        assert study[expect] > 40  # the right curve leaves only 8-bit rounding
+    # the '@linear' variant fits those values as they are: a linear-radiance capture scores as the physics says
+    rows, _ = real.run_capture(cap, ["ptm@linear"], 6, 3, log=lambda s: None)
+    assert rows[0]["kind"] == "ptm" and rows[0]["space"] == "linear"
