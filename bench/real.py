@@ -310,15 +310,34 @@ def stored_truth(cap: Capture, held: np.ndarray) -> np.ndarray:
     return f
 
 
-def score(cap: Capture, model: Any, held: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
+LEVELS = (("dark", 0.0, 0.15), ("mid", 0.15, 0.75), ("bright", 0.75, 1.01))  # stored luma of the truth
+
+
+def error_by_level(pred: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
+    """RMSE x255 over the held-out samples whose true stored luma is dark (shadows), mid or bright
+    (highlights), and the share of all squared error that falls in each class: where a model loses."""
+    luma = truth @ np.array([0.2126, 0.7152, 0.0722], np.float32) if truth.shape[-1] == 3 else truth[..., 0]
+    d2 = ((pred - truth) ** 2).mean(axis=-1)
+    total = float(d2.sum()) or 1.0
+    out: dict[str, float | None] = {}
+    for name, lo, hi in LEVELS:
+        m = (luma >= lo) & (luma < hi)
+        out[f"rmse8_{name}"] = float(np.sqrt(d2[m].mean()) * 255) if m.any() else None
+        out[f"share_{name}"] = float(d2[m].sum() / total)
+    return out
+
+
+def score(cap: Capture, model: Any, held: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
     """Metrics of one model's held-out renders, and its mean |error| map (H, W)."""
     truth = stored_truth(cap, held)
+    out: dict[str, Any]
     pred = np.asarray(model.render(cap.light_dirs[held]), np.float32)
     if cap.encoding == "srgb":  # what an 8-bit render file holds (cbm.render.to_file_array)
         pred = (np.round(np.clip(pred, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
         per = [psnr(float(np.sqrt(np.mean((p - t) ** 2)))) for p, t in zip(pred, truth, strict=True)]
         r = float(np.sqrt(np.mean((pred - truth) ** 2)))
         out = {"psnr": psnr(r), "ssim": ssim(pred, truth), "rmse8": r * 255, "psnr_per_image": float(np.mean(per))}
+        out.update(error_by_level(pred, truth))
     else:
         m = np.ones(truth.shape[1:3], bool) if cap.mask is None else cap.mask
         d2 = ((pred - truth) ** 2)[:, m]
