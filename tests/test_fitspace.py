@@ -200,3 +200,21 @@ def test_saturated_samples_are_fitted_in_the_encoded_space_and_masked_in_linear(
     assert fit(inp, "hsh3", space="linear").meta()["params"]["saturated"] == "mask"
     with pytest.raises(InputError, match="saturated"):
         fit(inp, "ptm", saturated="keep")
+
+
+@pytest.mark.parametrize("kind", ["ptm", "hsh3"])
+def test_viewer_decodes_an_encoded_space_model(tmp_path: Path, kind: str) -> None:
+    from cbm.io.viewer import browser_render, find_browser, pack_model, write_viewer
+
+    l = _lights()
+    b = ptm_basis(l) if kind == "ptm" else hsh_basis(l, 3)
+    _, enc = _encoded_poly(b, b.shape[1], seed=4)
+    m = fit(make_fit_input(l, srgb_to_linear(enc), encoding="srgb"), kind)
+    assert pack_model(m)["uniforms"]["encoded"] == 1
+    lin = fit(make_fit_input(l, srgb_to_linear(enc), encoding="srgb"), kind, space="linear")
+    assert pack_model(lin)["uniforms"]["encoded"] == 0
+    if find_browser() is None:
+        pytest.skip("no Chromium-family browser on PATH (the packing was checked)")
+    lt = _lights(3, seed=12)
+    got = browser_render(write_viewer(tmp_path / "v", [(kind, m)]), lt)  # linear, before display encoding
+    assert np.abs(got - m.render(lt)).max() < 1e-2  # 8-bit planes: quantization only

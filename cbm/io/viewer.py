@@ -122,7 +122,8 @@ def _pack_linear(m: Any, name: str) -> dict[str, Any]:
             for ch in range(3):
                 pl.add(f"c{j}.{ch}", coef[:, :, j, ch if c == 3 else 0])
     margin = float(getattr(m, "params", {}).get("theta_margin", 0.01)) if basis == 1 else 0.0
-    u = {"type": 1, "basis": basis, "order": order, "nterms": k, "lrgb": int(lrgb), "theta_margin": margin}
+    u = {"type": 1, "basis": basis, "order": order, "nterms": k, "lrgb": int(lrgb), "theta_margin": margin,
+         "encoded": int(getattr(m, "space", "linear") == "encoded")}  # sRGB-encoded values (cbm.fitspace)
     return _describe(name, str(m.kind), pl, u)
 
 
