@@ -212,9 +212,7 @@ def test_positions_that_are_not_a_small_regular_file_fail_fast(tmp_path: Path, t
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     if target == "fifo":
         path = tmp_path / "pos.fifo"
-        os.mkfifo(path)
-        # opened read-only a FIFO blocks until a writer comes: give it one that writes forever-ish
-        fd = os.open(path, os.O_RDWR | os.O_NONBLOCK)
+        os.mkfifo(path)  # no writer: a blocking open would wait for one forever
     elif target == "big":
         path = tmp_path / "big.yaml"
         with open(path, "wb") as f:
@@ -224,11 +222,7 @@ def test_positions_that_are_not_a_small_regular_file_fail_fast(tmp_path: Path, t
         path.mkdir()
     else:
         path = Path(target)
-    try:
-        assert rig_main(["capture", "--positions", str(path), "--dry-run"]) == 2
-    finally:
-        if target == "fifo":
-            os.close(fd)
+    assert rig_main(["capture", "--positions", str(path), "--dry-run"]) == 2
     line = _one_error(capsys, "rig")
     assert str(path) in line
 
@@ -398,3 +392,67 @@ def test_an_lp_mixing_srgb_and_linear_images_is_refused(tmp_path: Path,
     line = _one_error(capsys, "cbm")
     assert "i07.png: linear-encoded, but i00.png is srgb" in line
     assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "-1", "inf"])
+def test_render_refuses_non_finite_or_negative_intensities(model_dir: Path, tmp_path: Path, value: str,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    assert cbm_main(["render", str(model_dir), "--light", "0", "0", "1", "--intensity", value,
+                     "--out", str(tmp_path / "r.png")]) == 2
+    assert "--intensity: expected a finite intensity >= 0" in _one_error(capsys, "cbm")
+    assert not (tmp_path / "r.png").exists()
+
+
+def test_render_warns_about_a_light_below_the_horizon(model_dir: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    assert cbm_main(["render", str(model_dir), "--light", "0.5", "0", "-0.5", "--out", str(tmp_path / "r.png")]) == 0
+    err = capsys.readouterr().err
+    assert "cbm: warning: 1 of 1 lights below the horizon (first: light 0, elevation -45.0 deg)" in err
+
+
+def test_oserrors_of_the_users_making_name_the_target(model_dir: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "f").write_text("x")
+    assert cbm_main(["export", str(model_dir), "--format", "relight", "--out", str(tmp_path / "f")]) == 2
+    assert _one_error(capsys, "cbm") == f"cbm: error: {tmp_path / 'f'}: File exists"
+    (tmp_path / "d").mkdir()
+    assert cbm_main(["export", str(model_dir), "--format", "ptm", "--out", str(tmp_path / "d")]) == 2
+    assert _one_error(capsys, "cbm") == f"cbm: error: {tmp_path / 'd'}: Is a directory"  # not the temporary
+
+
+def test_a_truncated_png_is_one_line_even_on_the_real_stderr(tmp_path: Path) -> None:
+    """libpng prints 'libpng error: ...' on file descriptor 2 itself; held while decoding, it no longer
+    comes before the CLI's own line (a real process: the in-process tests only see sys.stderr)."""
+    from conftest import run_cli
+
+    lp = _lp_set(tmp_path / "set", _lights(8))
+    p = tmp_path / "set" / "i03.png"
+    p.write_bytes(p.read_bytes()[:60])
+    r = run_cli("cbm", "fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "m"))
+    assert r.returncode == 2
+    assert r.stderr.splitlines() == [f"cbm: error: {p}: not a readable image (Read error: hit end of file in "
+                                     "png reader)"]
+
+
+def test_npy_headers_numpy_would_repair_or_choke_on_are_refused(model_dir: Path, tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """Found by tests/test_cli_fuzz.py: a newline inside the .npy header (numpy's Python-2 repair, a
+    UserWarning) and a duplicated header start (tokenize.TokenError) were internal errors."""
+    p = model_dir / "level.npy"
+    raw = p.read_bytes()
+    for bad in (raw[:69] + b"\n" + raw[69:], raw[:11] + raw[:11] + raw[11:]):
+        p.write_bytes(bad)
+        assert _render(model_dir, tmp_path / "x.png") == 2
+        assert "level.npy: not a readable .npy" in _one_error(capsys, "cbm")
+
+
+def test_a_single_ring_of_positions_is_warned_before_the_capture(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    p = tmp_path / "ring.yaml"
+    p.write_text(positions_yaml([(i * 30.0, 40.0) for i in range(12)]))
+    for argv in (["positions", "check", str(p)], ["capture", "--positions", str(p), "--dry-run"]):
+        assert rig_main(argv) == 0
+        err = capsys.readouterr().err
+        assert "rig: warning: degenerate light set: the 12 directions give a PTM design of rank 5" in err
+    assert rig_main(["positions", "check", "hemisphere30.yaml"]) == 0
+    assert "warning" not in capsys.readouterr().err

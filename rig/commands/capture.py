@@ -108,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
     from cbm.synth.capture import SimOptics
     from cbm.synth.spec import simulation_spec
     from rig.capture import now_name, rig_from_simulation, rig_snapshot
-    from rig.positions import load_positions
+    from rig.positions import light_set_warnings, load_positions
 
     check_before_capture(args)
     if args.resume:
@@ -123,6 +123,8 @@ def _run(args: argparse.Namespace) -> int:
     if not (0.0 <= args.black_level < 1.0):
         raise ConfigError(f"--black-level: expected 0 <= b < 1, got {args.black_level}")
     positions = load_positions(args.positions)
+    for w in light_set_warnings(positions):
+        print(f"rig: warning: {w}", file=sys.stderr)
     patterns = PatternConfig(square=args.square, step=args.step)  # checked in check_before_capture
     plan = Plan(tuple(positions), patterns, flush=args.flush, average=args.average, ambient=not args.no_ambient,
                 frame_format=args.frame_format, exposures=_brackets(args.brackets))
@@ -192,7 +194,8 @@ def _run(args: argparse.Namespace) -> int:
     return _capture(rig, writer, args, sleep, retry, connected=True)
 
 
-def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # type: ignore[no-untyped-def]
+def _capture(rig, writer, args, sleep, retry=None, connected=False, fit=True,  # type: ignore[no-untyped-def]
+             quiet=False) -> int:
     import time
 
     from cbm.errors import hint_on_error
@@ -201,7 +204,7 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
 
     try:
         with hint_on_error(f"continue with: rig capture --resume {writer.root}"):  # disk full, read-only...
-            result, summary = run_capture(rig, writer, fit=args.model if args.fit else None,
+            result, summary = run_capture(rig, writer, fit=args.model if args.fit and fit else None,
                                           sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
                                           report=not getattr(args, "no_report", True), connected=connected)
     except KeyboardInterrupt:
@@ -214,9 +217,13 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False) -> int:  # t
         return 1
     finally:
         writer.release()
+    if quiet:
+        return 0
     print(f"rig: session {writer.root}: {writer.done} frames at {len(writer.plan.positions)} positions "
           f"({result.frames_written} captured now, {result.seconds:.1f} s)")
     if summary is not None:
+        for w in summary["warnings"]:
+            print(f"rig: warning: {w}", file=sys.stderr)
         print(f"rig: model {summary['model']} ({summary['model_kind']}) ready "
               f"{summary['ready_after_last_frame_s']:.2f} s after the last frame; masked "
               f"{100 * summary['masked_fraction']:.2f}% of pixels; warnings: "
@@ -255,6 +262,22 @@ def _resume(args: argparse.Namespace) -> int:
     except BaseException:
         writer.release()
         raise
+    if writer.holes:
+        rep = writer.repairer()
+        print(f"rig: repairing {len(writer.holes)} damaged frame(s) of {root} by retaking "
+              f"{len(rep.plan.frames())} frames ({rig.description})", flush=True)
+        rc = _capture(rig, rep, args, sleep, retry, fit=False, quiet=True)
+        if rc != 0:
+            return rc
+        more = f" and {len(rep.repaired) - 3} more" if len(rep.repaired) > 3 else ""
+        print(f"rig: repaired {', '.join(rep.repaired[:3])}{more}")
+        if writer.done == total:
+            writer.set_status("complete")
+            writer.release()
+            print(f"rig: {root} is complete again ({total} frames)")
+            if args.fit:
+                print(f"rig: no model fitted after a repair alone; fit with: cbm fit {root}")
+            return 0
     print(f"rig: resuming {root} at frame {writer.done} of {len(writer.plan.frames())} ({rig.description})",
           flush=True)
     return _capture(rig, writer, args, sleep, retry)

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from cbm.lights import hemisphere
 from rig.errors import ConfigError
-from rig.positions import load_positions, positions_yaml
+from rig.positions import light_set_warnings, load_positions, positions_yaml
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -37,5 +38,7 @@ def _check(args: argparse.Namespace) -> int:
     ps = load_positions(args.file)
     for p in ps:
         print(f"{p.name:>8s}  azimuth {p.azimuth:8.3f}  elevation {p.elevation:7.3f}  settle {p.settle_s:g} s")
+    for w in light_set_warnings(ps):
+        print(f"rig: warning: {w}", file=sys.stderr)
     print(f"{len(ps)} positions OK")
     return 0
