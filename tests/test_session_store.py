@@ -175,7 +175,7 @@ class FullDisk:
     def __init__(self, at: int, mode: str) -> None:
         self.at, self.mode, self.calls = at, mode, 0
 
-    def encode(self, path: Path, img: np.ndarray, compression: str | None = None) -> None:
+    def encode(self, path: Path, img: np.ndarray, compression: str | None = None, verify: bool = True) -> None:
         from cbm.io.images import write_image
 
         write_image(path, img, compression=compression)

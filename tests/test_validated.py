@@ -206,8 +206,17 @@ def test_scored_in_the_encoding_the_error_is_seen_in():
         e = linear_to_srgb(p) - linear_to_srgb(inp.direct[fold == f])
         sq, count = sq + float((e.astype(np.float64) ** 2).sum()), count + e.size
     assert m.diagnostics["cv_rmse"]["ptm"] == pytest.approx(np.sqrt(sq / count), rel=1e-5)
-    lin = fit(make_fit_input(lf, d + g, None), "validated", candidates=["ptm", "hsh3"])
-    assert lin.diagnostics["cv_rmse"]["ptm"] < 0.8 * m.diagnostics["cv_rmse"]["ptm"]  # linear errors are smaller
+    # the same images as linear input: scored on linear values (and ptm fits them linearly), recomputed too
+    lin_inp = make_fit_input(lf, d + g, None)
+    lin = fit(lin_inp, "validated", candidates=["ptm", "hsh3"])
+    assert lin.params["score_encoding"] == "linear"
+    assert np.array_equal(np.asarray(lin.params["fold_of_light"]), fold)
+    sq, count = 0.0, 0
+    for f in range(lin.params["folds"]):
+        p = fit(lin_inp.lights(np.flatnonzero(fold != f)), "ptm").render(lf[fold == f])
+        e = p - lin_inp.direct[fold == f]
+        sq, count = sq + float((e.astype(np.float64) ** 2).sum()), count + e.size
+    assert lin.diagnostics["cv_rmse"]["ptm"] == pytest.approx(np.sqrt(sq / count), rel=1e-5)
 
 
 def test_too_few_lights_to_hold_out_fits_the_cbm_variant_alone():

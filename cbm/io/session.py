@@ -607,7 +607,8 @@ class SessionWriter:
     def _store(self, staged: Path, img: np.ndarray) -> tuple[str, int]:
         """Encode `img` to `staged`, fsynced, then read it back: the SHA-256 and size of the bytes on disk,
         once they decode to exactly `img`."""
-        self.encode(staged, img, compression="none" if staged.suffix == ".tif" else None)
+        # verify=False: the read-back below decodes the staged bytes once, for the size, checksum and pixels
+        self.encode(staged, img, compression="none" if staged.suffix == ".tif" else None, verify=False)
         with open(staged, "rb") as f:
             data = f.read()
             if len(data) != os.fstat(f.fileno()).st_size:
