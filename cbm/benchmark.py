@@ -5,7 +5,8 @@ Arrays in, rows (dicts) out: no files, no printing, no simulator import. Scenes 
 inside the ``cbm`` package boundary and is usable from an installed package.
 
 **Speed vs accuracy** (:func:`run_method`): fit on the dataset's lights, render its held-out lights, compare with
-the truth (``cbm.evaluate.compare``: RMSE, p99 of |error|, SSIM, sharpness ratio); fit time and render
+the truth (the evaluation core, :func:`cbm.heldout.run`: RMSE, p99 of |error|, SSIM, sharpness ratio; simulated
+datasets take their lights from a named protocol, ``dome30+8random`` unless told otherwise); fit time and render
 throughput are the *medians* of ``repeats`` runs; model size is the coefficients per pixel the model reports
 and the bytes its model folder takes (``size_on_disk``, supplied by the caller, which may write files).
 :func:`summarize` aggregates per method over datasets: geometric-mean RMSE, and times as *ratios to PTM*
@@ -23,14 +24,13 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
 from cbm.data import FitInput, make_fit_input
-from cbm.evaluate import compare
-from cbm.fit import fit_model
+from cbm.heldout import DEFAULT_PROTOCOL, Case, SceneLike, holdout_indices, light_split, run, scene_case
 from cbm.model import Model
 
 DEFAULT_SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
@@ -39,18 +39,10 @@ FLOOR = 1.0 / 255.0
 RENDER_PIXELS = 1 << 20
 
 
-class SceneLike(Protocol):
-    def direct(self, l: np.ndarray) -> np.ndarray: ...
-    def global_(self, l: np.ndarray) -> np.ndarray: ...
-    def visibility(self, l: np.ndarray) -> np.ndarray: ...
-
-
 class SceneSource(Protocol):
     """Where simulated scenes and captures come from (``cbm.synth`` behind ``cbm.commands.bench``)."""
 
     def scene(self, name: str, size: int, seed: int, **overrides: Any) -> SceneLike: ...
-
-    def lights(self, count: int, min_elevation: float, max_elevation: float) -> np.ndarray: ...
 
     def separated(self, scene: SceneLike, light_dirs: np.ndarray, *, black_level: float, defocus_px: float,
                   seed: int) -> tuple[FitInput, dict[str, Any]]:
@@ -59,58 +51,32 @@ class SceneSource(Protocol):
         ...
 
 
-@dataclass(frozen=True, eq=False)
-class Dataset:
-    """A fit input and held-out truth. ``scale`` divides renders before comparing (exposure gain sweeps)."""
-
-    name: str
-    fit: FitInput
-    held_dirs: np.ndarray
-    truth: np.ndarray
-    shadow: np.ndarray | None = None
-    scale: float = 1.0
-    info: dict[str, Any] = field(default_factory=dict)
+# a benchmark dataset is a held-out case of the evaluation core
+Dataset = Case
 
 
-def held_out_lights(n: int, seed: int, el_min: float = 20.0, el_max: float = 75.0) -> np.ndarray:
-    """``n`` random directions (uniform in solid angle) between two elevations, none of them a fit light."""
-    rng = np.random.default_rng(seed + 1000)
-    az = rng.uniform(0, 2 * np.pi, n)
-    z = rng.uniform(np.sin(np.deg2rad(el_min)), np.sin(np.deg2rad(el_max)), n)
-    r = np.sqrt(1 - z * z)
-    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
-
-
-def sim_dataset(source: SceneSource, scene: str, size: int, seed: int = 0, *, lights: np.ndarray | None = None,
-                held: int = 8, overrides: dict[str, Any] | None = None, separation: dict[str, float] | None = None,
-                name: str | None = None) -> Dataset:
-    """A simulated dataset: true components at ``lights`` (default 30 over 15-85 deg), or separated captures
-    when ``separation`` gives ``black_level``/``defocus_px``; truth direct + global at held-out lights."""
+def sim_dataset(source: SceneSource, scene: str, size: int, seed: int = 0, *,
+                protocol: str = DEFAULT_PROTOCOL, overrides: dict[str, Any] | None = None,
+                separation: dict[str, float] | None = None, name: str | None = None) -> Dataset:
+    """A simulated dataset under light ``protocol`` (:mod:`cbm.heldout`; default 30 fit lights over 15-85 deg,
+    8 held out): true components at the fit lights, or separated captures when ``separation`` gives
+    ``black_level``/``defocus_px``; truth direct + global at the held-out lights."""
     s = source.scene(scene, size, seed, **(overrides or {}))
-    lf = source.lights(30, 15.0, 85.0) if lights is None else np.asarray(lights, np.float64)
-    lh = held_out_lights(held, seed)
-    info: dict[str, Any] = {}
-    if separation is not None:
-        inp, info = source.separated(s, lf, black_level=float(separation.get("black_level", 0.02)),
-                                     defocus_px=float(separation.get("defocus_px", 0.6)), seed=seed)
-    else:
-        d = np.stack([s.direct(x) for x in lf]).astype(np.float32)
-        g = np.stack([s.global_(x) for x in lf]).astype(np.float32)
-        inp = make_fit_input(lf, d, g)
-    truth = np.stack([s.direct(x) + s.global_(x) for x in lh]).astype(np.float32)
-    shadow = np.stack([s.visibility(x) < 0.5 for x in lh])
-    return Dataset(name or scene, inp, lh, truth, shadow, info=dict(info))
+    split = light_split(protocol, seed)
+    if separation is None:
+        return scene_case(s, split, name=name or scene)
+    inp, info = source.separated(s, split.fit, black_level=float(separation.get("black_level", 0.02)),
+                                 defocus_px=float(separation.get("defocus_px", 0.6)), seed=seed)
+    return scene_case(s, split, name=name or scene, fit=inp, info=info)
 
 
 def holdout_split(inp: FitInput, name: str, every: int = 5) -> Dataset:
-    """A captured dataset (an ``.lp``): every ``every``-th light (at least one) held out as the truth.
-    sRGB inputs are compared in linear units, the units models fit in."""
-    n = inp.n_lights
-    held = np.arange(n)[every // 2::every] if n >= 2 * every else np.array([n // 2])
-    keep = np.setdiff1d(np.arange(n), held)
+    """A captured dataset (an ``.lp``): every ``every``-th light (at least one) held out as the truth
+    (:func:`cbm.heldout.holdout_indices`). sRGB inputs are compared in linear units, the units models fit in."""
+    keep, held = holdout_indices(inp.n_lights, every)
     h = inp.lights(held)
     return Dataset(name, inp.lights(keep), np.asarray(h.light_dirs), h.total(), None,
-                   info={"held_out": int(len(held)), "source": "lp"})
+                   info={"held_out": int(len(held)), "source": "lp", "protocol": f"every{every}"})
 
 
 # ---- one method on one dataset -------------------------------------------------------------------------
@@ -133,46 +99,39 @@ def _flat_counts(d: dict[str, Any], prefix: str = "") -> dict[str, int]:
 def run_method(kind: str, ds: Dataset, *, repeats: int = 3,
                size_on_disk: Callable[[Model], int] | None = None, **opts: Any) -> dict[str, Any]:
     """Fit ``kind`` on ``ds`` ``repeats`` times (median fit time), render the held-out lights (median
-    throughput) and compare. Never raises for a model failure: it is recorded in ``error``."""
+    throughput) and compare (:func:`cbm.heldout.run`). Never raises for a model failure: it is recorded in
+    ``error``."""
     row: dict[str, Any] = {"dataset": ds.name, "kind": kind, **ds.info}
-    fit_s: list[float] = []
     render_s: list[float] = []
-    m: Model | None = None
-    pred: np.ndarray | None = None
+    done = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            for _ in range(max(1, repeats)):
-                t0 = time.perf_counter()
-                mi = fit_model(ds.fit, kind, **opts)
-                fit_s.append(time.perf_counter() - t0)
-                m = m or mi
-            assert m is not None
-            pred = m.render(ds.held_dirs, encoded=False)
-            h, w, _ = m.shape
+            done = run(ds, kind, repeats=repeats, **opts)
+            h, w, _ = done.model.shape
             # throughput on at least RENDER_PIXELS pixels (the held-out lights, repeated): short renders time
             # only the call overhead
             reps = int(np.ceil(RENDER_PIXELS / max(1, h * w * len(ds.held_dirs))))
             many = np.tile(ds.held_dirs, (max(1, reps), 1))
             for _ in range(max(1, repeats)):
                 t0 = time.perf_counter()
-                m.render(many, encoded=False)
+                done.model.render(many, encoded=False)
                 render_s.append(time.perf_counter() - t0)
         except Exception as exc:  # noqa: BLE001 - a failing model is a result of the study, not a crash
             row["error"] = f"{type(exc).__name__}: {exc}"
     row["warnings"] = len(caught)
     row["warning_text"] = "; ".join(sorted({str(w.message).splitlines()[0][:80] for w in caught}))[:300]
-    if m is None or pred is None:
+    if done is None or not render_s:
         row.update(rmse=None, nonfinite=False)
         return row
+    m, pred, res = done.model, done.pred, done.metrics
     row["nonfinite"] = bool(not np.isfinite(pred).all())
-    res = compare(pred / np.float32(ds.scale), ds.truth, ds.shadow)
     h, w, _ = m.shape
     meta = m.meta
     row.update(
         rmse=res["rmse"], p99=res["p99"], ssim=res["ssim"], sharpness=res["sharpness"],
         shadow_rmse=res.get("shadow_rmse"),
-        fit_s=float(np.median(fit_s)), render_mpix_s=len(many) * h * w / max(float(np.median(render_s)), 1e-9) / 1e6,
+        fit_s=done.fit_s, render_mpix_s=len(many) * h * w / max(float(np.median(render_s)), 1e-9) / 1e6,
         n_coefficients=float(meta.get("mean_coefficients", meta.get("n_coefficients", 0))),
         bytes_per_pixel=float(sum(np.asarray(a).nbytes for a in m.fitted.arrays().values())) / (h * w),
         pixels=h * w, lights=ds.fit.n_lights,
@@ -271,12 +230,13 @@ class Sweep:
 
 
 def _lights_n(src: SceneSource, n: Any, size: int, seed: int) -> Dataset:
-    return sim_dataset(src, "stone", size, seed, lights=src.lights(int(n), 15.0, 85.0), name=f"lights={n}")
+    return sim_dataset(src, "stone", size, seed, protocol=f"dome{int(n)}+8random", name=f"lights={n}")
 
 
 def _band(src: SceneSource, band: Any, size: int, seed: int) -> Dataset:
     lo, hi = band
-    return sim_dataset(src, "stone", size, seed, lights=src.lights(30, lo, hi), name=f"elevation={lo}-{hi}")
+    return sim_dataset(src, "stone", size, seed, protocol=f"dome30+8random@{lo:g}-{hi:g}",
+                       name=f"elevation={lo}-{hi}")
 
 
 def _noise(src: SceneSource, sigma: Any, size: int, seed: int) -> Dataset:

@@ -29,6 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-stability", action="store_true", help="skip the stability sweeps")
     p.add_argument("--only-stability", action="store_true", help="only the stability sweeps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--protocol", default="dome30+8random",
+                   help="light protocol of the simulated speed/accuracy datasets (cbm.heldout: dome30+8random, "
+                        "rings, random-dome or domeN+Mrandom; default dome30+8random; the stability sweeps vary "
+                        "the lights themselves)")
     p.add_argument("--quick", action="store_true", help="smoke run: one small scene, short sweeps")
     p.set_defaults(handler=run)
 
@@ -40,12 +44,6 @@ class SimSource:
         from cbm.synth.scene import make_scene
 
         return make_scene(name, size=(size, size), seed=seed, **overrides)
-
-    def lights(self, count: int, min_elevation: float, max_elevation: float) -> np.ndarray:
-        from cbm.lights import hemisphere
-        from cbm.synth.scene import light_dir
-
-        return np.array([light_dir(a, e) for a, e in hemisphere(count, min_elevation, max_elevation)])
 
     def separated(self, scene: Any, light_dirs: np.ndarray, *, black_level: float, defocus_px: float,
                   seed: int) -> Any:
@@ -78,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from cbm import benchmark as bm
     from cbm import models
     from cbm.errors import InputError
+    from cbm.heldout import protocol
     from cbm.io import benchreport as rep
     from cbm.io.inputs import read_lp_input
 
@@ -107,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--sweeps: unknown sweep {s!r}; known: {', '.join(bm.SWEEPS)}")
     sweep_kinds = [k for k in args.sweep_models.split(",") if k] or [k for k in bm.SWEEP_METHODS if k in names]
     if not args.only_stability:
-        datasets = [bm.sim_dataset(src, s, size, args.seed) for s in scenes]
+        protocol(args.protocol)  # an unknown name is a one-line error before any work
+        datasets = [bm.sim_dataset(src, s, size, args.seed, protocol=args.protocol) for s in scenes]
         for lp in args.lp:
             datasets.append(bm.holdout_split(read_lp_input(lp), Path(lp).stem))
         if not datasets:
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         rep.write_csv(rows, out / "bench.csv")
         rep.write_csv(summary, out / "bench_summary.csv")
         title = (f"{len(datasets)} datasets ({', '.join(d.name for d in datasets)}), {size}x{size} sim, "
-                 f"held-out lights; timing medians of {repeats}")
+                 f"light protocol {args.protocol}; timing medians of {repeats}")
         rep.pareto_png(summary, out / "pareto.png", title)
         print(bm.format_table(summary, title=f"Held-out accuracy vs cost; {title}; errors x255"))
         print(_size_line(summary))
