@@ -1,6 +1,6 @@
 """Benchmark the calibration on the simulator's known sphere, lights and arm.
 
-    .venv/bin/python bench/calibration.py [--size 192] [--lights 30] [--quick]
+    .venv/bin/python -m bench.calibration [--size 192] [--lights 30] [--quick]
 
 1. Light directions from one mirror sphere (automatic outline) vs camera noise and blur: mean / p95 / max
    angular error over the lights. Noise factor k scales the camera's noise (full well / k^2, read noise x k);
@@ -21,28 +21,25 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from calib.kinematics import ArmModel, fit_arm
+from calib.nearlight import sphere_centre
+from calib.sphere import angle_deg, calibrate_lights
+from cbm.data import make_fit_input
+from cbm.fit import fit
+from cbm.lights import hemisphere
+from cbm.patterns import WHITE
+from cbm.synth.capture import SimOptics
+from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props, sphere_frames
+from rig.sim.calib_rig import calib_rig
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from calib.kinematics import ArmModel, fit_arm  # noqa: E402
-from calib.nearlight import sphere_centre  # noqa: E402
-from calib.sphere import angle_deg, calibrate_lights  # noqa: E402
-from cbm.data import make_fit_input  # noqa: E402
-from cbm.fit import fit  # noqa: E402
-from cbm.lights import hemisphere  # noqa: E402
-from cbm.patterns import WHITE  # noqa: E402
-from cbm.synth.capture import SimOptics  # noqa: E402
-from cbm.synth.scene import light_dir, make_scene  # noqa: E402
-from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props, sphere_frames  # noqa: E402
-from rig.sim.calib_rig import calib_rig  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
 
 

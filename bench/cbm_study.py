@@ -1,12 +1,16 @@
 """CBM study: held-out-light accuracy of the CBM variants against PTM and HSH3 on the simulator's scenes.
 
-One command: ``.venv/bin/python bench/cbm_study.py [--size 128] [--scenes stone,cloth,...] [--variants ...]``.
-Fits on a 30-light hemisphere, renders 10 held-out lights at intermediate elevations/azimuths, uses the
-simulator's *true* direct/global components (separation is studied elsewhere), prints a table and writes
-``bench/out/cbm_study.csv``.
+One command: ``.venv/bin/python -m bench.cbm_study [--size 128] [--scenes stone,cloth,...] [--variants ...]``.
+Light protocol ``rings`` of ``cbm.heldout`` (30 lights on rings and the zenith, 10 held out between them;
+``--lights random-dome``: 30 + 10 at random), the simulator's *true* direct/global components (separation is
+studied elsewhere); every model is fitted through the registry (``cbm.fit``), a variant being a registered
+kind plus options. Prints a table and writes ``bench/out/cbm_study.csv``. A baseline (PTM, HSH3) that fails
+is an error naming it (exit 1), never replaced by another fit.
 
-Metrics on the full image (direct + global), in full-scale units: RMSE, p99 of |error|, RMSE inside cast
-shadows (true visibility < 0.5), sharpness ratio (gradient energy of the render over that of the truth).
+Metrics on the full image (direct + global), in full-scale units, from the evaluation core
+(``cbm.heldout.score``): RMSE, p99 of |error|, RMSE inside cast shadows (true visibility < 0.5; 0 when
+there is none), sharpness ratio (luminance gradient energy of the render over that of the truth); and the
+highlight recall / false highlights below.
 """
 
 from __future__ import annotations
@@ -15,127 +19,54 @@ import argparse
 import csv
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bench.models import SHADOW_RICH, separated_input
+from cbm import heldout, models
+from cbm.data import make_fit_input
+from cbm.evaluate import rmse
+from cbm.fit import fit_model
+from cbm.heldout import Case
+from cbm.models.cbm import TrueShadowOracle
+from cbm.synth.scene import SCENES, Scene, make_scene
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cbm.data import make_fit_input  # noqa: E402
-from cbm.models.cbm import VARIANTS as REGISTERED  # noqa: E402
-from cbm.models.cbm import TrueShadowOracle, fit_cbm  # noqa: E402
-from cbm.synth.scene import light_dir, make_scene  # noqa: E402
-
-SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
+BASELINES = ("ptm", "hsh3")
+LIGHTS = ("rings", "random-dome")
 
 
-def fit_lights() -> np.ndarray:
-    """30 lights: rings at 15 (8), 30 (8), 50 (8), 70 (5) degrees elevation and the zenith."""
-    rows = []
-    for el, n, off in ((15, 8, 0.0), (30, 8, 22.5), (50, 8, 0.0), (70, 5, 36.0)):
-        rows += [light_dir(off + k * 360.0 / n, el) for k in range(n)]
-    rows.append(light_dir(0.0, 90.0))
-    return np.array(rows)
+class BaselineError(RuntimeError):
+    """A baseline failed to fit or render: the study has no reference for the scene."""
 
 
-def random_lights(n: int, seed: int, el_min: float = 12.0, el_max: float = 88.0) -> np.ndarray:
-    """n lights uniform in solid angle between two elevations (a hand-held / irregular dome)."""
-    rng = np.random.default_rng(seed)
-    az = rng.uniform(0, 2 * np.pi, n)
-    z = rng.uniform(np.sin(np.radians(el_min)), np.sin(np.radians(el_max)), n)
-    r = np.sqrt(1 - z * z)
-    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
-
-
-def test_lights() -> np.ndarray:
-    """10 held-out lights between the fit rings, at azimuths between the fit azimuths."""
-    rows = [light_dir(a, 22.0) for a in (11.0, 101.0, 191.0, 281.0)]
-    rows += [light_dir(a, 40.0) for a in (34.0, 154.0, 274.0)]
-    rows += [light_dir(a, 60.0) for a in (67.5, 187.5, 307.5)]
-    return np.array(rows)
-
-
-# ---- baselines (the colleague's modules when present, else least squares here) ----------------------------
-def _hsh_basis(l: np.ndarray, order: int) -> np.ndarray:
-    """Hemispherical harmonics (Gautron 2004) up to ``order`` bands: P_l^m(2 cos t - 1) x cos/sin(m phi)."""
-    from scipy.special import lpmv
-
-    theta = np.arccos(np.clip(l[:, 2], 0.0, 1.0))
-    theta = np.minimum(theta, np.pi / 2 - 0.01)
-    phi = np.arctan2(l[:, 1], l[:, 0])
-    x = 2 * np.cos(theta) - 1
-    cols = []
-    for n in range(order):
-        for m in range(-n, n + 1):
-            p = lpmv(abs(m), n, x)
-            if m > 0:
-                cols.append(p * np.cos(m * phi))
-            elif m < 0:
-                cols.append(p * np.sin(-m * phi))
-            else:
-                cols.append(p)
-    return np.stack(cols, axis=1)
-
-
-class _LinBaseline:
-    def __init__(self, basis: Any, L: np.ndarray, imgs: np.ndarray, ncoef: int):
-        self.basis = basis
-        B = basis(L)
-        N, H, W, C = imgs.shape
-        self.coef = (np.linalg.pinv(B) @ imgs.reshape(N, -1)).reshape(B.shape[1], H, W, C)
-        self.n_coefficients = ncoef
-
-    def render(self, L: np.ndarray) -> np.ndarray:
-        return np.einsum("mk,khwc->mhwc", self.basis(L), self.coef).astype(np.float32)
-
-
-def ptm_basis(l: np.ndarray) -> np.ndarray:
-    u, v = l[:, 0], l[:, 1]
-    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=1)
-
-
-def fit_baseline(name: str, L: np.ndarray, total: np.ndarray) -> Any:
+def baseline(name: str, case: Case) -> tuple[Any, float]:
+    """Fit baseline ``name`` (a registered model) on the case's whole images; its failure is an error."""
+    t0 = time.perf_counter()
     try:
-        from cbm import models
-
-        if name in models.names():
-            from cbm.fit import fit
-
-            m = fit(make_fit_input(L, total), name)
-            m.n_coefficients = int(m.meta()["n_coefficients"])  # type: ignore[attr-defined]
-            return m
-    except Exception:  # noqa: BLE001 - fall back to the local least-squares version
-        pass
-    if name == "ptm":
-        return _LinBaseline(ptm_basis, L, total, 18)
-    if name == "hsh3":
-        return _LinBaseline(lambda l: _hsh_basis(l, 3), L, total, 27)
-    raise KeyError(name)
+        m = fit_model(make_fit_input(case.fit.light_dirs, case.fit.total()), name)
+        pred = m.render(case.held_dirs, encoded=False)
+    except Exception as exc:
+        raise BaselineError(f"baseline {name} failed on {case.name}: {type(exc).__name__}: {exc}") from exc
+    return (m, pred), time.perf_counter() - t0
 
 
-# ---- metrics --------------------------------------------------------------------------------------------
-def _grad_energy(img: np.ndarray) -> float:
-    gx = np.diff(img, axis=-2)
-    gy = np.diff(img, axis=-3)
-    return float((gx**2).mean() + (gy**2).mean())
-
-
-def metrics(pred: np.ndarray, truth: np.ndarray, vis: np.ndarray, spec: np.ndarray) -> dict[str, float]:
-    """``spec`` (M, H, W): the true highlight luminance. highlight_recall: of the pixels with a true highlight
-    above 0.05, the fraction rendered with at least half of it; false_highlights: of the pixels without one
-    (< 0.01), the fraction rendered more than 0.05 too bright."""
-    err = pred - truth
-    ae = np.abs(err)
-    sh = vis < 0.5
-    lum_err = err.mean(axis=-1)
+def metrics(pred: np.ndarray, case: Case, spec: np.ndarray) -> dict[str, float]:
+    """The evaluation core's metrics of ``pred`` and, ``spec`` (M, H, W) being the true highlight luminance,
+    highlight_recall: of the pixels with a true highlight above 0.05, the fraction rendered with at least half
+    of it; false_highlights: of the pixels without one (< 0.01), the fraction rendered more than 0.05 too
+    bright."""
+    r = heldout.score(pred, case)
+    lum_err = (np.asarray(pred, np.float32) - case.truth).mean(axis=-1)
     hi, lo = spec > 0.05, spec < 0.01
     return {
-        "rmse": float(np.sqrt((err**2).mean())),
-        "p99": float(np.percentile(ae, 99)),
-        "rmse_shadow": float(np.sqrt((err[sh] ** 2).mean())) if sh.any() else 0.0,
-        "sharpness": _grad_energy(pred) / max(_grad_energy(truth), 1e-12),
+        "rmse": float(r["rmse"]),
+        "p99": float(r["p99"]),
+        "rmse_shadow": float(r.get("shadow_rmse") or 0.0),
+        "sharpness": float(r["sharpness"] or 0.0),
         "highlight_recall": float((lum_err[hi] > -0.5 * spec[hi]).mean()) if hi.any() else float("nan"),
         "false_highlights": float((lum_err[lo] > 0.05).mean()) if lo.any() else float("nan"),
     }
@@ -147,78 +78,73 @@ def true_specular(scene: Any, l: np.ndarray) -> np.ndarray:
             * (scene.cosine(l) > 0)).astype(np.float32)
 
 
-def separated(scene: Any, lights: np.ndarray, seed: int) -> Any:
-    """FitInput from simulated checkerboard captures separated by cbm.separation (realistic noise/bias)."""
-    from cbm.synth.capture import separated_captures
-
-    c = separated_captures(scene, lights, seed=seed)
-    return make_fit_input(lights, c.direct, c.global_, c.valid)
-
-
 # ---- variants -------------------------------------------------------------------------------------------
-VARIANTS: dict[str, dict[str, Any]] = {
-    # registered variants (cbm.models.cbm.VARIANTS), then ablations of the best one
-    **{k: dict(v) for k, v in REGISTERED.items()},
-    "abl-class-ratio-lambert": dict(REGISTERED["cbm"], shadow="classifier"),
-    "abl-logistic-biquad-feat": dict(REGISTERED["cbm-logistic"], shadow_features="biquadratic"),
-    "abl-logistic-spatial": dict(REGISTERED["cbm-logistic"], spatial=0.1),
-    "abl-bilinear-base": dict(REGISTERED["cbm"], base="bilinear", spec_space="light", spec_shape="gaussian"),
-    "abl-no-refine": dict(REGISTERED["cbm"], refine_base=0),
-    "abl-no-specular": dict(REGISTERED["cbm"], specular=False),
+# name -> (registered kind, options over its defaults): the registered CBM variants, then ablations of the best
+_CBM = "cbm"
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    **{k: (k, {}) for k in models.names() if k.startswith("cbm")},
+    "abl-class-ratio-lambert": (_CBM, dict(shadow="classifier")),
+    "abl-logistic-biquad-feat": ("cbm-logistic", dict(shadow_features="biquadratic")),
+    "abl-logistic-spatial": ("cbm-logistic", dict(spatial=0.1)),
+    "abl-bilinear-base": (_CBM, dict(base="bilinear", spec_space="light", spec_shape="gaussian")),
+    "abl-no-refine": (_CBM, dict(refine_base=0)),
+    "abl-no-specular": (_CBM, dict(specular=False)),
     # the paper's eq. 7 lobe (per-pixel peak in light coordinates; the default until the microfacet lobe)
-    "abl-eq7-lobe": dict(REGISTERED["cbm"], spec_space="light", spec_shape="gaussian"),
-    "abl-cauchy-lobe": dict(REGISTERED["cbm"], spec_space="light", spec_shape="cauchy"),
-    "abl-halfvector-lobe": dict(REGISTERED["cbm"], spec_space="half", spec_shape="gaussian"),
-    "abl-fill-unseen-lobes": dict(REGISTERED["cbm"], spec_space="light", spec_shape="gaussian", spec_fill=True),
-    "abl-ggx-distant": dict(REGISTERED["cbm"], spec_shape="ggx", spec_camera="distant"),
-    "abl-linear-global": dict(REGISTERED["cbm"], global_model="linear"),
-    "abl-no-shadow": dict(REGISTERED["cbm"], shadow="none"),
-    "oracle-true-shadow": dict(REGISTERED["cbm"], shadow="true"),
+    "abl-eq7-lobe": (_CBM, dict(spec_space="light", spec_shape="gaussian")),
+    "abl-cauchy-lobe": (_CBM, dict(spec_space="light", spec_shape="cauchy")),
+    "abl-halfvector-lobe": (_CBM, dict(spec_space="half", spec_shape="gaussian")),
+    "abl-fill-unseen-lobes": (_CBM, dict(spec_space="light", spec_shape="gaussian", spec_fill=True)),
+    "abl-ggx-distant": (_CBM, dict(spec_shape="ggx", spec_camera="distant")),
+    "abl-linear-global": (_CBM, dict(global_model="linear")),
+    "abl-no-shadow": (_CBM, dict(shadow="none")),
+    "oracle-true-shadow": (_CBM, dict(shadow="true")),
 }
 
 
-def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0,
-              sep: bool = False, plain: bool = False, lights: str = "rings") -> list[dict[str, Any]]:
-    scene = make_scene(name, size=(size, size), seed=seed)
-    if lights == "random":
-        Lf, Lt = random_lights(30, 100 + seed), random_lights(10, 200 + seed, 18.0, 80.0)
-    else:
-        Lf, Lt = fit_lights(), test_lights()
-    d = np.stack([scene.direct(l) for l in Lf])
-    g = np.stack([scene.global_(l) for l in Lf])
+def study_case(scene: Scene, name: str, seed: int, noise: float, sep: bool, plain: bool,
+               lights: str) -> tuple[Case, str]:
+    """The scene's case under protocol ``lights``: true components (plus independent ``noise`` per
+    component), or separated from simulated captures; ``plain``: whole images, no separation."""
+    split = heldout.light_split(lights, seed)
+    case = heldout.scene_case(scene, split, name=name)
+    inp = case.fit
+    assert inp.global_ is not None
     if noise > 0:
         # separation noise: independent per component (the max-min / least-squares estimates amplify the
         # camera's), so negative values occur, as in real separated data
         rng = np.random.default_rng(seed + 1)
-        d = (d + rng.normal(0, noise, d.shape)).astype(np.float32)
-        g = (g + rng.normal(0, noise, g.shape)).astype(np.float32)
-    truth = np.stack([scene.full(l) for l in Lt])
-    vis_t = np.stack([scene.visibility(l) for l in Lt])[..., None] * np.ones((1, 1, 1, 3))
-    spec_t = np.stack([true_specular(scene, l) for l in Lt])
-    inp = make_fit_input(Lf, d, g) if not sep else separated(scene, Lf, seed)
-    assert inp.global_ is not None
-    d, g = inp.direct, inp.global_
+        inp = make_fit_input(split.fit, (inp.direct + rng.normal(0, noise, inp.direct.shape)).astype(np.float32),
+                             (inp.global_ + rng.normal(0, noise, inp.global_.shape)).astype(np.float32))
+    if sep:
+        inp = separated_input(scene, split.fit, seed)
     cond = "separated" if sep else f"noise={noise:g}"
     if plain:  # ordinary RTI images: no separation, the direct model sees the whole image
-        inp = make_fit_input(Lf, d + g)
+        inp = make_fit_input(split.fit, inp.total())
         cond += ",plain"
+    return replace(case, fit=inp), cond
+
+
+def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: float = 0.0,
+              sep: bool = False, plain: bool = False, lights: str = "rings") -> list[dict[str, Any]]:
+    """One row per baseline and variant on scene ``name``."""
+    scene = make_scene(name, size=(size, size), seed=seed)
+    case, cond = study_case(scene, name, seed, noise, sep, plain, lights)
+    vis = np.stack([scene.visibility(l) for l in case.held_dirs])
+    spec_t = np.stack([true_specular(scene, l) for l in case.held_dirs])
     rows = []
-    for b in ("ptm", "hsh3"):
-        t0 = time.perf_counter()
-        base = fit_baseline(b, Lf, d + g)
-        tf = time.perf_counter() - t0
-        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=base.n_coefficients, fit_s=tf,
-                         **metrics(base.render(Lt), truth, vis_t, spec_t)))
+    for b in BASELINES:
+        (m, pred), tf = baseline(b, case)
+        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=int(m.meta["n_coefficients"]),
+                         fit_s=tf, **metrics(pred, case, spec_t)))
     for v in variants:
-        opts = dict(VARIANTS[v])
+        kind, opts = VARIANTS[v]
         t0 = time.perf_counter()
-        m: Any = fit_cbm(inp, kind=v, **opts)
+        fitted: Any = fit_model(case.fit, kind, **opts).fitted
         tf = time.perf_counter() - t0
         if opts.get("shadow") == "true":
-            m = TrueShadowOracle(m, vis_t[..., 0])
-        ncoef = m.meta()["n_coefficients"]
-        rows.append(dict(scene=name, seed=seed, input=cond, method=v, ncoef=ncoef, fit_s=tf,
-                         **metrics(m.render(Lt), truth, vis_t, spec_t)))
+            fitted = TrueShadowOracle(fitted, vis)
+        rows.append(dict(scene=name, seed=seed, input=cond, method=v, ncoef=int(fitted.meta()["n_coefficients"]),
+                         fit_s=tf, **metrics(fitted.render(case.held_dirs), case, spec_t)))
     return rows
 
 
@@ -227,41 +153,49 @@ def global_table(scenes: list[str], size: int, seed: int) -> list[dict[str, Any]
     from cbm.global_ import GLOBAL_MODELS, fit_global
 
     rows = []
-    Lf, Lt = fit_lights(), test_lights()
+    split = heldout.light_split("rings", seed)
     for name in scenes:
         scene = make_scene(name, size=(size, size), seed=seed)
-        g = np.stack([scene.global_(l) for l in Lf])
-        gt = np.stack([scene.global_(l) for l in Lt])
+        g = np.stack([scene.global_(l) for l in split.fit])
+        gt = np.stack([scene.global_(l) for l in split.held])
         for kind in GLOBAL_MODELS:
             for color in ("rgb", "lrgb"):
-                m = fit_global(kind, g, Lf, color=color)
+                m = fit_global(kind, g, split.fit, color=color)
                 rows.append(dict(scene=name, model=kind, color=color, ncoef=m.n_coefficients,
-                                 rmse=float(np.sqrt(((m.render(Lt) - gt) ** 2).mean()))))
+                                 rmse=rmse(m.render(split.held), gt)))
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--scenes", default="stone,cloth,sponge,glossy,matte")
+    ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", type=float, default=0.0, help="separation noise sigma added to both components")
     ap.add_argument("--global-table", action="store_true", help="also the Table-1-style global model comparison")
     ap.add_argument("--plain", action="store_true", help="fit CBM on whole images (plain RTI input)")
-    ap.add_argument("--lights", choices=("rings", "random"), default="rings",
-                    help="rings: 30 on rings + 10 between them; random: 30 + 10 uniform on the dome")
+    ap.add_argument("--lights", choices=LIGHTS, default="rings",
+                    help="light protocol (cbm.heldout): rings = 30 on rings + 10 between them; random-dome = 30 + 10 "
+                         "uniform on the dome")
     ap.add_argument("--separated", action="store_true",
                     help="fit on components separated from simulated checkerboard captures")
     ap.add_argument("--out", default=None, help="CSV path (default bench/out/cbm_study[_noiseX].csv)")
     a = ap.parse_args(argv)
     variants = [v for v in a.variants.split(",") if v]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        ap.error(f"--variants: unknown {unknown}; expected some of {', '.join(VARIANTS)}")
     rows: list[dict[str, Any]] = []
-    for s in a.scenes.split(","):
-        rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated, a.plain, a.lights)
+    try:
+        for s in a.scenes.split(","):
+            rows += run_scene(s, a.size, variants, a.seed, a.noise, a.separated, a.plain, a.lights)
+    except BaselineError as exc:
+        print(f"cbm_study: {exc}", file=sys.stderr)
+        return 1
     best_base: dict[str, float] = {}
     for r in rows:
-        if r["method"] in ("ptm", "hsh3"):
+        if r["method"] in BASELINES:
             best_base[r["scene"]] = min(best_base.get(r["scene"], np.inf), r["rmse"])
     for r in rows:
         r["rmse_vs_best_baseline"] = r["rmse"] / best_base[r["scene"]]
@@ -280,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         if rs:
             print(f"  {mth:26s} {float(np.exp(np.mean(np.log(rs)))):.3f}")
     out = Path(a.out) if a.out else ROOT / "bench" / "out" / (
-        "cbm_study_random_lights.csv" if a.lights == "random" else
+        "cbm_study_random_lights.csv" if a.lights == "random-dome" else
         "cbm_study_plain.csv" if a.plain else "cbm_study_separated.csv" if a.separated else
         "cbm_study.csv" if a.noise == 0 else f"cbm_study_noise{a.noise:g}.csv")
     out.parent.mkdir(parents=True, exist_ok=True)

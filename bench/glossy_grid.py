@@ -1,14 +1,14 @@
 """Held-out RMSE and sharpness ratio of one model over a grid of cases: scenes x sizes x seeds x light sets x
 inputs (true or separated components). The glossy-highlight study in docs/decisions/cbm-models.md uses it.
 
-    .venv/bin/python bench/glossy_grid.py [--model cbm] [--scenes glossy] [--sizes 96,128,160] [--seeds 0,1,2]
-                                          [--lights rings,dome] [--inputs true,sep] [--compare OLD.csv]
+    .venv/bin/python -m bench.glossy_grid [--model cbm] [--scenes glossy] [--sizes 96,128,160] [--seeds 0,1,2]
+                                          [--lights rings,dome30+8random] [--inputs true,sep] [--compare OLD.csv]
 
-Light sets: ``rings`` = bench/cbm_study.py's 30 fit lights and 10 between them; ``dome`` = bench/models.py's
-30 Fibonacci lights and 10 random held-out ones. Prints one row per case and, per scene, the mean RMSE and
-how many cases have a sharpness ratio within 0.85-1.15 (issue 4's band). ``--compare`` reads an earlier run's
-CSV (e.g. this script copied into an older checkout's bench/ and run there) and prints the ratios of RMSE per
-case. Writes bench/out/glossy_grid.csv (``--out``).
+Light sets: protocols of ``cbm.heldout`` (``rings``: 30 fit lights on rings and 10 between them;
+``dome30+8random``: ``cbm bench``'s 30 Fibonacci lights and 8 random held-out ones). Prints one row per case
+and, per scene, the mean RMSE and how many cases have a sharpness ratio within 0.85-1.15 (issue 4's band).
+``--compare`` reads an earlier run's CSV (e.g. this script copied into an older checkout's bench/ and run
+there) and prints the ratios of RMSE per case. Writes bench/out/glossy_grid.csv (``--out``).
 """
 
 from __future__ import annotations
@@ -16,53 +16,36 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bench.models import separated_input
+from cbm import heldout, models
+from cbm.errors import InputError
+from cbm.heldout import light_split
+from cbm.io.benchreport import write_csv
+from cbm.synth.scene import SCENES, make_scene
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-import cbm_study  # noqa: E402
-import models as bench_models  # noqa: E402
-
-from cbm.data import make_fit_input  # noqa: E402
-from cbm.evaluate import compare  # noqa: E402
-from cbm.fit import fit_model  # noqa: E402
-from cbm.io.benchreport import write_csv  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
 BAND = (0.85, 1.15)
 
 
-def light_sets(name: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    if name == "rings":
-        return cbm_study.fit_lights(), cbm_study.test_lights()
-    return bench_models.dome(30), bench_models.heldout(10, seed)
-
-
 def run_case(model: str, scene: str, size: int, seed: int, lights: str, inp: str) -> dict[str, Any]:
-    from cbm.synth.capture import separated_captures
-    from cbm.synth.scene import make_scene
-
+    """One case: ``model`` on ``scene`` under light protocol ``lights``, fitted on the true (``true``) or
+    separated (``sep``) components, through the evaluation core."""
     s = make_scene(scene, size=(size, size), seed=seed)
-    lf, lh = light_sets(lights, seed)
-    truth = np.stack([s.direct(x) + s.global_(x) for x in lh]).astype(np.float32)
-    shadow = np.stack([s.visibility(x) < 0.5 for x in lh])
-    if inp == "true":
-        fi = make_fit_input(lf, np.stack([s.direct(x) for x in lf]), np.stack([s.global_(x) for x in lf]))
-    else:
-        c = separated_captures(s, lf, seed=seed)
-        fi = make_fit_input(lf, c.direct, c.global_, c.valid, reasons=c.reasons)
-    t0 = time.perf_counter()
-    m = fit_model(fi, model)
-    fit_s = time.perf_counter() - t0
-    r = compare(m.render(lh, encoded=False), truth, shadow)
+    split = light_split(lights, seed)
+    case = heldout.scene_case(s, split, name=scene)
+    if inp != "true":
+        case = replace(case, fit=separated_input(s, split.fit, seed))
+    done = heldout.run(case, model)
+    r = done.metrics
     return {"scene": scene, "size": size, "seed": seed, "lights": lights, "input": inp, "model": model,
-            "rmse": 255 * float(r["rmse"]), "sharpness": float(r["sharpness"]), "fit_s": fit_s}
+            "rmse": 255 * float(r["rmse"]), "sharpness": float(r["sharpness"]), "fit_s": done.fit_s}
 
 
 def _list(kind: type, text: str) -> list[Any]:
@@ -81,20 +64,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", type=lambda t: _list(str, t), default=["glossy"])
     ap.add_argument("--sizes", type=lambda t: _list(int, t), default=[96, 128, 160])
     ap.add_argument("--seeds", type=lambda t: _list(int, t), default=[0, 1, 2])
-    ap.add_argument("--lights", type=lambda t: _list(str, t), default=["rings", "dome"])
+    ap.add_argument("--lights", type=lambda t: _list(str, t), default=["rings", "dome30+8random"])
     ap.add_argument("--inputs", type=lambda t: _list(str, t), default=["true", "sep"])
     ap.add_argument("--compare", type=Path, default=None, metavar="OLD.csv")
     ap.add_argument("--out", type=Path, default=OUT / "glossy_grid.csv")
     args = ap.parse_args(argv)
-    from cbm import models
-    from cbm.errors import InputError
-    from cbm.synth.scene import SCENES
-
     try:
         models.get(args.model)
     except InputError as exc:
         ap.error(f"--model: {exc}")
-    for name, got, known in (("--scenes", args.scenes, set(SCENES)), ("--lights", args.lights, {"rings", "dome"}),
+    for lights in args.lights:
+        try:
+            heldout.protocol(lights)
+        except InputError as exc:
+            ap.error(f"--lights: {exc}")
+    for name, got, known in (("--scenes", args.scenes, set(SCENES)),
                              ("--inputs", args.inputs, {"true", "sep"})):
         bad = [x for x in got if x not in known]
         if bad:

@@ -10,7 +10,7 @@ lobe (the paper's), and of HSH3, on the glossy scene whose true lobe is
   from afar (the view direction changes across the image by up to ~14 degrees at 2 widths; every model here
   assumes one view direction).
 
-    .venv/bin/python bench/lobe_robustness.py [--size 128] [--seeds 0,1] [--lights rings,dome] [--camera 2]
+    .venv/bin/python -m bench.lobe_robustness [--size 128] [--seeds 0,1] [--lights rings,dome30+8random] [--camera 2]
 
 Writes bench/out/lobe_robustness.csv and prints a table (8-bit RMSE units).
 """
@@ -19,24 +19,20 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bench.glossy_grid import _list
+from cbm import heldout
+from cbm.data import make_fit_input
+from cbm.errors import InputError
+from cbm.io.benchreport import write_csv
+from cbm.synth.scene import Scene, make_scene
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-import glossy_grid  # noqa: E402
-
-from cbm.data import make_fit_input  # noqa: E402
-from cbm.evaluate import compare  # noqa: E402
-from cbm.fit import fit_model  # noqa: E402
-from cbm.io.benchreport import write_csv  # noqa: E402
-from cbm.synth.scene import Scene, make_scene  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
 LOBES = ("ggx", "beckmann", "two-lobe", "perspective")
 MODELS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -94,34 +90,43 @@ def lobe_scene(lobe: str, size: int, seed: int, camera: float) -> LobeScene:
 
 
 def run(lobe: str, size: int, seed: int, lights: str, camera: float) -> list[dict[str, Any]]:
+    """Every model of :data:`MODELS` on the glossy scene with true lobe ``lobe`` under light protocol
+    ``lights`` (cbm.heldout), through the evaluation core (component models on the true components, the
+    others on whole images)."""
     s = lobe_scene(lobe, size, seed, camera)
-    lf, lh = glossy_grid.light_sets(lights, seed)
-    truth = np.stack([s.direct(x) + s.global_(x) for x in lh]).astype(np.float32)
-    d, g = np.stack([s.direct(x) for x in lf]), np.stack([s.global_(x) for x in lf])
+    case = heldout.scene_case(s, heldout.light_split(lights, seed), name=lobe)
+    plain = replace(case, fit=make_fit_input(case.fit.light_dirs, case.fit.total()))
     rows = []
     for label, (kind, opts) in MODELS.items():
-        inp = make_fit_input(lf, d, g) if kind.startswith("cbm") else make_fit_input(lf, d + g)
-        m = fit_model(inp, kind, **opts)
-        r = compare(m.render(lh, encoded=False), truth)
+        r = heldout.run(case if kind.startswith("cbm") else plain, kind, **opts).metrics
         rows.append({"lobe": lobe, "size": size, "seed": seed, "lights": lights, "model": label,
                      "rmse": 255 * float(r["rmse"]), "p99": 255 * float(r["p99"]),
                      "sharpness": float(r["sharpness"])})
     return rows
 
 
+def _is_protocol(name: str) -> bool:
+    try:
+        heldout.protocol(name)
+    except InputError:
+        return False
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=128)
-    ap.add_argument("--seeds", type=lambda t: glossy_grid._list(int, t), default=[0, 1])
-    ap.add_argument("--lights", type=lambda t: glossy_grid._list(str, t), default=["rings", "dome"])
-    ap.add_argument("--lobes", type=lambda t: glossy_grid._list(str, t), default=list(LOBES))
+    ap.add_argument("--seeds", type=lambda t: _list(int, t), default=[0, 1])
+    ap.add_argument("--lights", type=lambda t: _list(str, t), default=["rings", "dome30+8random"])
+    ap.add_argument("--lobes", type=lambda t: _list(str, t), default=list(LOBES))
     ap.add_argument("--camera", type=float, default=2.0, help="camera height in image widths (perspective)")
     ap.add_argument("--out", type=Path, default=OUT / "lobe_robustness.csv")
     a = ap.parse_args(argv)
-    bad = [x for x in a.lobes if x not in LOBES] + [x for x in a.lights if x not in ("rings", "dome")]
+    bad = [x for x in a.lobes if x not in LOBES] + [x for x in a.lights if not _is_protocol(x)]
     if bad or a.size < 16 or a.camera <= 0:
         print(f"lobe_robustness: bad argument(s) {bad or [a.size, a.camera]}: lobes from {list(LOBES)}, lights "
-              "from rings,dome, --size >= 16, --camera > 0", file=sys.stderr)
+              "from cbm.heldout's protocols (rings, dome30+8random, ...), --size >= 16, --camera > 0",
+              file=sys.stderr)
         return 2
     rows = []
     for lobe in a.lobes:

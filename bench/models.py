@@ -1,10 +1,11 @@
 """Benchmark every registered relighting model on the simulator's scenes at held-out lights.
 
-    .venv/bin/python bench/models.py [--size 128] [--cost-size 384] [--scenes stone,cloth] [--separated]
+    .venv/bin/python -m bench.models [--size 128] [--cost-size 384] [--scenes stone,cloth] [--separated]
                                      [--models ptm,hsh3] [--memory] [--tiling 256,512]
 
-For each scene: fit on a dome-like light set (Fibonacci hemisphere, 15-85 deg elevation), render lights that
-were not in it (random, 20-75 deg), compare with the simulator's truth direct + global. Inputs:
+For each scene, under the light protocol ``dome{--lights}+{--held}random`` of ``cbm.heldout`` (default
+``dome30+8random``, as ``cbm bench``: 30 Fibonacci lights over 15-85 deg, 8 random held-out ones over 20-75 deg):
+fit, render the held-out lights, compare with the simulator's truth direct + global. Inputs:
 ``true`` = the simulator's ground-truth components ("perfect separation"); with ``--separated`` also
 ``sep`` = components recovered by ``cbm.separation.separate`` from simulated checkerboard frames.
 Every model in ``cbm.models.names()`` runs, so CBM variants appear as they are registered.
@@ -23,78 +24,58 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cbm import heldout, models
+from cbm.data import FitInput, make_fit_input
+from cbm.errors import InputError
+from cbm.evaluate import rmse
+from cbm.fit import fit_model
+from cbm.heldout import Case, LightSplit, light_split
+from cbm.io.benchreport import write_csv
+from cbm.synth.capture import separated_captures
+from cbm.synth.scene import SCENES, Scene, make_scene
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cbm import models  # noqa: E402
-from cbm.data import FitInput, make_fit_input  # noqa: E402
-from cbm.errors import InputError  # noqa: E402
-from cbm.evaluate import compare  # noqa: E402
-from cbm.fit import fit_model  # noqa: E402
-from cbm.io.benchreport import write_csv  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
-SCENES = ("stone", "cloth", "sponge", "glossy", "matte")
 SHADOW_RICH = ("stone", "cloth", "sponge", "glossy")
 
 
-def dome(n: int, el_min: float = 15.0, el_max: float = 85.0) -> np.ndarray:
-    """Fibonacci points on the hemisphere band [el_min, el_max] (uniform in solid angle)."""
-    zmin, zmax = np.sin(np.deg2rad(el_min)), np.sin(np.deg2rad(el_max))
-    i = np.arange(n) + 0.5
-    z = zmax - i / n * (zmax - zmin)
-    phi = i * np.pi * (3.0 - np.sqrt(5.0))
-    r = np.sqrt(1 - z * z)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+def protocol_name(lights: int, held: int) -> str:
+    """The light protocol of ``--lights``/``--held`` (cbm.heldout): ``dome{lights}+{held}random``."""
+    return f"dome{lights}+{held}random"
 
 
-def heldout(n: int, seed: int, el_min: float = 20.0, el_max: float = 75.0) -> np.ndarray:
-    rng = np.random.default_rng(seed + 1000)
-    az = rng.uniform(0, 2 * np.pi, n)
-    z = rng.uniform(np.sin(np.deg2rad(el_min)), np.sin(np.deg2rad(el_max)), n)
-    r = np.sqrt(1 - z * z)
-    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
-
-
-def scene_data(name: str, size: int, seed: int, lf: np.ndarray, lh: np.ndarray) -> dict[str, Any]:
-    from cbm.synth.scene import make_scene
-
+def scene_case(name: str, size: int, seed: int, split: LightSplit) -> tuple[Scene, Case]:
+    """The scene and its held-out case (true components at the fit lights) under ``split``."""
     s = make_scene(name, size=(size, size), seed=seed)
-    d = np.stack([s.direct(x) for x in lf]).astype(np.float32)
-    g = np.stack([s.global_(x) for x in lf]).astype(np.float32)
-    truth = np.stack([s.direct(x) + s.global_(x) for x in lh]).astype(np.float32)
-    shadow = np.stack([s.visibility(x) < 0.5 for x in lh])
-    return {"scene": s, "true": make_fit_input(lf, d, g), "truth": truth, "shadow": shadow}
+    return s, heldout.scene_case(s, split, name=name)
 
 
-def separated_input(scene: Any, lf: np.ndarray, seed: int) -> FitInput:
-    from cbm.synth.capture import separated_captures
-
+def separated_input(scene: Scene, lf: np.ndarray, seed: int) -> FitInput:
+    """Components separated from simulated checkerboard captures at the lights ``lf``."""
     c = separated_captures(scene, lf, seed=seed)
     return make_fit_input(lf, c.direct, c.global_, c.valid, reasons=c.reasons)
 
 
-def run_one(kind: str, inp: FitInput, lh: np.ndarray, truth: np.ndarray, shadow: np.ndarray) -> dict[str, Any]:
+def run_one(kind: str, case: Case) -> dict[str, Any]:
+    """One model on one case (cbm.heldout.run), with its render throughput and |error| values."""
+    done = heldout.run(case, kind)
+    m = done.model
     t0 = time.perf_counter()
-    m = fit_model(inp, kind)
-    t_fit = time.perf_counter() - t0
-    m.render(lh[:1])  # warm
-    t0 = time.perf_counter()
-    pred = m.render(lh, encoded=False)
+    m.render(case.held_dirs, encoded=False)  # the loop's render warmed it
     t_render = time.perf_counter() - t0
-    res = compare(pred, truth, shadow)
+    res = dict(done.metrics)
     h, w, _ = m.shape
-    res.update(kind=kind, fit_s=t_fit, render_mpix_s=len(lh) * h * w / max(t_render, 1e-9) / 1e6,
+    res.update(kind=kind, fit_s=done.fit_s, render_mpix_s=len(case.held_dirs) * h * w / max(t_render, 1e-9) / 1e6,
                n_coefficients=int(m.meta.get("n_coefficients", 0)),
-               abs_err=np.abs(pred - truth).ravel())
+               abs_err=np.abs(done.pred - case.truth).ravel())
     fb = m.diagnostics.get("fallback_pixels")
     res["fallbacks"] = "" if not fb else ";".join(f"{k}={v}" for k, v in fb.items() if k != "full")
     return res
@@ -120,10 +101,8 @@ def read_seconds(stack: np.ndarray, tmp: Path, tag: str, repeat: int = 3) -> flo
 
 def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False,
          scene: str = "stone") -> list[dict[str, Any]]:
-    lf = dome(n)
-    lh = heldout(2, seed)
-    data = scene_data(scene, size, seed, lf, lh)
-    inp: FitInput = data["true"]
+    _, case = scene_case(scene, size, seed, light_split(protocol_name(n, 2), seed))
+    inp = case.fit
     rows = []
     with tempfile.TemporaryDirectory() as td:
         t_full = read_seconds(inp.total(), Path(td), "full")
@@ -158,11 +137,11 @@ def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: i
 
     from cbm.fit import fit
 
-    lf, lh = dome(n), heldout(8, seed)
+    split = light_split(protocol_name(n, 8), seed)
     rows = []
     for size in sizes:
-        data = scene_data("stone", size, seed, lf, lh)
-        inp: FitInput = data["true"]
+        _, case = scene_case("stone", size, seed, split)
+        inp = case.fit
         assert inp.global_ is not None
         for kind in kinds:
             if not models.get(kind).tileable:
@@ -173,7 +152,7 @@ def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: i
                 t0 = time.perf_counter()
                 m = fit(inp, kind, tile_pixels=tp)
                 row[f"{tag}_s"] = time.perf_counter() - t0
-                row[f"{tag}_rmse"] = 255 * float(np.sqrt(np.mean((m.render(lh) - data["truth"]) ** 2)))
+                row[f"{tag}_rmse"] = 255 * heldout.score(m.render(case.held_dirs), case)["rmse"]
                 del m
                 tracemalloc.start()
                 fit(inp, kind, tile_pixels=tp)
@@ -184,7 +163,7 @@ def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: i
                   f"tiled: rmse {row['tiled_rmse']:.3f} peak {row['tiled_peak_mb']:6.0f} MB {row['tiled_s']:6.2f}s  "
                   f"whole: rmse {row['whole_rmse']:.3f} peak {row['whole_peak_mb']:6.0f} MB {row['whole_s']:6.2f}s",
                   flush=True)
-        del data, inp
+        del case, inp
     return rows
 
 
@@ -194,24 +173,22 @@ def _timed_fit(inp: FitInput, kind: str) -> float:
     return time.perf_counter() - t0
 
 
-def global_table(scenes: list[str], size: int, seed: int, lf: np.ndarray, lh: np.ndarray) -> None:
+def global_table(scenes: list[str], size: int, seed: int, split: LightSplit) -> None:
     """Table 1 of the paper: held-out RMSE (8-bit) of the global component alone, per global model."""
     try:
         from cbm.global_ import fit_global
     except ImportError:
         return
-    from cbm.synth.scene import make_scene
-
     kinds = ("gaussian", "biquadratic", "paraboloid")
     rows = []
     for sc in scenes:
         s = make_scene(sc, size=(size, size), seed=seed)
-        g = np.stack([s.global_(x) for x in lf]).astype(np.float32)
-        gt = np.stack([s.global_(x) for x in lh]).astype(np.float32)
+        g = np.stack([s.global_(x) for x in split.fit]).astype(np.float32)
+        gt = np.stack([s.global_(x) for x in split.held]).astype(np.float32)
         rmses = []
         for k in kinds:
-            m = fit_global(k, g, lf)
-            rmses.append(float(np.sqrt(np.mean((m.render(lh) - gt) ** 2))) * 255)
+            m = fit_global(k, g, split.fit)
+            rmses.append(float(rmse(m.render(split.held), gt) or 0.0) * 255)
         rows.append((sc, rmses))
     print("\nGlobal component alone, held-out RMSE (8-bit), cf. the paper's Table 1:")
     print(f"  {'scene':8s} " + " ".join(f"{k:>11s}" for k in kinds))
@@ -302,16 +279,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {OUT / 'models_tiling.csv'}")
         return 0
     scenes = [s for s in args.scenes.split(",") if s]
-    lf, lh = dome(args.lights), heldout(args.held, args.seed)
+    split = light_split(protocol_name(args.lights, args.held), args.seed)
     results: list[dict[str, Any]] = []
     for sc in scenes:
-        data = scene_data(sc, args.size, args.seed, lf, lh)
-        inputs = {"true": data["true"]}
+        scene, case = scene_case(sc, args.size, args.seed, split)
+        cases = {"true": case}
         if args.separated:
-            inputs["sep"] = separated_input(data["scene"], lf, args.seed)
-        for tag, inp in inputs.items():
+            cases["sep"] = replace(case, fit=separated_input(scene, split.fit, args.seed))
+        for tag, c in cases.items():
             for k in kinds:
-                r = run_one(k, inp, lh, data["truth"], data["shadow"])
+                r = run_one(k, c)
                 r.update(scene=sc, input=tag)
                 results.append(r)
                 print(f"  {sc:7s} {tag:4s} {k:18s} rmse {255 * r['rmse']:6.2f}  fit {r['fit_s']:6.2f}s",
@@ -351,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
                 rel = [get(sc, k) / ref[sc] for sc in rich]
                 print(f"  {tag:4s} {k:18s} {float(np.exp(np.mean(np.log(rel)))):5.3f}   "
                       + " ".join(f"{sc}={v:.2f}" for sc, v in zip(rich, rel, strict=True)))
-    global_table(scenes, args.size, args.seed, lf, lh)
+    global_table(scenes, args.size, args.seed, split)
     if not args.no_cost:
         rows = [r for sc in args.cost_scenes for r in cost(kinds, args.cost_size, args.lights, args.seed,
                                                              args.memory, sc)]

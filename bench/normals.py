@@ -1,7 +1,7 @@
 """Normals benchmark: photometric stereo on the direct component vs on full images, against the simulator's
 true normals (mean / median / p95 angular error in degrees, and the fraction of pixels with a normal).
 
-One command: ``.venv/bin/python bench/normals.py [--size 256] [--scenes stone,cloth,...] [--separated]``.
+One command: ``.venv/bin/python -m bench.normals [--size 256] [--scenes stone,cloth,...] [--separated]``.
 Lights: 30 over the hemisphere (15-80 degrees, `rig positions hemisphere`). Inputs per scene:
 
 - ``true direct`` / ``true full``: the simulator's exact components (noise-free);
@@ -16,18 +16,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from cbm.lights import hemisphere
+from cbm.normals import angular_error_deg, photometric_stereo
+from cbm.synth.scene import SCENES, light_dir, make_scene
 
-from cbm.lights import hemisphere  # noqa: E402
-from cbm.normals import angular_error_deg, photometric_stereo  # noqa: E402
-from cbm.synth.scene import SCENES, light_dir, make_scene  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def separated(scene, lights: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]

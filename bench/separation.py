@@ -1,6 +1,6 @@
 """Direct/global separation against the simulator's ground truth: accuracy, stability, throughput.
 
-One command: ``.venv/bin/python bench/separation.py [--size 192] [--sweep-size 128] [--tp-size 512]``.
+One command: ``.venv/bin/python -m bench.separation [--size 192] [--sweep-size 128] [--tp-size 512]``.
 
 1. Accuracy: relative error ||est - true|| / ||true|| of direct and global (all pixels, masked ones
    included) per scene, averaged over three lights (elevations 70, 50, 30 deg), max/min vs least squares,
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -32,15 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from cbm.io.images import read_image, to_float, write_image
+from cbm.patterns import Pattern, PatternConfig
+from cbm.separation import separate
+from cbm.synth.capture import SimOptics, SimStack, projector_coords, simulate_frame, simulate_stack
+from cbm.synth.scene import SCENES, Scene, light_dir, make_scene
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cbm.io.images import read_image, to_float, write_image  # noqa: E402
-from cbm.patterns import Pattern, PatternConfig  # noqa: E402
-from cbm.separation import separate  # noqa: E402
-from cbm.synth.capture import SimOptics, SimStack, projector_coords, simulate_frame, simulate_stack  # noqa: E402
-from cbm.synth.scene import SCENES, Scene, light_dir, make_scene  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
 TARGET_DIRECT, TARGET_GLOBAL = 0.03, 0.06
 SQUARE = 8

@@ -1,6 +1,6 @@
 """Viewer frame rate at 4 MP, measured by the page itself (its overlay line) in headless Chromium.
 
-One command: ``.venv/bin/python bench/viewer.py [--size 256] [--frames 2]``. Fits PTM, HSH3 and CBM on a
+One command: ``.venv/bin/python -m bench.viewer [--size 256] [--frames 2]``. Fits PTM, HSH3 and CBM on a
 simulated scene, writes each viewer page and runs the page's 4 MP benchmark (2048 x 2048 offscreen, the
 model stretched over it). Headless Chromium here renders with SwiftShader (CPU), so these are software
 numbers; on a desktop GPU the same page reports its own rate in the overlay ("frame rate at 4 MP" button).
@@ -12,21 +12,19 @@ from __future__ import annotations
 import argparse
 import csv
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from cbm.data import FitInput
+from cbm.io.viewer import browser_bench, find_browser, write_viewer
+from cbm.lights import hemisphere
+from cbm.models import get
+from cbm.synth.scene import light_dir, make_scene
 
-from cbm.data import FitInput  # noqa: E402
-from cbm.io.viewer import browser_bench, find_browser, write_viewer  # noqa: E402
-from cbm.lights import hemisphere  # noqa: E402
-from cbm.models import get  # noqa: E402
-from cbm.synth.scene import light_dir, make_scene  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:

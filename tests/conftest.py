@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import os
 import subprocess
 import sys
@@ -34,13 +34,5 @@ def run_cli(prog: str, *args: str, env: dict[str, str] | None = None, cwd: Path 
 
 
 def load_bench(script: str) -> ModuleType:
-    """A bench/ script imported as a module (bench/ on the path, for the scripts that import each other)."""
-    if str(ROOT / "bench") not in sys.path:
-        sys.path.insert(0, str(ROOT / "bench"))
-    name = f"bench_script_{Path(script).stem}"
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / script)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """A bench/ script imported as the module ``bench.NAME`` (bench/ is a package)."""
+    return importlib.import_module(f"bench.{Path(script).stem}")
