@@ -14,6 +14,7 @@ from cbm import models
 from cbm.data import make_fit_input
 from cbm.direct_base import parallel_map
 from cbm.fit import fit, tile_rows
+from cbm.heldout import light_split
 from cbm.shadows import tan_horizon
 
 
@@ -22,8 +23,7 @@ def light(az_deg: float, el_deg: float) -> np.ndarray:
     return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
 
 
-FIT = np.array([light(az, el) for el, n, off in ((15, 8, 0.0), (30, 8, 22.5), (50, 8, 0.0), (70, 5, 36.0))
-                for az in off + np.arange(n) * 360.0 / n] + [light(0, 90)])
+FIT = light_split("rings").fit
 HELD = np.array([light(a, e) for a, e in ((11, 22), (101, 22), (191, 22), (34, 40), (154, 40), (67, 60))])
 
 
