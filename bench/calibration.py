@@ -31,7 +31,9 @@ from calib.kinematics import ArmModel, fit_arm
 from calib.nearlight import sphere_centre
 from calib.sphere import angle_deg, calibrate_lights
 from cbm.data import make_fit_input
+from cbm.evaluate import rmse
 from cbm.fit import fit
+from cbm.heldout import holdout_indices
 from cbm.lights import hemisphere
 from cbm.patterns import WHITE
 from cbm.synth.capture import SimOptics
@@ -164,12 +166,17 @@ def arm(size: int, n: int) -> None:
            "dir_err rows: fitted = max, error = mean (deg)", rows)
 
 
+def _rmse(pred: np.ndarray, truth: np.ndarray) -> float:
+    r = rmse(pred, truth)
+    assert r is not None
+    return r
+
+
 def fit_compare(size: int, n: int, kinds: tuple[str, ...] = ("ptm", "hsh3")) -> None:
     rows = []
     off = ArmOffsets(az0_deg=3.0, el0_deg=-2.0, tilt_x_deg=1.5, tilt_y_deg=-1.0)
     cmd_all = np.array(hemisphere(n, 15, 80))
-    held = np.arange(n)[2::5]
-    train = np.setdiff1d(np.arange(n), held)
+    train, held = holdout_indices(n, 5)  # the protocol of a captured light set: every 5th light held out
     true_all = np.array([off.light_dir(a, e) for a, e in cmd_all])
     nominal_all = ArmModel().light_dirs(cmd_all)
     sph = (MirrorSphere((0.2 * size + 0.3, 0.2 * size + 0.1), 0.18 * size),)
@@ -194,10 +201,10 @@ def fit_compare(size: int, n: int, kinds: tuple[str, ...] = ("ptm", "hsh3")) -> 
                 rows.append({"scene": name, "model": kind, "directions": label,
                              "dir_err_train_max_deg": float(angle_deg(dirs, true_all[train]).max()),
                              "dir_err_held_own_max_deg": float(angle_deg(own, true_all[held]).max()),
-                             "rmse_at_true_x255": float(255 * np.sqrt(np.mean((at_true - truth) ** 2))),
-                             "rmse_at_own_x255": float(255 * np.sqrt(np.mean((at_own - truth) ** 2))),
+                             "rmse_at_true_x255": 255 * _rmse(at_true, truth),
+                             "rmse_at_own_x255": 255 * _rmse(at_own, truth),
                              # what the directions alone cost: vs the same model fitted on the true directions
-                             "rmse_vs_true_fit_x255": float(255 * np.sqrt(np.mean((at_true - ref) ** 2)))})
+                             "rmse_vs_true_fit_x255": 255 * _rmse(at_true, ref)})
     _write("calib_fit.csv", rows)
     _table(f"3. held-out RMSE (x255) on {size}x{size}, {len(train)} lights, {len(held)} held out; frames lit "
            f"from an arm off by az0 {off.az0_deg}, el0 {off.el0_deg}, tilt ({off.tilt_x_deg}, {off.tilt_y_deg}) deg",

@@ -1,6 +1,6 @@
 """Capture pipeline benchmark: what the session store, sequencer and live fit cost on top of the frames.
 
-    .venv/bin/python bench/capture.py [--sizes 128 256 512] [--positions 30]
+    .venv/bin/python -m bench.capture [--sizes 128 256 512] [--positions 30]
 
 For each image size: the time to simulate the frames alone (the floor on the simulated rig), a full
 `rig capture` into a session (crash-safe writes, journal, fsync), the same with --fit, and the seconds from
