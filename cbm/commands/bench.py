@@ -1,6 +1,7 @@
-"""`cbm bench [--out DIR] [--scenes ...] [--lp DATASET.lp ...] [--quick]`: every registered method on the
-simulator's scenes (and on .lp captures, with lights held out): speed against accuracy, a Pareto chart, and the
-stability sweeps. The work is in `cbm.benchmark`; files are written by `cbm.io.benchreport`."""
+"""`cbm bench [--out DIR] [--scenes ...] [--lp DATASET.lp ...] [--protocol NAME] [--quick]`: every registered
+method on the simulator's scenes under a named light protocol of `cbm.heldout` (default dome30+8random), and on
+.lp captures with lights held out: speed against accuracy, a Pareto chart, and the stability sweeps. The work
+is in `cbm.benchmark` (on the evaluation core, `cbm.heldout`); files are written by `cbm.io.benchreport`."""
 
 from __future__ import annotations
 
