@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cbm.lights import hemisphere
+from cbm.lights import directions, hemisphere
 from cbm.normals import angular_error_deg, photometric_stereo
-from cbm.synth.scene import SCENES, light_dir, make_scene
+from cbm.synth.scene import SCENES, make_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lights = np.array([light_dir(a, e) for a, e in hemisphere(30, 15, 80)])
+    lights = directions(hemisphere(30, 15, 80))
     rows = []
     print(f"{'scene':8s} {'input':12s} {'fit':8s} {'mean':>6s} {'median':>6s} {'p95':>6s} {'valid':>6s} {'s':>6s}")
     for name in args.scenes.split(","):

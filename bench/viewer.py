@@ -20,9 +20,9 @@ import numpy as np
 
 from cbm.data import FitInput
 from cbm.io.viewer import browser_bench, find_browser, write_viewer
-from cbm.lights import hemisphere
+from cbm.lights import directions, hemisphere
 from cbm.models import get
-from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.scene import make_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     if find_browser() is None:
         print("no Chromium-family browser found (apt-get install chromium, or set CBM_BROWSER)")
         return 2
-    l = np.array([light_dir(a, e) for a, e in hemisphere(30, 15, 80)])
+    l = directions(hemisphere(30, 15, 80))
     sc = make_scene(args.scene, (args.size, args.size), seed=0)
     d = np.stack([sc.direct(x) for x in l])
     g = np.stack([sc.global_(x) for x in l])
