@@ -9,7 +9,6 @@ import pytest
 from cbm import models
 from cbm.data import make_fit_input
 from cbm.fit import fit
-from cbm.heldout import light_split
 from cbm.models.cbm import VARIANTS, TrueShadowOracle, fit_cbm
 
 
@@ -19,7 +18,10 @@ def light(az_deg: float, el_deg: float) -> np.ndarray:
 
 
 def fit_set() -> np.ndarray:
-    return light_split("rings").fit
+    rows = []
+    for el, n, off in ((15, 8, 0.0), (30, 8, 22.5), (50, 8, 0.0), (70, 5, 36.0)):
+        rows += [light(off + k * 360.0 / n, el) for k in range(n)]
+    return np.array([*rows, light(0, 90)])
 
 
 def held_out() -> np.ndarray:
