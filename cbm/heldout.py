@@ -128,7 +128,21 @@ def protocol(name: str) -> LightProtocol:
 
 
 def light_split(name: str = DEFAULT_PROTOCOL, seed: int = 0) -> LightSplit:
-    """Fit and held-out lights of protocol ``name`` for ``seed`` (see the module docstring)."""
+    """Fit and held-out lights of protocol ``name`` for ``seed`` (see the module docstring).
+
+    Parameters
+    ----------
+    name : str
+        A protocol name (:func:`protocol`).
+    seed : int
+        Seeds the random lights; the same name and seed always give the same lights.
+
+    Returns
+    -------
+    LightSplit
+        ``fit`` (N, 3) and ``held`` (M, 3) float64 unit directions, no held-out light within
+        :data:`cbm.lights.MIN_SEPARATION_DEG` of a fit light.
+    """
     return protocol(name).split(seed)
 
 
@@ -163,8 +177,25 @@ class Case:
 
 def scene_case(scene: SceneLike, split: LightSplit, *, name: str, fit: FitInput | None = None,
                info: dict[str, Any] | None = None) -> Case:
-    """A case on a simulated scene: its true direct and global at ``split.fit`` (or ``fit``, e.g. components
-    separated from simulated captures), the truth direct + global at ``split.held``, shadow = visibility < 0.5."""
+    """A case on a simulated scene.
+
+    Parameters
+    ----------
+    scene : SceneLike
+        ``direct(l)``, ``global_(l)`` (H, W, C) and ``visibility(l)`` (H, W) for a light direction ``l``.
+    split : LightSplit
+    name : str
+    fit : FitInput, optional
+        What the model is fitted on (e.g. components separated from simulated captures); default the scene's
+        true direct and global at ``split.fit``.
+    info : dict, optional
+        Carried into the case's ``info`` (with ``protocol``).
+
+    Returns
+    -------
+    Case
+        Truth direct + global (M, H, W, C) float32 at ``split.held``; shadow = visibility < 0.5 (M, H, W).
+    """
     if fit is None:
         d = np.stack([scene.direct(x) for x in split.fit]).astype(np.float32)
         g = np.stack([scene.global_(x) for x in split.fit]).astype(np.float32)
@@ -175,8 +206,20 @@ def scene_case(scene: SceneLike, split: LightSplit, *, name: str, fit: FitInput 
 
 
 def score(pred: np.ndarray, case: Case) -> dict[str, Any]:
-    """Renders (M, H, W, C) at ``case.held_dirs``, divided by ``case.scale``, compared with the truth
-    (:func:`cbm.evaluate.compare`: rmse, psnr, ssim, sharpness, |error| distribution, shadow_rmse)."""
+    """Compare renders with the case's truth.
+
+    Parameters
+    ----------
+    pred : (M, H, W, C) array
+        Renders at ``case.held_dirs``, linear; divided by ``case.scale`` before comparing.
+    case : Case
+
+    Returns
+    -------
+    dict
+        :func:`cbm.evaluate.compare`'s metrics: rmse, psnr, ssim, sharpness, the |error| distribution,
+        rmse_per_light and, with the case's shadow masks, shadow_rmse and shadow_fraction.
+    """
     return compare(np.asarray(pred, np.float32) / np.float32(case.scale), case.truth, case.shadow)
 
 
@@ -193,8 +236,22 @@ class Scored:
 
 
 def run(case: Case, kind: str, *, repeats: int = 1, **opts: Any) -> Scored:
-    """Fit ``kind`` (a registered model, options ``opts``) on ``case.fit`` ``repeats`` times, render the held-out
-    lights once (linear) and score them. Exceptions of the model propagate."""
+    """The loop: fit, render the held-out lights, compare.
+
+    Parameters
+    ----------
+    case : Case
+    kind : str
+        A registered model (``cbm.models``), fitted by ``cbm.fit.fit_model`` with options ``opts``.
+    repeats : int
+        Fits to time (the first one is kept); the held-out lights are rendered once, linear.
+
+    Returns
+    -------
+    Scored
+        The model, its renders, :func:`score`'s metrics and the median fit seconds. Exceptions of the model
+        propagate (``cbm.benchmark.run_method`` records them instead).
+    """
     times: list[float] = []
     m: Model | None = None
     for _ in range(max(1, repeats)):
