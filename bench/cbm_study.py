@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,6 @@ from bench.models import SHADOW_RICH, separated_input
 from cbm import heldout, models
 from cbm.data import make_fit_input
 from cbm.evaluate import rmse
-from cbm.fit import fit_model
 from cbm.heldout import Case
 from cbm.models.cbm import TrueShadowOracle
 from cbm.synth.scene import SCENES, Scene, make_scene
@@ -43,15 +41,13 @@ class BaselineError(RuntimeError):
     """A baseline failed to fit or render: the study has no reference for the scene."""
 
 
-def baseline(name: str, case: Case) -> tuple[Any, float]:
-    """Fit baseline ``name`` (a registered model) on the case's whole images; its failure is an error."""
-    t0 = time.perf_counter()
+def baseline(name: str, case: Case) -> heldout.Scored:
+    """Baseline ``name`` (a registered model) fitted on the case's whole images through the evaluation core;
+    its failure is an error naming it."""
     try:
-        m = fit_model(make_fit_input(case.fit.light_dirs, case.fit.total()), name)
-        pred = m.render(case.held_dirs, encoded=False)
+        return heldout.run(replace(case, fit=make_fit_input(case.fit.light_dirs, case.fit.total())), name)
     except Exception as exc:
         raise BaselineError(f"baseline {name} failed on {case.name}: {type(exc).__name__}: {exc}") from exc
-    return (m, pred), time.perf_counter() - t0
 
 
 def metrics(pred: np.ndarray, case: Case, spec: np.ndarray) -> dict[str, float]:
@@ -133,18 +129,18 @@ def run_scene(name: str, size: int, variants: list[str], seed: int = 0, noise: f
     spec_t = np.stack([true_specular(scene, l) for l in case.held_dirs])
     rows = []
     for b in BASELINES:
-        (m, pred), tf = baseline(b, case)
-        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=int(m.meta["n_coefficients"]),
-                         fit_s=tf, **metrics(pred, case, spec_t)))
+        done = baseline(b, case)
+        rows.append(dict(scene=name, seed=seed, input=cond, method=b, ncoef=int(done.model.meta["n_coefficients"]),
+                         fit_s=done.fit_s, **metrics(done.pred, case, spec_t)))
     for v in variants:
         kind, opts = VARIANTS[v]
-        t0 = time.perf_counter()
-        fitted: Any = fit_model(case.fit, kind, **opts).fitted
-        tf = time.perf_counter() - t0
-        if opts.get("shadow") == "true":
-            fitted = TrueShadowOracle(fitted, vis)
-        rows.append(dict(scene=name, seed=seed, input=cond, method=v, ncoef=int(fitted.meta()["n_coefficients"]),
-                         fit_s=tf, **metrics(fitted.render(case.held_dirs), case, spec_t)))
+        done = heldout.run(case, kind, **opts)
+        pred = done.pred
+        if opts.get("shadow") == "true":  # the same fit rendered with the true shadow masks
+            cbm_fit: Any = done.model.fitted  # a CbmModel, whose parts the oracle renders
+            pred = TrueShadowOracle(cbm_fit, vis).render(case.held_dirs)
+        rows.append(dict(scene=name, seed=seed, input=cond, method=v, ncoef=int(done.model.meta["n_coefficients"]),
+                         fit_s=done.fit_s, **metrics(pred, case, spec_t)))
     return rows
 
 

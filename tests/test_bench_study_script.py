@@ -8,6 +8,7 @@ import csv
 import numpy as np
 import pytest
 
+from cbm import heldout
 from tests.conftest import load_bench
 
 
@@ -17,14 +18,14 @@ def study():
 
 
 def test_a_failing_baseline_is_an_error_naming_it(study, monkeypatch, capsys, tmp_path):
-    real = study.fit_model
+    real = heldout.fit_model
 
     def broken(inp, kind, **opts):
         if kind == "hsh3":
             raise np.linalg.LinAlgError("SVD did not converge")
         return real(inp, kind, **opts)
 
-    monkeypatch.setattr(study, "fit_model", broken)
+    monkeypatch.setattr(heldout, "fit_model", broken)
     out = tmp_path / "s.csv"
     assert study.main(["--size", "16", "--scenes", "stone", "--variants", "cbm", "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
