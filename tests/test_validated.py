@@ -25,10 +25,10 @@ CLASSIC = {"ptm", "hsh3", "rbf"}
 
 
 def dome(n: int) -> np.ndarray:
-    """bench/models.py's fit set: a Fibonacci hemisphere, 15-85 degrees elevation."""
-    from tests.conftest import load_bench
+    """The benches' fit set (cbm.heldout's ``domeN+8random`` protocol): a hemisphere, 15-85 degrees elevation."""
+    from cbm.heldout import light_split
 
-    return np.asarray(load_bench("models.py").dome(n))
+    return np.asarray(light_split(f"dome{n}+8random").fit)
 
 
 def held_lights(n: int = 8, seed: int = 3) -> np.ndarray:
