@@ -1,7 +1,7 @@
 """Normals benchmark: photometric stereo on the direct component vs on full images, against the simulator's
 true normals (mean / median / p95 angular error in degrees, and the fraction of pixels with a normal).
 
-One command: ``.venv/bin/python bench/normals.py [--size 256] [--scenes stone,cloth,...] [--separated]``.
+One command: ``.venv/bin/python -m bench.normals [--size 256] [--scenes stone,cloth,...] [--separated]``.
 Lights: 30 over the hemisphere (15-80 degrees, `rig positions hemisphere`). Inputs per scene:
 
 - ``true direct`` / ``true full``: the simulator's exact components (noise-free);
@@ -16,18 +16,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from cbm.lights import directions, hemisphere
+from cbm.normals import angular_error_deg, photometric_stereo
+from cbm.synth.scene import SCENES, make_scene
 
-from cbm.lights import hemisphere  # noqa: E402
-from cbm.normals import angular_error_deg, photometric_stereo  # noqa: E402
-from cbm.synth.scene import SCENES, light_dir, make_scene  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def separated(scene, lights: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
@@ -47,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lights = np.array([light_dir(a, e) for a, e in hemisphere(30, 15, 80)])
+    lights = directions(hemisphere(30, 15, 80))
     rows = []
     print(f"{'scene':8s} {'input':12s} {'fit':8s} {'mean':>6s} {'median':>6s} {'p95':>6s} {'valid':>6s} {'s':>6s}")
     for name in args.scenes.split(","):
