@@ -1,6 +1,6 @@
 """Benchmark the calibration on the simulator's known sphere, lights and arm.
 
-    .venv/bin/python bench/calibration.py [--size 192] [--lights 30] [--quick]
+    .venv/bin/python -m bench.calibration [--size 192] [--lights 30] [--quick]
 
 1. Light directions from one mirror sphere (automatic outline) vs camera noise and blur: mean / p95 / max
    angular error over the lights. Noise factor k scales the camera's noise (full well / k^2, read noise x k);
@@ -21,28 +21,27 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from calib.kinematics import ArmModel, fit_arm
+from calib.nearlight import sphere_centre
+from calib.sphere import angle_deg, calibrate_lights
+from cbm.data import make_fit_input
+from cbm.evaluate import rmse
+from cbm.fit import fit
+from cbm.heldout import holdout_indices
+from cbm.lights import hemisphere
+from cbm.patterns import WHITE
+from cbm.synth.capture import SimOptics
+from cbm.synth.scene import light_dir, make_scene
+from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props, sphere_frames
+from rig.sim.calib_rig import calib_rig
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from calib.kinematics import ArmModel, fit_arm  # noqa: E402
-from calib.nearlight import sphere_centre  # noqa: E402
-from calib.sphere import angle_deg, calibrate_lights  # noqa: E402
-from cbm.data import make_fit_input  # noqa: E402
-from cbm.fit import fit  # noqa: E402
-from cbm.lights import hemisphere  # noqa: E402
-from cbm.patterns import WHITE  # noqa: E402
-from cbm.synth.capture import SimOptics  # noqa: E402
-from cbm.synth.scene import light_dir, make_scene  # noqa: E402
-from cbm.synth.sphere import ArmOffsets, MirrorSphere, Props, sphere_frames  # noqa: E402
-from rig.sim.calib_rig import calib_rig  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
 
 
@@ -167,12 +166,17 @@ def arm(size: int, n: int) -> None:
            "dir_err rows: fitted = max, error = mean (deg)", rows)
 
 
+def _rmse(pred: np.ndarray, truth: np.ndarray) -> float:
+    r = rmse(pred, truth)
+    assert r is not None
+    return r
+
+
 def fit_compare(size: int, n: int, kinds: tuple[str, ...] = ("ptm", "hsh3")) -> None:
     rows = []
     off = ArmOffsets(az0_deg=3.0, el0_deg=-2.0, tilt_x_deg=1.5, tilt_y_deg=-1.0)
     cmd_all = np.array(hemisphere(n, 15, 80))
-    held = np.arange(n)[2::5]
-    train = np.setdiff1d(np.arange(n), held)
+    train, held = holdout_indices(n, 5)  # the protocol of a captured light set: every 5th light held out
     true_all = np.array([off.light_dir(a, e) for a, e in cmd_all])
     nominal_all = ArmModel().light_dirs(cmd_all)
     sph = (MirrorSphere((0.2 * size + 0.3, 0.2 * size + 0.1), 0.18 * size),)
@@ -197,10 +201,10 @@ def fit_compare(size: int, n: int, kinds: tuple[str, ...] = ("ptm", "hsh3")) -> 
                 rows.append({"scene": name, "model": kind, "directions": label,
                              "dir_err_train_max_deg": float(angle_deg(dirs, true_all[train]).max()),
                              "dir_err_held_own_max_deg": float(angle_deg(own, true_all[held]).max()),
-                             "rmse_at_true_x255": float(255 * np.sqrt(np.mean((at_true - truth) ** 2))),
-                             "rmse_at_own_x255": float(255 * np.sqrt(np.mean((at_own - truth) ** 2))),
+                             "rmse_at_true_x255": 255 * _rmse(at_true, truth),
+                             "rmse_at_own_x255": 255 * _rmse(at_own, truth),
                              # what the directions alone cost: vs the same model fitted on the true directions
-                             "rmse_vs_true_fit_x255": float(255 * np.sqrt(np.mean((at_true - ref) ** 2)))})
+                             "rmse_vs_true_fit_x255": 255 * _rmse(at_true, ref)})
     _write("calib_fit.csv", rows)
     _table(f"3. held-out RMSE (x255) on {size}x{size}, {len(train)} lights, {len(held)} held out; frames lit "
            f"from an arm off by az0 {off.az0_deg}, el0 {off.el0_deg}, tilt ({off.tilt_x_deg}, {off.tilt_y_deg}) deg",
