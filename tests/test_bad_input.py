@@ -456,3 +456,18 @@ def test_a_single_ring_of_positions_is_warned_before_the_capture(tmp_path: Path,
         assert "rig: warning: degenerate light set: the 12 directions give a PTM design of rank 5" in err
     assert rig_main(["positions", "check", "hemisphere30.yaml"]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_replay_fit_with_an_unknown_model_is_refused_before_anything_is_written(
+        tmp_path: Path, positions8: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`rig replay S --fit --model quantum` on a good recording: exit 2 naming --model, no output folder."""
+    from rig.cli import main as rig_main
+
+    s = tmp_path / "S"
+    assert rig_main(["capture", "--positions", str(positions8), "--out", str(s), "--size", "16",
+                     "--no-progress"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "R"
+    assert rig_main(["replay", str(s), "--out", str(out), "--fit", "--model", "quantum", "--no-progress"]) == 2
+    assert _one_error(capsys, "rig").startswith("rig: error: --model: ")
+    assert not out.exists()

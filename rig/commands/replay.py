@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rig.errors import ReplayError
+from rig.errors import ConfigError, ReplayError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", help="replayed session folder (default SESSION-replay)")
     p.add_argument("--positions", help="replay this positions file's plan instead of the recorded one")
     p.add_argument("--fit", action="store_true", help="separate and fit as in a live capture")
-    p.add_argument("--model", default="cbm", help="model kind for --fit (default cbm)")
+    p.add_argument("--model", default="validated",
+                   help="model kind for --fit (default validated, as rig capture --fit)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run)
@@ -33,6 +34,14 @@ def _run(args: argparse.Namespace) -> int:
     from rig.replay import replay_rig
     from rig.sequencer import CaptureAborted
 
+    if args.fit:  # before anything is read or written: a bad --model must not leave an output folder behind
+        from cbm import models
+        from cbm.errors import InputError
+
+        try:
+            models.get(args.model)
+        except InputError as exc:
+            raise ConfigError(f"--model: {exc}") from None
     src = read_session(args.session, require_complete=True)  # holds the source's shared lock from here on
     check = verify_session(src.root, lock=False)
     if not check.ok:
