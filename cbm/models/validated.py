@@ -43,8 +43,8 @@ from cbm.data import FitInput
 from cbm.errors import InputError
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
-__all__ = ["ValidatedModel", "fit_validated", "dome_folds", "blend_weight", "part_box", "candidate_options",
-           "default_candidates", "summary_line"]
+__all__ = ["ValidatedModel", "StoredAsLinear", "fit_validated", "dome_folds", "blend_weight", "part_box",
+           "candidate_options", "default_candidates", "summary_line", "AS_LINEAR"]
 
 CLASSIC = ("ptm", "hsh3", "rbf")
 FOLDS = 4
@@ -53,6 +53,7 @@ SAMPLE_FRACTION = 1 / 16  # of the image's blocks the fold fits see (at full res
 MIN_SAMPLE_PIXELS = 2048  # ... but at least this many pixels (small images)
 FOLD_TILE_PIXELS = 8192  # tile size of the fold fits
 MIN_LIGHTS_PER_FOLD = 3
+AS_LINEAR = "@linear"  # candidate suffix: fitted to an sRGB input's stored values taken as linear
 
 # fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
 # sRGB inputs goes here once it is registered)
@@ -65,10 +66,73 @@ def candidate_options(kind: str, inp: FitInput) -> dict[str, Any]:
 
 
 def default_candidates(inp: FitInput) -> list[str]:
-    """The CBM variant that fits ``inp`` first, then the classic models that are registered."""
+    """The CBM variant that fits ``inp`` first, then the classic models that are registered.
+
+    On plain images from sRGB-tagged (8-bit) files the CBM variant is offered twice: on the sRGB-decoded
+    values, and (``"<kind>@linear"``, :class:`StoredAsLinear`) on the stored values taken as linear, for
+    captures whose files hold linear values under an sRGB tag (docs/decisions/real-captures.md). The held-out
+    error decides between them for the whole image (the response is the capture's, not a region's)."""
     known = registry.names()
     cbm = "cbm-rti" if inp.global_ is None and "cbm-rti" in known else "cbm"
-    return [k for k in (cbm, *CLASSIC) if k in known]
+    both = inp.encoding == "srgb" and inp.global_ is None and cbm in known
+    return [k for k in (cbm, *((cbm + AS_LINEAR,) if both else ()), *CLASSIC) if k in known or k.endswith(AS_LINEAR)]
+
+
+def base_kind(candidate: str) -> str:
+    """The registered kind of a candidate name (``"cbm-rti@linear"`` -> ``"cbm-rti"``)."""
+    return candidate[:-len(AS_LINEAR)] if candidate.endswith(AS_LINEAR) else candidate
+
+
+class StoredAsLinear:
+    """A model fitted to the *stored* values of an sRGB-tagged input taken as linear radiance.
+
+    ``inner`` models the stored values (0..1, as the files hold them). The files say sRGB, so what they
+    store is read as sRGB-encoded: ``render`` returns ``cbm.fitspace.decode(inner.render(l))``, linear
+    values as the registry's contract asks, and ``Model.render(encoded=True)`` then gives the inner model's
+    value clipped to 0..1: what the capture's files would hold at that light. ``render``, ``eval`` and
+    ``export`` (through renders) honour it; the model file records it as the part name's ``@linear``.
+
+    Parameters
+    ----------
+    inner : FittedModel
+        Fitted to :func:`stored_as_linear` of the input.
+    """
+
+    def __init__(self, inner: FittedModel):
+        self.inner = inner
+
+    @property
+    def kind(self) -> str:
+        return self.inner.kind
+
+    def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
+               combine: bool = False) -> np.ndarray:
+        from cbm.fitspace import decode
+
+        return apply_intensities(decode(self.inner.render(light_dirs)), intensities, combine)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return self.inner.arrays()
+
+    def meta(self) -> dict[str, Any]:
+        m = self.inner.meta()
+        return {**m, "params": {**m.get("params", {}), "values": "stored-as-linear"}}
+
+
+def stored_as_linear(inp: FitInput) -> FitInput:
+    """An sRGB input's stored values (re-encoded from its linear arrays) taken as linear ones."""
+    from cbm.fitspace import encode
+
+    return replace(inp, direct=encode(inp.direct), encoding="linear")
+
+
+def _fit_candidate(inp: FitInput, candidate: str, **opts: Any) -> FittedModel:
+    """Fit one candidate through the registry (a ``@linear`` one on the stored values, wrapped)."""
+    from cbm.fit import fit
+
+    if candidate.endswith(AS_LINEAR):
+        return StoredAsLinear(fit(stored_as_linear(inp), base_kind(candidate), **opts))
+    return fit(inp, candidate, **opts)
 
 
 def dome_folds(light_dirs: np.ndarray, folds: int) -> np.ndarray:
@@ -280,7 +344,11 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel
         m = dict(m)
         if name in part_diag:
             m["diagnostics"] = part_diag[name]
-        parts[name] = registry.load(m, sub)
+        if name.endswith(AS_LINEAR):
+            params_ = {k: v for k, v in dict(m.get("params", {})).items() if k != "values"}
+            parts[name] = StoredAsLinear(registry.load({**m, "params": params_}, sub))
+        else:
+            parts[name] = registry.load(m, sub)
     if len(shape) != 3:
         raise InputError(f"validated model: params.shape must be [H, W, C], got {list(shape)}")
     sampled = arrays.get("cv_sampled")
@@ -364,12 +432,10 @@ def _per_tile(px: np.ndarray, index: tuple[np.ndarray, np.ndarray], tiles: tuple
 def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str,
                  index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
     """Squared held-out error of ``kind`` on fold ``k``, summed per tile: (tiles_y, tiles_x) float64."""
-    from cbm.fit import fit
-
     train, test = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
     # tiled, so that a CBM's image-wide scalars are chosen on a sparse sample as in a large image's fit (a
     # whole-image fit chooses them on every pixel: 2.9 s against 1.3 s on a 160 x 128 mosaic)
-    m = fit(sample.lights(train), kind, tile_pixels=FOLD_TILE_PIXELS, **opts)
+    m = _fit_candidate(sample.lights(train), kind, tile_pixels=FOLD_TILE_PIXELS, **opts)
     held = sample.lights(test)
     pred = _encode(m.render(held.light_dirs), encoding)
     truth = _encode(held.total(), encoding)
@@ -431,13 +497,13 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     progress : callable (done, total), optional
     """
     from cbm.direct_base import parallel_map
-    from cbm.fit import DEFAULT_TILE_PIXELS, fit
+    from cbm.fit import DEFAULT_TILE_PIXELS
 
     cands = list(candidates) if candidates else default_candidates(inp)
     for c in cands:
         if c == "validated":
             raise InputError("validated: a candidate cannot be 'validated' itself")
-        registry.get(c)
+        registry.get(base_kind(c))
     if len(cands) > 255:
         raise InputError("validated: at most 255 candidates")
     h, w, ch = inp.shape
@@ -486,15 +552,17 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
 
         # an image of one tile: the first candidate's refit (almost always needed) runs beside the fold fits,
         # which keeps both CPUs busy through its serial steps; a tiled refit parallelizes its tiles itself
-        early = (cands[0] if h * w <= tp and registry.get(cands[0]).input == "components" else None)
+        # (not when a second response competes with it: the first may lose)
+        early = (cands[0] if h * w <= tp and registry.get(base_kind(cands[0])).input == "components"
+                 and not any(c.endswith(AS_LINEAR) for c in cands) else None)
 
         def job(cf: tuple[str, int]) -> np.ndarray | FittedModel:
             c, f = cf
             if f < 0:
-                m = fit(inp, c, tile_pixels=tp, **candidate_options(c, inp))
+                m = _fit_candidate(inp, c, tile_pixels=tp, **candidate_options(base_kind(c), inp))
                 tick()
                 return m
-            e = _fold_errors(sample, c, fold, f, encoding, index, tiles, candidate_options(c, inp))
+            e = _fold_errors(sample, c, fold, f, encoding, index, tiles, candidate_options(base_kind(c), inp))
             tick()
             return e
 
@@ -504,10 +572,12 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         sse = np.zeros((len(cands), *tiles), np.float64)
         for (c, _), e in zip(jobs_cv, out, strict=True):
             sse[cands.index(c)] += np.asarray(e)
+        off = _one_response(sse, cands, params)  # candidates that may not be chosen
         cnt = _fold_counts(sample, index, tiles, ch)
         sampled = cnt > 0
         total_cnt = max(float(cnt.sum()), 1.0)
-        choice = np.argmin(sse, axis=0).astype(np.uint8)  # first minimum: earlier candidates win ties
+        # first minimum: earlier candidates win ties
+        choice = np.argmin(np.where(off[:, None, None], np.inf, sse), axis=0).astype(np.uint8)
         best = np.take_along_axis(sse, choice[None].astype(np.int64), 0)[0]
         diag["cv_rmse"] = {**{c: float(np.sqrt(sse[j].sum() / total_cnt)) for j, c in enumerate(cands)},
                            "validated": float(np.sqrt(best.sum() / total_cnt))}
@@ -515,7 +585,8 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         if not sampled.all():  # a tile no fold fit saw: its errors estimated from the sampled tiles around it
             est = _interpolate(sse, cnt, sampled)
             mse = np.where(sampled[None], mse, est)
-            choice = np.where(sampled, choice, np.argmin(est, axis=0)).astype(np.uint8)
+            choice = np.where(sampled, choice, np.argmin(np.where(off[:, None, None], np.inf, est), axis=0)
+                              ).astype(np.uint8)
         cv = np.sqrt(mse).transpose(1, 2, 0).astype(np.float32)
     chosen = [cands[int(j)] for j in np.unique(choice)]
     total[0] = len(jobs_cv) + len(chosen)
@@ -524,16 +595,32 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     for c in chosen:
         # per-pixel models are refitted only where they have weight; a CBM variant on the whole image (its
         # height field integrates the whole surface)
-        box = part_box(choice, t, (h, w), cands.index(c), b) if registry.get(c).input == "image" else (0, h, 0, w)
+        box = (part_box(choice, t, (h, w), cands.index(c), b) if registry.get(base_kind(c)).input == "image"
+               else (0, h, 0, w))
         if c in prefit:
             parts[c] = prefit[c]
         else:
             part = inp if box == (0, h, 0, w) else _crop(inp, box)
-            parts[c] = fit(part, c, tile_pixels=tp, **candidate_options(c, inp))
+            parts[c] = _fit_candidate(part, c, tile_pixels=tp, **candidate_options(base_kind(c), inp))
             tick()
         boxes[c] = list(box)
     params["boxes"] = boxes
     return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag, sampled)
+
+
+def _one_response(sse: np.ndarray, cands: list[str], params: dict[str, Any]) -> np.ndarray:
+    """Of a CBM variant offered both on decoded and on stored-as-linear values, keep the one with the less
+    held-out error over the whole sample (ties: the decoded one): the response is the capture's, and one
+    CBM refit stays within the cost budget. Returns (J,) bool, True for the candidate that may not be chosen
+    (its errors stay in ``cv_rmse``); records ``params["response"]``."""
+    off = np.zeros(len(cands), bool)
+    for j, c in enumerate(cands):
+        if c.endswith(AS_LINEAR) and base_kind(c) in cands:
+            i = cands.index(base_kind(c))
+            linear = bool(sse[j].sum() < sse[i].sum())
+            params["response"] = "stored-as-linear" if linear else "srgb-decoded"
+            off[i if linear else j] = True
+    return off
 
 
 def _crop(inp: FitInput, box: tuple[int, int, int, int]) -> FitInput:
