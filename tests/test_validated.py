@@ -352,3 +352,56 @@ def test_fold_fits_see_spread_full_resolution_blocks_and_unsampled_tiles_are_est
     assert np.all(m.cv_rmse[un] >= lo - 1e-6) and np.all(m.cv_rmse[un] <= hi + 1e-6)
     back = load_model(save_model(fit_model(inp, "validated", sample_fraction=0.5), tmp_path / "s.cbm"))
     np.testing.assert_array_equal(back.fitted.sampled, m.sampled)
+
+
+# ---- the input's response: sRGB-tagged files that hold linear values -------------------------------------
+def _tagged_srgb(stored: np.ndarray, lf: np.ndarray) -> FitInput:
+    """What a reader makes of 8-bit files tagged sRGB that store ``stored`` (0..1): decoded, encoding srgb."""
+    from cbm.io.images import srgb_to_linear
+
+    q = np.round(np.clip(stored, 0.0, 1.0) * 255) / 255
+    return make_fit_input(lf, srgb_to_linear(q).astype(np.float32), None, encoding="srgb")
+
+
+@pytest.mark.parametrize("files_hold", ["linear", "srgb"])
+def test_response_is_chosen_by_held_out_error_on_srgb_tagged_files(files_hold, tmp_path):
+    """The simulator's stone as plain 8-bit images tagged sRGB: written without the sRGB curve (the stored
+    values are linear, as in RealRTI), the selector fits the CBM variant to the stored values taken as linear
+    and predicts held-out lights far better than on decoded values; written with the curve, it keeps decoding."""
+    from cbm.model import linear_to_srgb
+    from cbm.models.validated import StoredAsLinear
+
+    lf, lh = dome(30), held_lights()
+    d, g = stone(np.concatenate([lf, lh]), size=48)
+    radiance = d + g
+    stored = radiance if files_hold == "linear" else linear_to_srgb(radiance)
+    inp = _tagged_srgb(stored[:30], lf)
+    truth = np.round(np.clip(stored[30:], 0, 1) * 255) / 255  # the held-out files' stored values
+    assert default_candidates(inp)[:2] == ["cbm-rti", "cbm-rti@linear"]
+    m = fit_model(inp, "validated")
+    v = m.fitted
+    cv = v.diagnostics["cv_rmse"]
+    decoded = fit_model(inp, "cbm-rti")
+    err = rmse(m.render(lh, encoded=True), truth)
+    err_decoded = rmse(decoded.render(lh, encoded=True), truth)
+    if files_hold == "linear":
+        assert v.params["response"] == "stored-as-linear" and "cbm-rti" not in v.parts
+        assert isinstance(v.parts["cbm-rti@linear"], StoredAsLinear)
+        assert summary_line(m).endswith("; CBM on the stored values taken as linear)")
+        assert cv["cbm-rti@linear"] < 0.5 * cv["cbm-rti"]
+        assert err < 0.5 * err_decoded
+        # the model file records the response; a loaded model renders the same
+        back = load_model(save_model(m, tmp_path / "v.cbm"))
+        assert isinstance(back.fitted.parts["cbm-rti@linear"], StoredAsLinear)
+        np.testing.assert_allclose(back.render(lh, encoded=True), m.render(lh, encoded=True), atol=1e-6)
+    else:
+        assert v.params["response"] == "srgb-decoded" and "cbm-rti@linear" not in v.parts
+        assert cv["cbm-rti"] < 0.5 * cv["cbm-rti@linear"]
+        assert err <= 1.01 * err_decoded
+
+
+def test_linear_inputs_get_one_response():
+    lf = dome(12)
+    d, g = odd_shadows(lf, size=8)
+    assert not any(c.endswith("@linear") for c in default_candidates(make_fit_input(lf, d + g, None)))
+    assert not any(c.endswith("@linear") for c in default_candidates(make_fit_input(lf, d, g, encoding="srgb")))

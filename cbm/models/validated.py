@@ -327,7 +327,9 @@ def summary_line(model: Any) -> str:
     p = fitted.params
     if not p.get("cv", True):
         return f"validated: {won} of pixels (too few lights to hold any out: {p.get('lights')} lights)"
-    return f"validated: {won} of pixels ({p['folds']}-fold CV over {p['lights']} lights)"
+    resp = {"stored-as-linear": "; CBM on the stored values taken as linear",
+            "srgb-decoded": "; CBM on sRGB-decoded values"}.get(str(p.get("response")), "")
+    return f"validated: {won} of pixels ({p['folds']}-fold CV over {p['lights']} lights{resp})"
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel:
