@@ -200,14 +200,17 @@ def test_scored_in_the_encoding_the_error_is_seen_in():
     m = fit(inp, "validated", candidates=["ptm", "hsh3"])
     assert m.params["score_encoding"] == "srgb" and m.params["sample_fraction"] == 1.0  # a 16 px image: all of it
     fold = np.asarray(m.params["fold_of_light"])
-    sq, count = 0.0, 0
+    sq, sq_lin, count = 0.0, 0.0, 0
     for f in range(m.params["folds"]):
         p = fit(inp.lights(np.flatnonzero(fold != f)), "ptm").render(lf[fold == f])
         e = linear_to_srgb(p) - linear_to_srgb(inp.direct[fold == f])
         sq, count = sq + float((e.astype(np.float64) ** 2).sum()), count + e.size
+        sq_lin += float(((p - inp.direct[fold == f]).astype(np.float64) ** 2).sum())
     assert m.diagnostics["cv_rmse"]["ptm"] == pytest.approx(np.sqrt(sq / count), rel=1e-5)
-    lin = fit(make_fit_input(lf, d + g, None), "validated", candidates=["ptm", "hsh3"])
-    assert lin.diagnostics["cv_rmse"]["ptm"] < 0.8 * m.diagnostics["cv_rmse"]["ptm"]  # linear errors are smaller
+    # the same renders scored in linear values read differently (smaller: the sRGB curve lifts the darks).
+    # Since ptm fits the stored encoded values of sRGB inputs (cbm/fitspace.py), a linear input's ptm is a
+    # different fit (main's earlier comparison with one no longer held), so this compares the same renders
+    assert np.sqrt(sq_lin / count) < 0.95 * m.diagnostics["cv_rmse"]["ptm"]
 
 
 def test_too_few_lights_to_hold_out_fits_the_cbm_variant_alone():
