@@ -49,15 +49,13 @@ from typing import Any
 
 import numpy as np
 
+from cbm.colour import luminance_or_mean
+from cbm.data import FitInput, make_fit_input
+from cbm.errors import InputError
+from cbm.evaluate import psnr, ssim
+from cbm.io.benchreport import write_csv
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cbm.colour import luminance_or_mean  # noqa: E402
-from cbm.data import FitInput, make_fit_input  # noqa: E402
-from cbm.errors import InputError  # noqa: E402
-from cbm.evaluate import psnr, ssim  # noqa: E402
-from cbm.io.benchreport import write_csv  # noqa: E402
-
 OUT = ROOT / "bench" / "out"
 DEV_ITEMS = (2, 4, 5, 6, 8, 10)
 # relight-cli (cnr-isti-vclab/relight, -I srgb; -b ptm -p 18, -b hsh -p 27, -b rbf -p 9) on the RealRTI split
