@@ -1,0 +1,338 @@
+"""Fits that scale out on Dask (``dask.distributed``): the tiles of :func:`cbm.fit.fit` become tasks.
+
+The default fit stays in one process (``cbm.fit``); this module is used only when a scheduler is named
+(``cbm fit --scheduler local:N|ADDRESS``, ``cbm batch --scheduler ...``) and needs the optional extra
+``cbm-rig[dask]``.
+
+How a fit runs (see docs/decisions/distributed.md):
+
+1. The client opens the input (:func:`open_source`). A plain ``.lp`` of image files is read by its workers
+   band by band, by path (OpenImageIO reads the band's scanlines only). Other inputs (sessions, pattern
+   folders, ``cbm separate`` output) need whole-image work to become components, so the client reads them
+   once and stages the components as ``.npy`` files that workers memory-map band by band.
+2. Image-wide parameters (the model's ``prepare``: CBM's scalars, base state and height field) are computed
+   on the client, as in the local fit, and broadcast to every worker once (``Client.scatter``).
+3. Each tile (the same bands of rows, with the same ``halo`` of context, as the local fit) is one task: it
+   reads its rows, fits them with one BLAS thread (as the local fit's tiles do) and returns the tile's model.
+   A task whose worker dies is retried on another worker.
+4. The client stitches the tiles in order with :func:`cbm.fit.stitch`, so the result is the local fit's.
+
+Workers read inputs (and staged inputs) by path: those paths must be the same shared storage on every worker.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import shutil
+import tempfile
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbm import models as registry
+from cbm.data import FitInput, make_fit_input
+from cbm.errors import EnvironmentFailure, InputError
+from cbm.model import Model
+
+TASK_RETRIES = 3  # a tile's task is tried again this many times (a worker lost mid-task counts once)
+
+
+# --- where the rows come from ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LpBands:
+    """A plain ``.lp`` of image files, read one band of rows at a time by path (what a worker gets)."""
+
+    paths: tuple[str, ...]
+    light_dirs: np.ndarray
+    intensities: np.ndarray | None
+    names: tuple[str, ...]
+    encoding: str
+    shape: tuple[int, int, int]
+    separated: bool = False
+
+    def rows(self, a0: int, a1: int) -> FitInput:
+        """Rows [a0, a1) of every image as a FitInput (``row0`` = a0), decoded exactly as
+        :func:`cbm.io.inputs.read_lp_input` decodes whole images (every step is per pixel)."""
+        from cbm.io.images import srgb_to_linear, to_float
+        from cbm.io.inputs import SATURATION
+        from cbm.io.lp import apply_intensities
+
+        imgs: list[np.ndarray] = []
+        valid: list[np.ndarray] = []
+        for p in self.paths:
+            raw = read_band(p, a0, a1)
+            f = to_float(raw)
+            integer = raw.dtype in (np.uint8, np.uint16)
+            valid.append(np.asarray(~(f >= SATURATION).any(axis=-1)) if integer else np.ones(f.shape[:2], bool))
+            imgs.append(srgb_to_linear(f) if self.encoding == "srgb" else f)
+        stack = apply_intensities(np.stack(imgs), self.intensities)
+        inp = make_fit_input(self.light_dirs, stack, None, np.stack(valid), self.encoding, self.names)
+        return dataclasses.replace(inp, row0=int(a0))
+
+
+@dataclass(frozen=True)
+class StagedBands:
+    """Components staged by the client as ``.npy`` files in ``folder`` (on storage the workers share),
+    memory-mapped by each task for its band only."""
+
+    folder: str
+    light_dirs: np.ndarray
+    names: tuple[str, ...]
+    encoding: str
+    shape: tuple[int, int, int]
+    separated: bool
+    fields: tuple[str, ...]
+
+    def rows(self, a0: int, a1: int) -> FitInput:
+        """Rows [a0, a1) as a FitInput (``row0`` = a0)."""
+        arrays = {k: np.array(np.load(Path(self.folder) / f"{k}.npy", mmap_mode="r")[:, a0:a1])
+                  for k in self.fields}
+        return FitInput(self.light_dirs, arrays["direct"], arrays.get("global_"), arrays.get("valid"),
+                        self.encoding, self.names, arrays.get("reasons"), row0=int(a0))
+
+
+Bands = LpBands | StagedBands
+
+
+def read_band(path: str, y0: int, y1: int) -> np.ndarray:
+    """Scanlines [y0, y1) of one image, (rows, W, C) in its stored dtype, as ``cbm.io.images.read_image``
+    returns whole images."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise InputError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
+        arr = inp.read_scanlines(0, 0, spec.y + int(y0), spec.y + int(y1), 0, 0, spec.nchannels, fmt)
+        if arr is None:
+            raise InputError(f"{path}: truncated or corrupt image ({inp.geterror().strip()})")
+    finally:
+        inp.close()
+    arr = np.asarray(arr)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    return arr.astype(np.float32) if arr.dtype == np.float64 else arr
+
+
+@dataclass
+class Source:
+    """An input as the client sees it: its light set and shape, how workers read its rows, and (when it had
+    to be read whole) the FitInput itself."""
+
+    path: str
+    light_dirs: np.ndarray
+    names: tuple[str, ...]
+    encoding: str
+    shape: tuple[int, int, int]
+    separated: bool
+    black_level: float | None = None
+    inp: FitInput | None = None
+    by_path: bool = False  # a plain .lp of image files: workers read their rows from the images
+
+    def whole(self) -> FitInput:
+        """The whole input (read now if it was not): what ``prepare`` and the light checks see."""
+        if self.inp is None:
+            from cbm.io.inputs import read_input
+
+            self.inp = read_input(self.path, self.black_level)
+        return self.inp
+
+
+def open_source(path: str | os.PathLike[str], black_level: float | None = None) -> Source:
+    """Open an input for a distributed fit: a plain ``.lp`` of image files by its headers only; anything
+    else (sessions, pattern folders, ``cbm separate`` output) read whole, as ``cbm fit`` reads it."""
+    from cbm.io.images import image_encoding
+    from cbm.io.inputs import read_input
+
+    p = Path(path)
+    if p.is_file():
+        from cbm.io.lp import read_lp
+
+        lp = read_lp(p)
+        if lp.paths and all(q.is_file() for q in lp.paths):
+            enc = image_encoding(lp.paths[0])
+            shapes = {_image_shape(q) for q in lp.paths}
+            encs = {image_encoding(q) for q in lp.paths}
+            if len(shapes) == 1 and encs == {enc}:
+                d = lp.directions / np.linalg.norm(lp.directions, axis=1, keepdims=True)
+                return Source(str(p), np.asarray(d, np.float64), tuple(lp.names), enc, shapes.pop(), False,
+                              black_level, by_path=True)
+    # everything else, and every bad .lp, goes through the local reader (its one-line errors)
+    inp = read_input(p, black_level)
+    return Source(str(p), np.asarray(inp.light_dirs, np.float64), inp.names, inp.encoding, inp.shape,
+                  inp.separated, black_level, inp)
+
+
+def _image_shape(path: Path) -> tuple[int, int, int]:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
+    try:
+        s = inp.spec()
+        return int(s.height), int(s.width), int(s.nchannels)
+    finally:
+        inp.close()
+
+
+@contextlib.contextmanager
+def bands_of(src: Source, scratch: str | os.PathLike[str] | None) -> Iterator[Bands]:
+    """How workers read ``src``'s rows: by path from its images, or from components staged in a temporary
+    folder under ``scratch`` (removed afterwards)."""
+    if src.by_path:
+        from cbm.io.lp import read_lp
+
+        lp = read_lp(src.path)
+        # the .lp's own directions: make_fit_input normalizes them as the local reader does
+        yield LpBands(tuple(str(q.resolve()) for q in lp.paths), lp.directions, lp.intensities, src.names,
+                      src.encoding, src.shape, False)
+        return
+    inp = src.whole()
+    base = Path(scratch) if scratch is not None else Path(tempfile.gettempdir())
+    base.mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(prefix=".cbm-staged-", dir=base)).resolve()
+    try:
+        fields = []
+        for k in ("direct", "global_", "valid", "reasons"):
+            a = getattr(inp, k)
+            if a is not None:
+                np.save(folder / f"{k}.npy", np.ascontiguousarray(a), allow_pickle=False)
+                fields.append(k)
+        yield StagedBands(str(folder), src.light_dirs, src.names, src.encoding, src.shape, src.separated,
+                          tuple(fields))
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+# --- the cluster ------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def connect(scheduler: str) -> Iterator[Any]:
+    """A ``distributed.Client`` for ``scheduler``: ``local:N`` starts a LocalCluster of N single-threaded
+    worker processes on the loopback interface (closed afterwards); anything else is the address of a running
+    scheduler (``tcp://host:8786``)."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:
+        raise EnvironmentFailure("--scheduler needs Dask: pip install 'cbm-rig[dask]'") from exc
+    if scheduler.startswith("local:"):
+        n = scheduler.removeprefix("local:")
+        if not n.isdigit() or int(n) < 1:
+            raise InputError(f"--scheduler: expected local:N with N >= 1 workers, got {scheduler!r}")
+        with LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise EnvironmentFailure(f"--scheduler {scheduler}: cannot reach the scheduler ({exc})") from exc
+    with client:
+        yield client
+
+
+def _fit_tile(bands: Bands, kind: str, window: tuple[int, int], core: tuple[int, int] | None, as_image: bool,
+              opts: dict[str, Any]) -> Any:
+    """One task: read rows [a0, a1), fit them as the local fit fits a tile (one BLAS thread, the model's own
+    parallel steps serial) and return the tile's model."""
+    from threadpoolctl import threadpool_limits
+
+    from cbm import direct_base
+
+    a0, a1 = window
+    t = bands.rows(a0, a1)
+    if as_image:
+        t = t.as_image()
+    if core is not None:
+        t = dataclasses.replace(t, core=core)
+    # the local fit runs its tiles on pool threads, where nested parallel steps run serially
+    was = getattr(direct_base._pool_worker, "active", False)
+    direct_base._pool_worker.active = True
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            return registry.get(kind).fit(t, **opts)
+    finally:
+        direct_base._pool_worker.active = was
+
+
+def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "total",
+                    tile_pixels: int | None = None, progress: Callable[[int, int], None] | None = None,
+                    scratch: str | os.PathLike[str] | None = None, **opts: Any) -> Model:
+    """Fit model ``kind`` to ``src`` on the cluster of ``client``; the same :class:`~cbm.model.Model` as
+    ``cbm.fit.fit_model`` on the whole input.
+
+    Parameters
+    ----------
+    src : Source
+        From :func:`open_source`.
+    kind : str
+        A registered model name.
+    client : distributed.Client
+    components : "total"
+        Only the default: a separate fit of each component is not distributed.
+    tile_pixels : int, optional
+        Pixels per tile (default ``cbm.fit.DEFAULT_TILE_PIXELS``): the tiles are those of the local fit.
+    progress : callable (done, total), optional
+        Called as ``prepare`` reports and as tiles complete (one scale over both).
+    scratch : path, optional
+        Where components of inputs that are not plain ``.lp`` sets are staged (shared storage).
+    **opts
+        Passed to the model's prepare and fit functions.
+    """
+    from distributed import as_completed
+
+    from cbm.fit import DEFAULT_TILE_PIXELS, _jsonable, _version, stitch, tile_rows, tile_windows
+
+    spec = registry.get(kind)
+    if components not in ("total", "separate"):
+        raise InputError(f"components: expected 'total' or 'separate', got {components!r}")
+    if components == "separate" and spec.input == "image" and src.separated:
+        raise InputError("--components separate is not available with --scheduler (fit without it)")
+    t0 = time.perf_counter()
+    tp = DEFAULT_TILE_PIXELS if tile_pixels is None else int(tile_pixels)
+    as_image = spec.input == "image" and src.separated
+    h, w, _ = src.shape
+    halo = spec.halo_for(opts)
+    rows = tile_rows(tp, w, h, halo)
+    tiled = spec.tileable and rows < h
+    windows = tile_windows(h, rows if tiled else h, halo)
+    done_before = [0]
+
+    def prepare_progress(done: int, total: int) -> None:
+        done_before[0] = total
+        if progress is not None:
+            progress(done, total + len(windows))
+
+    fit_opts = dict(opts)
+    if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
+        fit_opts = dict(spec.prepare(src.whole(), tile_pixels=tp, progress=prepare_progress, **fit_opts))
+    if src.by_path:
+        src.inp = None  # the tasks read their own rows
+    token = uuid.uuid4().hex[:8]
+    with bands_of(src, scratch) as bands:
+        [shared] = client.scatter([fit_opts], broadcast=True, hash=False)
+        futures = [client.submit(_fit_tile, bands, kind, (a0, a1), (r0 - a0, r1 - a0) if tiled else None,
+                                 as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}", retries=TASK_RETRIES,
+                                 pure=False)
+                   for i, (a0, a1, r0, r1) in enumerate(windows)]
+        for done, _ in enumerate(as_completed(futures), 1):
+            if progress is not None:
+                progress(done_before[0] + done, done_before[0] + len(windows))
+        tiles = client.gather(futures)
+        del futures, shared
+    fitted = stitch(tiles, [(r0 - a0, r1 - a0) for a0, _, r0, r1 in windows], (h, w)) if tiled else tiles[0]
+    seconds = time.perf_counter() - t0
+    info = {"fit_seconds": round(seconds, 4),
+            "fit_options": {k: _jsonable(v) for k, v in {"components": components, **opts}.items()},
+            "cbm_version": _version(), "separated": src.separated,
+            "scheduler": {"address": str(client.scheduler.address), "tasks": len(windows)}}
+    return Model(fitted, np.asarray(src.light_dirs, np.float64), src.shape, src.encoding, src.names, info)
