@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
+import logging
 import os
 import shutil
 import tempfile
@@ -223,19 +225,26 @@ def connect(scheduler: str) -> Iterator[Any]:
     try:
         from distributed import Client, LocalCluster
     except ImportError as exc:
-        raise EnvironmentFailure("--scheduler needs Dask: pip install 'cbm-rig[dask]'") from exc
+        raise EnvironmentFailure("dask.distributed", OSError(errno.ENOPKG, "not installed"), action="import",
+                                 hint="pip install 'cbm-rig[dask]', then run the command again") from exc
+    # Dask's own lifecycle lines (workers starting, closing) are not the user's business at cbm's log level
+    logging.getLogger("distributed").setLevel(max(logging.WARNING, logging.getLogger("distributed").level))
     if scheduler.startswith("local:"):
         n = scheduler.removeprefix("local:")
         if not n.isdigit() or int(n) < 1:
             raise InputError(f"--scheduler: expected local:N with N >= 1 workers, got {scheduler!r}")
+        # loopback only, no dashboard: nothing is served beyond this machine
         with LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+                          dashboard_address=None, scheduler_kwargs={"dashboard": False},
+                          worker_dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
         return
     try:
         client = Client(scheduler, timeout="20s")
     except (OSError, TimeoutError, ValueError) as exc:
-        raise EnvironmentFailure(f"--scheduler {scheduler}: cannot reach the scheduler ({exc})") from exc
+        raise EnvironmentFailure(f"scheduler {scheduler}", OSError(errno.ECONNREFUSED, str(exc) or "no answer"),
+                                 action="reach", hint="start it or check --scheduler, then run the command again"
+                                 ) from exc
     with client:
         yield client
 

@@ -5,6 +5,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from cbm.model import Model
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--black-level", type=float, default=None, help="projector black level b (0..1)")
     p.add_argument("--components", choices=("total", "separate"), default="total",
                    help="baselines on separated input: fit direct+global (default) or each apart")
+    p.add_argument("--scheduler", metavar="local:N|ADDRESS",
+                   help="fit the tiles on Dask: local:N starts a LocalCluster of N workers, ADDRESS is a running "
+                        "scheduler (tcp://host:8786); needs cbm-rig[dask]. Default: this process")
     p.add_argument("--list", action="store_true", help="list the model kinds and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=run)
@@ -38,26 +46,41 @@ def run(args: argparse.Namespace) -> int:
     from cbm.io.inputs import read_input
     from cbm.io.modelfile import save_model
 
-    inp = read_input(args.input, args.black_level)
+    if args.scheduler:
+        from cbm.distributed import open_source
+
+        src = open_source(args.input, args.black_level)
+        light_dirs, names, separated = src.light_dirs, src.names, src.separated
+    else:
+        inp = read_input(args.input, args.black_level)
+        light_dirs, names, separated = inp.light_dirs, inp.names, inp.separated
     from cbm.lightcheck import light_set_warnings
 
-    warnings = light_set_warnings(inp.light_dirs, inp.names)
+    warnings = light_set_warnings(light_dirs, names)
     for w in warnings:
         print(f"cbm: warning: {w}", file=sys.stderr)
     kind = args.model
-    if kind == "cbm" and inp.global_ is None:
+    if kind == "cbm" and not separated:
         # plain RTI images (no separation): the variant that fits a global term jointly with the base
         kind = "cbm-rti"
         print("cbm: input is not separated (plain images): fitting cbm-rti", file=sys.stderr)
+    def fit_it(**kw: Any) -> Model:
+        if not args.scheduler:
+            return fit_model(inp, kind, components=args.components, **kw)
+        from cbm.distributed import connect, fit_distributed
+
+        with connect(args.scheduler) as client:
+            return fit_distributed(src, kind, client, components=args.components,
+                                   scratch=Path(args.out).resolve().parent, **kw)
+
     if args.no_progress or not sys.stderr.isatty():
-        model = fit_model(inp, kind, components=args.components)
+        model = fit_it()
     else:
         from rich.progress import Progress
 
         with Progress(transient=True) as bar:
             task = bar.add_task(f"fitting {kind}", total=None)
-            model = fit_model(inp, kind, components=args.components,
-                              progress=lambda done, total: bar.update(task, completed=done, total=total))
+            model = fit_it(progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
     model.info["warnings"] = warnings
     path = save_model(model, args.out)
