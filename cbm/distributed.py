@@ -139,14 +139,24 @@ class Source:
     black_level: float | None = None
     inp: FitInput | None = None
     by_path: bool = False  # a plain .lp of image files: workers read their rows from the images
+    lights: tuple[int, ...] | None = None  # the lights of the input file used (None: all)
 
     def whole(self) -> FitInput:
-        """The whole input (read now if it was not): what ``prepare`` and the light checks see."""
+        """The whole input (read now if it was not): what ``prepare`` sees."""
         if self.inp is None:
             from cbm.io.inputs import read_input
 
-            self.inp = read_input(self.path, self.black_level)
+            inp = read_input(self.path, self.black_level)
+            self.inp = inp if self.lights is None else inp.lights(list(self.lights))
         return self.inp
+
+    def select(self, index: list[int]) -> Source:
+        """The same input with only the lights ``index`` (e.g. all but those held out)."""
+        idx = [int(i) for i in index]
+        return dataclasses.replace(
+            self, light_dirs=self.light_dirs[idx], names=tuple(self.names[i] for i in idx) if self.names else (),
+            inp=None if self.inp is None else self.inp.lights(idx),
+            lights=tuple(idx) if self.lights is None else tuple(self.lights[i] for i in idx))
 
 
 def open_source(path: str | os.PathLike[str], black_level: float | None = None) -> Source:
@@ -195,9 +205,11 @@ def bands_of(src: Source, scratch: str | os.PathLike[str] | None) -> Iterator[Ba
         from cbm.io.lp import read_lp
 
         lp = read_lp(src.path)
+        idx = list(range(len(lp.paths))) if src.lights is None else list(src.lights)
         # the .lp's own directions: make_fit_input normalizes them as the local reader does
-        yield LpBands(tuple(str(q.resolve()) for q in lp.paths), lp.directions, lp.intensities, src.names,
-                      src.encoding, src.shape, False)
+        yield LpBands(tuple(str(lp.paths[i].resolve()) for i in idx), lp.directions[idx],
+                      None if lp.intensities is None else lp.intensities[idx], src.names, src.encoding, src.shape,
+                      False)
         return
     inp = src.whole()
     base = Path(scratch) if scratch is not None else Path(tempfile.gettempdir())
