@@ -1,0 +1,203 @@
+"""Fits on a Dask LocalCluster (processes, loopback only, 2 workers): the distributed fit equals the local fit
+(bitwise: the same tiles, fitted alike, stitched alike), batch equals per-input fits, a worker killed mid-fit
+is survived and a killed batch resumes."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+from cbm.cli import main  # noqa: E402
+from cbm.distributed import connect, fit_distributed, open_source  # noqa: E402
+from cbm.fit import fit_model  # noqa: E402
+from cbm.io.images import write_image  # noqa: E402
+from cbm.io.inputs import read_input  # noqa: E402
+from cbm.io.lp import write_lp  # noqa: E402
+from cbm.io.modelfile import load_model  # noqa: E402
+
+
+def _dirs(n: int) -> np.ndarray:
+    from cbm.lights import hemisphere
+
+    ae = np.radians(np.array(hemisphere(n)))
+    a, e = ae[:, 0], ae[:, 1]
+    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=1)
+
+
+def plain_lp(folder: Path, size: tuple[int, int] = (48, 40), n: int = 12, scene: str = "glossy",
+             seed: int = 1) -> Path:
+    """A plain .lp of 16-bit TIFFs of a simulator scene (direct + global)."""
+    from cbm.synth.scene import make_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    s = make_scene(scene, size=size, seed=seed)
+    names = []
+    for i, x in enumerate(_dirs(n)):
+        names.append(f"img{i:02d}.tif")
+        img = np.clip(s.direct(x) + s.global_(x), 0, 1)
+        write_image(folder / names[-1], np.round(img * 65535).astype(np.uint16), fsync=False, verify=False)
+    write_lp(folder / f"{folder.name}.lp", names, _dirs(n))
+    return folder / f"{folder.name}.lp"
+
+
+def separated_folder(folder: Path, size: tuple[int, int] = (160, 32), n: int = 14) -> Path:
+    """A `cbm separate` output folder (direct.lp, global.lp, float TIFFs): staged for the workers."""
+    from cbm.synth.scene import make_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    s = make_scene("stone", size=size, seed=2)
+    dn, gn = [], []
+    for i, x in enumerate(_dirs(n)):
+        dn.append(f"d{i:02d}.tif")
+        gn.append(f"g{i:02d}.tif")
+        write_image(folder / dn[-1], np.asarray(s.direct(x), np.float32), fsync=False, verify=False)
+        write_image(folder / gn[-1], np.asarray(s.global_(x), np.float32), fsync=False, verify=False)
+    write_lp(folder / "direct.lp", dn, _dirs(n))
+    write_lp(folder / "global.lp", gn, _dirs(n))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def client():
+    with connect("local:2") as c:
+        yield c
+
+
+def _same(a, b) -> None:
+    """Equal models: every array bitwise, and their renders of a few lights."""
+    aa, bb = a.fitted.arrays(), b.fitted.arrays()
+    assert sorted(aa) == sorted(bb)
+    for k in aa:
+        assert np.array_equal(np.asarray(aa[k]), np.asarray(bb[k])), k
+    lights = _dirs(5)
+    assert np.array_equal(a.render(lights), b.render(lights))
+
+
+@pytest.mark.parametrize("kind", ["ptm", "cbm-rti"])
+def test_distributed_fit_equals_local_fit_by_path(tmp_path, client, kind):
+    lp = plain_lp(tmp_path / "s", size=(160, 32))  # cbm's bands are >= 16 x its halo rows high
+    local = fit_model(read_input(lp), kind, tile_pixels=400)
+    dist = fit_distributed(open_source(lp), kind, client, tile_pixels=400)
+    assert dist.info["scheduler"]["tasks"] >= 3  # really tiled
+    _same(local, dist)
+
+
+def test_distributed_cbm_on_staged_components_equals_local(tmp_path, client):
+    # separated input: read whole by the client, staged as .npy for the workers; the height field is
+    # prepared on the client and broadcast
+    f = separated_folder(tmp_path / "sep")
+    local = fit_model(read_input(f), "cbm", tile_pixels=400)
+    dist = fit_distributed(open_source(f), "cbm", client, tile_pixels=400, scratch=tmp_path / "scratch")
+    assert dist.info["scheduler"]["tasks"] >= 3
+    _same(local, dist)
+    assert list((tmp_path / "scratch").iterdir()) == []  # the staged components are removed
+
+
+def test_cli_fit_scheduler_equals_local_fit(tmp_path, client):
+    lp = plain_lp(tmp_path / "big", size=(300, 256), n=8)  # more than one default tile (65536 px)
+    addr = client.scheduler.address
+    assert main(["fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "d.cbm"), "--scheduler", addr,
+                 "--no-progress"]) == 0
+    assert main(["fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "l.cbm"), "--no-progress"]) == 0
+    d, l = load_model(tmp_path / "d.cbm", mmap=False), load_model(tmp_path / "l.cbm", mmap=False)
+    assert d.info["scheduler"]["tasks"] == 2
+    _same(l, d)
+
+
+def test_bad_scheduler_is_a_one_line_error(tmp_path, capsys):
+    lp = plain_lp(tmp_path / "s", n=6)
+    assert main(["fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "m.cbm"), "--scheduler",
+                 "local:0"]) == 2
+    assert "expected local:N" in capsys.readouterr().err
+    assert not (tmp_path / "m.cbm").exists()
+
+
+def _summary(folder: Path) -> list[dict[str, str]]:
+    with open(folder / "summary.csv", newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def test_batch_equals_per_input_fits_and_goes_on_past_a_failure(tmp_path, client):
+    a = plain_lp(tmp_path / "a", seed=1)
+    b = plain_lp(tmp_path / "b", scene="stone", seed=3)
+    bad = tmp_path / "bad.lp"
+    bad.write_text("not an lp\n")
+    out = tmp_path / "out"
+    addr = client.scheduler.address
+    assert main(["batch", str(a), str(bad), str(b), "--out", str(out), "--model", "cbm", "--heldout", "4",
+                 "--scheduler", addr]) == 1  # one input failed
+    rows = _summary(out)
+    assert [r["status"] for r in rows][::2] == ["fitted", "fitted"]
+    assert rows[1]["status"].startswith("failed: ") and "bad.lp" in rows[1]["status"]
+    assert {r["model"] for r in rows[::2]} == {"cbm-rti"}  # plain input: the variant `cbm fit` picks
+    for lp, r in ((a, rows[0]), (b, rows[2])):
+        inp = read_input(lp)
+        keep = [i for i in range(inp.n_lights) if i % 4 != 3]
+        local = fit_model(inp.lights(keep), "cbm-rti", components="total")
+        got = load_model(out / f"{lp.stem}.cbm", mmap=False)
+        _same(local, got)
+        held = inp.lights([i for i in range(inp.n_lights) if i % 4 == 3])
+        err = float(np.sqrt(np.mean((local.render(held.light_dirs, encoded=False) - held.total()) ** 2,
+                                    dtype=np.float64)))
+        assert float(r["heldout_rmse"]) == pytest.approx(err, rel=1e-5)
+        assert 0 < err < 0.1
+
+
+def test_worker_killed_mid_fit_is_survived(tmp_path, client):
+    lp = plain_lp(tmp_path / "k", size=(192, 32), n=16)
+    local = fit_model(read_input(lp), "cbm-rti", tile_pixels=160)
+    pids = client.run(os.getpid)
+    killed: list[tuple[int, int, int]] = []
+
+    def kill_one(done: int, total: int) -> None:
+        if killed or done < 1:
+            return
+        busy = [w for w, keys in client.processing().items() if keys and w in pids]
+        if busy and done < total:
+            os.kill(pids[busy[0]], signal.SIGKILL)
+            killed.append((pids[busy[0]], done, total))
+
+    dist = fit_distributed(open_source(lp), "cbm-rti", client, tile_pixels=160, progress=kill_one)
+    assert killed, "no worker was busy to kill"
+    pid, done, total = killed[0]
+    assert done < total
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # it really died (the nanny started a new worker process)
+    _same(local, dist)
+    client.wait_for_workers(2, timeout=60)
+
+
+def test_batch_resumes_after_a_kill(tmp_path, client):
+    inputs = [plain_lp(tmp_path / n, size=(48, 48), n=14, seed=i) for i, n in enumerate(("p", "q", "r"))]
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cbm", "batch", *map(str, inputs), "--out", str(out), "--model", "cbm",
+           "--scheduler", client.scheduler.address]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "p.cbm").is_dir() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(30)
+    assert (out / "p.cbm").is_dir()
+    first = {r["input"]: r["status"] for r in _summary(out)} if (out / "summary.csv").exists() else {}
+    assert first.get(str(inputs[2])) is None  # killed before the last input
+    assert main(cmd[3:]) == 0
+    rows = _summary(out)
+    assert [r["input"] for r in rows] == [str(p) for p in inputs]
+    assert rows[0]["status"] == "skipped (complete)"
+    assert rows[2]["status"] == "fitted"
+    for lp in inputs:
+        _same(fit_model(read_input(lp), "cbm-rti", components="total"),
+              load_model(out / f"{lp.stem}.cbm", mmap=False))
