@@ -1,0 +1,143 @@
+"""Scale-out benchmark: one fit on a Dask LocalCluster of 2 workers against the single-process tiled fit.
+
+    .venv/bin/python bench/scale_out.py [--megapixels 2] [--lights 30] [--kinds ptm cbm] [--workers 2]
+
+A synthetic plain input: the built-in simulator's scene (256 px) tiled up to ``--megapixels`` and rendered
+under ``--lights`` hemisphere lights, written as 16-bit TIFFs with an .lp (plain RTI: ``cbm`` fits as
+``cbm-rti``, as `cbm fit` does). Each fit runs in its own child process (so each peak is its own): the local
+tiled fit (``cbm.fit.fit_model``, tiles on one thread per CPU) and the distributed one
+(``cbm.distributed.fit_distributed`` on ``local:N``). Reported: wall time of the fit (reading included; the
+cluster's start not), the ratio to the local fit, peak resident memory of the fitting process (local), of the
+client and of each worker (their ``ru_maxrss``), and whether the two models are equal (every array bitwise).
+Prints a table and writes bench/out/scale_out.csv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path(__file__).resolve().parent / "out"
+
+
+def _dirs(n: int) -> np.ndarray:
+    from cbm.lights import hemisphere
+
+    ae = np.radians(np.array(hemisphere(n)))
+    a, e = ae[:, 0], ae[:, 1]
+    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=1)
+
+
+def make_input(folder: Path, megapixels: float, lights: int, tile: int = 256) -> Path:
+    """The scene of ``tile`` px tiled up to about ``megapixels`` (4:3), one 16-bit TIFF per light."""
+    from cbm.io.images import write_image
+    from cbm.io.lp import write_lp
+    from cbm.synth.scene import make_scene
+
+    w = int(round(np.sqrt(megapixels * 1e6 * 4 / 3)))
+    h = int(round(megapixels * 1e6 / w))
+    s = make_scene("stone", size=(tile, tile), seed=0)
+    reps = (-(-h // tile), -(-w // tile), 1)
+    names = []
+    for i, x in enumerate(_dirs(lights)):
+        img = np.tile(np.clip(s.direct(x) + s.global_(x), 0, 1), reps)[:h, :w]
+        names.append(f"l{i:02d}.tif")
+        write_image(folder / names[-1], np.round(img * 65535).astype(np.uint16), fsync=False, verify=False,
+                    compression="none")
+    write_lp(folder / "big.lp", names, _dirs(lights))
+    return folder / "big.lp"
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
+    """One fit in this (fresh) process; its model saved to ``save`` for the comparison."""
+    from cbm.io.modelfile import save_model
+
+    if mode == "local":
+        from cbm.fit import fit_model
+        from cbm.io.inputs import read_input
+
+        t0 = time.perf_counter()
+        model = fit_model(read_input(lp), kind)
+        wall = time.perf_counter() - t0
+        save_model(model, save)
+        return {"wall_s": wall, "peak_mb": _peak_mb(), "workers_peak_mb": []}
+    from cbm.distributed import connect, fit_distributed, open_source
+
+    with connect(f"local:{workers}") as client:
+        client.run(lambda: None)  # workers up before the clock starts
+        t0 = time.perf_counter()
+        model = fit_distributed(open_source(lp), kind, client)
+        wall = time.perf_counter() - t0
+        peaks = sorted(client.run(_peak_mb).values())
+    save_model(model, save)
+    return {"wall_s": wall, "peak_mb": _peak_mb(), "workers_peak_mb": peaks, "tasks": model.info["scheduler"]["tasks"]}
+
+
+def _run_child(mode: str, lp: Path, kind: str, workers: int, save: Path) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", mode, str(lp), kind, str(workers), str(save)],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _equal(a: Path, b: Path) -> bool:
+    from cbm.io.modelfile import load_model
+
+    x, y = load_model(a).fitted.arrays(), load_model(b).fitted.arrays()
+    return sorted(x) == sorted(y) and all(np.array_equal(np.asarray(x[k]), np.asarray(y[k])) for k in x)
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        _, _, mode, lp, kind, workers, save = sys.argv
+        print(json.dumps(child(mode, lp, kind, int(workers), save)))
+        return
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--megapixels", type=float, default=2.0)
+    ap.add_argument("--lights", type=int, default=30)
+    ap.add_argument("--kinds", nargs="+", default=["ptm", "cbm"])
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with tempfile.TemporaryDirectory(dir=OUT) as d:
+        t0 = time.perf_counter()
+        lp = make_input(Path(d), a.megapixels, a.lights)
+        print(f"input: {a.megapixels} MP x {a.lights} lights, written in {time.perf_counter() - t0:.1f}s",
+              file=sys.stderr)
+        for kind in a.kinds:
+            k = "cbm-rti" if kind == "cbm" else kind  # plain input, as `cbm fit` picks
+            loc = _run_child("local", lp, k, a.workers, Path(d) / f"{k}-local.cbm")
+            dis = _run_child("dask", lp, k, a.workers, Path(d) / f"{k}-dask.cbm")
+            same = _equal(Path(d) / f"{k}-local.cbm", Path(d) / f"{k}-dask.cbm")
+            rows.append({"kind": k, "megapixels": a.megapixels, "lights": a.lights, "workers": a.workers,
+                         "tasks": dis["tasks"], "local_s": round(loc["wall_s"], 2), "dask_s": round(dis["wall_s"], 2),
+                         "ratio": round(dis["wall_s"] / loc["wall_s"], 3), "local_peak_mb": round(loc["peak_mb"]),
+                         "client_peak_mb": round(dis["peak_mb"]),
+                         "worker_peak_mb": " ".join(str(round(p)) for p in dis["workers_peak_mb"]),
+                         "bitwise_equal": same})
+    cols = list(rows[0])
+    print(" | ".join(cols))
+    for r in rows:
+        print(" | ".join(str(r[c]) for c in cols))
+    with open(OUT / "scale_out.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+    print(OUT / "scale_out.csv")
+
+
+if __name__ == "__main__":
+    main()
