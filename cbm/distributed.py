@@ -247,7 +247,7 @@ def connect(scheduler: str) -> Iterator[Any]:
             raise InputError(f"--scheduler: expected local:N with N >= 1 workers, got {scheduler!r}")
         # loopback only, no dashboard: nothing is served beyond this machine
         with LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None, scheduler_kwargs={"dashboard": False},
+                          dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
                           worker_dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
         return

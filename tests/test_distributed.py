@@ -92,6 +92,18 @@ def test_distributed_fit_equals_local_fit_by_path(tmp_path, client, kind):
     _same(local, dist)
 
 
+def test_untileable_validated_fit_is_one_task_equal_to_local(tmp_path, client):
+    lp = plain_lp(tmp_path / "v", size=(48, 40), n=16)
+    dist = fit_distributed(open_source(lp), "validated", client)
+    assert dist.info["scheduler"]["tasks"] == 1
+    _same(fit_model(read_input(lp), "validated"), dist)
+
+
+def test_local_cluster_listens_on_loopback_only(client):
+    addrs = [client.scheduler.address, *client.scheduler_info()["workers"]]
+    assert len(addrs) == 3 and all(a.startswith("tcp://127.0.0.1:") for a in addrs)
+
+
 def test_distributed_cbm_on_staged_components_equals_local(tmp_path, client):
     # separated input: read whole by the client, staged as .npy for the workers; the height field is
     # prepared on the client and broadcast
