@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         # plain RTI images (no separation): the variant that fits a global term jointly with the base
         kind = "cbm-rti"
         print("cbm: input is not separated (plain images): fitting cbm-rti", file=sys.stderr)
+
     def fit_it(**kw: Any) -> Model:
         if not args.scheduler:
             return fit_model(inp, kind, components=args.components, **kw)
