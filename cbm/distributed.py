@@ -345,11 +345,18 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
                                  as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}", retries=TASK_RETRIES,
                                  pure=False)
                    for i, (a0, a1, r0, r1) in enumerate(windows)]
-        for done, _ in enumerate(as_completed(futures), 1):
+        # each tile is fetched as it completes and its future dropped, so the workers do not keep every
+        # finished tile until the end (their memory stays that of the tiles at work)
+        order = {f.key: i for i, f in enumerate(futures)}
+        tiles: list[Any] = [None] * len(futures)
+        results = as_completed(futures, with_results=True)
+        del futures
+        for done, (fut, tile) in enumerate(results, 1):
+            tiles[order[fut.key]] = tile
+            del fut
             if progress is not None:
                 progress(done_before[0] + done, done_before[0] + len(windows))
-        tiles = client.gather(futures)
-        del futures, shared
+        del shared
     fitted = stitch(tiles, [(r0 - a0, r1 - a0) for a0, _, r0, r1 in windows], (h, w)) if tiled else tiles[0]
     seconds = time.perf_counter() - t0
     info = {"fit_seconds": round(seconds, 4),
