@@ -101,8 +101,8 @@ def _equal(a: Path, b: Path) -> bool:
 
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        _, _, mode, lp, kind, workers, save = sys.argv
-        print(json.dumps(child(mode, lp, kind, int(workers), save)))
+        _, _, mode, lp_path, kind, workers, save = sys.argv
+        print(json.dumps(child(mode, lp_path, kind, int(workers), save)))
         return
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--megapixels", type=float, default=2.0)
