@@ -69,6 +69,8 @@ class LiveFitter:
         model = fit_model(ss.fit_input(), self.model)
         save_model(model, out)
         t_end = time.monotonic()
-        return {**ss.summary(), "model": str(out), "model_kind": self.model,
+        from cbm.models.validated import summary_line
+
+        return {**ss.summary(), "model": str(out), "model_kind": self.model, "choice": summary_line(model),
                 "separation_wait_s": round(t_sep - last_frame_time, 3),
                 "ready_after_last_frame_s": round(t_end - last_frame_time, 3)}

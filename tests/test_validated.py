@@ -316,6 +316,8 @@ def test_rig_capture_fit_defaults_to_validated(tmp_path: Path):
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "S" / "fit-summary.json").read_text())["model_kind"] == "validated"
     assert load_model(tmp_path / "S" / "model.cbm").kind == "validated"
+    won = [line for line in r.stdout.splitlines() if line.startswith("rig: validated: ")]
+    assert len(won) == 1 and "of pixels (" in won[0]  # the fit says how much of the image each model won
 
 
 def test_report_shows_the_choice_map(mixed, tmp_path):

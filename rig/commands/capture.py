@@ -228,6 +228,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False, fit=True,  #
               f"{summary['ready_after_last_frame_s']:.2f} s after the last frame; masked "
               f"{100 * summary['masked_fraction']:.2f}% of pixels; warnings: "
               f"{'; '.join(summary['warnings']) or 'none'}")
+        if summary.get("choice", "").startswith("validated:"):  # how much of the image each model won
+            print(f"rig: {summary['choice']}")
         if "report" in summary:
             print(f"rig: report {summary['report']} ({summary['report_s']:.1f} s)")
     return 0
