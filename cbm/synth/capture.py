@@ -106,7 +106,11 @@ def emitted_fraction(pattern: Pattern, lit: np.ndarray, optics: SimOptics) -> np
 
 def radiance(scene: Scene, l: np.ndarray, pattern: Pattern, optics: SimOptics,
              coords: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free (H, W, 3) image for one pattern and the (H, W) lit fraction that produced it."""
+    """Noise-free (H, W, 3) image for one pattern and the (H, W) lit fraction that produced it (a scene that
+    renders patterns itself, a Mitsuba scene, does so through its ``pattern_radiance``)."""
+    own = getattr(scene, "pattern_radiance", None)
+    if own is not None:
+        return own(l, pattern, optics)  # type: ignore[no-any-return]
     lit = lit_fraction(scene, l, pattern, optics, coords)
     emitted = emitted_fraction(pattern, lit, optics)
     img = scene.direct(l) * emitted[..., None] + scene.global_(l, emitted)

@@ -254,7 +254,13 @@ def make_scene(name: str, size: tuple[int, int] | int = (128, 128), seed: int = 
     overrides replace Scene fields after construction (e.g. ``penumbra_deg=4``), and a few shape
     parameters: ``relief`` scales the height field (shadow density), ``roughness`` sets the specular alpha
     everywhere, ``ks`` the specular peak everywhere.
+    A name ``mitsuba:NAME`` gives a scene rendered by Mitsuba 3 (``cbm.synth.mitsuba3``, the optional extra
+    ``cbm-rig[mitsuba]``) with the same ground-truth interface.
     """
+    if name.startswith("mitsuba:"):
+        from cbm.synth.mitsuba3 import make_mitsuba_scene
+
+        return make_mitsuba_scene(name, size, seed, **overrides)  # type: ignore[return-value]
     if name not in SCENES:
         raise ValueError(f"unknown scene '{name}': expected one of {', '.join(SCENES)}")
     hh, ww = (size, size) if isinstance(size, int) else size

@@ -9,6 +9,8 @@ from pathlib import Path
 from rig.errors import ConfigError
 
 SCENES = ("stone", "cloth", "sponge", "glossy", "matte")  # cbm.synth.scene.SCENES, without importing cv2 here
+# cbm.synth.mitsuba3.SCENES, rendered by Mitsuba 3 (the optional extra cbm-rig[mitsuba])
+MITSUBA_SCENES = ("cloth", "gravel", "foam", "brushed", "coin", "painted")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -17,7 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", help="session folder to create (default session-YYYYmmdd-HHMMSS)")
     p.add_argument("--resume", metavar="DIR", help="verify an interrupted session and continue it")
     p.add_argument("--rig", metavar="RIG_YAML", help="rig configuration (default: the built-in simulator)")
-    p.add_argument("--scene", default="stone", choices=SCENES, help="simulated scene (default stone)")
+    p.add_argument("--scene", default="stone", type=_scene,
+                   help=f"simulated scene: {', '.join(SCENES)} (default stone), or mitsuba:NAME with NAME one of "
+                        f"{', '.join(MITSUBA_SCENES)} (needs cbm-rig[mitsuba]; square sizes)")
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     p.add_argument("--size", type=_size, default=(256, 256), help="simulated image size WxH or N")
     p.add_argument("--black-level", type=float, default=0.02, help="simulated projector black level b")
@@ -43,6 +47,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--realtime", action="store_true", help="simulated rig waits the settle times")
     p.set_defaults(handler=run)
+
+
+def _scene(text: str) -> str:
+    if text in SCENES or (text.startswith("mitsuba:") and text[len("mitsuba:"):] in MITSUBA_SCENES):
+        return text
+    raise argparse.ArgumentTypeError(f"expected one of {', '.join(SCENES)} or mitsuba:NAME with NAME one of "
+                                     f"{', '.join(MITSUBA_SCENES)}, got {text!r}")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -117,6 +128,15 @@ def run(args: argparse.Namespace) -> int:
     else:
         if not (0 < args.sim_exposure <= 1000):
             raise ConfigError(f"--sim-exposure: expected a positive exposure, got {args.sim_exposure}")
+        if args.scene.startswith("mitsuba:"):
+            from cbm.synth.mitsuba3 import available
+
+            if args.size[0] != args.size[1]:
+                raise ConfigError(f"--size: Mitsuba scenes are square, got {args.size[1]}x{args.size[0]}")
+            if not available():
+                print("rig: error: --scene mitsuba:...: Mitsuba 3 is not installed (pip install 'cbm-rig[mitsuba]')",
+                      file=sys.stderr)
+                return 1
         sim = simulation_spec(args.scene, args.seed, args.size,
                               SimOptics(black_level=args.black_level, gain=args.sim_exposure))
         rig = rig_from_simulation(sim)

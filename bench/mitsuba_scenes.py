@@ -1,0 +1,230 @@
+"""Relighting on scenes rendered by Mitsuba 3 (meshes of real geometry, an independent renderer).
+
+    .venv/bin/python bench/mitsuba_scenes.py [--scenes cloth,gravel] [--size 64] [--spp 64] [--separated]
+                                             [--models ptm,hsh3,rbf,cbm,default] [--noise]
+
+Needs the optional extra (``pip install -e '.[mitsuba]'``); without it the script says so and exits 0.
+
+For each scene (``cbm.synth.mitsuba3``): fit on the 30 lights of hemisphere30 (``cbm.lights.hemisphere(30)``,
+15-80 deg), render 6 held-out lights (``cbm.benchmark.held_out_lights``, 20-75 deg) and compare with the
+rendered truth (direct + global, full path tracing). Inputs: ``true`` = the rendered components (direct =
+one bounce, global = the rest); with ``--separated`` also ``sep`` = components separated by the project
+(``cbm.synth.capture.separated_captures``: 8 shifted 8 px checkerboards rendered by Mitsuba's projector,
+camera noise, b = 0.02, known projector-camera mapping as in ``rig capture --fit``). ``default`` is the
+model ``cbm fit`` uses when no ``--model`` is given (read from its parser), fitted through ``cbm.fit``.
+
+Reported per scene and input: held-out RMSE (x255), its ratio to the best classic model (PTM, HSH3, RBF)
+on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE inside true cast shadows.
+``--noise`` also measures the render noise left at these sample counts: two renders with different sampler
+seeds at two lights, relative RMS of direct, global and full (RMS difference / sqrt 2 over the mean).
+
+Renders are cached (``cbm.synth.mitsuba3.cache_dir()``); a second run only fits. Writes
+bench/out/mitsuba_scenes.csv, bench/out/mitsuba_noise.csv and bench/out/mitsuba_scenes.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cbm import benchmark as bm  # noqa: E402
+from cbm.data import make_fit_input  # noqa: E402
+from cbm.io.benchreport import write_csv  # noqa: E402
+
+OUT = ROOT / "bench" / "out"
+CLASSIC = ("ptm", "hsh3", "rbf")
+METHODS = ("ptm", "hsh3", "rbf", "cbm", "default")
+HELD = 6
+
+
+def default_kind() -> str:
+    """The model ``cbm fit`` fits without ``--model`` (its parser's default)."""
+    from cbm.commands import fit as fit_cmd
+
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="command")
+    fit_cmd.register(sub)
+    ns = ap.parse_args(["fit", "x"])
+    return str(ns.model)
+
+
+def fit_lights() -> np.ndarray:
+    from cbm.lights import hemisphere
+    from cbm.synth.scene import light_dir
+
+    return np.array([light_dir(a, e) for a, e in hemisphere(30)])
+
+
+def scene_datasets(name: str, size: int, seed: int, spp: int, frame_spp: int, separated: bool) -> tuple[
+        list[bm.Dataset], dict[str, Any]]:
+    """The ``true`` (and ``sep``) datasets of one scene, and what rendering them cost."""
+    from cbm.synth.scene import make_scene
+
+    s: Any = make_scene(f"mitsuba:{name}", size, seed, spp=spp, frame_spp=frame_spp)
+    lf, lh = fit_lights(), bm.held_out_lights(HELD, seed)
+    t0 = time.perf_counter()
+    d = np.stack([s.direct(x) for x in lf])
+    g = np.stack([s.global_(x) for x in lf])
+    truth = np.stack([s.full(x) for x in lh])
+    shadow = np.stack([s.visibility(x) < 0.5 for x in lh])
+    info: dict[str, Any] = {"scene": name, "about": s.definition.about, "truth_renders": s.renderer.renders,
+                            "truth_render_s": round(s.renderer.render_s, 1),
+                            "truth_wall_s": round(time.perf_counter() - t0, 1),
+                            "shadow_fraction": float(shadow.mean()),
+                            "global_fraction": float(g.mean() / max(float((d + g).mean()), 1e-12))}
+    out = [bm.Dataset(f"{name}/true", make_fit_input(lf, d, g), lh, truth, shadow, info={"input": "true"})]
+    if separated:
+        from cbm.synth.capture import SimOptics, separated_captures
+
+        n0, t0 = s.renderer.renders, time.perf_counter()
+        c = separated_captures(s, lf, seed=seed, optics=SimOptics(black_level=0.02), known_lit_fraction=True)
+        info.update(frame_renders=s.renderer.renders - n0, frames_wall_s=round(time.perf_counter() - t0, 1),
+                    sep_direct_rmse=float(np.sqrt(np.mean((c.direct - d) ** 2))),
+                    sep_global_rmse=float(np.sqrt(np.mean((c.global_ - g) ** 2))),
+                    sep_invalid=float(1 - c.valid.mean()), sep_warnings=",".join(c.warning_codes))
+        out.append(bm.Dataset(f"{name}/sep", make_fit_input(lf, c.direct, c.global_, c.valid), lh, truth, shadow,
+                              info={"input": "sep"}))
+    return out, info
+
+
+def noise_rows(name: str, size: int, seed: int, spp: int) -> list[dict[str, Any]]:
+    """Render noise at two lights: relative RMS between renders with different sampler seeds."""
+    from cbm.synth.scene import light_dir, make_scene
+
+    a: Any = make_scene(f"mitsuba:{name}", size, seed, spp=spp)
+    b = a.with_params(sample_seed=1)
+    rows = []
+    for az, el in ((30.0, 40.0), (200.0, 20.0)):
+        l = light_dir(az, el)
+        row: dict[str, Any] = {"scene": name, "spp": spp, "light": f"{az:g}/{el:g}"}
+        for part in ("direct", "global_", "full"):
+            x, y = getattr(a, part)(l), getattr(b, part)(l)
+            row[f"{part.rstrip('_')}_rel_rms"] = float(np.sqrt(np.mean((x - y) ** 2) / 2)
+                                                       / max(float((x + y).mean() / 2), 1e-12))
+            row[f"{part.rstrip('_')}_abs_rms_x255"] = float(255 * np.sqrt(np.mean((x - y) ** 2) / 2))
+        rows.append(row)
+    return rows
+
+
+def run_scene(ds: bm.Dataset, kinds: list[str], default: str) -> list[dict[str, Any]]:
+    rows = []
+    for k in kinds:
+        r = bm.run_method(default if k == "default" else k, ds, repeats=1)
+        r["method"] = k if k != "default" else f"default({default})"
+        rows.append(r)
+        rm = r.get("rmse")
+        print(f"  {ds.name:16s} {r['method']:18s} " + ("FAILED " + str(r.get("error")) if rm is None else
+              f"rmse {255 * rm:6.2f}  sharp {r['sharpness']:.2f}  fit {r['fit_s']:6.2f}s"), file=sys.stderr,
+              flush=True)
+    best = min((r["rmse"] for r in rows if r["kind"] in CLASSIC and r.get("rmse")), default=None)
+    for r in rows:
+        r["vs_best_classic"] = (r["rmse"] / best) if best and r.get("rmse") else None
+    return rows
+
+
+def render_png(datasets: list[bm.Dataset], kinds: list[str], default: str, path: Path) -> None:
+    """Held-out light 0 of each dataset: truth, then each method's render."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cbm.fit import fit_model
+
+    fig, axes = plt.subplots(len(datasets), 1 + len(kinds), figsize=(1.9 * (1 + len(kinds)), 2.0 * len(datasets)),
+                             squeeze=False)
+    for i, ds in enumerate(datasets):
+        peak = float(np.percentile(ds.truth[0], 99.5)) or 1.0
+        ims = [("truth", ds.truth[0])]
+        for k in kinds:
+            m = fit_model(ds.fit, default if k == "default" else k)
+            ims.append((k, m.render(ds.held_dirs[:1], encoded=False)[0]))
+        for j, (label, im) in enumerate(ims):
+            ax = axes[i, j]
+            ax.imshow(np.clip(im / peak, 0, 1) ** (1 / 2.2))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j == 0:
+                ax.set_ylabel(ds.name, fontsize=8)
+            if i == 0:
+                ax.set_title(label, fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cbm.synth.mitsuba3 import SCENES, available
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", default=",".join(SCENES))
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--spp", type=int, default=64, help="samples per pixel of the truth renders (1, 4, 16, 64...)")
+    ap.add_argument("--frame-spp", type=int, default=16, help="samples per pixel of the checkerboard frames")
+    ap.add_argument("--separated", action="store_true", help="also render checkerboard frames and separate them")
+    ap.add_argument("--models", default=",".join(METHODS))
+    ap.add_argument("--noise", action="store_true", help="measure render noise (two sampler seeds)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args(argv)
+    if not available():
+        print("mitsuba_scenes: Mitsuba 3 is not installed (pip install -e '.[mitsuba]'); nothing to do")
+        return 0
+    scenes = [s for s in args.scenes.split(",") if s]
+    bad = [s for s in scenes if s not in SCENES]
+    if bad:
+        ap.error(f"--scenes: expected a comma list from {','.join(SCENES)}, got {bad[0]!r}")
+    kinds = [k for k in args.models.split(",") if k]
+    default = default_kind()
+    out = Path(args.out)
+    rows, infos, noise, all_ds = [], [], [], []
+    for name in scenes:
+        print(f"{name}: rendering (cached renders are reused)", file=sys.stderr, flush=True)
+        datasets, info = scene_datasets(name, args.size, args.seed, args.spp, args.frame_spp, args.separated)
+        infos.append(info)
+        print(f"{name}: {info}", file=sys.stderr, flush=True)
+        for ds in datasets:
+            for r in run_scene(ds, kinds, default):
+                r.update(scene=name, size=args.size, spp=args.spp)
+                rows.append(r)
+        all_ds += datasets
+        if args.noise:
+            noise += noise_rows(name, args.size, args.seed, args.spp)
+    write_csv(rows, out / "mitsuba_scenes.csv")
+    write_csv(infos, out / "mitsuba_scenes_info.csv")
+    if noise:
+        write_csv(noise, out / "mitsuba_noise.csv")
+    render_png(all_ds, kinds, default, out / "mitsuba_scenes.png")
+    print(f"\nHeld-out RMSE x255 (ratio to the best of PTM/HSH3/RBF on the same input; sharpness), "
+          f"{args.size}x{args.size}, {args.spp} spp, 30 fit + {HELD} held-out lights; default = {default}")
+    print(f"{'dataset':16s} " + " ".join(f"{k:>20s}" for k in kinds))
+    for ds in all_ds:
+        cells = []
+        for k in kinds:
+            r = next(x for x in rows if x["dataset"] == ds.name and x["method"].split("(")[0] == k)
+            if r.get("rmse") is None:
+                cells.append(f"{'failed':>20s}")
+            else:
+                cells.append(f"{255 * r['rmse']:6.2f} ({r['vs_best_classic']:4.2f}x; {r['sharpness']:4.2f})")
+        print(f"{ds.name:16s} " + " ".join(f"{c:>20s}" for c in cells))
+    if noise:
+        print("\nRender noise (two sampler seeds; relative RMS, and absolute x255):")
+        for n in noise:
+            print(f"  {n['scene']:8s} light {n['light']:7s} direct {n['direct_rel_rms']:.3f} "
+                  f"({n['direct_abs_rms_x255']:.2f})  global {n['global_rel_rms']:.3f} ({n['global_abs_rms_x255']:.2f})"
+                  f"  full {n['full_rel_rms']:.3f} ({n['full_abs_rms_x255']:.2f})")
+    print(f"\nwrote {out}/mitsuba_scenes.csv, mitsuba_scenes_info.csv, mitsuba_scenes.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
