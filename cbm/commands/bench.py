@@ -92,11 +92,13 @@ def run(args: argparse.Namespace) -> int:
     scenes = list(bm.DEFAULT_SCENES) if args.scenes is None and not args.lp else []
     for s in args.scenes or []:
         scenes += [x for x in s.split(",") if x]
+    from cbm.synth.mitsuba3 import SCENES as MITSUBA
     from cbm.synth.scene import SCENES
 
-    unknown = [s for s in scenes if s not in SCENES]
+    known = (*SCENES, *(f"mitsuba:{m}" for m in MITSUBA))  # mitsuba:NAME renders with Mitsuba 3 (optional extra)
+    unknown = [s for s in scenes if s not in known]
     if unknown:
-        raise InputError(f"--scenes: unknown scene {unknown[0]!r}; expected some of {', '.join(SCENES)}")
+        raise InputError(f"--scenes: unknown scene {unknown[0]!r}; expected some of {', '.join(known)}")
     if args.quick:
         size, sweep_size, repeats = min(size, 24), min(sweep_size, 24), 1
         scenes = scenes[:1] or ([] if args.lp else ["stone"])
