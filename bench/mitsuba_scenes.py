@@ -1,7 +1,7 @@
 """Relighting on scenes rendered by Mitsuba 3 (meshes of real geometry, an independent renderer).
 
     .venv/bin/python bench/mitsuba_scenes.py [--scenes cloth,gravel] [--size 64] [--spp 64] [--separated]
-                                             [--models ptm,hsh3,rbf,cbm,default] [--noise]
+                                             [--models ptm,hsh3,rbf,cbm,default] [--noise] [--sweeps]
 
 Needs the optional extra (``pip install -e '.[mitsuba]'``); without it the script says so and exits 0.
 
@@ -17,6 +17,9 @@ Reported per scene and input: held-out RMSE (x255), its ratio to the best classi
 on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE inside true cast shadows.
 ``--noise`` also measures the render noise left at these sample counts: two renders with different sampler
 seeds at two lights, relative RMS of direct, global and full (RMS difference / sqrt 2 over the mean).
+``--sweeps`` runs stability sweeps on the rendered truth, no new renders: camera noise (sigma 0, 0.01, 0.05),
+fewer lights (30, 12, 6 of the 30), grazing lights only (elevation <= 80, <= 35 deg), saturation (gain 1, 4,
+clipped samples masked), and prints each method's breakdown point (``cbm.benchmark.breakdown``).
 
 Renders are cached (``cbm.synth.mitsuba3.cache_dir()``); a second run only fits. Writes
 bench/out/mitsuba_scenes.csv, bench/out/mitsuba_noise.csv and bench/out/mitsuba_scenes.png.
@@ -114,6 +117,46 @@ def noise_rows(name: str, size: int, seed: int, spp: int) -> list[dict[str, Any]
     return rows
 
 
+def sweep_datasets(ds: bm.Dataset, seed: int) -> dict[str, list[tuple[Any, bm.Dataset]]]:
+    """Harsher inputs built from one scene's rendered truth (no new renders): camera noise, fewer lights
+    (evenly spread subsets of the 30), grazing lights only (elevation at most a bound) and saturation
+    (``cbm.benchmark.saturate``: exposure gain, clipped samples masked). Benign end first."""
+    f = ds.fit
+    assert f.global_ is not None
+    el = np.degrees(np.arcsin(np.asarray(f.light_dirs)[:, 2]))
+    out: dict[str, list[tuple[Any, bm.Dataset]]] = {"noise": [], "lights": [], "grazing": [], "saturation": []}
+    rng = np.random.default_rng(seed + 7)
+    for sigma in (0.0, 0.01, 0.05):
+        s = sigma / np.sqrt(2.0)  # split between the components: the full image gets sigma
+        d = f.direct + rng.normal(0, s, f.direct.shape).astype(np.float32)
+        g = f.global_ + rng.normal(0, s, f.global_.shape).astype(np.float32)
+        out["noise"].append((sigma, bm.Dataset(ds.name, make_fit_input(f.light_dirs, d, g), ds.held_dirs, ds.truth,
+                                               ds.shadow)))
+    for n in (30, 12, 6):
+        idx = np.unique(np.linspace(0, f.n_lights - 1, n).round().astype(int))
+        out["lights"].append((n, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
+    for top in (80.0, 35.0):
+        idx = np.flatnonzero(el <= top + 1e-6)
+        out["grazing"].append((top, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
+    for gain in (1.0, 4.0):
+        inp, frac = bm.saturate(f, gain)
+        out["saturation"].append((gain, bm.Dataset(ds.name, inp, ds.held_dirs, ds.truth, ds.shadow, scale=gain,
+                                                   info={"saturated_fraction": frac})))
+    return out
+
+
+def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int) -> dict[str, list[dict[str, Any]]]:
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for name, conds in sweep_datasets(ds, seed).items():
+        rows[name] = []
+        for value, d in conds:
+            for k in kinds:
+                r = bm.run_method(k, d, repeats=1)
+                r.update(sweep=name, condition=str(value), x=float(value))
+                rows[name].append(r)
+    return rows
+
+
 def run_scene(ds: bm.Dataset, kinds: list[str], default: str) -> list[dict[str, Any]]:
     rows = []
     for k in kinds:
@@ -173,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--separated", action="store_true", help="also render checkerboard frames and separate them")
     ap.add_argument("--models", default=",".join(METHODS))
     ap.add_argument("--noise", action="store_true", help="measure render noise (two sampler seeds)")
+    ap.add_argument("--sweeps", action="store_true",
+                    help="stability sweeps on the rendered truth: noise, fewer lights, grazing only, saturation")
+    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
@@ -187,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     default = default_kind()
     out = Path(args.out)
     rows, infos, noise, all_ds = [], [], [], []
+    sweep_out: list[tuple[str, dict[str, list[dict[str, Any]]], list[str]]] = []
     for name in scenes:
         print(f"{name}: rendering (cached renders are reused)", file=sys.stderr, flush=True)
         datasets, info = scene_datasets(name, args.size, args.seed, args.spp, args.frame_spp, args.separated)
@@ -197,6 +244,11 @@ def main(argv: list[str] | None = None) -> int:
                 r.update(scene=name, size=args.size, spp=args.spp)
                 rows.append(r)
         all_ds += datasets
+        if args.sweeps:
+            sk = [k for k in args.sweep_models.split(",") if k]
+            sweep_out.append((name, run_sweeps(datasets[0], sk, args.seed), sk))
+            write_csv([dict(r, scene=n) for n, sw, _ in sweep_out for rs in sw.values() for r in rs],
+                      out / "mitsuba_stability.csv")
         if args.noise:
             noise += noise_rows(name, args.size, args.seed, args.spp)
     write_csv(rows, out / "mitsuba_scenes.csv")
@@ -222,7 +274,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {n['scene']:8s} light {n['light']:7s} direct {n['direct_rel_rms']:.3f} "
                   f"({n['direct_abs_rms_x255']:.2f})  global {n['global_rel_rms']:.3f} ({n['global_abs_rms_x255']:.2f})"
                   f"  full {n['full_rel_rms']:.3f} ({n['full_abs_rms_x255']:.2f})")
-    print(f"\nwrote {out}/mitsuba_scenes.csv, mitsuba_scenes_info.csv, mitsuba_scenes.png")
+    for name, sw, sk in sweep_out:
+        print(f"\nBreakdown points on {name} (first condition with RMSE > 2x the benign end and > 1/255):")
+        print(bm.format_breakdowns(sw, sk))
+    print(f"\nwrote {out}/mitsuba_scenes.csv, mitsuba_scenes_info.csv, mitsuba_scenes.png"
+          + (", mitsuba_stability.csv" if sweep_out else ""))
     return 0
 
 
