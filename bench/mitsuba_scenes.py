@@ -10,8 +10,10 @@ For each scene (``cbm.synth.mitsuba3``): fit on the 30 lights of hemisphere30 (`
 rendered truth (direct + global, full path tracing). Inputs: ``true`` = the rendered components (direct =
 one bounce, global = the rest); with ``--separated`` also ``sep`` = components separated by the project
 (``cbm.synth.capture.separated_captures``: 8 shifted 8 px checkerboards rendered by Mitsuba's projector,
-camera noise, b = 0.02, known projector-camera mapping as in ``rig capture --fit``). ``default`` is the
-model ``cbm fit`` uses when no ``--model`` is given (read from its parser), fitted through ``cbm.fit``.
+camera noise, b = 0.02, known projector-camera mapping as in ``rig capture --fit``) and ``plain`` = the
+captured full (white) frames, which the classic models are fitted to (``sep`` rows are compared with them).
+``default`` is the model ``cbm fit`` uses when no ``--model`` is given (read from its parser), fitted through
+``cbm.fit``.
 
 Reported per scene and input: held-out RMSE (x255), its ratio to the best classic model (PTM, HSH3, RBF)
 on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE inside true cast shadows.
@@ -95,6 +97,9 @@ def scene_datasets(name: str, size: int, seed: int, spp: int, frame_spp: int, se
                     sep_invalid=float(1 - c.valid.mean()), sep_warnings=",".join(c.warning_codes))
         out.append(bm.Dataset(f"{name}/sep", make_fit_input(lf, c.direct, c.global_, c.valid), lh, truth, shadow,
                               info={"input": "sep"}))
+        # what the classic models are fitted to on a real rig: the captured full (white) frames
+        out.append(bm.Dataset(f"{name}/plain", make_fit_input(lf, c.full), lh, truth, shadow,
+                              info={"input": "plain"}))
     return out, info
 
 
@@ -157,7 +162,10 @@ def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int) -> dict[str, list[di
     return rows
 
 
-def run_scene(ds: bm.Dataset, kinds: list[str], default: str) -> list[dict[str, Any]]:
+def run_scene(ds: bm.Dataset, kinds: list[str], default: str,
+              classic_rmse: float | None = None) -> list[dict[str, Any]]:
+    """Every method on one dataset; ``vs_best_classic`` against ``classic_rmse`` when given (the classic models
+    on the captured full frames, for separated components), else against the classic models on ``ds``."""
     rows = []
     for k in kinds:
         r = bm.run_method(default if k == "default" else k, ds, repeats=1)
@@ -167,14 +175,14 @@ def run_scene(ds: bm.Dataset, kinds: list[str], default: str) -> list[dict[str, 
         print(f"  {ds.name:16s} {r['method']:18s} " + ("FAILED " + str(r.get("error")) if rm is None else
               f"rmse {255 * rm:6.2f}  sharp {r['sharpness']:.2f}  fit {r['fit_s']:6.2f}s"), file=sys.stderr,
               flush=True)
-    best = min((r["rmse"] for r in rows if r["kind"] in CLASSIC and r.get("rmse")), default=None)
+    best = classic_rmse or min((r["rmse"] for r in rows if r["kind"] in CLASSIC and r.get("rmse")), default=None)
     for r in rows:
         r["vs_best_classic"] = (r["rmse"] / best) if best and r.get("rmse") else None
     return rows
 
 
 def render_png(datasets: list[bm.Dataset], kinds: list[str], default: str, path: Path) -> None:
-    """Held-out light 0 of each dataset: truth, then each method's render."""
+    """Held-out light 0 of each (true-component) dataset: truth, then each method's render."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -239,9 +247,15 @@ def main(argv: list[str] | None = None) -> int:
         datasets, info = scene_datasets(name, args.size, args.seed, args.spp, args.frame_spp, args.separated)
         infos.append(info)
         print(f"{name}: {info}", file=sys.stderr, flush=True)
-        for ds in datasets:
-            for r in run_scene(ds, kinds, default):
-                r.update(scene=name, size=args.size, spp=args.spp)
+        by_input: dict[str, list[dict[str, Any]]] = {}
+        for ds in sorted(datasets, key=lambda d: d.info["input"] != "plain"):  # plain first: sep is compared to it
+            ref = None
+            if ds.info["input"] == "sep":
+                ref = min((r["rmse"] for r in by_input["plain"] if r.get("rmse")), default=None)
+            ks = [k for k in kinds if k in CLASSIC] if ds.info["input"] == "plain" else kinds
+            by_input[ds.info["input"]] = run_scene(ds, ks, default, ref)
+            for r in by_input[ds.info["input"]]:
+                r.update(scene=name, size=args.size, spp=args.spp, input=ds.info["input"])
                 rows.append(r)
         all_ds += datasets
         if args.sweeps:
@@ -255,15 +269,17 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(infos, out / "mitsuba_scenes_info.csv")
     if noise:
         write_csv(noise, out / "mitsuba_noise.csv")
-    render_png(all_ds, kinds, default, out / "mitsuba_scenes.png")
+    render_png([d for d in all_ds if d.info["input"] == "true"], kinds, default, out / "mitsuba_scenes.png")
     print(f"\nHeld-out RMSE x255 (ratio to the best of PTM/HSH3/RBF on the same input; sharpness), "
           f"{args.size}x{args.size}, {args.spp} spp, 30 fit + {HELD} held-out lights; default = {default}")
     print(f"{'dataset':16s} " + " ".join(f"{k:>20s}" for k in kinds))
     for ds in all_ds:
         cells = []
         for k in kinds:
-            r = next(x for x in rows if x["dataset"] == ds.name and x["method"].split("(")[0] == k)
-            if r.get("rmse") is None:
+            r = next((x for x in rows if x["dataset"] == ds.name and x["method"].split("(")[0] == k), None)
+            if r is None:
+                cells.append(f"{'-':>20s}")
+            elif r.get("rmse") is None:
                 cells.append(f"{'failed':>20s}")
             else:
                 cells.append(f"{255 * r['rmse']:6.2f} ({r['vs_best_classic']:4.2f}x; {r['sharpness']:4.2f})")
