@@ -276,13 +276,13 @@ def main(argv: list[str] | None = None) -> int:
     for ds in all_ds:
         cells = []
         for k in kinds:
-            r = next((x for x in rows if x["dataset"] == ds.name and x["method"].split("(")[0] == k), None)
-            if r is None:
+            cell = next((x for x in rows if x["dataset"] == ds.name and x["method"].split("(")[0] == k), None)
+            if cell is None:
                 cells.append(f"{'-':>20s}")
-            elif r.get("rmse") is None:
+            elif cell.get("rmse") is None:
                 cells.append(f"{'failed':>20s}")
             else:
-                cells.append(f"{255 * r['rmse']:6.2f} ({r['vs_best_classic']:4.2f}x; {r['sharpness']:4.2f})")
+                cells.append(f"{255 * cell['rmse']:6.2f} ({cell['vs_best_classic']:4.2f}x; {cell['sharpness']:4.2f})")
         print(f"{ds.name:16s} " + " ".join(f"{c:>20s}" for c in cells))
     if noise:
         print("\nRender noise (two sampler seeds; relative RMS, and absolute x255):")
