@@ -212,6 +212,11 @@ def test_make_scene_hands_out_mitsuba_scenes(mi_cache):
     assert 0.05 < (v < 0.5).mean() < 0.9  # threads shadow the backing and each other
     with pytest.raises(ValueError, match="square"):
         make_scene("mitsuba:cloth", (16, 24))
+    from cbm.synth.mitsuba3 import components
+
+    dd, gg = components("mitsuba:cloth", np.array([l, [0.0, 0.0, 1.0]]), 16, 0, spp=4)
+    assert dd.shape == gg.shape == (2, 16, 16, 3)
+    assert np.array_equal(dd[0], d) and np.array_equal(gg[0], g)  # the same renders, from the cache
 
 
 @pytest.mark.slow

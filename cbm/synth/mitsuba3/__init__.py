@@ -24,8 +24,8 @@ import numpy as np
 from cbm.synth.mitsuba3.render import MitsubaMissing, Renderer, available, cache_dir
 from cbm.synth.mitsuba3.scenes import SCENES, SceneDef, build
 
-__all__ = ["PREFIX", "SCENES", "MitsubaMissing", "MitsubaScene", "available", "cache_dir", "is_mitsuba_name",
-           "make_mitsuba_scene"]
+__all__ = ["PREFIX", "SCENES", "MitsubaMissing", "MitsubaScene", "available", "cache_dir", "components",
+           "is_mitsuba_name", "make_mitsuba_scene"]
 
 PREFIX = "mitsuba:"
 DEFAULT_SPP = 64  # truth renders (direct, full) at the fit and held-out lights
@@ -227,3 +227,20 @@ def make_mitsuba_scene(name: str, size: tuple[int, int] | int = (64, 64), seed: 
         raise ValueError(f"unknown scene '{name}': expected one of {', '.join(PREFIX + s for s in SCENES)}")
     scene = MitsubaScene(build(bare, int(hh), int(seed)), params={"seed": seed, "source": "mitsuba"})
     return scene.with_params(**overrides) if overrides else scene
+
+
+def components(name: str, light_dirs: np.ndarray, size: int = 64, seed: int = 0,
+               **overrides: Any) -> tuple[np.ndarray, np.ndarray]:
+    """True (direct, global) components of the Mitsuba scene ``name`` at each light: two (N, H, W, 3) float32
+    arrays, the shape ``cbm.data.make_fit_input`` takes (renders come from the cache when they are there).
+
+    Raises
+    ------
+    ValueError
+        As :func:`make_mitsuba_scene`, or for light directions that are not (N, 3).
+    """
+    l = np.asarray(light_dirs, np.float64)
+    if l.ndim != 2 or l.shape[1] != 3:
+        raise ValueError(f"light_dirs: expected shape (N, 3), got {l.shape}")
+    s = make_mitsuba_scene(name, size, seed, **overrides)
+    return np.stack([s.direct(x) for x in l]), np.stack([s.global_(x) for x in l])
