@@ -20,8 +20,9 @@ on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE i
 ``--noise`` also measures the render noise left at these sample counts: two renders with different sampler
 seeds at two lights, relative RMS of direct, global and full (RMS difference / sqrt 2 over the mean).
 ``--sweeps`` runs stability sweeps on the rendered truth, no new renders: camera noise (sigma 0, 0.01, 0.05),
-fewer lights (30, 12, 6 of the 30), grazing lights only (elevation <= 80, <= 35 deg), saturation (gain 1, 4,
-clipped samples masked), and prints each method's breakdown point (``cbm.benchmark.breakdown``).
+fewer lights (30, 12, 6 of the 30, nearest to ``hemisphere(n)``), grazing lights only (elevation <= 80,
+<= 35 deg), saturation (gain 1, 4, clipped samples masked), and prints each method's breakdown point
+(``cbm.benchmark.breakdown``).
 
 Renders are cached (``cbm.synth.mitsuba3.cache_dir()``); a second run only fits. Writes
 bench/out/mitsuba_scenes.csv, bench/out/mitsuba_noise.csv and bench/out/mitsuba_scenes.png.
@@ -122,9 +123,26 @@ def noise_rows(name: str, size: int, seed: int, spp: int) -> list[dict[str, Any]
     return rows
 
 
+def spread_subset(dirs: np.ndarray, n: int) -> np.ndarray:
+    """Indices of ``n`` of the light directions spread over the dome like ``cbm.lights.hemisphere(n)``: for each
+    of its directions the nearest light not taken yet. (Every k-th light of a golden-angle spiral is no good:
+    k = 3 of 30 puts them all at one azimuth; farthest-point selection takes the lowest ring.)"""
+    from cbm.lights import hemisphere
+    from cbm.synth.scene import light_dir
+
+    free = np.ones(len(dirs), bool)
+    chosen = []
+    for a, e in hemisphere(min(n, len(dirs))):
+        cos = np.where(free, dirs @ light_dir(a, e), -np.inf)
+        k = int(np.argmax(cos))
+        free[k] = False
+        chosen.append(k)
+    return np.sort(np.asarray(chosen))
+
+
 def sweep_datasets(ds: bm.Dataset, seed: int) -> dict[str, list[tuple[Any, bm.Dataset]]]:
     """Harsher inputs built from one scene's rendered truth (no new renders): camera noise, fewer lights
-    (evenly spread subsets of the 30), grazing lights only (elevation at most a bound) and saturation
+    (subsets of the 30 spread over the dome), grazing lights only (elevation at most a bound) and saturation
     (``cbm.benchmark.saturate``: exposure gain, clipped samples masked). Benign end first."""
     f = ds.fit
     assert f.global_ is not None
@@ -138,7 +156,7 @@ def sweep_datasets(ds: bm.Dataset, seed: int) -> dict[str, list[tuple[Any, bm.Da
         out["noise"].append((sigma, bm.Dataset(ds.name, make_fit_input(f.light_dirs, d, g), ds.held_dirs, ds.truth,
                                                ds.shadow)))
     for n in (30, 12, 6):
-        idx = np.unique(np.linspace(0, f.n_lights - 1, n).round().astype(int))
+        idx = spread_subset(np.asarray(f.light_dirs), n)
         out["lights"].append((n, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
     for top in (80.0, 35.0):
         idx = np.flatnonzero(el <= top + 1e-6)
