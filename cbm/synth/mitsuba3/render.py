@@ -223,24 +223,22 @@ class Renderer:
     # ---- ray casts -------------------------------------------------------------------------------------
     def first_hits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At each pixel centre, straight down: (H, W) height of the first surface, (H, W, 3) its shading
-        normal (facing the camera) and (H, W) bool hit."""
+        normal (facing the camera) and (H, W) bool hit. One Mitsuba ``aov`` render (position and shading
+        normal) with one unjittered sample per pixel, i.e. exactly at the pixel centres."""
         mi = mitsuba()
-        n = self.scene.size
-        sc = self.geometry()
-        height = np.zeros((n, n), np.float32)
-        normal = np.zeros((n, n, 3), np.float32)
-        normal[..., 2] = 1
-        hit = np.zeros((n, n), bool)
-        for i in range(n):
-            y = n / 2 - i
-            for j in range(n):
-                si = sc.ray_intersect(mi.Ray3f([j - n / 2, y, CAMERA_HEIGHT], [0, 0, -1]))
-                if si.is_valid():
-                    hit[i, j] = True
-                    height[i, j] = float(si.p[2])
-                    nn = np.array([si.sh_frame.n[0], si.sh_frame.n[1], si.sh_frame.n[2]])
-                    normal[i, j] = nn if nn[2] >= 0 else -nn
-        return height, normal, hit
+        sensor = self._sensor(1)
+        sensor["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
+        d: dict[str, Any] = {"type": "scene", "integrator": {"type": "aov", "aovs": "pp:position,nn:sh_normal"},
+                             "sensor": sensor}
+        d.update(self.shapes())
+        img = np.asarray(mi.render(mi.load_dict(d), spp=1), np.float64)
+        normal = img[..., 3:6]
+        length = np.linalg.norm(normal, axis=-1)
+        hit = length > 0.5  # a miss leaves the AOVs at zero
+        normal = np.where(hit[..., None], normal / np.maximum(length, 1e-12)[..., None], [0.0, 0.0, 1.0])
+        normal = np.where(normal[..., 2:3] < 0, -normal, normal)
+        height = np.where(hit, img[..., 2], 0.0)
+        return height.astype(np.float32), normal.astype(np.float32), hit
 
     def visibility(self, l: np.ndarray, height: np.ndarray) -> np.ndarray:
         """(H, W) 1 where the projector's pinhole sees the first surface point of each pixel centre."""
