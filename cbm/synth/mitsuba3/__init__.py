@@ -31,6 +31,7 @@ PREFIX = "mitsuba:"
 DEFAULT_SPP = 64  # truth renders (direct, full) at the fit and held-out lights
 DEFAULT_FRAME_SPP = 16  # checkerboard frames
 SPP_ALLOWED = (1, 4, 16, 64, 256, 1024)  # the low-discrepancy sampler takes squares of powers of two
+TEXEL = 4  # texels per projector pixel of a defocused pattern
 
 
 def is_mitsuba_name(name: str) -> bool:
@@ -140,16 +141,26 @@ class MitsubaScene:
             raise ValueError("a Mitsuba scene renders projected patterns itself (pattern_radiance)")
         return np.clip(self.full(l) - self.direct(l), 0.0, None).astype(np.float32)
 
-    def pattern_texture(self, pattern: Any, optics: Any) -> tuple[np.ndarray, float]:
-        """The projector's texture for ``pattern``, ``b + (1 - b) * checker`` defocused by the optics'
-        ``defocus_px`` (converted to projector pixels), and the width in px it covers on the sample."""
+    def pattern_texture(self, pattern: Any, optics: Any, l: np.ndarray) -> tuple[np.ndarray, float]:
+        """The projector's texture for ``pattern`` from light direction ``l``, ``b + (1 - b) * checker``, and
+        the width in px it covers on the sample.
+
+        ``optics.defocus_px`` is a Gaussian sigma *on the sample, in camera pixels* (``SimOptics``), so the
+        texture is blurred by it across the beam and by ``sin(elevation)`` times it along the image's up axis,
+        which the sample stretches by ``1 / sin(elevation)``: isotropic on the sample plane, as the simulator's
+        lit fractions assume (an isotropic blur of the texture left them 2-4% off and the least-squares
+        separation 4x worse than max/min on a flat plate)."""
         import cv2
 
         pw, ph = optics.projector_wh(self.shape)
         img = pattern.image(pw, ph).astype(np.float32) / 255.0
         sigma = float(optics.defocus_px) * float(optics.projector_scale)
-        if sigma > 0:
-            img = cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        if sigma > 0:  # blurred at 4 texels per projector pixel, so the nearest-texel lookup has no staircase
+            img = np.repeat(np.repeat(img, TEXEL, axis=0), TEXEL, axis=1)
+            sigma *= TEXEL
+            sin_el = float(np.clip(_unit(l)[2], 0.05, 1.0))
+            img = cv2.GaussianBlur(img, (0, 0), sigmaX=sigma, sigmaY=max(sigma * sin_el, 1e-3),
+                                   borderType=cv2.BORDER_REFLECT)
         b = float(optics.black_level)
         return (b + (1.0 - b) * img).astype(np.float32), pw / float(optics.projector_scale)
 
@@ -169,7 +180,7 @@ class MitsubaScene:
         elif pattern.kind == "off":
             img = np.zeros((*self.shape, 3), np.float32)
         else:
-            tex = self.pattern_texture(pattern, optics)
+            tex = self.pattern_texture(pattern, optics, l)
             img = self._render(l, tex, -1, self.frame_spp, f"pattern:{pattern.id}")
         if optics.ambient > 0 and pattern.kind != "off":
             img = img + np.float32(optics.ambient) * self.albedo
