@@ -164,6 +164,15 @@ class FitInput:
         return replace(self, direct=self.total(), global_=None, valid=self.total_valid(), reasons=None)
 
 
+def _nonfinite_pixels(a: np.ndarray) -> np.ndarray:
+    """(..., C) -> (...) True where some channel is NaN/inf. Two fast reductions first (min and max are
+    finite iff every value is; NaN propagates): the per-pixel mask, a slow reduce over the short last axis,
+    is only built when something is not finite."""
+    if a.size == 0 or (np.isfinite(a.min()) and np.isfinite(a.max())):
+        return np.zeros(a.shape[:-1], bool)
+    return np.asarray(~np.isfinite(a).all(axis=-1))
+
+
 def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarray | None = None,
                    valid: np.ndarray | None = None, encoding: str = "linear",
                    names: tuple[str, ...] | list[str] = (), reasons: np.ndarray | None = None) -> FitInput:
@@ -182,9 +191,9 @@ def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarr
     g = None if global_ is None else np.asarray(global_, np.float32)
     if g is not None and g.ndim == 3:
         g = g[..., None]
-    bad = np.asarray(~np.isfinite(d).all(axis=-1))
+    bad = _nonfinite_pixels(d)
     if g is not None and g.shape == d.shape:
-        bad |= np.asarray(~np.isfinite(g).all(axis=-1))
+        bad |= _nonfinite_pixels(g)
     v = None if valid is None else np.asarray(valid, bool)
     if bad.any():
         d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)

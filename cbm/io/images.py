@@ -15,6 +15,7 @@ import tempfile
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -73,28 +74,46 @@ def _first_line(text: str) -> str:
 
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an image as (H, W, C) in its stored dtype (uint8, uint16 or float32)."""
+    with _native_stderr_held():
+        return read_image_unheld(path)[0]
+
+
+def read_image_unheld(path: str | os.PathLike[str]) -> tuple[np.ndarray, str]:
+    """One open of ``path``: its pixels as :func:`read_image` gives them and its :func:`image_encoding`.
+
+    Safe to call from several threads at once (the decoders release the GIL); unlike :func:`read_image` it
+    does not hold the native decoders' stderr lines, so a caller reading many files holds them once around
+    the whole batch (``with _native_stderr_held(): ...``).
+    """
     oiio = _oiio()
     p = str(path)
     if not os.path.isfile(p):
         raise InputError(f"{p}: no such image file")
-    with _native_stderr_held():
-        inp = oiio.ImageInput.open(p)
-        if inp is None:
-            raise InputError(f"{p}: not a readable image ({_first_line(oiio.geterror()) or 'unknown format'})")
-        try:
-            spec = inp.spec()
-            fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
-            arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
-            if arr is None:
-                raise InputError(f"{p}: truncated or corrupt image ({_first_line(inp.geterror())})")
-        finally:
-            inp.close()
+    inp = oiio.ImageInput.open(p)
+    if inp is None:
+        raise InputError(f"{p}: not a readable image ({_first_line(oiio.geterror()) or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        enc = _spec_encoding(oiio, spec)
+        fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
+        arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
+        if arr is None:
+            raise InputError(f"{p}: truncated or corrupt image ({_first_line(inp.geterror())})")
+    finally:
+        inp.close()
     arr = np.asarray(arr)
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.dtype == np.float64:
         arr = arr.astype(np.float32)
-    return arr
+    return arr, enc
+
+
+def _spec_encoding(oiio: Any, spec: Any) -> str:
+    cs = str(spec.get_string_attribute("oiio:ColorSpace", "")).lower()
+    if "linear" in cs:
+        return "linear"
+    return "srgb" if spec.format.basetype == oiio.UINT8 else "linear"
 
 
 def image_encoding(path: str | os.PathLike[str]) -> str:
@@ -105,14 +124,9 @@ def image_encoding(path: str | os.PathLike[str]) -> str:
         if inp is None:
             raise InputError(f"{path}: not a readable image ({_first_line(oiio.geterror()) or 'unknown format'})")
         try:
-            spec = inp.spec()
-            cs = str(spec.get_string_attribute("oiio:ColorSpace", "")).lower()
-            is8 = spec.format.basetype == oiio.UINT8
+            return _spec_encoding(oiio, inp.spec())
         finally:
             inp.close()
-    if "linear" in cs:
-        return "linear"
-    return "srgb" if is8 else "linear"
 
 
 def write_image(path: str | os.PathLike[str], img: np.ndarray, *, fsync: bool = True,

@@ -16,42 +16,107 @@ Saturated samples (>= 0.998 full scale in integer inputs) are marked invalid.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from cbm.data import FitInput, make_fit_input
 from cbm.errors import InputError
-from cbm.io.images import image_encoding, read_image, srgb_to_linear, to_float
+from cbm.io.images import read_image, srgb_to_linear, to_float
 from cbm.lightcheck import pixel_warnings
 
 IMAGE_EXT = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".exr")
 SATURATION = 0.998
 
 
-def read_stack(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, str]:
-    """Images -> (N, H, W, C) linear float32, saturation mask (N, H, W) True = valid, encoding."""
+def read_stack(paths: list[Path], workers: int | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+    """Images -> (N, H, W, C) linear float32, saturation mask (N, H, W) True = valid, encoding.
+
+    Each file is opened once and decoded straight into its slot of one preallocated stack, on ``workers``
+    threads (default: one per available CPU; the decoders release the GIL). 8-bit values go through a
+    256-entry table (sRGB -> linear), 16-bit ones are scaled: the values are bitwise those of
+    ``srgb_to_linear(to_float(raw))`` / ``to_float(raw)``. The first bad file in ``paths`` order is the one
+    named in the error.
+    """
+    from cbm.direct_base import available_cpus
+    from cbm.io.images import _native_stderr_held, read_image_unheld
+
     if not paths:
         raise InputError("no images to read")
-    enc = image_encoding(paths[0])
-    imgs: list[np.ndarray] = []
-    valid: list[np.ndarray] = []
-    for p in paths:
-        if image_encoding(p) != enc:  # refused, not guessed: see docs/decisions/inputs.md
-            raise InputError(f"{p}: {image_encoding(p)}-encoded, but {paths[0].name} is {enc}: one capture's "
+    with _native_stderr_held():
+        first, enc = read_image_unheld(paths[0])
+    stack = np.empty((len(paths), *first.shape), np.float32)
+    valid = np.empty((len(paths), *first.shape[:2]), bool)
+    warned: list[list[str]] = [[] for _ in paths]
+
+    def one(i: int) -> None:
+        p = paths[i]
+        raw, e = (first, enc) if i == 0 else read_image_unheld(p)
+        if e != enc:  # refused, not guessed: see docs/decisions/inputs.md
+            raise InputError(f"{p}: {e}-encoded, but {paths[0].name} is {enc}: one capture's "
                              "images must share one encoding (convert them alike)")
-        raw = read_image(p)
-        for w in pixel_warnings(p.name, raw):
-            logging.getLogger("cbm").warning("warning: %s", w)
-        if imgs and raw.shape != imgs[0].shape:
-            raise InputError(f"{p}: image is {raw.shape}, the first one was {imgs[0].shape}")
-        f = to_float(raw)
-        integer = raw.dtype in (np.uint8, np.uint16)
-        valid.append(np.asarray(~(f >= SATURATION).any(axis=-1)) if integer else np.ones(f.shape[:2], bool))
-        imgs.append(srgb_to_linear(f) if enc == "srgb" else f)
-    return np.stack(imgs), np.stack(valid), enc
+        warned[i] = pixel_warnings(p.name, raw)
+        if raw.shape != first.shape:
+            raise InputError(f"{p}: image is {raw.shape}, the first one was {first.shape}")
+        _to_linear_into(raw, enc, stack[i], valid[i])
+
+    n_workers = max(1, min(len(paths), available_cpus() if workers is None else workers))
+    with _native_stderr_held():
+        if n_workers == 1:
+            for i in range(len(paths)):
+                one(i)
+        else:
+            with ThreadPoolExecutor(n_workers) as ex:
+                for _ in ex.map(one, range(len(paths))):  # in order: the first failure is re-raised
+                    pass
+    for w in (w for ws in warned for w in ws):
+        logging.getLogger("cbm").warning("warning: %s", w)
+    return stack, valid, enc
+
+
+@functools.cache
+def _table8(enc: str) -> tuple[np.ndarray, int]:
+    """The 256 float32 values of 8-bit codes in ``enc`` and the first saturated code."""
+    f = to_float(np.arange(256, dtype=np.uint8))
+    lut = srgb_to_linear(f) if enc == "srgb" else f
+    return lut, int(np.argmax(f >= SATURATION))
+
+
+def _to_linear_into(raw: np.ndarray, enc: str, out: np.ndarray, valid: np.ndarray) -> None:
+    """One decoded image -> linear float32 in ``out`` and its saturation mask in ``valid`` (in place)."""
+    if raw.dtype == np.uint8:
+        lut, sat = _table8(enc)
+        if raw.shape[-1] <= 4:
+            import cv2
+
+            cv2.LUT(raw, lut.reshape(1, 256), dst=out)  # a table copy, several times np.take's speed
+        else:
+            np.take(lut, raw, out=out)
+        _unsaturated_into(raw, sat, valid)
+        return
+    if raw.dtype == np.uint16 and enc != "srgb":
+        np.divide(raw, np.float32(65535.0), out=out)  # what to_float does, without its temporary
+        _unsaturated_into(raw, _SAT16, valid)
+        return
+    f = to_float(raw)
+    integer = raw.dtype in (np.uint8, np.uint16)
+    valid[...] = np.asarray(~(f >= SATURATION).any(axis=-1)) if integer else True
+    out[...] = srgb_to_linear(f) if enc == "srgb" else f
+
+
+def _unsaturated_into(raw: np.ndarray, sat: int, valid: np.ndarray) -> None:
+    """valid = no channel at or above the code ``sat``; channel by channel (``any(axis=-1)`` over a short
+    last axis is ~9x slower)."""
+    np.less(raw[..., 0], sat, out=valid)
+    for k in range(1, raw.shape[-1]):
+        valid &= raw[..., k] < sat
+
+
+_SAT16 = int(np.argmax(to_float(np.arange(65536, dtype=np.uint16)) >= SATURATION))
 
 
 def _folder_frames(folder: Path) -> dict[str, Path]:
