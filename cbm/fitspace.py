@@ -58,15 +58,28 @@ def resolve_space(space: str | None, encoding: str) -> str:
 def encode(linear: np.ndarray) -> np.ndarray:
     """sRGB encoding (IEC 61966-2-1) of linear values, float32, not clipped above 1 (values above full
     scale, e.g. after dividing by light intensities, keep growing along the same curve); negative -> 0."""
-    x = np.maximum(np.asarray(linear, np.float32), 0.0)
-    return np.where(x <= 0.0031308, x * 12.92, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+    x = np.maximum(np.asarray(linear, np.float32), np.float32(0.0))
+    # the curve's operations in place, one pass each (np.where over both branches cost 4x the power alone);
+    # the same float32 operations in the same order, so the values are bitwise those of the formula
+    out = np.power(x, 1 / 2.4)
+    out *= 1.055
+    out -= 0.055
+    low = x <= 0.0031308
+    np.copyto(out, x * np.float32(12.92), where=low)
+    return out
 
 
 def decode(encoded: np.ndarray) -> np.ndarray:
     """Inverse of :func:`encode`: encoded values (clamped below at 0, as RTI viewers clamp) to linear,
     float32, never NaN (non-finite values become 0)."""
-    x = np.maximum(np.nan_to_num(np.asarray(encoded, np.float32), nan=0.0, posinf=0.0, neginf=0.0), 0.0)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)
+    x = np.nan_to_num(np.asarray(encoded, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    x = np.maximum(x, np.float32(0.0), out=x if x is not encoded else None)
+    out = x + 0.055  # in place from here on, bitwise the formula's float32 operations (see encode)
+    out /= 1.055
+    np.power(out, 2.4, out=out)
+    low = x <= 0.04045
+    np.copyto(out, x / np.float32(12.92), where=low)
+    return out
 
 
 def values_encoding(model: object) -> str:
@@ -84,12 +97,14 @@ def resolve_saturated(saturated: str | None, space: str) -> str:
     return saturated
 
 
-def fit_input(inp: FitInput, space: str, saturated: str) -> FitInput:
+def fit_input(inp: FitInput, space: str, saturated: str, stored: np.ndarray | None = None) -> FitInput:
     """``inp`` with the samples the fit uses marked valid: with ``saturated="fit"``, invalid samples whose
-    stored value is at full scale in some channel count again (non-finite samples, stored as 0, stay out)."""
+    stored value is at full scale in some channel count again (non-finite samples, stored as 0, stay out).
+    ``stored``: the values the files held, when the caller has them (else computed from ``inp``)."""
     if saturated == "mask" or inp.valid is None or bool(inp.valid.all()):
         return inp
-    stored = encode(inp.total()) if inp.encoding == "srgb" else inp.total()
+    if stored is None:
+        stored = encode(inp.total()) if inp.encoding == "srgb" else inp.total()
     clipped = np.asarray((stored >= FULL_SCALE).any(axis=-1))
     return replace(inp, valid=inp.valid | clipped)
 
@@ -97,6 +112,17 @@ def fit_input(inp: FitInput, space: str, saturated: str) -> FitInput:
 def fit_values(images: np.ndarray, space: str) -> np.ndarray:
     """The values a baseline fits: the linear ``images`` (N, H, W, C) themselves, or encoded."""
     return encode(images) if space == "encoded" else np.asarray(images, np.float32)
+
+
+def fitted_values(inp: FitInput, space: str, saturated: str) -> tuple[FitInput, np.ndarray]:
+    """``(fit_input(inp, space, saturated), fit_values(inp.total(), space))`` with the sRGB encoding of
+    the images computed once (the saturation test of an encoded-space fit reads the values it fits)."""
+    total = inp.total()
+    values = fit_values(total, space)
+    if saturated == "mask" or inp.valid is None or bool(inp.valid.all()):
+        return inp, values
+    stored = values if (space == "encoded" and inp.encoding == "srgb") else None
+    return fit_input(inp, space, saturated, stored=stored), values
 
 
 def to_linear(values: np.ndarray, space: str) -> np.ndarray:

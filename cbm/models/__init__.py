@@ -205,7 +205,7 @@ def apply_intensities(images: np.ndarray, intensities: np.ndarray | None, combin
         out = out * k[:, None, None, :]
     if combine:
         out = out.sum(axis=0, keepdims=True, dtype=np.float32)
-    if not np.all(np.isfinite(out)):
+    if out.size and not (np.isfinite(out.min()) and np.isfinite(out.max())):  # NaN propagates; no mask made
         out = np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
     return out.astype(np.float32, copy=False)
 

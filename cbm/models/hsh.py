@@ -14,15 +14,17 @@ default, as RTIBuilder and Relight do; ``space="linear"`` fits linear values.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
+from cbm.fitspace import fitted_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
+from cbm.models.basis_render import coef_t, render_basis
 
 THETA_MARGIN = 0.01
 
@@ -88,8 +90,12 @@ class HshModel:
                combine: bool = False) -> np.ndarray:
         margin = float(self.params.get("theta_margin", THETA_MARGIN))
         b = hsh_basis(check_light_dirs(light_dirs), self.order, margin).astype(np.float32)
-        out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
+        out = render_basis(b, self._coef_t, self.coef.shape)
         return apply_intensities(to_linear(out, self.space), intensities, combine)
+
+    @functools.cached_property
+    def _coef_t(self) -> np.ndarray:  # the coefficients in render order, made on the first render
+        return coef_t(self.coef)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"coef": self.coef, "level": self.level}
@@ -116,8 +122,7 @@ def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridg
     """
     sp = resolve_space(space, inp.encoding)
     sat = resolve_saturated(saturated, sp)
-    inp = fit_input(inp, sp, sat)
-    img = fit_values(inp.total(), sp)
+    inp, img = fitted_values(inp, sp, sat)
     n, h, w, c = img.shape
     valid = inp.valid_or_none()
     fallbacks, labels = hsh_fallbacks(order)

@@ -17,6 +17,7 @@ linear (u, v, 1), then the constant. The level per pixel is stored (``level``) a
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,9 +25,10 @@ import numpy as np
 
 from cbm.colour import luminance_or_mean
 from cbm.data import FitInput
-from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
+from cbm.fitspace import fitted_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, DEFAULT_RCOND, level_counts, solve_basis
 from cbm.models import apply_intensities, check_light_dirs, register
+from cbm.models.basis_render import coef_t, render_basis
 
 TERMS = ("u2", "v2", "uv", "u", "v", "1")
 LEVELS = ("full", "azimuthal", "linear", "constant", "no_data")
@@ -84,10 +86,14 @@ class PtmModel:
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
         b = ptm_basis(check_light_dirs(light_dirs)).astype(np.float32)
-        out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
+        out = render_basis(b, self._coef_t, self.coef.shape)
         if self.rgb is not None:
             out = out * self.rgb[None]
         return apply_intensities(to_linear(out, self.space), intensities, combine)
+
+    @functools.cached_property
+    def _coef_t(self) -> np.ndarray:  # the coefficients in render order, made on the first render
+        return coef_t(self.coef)
 
     def arrays(self) -> dict[str, np.ndarray]:
         a = {"coef": self.coef, "level": self.level}
@@ -121,8 +127,8 @@ def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
     """
     sp = resolve_space(space, inp.encoding)
     sat = resolve_saturated(saturated, sp)
-    inp = fit_input(inp, sp, sat)
-    coef, level = _solve(inp, fit_values(inp.total(), sp), rcond, ridge, max_variance)
+    inp, values = fitted_values(inp, sp, sat)
+    coef, level = _solve(inp, values, rcond, ridge, max_variance)
     return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance,
                                         "saturated": sat}, _diag(level), sp)
 
@@ -134,8 +140,7 @@ def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 
     ``saturated`` as in :func:`fit_ptm`)."""
     sp = resolve_space(space, inp.encoding)
     sat = resolve_saturated(saturated, sp)
-    inp = fit_input(inp, sp, sat)
-    img = fit_values(inp.total(), sp)
+    inp, img = fitted_values(inp, sp, sat)
     lum = luminance_or_mean(img)  # (N, H, W)
     coef, level = _solve(inp, lum[..., None], rcond, ridge, max_variance)
     wts = np.ones(lum.shape, np.float32) if inp.valid is None else inp.valid.astype(np.float32)

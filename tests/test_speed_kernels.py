@@ -1,0 +1,65 @@
+"""The fast kernels give the formulas' values: sRGB encode/decode bitwise, basis renders as the einsum."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbm.data import make_fit_input
+from cbm.fitspace import decode, encode, fit_input, fit_values, fitted_values
+from cbm.lights import directions, hemisphere
+from cbm.models.basis_render import coef_t, render_basis
+from cbm.models.hsh import fit_hsh, hsh_basis
+from cbm.models.ptm import fit_ptm, ptm_basis
+
+
+def _encode_formula(linear: np.ndarray) -> np.ndarray:
+    x = np.maximum(np.asarray(linear, np.float32), 0.0)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def _decode_formula(encoded: np.ndarray) -> np.ndarray:
+    x = np.maximum(np.nan_to_num(np.asarray(encoded, np.float32), nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)
+
+
+def _samples() -> np.ndarray:
+    x = np.random.default_rng(5).uniform(-0.2, 1.5, 20000).astype(np.float32)
+    edges = np.float32([0.0031308, 0.04045, 0.0, -0.0, 1.0, np.nan, np.inf, -np.inf])
+    ramp = np.linspace(0.0, 0.05, 5001, dtype=np.float32)
+    return np.concatenate([x, edges, ramp, np.nextafter(edges[:2], np.float32(1))])
+
+
+def test_encode_decode_bitwise_the_formulas_and_inputs_untouched() -> None:
+    x = _samples()
+    keep = x.copy()
+    np.testing.assert_array_equal(encode(x), _encode_formula(x))
+    np.testing.assert_array_equal(decode(x), _decode_formula(x))
+    np.testing.assert_array_equal(x, keep)
+    x64 = x.astype(np.float64)
+    np.testing.assert_array_equal(decode(x64), _decode_formula(x64))
+    assert encode(x).dtype == decode(x64).dtype == np.float32
+
+
+def test_render_basis_is_the_einsum() -> None:
+    rng = np.random.default_rng(2)
+    coef = rng.normal(size=(5, 7, 9, 3)).astype(np.float32)
+    b = rng.normal(size=(4, 9)).astype(np.float32)
+    want = np.einsum("mk,hwkc->mhwc", b, coef)
+    np.testing.assert_allclose(render_basis(b, coef_t(coef), coef.shape), want, rtol=1e-5, atol=1e-5)
+
+
+def test_models_render_as_their_basis_and_encoded_fit_values_shared() -> None:
+    l = directions(hemisphere(20))
+    rng = np.random.default_rng(4)
+    img = rng.uniform(0.0, 1.0, (20, 6, 5, 3)).astype(np.float32)
+    valid = rng.random((20, 6, 5)) > 0.1
+    inp = make_fit_input(l, img, None, valid, "srgb")
+    want_inp, want_vals = fit_input(inp, "encoded", "fit"), fit_values(inp.total(), "encoded")
+    got_inp, got_vals = fitted_values(inp, "encoded", "fit")
+    np.testing.assert_array_equal(got_vals, want_vals)
+    assert got_inp.valid is not None and want_inp.valid is not None
+    np.testing.assert_array_equal(got_inp.valid, want_inp.valid)
+    held = directions([(30.0, 40.0), (200.0, 65.0)])
+    for m, b in ((fit_ptm(inp), ptm_basis(held)), (fit_hsh(inp, order=3), hsh_basis(held, 3))):
+        raw = np.einsum("mk,hwkc->mhwc", b.astype(np.float32), m.coef)
+        np.testing.assert_allclose(m.render(held), _decode_formula(raw), rtol=1e-5, atol=1e-6)
