@@ -8,6 +8,8 @@ always holds linear float32, as EXR is linear by definition.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 from cbm.errors import InputError
@@ -24,7 +26,7 @@ def render(model: Model, light_dirs: np.ndarray, intensities: np.ndarray | None 
 
 
 def render_for_file(model: Model, light_dirs: np.ndarray, fmt: str, intensities: np.ndarray | None = None,
-                    *, combine: bool = False) -> list[np.ndarray]:
+                    *, combine: bool = False, max_pixels: int | None = None) -> list[np.ndarray]:
     """Renders ready for ``cbm.io.images.write_image`` in format ``fmt`` (one array per image)."""
     fmt = fmt.lower().lstrip(".")
     if fmt == "tiff":
@@ -33,8 +35,24 @@ def render_for_file(model: Model, light_dirs: np.ndarray, fmt: str, intensities:
         fmt = "jpg"
     if fmt not in FORMATS:
         raise InputError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
-    lin = model.render(light_dirs, intensities, combine=combine, encoded=False)
+    kw = {} if max_pixels is None else {"max_pixels": max_pixels}
+    lin = model.render(light_dirs, intensities, combine=combine, encoded=False, **kw)
     return [to_file_array(img, fmt, model.encoding) for img in lin]
+
+
+RENDER_CHUNK_VALUES = 1 << 25  # values (lights x H x W x C) rendered in one pass: 128 MB of float32
+
+
+def render_many_for_file(model: Model, light_dirs: np.ndarray, fmt: str,
+                         chunk_values: int = RENDER_CHUNK_VALUES) -> Iterator[np.ndarray]:
+    """One file array per light of ``light_dirs`` (M, 3), as :func:`render_for_file` gives them one by one,
+    rendered a chunk of lights at a time: the model evaluates each chunk in one pass (a PTM or HSH as one
+    matrix product), and memory stays bounded by ``chunk_values`` whatever M is."""
+    l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    h, w, c = model.shape
+    step = max(1, int(chunk_values) // max(1, h * w * c))
+    for i in range(0, len(l), step):
+        yield from render_for_file(model, l[i:i + step], fmt, max_pixels=chunk_values)
 
 
 def to_file_array(linear: np.ndarray, fmt: str, encoding: str) -> np.ndarray:

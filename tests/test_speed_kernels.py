@@ -63,3 +63,17 @@ def test_models_render_as_their_basis_and_encoded_fit_values_shared() -> None:
     for m, b in ((fit_ptm(inp), ptm_basis(held)), (fit_hsh(inp, order=3), hsh_basis(held, 3))):
         raw = np.einsum("mk,hwkc->mhwc", b.astype(np.float32), m.coef)
         np.testing.assert_allclose(m.render(held), _decode_formula(raw), rtol=1e-5, atol=1e-6)
+
+
+def test_render_many_for_file_is_each_light_alone() -> None:
+    from cbm.fit import fit_model
+    from cbm.render import render_for_file, render_many_for_file
+
+    l = directions(hemisphere(12))
+    img = np.random.default_rng(6).uniform(0.0, 1.0, (12, 4, 5, 3)).astype(np.float32)
+    model = fit_model(make_fit_input(l, img, None, None, "srgb"), "ptm")
+    held = directions([(a, 50.0) for a in range(0, 360, 50)])
+    many = list(render_many_for_file(model, held, "png", chunk_values=3 * 4 * 5 * 3))  # chunks of 3 lights
+    assert len(many) == len(held)
+    for i, got in enumerate(many):
+        np.testing.assert_array_equal(got, render_for_file(model, held[i:i + 1], "png")[0])

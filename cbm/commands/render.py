@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     from cbm.errors import InputError
     from cbm.io.images import write_image
     from cbm.io.loaders import load_any
-    from cbm.render import render_for_file
+    from cbm.render import render_for_file, render_many_for_file
 
     model = load_any(args.model)
     if args.light:
@@ -53,8 +53,7 @@ def run(args: argparse.Namespace) -> int:
     fmt = args.format or "png"
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)
-    for i, name in enumerate(lp.names):
-        img = render_for_file(model, lp.directions[i:i + 1], fmt)[0]
+    for name, img in zip(lp.names, render_many_for_file(model, lp.directions, fmt), strict=True):
         write_image(folder / f"{Path(name.replace(chr(92), '/')).stem}.{fmt}", img)
     print(folder)
     return 0
