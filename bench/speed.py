@@ -1,0 +1,238 @@
+"""Speed: fits against the read floor, renders in Mpx/s, measured side by side in one run.
+
+    .venv/bin/python -m bench.speed [--size 1024] [--lights 30] [--repeats 3] [--out bench/out] [--quick]
+                                    [--models ptm hsh3 cbm validated] [--profile]
+
+Simulates a 30-light RTI capture (a bumpy, glossy, colour-varying surface) as 16-bit PNG and as JPEG, then
+measures, each the best of ``--repeats`` runs (one for the slow fits, cbm and validated), in CPU seconds
+(``time.process_time``) and wall seconds:
+
+- the **read floor**: one process reading the same files once with OpenImageIO into a float32 stack;
+- ``read_input`` (the project's reader: decode, sRGB -> linear, saturation mask);
+- each model's fit (``cbm.fit.fit_model``) on what ``read_input`` gave, and read + fit together as a ratio
+  to the read floor (what ``cbm fit X.lp --model M`` costs beyond writing the model);
+- rendering each model at the capture's lights (``Model.render``, linear), in Mpx/s per core of CPU time.
+
+Prints the table and writes ``speed.csv`` under ``--out``. ``--profile`` also prints cProfile's top
+functions of ``cbm fit X.lp --model ptm`` per format.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbm.lights import directions, hemisphere
+
+SLOW = ("cbm", "validated")  # fitted once per format (tens of seconds each at 1024^2 on 2 cores)
+
+
+def surface(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A size x size test surface: unit normals (H, W, 3), albedo (H, W, 3), specular weight (H, W)."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size].astype(np.float32) / np.float32(size)
+    hgt = np.zeros((size, size), np.float32)
+    for _ in range(12):
+        fx, fy, ph = rng.uniform(2, 24), rng.uniform(2, 24), rng.uniform(0, 2 * np.pi)
+        hgt += np.float32(rng.uniform(0.002, 0.01)) * np.sin(2 * np.pi * (fx * x + fy * y) + ph)
+    gy, gx = np.gradient(hgt * size)
+    n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    albedo = np.stack([0.55 + 0.3 * np.sin(7 * x), 0.45 + 0.3 * np.cos(5 * y), 0.4 + 0.2 * x], -1)
+    spec = (0.3 * (np.sin(11 * x + 3 * y) > 0)).astype(np.float32)
+    return n.astype(np.float32), albedo.astype(np.float32), spec
+
+
+def shade(n: np.ndarray, albedo: np.ndarray, spec: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """Linear radiance (H, W, 3): Lambert + a Blinn-Phong lobe, viewed from +z."""
+    l = np.asarray(light, np.float32)
+    ndl = np.maximum(n @ l, 0.0)
+    h = l + np.array([0, 0, 1], np.float32)
+    h /= np.linalg.norm(h)
+    lobe = spec * np.maximum(n @ h, 0.0) ** 40 * (ndl > 0)
+    return np.clip(0.8 * (albedo * ndl[..., None] + lobe[..., None]), 0.0, 1.0)
+
+
+def make_capture(folder: Path, size: int, n_lights: int) -> dict[str, Path]:
+    """Write the simulated capture as ``png16/lights.lp`` (16-bit linear PNG) and ``jpg/lights.lp``
+    (8-bit sRGB JPEG, quality 95); returns {format: .lp path}. Existing files of the same size are kept."""
+    from cbm.io.images import linear_to_srgb, write_image
+    from cbm.io.lp import write_lp
+
+    lights = directions(hemisphere(n_lights))
+    out = {"png16": folder / "png16" / "lights.lp", "jpg": folder / "jpg" / "lights.lp"}
+    stamp = folder / f"made-{size}-{n_lights}"
+    if stamp.is_file() and all(p.is_file() for p in out.values()):
+        return out
+    n, albedo, spec = surface(size)
+    names = {k: [] for k in out}  # type: dict[str, list[str]]
+    for i, l in enumerate(lights):
+        img = shade(n, albedo, spec, l)
+        for fmt, ext in (("png16", "png"), ("jpg", "jpg")):
+            name = f"img_{i:03d}.{ext}"
+            if fmt == "png16":
+                arr = np.round(img * 65535).astype(np.uint16)
+            else:
+                arr = np.round(linear_to_srgb(img) * 255).astype(np.uint8)
+            write_image(out[fmt].parent / name, arr, fsync=False, verify=False)
+            names[fmt].append(name)
+    for fmt, lp in out.items():
+        write_lp(lp, names[fmt], lights)
+    stamp.write_text("ok\n")
+    return out
+
+
+def best_of(fn: Callable[[], Any], repeats: int) -> tuple[float, float, Any]:
+    """(best CPU seconds, best wall seconds, last result) over ``repeats`` calls."""
+    cpu, wall, res = [], [], None
+    for _ in range(max(1, repeats)):
+        res = None  # drop the previous result first: two 1024^2 stacks at once only add memory pressure
+        c0, w0 = time.process_time(), time.perf_counter()
+        res = fn()
+        cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - w0)
+    return min(cpu), min(wall), res
+
+
+def read_floor(paths: list[Path]) -> np.ndarray:
+    """The floor: every file read once with OpenImageIO (as stored), then into one float32 stack."""
+    import OpenImageIO as oiio
+
+    stack: np.ndarray | None = None
+    for i, p in enumerate(paths):
+        inp = oiio.ImageInput.open(str(p))
+        if inp is None:
+            raise SystemExit(f"{p}: {oiio.geterror()}")
+        spec = inp.spec()
+        if stack is None:
+            stack = np.empty((len(paths), spec.height, spec.width, spec.nchannels), np.float32)
+        stack[i] = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        inp.close()
+    assert stack is not None
+    return stack
+
+
+def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[str, Any]]:
+    """The rows of the table: one per (format, what)."""
+    from cbm.fit import fit_model
+    from cbm.io.inputs import read_input
+    from cbm.io.lp import read_lp
+
+    rows: list[dict[str, Any]] = []
+    for fmt, lp_path in lps.items():
+        lp = read_lp(lp_path)
+        dirs = np.asarray(lp.directions)
+        fc, fw, stack = best_of(partial(read_floor, list(lp.paths)), repeats)
+        npx = stack.shape[1] * stack.shape[2]
+        del stack
+        rows.append(_row(fmt, "read floor (OIIO -> float32)", fc, fw, fc, fw))
+        rc, rw, inp = best_of(partial(read_input, lp_path), repeats)
+        rows.append(_row(fmt, "read_input", rc, rw, fc, fw))
+        for kind in models:
+            c, w, model = best_of(partial(fit_model, inp, kind), 1 if kind in SLOW else repeats)
+            rows.append(_row(fmt, f"{kind}: read + fit", rc + c, rw + w, fc, fw))
+            c2, w2, _ = best_of(partial(model.render, dirs, encoded=False), repeats)
+            rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights", c2, w2, None, None,
+                             len(dirs) * npx / 1e6 / max(c2, 1e-9)))
+            del model
+        del inp
+    return rows
+
+
+def _row(fmt: str, what: str, cpu: float, wall: float, floor_cpu: float | None, floor_wall: float | None,
+         mpx: float | None = None) -> dict[str, Any]:
+    return {"format": fmt, "what": what, "cpu_s": cpu, "wall_s": wall,
+            "cpu_x_floor": "" if floor_cpu is None else cpu / floor_cpu,
+            "wall_x_floor": "" if floor_wall is None else wall / floor_wall,
+            "mpx_s_core": "" if mpx is None else mpx}
+
+
+def accuracy(models: list[str], scenes: list[str], size: int = 96) -> list[dict[str, Any]]:
+    """Held-out RMSE (cbm.heldout, default protocol) of each model on each scene, on the true linear
+    components and on the same images stored as 8-bit sRGB (so encoded-space fits are exercised too)."""
+    from cbm import heldout
+    from cbm.data import make_fit_input
+    from cbm.io.images import linear_to_srgb, srgb_to_linear
+    from cbm.synth.scene import make_scene
+
+    rows = []
+    split = heldout.light_split(heldout.DEFAULT_PROTOCOL, 0)
+    for name in scenes:
+        case = heldout.scene_case(make_scene(name, size=(size, size), seed=0), split, name=name)
+        tot = case.fit.total()
+        q = srgb_to_linear(np.round(linear_to_srgb(tot) * 255) / np.float32(255))
+        srgb = replace(case, fit=make_fit_input(case.fit.light_dirs, q, None, None, "srgb"))
+        for label, c in (("linear", case), ("srgb8", srgb)):
+            for kind in models:
+                m = heldout.run(c, kind).metrics
+                rows.append({"scene": name, "input": label, "model": kind, "rmse": float(m["rmse"])})
+    return rows
+
+
+def profile(lps: dict[str, Path], out: Path) -> None:
+    """cProfile of ``cbm fit X.lp --model ptm`` per format: the top functions by cumulative time."""
+    import cProfile
+    import pstats
+
+    from cbm.cli import main
+
+    for fmt, lp in lps.items():
+        prof = cProfile.Profile()
+        prof.enable()
+        main(["fit", str(lp), "--model", "ptm", "--out", str(out / f"profile-{fmt}.model")])
+        prof.disable()
+        print(f"\n== cProfile: cbm fit {fmt} --model ptm ==")
+        pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.speed", description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--lights", type=int, default=30)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--models", nargs="+", default=["ptm", "hsh3", "cbm", "validated"])
+    ap.add_argument("--out", default="bench/out")
+    ap.add_argument("--quick", action="store_true", help="256x256, 1 repeat, ptm and hsh3 only")
+    ap.add_argument("--profile", action="store_true", help="also print cProfile of cbm fit --model ptm")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="only print held-out RMSE (cbm.heldout) of --models on two scenes")
+    a = ap.parse_args(argv)
+    if a.accuracy:
+        for r in accuracy(a.models, ["stone", "cloth"]):
+            print(f"{r['scene']} | {r['input']} | {r['model']} | {r['rmse']:.6g}")
+        return 0
+    if a.quick:
+        a.size, a.repeats, a.models = 256, 1, ["ptm", "hsh3"]
+    out = Path(a.out)
+    lps = make_capture(out / f"speed-capture-{a.size}", a.size, a.lights)
+    if a.profile:
+        profile(lps, out)
+    rows = measure(lps, a.models, a.repeats)
+    keys = ["format", "what", "cpu_s", "wall_s", "cpu_x_floor", "wall_x_floor", "mpx_s_core"]
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "speed.csv", "w", newline="") as f:
+        wr = csv.DictWriter(f, keys)
+        wr.writeheader()
+        wr.writerows(rows)
+    print(f"{a.lights} x {a.size}x{a.size}, best of {a.repeats}; x floor = (read + fit) / read floor")
+    print(" | ".join(keys))
+    for r in rows:
+        print(" | ".join(_fmt(r[k]) for k in keys))
+    print(f"wrote {out / 'speed.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
