@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cbm.colour import REC709, grey, luminance, luminance_or_mean
-from cbm.scenes import SCENES, SHADOW_RICH
+from cbm.scenes import MITSUBA_SCENES, SCENES, SHADOW_RICH
 
 
 def test_luminance_is_rec709_of_rgb_and_the_channel_of_grey() -> None:
@@ -53,4 +53,10 @@ def test_one_scene_list_everywhere() -> None:
     sub = argparse.ArgumentParser().add_subparsers()
     register(sub)
     scene_arg = next(a for a in sub.choices["capture"]._actions if a.dest == "scene")
-    assert tuple(scene_arg.choices) == SCENES  # type: ignore[arg-type]
+    check = scene_arg.type  # the built-in scenes, or mitsuba:NAME for the Mitsuba 3 scenes (cbm.scenes both)
+    assert callable(check)
+    for name in (*SCENES, *(f"mitsuba:{m}" for m in MITSUBA_SCENES)):
+        assert check(name) == name
+    for bad in ("brick", "mitsuba:brick", "mitsuba:", f"mitsuba:{SCENES[0]}"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            check(bad)
