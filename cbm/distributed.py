@@ -311,7 +311,7 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     """
     from distributed import as_completed
 
-    from cbm.fit import DEFAULT_TILE_PIXELS, _jsonable, _version, stitch, tile_rows, tile_windows
+    from cbm.fit import DEFAULT_TILE_PIXELS, TilePlan, _jsonable, _version, stitch
 
     spec = registry.get(kind)
     if components not in ("total", "separate"):
@@ -322,20 +322,11 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     tp = DEFAULT_TILE_PIXELS if tile_pixels is None else int(tile_pixels)
     as_image = spec.input == "image" and src.separated
     h, w, _ = src.shape
-    halo = spec.halo_for(opts)
-    rows = tile_rows(tp, w, h, halo)
-    tiled = spec.tileable and rows < h
-    windows = tile_windows(h, rows if tiled else h, halo)
-    done_before = [0]
-
-    def prepare_progress(done: int, total: int) -> None:
-        done_before[0] = total
-        if progress is not None:
-            progress(done, total + len(windows))
-
+    plan = TilePlan.of(spec, opts, (h, w), tp, progress)  # the same tiles as the local fit
+    tiled, windows = plan.tiled, plan.windows
     fit_opts = dict(opts)
     if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
-        fit_opts = dict(spec.prepare(src.whole(), tile_pixels=tp, progress=prepare_progress, **fit_opts))
+        fit_opts = dict(spec.prepare(src.whole(), tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
     if src.by_path:
         src.inp = None  # the tasks read their own rows
     token = uuid.uuid4().hex[:8]
@@ -354,10 +345,9 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
         for done, (fut, tile) in enumerate(results, 1):
             tiles[order[fut.key]] = tile
             del fut
-            if progress is not None:
-                progress(done_before[0] + done, done_before[0] + len(windows))
+            plan.tile_progress(done, len(windows))
         del shared
-    fitted = stitch(tiles, [(r0 - a0, r1 - a0) for a0, _, r0, r1 in windows], (h, w)) if tiled else tiles[0]
+    fitted = stitch(tiles, plan.crops, (h, w)) if tiled else tiles[0]
     seconds = time.perf_counter() - t0
     info = {"fit_seconds": round(seconds, 4),
             "fit_options": {k: _jsonable(v) for k, v in {"components": components, **opts}.items()},

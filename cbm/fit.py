@@ -67,40 +67,72 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         return t.as_image() if as_image else t
 
     h, w, _ = inp.shape
-    halo = spec.halo_for(opts)
-    rows = tile_rows(tile_pixels, w, h, halo)
-    tiled = spec.tileable and rows < h
-    windows = tile_windows(h, rows if tiled else h, halo)
-    # one progress scale over both stages: what prepare reports (its own steps), then the tiles
-    done_before = [0]
-
-    def prepare_progress(done: int, total: int) -> None:
-        done_before[0] = total
-        if progress is not None:
-            progress(done, total + len(windows))
-
+    plan = TilePlan.of(spec, opts, (h, w), tile_pixels, progress)
     if spec.prepare is not None:  # sees the input as given; samples it sparsely or tile by tile
-        opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), progress=prepare_progress, **opts))
+        opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), progress=plan.prepare_progress, **opts))
 
-    def tile_progress(done: int, total: int) -> None:
-        if progress is not None:
-            progress(done_before[0] + done, done_before[0] + total)
-
-    if not tiled:
+    if not plan.tiled:
         one = spec.fit(part(inp), **opts)
-        tile_progress(1, 1)
+        plan.tile_progress(1, 1)
         return one
 
-    crops = [(r0 - a0, r1 - a0) for a0, _, r0, r1 in windows]
+    crops = plan.crops
 
     def fit_band(i: int) -> FittedModel:
-        a0, a1 = windows[i][:2]
+        a0, a1 = plan.windows[i][:2]
         return spec.fit(dataclasses.replace(part(inp.rows(a0, a1)), core=crops[i]), **opts)
 
     # tiles are independent: fitted on parallel threads (their own steps then run serially), so memory is
     # bounded by (threads x tile)
-    tiles = parallel_map(fit_band, range(len(windows)), tile_progress)
+    tiles = parallel_map(fit_band, range(len(plan.windows)), plan.tile_progress)
     return stitch(tiles, crops, (h, w))
+
+
+@dataclasses.dataclass
+class TilePlan:
+    """How a fit of one model on an (H, W) image is cut into row bands, and one progress scale over both of
+    its stages (what ``prepare`` reports, its own steps, then the tiles). Used by `fit` and by the Dask fit
+    (`cbm.distributed`), so both cut the same tiles.
+
+    Attributes
+    ----------
+    windows : list of (a0, a1, r0, r1)
+        Per band (`tile_windows`): its own rows [r0, r1) and the window [a0, a1) it is fitted on.
+    tiled : bool
+        False: one fit over the whole image (the model is not tileable, or one band holds it).
+    shape : (H, W)
+    progress : callable (done, total) or None
+    """
+
+    windows: list[tuple[int, int, int, int]]
+    tiled: bool
+    shape: tuple[int, int]
+    progress: Callable[[int, int], None] | None = None
+    prepared_steps: int = 0
+
+    @classmethod
+    def of(cls, spec: Any, opts: dict[str, Any], shape: tuple[int, int], tile_pixels: int,
+           progress: Callable[[int, int], None] | None = None) -> TilePlan:
+        """The plan for registered model ``spec`` with options ``opts`` (which set its halo)."""
+        h, w = shape
+        halo = spec.halo_for(opts)
+        rows = tile_rows(tile_pixels, w, h, halo)
+        tiled = bool(spec.tileable and rows < h)
+        return cls(tile_windows(h, rows if tiled else h, halo), tiled, (h, w), progress)
+
+    @property
+    def crops(self) -> list[tuple[int, int]]:
+        """Per band, its own rows within its window."""
+        return [(r0 - a0, r1 - a0) for a0, _, r0, r1 in self.windows]
+
+    def prepare_progress(self, done: int, total: int) -> None:
+        self.prepared_steps = total
+        if self.progress is not None:
+            self.progress(done, total + len(self.windows))
+
+    def tile_progress(self, done: int, total: int) -> None:
+        if self.progress is not None:
+            self.progress(self.prepared_steps + done, self.prepared_steps + total)
 
 
 def tile_windows(height: int, rows: int, halo: int) -> list[tuple[int, int, int, int]]:
