@@ -60,22 +60,15 @@ class LpBands:
     separated: bool = False
 
     def rows(self, a0: int, a1: int) -> FitInput:
-        """Rows [a0, a1) of every image as a FitInput (``row0`` = a0), decoded exactly as
+        """Rows [a0, a1) of every image as a FitInput (``row0`` = a0), decoded by the same reader as
         :func:`cbm.io.inputs.read_lp_input` decodes whole images (every step is per pixel)."""
-        from cbm.io.images import srgb_to_linear, to_float
-        from cbm.io.inputs import SATURATION
+        from cbm.io.inputs import read_stack
         from cbm.io.lp import apply_intensities
 
-        imgs: list[np.ndarray] = []
-        valid: list[np.ndarray] = []
-        for p in self.paths:
-            raw = read_band(p, a0, a1)
-            f = to_float(raw)
-            integer = raw.dtype in (np.uint8, np.uint16)
-            valid.append(np.asarray(~(f >= SATURATION).any(axis=-1)) if integer else np.ones(f.shape[:2], bool))
-            imgs.append(srgb_to_linear(f) if self.encoding == "srgb" else f)
-        stack = apply_intensities(np.stack(imgs), self.intensities)
-        inp = make_fit_input(self.light_dirs, stack, None, np.stack(valid), self.encoding, self.names)
+        # one thread: a task runs on a single-thread worker, as a local tile runs its steps serially
+        stack, valid, enc = read_stack([Path(p) for p in self.paths], workers=1, rows=(a0, a1))
+        stack = apply_intensities(stack, self.intensities)
+        inp = make_fit_input(self.light_dirs, stack, None, valid, enc, self.names)
         return dataclasses.replace(inp, row0=int(a0))
 
 
@@ -101,28 +94,6 @@ class StagedBands:
 
 
 Bands = LpBands | StagedBands
-
-
-def read_band(path: str, y0: int, y1: int) -> np.ndarray:
-    """Scanlines [y0, y1) of one image, (rows, W, C) in its stored dtype, as ``cbm.io.images.read_image``
-    returns whole images."""
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise InputError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
-    try:
-        spec = inp.spec()
-        fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
-        arr = inp.read_scanlines(0, 0, spec.y + int(y0), spec.y + int(y1), 0, 0, spec.nchannels, fmt)
-        if arr is None:
-            raise InputError(f"{path}: truncated or corrupt image ({inp.geterror().strip()})")
-    finally:
-        inp.close()
-    arr = np.asarray(arr)
-    if arr.ndim == 2:
-        arr = arr[:, :, None]
-    return arr.astype(np.float32) if arr.dtype == np.float64 else arr
 
 
 @dataclass

@@ -78,12 +78,14 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
         return read_image_unheld(path)[0]
 
 
-def read_image_unheld(path: str | os.PathLike[str]) -> tuple[np.ndarray, str]:
+def read_image_unheld(path: str | os.PathLike[str],
+                      rows: tuple[int, int] | None = None) -> tuple[np.ndarray, str]:
     """One open of ``path``: its pixels as :func:`read_image` gives them and its :func:`image_encoding`.
 
     Safe to call from several threads at once (the decoders release the GIL); unlike :func:`read_image` it
     does not hold the native decoders' stderr lines, so a caller reading many files holds them once around
-    the whole batch (``with _native_stderr_held(): ...``).
+    the whole batch (``with _native_stderr_held(): ...``). ``rows=(y0, y1)`` reads only those scanlines
+    (a band of a tiled fit), ``(y1 - y0, W, C)``.
     """
     oiio = _oiio()
     p = str(path)
@@ -96,7 +98,10 @@ def read_image_unheld(path: str | os.PathLike[str]) -> tuple[np.ndarray, str]:
         spec = inp.spec()
         enc = _spec_encoding(oiio, spec)
         fmt = {oiio.UINT8: "uint8", oiio.UINT16: "uint16"}.get(spec.format.basetype, "float")
-        arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
+        if rows is None:
+            arr = inp.read_image(0, 0, 0, spec.nchannels, fmt)
+        else:
+            arr = inp.read_scanlines(0, 0, spec.y + int(rows[0]), spec.y + int(rows[1]), 0, 0, spec.nchannels, fmt)
         if arr is None:
             raise InputError(f"{p}: truncated or corrupt image ({_first_line(inp.geterror())})")
     finally:

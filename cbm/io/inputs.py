@@ -33,8 +33,11 @@ IMAGE_EXT = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".exr")
 SATURATION = 0.998
 
 
-def read_stack(paths: list[Path], workers: int | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+def read_stack(paths: list[Path], workers: int | None = None,
+               rows: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, str]:
     """Images -> (N, H, W, C) linear float32, saturation mask (N, H, W) True = valid, encoding.
+
+    ``rows=(y0, y1)``: only those scanlines of every image (a band of a distributed fit), decoded the same.
 
     Each file is opened once and decoded straight into its slot of one preallocated stack, on ``workers``
     threads (default: one per available CPU; the decoders release the GIL). 8-bit values go through a
@@ -48,14 +51,14 @@ def read_stack(paths: list[Path], workers: int | None = None) -> tuple[np.ndarra
     if not paths:
         raise InputError("no images to read")
     with _native_stderr_held():
-        first, enc = read_image_unheld(paths[0])
+        first, enc = read_image_unheld(paths[0], rows)
     stack = np.empty((len(paths), *first.shape), np.float32)
     valid = np.empty((len(paths), *first.shape[:2]), bool)
     warned: list[list[str]] = [[] for _ in paths]
 
     def one(i: int) -> None:
         p = paths[i]
-        raw, e = (first, enc) if i == 0 else read_image_unheld(p)
+        raw, e = (first, enc) if i == 0 else read_image_unheld(p, rows)
         if e != enc:  # refused, not guessed: see docs/decisions/inputs.md
             raise InputError(f"{p}: {e}-encoded, but {paths[0].name} is {enc}: one capture's "
                              "images must share one encoding (convert them alike)")
