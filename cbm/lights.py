@@ -138,3 +138,26 @@ def random_dome(count: int, seed: int, min_elevation: float = 20.0, max_elevatio
         else:
             raise ValueError(f"no direction {min_separation_deg} deg away from the {len(a)} to avoid")
     return out
+
+
+MAX_NAME_LENGTH = 64
+_WINDOWS_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
+
+
+def name_problem(nm: str) -> str | None:
+    """Why ``nm`` cannot name a position (it names the position's frame folder), or None: the one rule, for
+    the positions file (`rig.positions`) and the session writer (`cbm.io.session`).
+
+    A name is 1..64 ASCII letters, digits, '-', '_' or '.', starting with a letter, digit or '_' (not '.'
+    or '-': hidden files, command-line options), and is no Windows device name (CON, NUL, COM1...)."""
+    if not nm:
+        return "expected a name (leave the key out for the default pNN), got ''"
+    if len(nm) > MAX_NAME_LENGTH:
+        return f"expected at most {MAX_NAME_LENGTH} characters (it names a folder), got {len(nm)}"
+    if not nm.isascii() or not nm.replace("_", "").replace("-", "").replace(".", "").isalnum():
+        return f"expected letters, digits, '-', '_' or '.', got {nm!r}"
+    if not (nm[0].isalnum() or nm[0] == "_"):
+        return f"expected a name starting with a letter or digit (or '_'), got {nm!r}"
+    if nm.split(".")[0].lower() in _WINDOWS_RESERVED:
+        return f"expected a name that is not a device name on Windows, got {nm!r}"
+    return None

@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from cbm.lights import ResolvedPosition
+from cbm.lights import ResolvedPosition, name_problem
 from rig.errors import ConfigError
 from rig.yamlconf import format_validation_error, parse_yaml_with_lines, read_yaml_text
 
@@ -134,27 +134,7 @@ def parse_positions(text: str, name: str = "<positions>") -> list[ResolvedPositi
     return out
 
 
-MAX_NAME_LENGTH = 64
 DUPLICATE_DEG = 0.05  # two positions closer than this are one light
-_WINDOWS_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
-
-
-def name_problem(nm: str) -> str | None:
-    """Why ``nm`` cannot name a position (it names the position's frame folder), or None.
-
-    A name is 1..64 ASCII letters, digits, '-', '_' or '.', starting with a letter, digit or '_' (not '.'
-    or '-': hidden files, command-line options), and is no Windows device name (CON, NUL, COM1...)."""
-    if not nm:
-        return "expected a name (leave the key out for the default pNN), got ''"
-    if len(nm) > MAX_NAME_LENGTH:
-        return f"expected at most {MAX_NAME_LENGTH} characters (it names a folder), got {len(nm)}"
-    if not nm.isascii() or not nm.replace("_", "").replace("-", "").replace(".", "").isalnum():
-        return f"expected letters, digits, '-', '_' or '.', got {nm!r}"
-    if not (nm[0].isalnum() or nm[0] == "_"):
-        return f"expected a name starting with a letter, digit or '_', got {nm!r}"
-    if nm.split(".")[0].lower() in _WINDOWS_RESERVED:
-        return f"expected a name that is not a device name on Windows, got {nm!r}"
-    return None
 
 
 def _first_duplicate_direction(dirs: np.ndarray) -> tuple[int, int] | None:

@@ -25,7 +25,6 @@ import fcntl
 import hashlib
 import json
 import os
-import re
 import shutil
 import signal
 import stat
@@ -42,7 +41,7 @@ from cbm.errors import InputError, SessionError
 from cbm.io.atomic import atomic_write_bytes, atomic_write_text, fsync_dir
 from cbm.io.images import read_image, to_float, write_image
 from cbm.io.jsondoc import read_json_object
-from cbm.lights import ResolvedPosition
+from cbm.lights import ResolvedPosition, name_problem
 from cbm.patterns import PatternConfig
 from cbm.plan import FrameSpec, Plan
 
@@ -50,8 +49,6 @@ SCHEMA = "cbm-rig.session/1"
 MANIFEST = "manifest.json"
 JOURNAL = "journal.jsonl"
 LOCK = "session.lock"
-NAME_MAX = 64
-SAFE_NAME = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._-]{{0,{NAME_MAX - 1}}}")
 
 
 def _crash_point(name: str, index: int) -> None:
@@ -278,9 +275,9 @@ def check_position_names(plan: Plan, where: str) -> None:
     that differ only in case, which collide on case-insensitive file systems)."""
     seen: dict[str, str] = {}
     for p in plan.positions:
-        if not SAFE_NAME.fullmatch(p.name):
-            raise SessionError(f"{where}: position name {p.name[:80]!r}: expected 1-{NAME_MAX} ASCII letters, "
-                               "digits, '-', '_' or '.', starting with a letter or digit")
+        problem = name_problem(p.name)
+        if problem is not None:
+            raise SessionError(f"{where}: position name {p.name[:80]!r}: {problem}")
         low = p.name.lower()
         if low in seen:
             raise SessionError(f"{where}: position names {seen[low]!r} and {p.name!r} differ only in case "
