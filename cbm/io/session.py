@@ -28,7 +28,6 @@ import os
 import shutil
 import signal
 import stat
-import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -104,23 +103,6 @@ class SessionWriteError(SessionError):
     session is intact up to its last journal line; free space and resume."""
 
     exit_code = 1
-
-
-def exit_code(exc: BaseException) -> int:
-    """The exit status for a session error: 1 for the environment (busy, disk), else 2 (bad input)."""
-    return int(getattr(exc, "exit_code", 2))
-
-
-def cli_guard(fn: Callable[[], int], prog: str = "rig") -> int:
-    """Run a command body; a session error of the environment becomes one line and exit 1 (the rest is
-    left to the CLI frame, which gives bad input exit 2)."""
-    try:
-        return fn()
-    except SessionError as exc:
-        if exit_code(exc) != 1 or os.environ.get("CBM_RIG_DEBUG"):
-            raise
-        print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
-        return 1
 
 
 # ---------------------------------------------------------------------------------------------- locking

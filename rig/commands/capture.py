@@ -106,12 +106,6 @@ def check_before_capture(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cbm.io.session import cli_guard
-
-    return cli_guard(lambda: _run(args))
-
-
-def _run(args: argparse.Namespace) -> int:
     from cbm.patterns import PatternConfig
     from cbm.plan import Plan
     from cbm.synth.capture import SimOptics

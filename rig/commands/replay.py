@@ -23,12 +23,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from cbm.io.session import cli_guard
-
-    return cli_guard(lambda: _run(args))
-
-
-def _run(args: argparse.Namespace) -> int:
     from cbm.io.session import SessionError, SessionWriter, read_session, sha256_file, verify_session
     from rig.capture import no_sleep, rig_snapshot, run_capture
     from rig.replay import replay_rig

@@ -13,12 +13,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from cbm.io.session import cli_guard
-
-    return cli_guard(lambda: _run(args))
-
-
-def _run(args: argparse.Namespace) -> int:
     import sys
 
     from cbm.io.session import verify_session
