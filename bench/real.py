@@ -497,6 +497,20 @@ def response_study(cap: Capture, every: int, offset: int, lit: float = 0.06) -> 
     return out
 
 
+def measure_relight(cap: Capture, every: int, offset: int) -> None:
+    """Replace the item's reference numbers (``RELIGHT``) by relight-cli's, measured now on the same split."""
+    if str(ROOT) not in sys.path:  # run as a script: bench/ is on the path, the repository root is not
+        sys.path.insert(0, str(ROOT))
+    from bench import relight_cli
+
+    num = realrti_item_number(cap.item)
+    if num is None or not cap.paths:
+        raise InputError(f"--relight-cli: {cap.item}: runs on the files as stored (not with --scale)")
+    ref = [relight_cli.heldout(cap, b, every, offset)["psnr"] for b in ("ptm", "hsh", "rbf")]
+    RELIGHT[num] = (ref[0], ref[1], ref[2])
+    print(f"  {cap.item:8s} relight-cli (measured now): PTM {ref[0]:.2f}  HSH {ref[1]:.2f}  RBF {ref[2]:.2f} dB")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", help="dataset cache (default $CBM_DATA or ~/.cache/cbm-rig/datasets)")
@@ -508,6 +522,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--response", action="store_true",
                     help="also the response study (Lambertian fit per response curve; bench/out/real_response.csv)")
     ap.add_argument("--out", default=str(OUT), help="output folder (default bench/out)")
+    ap.add_argument("--relight-cli", action="store_true",
+                    help="measure relight-cli's PTM/HSH/RBF on the same split in this run (bench/relight_cli.py) "
+                         "and use them as the reference columns instead of issue 15's quoted numbers")
     args = ap.parse_args(argv)
     try:
         if not 0 < args.scale <= 1:
@@ -537,6 +554,11 @@ def main(argv: list[str] | None = None) -> int:
         cap = downscale(cap, args.scale)
         print(f"{cap.dataset} {cap.item}: {len(cap.index)} images {cap.images.shape[2]}x{cap.images.shape[1]}, "
               f"{int(cap.held_out(every, offset).sum())} held out")
+        if args.relight_cli and cap.dataset == "RealRTI":
+            try:
+                measure_relight(cap, every, offset)
+            except (InputError, RuntimeError) as exc:  # RuntimeError: relight_cli.RelightError (no binary...)
+                print(f"  {cap.item:8s} relight-cli: {exc}; issue 15's numbers kept")
         if args.response and cap.encoding == "srgb":
             study = response_study(cap, every, offset)
             studies.append({"dataset": cap.dataset, "item": cap.item, **study})

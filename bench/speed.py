@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from bench import relight_cli
 from cbm.lights import directions, hemisphere
 
 SLOW = ("cbm", "validated")  # fitted once per format (tens of seconds each at 1024^2 on 2 cores)
@@ -144,6 +145,9 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
                              len(dirs) * npx / 1e6 / max(c2, 1e-9)))
             del model
         del inp
+        if fmt == "jpg":  # relight-cli's PTM on the same JPEGs, in the same run (bench/relight_cli.py)
+            rows += [_row(fmt, r["what"], r["cpu_s"], r["wall_s"], fc, fw)
+                     for r in relight_cli.speed_rows(fmt, lp_path, repeats)]
     return rows
 
 
@@ -230,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     print(" | ".join(keys))
     for r in rows:
         print(" | ".join(_fmt(r[k]) for k in keys))
+    for line in relight_cli.speed_ratios(rows):
+        print(line)
     print(f"wrote {out / 'speed.csv'}")
     return 0
 
