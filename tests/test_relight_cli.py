@@ -62,7 +62,6 @@ def _capture(folder: Path, size: tuple[int, int] = (24, 32), n: int = 24) -> tup
 @pytest.mark.parametrize(("kind", "basis"), [("ptm", "ptm"), ("hsh3", "hsh")])
 def test_relight_cli_fits_what_we_fit(tmp_path: Path, kind: str, basis: str) -> None:
     from cbm.fit import fit_model
-    from cbm.io.images import linear_to_srgb
     from cbm.io.inputs import read_input
 
     lp, _ = _capture(tmp_path / "cap")
@@ -72,8 +71,9 @@ def test_relight_cli_fits_what_we_fit(tmp_path: Path, kind: str, basis: str) -> 
     lights = np.array([[0.3, 0.2, np.sqrt(1 - 0.13)], [-0.4, 0.35, np.sqrt(1 - 0.2825)]])
     for i, light in enumerate(lights):
         theirs = relight_cli.render(tmp_path / "rti", light, tmp_path / f"r{i}.png").astype(np.float64)
-        want = np.round(np.clip(linear_to_srgb(np.clip(ours.render(light[None])[0], 0, None)), 0, 1) * 255)
+        want = np.round(np.clip(ours.render(light[None], encoded=True)[0], 0, 1) * 255)  # what `cbm render` writes
         err = np.abs(theirs - want)
         # relight-cli stores 8-bit planes (JPEG q95) and truncates its renders: ~1 level; a different fit,
         # basis or light convention differs by tens of levels
+        print(f"{kind}: |relight-cli - cbm render| 8-bit mean {err.mean():.2f}, p99 {np.percentile(err, 99):.1f}")
         assert err.mean() < 2.0 and np.percentile(err, 99) <= 6, (err.mean(), err.max())
