@@ -121,12 +121,33 @@ def fit_folder(workdir: Path, paths: list[Path], dirs: np.ndarray) -> Path:
     return workdir
 
 
+def planes_render(rti: Path, light_dirs: np.ndarray) -> np.ndarray:
+    """A fitted PTM/HSH folder's planes (RGB) rendered in float at (M, 3) lights, 0-255 units, unclamped: what
+    relight-cli's ``-L`` computes before it truncates to integers (``Rti::render`` casts with ``(int)``)."""
+    from cbm.io.relight import PTM_TO_RELIGHT, read_relight_planes
+    from cbm.models.hsh import hsh_basis
+    from cbm.models.ptm import ptm_basis
+
+    info, planes = read_relight_planes(rti)
+    l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    if info.get("colorspace") != "rgb" or info.get("type") not in ("ptm", "hsh"):
+        raise RelightError(f"{rti}: planes_render reads RGB ptm/hsh folders, not {info.get('type')}")
+    if info["type"] == "ptm":
+        b = ptm_basis(l)[:, list(PTM_TO_RELIGHT)]  # .ptm term order -> Relight's (1, u, v, u^2, uv, v^2)
+    else:
+        b = hsh_basis(l, 3)
+    h, w, p = planes.shape
+    return np.einsum("mk,hwkc->mhwc", b, planes.reshape(h, w, p // 3, 3)) * 255.0
+
+
 def heldout(cap: Any, basis: str, every: int = 6, offset: int = 3, *, keep: Path | None = None
             ) -> dict[str, Any]:
     """Issue 15's held-out score of relight-cli's ``basis`` on a capture of bench/real.py (``Capture``).
 
-    Returns psnr (of the pooled RMSE, 8-bit), rmse8, fit_cpu_s, fit_wall_s, the renders (M, H, W, 3) uint8 and
-    the fitted folder (under ``keep`` if given, else a temporary one that is removed).
+    Returns psnr (of the pooled RMSE, 8-bit, of relight-cli's own renders), psnr_round (PTM/HSH: the same
+    planes rendered in float and rounded to the nearest level, as ours are, instead of truncated), rmse8,
+    fit_cpu_s, fit_wall_s, the renders (M, H, W, 3) uint8 and the fitted folder (under ``keep`` if given,
+    else a temporary one that is removed).
     """
     from cbm.evaluate import psnr
 
@@ -139,10 +160,14 @@ def heldout(cap: Any, basis: str, every: int = 6, offset: int = 3, *, keep: Path
         run = fit(src, rti, basis)
         renders = np.stack([render(rti, cap.light_dirs[i], Path(td) / f"r{i}.png")
                             for i in np.flatnonzero(held)])
-    truth = cap.images[held][..., :3]
+        rounded = (np.clip(np.round(planes_render(rti, cap.light_dirs[held])), 0, 255)
+                   if basis in ("ptm", "hsh") else None)
+    truth = cap.images[held][..., :3].astype(np.float64)
     r = float(np.sqrt(np.mean((renders.astype(np.float64) - truth) ** 2)))
-    return {"psnr": psnr(r / 255.0), "rmse8": r, "fit_cpu_s": run.cpu_s, "fit_wall_s": run.wall_s,
-            "renders": renders, "rti": rti if keep is not None else None}
+    r_round = None if rounded is None else float(np.sqrt(np.mean((rounded - truth) ** 2)))
+    return {"psnr": psnr(r / 255.0), "psnr_round": None if r_round is None else psnr(r_round / 255.0),
+            "rmse8": r, "fit_cpu_s": run.cpu_s, "fit_wall_s": run.wall_s, "renders": renders,
+            "rti": rti if keep is not None else None}
 
 
 def speed_rows(fmt: str, lp_path: Path, repeats: int) -> list[dict[str, Any]]:
@@ -172,6 +197,36 @@ def speed_ratios(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def real_speed(folder: Path, models: list[str], repeats: int = 1) -> list[dict[str, Any]]:
+    """Issue 17's real-set timing: ``cbm fit dirs.lp --model M`` (the whole CLI in a child process: imports,
+    read, fit, write) against relight-cli's PTM and RBF on every image of one capture folder, in one run.
+    Rows: what, cpu_s, wall_s (best of ``repeats``), and x_relight_ptm (CPU and wall ratios)."""
+    def best(fn: Any) -> Run:
+        runs = [fn() for _ in range(max(1, repeats))]
+        return Run(min(r.cpu_s for r in runs), min(r.wall_s for r in runs))
+
+    def ours(model: str) -> Run:
+        with tempfile.TemporaryDirectory() as td:
+            args = [sys.executable, "-m", "cbm", "fit", str(folder / "dirs.lp"), "--out", str(Path(td) / "m"),
+                    "--no-progress"] + ([] if model == "default" else ["--model", model])
+            c0, w0 = _children_cpu(), time.perf_counter()
+            r = subprocess.run(args, capture_output=True, text=True, check=False, cwd=ROOT)
+            run = Run(_children_cpu() - c0, time.perf_counter() - w0)
+        if r.returncode != 0:
+            raise RelightError(f"cbm fit --model {model}: exit {r.returncode}: {r.stderr.strip()[-200:]}")
+        return run
+
+    def theirs(basis: str) -> Run:
+        with tempfile.TemporaryDirectory() as td:
+            return fit(folder, Path(td) / "rti", basis)
+
+    ref = {b: best(lambda b=b: theirs(b)) for b in ("ptm", "rbf")}
+    runs = [(f"relight-cli {b}", r) for b, r in ref.items()]
+    runs += [(f"cbm fit --model {m}", best(lambda m=m: ours(m))) for m in models]
+    return [{"what": what, "cpu_s": r.cpu_s, "wall_s": r.wall_s, "cpu_x_relight_ptm": r.cpu_s / ref["ptm"].cpu_s,
+             "wall_x_relight_ptm": r.wall_s / ref["ptm"].wall_s} for what, r in runs]
+
+
 def main(argv: list[str] | None = None) -> int:
     from bench.real import DEV_ITEMS, RELIGHT, data_root, read_realrti_item
     from cbm.errors import InputError
@@ -182,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bases", default="ptm,hsh,rbf")
     ap.add_argument("--data", help="dataset cache (default $CBM_DATA or ~/.cache/cbm-rig/datasets)")
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--speed-item", type=int, help="instead: time cbm fit against relight-cli on every image of "
+                                                   "this RealRTI development item (issue 17's real set)")
+    ap.add_argument("--speed-models", default="ptm,hsh3,default", help="models for --speed-item")
     a = ap.parse_args(argv)
     if find_binary() is None:
         print("bench/relight_cli.py: relight-cli not found ($RELIGHT_CLI or the tools cache, README "
@@ -191,6 +249,20 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     root = data_root(a.data) / "RealRTI"
     try:
+        if a.speed_item is not None:
+            if a.speed_item not in DEV_ITEMS:
+                raise InputError(f"--speed-item: item{a.speed_item} is not a development item {DEV_ITEMS}")
+            folder = root / f"item{a.speed_item}"
+            if not (folder / "dirs.lp").is_file():
+                print(f"RealRTI item{a.speed_item}: not in {root}; skipped")
+                return 0
+            srows = real_speed(folder, [m.strip() for m in a.speed_models.split(",") if m.strip()])
+            print(f"item{a.speed_item}, every image: what | CPU s | wall s | CPU x relight-cli ptm | wall x")
+            for r in srows:
+                print(f"{r['what']} | {r['cpu_s']:.2f} | {r['wall_s']:.2f} | {r['cpu_x_relight_ptm']:.2f}x"
+                      f" | {r['wall_x_relight_ptm']:.2f}x")
+            print(write_csv(srows, Path(a.out) / f"relight_cli_speed_item{a.speed_item}.csv"))
+            return 0
         items = [int(s) for s in a.items.split(",") if s.strip()]
         for num in items:
             folder = root / f"item{num}"
@@ -201,9 +273,11 @@ def main(argv: list[str] | None = None) -> int:
             for basis in bases:
                 res = heldout(cap, basis)
                 ref = dict(zip(("ptm", "hsh", "rbf"), RELIGHT.get(num, (None,) * 3), strict=True)).get(basis)
-                rows.append({"item": num, "basis": basis, "psnr": res["psnr"], "rmse8": res["rmse8"],
+                rows.append({"item": num, "basis": basis, "psnr": res["psnr"], "psnr_round": res["psnr_round"],
+                             "rmse8": res["rmse8"],
                              "issue15_psnr": ref, "fit_cpu_s": res["fit_cpu_s"], "fit_wall_s": res["fit_wall_s"]})
-                print(f"  item{num:<3d} {basis:4s} PSNR {res['psnr']:6.2f} dB (issue 15: "
+                rnd = "" if res["psnr_round"] is None else f", rounded {res['psnr_round']:.2f}"
+                print(f"  item{num:<3d} {basis:4s} PSNR {res['psnr']:6.2f} dB{rnd} (issue 15: "
                       f"{'-' if ref is None else f'{ref:.2f}'})  fit {res['fit_wall_s']:.1f} s wall, "
                       f"{res['fit_cpu_s']:.1f} s CPU")
     except (InputError, RelightError, ValueError) as exc:
