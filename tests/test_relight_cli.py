@@ -68,6 +68,17 @@ def test_relight_cli_fits_what_we_fit(tmp_path: Path, kind: str, basis: str) -> 
     run = relight_cli.fit(lp.parent, tmp_path / "rti", basis)
     assert run.wall_s > 0 and (tmp_path / "rti" / "info.json").is_file()
     ours = fit_model(read_input(lp), kind)
+    # relight-cli's folder reads with our Relight reader into the coefficients we fit (its planes are 8-bit
+    # JPEG, clamped to the central 99.5% of each plane): the format, plane order and scale/bias agree
+    from cbm.io.relight import PTM_TO_RELIGHT, read_relight_planes
+
+    info, planes = read_relight_planes(tmp_path / "rti")
+    assert (info["type"], info["colorspace"], info["colorprofile"]) == (basis, "rgb", "sRGB")
+    coef = np.asarray(ours.fitted.coef, np.float64)  # type: ignore[attr-defined]
+    if kind == "ptm":
+        coef = coef[:, :, list(PTM_TO_RELIGHT), :]
+    theirs_coef = planes.reshape(coef.shape[0], coef.shape[1], -1, 3)
+    assert np.median(np.abs(theirs_coef - coef)) < 0.01, np.median(np.abs(theirs_coef - coef))
     lights = np.array([[0.3, 0.2, np.sqrt(1 - 0.13)], [-0.4, 0.35, np.sqrt(1 - 0.2825)]])
     for i, light in enumerate(lights):
         theirs = relight_cli.render(tmp_path / "rti", light, tmp_path / f"r{i}.png").astype(np.float64)

@@ -3,8 +3,10 @@
 What Relight (cnr-isti-vclab/relight, ``src/rti.cpp``) reads and OpenLIME renders:
 
 - ``info.json``: ``width``, ``height``, ``type`` ("ptm" or "hsh"), ``colorspace`` ("rgb" or "lrgb"),
-  ``nplanes``, ``quality`` and ``materials: [{"scale": [...], "bias": [...], "range": [...]}]``, one entry per
-  plane. A plane byte ``c`` means ``(c / 255 - bias) * scale`` in full-scale-1 units.
+  ``nplanes``, ``quality``, ``colorprofile`` ("sRGB" or "RGB": relight-cli's name for the values' space) and
+  ``materials: [{"scale": [...], "bias": [...], "range": [...]}]``, one entry per plane. A plane byte ``c``
+  means ``(c / 255 - bias) * scale`` in full-scale-1 units (checked against relight-cli's own folders and
+  OpenLIME's shader: tests/test_relight_cli.py, tests/test_openlime.py).
 - Planes are grouped three to a JPEG (its R, G, B), rows top to bottom (ordinary images).
 - ``rgb``: plane ``p`` is basis term ``p // 3`` of colour channel ``p % 3``. ``lrgb``: planes 0-2 are the
   per-pixel colour (bytes used as they are, times luminance), planes 3.. the luminance terms.
@@ -109,6 +111,7 @@ def write_relight(folder: str | os.PathLike[str], model: FittedModel, *, basis: 
         "materials": [{"scale": [float(s) for s in scale], "bias": [float(b) for b in bias],
                        "range": [float(s) for s in scale]}],
         "encoding": encoding,  # ours: the planes hold values in this encoding
+        "colorprofile": "sRGB" if encoding == "srgb" else "RGB",  # as relight-cli names its working space
     })
     if fit_lights is not None:
         info["lights"] = [float(v) for v in np.asarray(fit_lights, np.float64).reshape(-1)]
