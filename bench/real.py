@@ -22,8 +22,10 @@ one line each; with none present the script prints one line and exits 0, so CI s
 Models: names from ``cbm.models`` (``ptm``, ``hsh3``, ``rbf``, ``cbm-rti``, ``auto``...); ``KIND:linear``
 or ``KIND:encoded`` for a baseline fitted in that space (``cbm.fitspace``; default: encoded for sRGB
 inputs); ``KIND+relight`` for a PTM/HSH whose coefficients then go through relight-cli's lossy plane
-storage (a diagnostic of the reference numbers); ``KIND@linear`` for a model fitted to the 8-bit values
-taken as linear (no sRGB decoding: ``--response`` shows when a capture's files hold linear values);
+storage and whose renders are truncated to 8 bits as relight-cli's are (a diagnostic of the reference
+numbers: it reproduces relight-cli's to 0.01 dB, docs/decisions/real-captures.md); ``KIND@linear`` for a
+model fitted to the 8-bit values taken as linear (no sRGB decoding: ``--response`` shows when a capture's
+files hold linear values);
 ``default``: whatever ``cbm fit`` without ``--model`` does, run through the CLI itself on an .lp of the fit
 images. Decoded captures are cached as .npy beside the dataset (``.npy-cache/``).
 
@@ -227,7 +229,7 @@ RELIGHT_QUANTILE = 0.995  # relight-cli's rangeQuantile: each plane's byte range
 
 def relight_storage(model: Any, quality: int = 95) -> Any:
     """The same PTM/HSH after relight-cli's storage of its coefficient planes: each plane (term x channel)
-    clamped to its central 99.5% quantile range over the pixels, quantized to 8 bits, written as JPEG
+    clamped to its central 99.5% quantile range over the pixels, quantized to 8 bits (truncated), written as JPEG
     (quality 95, YCbCr 4:4:4, three planes per image) and read back. A diagnostic: how much of relight-cli's
     score is the file, not the fit."""
     from dataclasses import replace
@@ -242,7 +244,8 @@ def relight_storage(model: Any, quality: int = 95) -> Any:
     lo = np.quantile(planes.reshape(-1, k * c), (1 - RELIGHT_QUANTILE) / 2, axis=0)
     hi = np.quantile(planes.reshape(-1, k * c), (1 + RELIGHT_QUANTILE) / 2, axis=0)
     hi = np.maximum(hi, lo + 1e-6)
-    q = np.round((np.clip(planes, lo, hi) - lo) / (hi - lo) * 255).astype(np.uint8)
+    # floor, not round: relight-cli's Material::Plane::quantize casts with (int) (bench/relight_cli.py)
+    q = np.floor((np.clip(planes, lo, hi) - lo) / (hi - lo) * 255).astype(np.uint8)
     back = np.empty_like(planes)
     with tempfile.TemporaryDirectory() as td:
         for j in range(0, k * c, 3):
@@ -326,13 +329,16 @@ def error_by_level(pred: np.ndarray, truth: np.ndarray) -> dict[str, float | Non
     return out
 
 
-def score(cap: Capture, model: Any, held: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
-    """Metrics of one model's held-out renders, and its mean |error| map (H, W)."""
+def score(cap: Capture, model: Any, held: np.ndarray, *, truncate: bool = False
+          ) -> tuple[dict[str, Any], np.ndarray]:
+    """Metrics of one model's held-out renders, and its mean |error| map (H, W). ``truncate``: 8-bit renders
+    truncated instead of rounded, as relight-cli's ``Rti::render`` writes them (the ``+relight`` models)."""
     truth = stored_truth(cap, held)
     out: dict[str, Any]
     pred = np.asarray(model.render(cap.light_dirs[held]), np.float32)
     if cap.encoding == "srgb":  # what an 8-bit render file holds (cbm.render.to_file_array)
-        pred = (np.round(np.clip(pred, 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
+        levels = np.clip(pred, 0.0, 1.0) * 255.0
+        pred = ((np.floor(levels) if truncate else np.round(levels)) / 255.0).astype(np.float32)
         per = [psnr(float(np.sqrt(np.mean((p - t) ** 2)))) for p, t in zip(pred, truth, strict=True)]
         r = float(np.sqrt(np.mean((pred - truth) ** 2)))
         out = {"psnr": psnr(r), "ssim": ssim(pred, truth), "rmse8": r * 255, "psnr_per_image": float(np.mean(per))}
@@ -358,7 +364,7 @@ def run_capture(cap: Capture, names: list[str], every: int, offset: int,
         except InputError as exc:
             log(f"{cap.item} {name}: {exc}")
             continue
-        res, err = score(cap, model, held)
+        res, err = score(cap, model, held, truncate=name.endswith("+relight"))
         maps[name] = err
         row: dict[str, Any] = {"dataset": cap.dataset, "item": cap.item, "model": name, "kind": model.kind,
                                "space": model.meta.get("params", {}).get("space", ""),
