@@ -13,7 +13,9 @@ entry point says so in one line and the script exits 0.
   others, render each held-out light, PSNR of the RMSE over every held-out pixel, channel and light, 8-bit).
 
 The main program scores the development items (2, 4, 5, 6, 8, 10) per basis and prints the table next to the
-numbers issue 15 quoted (bench/out/relight_cli.csv). bench/real.py (``--relight-cli``) and bench/speed.py
+numbers issue 15 quoted (bench/out/relight_cli.csv); ``--speed-item N`` instead times ``cbm fit`` (the whole
+CLI) against relight-cli's PTM and RBF on every image of item N (issue 17's real set; bench/out/
+relight_cli_speed_itemN.csv). bench/real.py (``--relight-cli``) and bench/speed.py
 (the ``relight-cli ptm`` rows) call the functions here.
 """
 
@@ -172,7 +174,7 @@ def heldout(cap: Any, basis: str, every: int = 6, offset: int = 3, *, keep: Path
 
 def speed_rows(fmt: str, lp_path: Path, repeats: int) -> list[dict[str, Any]]:
     """bench/speed.py's relight-cli rows: its PTM (``-b ptm -p 18``, all cores) on the capture's folder, best of
-    ``repeats`` (CPU seconds of all its threads, and wall seconds). None without the binary."""
+    ``repeats`` (CPU seconds of all its threads, and wall seconds); no rows (and one line) without the binary."""
     if find_binary() is None:
         print("relight-cli not found ($RELIGHT_CLI or the tools cache): no relight-cli rows")
         return []
