@@ -47,7 +47,8 @@ class RelightError(RuntimeError):
 
 
 def find_binary() -> Path | None:
-    """The relight-cli executable: ``$RELIGHT_CLI`` or the tools cache; None when neither is there."""
+    """The relight-cli executable: ``$RELIGHT_CLI`` (only it, when set), else the tools cache, else ``PATH``;
+    None when none has it."""
     env = os.environ.get("RELIGHT_CLI")
     for cand in ([Path(env).expanduser()] if env else []) + [CACHE_BINARY]:
         if cand.is_file() and os.access(cand, os.X_OK):
