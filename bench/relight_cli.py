@@ -50,11 +50,13 @@ def find_binary() -> Path | None:
     """The relight-cli executable: ``$RELIGHT_CLI`` (only it, when set), else the tools cache, else ``PATH``;
     None when none has it."""
     env = os.environ.get("RELIGHT_CLI")
-    for cand in ([Path(env).expanduser()] if env else []) + [CACHE_BINARY]:
-        if cand.is_file() and os.access(cand, os.X_OK):
-            return cand
+    if env:
+        cand = Path(env).expanduser()
+        return cand if cand.is_file() and os.access(cand, os.X_OK) else None
+    if CACHE_BINARY.is_file() and os.access(CACHE_BINARY, os.X_OK):
+        return CACHE_BINARY
     found = shutil.which("relight-cli")
-    return Path(found) if found and not env else None
+    return Path(found) if found else None
 
 
 def _children_cpu() -> float:
