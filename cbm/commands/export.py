@@ -1,5 +1,6 @@
 """`cbm export MODEL --format ptm|rti|relight|viewer --out X`: a model in the RTI world's formats, or as a
-self-contained WebGL2 viewer page (`--with OTHER` shows a second model beside it, e.g. PTM next to CBM)."""
+WebGL2 viewer folder over a tile pyramid (`--with OTHER` shows a second model beside it, e.g. PTM next to CBM;
+`--truth CAPTURE` adds the held-out error layer)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--format", required=True, choices=("ptm", "rti", "relight", "viewer"))
     p.add_argument("--out", required=True, help="output file (.ptm, .rti) or folder (relight, viewer)")
     p.add_argument("--with", dest="other", help="viewer: a second model shown beside MODEL")
+    p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="viewer: bits per stored plane")
+    p.add_argument("--truth", help="viewer: the capture (session, .lp or separated folder) MODEL was fitted "
+                                   "on; its lights the fit did not use give the held-out error layer")
     p.add_argument("--encoding", choices=("srgb", "linear"), default="srgb",
                    help="values stored: srgb (default; what RTIViewer/Relight display as is) or linear "
                         "(exact transcoding of a PTM/HSH model)")
@@ -34,12 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
     model = load_any(args.model, encoding=args.input_encoding)
     if args.format == "viewer":
-        from cbm.io.viewer import write_viewer
-
-        models = [(Path(args.model).name, model)]
-        if args.other:
-            models.insert(0, (Path(args.other).name, load_any(args.other, encoding=args.input_encoding)))
-        print(write_viewer(args.out, models, title=f"cbm viewer: {Path(args.model).name}"))
+        print(_export_viewer(args, model))
         return 0
     lights = refit_lights(model.light_dirs)
     fitted, encoding = model.fitted, args.encoding
@@ -65,3 +64,22 @@ def run(args: argparse.Namespace) -> int:
                       fit_lights=model.light_dirs if len(model.light_dirs) else None)
     print(out)
     return 0
+
+
+def _export_viewer(args: argparse.Namespace, model: object) -> object:
+    from pathlib import Path
+
+    from cbm.io.loaders import load_any
+    from cbm.io.viewer import heldout_error, write_viewer
+
+    models = [(Path(args.model).name, model)]
+    if args.other:
+        models.insert(0, (Path(args.other).name, load_any(args.other, encoding=args.input_encoding)))
+    heldout = {}
+    if args.truth:
+        from cbm.io.inputs import read_input
+
+        truth = read_input(args.truth)
+        heldout = {i: heldout_error(m, truth) for i, (_, m) in enumerate(models)}
+    return write_viewer(args.out, models, title=f"cbm viewer: {Path(args.model).name}", bits=args.bits,
+                        heldout=heldout)

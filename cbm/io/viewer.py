@@ -1,19 +1,34 @@
-"""`cbm export MODEL --format viewer --out DIR`: a self-contained WebGL2 page that renders the model per pixel.
+"""`cbm export MODEL --format viewer --out DIR`: a WebGL2 viewer over a tile pyramid of the model's planes.
 
-The page (``DIR/index.html``, no network needed) holds each model's per-pixel parameters as 8-bit planes,
-four to an RGBA layer of a 2D texture array, each plane with its own scale and bias (``value = byte / 255 *
-scale + bias``); the height field and horizon offset of CBM's shadow model get two planes each (16 bits), since
-a shadow boundary moves with the horizon. The fragment shader (``cbm/viewer/index.html``) evaluates the same
-formulas as the Python renderers:
+``DIR`` holds ``index.html`` (the page, ``cbm/viewer/index.html``, with the manifest inlined), ``manifest.json``
+(the same manifest, for other tools) and, per model, ``mN/LEVEL/ROW_COL.js``: one file per 256 x 256 tile of
+each level of a pyramid (level 0 the full image, each next level half the size, down to one tile). A tile file
+is one JavaScript call, ``cbmTile(model, level, row, col, "BASE64")``, so that a page opened from disk
+(``file://``, where Chromium refuses ``fetch`` and reading back pixels of ``<img>`` tiles) can load it with a
+``<script>`` element, and any static web server serves it as is. The base64 holds the zlib stream (the page
+inflates it with ``DecompressionStream``) of the tile's planes, four to an RGBA layer, 8- or 16-bit
+(``--bits``), each plane with its own scale and bias over the whole pyramid (``value = q / (2^bits - 1) *
+scale + bias``), as RTI web formats quantize. Coarse levels average 2 x 2 quantized values (a sample for
+planes holding codes); for PTM/HSH that is the exact average of the renders (they are linear in the
+coefficients), for CBM it averages the parameters, which is what a coarse level costs (``bench/viewer.py``
+measures it). CBM's height field also travels with an apron around each tile (the horizon march looks
+``t_max`` pixels away), cut at 256 pixels.
+
+The fragment shader evaluates the same formulas as the Python renderers:
 
 - PTM (``ptm``, ``ptm-lrgb``) and HSH (``hsh2``, ``hsh3``) bases;
 - CBM (``cbm.models.cbm.CbmModel``) with a lambert/lambert4/bilinear base, height-field horizon shadows or
-  none, the eq. 7 lobe (Gaussian or Cauchy), and a cosine/linear/biquadratic/paraboloid/Gaussian global model;
+  none, the eq. 7 lobe (Gaussian or Cauchy, or GGX/Beckmann around the normal), and a
+  cosine/linear/biquadratic/paraboloid/Gaussian global model;
 - a validated model (``cbm.models.validated``): the part that won the most pixels among those above, with its
-  choice map as a layer the page lays over the render ("choice map" toggle, legend with each model's share).
+  choice map and cross-validated error as layers.
 
-Up to two models side by side (e.g. PTM next to CBM). `pack_model` is what the page gets, as plain arrays,
-so that a test can check the packing without a browser.
+Layers besides the render: normals and albedo (CBM: its lambert base; PTM/HSH: the least-squares lambert
+fit of the model over a dome of lights, which the shader takes from the coefficients), CBM's shadow and
+highlight masks at the current light, a validated model's choice map and CV error, and the held-out error
+where ``--truth`` gives a capture with lights the fit did not use. Up to two models side by side, locked to
+one view (e.g. PTM next to CBM). `pack_model` is what the page gets, as plain arrays, so a test can check
+the packing without a browser.
 """
 
 from __future__ import annotations
@@ -21,6 +36,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -29,22 +45,40 @@ import numpy as np
 from cbm.errors import InputError
 
 MAX_PLANES = 64
+TILE = 256  # tile side (pixels) of every level
+MAX_APRON = 256  # the height field's border around a tile; the horizon march is cut beyond it
+BITS = (8, 16)
 
 
 class _Planes:
-    def __init__(self, h: int, w: int):
-        self.h, self.w = h, w
+    def __init__(self, h: int, w: int, bits: int = 8):
+        if bits not in BITS:
+            raise InputError(f"viewer: --bits must be 8 or 16, got {bits}")
+        self.h, self.w, self.bits = h, w, bits
+        self.full = (1 << bits) - 1
         self.data: list[np.ndarray] = []
         self.scale: list[float] = []
         self.bias: list[float] = []
         self.names: list[str] = []
+        self.codes: set[int] = set()  # planes of integer codes: coarse levels sample them, never average
+        self.pairs: set[int] = set()  # 8-bit storage: the high plane of a 16-bit value (the low one follows)
 
-    def add(self, name: str, plane: np.ndarray) -> int:
-        """An 8-bit plane; returns its index."""
-        p = np.nan_to_num(np.asarray(plane, np.float64).reshape(self.h, self.w))
+    def _quantize(self, plane: np.ndarray, full: int) -> tuple[np.ndarray, float, float]:
+        p = np.nan_to_num(np.asarray(plane, np.float64).reshape(self.h, self.w), nan=0.0, posinf=0.0,
+                          neginf=0.0)
         lo, hi = float(p.min()), float(p.max())
         scale = hi - lo if hi > lo else 1.0
-        q = np.clip(np.rint((p - lo) / scale * 255.0), 0, 255).astype(np.uint8)
+        p -= lo
+        p *= full / scale
+        np.rint(p, out=p)
+        np.clip(p, 0, full, out=p)
+        return p.astype(np.uint16 if full > 255 else np.uint8), scale, lo
+
+    def add(self, name: str, plane: np.ndarray, *, code: bool = False) -> int:
+        """A plane of ``bits`` bits; returns its index."""
+        q, scale, lo = self._quantize(plane, self.full)
+        if code:
+            self.codes.add(len(self.data))
         self.data.append(q)
         self.scale.append(scale)
         self.bias.append(lo)
@@ -52,36 +86,110 @@ class _Planes:
         return len(self.data) - 1
 
     def add16(self, name: str, plane: np.ndarray) -> int:
-        """A 16-bit value as two planes (high byte, low byte); returns the index of the high one.
-        The shader reads ``(hi * 256 + lo) / 65535 * scale + bias`` with the scale/bias of the high plane."""
-        p = np.nan_to_num(np.asarray(plane, np.float64).reshape(self.h, self.w))
-        lo, hi = float(p.min()), float(p.max())
-        scale = hi - lo if hi > lo else 1.0
-        q = np.clip(np.rint((p - lo) / scale * 65535.0), 0, 65535).astype(np.uint32)
-        self.data += [(q >> 8).astype(np.uint8), (q & 255).astype(np.uint8)]
+        """A 16-bit value as two planes; returns the index of the first. 8-bit storage: high byte, low byte
+        (the shader reads ``(hi * 256 + lo) / 65535 * scale + bias`` with the high plane's scale/bias);
+        16-bit storage: the value, then an unused zero plane (so that plane indices do not depend on
+        ``bits``)."""
+        q, scale, lo = self._quantize(plane, 65535)
+        if self.bits == 16:
+            self.data += [q, np.zeros_like(q)]
+        else:
+            self.pairs.add(len(self.data))
+            self.data += [(q >> 8).astype(np.uint8), (q & 255).astype(np.uint8)]
         self.scale += [scale, 1.0]
         self.bias += [lo, 0.0]
         self.names += [name, name + ".lo"]
         return len(self.data) - 2
 
-    def layers(self) -> np.ndarray:
-        """(L, H, W, 4) uint8 texture-array layers, planes packed four per layer."""
+    def nlayers(self) -> int:
         n = len(self.data)
         if n > MAX_PLANES:
             raise InputError(f"viewer: {n} planes is more than the shader's {MAX_PLANES}")
-        nl = max(1, (n + 3) // 4)
-        out = np.zeros((nl, self.h, self.w, 4), np.uint8)
-        for i, d in enumerate(self.data):
-            out[i // 4, :, :, i % 4] = d
-        return out
+        return max(1, (n + 3) // 4)
+
+    def layers(self) -> np.ndarray:
+        """(L, H, W, 4) texture-array layers (uint8, or uint16 for 16-bit storage), four planes a layer."""
+        return _layers(self.data, self.nlayers(), 0, self.h, 0, self.w, self.bits)
+
+    def value16(self, i: int, data: list[np.ndarray] | None = None) -> np.ndarray:
+        """The 16-bit integer value of the plane (pair) at ``i`` of ``data`` (default: level 0)."""
+        d = self.data if data is None else data
+        if self.bits == 16:
+            return d[i]
+        return (d[i].astype(np.uint16) << 8) | d[i + 1]
 
 
-def _dequant(planes: _Planes, i: int) -> np.ndarray:
-    return planes.data[i].astype(np.float64) / 255.0 * planes.scale[i] + planes.bias[i]
+def _layers(data: list[np.ndarray], nl: int, y0: int, y1: int, x0: int, x1: int, bits: int) -> np.ndarray:
+    out = np.zeros((nl * 4, y1 - y0, x1 - x0), np.uint8 if bits == 8 else np.uint16)
+    for i, d in enumerate(data):
+        out[i] = d[y0:y1, x0:x1]
+    return np.ascontiguousarray(out.reshape(nl, 4, y1 - y0, x1 - x0).transpose(0, 2, 3, 1))
 
 
-def pack_model(model: Any, name: str = "model") -> dict[str, Any]:
-    """The page's description of one fitted model: uniforms, plane scale/bias and the texture layers."""
+def _half(a: np.ndarray, code: bool = False) -> np.ndarray:
+    """(H, W) integers -> (ceil(H/2), ceil(W/2)): the rounded mean of each 2 x 2 block (an odd edge row or
+    column repeated), or its top-left sample for codes."""
+    h, w = a.shape
+    if code:
+        return a[0::2, 0::2].copy()
+    if h % 2 or w % 2:
+        a = np.pad(a, ((0, h % 2), (0, w % 2)), mode="edge")
+    s = a[0::2, 0::2].astype(np.uint32)
+    s += a[1::2, 0::2]
+    s += a[0::2, 1::2]
+    s += a[1::2, 1::2]
+    s += 2
+    s >>= 2
+    return s.astype(a.dtype)
+
+
+def _half_level(pl: _Planes, data: list[np.ndarray]) -> list[np.ndarray]:
+    """The next level's planes: 16-bit pairs averaged as one value."""
+    out: list[np.ndarray] = []
+    i = 0
+    while i < len(data):
+        if i in pl.pairs:
+            v = _half(pl.value16(i, data))
+            out += [(v >> 8).astype(np.uint8), (v & 255).astype(np.uint8)]
+            i += 2
+            continue
+        out.append(_half(data[i], i in pl.codes))
+        i += 1
+    return out
+
+
+def level_sizes(h: int, w: int, tile: int = TILE) -> list[tuple[int, int]]:
+    """(height, width) of each pyramid level: the image, then halves (rounded up) down to one tile."""
+    sizes = [(int(h), int(w))]
+    while max(sizes[-1]) > tile:
+        hh, ww = sizes[-1]
+        sizes.append(((hh + 1) // 2, (ww + 1) // 2))
+    return sizes
+
+
+def pack_model(model: Any, name: str = "model", bits: int = 8) -> dict[str, Any]:
+    """The page's description of one fitted model: uniforms, plane scale/bias and the level-0 texture layers.
+
+    Parameters
+    ----------
+    model : Model or FittedModel
+        PTM, HSH, CBM (height-field or no shadows) or a validated model with such a part.
+    name : str
+    bits : 8 or 16
+        Bits per stored plane.
+
+    Returns
+    -------
+    dict
+        ``name, kind, width, height, nplanes, scale, bias, planes, uniforms`` and ``layers``, (L, H, W, 4)
+        uint8 (uint16 for 16 bits), four planes a layer.
+    """
+    d = _pack(model, name, bits)
+    d["layers"] = d["_planes"].layers()
+    return d
+
+
+def _pack(model: Any, name: str, bits: int) -> dict[str, Any]:
     from cbm.models.hsh import HshModel
     from cbm.models.ptm import PtmModel
 
@@ -92,22 +200,22 @@ def pack_model(model: Any, name: str = "model") -> dict[str, Any]:
     from cbm.models.validated import ValidatedModel
 
     if isinstance(fitted, ValidatedModel):
-        return _pack_validated(fitted, name)
+        return _pack_validated(fitted, name, bits)
     if isinstance(fitted, PtmModel | HshModel):
-        return _pack_linear(fitted, name)
+        return _pack_linear(fitted, name, bits)
     from cbm.models.cbm import CbmModel
 
     if isinstance(fitted, CbmModel):
-        return _pack_cbm(fitted, name)
+        return _pack_cbm(fitted, name, bits)
     raise InputError(f"viewer: model kind {getattr(fitted, 'kind', '?')!r} is not supported (PTM, HSH, CBM)")
 
 
-def _pack_linear(m: Any, name: str) -> dict[str, Any]:
+def _pack_linear(m: Any, name: str, bits: int) -> dict[str, Any]:
     from cbm.models.ptm import PtmModel
 
-    coef = np.asarray(m.coef, np.float64)  # (H, W, K, C)
+    coef = np.asarray(m.coef)  # (H, W, K, C)
     h, w, k, c = coef.shape
-    pl = _Planes(h, w)
+    pl = _Planes(h, w, bits)
     if isinstance(m, PtmModel):
         basis, order = 0, 0
         lrgb = m.rgb is not None
@@ -130,10 +238,25 @@ def _pack_linear(m: Any, name: str) -> dict[str, Any]:
     margin = float(getattr(m, "params", {}).get("theta_margin", 0.01)) if basis == 1 else 0.0
     u = {"type": 1, "basis": basis, "order": order, "nterms": k, "lrgb": int(lrgb), "theta_margin": margin,
          "encoded": int(getattr(m, "space", "linear") == "encoded")}  # sRGB-encoded values (cbm.fitspace)
+    u["lam"] = [[round(float(x), 9) for x in row] for row in _lambert_projection(basis, order, margin)]
     return _describe(name, str(m.kind), pl, u)
 
 
-def _pack_cbm(m: Any, name: str) -> dict[str, Any]:
+def _lambert_projection(basis: int, order: int, margin: float) -> np.ndarray:
+    """(K, 3): a PTM/HSH pixel's lambert vector (albedo times normal) is ``coef.T @`` this: the least-squares
+    lambert fit of the model's renders over a dome of lights. A PTM/HSH render is linear in its
+    coefficients, so that fit is one matrix, ``pinv(L) B(L)``, which the shader applies to the planes it has
+    (normals and albedo layers at no extra storage)."""
+    from cbm.lights import directions, hemisphere
+    from cbm.models.hsh import hsh_basis
+    from cbm.models.ptm import ptm_basis
+
+    l = directions(hemisphere(60, 10, 85))
+    b = ptm_basis(l) if basis == 0 else hsh_basis(l, order, margin)
+    return np.asarray((np.linalg.pinv(l) @ b).T)
+
+
+def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
     from cbm.shadows import HeightShadow
 
     if m.stack is not None or m.base is None:
@@ -143,7 +266,7 @@ def _pack_cbm(m: Any, name: str) -> dict[str, Any]:
                          "(height-field shadows, as in 'cbm', or none)")
     bc = np.asarray(m.base.coef, np.float64)
     h, w, f = bc.shape
-    pl = _Planes(h, w)
+    pl = _Planes(h, w, bits)
     u: dict[str, Any] = {"type": 2, "base_kind": {"bilinear": 0, "lambert": 1, "lambert4": 2}[m.base.kind],
                          "base_n": f}
     u["base0"] = pl.add("base0", bc[..., 0])
@@ -213,9 +336,9 @@ def _pack_cbm(m: Any, name: str) -> dict[str, Any]:
             pl.add("gchroma2", gch[..., 2])
         reason = np.asarray(g.reason, np.float64)
         reason = reason[..., None] if reason.ndim == 2 else reason  # (H, W, K) per channel, or one for all
-        u["global_reason"] = pl.add("greason0", reason[..., 0])
+        u["global_reason"] = pl.add("greason0", reason[..., 0], code=True)
         for ch in range(1, reason.shape[2]):
-            pl.add(f"greason{ch}", reason[..., ch])
+            pl.add(f"greason{ch}", reason[..., ch], code=True)
         u["global_reason_k"] = int(reason.shape[2])
     return _describe(name, str(m.kind), pl, u)
 
@@ -225,23 +348,31 @@ CHOICE_COLORS = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84
                  (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5))
 
 
-def _pack_validated(m: Any, name: str) -> dict[str, Any]:
-    """A validated model: its largest part the page can render (CBM, PTM or HSH), plus the choice map as a
-    layer the page can lay over the render (``choice``: tile size, map, candidate names, colours, shares)."""
+def _pack_validated(m: Any, name: str, bits: int) -> dict[str, Any]:
+    """A validated model: its largest part the page can render (CBM, PTM or HSH), plus the choice map and
+    the CV error as layers (``choice``: region size, map, candidate names, colours, shares, the chosen
+    candidate's CV RMSE per region and which regions the fold fits scored)."""
     won = m.won()
     supported = [k for k in won if _renderable(m.parts[k])]
     if not supported:
         raise InputError(f"viewer: none of the validated model's parts ({', '.join(won)}) can be shown "
                          "(PTM, HSH, CBM)")
     shown = supported[0]
-    d = pack_model(m.parts[shown], name)
+    d = _pack(m.parts[shown], name, bits)
     d["kind"] = f"validated, showing {shown}"
     ty, tx = m.choice.shape
+    cv = np.take_along_axis(np.asarray(m.cv_rmse, np.float32), m.choice[..., None].astype(np.intp), axis=2)[..., 0]
     d["choice"] = {"tile": int(m.tile), "tiles": [int(ty), int(tx)], "names": list(m.candidates),
-                   "map_b64": base64.b64encode(np.ascontiguousarray(m.choice, np.uint8).tobytes()).decode("ascii"),
+                   "map_b64": _b64(np.asarray(m.choice, np.uint8)),
                    "colors": [list(CHOICE_COLORS[j % len(CHOICE_COLORS)]) for j in range(len(m.candidates))],
-                   "won": {k: round(v, 4) for k, v in won.items()}, "shown": shown}
+                   "won": {k: round(v, 4) for k, v in won.items()}, "shown": shown,
+                   "cv_b64": _b64(np.nan_to_num(cv).astype("<f4")), "cv_max": float(np.nanmax(cv)) if cv.size else 0.0,
+                   "sampled_b64": _b64(np.asarray(m.sampled, np.uint8))}
     return d
+
+
+def _b64(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a).tobytes()).decode("ascii")
 
 
 def _renderable(part: Any) -> bool:
@@ -257,41 +388,158 @@ def _renderable(part: Any) -> bool:
 
 
 def _describe(name: str, kind: str, pl: _Planes, u: dict[str, Any]) -> dict[str, Any]:
-    layers = pl.layers()
+    u.setdefault("heldout", -1)
     return {"name": name, "kind": kind, "width": pl.w, "height": pl.h, "nplanes": len(pl.data),
-            "scale": pl.scale, "bias": pl.bias, "planes": pl.names, "uniforms": u, "layers": layers}
+            "scale": pl.scale, "bias": pl.bias, "planes": pl.names, "uniforms": u, "_planes": pl}
 
 
-def viewer_html(descs: list[dict[str, Any]], title: str = "cbm viewer") -> str:
-    """The page with the models embedded (base64 of the texture layers)."""
-    # beside the package's modules (package data); not importlib.resources: the editable install can import
-    # `cbm` as a namespace package outside the repository, where resources.files("cbm") fails
-    template = (Path(__file__).resolve().parents[1] / "viewer" / "index.html").read_text(encoding="utf-8")
-    payload = []
-    for d in descs:
-        dd = {k: v for k, v in d.items() if k != "layers"}
-        dd["layers_b64"] = base64.b64encode(np.ascontiguousarray(d["layers"]).tobytes()).decode("ascii")
-        dd["nlayers"] = int(d["layers"].shape[0])
-        payload.append(dd)
-    blob = json.dumps({"title": title, "models": payload}).replace("</", "<\\/")
-    return template.replace("/*__CBM_DATA__*/null", blob).replace("__CBM_TITLE__", title)
+def heldout_error(model: Any, truth: Any) -> tuple[np.ndarray, int]:
+    """Per-pixel RMSE (linear) of ``model`` (a `cbm.model.Model`) at the lights of ``truth`` (a FitInput of the
+    same capture) that the fit did not use (more than 0.5 degrees from every fit light).
+
+    Returns
+    -------
+    (H, W) float32 RMSE over those lights and the channels, and how many lights that was.
+    """
+    fit_l = np.asarray(model.light_dirs, np.float64).reshape(-1, 3)
+    if not len(fit_l):
+        raise InputError("--truth: the model does not record its fit lights (a .ptm/.rti?), so no light is "
+                         "known to be held out")
+    l = np.asarray(truth.light_dirs, np.float64)
+    cos = (l / np.linalg.norm(l, axis=1, keepdims=True)) @ (fit_l / np.linalg.norm(fit_l, axis=1)[:, None]).T
+    held = np.flatnonzero(cos.max(axis=1) < np.cos(np.radians(0.5)))
+    if not len(held):
+        raise InputError("--truth: every light of the capture was used by the fit: no held-out lights to score")
+    h, w, c = model.shape
+    if tuple(truth.direct.shape[1:3]) != (h, w):
+        raise InputError(f"--truth: images are {truth.direct.shape[2]}x{truth.direct.shape[1]}, the model "
+                         f"{w}x{h}")
+    sse = np.zeros((h, w), np.float64)
+    for i in held:  # one light at a time: memory of one image
+        want = truth.direct[i] if truth.global_ is None else truth.direct[i] + truth.global_[i]
+        got = model.render(l[i:i + 1], encoded=False)[0]
+        sse += ((got - want) ** 2).sum(axis=-1)
+    return np.sqrt(sse / (len(held) * c)).astype(np.float32), int(len(held))
 
 
-def write_viewer(folder: str | os.PathLike[str], models: list[tuple[str, Any]], title: str = "cbm viewer"
-                 ) -> Path:
-    """Write ``folder/index.html`` for up to two (name, model) pairs of the same image size."""
+def _manifest_entry(d: dict[str, Any], folder: str, sizes: list[tuple[int, int]], aprons: list[int],
+                    tile: int) -> dict[str, Any]:
+    out = {k: v for k, v in d.items() if not k.startswith("_")}
+    pl: _Planes = d["_planes"]
+    out.update({"dir": folder, "nlayers": pl.nlayers(), "levels": [list(s) for s in sizes], "aprons": aprons,
+                "tiles": [[-(-hh // tile), -(-ww // tile)] for hh, ww in sizes]})
+    return out
+
+
+def _apron(pl: _Planes, u: dict[str, Any], level: int) -> int:
+    """Border (pixels of ``level``) of the height field around each tile: the march's reach, at most
+    MAX_APRON; 0 without shadows."""
+    if not u.get("has_shadow"):
+        return 0
+    return int(min(MAX_APRON, -(-int(u["t_max"]) // (1 << level)) + 2))
+
+
+def _tile_js(mi: int, k: int, ty: int, tx: int, body: bytes, level: int) -> bytes:
+    z = zlib.compress(body, level) if level else body
+    return b"cbmTile(%d,%d,%d,%d,\"" % (mi, k, ty, tx) + base64.b64encode(z) + b"\");\n"
+
+
+def _write_level(folder: Path, mi: int, k: int, pl: _Planes, data: list[np.ndarray], apron: int,
+                 u: dict[str, Any], tile: int, zlevel: int, pool: Any) -> None:
+    hh, ww = data[0].shape
+    nl = pl.nlayers()
+    hpad = None
+    if apron:
+        hpad = np.pad(pl.value16(int(u["height"]), data), apron, mode="edge")
+    (folder / str(k)).mkdir(parents=True, exist_ok=True)
+
+    def one(ty: int, tx: int) -> None:
+        y0, x0 = ty * tile, tx * tile
+        y1, x1 = min(hh, y0 + tile), min(ww, x0 + tile)
+        body = _layers(data, nl, y0, y1, x0, x1, pl.bits).astype("<u2" if pl.bits == 16 else np.uint8).tobytes()
+        if hpad is not None:
+            body += np.ascontiguousarray(hpad[y0:y1 + 2 * apron, x0:x1 + 2 * apron]).astype("<u2").tobytes()
+        (folder / str(k) / f"{ty}_{tx}.js").write_bytes(_tile_js(mi, k, ty, tx, body, zlevel))
+
+    jobs = [(ty, tx) for ty in range(-(-hh // tile)) for tx in range(-(-ww // tile))]
+    list(pool.map(lambda j: one(*j), jobs))
+
+
+def write_viewer(folder: str | os.PathLike[str], models: list[tuple[str, Any]], title: str = "cbm viewer",
+                 *, bits: int = 8, tile: int = TILE, compress: int = 1,
+                 heldout: dict[int, tuple[np.ndarray, int]] | None = None) -> Path:
+    """Write the viewer folder for up to two (name, model) pairs of the same image size.
+
+    Parameters
+    ----------
+    folder : path
+        Created if missing; ``index.html``, ``manifest.json`` and ``m0/``, ``m1/`` (the tiles) go there.
+    models : list of (name, Model or FittedModel)
+        One, or two shown side by side (the first on the left).
+    title : str
+    bits : 8 or 16
+        Bits per stored plane.
+    tile : int
+        Tile side in pixels.
+    compress : int
+        zlib level of the tiles (0: stored as is).
+    heldout : dict, optional
+        Model index -> ((H, W) held-out RMSE, number of held-out lights), as `heldout_error` gives: the
+        held-out error layer of that model.
+
+    Returns
+    -------
+    Path of ``index.html``.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     from cbm.io.atomic import atomic_write_bytes
 
     if not 1 <= len(models) <= 2:
         raise InputError(f"viewer: 1 or 2 models, got {len(models)}")
-    descs = [pack_model(m, n) for n, m in models]
+    if not 16 <= tile <= 2048:
+        raise InputError(f"viewer: tile side {tile} out of range (16..2048)")
+    descs = [_pack(m, n, bits) for n, m in models]
     if len({(d["width"], d["height"]) for d in descs}) != 1:
         raise InputError("viewer: side-by-side models must have the same image size")
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
+    entries = []
+    with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+        for mi, d in enumerate(descs):
+            pl: _Planes = d["_planes"]
+            if heldout and mi in heldout:
+                err, n_held = heldout[mi]
+                d["uniforms"]["heldout"] = pl.add16("heldout", err)
+                d["heldout_max"], d["heldout_lights"] = float(np.max(err)) if err.size else 0.0, int(n_held)
+            sizes = level_sizes(pl.h, pl.w, tile)
+            aprons = [_apron(pl, d["uniforms"], k) for k in range(len(sizes))]
+            data = pl.data
+            for k in range(len(sizes)):
+                if k:
+                    data = _half_level(pl, data)
+                _write_level(out / f"m{mi}", mi, k, pl, data, aprons[k], d["uniforms"], tile, compress, pool)
+            entries.append(_manifest_entry(d, f"m{mi}", sizes, aprons, tile))
+    manifest = {"format": "cbm-viewer-tiles", "version": 2, "title": title, "tile": tile, "bits": bits,
+                "compression": "zlib" if compress else "none", "models": entries}
+    atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=1).encode("utf-8"))
     path = out / "index.html"
-    atomic_write_bytes(path, viewer_html(descs, title).encode("utf-8"))
+    atomic_write_bytes(path, viewer_html(manifest).encode("utf-8"))
     return path
+
+
+def viewer_html(manifest: dict[str, Any]) -> str:
+    """The page, with ``manifest`` inlined (a page opened from disk cannot fetch a sibling JSON file)."""
+    # beside the package's modules (package data); not importlib.resources: the editable install can import
+    # `cbm` as a namespace package outside the repository, where resources.files("cbm") fails
+    template = (Path(__file__).resolve().parents[1] / "viewer" / "index.html").read_text(encoding="utf-8")
+    title = str(manifest.get("title", "cbm viewer"))
+    blob = json.dumps(manifest).replace("</", "<\\/")
+    return template.replace("/*__CBM_DATA__*/null", blob).replace("__CBM_TITLE__", _html_escape(title))
+
+
+def _html_escape(s: str) -> str:
+    return s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
 # --- driving a headless browser (tests, benchmarks) ------------------------------------------------------
@@ -312,16 +560,31 @@ def find_browser() -> str | None:
     return None
 
 
-def _run_page(page: Path, query: str, timeout: float) -> str:
-    import re
-    import subprocess
-
+def _browser_cmd(url: str, window: tuple[int, int], extra: list[str]) -> list[str]:
     browser = find_browser()
     if browser is None:
         raise InputError("no Chromium-family browser found (install Debian's 'chromium' or set CBM_BROWSER)")
-    cmd = [browser, "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--disable-gpu-sandbox", "--virtual-time-budget=60000", "--dump-dom",
-           f"{Path(page).resolve().as_uri()}?{query}"]
+    return [browser, "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+            "--disable-gpu-sandbox", "--hide-scrollbars", f"--window-size={window[0]},{window[1]}",
+            "--force-device-scale-factor=1", "--virtual-time-budget=120000", *extra, url]
+
+
+def page_url(page: str | os.PathLike[str], query: str = "") -> str:
+    """``file://`` URL of a page (an ``http://`` URL is kept), with ``query``."""
+    p = str(page)
+    base = p if p.startswith(("http://", "https://", "file://")) else Path(p).resolve().as_uri()
+    return f"{base}?{query}" if query else base
+
+
+def run_page(page: str | os.PathLike[str], query: str, timeout: float = 120.0,
+             window: tuple[int, int] = (800, 600)) -> str:
+    """Open the page (path or URL) with ``query`` in headless Chromium; the text it leaves in ``#result``.
+
+    Raises InputError when the page wrote nothing or an ``ERROR`` line."""
+    import re
+    import subprocess
+
+    cmd = _browser_cmd(page_url(page, query), window, ["--dump-dom"])
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     m = re.search(r'<pre id="result"[^>]*>(.*?)</pre>', r.stdout, re.S)
     if not m or not m.group(1).strip():
@@ -333,17 +596,58 @@ def _run_page(page: Path, query: str, timeout: float) -> str:
     return text
 
 
+
+def browser_screenshot(page: str | os.PathLike[str], query: str, png: str | os.PathLike[str],
+                       window: tuple[int, int] = (800, 600), timeout: float = 120.0) -> Path:
+    """A PNG screenshot of the page (path or URL) with ``query`` at ``window`` size, taken once the page has
+    loaded its tiles (virtual time: the browser runs the page until its loads and timers are done)."""
+    import subprocess
+
+    out = Path(png).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = _browser_cmd(page_url(page, query), window, [f"--screenshot={out}"])
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    if not out.is_file():
+        raise InputError(f"{page}: no screenshot (browser exit {r.returncode})")
+    return out
+
+
 def browser_render(page: str | os.PathLike[str], light_dirs: np.ndarray, timeout: float = 120.0) -> np.ndarray:
     """Render the page's first model at (M, 3) lights in headless Chromium: (M, H, W, 3) float32 linear,
-    read back from a float framebuffer (the shader's own numbers, before display encoding)."""
+    read back from a float framebuffer (the shader's own numbers, before display encoding), drawn from the
+    full-resolution tiles."""
     l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
     spec = ";".join(",".join(f"{v:.8f}" for v in row) for row in l)
-    parts = _run_page(Path(page), f"test={spec}", timeout).split()
+    parts = run_page(Path(page), f"test={spec}", timeout).split()
     w, h, n = int(parts[1]), int(parts[2]), int(parts[3])
     arr = np.frombuffer(base64.b64decode(parts[4]), np.float32).reshape(n, h, w, 4)
     return np.ascontiguousarray(arr[:, ::-1, :, :3])  # framebuffer rows run bottom to top
 
 
+def browser_view(page: str | os.PathLike[str], query: str, size: tuple[int, int] = (64, 48),
+                 timeout: float = 120.0) -> tuple[np.ndarray, dict[str, Any]]:
+    """What the page shows (its canvas, (H, W, 3) uint8 as displayed, ``size`` = (W, H) framebuffer
+    pixels) at the view and light of ``query`` (``view=CX,CY,ZOOM&light=X,Y,Z&layer=...``: image pixel
+    (CX, CY) at the centre, ZOOM framebuffer pixels per image pixel), once the tiles in view have loaded,
+    and the page's own account of it (``level``, ``tiles_in_view``, ``tiles_requested``, ``renderer``)."""
+    text = run_page(page, f"{query}&probe=shot&size={size[0]}x{size[1]}", timeout,
+                    (max(320, size[0]), max(240, size[1])))
+    head, _, b64 = text.partition("\n")
+    info = json.loads(head[len("SHOT "):])
+    arr = np.frombuffer(base64.b64decode(b64.strip()), np.uint8).reshape(info["height"], info["width"], 4)
+    return np.ascontiguousarray(arr[::-1, :, :3]), info
+
+
+def browser_frame_time(page: str | os.PathLike[str], frames: int = 5, size: tuple[int, int] = (1920, 1080),
+                       query: str = "view=fit", timeout: float = 600.0) -> dict[str, Any]:
+    """The page's frame time with a ``size`` framebuffer (the tiles in view loaded first, the light moving
+    between frames): ``ms_per_frame``, ``renderer`` (the GL renderer string: SwiftShader when no GPU is
+    used), ``level``, ``tiles_drawn``, ``width``, ``height``."""
+    text = run_page(page, f"{query}&probe=frames&frames={int(frames)}&size={size[0]}x{size[1]}", timeout,
+                    (min(size[0], 1920), min(size[1], 1080)))
+    return dict(json.loads(text[len("FRAMES "):]))
+
+
 def browser_bench(page: str | os.PathLike[str], frames: int = 30, timeout: float = 300.0) -> str:
     """The page's own 4 MP frame-rate line, measured in headless Chromium (software GL unless a GPU is used)."""
-    return _run_page(Path(page), f"bench={int(frames)}", timeout)[len("BENCH "):]
+    return run_page(Path(page), f"bench={int(frames)}", timeout)[len("BENCH "):]
