@@ -638,16 +638,59 @@ def browser_view(page: str | os.PathLike[str], query: str, size: tuple[int, int]
     return np.ascontiguousarray(arr[::-1, :, :3]), info
 
 
+class _ClockServer:
+    """The page's folder over http on 127.0.0.1, with ``/__clock`` answering this machine's clock (seconds):
+    the real time a headless page's probe reads (its own clock is virtual)."""
+
+    def __init__(self, folder: Path):
+        import threading
+        from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+        class Handler(SimpleHTTPRequestHandler):
+            def log_message(self, *args: Any) -> None:
+                pass
+
+            def do_GET(self) -> None:
+                if self.path.startswith("/__clock"):
+                    import time
+
+                    body = f"{time.perf_counter():.6f}".encode()
+                    self.send_response(200)
+                    self.send_header("Content-Type", "text/plain")
+                    self.send_header("Content-Length", str(len(body)))
+                    self.end_headers()
+                    self.wfile.write(body)
+                    return
+                super().do_GET()
+
+        self.srv = ThreadingHTTPServer(("127.0.0.1", 0), lambda *a: Handler(*a, directory=str(folder)))
+        self.thread = threading.Thread(target=self.srv.serve_forever, daemon=True)
+
+    def __enter__(self) -> str:
+        self.thread.start()
+        return f"http://127.0.0.1:{self.srv.server_address[1]}"
+
+    def __exit__(self, *exc: object) -> None:
+        self.srv.shutdown()
+        self.srv.server_close()
+
+
+def _timed_probe(page: str | os.PathLike[str], query: str, timeout: float, window: tuple[int, int]) -> str:
+    p = Path(page)
+    with _ClockServer(p.parent) as base:
+        return run_page(f"{base}/{p.name}", f"{query}&clock={base}/__clock", timeout, window)
+
+
 def browser_frame_time(page: str | os.PathLike[str], frames: int = 5, size: tuple[int, int] = (1920, 1080),
                        query: str = "view=fit", timeout: float = 600.0) -> dict[str, Any]:
     """The page's frame time with a ``size`` framebuffer (the tiles in view loaded first, the light moving
-    between frames): ``ms_per_frame``, ``renderer`` (the GL renderer string: SwiftShader when no GPU is
-    used), ``level``, ``tiles_drawn``, ``width``, ``height``."""
-    text = run_page(page, f"{query}&probe=frames&frames={int(frames)}&size={size[0]}x{size[1]}", timeout,
-                    (min(size[0], 1920), min(size[1], 1080)))
+    between frames), timed by the real clock: ``ms_per_frame``, ``renderer`` (the GL renderer string:
+    SwiftShader when no GPU is used), ``level``, ``tiles_drawn``, ``width``, ``height``."""
+    text = _timed_probe(page, f"{query}&probe=frames&frames={int(frames)}&size={size[0]}x{size[1]}", timeout,
+                        (min(size[0], 1920), min(size[1], 1080)))
     return dict(json.loads(text[len("FRAMES "):]))
 
 
 def browser_bench(page: str | os.PathLike[str], frames: int = 30, timeout: float = 300.0) -> str:
     """The page's own 4 MP frame-rate line, measured in headless Chromium (software GL unless a GPU is used)."""
-    return run_page(Path(page), f"bench={int(frames)}", timeout)[len("BENCH "):]
+    return _timed_probe(page, f"bench={int(frames)}", timeout, (800, 600))[len("BENCH "):]
