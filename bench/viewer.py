@@ -63,7 +63,7 @@ def bench_export(tmp: Path) -> list[dict[str, Any]]:
     small = _scene_fits("stone", 64, 96, ("ptm",))[0]["ptm"]
     big = PtmModel(coef=np.tile(np.asarray(small.coef, np.float32), (63, 63, 1, 1)),
                    level=np.zeros((64 * 63, 96 * 63), np.uint8))
-    rows = []
+    rows: list[dict[str, Any]] = []
     cpu, wall = _timed(lambda: write_ptm(tmp / "big.ptm", ptm_from_model(big)))
     size = (tmp / "big.ptm").stat().st_size
     (tmp / "big.ptm").unlink()
@@ -145,7 +145,7 @@ def screenshots(tmp: Path, out: Path) -> list[dict[str, Any]]:
     low = np.array([np.cos(np.radians(25)) * np.cos(0.6), np.cos(np.radians(25)) * np.sin(0.6),
                     np.sin(np.radians(25))])
     light = ",".join(f"{v:.4f}" for v in low)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for layer in SHOTS:
         png = browser_screenshot(page, f"ui=0&pair=second&layer={layer}&light={light}", out / f"{layer}.png",
                                  window=(440, 300 + 87))

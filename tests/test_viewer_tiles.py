@@ -155,10 +155,13 @@ def test_a_view_requests_only_the_tiles_in_view(tmp_path: Path, fitted: dict[str
         assert info["tiles_in_view"] == 2 and info["tiles_requested"] == 2 and info["level"] == 0
         paths.clear()
         # the whole image at half size: level 1 (48 x 32, two tiles) and nothing of level 0
-        _, info = browser_view(url, "view=fit", size=(48, 32))
+        got, info = browser_view(url, "view=fit&light=" + ",".join(f"{v:.8f}" for v in LIGHT), size=(48, 32))
         tiles = sorted(p for p in paths if p.endswith(".js"))
         assert tiles == ["/m0/1/0_0.js", "/m0/1/0_1.js"], tiles
         assert info["level"] == 1 and info["tiles_requested"] == info["tiles_in_view"] == 2
+        # a PTM is linear in its coefficients: level 1 shows the mean of each 2 x 2 block of the render
+        full = fitted["ptm"].render(LIGHT[None])[0].reshape(32, 2, 48, 2, 3).mean(axis=(1, 3))
+        assert np.abs(got - _srgb(full) * 255).max() <= 3
     finally:
         srv.shutdown()
         srv.server_close()
