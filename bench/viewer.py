@@ -12,7 +12,7 @@ no GPU is used, so frame times are software numbers; the renderer string is prin
 - coarse: each level k of a 256 px model's pyramid shown at 2^-k zoom (one screen pixel per level pixel)
   against the 2^k x 2^k mean of the full-resolution render, in 8-bit sRGB units (PTM/HSH: exact up to
   rounding, since renders are linear in the coefficients; CBM: its parameters are averaged).
-- frames: the light moving, each model zoomed so that its image fills 1920 x 1080.
+- frames: the light moving, each model (256 px) at 8x so that it fills the 1920 x 1080 framebuffer.
 """
 
 from __future__ import annotations
@@ -111,11 +111,11 @@ def bench_coarse(tmp: Path) -> list[dict[str, Any]]:
 
 
 def bench_frames(tmp: Path, frames: int) -> list[dict[str, Any]]:
-    fits, _, _ = _scene_fits("sponge", 384, 384, ("ptm", "hsh3", "cbm"))
+    fits, _, _ = _scene_fits("sponge", 256, 256, ("ptm", "hsh3", "cbm"))
     rows = []
     for kind, m in fits.items():
         page = write_viewer(tmp / f"f_{kind}", [(kind, m)])
-        r = browser_frame_time(page, frames=frames, size=(1920, 1080), query="view=192,192,4", timeout=3000)
+        r = browser_frame_time(page, frames=frames, size=(1920, 1080), query="view=128,128,8", timeout=3000)
         rows.append({"row": "frame", "what": kind, "ms_per_frame": r["ms_per_frame"], "width": r["width"],
                      "height": r["height"], "tiles_drawn": r["tiles_drawn"], "renderer": r["renderer"]})
         print(f"frame {kind:5s} {r['ms_per_frame']:9.0f} ms at {r['width']}x{r['height']} "
@@ -148,10 +148,10 @@ def screenshots(tmp: Path, out: Path) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for layer in SHOTS:
         png = browser_screenshot(page, f"ui=0&pair=second&layer={layer}&light={light}", out / f"{layer}.png",
-                                 window=(440, 300 + 87))
+                                 window=(400, 280))
         rows.append({"row": "screenshot", "what": layer, "bytes": png.stat().st_size})
     png = browser_screenshot(page, f"ui=0&pair=split&light={light}&view={w / 2},{h / 2},2", out / "split.png",
-                             window=(440, 300 + 87))
+                             window=(400, 280))
     rows.append({"row": "screenshot", "what": "split", "bytes": png.stat().st_size})
     print(f"screenshots: {', '.join(r['what'] for r in rows)} -> {out}")
     return rows

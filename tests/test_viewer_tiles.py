@@ -315,3 +315,35 @@ def test_24_mp_model_exports_and_opens(tmp_path: Path, fitted: dict[str, Any]) -
     assert info["tiles_requested"] == info["tiles_in_view"] <= 4
     _, info = browser_view(page, f"view=fit&{q}", size=(480, 320))
     assert info["level"] == 3 and info["tiles_requested"] == info["tiles_in_view"] == 6  # 756 x 504: 3 x 2
+
+
+def test_export_truth_adds_the_heldout_layer_and_refuses_a_capture_without_unseen_lights(
+        tmp_path: Path, fitted: dict[str, Any], capsys: pytest.CaptureFixture[str]) -> None:
+    from cbm.cli import main
+    from cbm.io.images import write_image
+    from cbm.io.lp import write_lp
+    from cbm.io.modelfile import save_model
+    from cbm.model import Model
+
+    sc, l = fitted["scene"], fitted["lights"]
+    save_model(Model(fitted["ptm"], l, (H, W, 3)), tmp_path / "ptm")
+    held = np.array([[0.5, 0.1, np.sqrt(0.74)], [-0.2, 0.6, np.sqrt(0.6)]])
+
+    def capture(name: str, dirs: np.ndarray) -> Path:
+        (tmp_path / name).mkdir()
+        names = [f"{i:02d}.exr" for i in range(len(dirs))]
+        for n, x in zip(names, dirs, strict=True):
+            write_image(tmp_path / name / n, (sc.direct(x) + sc.global_(x)).astype(np.float32))
+        write_lp(tmp_path / name / "lights.lp", names, dirs)
+        return tmp_path / name / "lights.lp"
+
+    lp = capture("cap", np.concatenate([l[:4], held]))
+    assert main(["export", str(tmp_path / "ptm"), "--format", "viewer", "--truth", str(lp),
+                 "--out", str(tmp_path / "v")]) == 0
+    m = json.loads((tmp_path / "v" / "manifest.json").read_text())["models"][0]
+    assert m["heldout_lights"] == 2 and m["planes"][m["uniforms"]["heldout"]] == "heldout"
+    assert m["heldout_max"] > 0
+    seen = capture("seen", l[:4])
+    assert main(["export", str(tmp_path / "ptm"), "--format", "viewer", "--truth", str(seen),
+                 "--out", str(tmp_path / "v2")]) == 2
+    assert "no held-out lights" in capsys.readouterr().err
