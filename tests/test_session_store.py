@@ -24,6 +24,8 @@ from tests.conftest import run_cli
 
 ARGS = ["--size", "32", "--no-progress", "--seed", "5", "--scene", "cloth"]
 FRAMES = 61
+# Long enough that the second CLI starts (seconds under load) while the first still captures: 6 moves x 1.5 s.
+SLOW_SETTLE_S = 1.5
 
 
 def files_of(root: Path) -> dict[str, bytes]:
@@ -103,7 +105,7 @@ def test_replay_onto_a_folder_holding_its_source_refuses(copy: Path, tmp_path: P
 
 
 def test_overwrite_during_a_running_capture_is_refused_naming_the_writer(reference: Path, tmp_path: Path) -> None:
-    slow = positions(tmp_path, settle=0.3)
+    slow = positions(tmp_path, settle=SLOW_SETTLE_S)
     out = tmp_path / "S"
     proc = rig_popen("capture", "--positions", str(slow), "--out", str(out), "--realtime", *ARGS)
     wait_for_lines(out / "journal.jsonl", 3, proc)
@@ -118,7 +120,7 @@ def test_overwrite_during_a_running_capture_is_refused_naming_the_writer(referen
 
 
 def test_two_concurrent_resumes_one_refused_no_frame_journaled_twice(reference: Path, tmp_path: Path) -> None:
-    slow = positions(tmp_path, settle=0.3)
+    slow = positions(tmp_path, settle=SLOW_SETTLE_S)
     out = tmp_path / "S"
     r = run_cli("rig", "capture", "--positions", str(slow), "--out", str(out), *ARGS,
                 env={"CBM_RIG_CRASH_AT": "before-frame:20"})
