@@ -59,11 +59,13 @@ from cbm.shadows import (
     OFFSETS_DEG,
     ClassifierShadow,
     HeightShadow,
+    LightResidual,
     LogisticShadow,
     azimuth_elevation,
     bright_levels,
     fit_height_offsets,
     fit_height_shadow,
+    fit_light_residual,
     fit_logistic,
     height_fit_weights,
     height_visibility,
@@ -126,7 +128,9 @@ class CbmConfig:
     global component's model. ``shadow_features``, ``prior``, ``spatial``: the logistic shadow's;
     ``soft_mask``: the classifier's distance soft mask. ``ambient``: the fraction of the base left in cast
     shadow (plain RTI input); ``plain_global``: a global term linear in l fitted jointly with the base on
-    plain RTI input (height-field shadows and a lambertian base only).
+    plain RTI input (height-field shadows and a lambertian base only). ``shadow_residual``: the ratio shadow
+    models (``height``, ``logistic``) also keep what they got wrong at each captured light and carry it to new
+    lights by a kernel in light direction (:class:`cbm.shadows.LightResidual`, N numbers per pixel).
     """
 
     shadow: str = "logistic"
@@ -148,6 +152,7 @@ class CbmConfig:
     spec_camera: str | float = "auto"
     ambient: bool = False
     plain_global: bool = False
+    shadow_residual: bool = False
 
     def __post_init__(self) -> None:
         if self.base not in BASES:
@@ -357,8 +362,9 @@ class ShadowContext:
 class ShadowFit:
     """A fitted shadow term: the model (None: no stored term), its visibility at the fit lights ``vis``
     (N, P), the ambient fraction (H, W) or None, the stored direct images of a model that keeps them
-    (``stack`` (H, W, N, C), ``stack_lit`` (H, W, N), ``stack_dirs`` (N, 3)), and what it adds to the
-    model's ``params`` and ``diagnostics``."""
+    (``stack`` (H, W, N, C), ``stack_lit`` (H, W, N), ``stack_dirs`` (N, 3)), the visibility residual
+    carried to new lights (``residual``, or None), and what it adds to the model's ``params`` and
+    ``diagnostics``."""
 
     shadow: ClassifierShadow | LogisticShadow | HeightShadow | None
     vis: np.ndarray
@@ -368,6 +374,7 @@ class ShadowFit:
     stack_dirs: np.ndarray | None = None
     params: dict[str, Any] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    residual: LightResidual | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -555,8 +562,15 @@ class _RatioShadow(ShadowModelBase):
                                                      wt)
             amb_img = amb.astype(np.float32).reshape(H, W)
             vis = vis + (1.0 - vis) * amb[None]
+        residual = None
+        if ctx.config.shadow_residual:
+            # what the model got wrong at the captured lights, carried to new lights (the fit lights' visibility
+            # is then the rendered one, which the lobe and the global term are fitted under)
+            residual = fit_light_residual(target, vis, wt, band.light, (H, W))
+            vis = residual.apply(vis.reshape(N, H, W), band.light).reshape(N, -1)
+            params = {**params, "residual_width": residual.width, "residual_floor": residual.floor}
         return ShadowFit(sh, vis, ambient=amb_img, params={**params, "ambient": bool(ctx.config.ambient)},
-                         diagnostics=diag)
+                         diagnostics=diag, residual=residual)
 
 
 class LogisticShadowModel(_RatioShadow):

@@ -49,6 +49,9 @@ __all__ = [
     "LogisticShadow",
     "fit_logistic",
     "interpolate_direct",
+    "LightResidual",
+    "residual_kernel",
+    "fit_light_residual",
 ]
 
 
@@ -555,8 +558,8 @@ class HeightShadow:
     n_coefficients = 2
 
 
-SCALES = tuple(float(x) for x in np.round(np.arange(0.5, 1.55, 0.05), 3))
-SOFTNESS_DEG = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0)
+SCALES = tuple(float(x) for x in np.round(np.arange(0.5, 3.05, 0.05), 3))
+SOFTNESS_DEG = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0)
 OFFSETS_DEG = tuple(float(x) for x in np.arange(-12.0, 12.1, 1.0))
 
 
@@ -682,3 +685,86 @@ def height_visibility(th: np.ndarray, offset: np.ndarray, el: np.ndarray, scale:
     z = np.asarray(el, np.float64)[:, None] - hor
     z /= max(softness, 1e-4)
     return _sigmoid(z, out=z).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The captured shadows' residual, interpolated between the captured lights (ours)
+
+
+@dataclass(frozen=True, eq=False)
+class LightResidual:
+    """What a shadow model got wrong at the captured lights, carried to new lights by a kernel in light direction.
+
+    ``residual`` (H, W, N) float16: the soft visibility target minus the model's visibility at each captured
+    light ``light_dirs`` (N, 3). A new light ``l`` gets ``sum_i k_i r_i / (sum_i k_i + floor)`` with
+    ``k_i = exp(-angle(l, l_i)^2 / (2 width^2))``: near a captured light its residual, far from all of them
+    (``floor`` is the kernel at one light spacing) a fading one. N numbers per pixel.
+
+    Why: at pixel scale the visibility is fractional (a pixel's footprint is partly lit) and where the surface
+    is not a height field (overhangs, undercuts, pores) the horizons are wrong; both errors are seen at the
+    captured lights, and they change little over the few degrees between a new light and its nearest captured
+    one (docs/decisions/hard-geometry.md).
+    """
+
+    residual: np.ndarray
+    light_dirs: np.ndarray
+    width: float
+    floor: float
+
+    def weights(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, N) float32 normalized kernel weights of the captured lights for ``light_dirs`` (M, 3)."""
+        l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
+        ang = np.arccos(np.clip(l @ np.asarray(self.light_dirs, np.float64).T, -1.0, 1.0))
+        k = np.exp(-0.5 * (ang / max(self.width, 1e-6)) ** 2)
+        return (k / (k.sum(axis=1, keepdims=True) + self.floor)).astype(np.float32)
+
+    def apply(self, vis: np.ndarray, light_dirs: np.ndarray) -> np.ndarray:
+        """``vis`` (M, H, W) corrected at ``light_dirs`` (M, 3) and clipped to [0, 1] (float32)."""
+        H, W, N = self.residual.shape
+        corr = self.weights(light_dirs) @ self.residual.reshape(H * W, N).astype(np.float32).T
+        out = np.asarray(vis, np.float32) + corr.reshape(-1, H, W)
+        return np.clip(out, 0.0, 1.0, out=out)
+
+    @property
+    def n_coefficients(self) -> int:
+        return int(self.residual.shape[-1])
+
+
+# the residual kernel's width and the distance of its floor, in light spacings (residual_kernel)
+RESIDUAL_WIDTH = 0.4
+RESIDUAL_FLOOR_AT = 1.0
+
+
+def residual_kernel(light_dirs: np.ndarray) -> tuple[float, float]:
+    """The kernel of :class:`LightResidual` for a captured light set: ``(width, floor)``.
+
+    The width is 0.4 of the median angle between a captured light and its nearest neighbour (so a light
+    halfway between two keeps mostly their mean, one at a captured light mostly its own residual); the floor
+    is the kernel's value at that spacing. One light: no neighbour, a width of 10 degrees.
+    """
+    l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
+    if len(l) < 2:
+        spacing = float(np.radians(25.0))
+    else:
+        ang = np.arccos(np.clip(l @ l.T, -1.0, 1.0))
+        np.fill_diagonal(ang, np.inf)
+        spacing = float(np.median(ang.min(axis=1)))
+    width = RESIDUAL_WIDTH * max(spacing, 1e-3)
+    return width, float(np.exp(-0.5 * (RESIDUAL_FLOOR_AT * spacing / width) ** 2))
+
+
+def fit_light_residual(target: np.ndarray, vis: np.ndarray, weight: np.ndarray, light_dirs: np.ndarray,
+                       shape: tuple[int, int]) -> LightResidual:
+    """:class:`LightResidual` of a shadow model's visibility ``vis`` against soft targets ``target``, both (N, P).
+
+    Samples with no weight (``weight`` (N, P) <= 0: invalid, or the base predicts no light there) say nothing
+    about the visibility: their residual is 0.
+    """
+    H, W = shape
+    r = np.where(np.asarray(weight) > 0, finite(np.asarray(target, np.float32) - np.asarray(vis, np.float32)), 0.0)
+    width, floor = residual_kernel(light_dirs)
+    res = np.ascontiguousarray(r.T.reshape(H, W, -1)).astype(np.float16)
+    return LightResidual(residual=res, light_dirs=np.asarray(light_dirs, np.float32).reshape(-1, 3), width=width,
+                         floor=floor)

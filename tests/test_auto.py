@@ -41,7 +41,7 @@ def test_flat_matte_scene_stores_no_shadow_or_lobe_and_is_smaller_than_ptm():
 def test_shadowed_scene_keeps_shadows_where_observed_and_never_exceeds_the_full_model():
     inp, held, truth = sim_input("stone")
     auto = fit(inp, "auto")
-    full = fit(inp, "cbm")
+    full = fit(inp, "cbm-height")
     # a shadow term (or, for a height field, the per-pixel horizon correction) at some pixels, not all
     shadow = auto.meta()["coefficient_breakdown"]["shadow"]
     assert 0 < shadow < full.meta()["coefficient_breakdown"]["shadow"]
@@ -55,10 +55,10 @@ def test_shadowed_scene_keeps_shadows_where_observed_and_never_exceeds_the_full_
 
 def test_render_equals_full_model_where_both_choose_the_same():
     inp, held, _ = sim_input("glossy")
-    v = VARIANTS["cbm"]
+    v = VARIANTS["cbm-height"]
     same = f"{v['global_model']}-{v.get('global_color', 'rgb')}"
     auto = fit(inp, "auto", force_shadow=True, force_specular=True, global_candidates=[same])
-    full = fit(inp, "cbm")
+    full = fit(inp, "cbm-height")
     j = auto.candidates.index(same)
     chosen = auto.global_choice() == j
     assert chosen.mean() > 0.5

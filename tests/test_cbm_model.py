@@ -75,7 +75,7 @@ def test_shadow_mask_follows_the_true_visibility(cloth):
     assert np.abs(pred - vis).mean() < 0.5 * np.abs(1 - vis).mean()
 
 
-@pytest.mark.parametrize("kind,n", [("cbm", 30), ("cbm-compact", 21), ("cbm-logistic", 34),
+@pytest.mark.parametrize("kind,n", [("cbm-height", 30), ("cbm-compact", 21), ("cbm-logistic", 34),
                                     ("cbm-paper-class", 35), ("cbm-paraboloid", 27)])
 def test_coefficient_counts_are_honest(cloth, kind, n):
     inp, lt, _, _ = cloth

@@ -44,8 +44,9 @@ def lambert_input(h: int = 12, w: int = 10):
 
 
 def test_variant_configs_keep_their_options() -> None:
-    assert VARIANTS["cbm"] == {"shadow": "height", "global_model": "cosine", "spec_shape": "auto",
-                               "spec_space": "normal"}
+    assert VARIANTS["cbm-height"] == {"shadow": "height", "global_model": "cosine", "spec_shape": "auto",
+                                      "spec_space": "normal"}
+    assert VARIANTS["cbm"] == {**VARIANTS["cbm-height"], "shadow_residual": True}
     assert CbmConfig.from_options(**VARIANTS["cbm-compact"]) == CONFIGS["cbm-compact"]
     assert CONFIGS["cbm-rti"].plain_global and CONFIGS["cbm-logistic"].shadow == "logistic"
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -97,7 +97,7 @@ def thin_bands(monkeypatch):
     monkeypatch.setattr(fit_mod, "MIN_ROWS_PER_HALO", 1)
 
 
-@pytest.mark.parametrize("kind,separated", [("cbm", True), ("cbm-rti", False), ("cbm-logistic", True)])
+@pytest.mark.parametrize("kind,separated", [("cbm-height", True), ("cbm-rti", False), ("cbm-logistic", True)])
 def test_tiled_fit_does_not_depend_on_the_tile_and_matches_the_whole_image_fit(kind, separated, thin_bands):
     inp, truth = scene_input("stone", 48, seed=1, separated=separated)
     whole = fit(inp, kind, tile_pixels=1 << 30)

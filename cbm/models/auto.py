@@ -33,7 +33,8 @@ asks for an int).
 Options (``cbm fit --model auto`` uses the defaults): ``folds`` (4), ``tile`` (4), ``rel_tol`` (0.03),
 ``tolerance`` (1e-3), ``global_floor`` (1e-5), ``global_candidates`` (names like ``"paraboloid-lrgb"``;
 default: every available one), ``force_shadow`` / ``force_specular`` (keep every term the full model has: for
-tests), ``direct_variant`` (default ``cbm``, or ``cbm-rti`` for plain RTI input where registered).
+tests), ``direct_variant`` (default ``cbm-height``: ``cbm`` without its shadow residual, or ``cbm-rti``
+for plain RTI input where registered).
 """
 
 from __future__ import annotations
@@ -371,7 +372,7 @@ def fit_auto(
     from cbm.models.cbm import CbmModel
 
     if direct_variant is None:  # the variant made for the input: plain RTI images have their own
-        direct_variant = "cbm-rti" if inp.global_ is None and "cbm-rti" in registered_names() else "cbm"
+        direct_variant = "cbm-rti" if inp.global_ is None and "cbm-rti" in registered_names() else "cbm-height"
 
     # the whole input, as the variant would see it: a direct-only call would look like plain RTI input, which
     # the height-field variants model differently (a global term fitted jointly with the base)

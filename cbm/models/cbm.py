@@ -9,17 +9,21 @@ Registered variants (see docs/decisions/cbm-models.md for the study behind the d
                         field, horizons marched, scale/softness/per-pixel offset fitted to the captured shadows),
                         lambertian base, a microfacet lobe around the normal (GGX or Beckmann, width and peak
                         pooled over the material, the base corrected jointly; distribution and camera height
-                        chosen from the data: ``cbm.specular.fit_microfacet``), cosine global per channel.
-                        30 numbers per pixel (2 + 3 + 3 + 4 + 18).
-``cbm-compact``         ``cbm`` with a luminance x chroma global: 21 per pixel.
-``cbm-rti``             ``cbm`` for plain RTI images (no separation): + a linear global term fitted jointly
-                        with the base (21 per pixel); on separated input identical to ``cbm``.
+                        chosen from the data: ``cbm.specular.fit_microfacet``), cosine global per channel,
+                        and the shadow term's residual at each captured light carried to new lights by a kernel
+                        in light direction (``cbm.shadows.LightResidual``: pixel-scale partial shadows and
+                        geometry that is no height field; docs/decisions/hard-geometry.md).
+                        30 + N numbers per pixel (2 + N + 3 + 3 + 4 + 18; N captured lights).
+``cbm-height``          ``cbm`` without the shadow residual (height-field horizons alone): 30 per pixel.
+``cbm-compact``         ``cbm-height`` with a luminance x chroma global: 21 per pixel.
+``cbm-rti``             ``cbm-height`` for plain RTI images (no separation): + a linear global term fitted jointly
+                        with the base (21 per pixel); on separated input identical to ``cbm-height``.
 ``cbm-logistic``        ours, purely per pixel: horizon-logistic shadow (6) instead of the height field.
 ``cbm-paper-class``     (:mod:`cbm.study`) the paper literally: threshold labels, Algorithm 1 classifier + distance
                         soft mask, bilinear eq. 6 base, eq. 7 lobe (per-pixel peak direction), Gaussian eq. 8 global.
 ``cbm-paper-interp``    (:mod:`cbm.study`) the paper's interpolation (Sec. 2.1.1, eqs. 1-3) of the stored direct
                         images, eq. 8 global.
-``cbm-gaussian``,       ``cbm`` with the paper's global models, eq. 8 / 9 / 10.
+``cbm-gaussian``,       ``cbm-height`` with the paper's global models, eq. 8 / 9 / 10.
 ``cbm-biquadratic``,
 ``cbm-paraboloid``
 ======================  ===========================================================================================
@@ -82,6 +86,7 @@ from cbm.parts import (
 from cbm.shadows import (
     ClassifierShadow,
     HeightShadow,
+    LightResidual,
     LogisticShadow,
     azimuth_elevation,
     biquadratic_features,
@@ -105,7 +110,10 @@ _OURS = CbmConfig(shadow="height", labels="ratio", base="lambert", specular=True
                   spec_space="normal", spec_shape="auto", spec_camera="auto")
 # the product's variants (the paper's, cbm-paper-class and cbm-paper-interp, are cbm.study's)
 CONFIGS: dict[str, CbmConfig] = {
-    "cbm": _OURS,
+    # the shadow residual on `cbm` alone (measured on the Mitsuba scenes: docs/decisions/hard-geometry.md); the
+    # other variants keep the height-field term of issue 15 as it was, 30 numbers per pixel
+    "cbm": CbmConfig.from_options(_OURS, shadow_residual=True),
+    "cbm-height": _OURS,
     "cbm-compact": CbmConfig.from_options(_OURS, global_color="lrgb"),
     "cbm-rti": CbmConfig.from_options(_OURS, plain_global=True),
     "cbm-logistic": CbmConfig.from_options(_OURS, shadow="logistic"),
@@ -134,6 +142,7 @@ class CbmModel:
     stack_dirs: np.ndarray | None = None  # (N, 3)
     channels: int = 3
     ambient: np.ndarray | None = None  # (H, W): fraction of the base left in cast shadow (plain RTI input)
+    shadow_residual: LightResidual | None = None  # the shadow term's residual at the fit lights, carried over
 
     # ---- rendering ------------------------------------------------------------------------------------
     def shadow_mask(self, light_dirs: np.ndarray, ambient: bool = True) -> np.ndarray:
@@ -146,7 +155,7 @@ class CbmModel:
             v = self.shadow.mask(l)
             if ambient and self.ambient is not None:
                 v = v + (1.0 - v) * self.ambient[None]
-            return v
+            return v if self.shadow_residual is None else self.shadow_residual.apply(v, l)
         assert self.base is not None
         H, W = self.base.coef.shape[:2]
         return np.ones((len(l), H, W), np.float32)
@@ -191,6 +200,9 @@ class CbmModel:
             a["shadow.offset"] = self.shadow.offset
         if self.ambient is not None:
             a["shadow.ambient"] = self.ambient
+        if self.shadow_residual is not None:
+            a["shadow.residual"] = self.shadow_residual.residual
+            a["shadow.residual_dirs"] = self.shadow_residual.light_dirs
         if self.specular is not None:
             a["spec.mu"] = self.specular.mu
             a["spec.eta"] = self.specular.eta
@@ -227,7 +239,8 @@ class CbmModel:
             "components": ["direct", "global"] if self.global_ is not None else ["direct"],
             "n_coefficients": self.n_coefficients,
             "coefficient_breakdown": self.coefficient_breakdown(),
-            "shared_arrays": ["interp.light_dirs"] if self.stack is not None else [],
+            "shared_arrays": (["interp.light_dirs"] if self.stack is not None else [])
+            + (["shadow.residual_dirs"] if self.shadow_residual is not None else []),
             "channels": self.channels,
         }
 
@@ -242,6 +255,8 @@ class CbmModel:
             b["direct_chroma"] = int(self.base.chroma.shape[-1])
         if self.shadow is not None:
             b["shadow"] = int(self.shadow.n_coefficients) + (0 if self.ambient is None else 1)
+            if self.shadow_residual is not None:
+                b["shadow_residual"] = self.shadow_residual.n_coefficients
         if self.specular is not None:
             b["specular"] = self.specular.n_coefficients
         if self.global_ is not None:
@@ -318,13 +333,13 @@ def fit_cbm(inp: FitInput, config: CbmConfig | None = None, *, kind: str = "cbm"
         diag.update(g.diagnostics)
     return CbmModel(kind=kind, base=base_model(cfg, coef, chroma, H, W), shadow=sh.shadow, specular=spec,
                     global_=glob, params=mparams, diagnostics=diag, stack=sh.stack, stack_lit=sh.stack_lit,
-                    stack_dirs=sh.stack_dirs, channels=C, ambient=sh.ambient)
+                    stack_dirs=sh.stack_dirs, channels=C, ambient=sh.ambient, shadow_residual=sh.residual)
 
 
 # the options a model's params record (in this order)
 _PARAM_FIELDS = ("shadow", "labels", "base", "specular", "global_model", "global_color", "shadow_features", "prior",
                  "spatial", "use_normals", "spec_tint", "soft_mask", "spec_shape", "spec_space", "spec_fill", "ambient",
-                 "plain_global")
+                 "plain_global", "shadow_residual")
 
 
 def _base_diagnostics(band: Band, base: BaseState, cfg: CbmConfig) -> dict[str, Any]:
@@ -371,10 +386,15 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
                            rank_deficient=bool(p.get("global_rank_deficient", False)))
     for k in ("global_cap", "global_rank_deficient"):
         p.pop(k, None)
+    res = None
+    if "shadow.residual" in arrays:
+        res = LightResidual(residual=np.asarray(arrays["shadow.residual"]),
+                            light_dirs=np.asarray(arrays["shadow.residual_dirs"]), width=float(p["residual_width"]),
+                            floor=float(p["residual_floor"]))
     return CbmModel(kind=str(meta["kind"]), base=base, shadow=sh, specular=spec, global_=glob, params=p,
                     diagnostics=dict(meta.get("diagnostics", {})), stack=arrays.get("interp.stack"),
                     stack_lit=arrays.get("interp.lit"), stack_dirs=arrays.get("interp.light_dirs"),
-                    channels=int(meta.get("channels", 3)), ambient=arrays.get("shadow.ambient"))
+                    channels=int(meta.get("channels", 3)), ambient=arrays.get("shadow.ambient"), shadow_residual=res)
 
 def _make_fit(name: str, config: CbmConfig) -> Any:
     def fit_variant(inp: FitInput, **opts: Any) -> CbmModel:
@@ -560,6 +580,7 @@ def register_variant(name: str, config: CbmConfig, description: str) -> None:
 _DESCRIPTIONS = {
     "cbm": "CBM, ours: height-field horizon shadows, lambertian base, eq.7 highlights, cosine global per channel",
     "cbm-compact": "CBM, ours, luminance x chroma global (21 coefficients per pixel)",
+    "cbm-height": "CBM, ours, without the shadow residual: height-field horizons alone (the cbm of issue 15)",
     "cbm-rti": "CBM for plain RTI images (no separation): cbm + a linear global term fitted jointly with the base",
     "cbm-logistic": "CBM, ours, per-pixel horizon-logistic shadows (no height field; purely per pixel)",
     "cbm-gaussian": "CBM (ours) with the paper's Gaussian global model (eq. 8)",
