@@ -567,8 +567,10 @@ class _RatioShadow(ShadowModelBase):
             # what the model got wrong at the captured lights, carried to new lights (the fit lights' visibility
             # is then the rendered one, which the lobe and the global term are fitted under)
             residual = fit_light_residual(target, vis, wt, band.light, (H, W))
-            vis = residual.apply(vis.reshape(N, H, W), band.light).reshape(N, -1)
-            params = {**params, "residual_width": residual.width, "residual_floor": residual.floor}
+            v3 = vis.reshape(N, H, W)
+            vis = residual.apply(v3, band.light, v3).reshape(N, -1)
+            params = {**params, "residual_width_el": residual.width_el, "residual_width_az": residual.width_az,
+                      "residual_floor": residual.floor}
         return ShadowFit(sh, vis, ambient=amb_img, params={**params, "ambient": bool(ctx.config.ambient)},
                          diagnostics=diag, residual=residual)
 

@@ -697,8 +697,12 @@ class LightResidual:
 
     ``residual`` (H, W, N) float16: the soft visibility target minus the model's visibility at each captured
     light ``light_dirs`` (N, 3). A new light ``l`` gets ``sum_i k_i r_i / (sum_i k_i + floor)`` with
-    ``k_i = exp(-angle(l, l_i)^2 / (2 width^2))``: near a captured light its residual, far from all of them
-    (``floor`` is the kernel at one light spacing) a fading one. N numbers per pixel.
+    ``k_i = g_i exp(-(del_el / width_el)^2 / 2 - (del_az cos el / width_az)^2 / 2)`` (elevation and azimuth
+    differences to ``l_i``, the azimuth's scaled by the cosine of the mean elevation; ``g_i`` the gate of
+    :meth:`apply`): near a captured light its
+    residual, far from all of them (``floor`` is the kernel at one light spacing) a fading one. The kernel is
+    narrower in elevation than in azimuth: a pixel's visibility is a function of the light's elevation above a
+    horizon that changes slowly with azimuth. N numbers per pixel.
 
     Why: at pixel scale the visibility is fractional (a pixel's footprint is partly lit) and where the surface
     is not a height field (overhangs, undercuts, pores) the horizons are wrong; both errors are seen at the
@@ -708,40 +712,65 @@ class LightResidual:
 
     residual: np.ndarray
     light_dirs: np.ndarray
-    width: float
+    width_el: float
+    width_az: float
     floor: float
+    gate: float = 0.3
 
-    def weights(self, light_dirs: np.ndarray) -> np.ndarray:
-        """(M, N) float32 normalized kernel weights of the captured lights for ``light_dirs`` (M, 3)."""
-        l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
-        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
-        ang = np.arccos(np.clip(l @ np.asarray(self.light_dirs, np.float64).T, -1.0, 1.0))
-        k = np.exp(-0.5 * (ang / max(self.width, 1e-6)) ** 2)
-        return (k / (k.sum(axis=1, keepdims=True) + self.floor)).astype(np.float32)
+    def kernel(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, N) float32 kernel values ``k_i`` of the captured lights for ``light_dirs`` (M, 3) (unnormalized)."""
+        az, el = azimuth_elevation(light_dirs)
+        az_i, el_i = azimuth_elevation(self.light_dirs)
+        d_el = el[:, None] - el_i[None]
+        d_az = np.angle(np.exp(1j * (az[:, None] - az_i[None]))) * np.cos(0.5 * (el[:, None] + el_i[None]))
+        q = (d_el / max(self.width_el, 1e-6)) ** 2 + (d_az / max(self.width_az, 1e-6)) ** 2
+        return np.exp(-0.5 * q).astype(np.float32)
 
-    def apply(self, vis: np.ndarray, light_dirs: np.ndarray) -> np.ndarray:
-        """``vis`` (M, H, W) corrected at ``light_dirs`` (M, 3) and clipped to [0, 1] (float32)."""
+    def apply(self, vis: np.ndarray, light_dirs: np.ndarray, vis_fit: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+        """``vis`` (M, H, W), the model's visibility at ``light_dirs`` (M, 3), corrected and clipped to [0, 1].
+
+        ``vis_fit`` (N, H, W) is the model's own visibility at the captured lights: a captured light's residual
+        is carried only as far as the model's visibility stays what it was there (a Gaussian gate of width
+        ``gate`` on the difference), since where the model moves a shadow edge between the two lights the
+        residual belongs to the old edge, not to the new one."""
         H, W, N = self.residual.shape
-        corr = self.weights(light_dirs) @ self.residual.reshape(H * W, N).astype(np.float32).T
-        out = np.asarray(vis, np.float32) + corr.reshape(-1, H, W)
-        return np.clip(out, 0.0, 1.0, out=out)
+        P = H * W
+        k = self.kernel(light_dirs)  # (M, N)
+        v = np.asarray(vis, np.float32).reshape(len(k), P)
+        vf = np.asarray(vis_fit, np.float32).reshape(N, P)
+        r = self.residual.reshape(P, N)
+        out = v.copy()
+        inv_gate = np.float32(1.0 / max(self.gate, 1e-6))
+        for c0 in range(0, P, chunk):
+            sl = slice(c0, min(P, c0 + chunk))
+            rc = r[sl].astype(np.float32)  # (p, N)
+            vfc = vf[:, sl].T  # (p, N)
+            for j in range(len(k)):
+                g = (v[j, sl, None] - vfc) * inv_gate
+                np.square(g, out=g)
+                g *= np.float32(-0.5)
+                np.exp(g, out=g)
+                g *= k[j][None]
+                out[j, sl] += (g * rc).sum(axis=1) / (g.sum(axis=1) + np.float32(self.floor))
+        res = out.reshape(-1, H, W)
+        return np.clip(res, 0.0, 1.0, out=res)
 
     @property
     def n_coefficients(self) -> int:
         return int(self.residual.shape[-1])
 
 
-# the residual kernel's width and the distance of its floor, in light spacings (residual_kernel)
-RESIDUAL_WIDTH = 0.4
-RESIDUAL_FLOOR_AT = 1.0
+# the residual kernel's widths in elevation and in azimuth, in light spacings (residual_kernel)
+RESIDUAL_WIDTH_EL = 0.24
+RESIDUAL_WIDTH_AZ = 0.57
 
 
-def residual_kernel(light_dirs: np.ndarray) -> tuple[float, float]:
-    """The kernel of :class:`LightResidual` for a captured light set: ``(width, floor)``.
+def residual_kernel(light_dirs: np.ndarray) -> tuple[float, float, float]:
+    """The kernel of :class:`LightResidual` for a captured light set: ``(width_el, width_az, floor)``, radians.
 
-    The width is 0.4 of the median angle between a captured light and its nearest neighbour (so a light
-    halfway between two keeps mostly their mean, one at a captured light mostly its own residual); the floor
-    is the kernel's value at that spacing. One light: no neighbour, a width of 10 degrees.
+    The widths are :data:`RESIDUAL_WIDTH_EL` and :data:`RESIDUAL_WIDTH_AZ` of the median angle between a
+    captured light and its nearest neighbour (21 deg for 30 lights over 15-80 deg: 5 and 12 deg); the floor is
+    the kernel's value one spacing away (at the widths' geometric mean). One light: a spacing of 25 deg.
     """
     l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
     l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
@@ -750,9 +779,9 @@ def residual_kernel(light_dirs: np.ndarray) -> tuple[float, float]:
     else:
         ang = np.arccos(np.clip(l @ l.T, -1.0, 1.0))
         np.fill_diagonal(ang, np.inf)
-        spacing = float(np.median(ang.min(axis=1)))
-    width = RESIDUAL_WIDTH * max(spacing, 1e-3)
-    return width, float(np.exp(-0.5 * (RESIDUAL_FLOOR_AT * spacing / width) ** 2))
+        spacing = max(float(np.median(ang.min(axis=1))), 1e-3)
+    w_el, w_az = RESIDUAL_WIDTH_EL * spacing, RESIDUAL_WIDTH_AZ * spacing
+    return w_el, w_az, float(np.exp(-0.5 * spacing**2 / (w_el * w_az)))
 
 
 def fit_light_residual(target: np.ndarray, vis: np.ndarray, weight: np.ndarray, light_dirs: np.ndarray,
@@ -764,7 +793,7 @@ def fit_light_residual(target: np.ndarray, vis: np.ndarray, weight: np.ndarray, 
     """
     H, W = shape
     r = np.where(np.asarray(weight) > 0, finite(np.asarray(target, np.float32) - np.asarray(vis, np.float32)), 0.0)
-    width, floor = residual_kernel(light_dirs)
+    w_el, w_az, floor = residual_kernel(light_dirs)
     res = np.ascontiguousarray(r.T.reshape(H, W, -1)).astype(np.float16)
-    return LightResidual(residual=res, light_dirs=np.asarray(light_dirs, np.float32).reshape(-1, 3), width=width,
-                         floor=floor)
+    return LightResidual(residual=res, light_dirs=np.asarray(light_dirs, np.float32).reshape(-1, 3), width_el=w_el,
+                         width_az=w_az, floor=floor)

@@ -42,31 +42,40 @@ def fit_lights() -> np.ndarray:
 
 def test_residual_kernel_and_apply_are_exact_where_they_should_be():
     lf = fit_lights()
-    width, floor = residual_kernel(lf)
+    w_el, w_az, floor = residual_kernel(lf)
     ang = np.degrees(np.arccos(np.clip(lf @ lf.T, -1, 1)))
     np.fill_diagonal(ang, np.inf)
-    assert np.degrees(width) == pytest.approx(0.4 * np.median(ang.min(1)), rel=1e-6)
+    spacing = np.median(ang.min(1))
+    assert np.degrees(w_el) == pytest.approx(0.24 * spacing, rel=1e-6)
+    assert np.degrees(w_az) == pytest.approx(0.57 * spacing, rel=1e-6)
     assert 0 < floor < 0.1
     r = np.zeros((2, 3, len(lf)), np.float32)
     r[0, 0, 4] = -0.5
-    res = LightResidual(r.astype(np.float16), lf.astype(np.float32), width, floor)
-    out = res.apply(np.ones((3, 2, 3), np.float32), np.stack([lf[4], lf[5], [0.0, 0.0, 1.0]]))
-    # at the captured light its residual (shared a little with the neighbours and the floor), elsewhere none
-    assert out[0, 0, 0] == pytest.approx(1 - 0.5 / (1 + floor + _others(res, 4)), abs=2e-3)
+    res = LightResidual(r.astype(np.float16), lf.astype(np.float32), w_el, w_az, floor)
+    k = res.kernel(lf[4:5])[0]
+    own = k / (k.sum() + floor)
+    assert k[4] == pytest.approx(1.0) and own[4] > 0.9  # mostly its own residual; the floor keeps a little back
+    out = res.apply(np.ones((3, 2, 3), np.float32), np.stack([lf[4], lf[5], [0.0, 0.0, 1.0]]),
+                    np.ones((len(lf), 2, 3), np.float32))
+    assert out[0, 0, 0] == pytest.approx(1 - 0.5 * own[4], abs=1e-3)
+    # elsewhere in the image nothing; at the neighbouring captured light and at the zenith (far) almost nothing
     assert out[0, 1:].min() == 1.0 and out[0, 0, 1:].min() == 1.0
     assert out[1, 0, 0] > 0.99 and out[2, 0, 0] == pytest.approx(1.0, abs=1e-3)
+    # narrower in elevation than in azimuth: 3 deg up weighs less than 3 deg around
+    az, el = np.degrees(np.arctan2(lf[4, 1], lf[4, 0])), np.degrees(np.arcsin(lf[4, 2]))
+    up, around = res.kernel(np.stack([light_dir(az, el + 3), light_dir(az + 3 / np.cos(np.radians(el)), el)]))[:, 4]
+    assert up < 0.9 * around
+    # the gate: where the model's own visibility changed since the captured light, its residual is not carried
+    up_res = LightResidual(-res.residual, res.light_dirs, w_el, w_az, floor)  # +0.5 at light 4
+    dark = np.zeros((1, 2, 3), np.float32)
+    same = up_res.apply(dark, lf[4:5], np.zeros((len(lf), 2, 3), np.float32))[0, 0, 0]
+    moved = up_res.apply(dark, lf[4:5], np.ones((len(lf), 2, 3), np.float32))[0, 0, 0]
+    assert same == pytest.approx(0.5 * own[4], abs=1e-3) and moved < 0.3 * same
     assert res.n_coefficients == len(lf)
     # samples without weight say nothing: residual 0
     t = np.zeros((len(lf), 6), np.float32)
     fr = fit_light_residual(t, np.ones_like(t), np.zeros_like(t), lf, (2, 3))
     assert fr.residual.shape == (2, 3, len(lf)) and not fr.residual.any()
-
-
-def _others(res: LightResidual, i: int) -> float:
-    """Kernel mass of the other captured lights at captured light ``i``."""
-    ang = np.arccos(np.clip(res.light_dirs @ res.light_dirs[i], -1, 1))
-    k = np.exp(-0.5 * (ang / res.width) ** 2)
-    return float(k.sum() - 1.0)
 
 
 def test_block_shadows_at_unseen_lights_recovered_by_the_residual_not_by_the_height_field():

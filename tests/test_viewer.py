@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -36,7 +37,9 @@ def models() -> dict[str, object]:
     out: dict[str, object] = {}
     for kind in ("ptm", "ptm-lrgb", "hsh3"):
         out[kind] = get(kind).fit(FitInput(light_dirs=l, direct=d + g))
-    out["cbm"] = get("cbm").fit(FitInput(light_dirs=l, direct=d, global_=g))
+    # the shader has the height-field term, not yet the shadow residual carried between the captured lights
+    # (cbm.shadows.LightResidual): the model it renders is `cbm` without it
+    out["cbm"] = dataclasses.replace(get("cbm").fit(FitInput(light_dirs=l, direct=d, global_=g)), shadow_residual=None)
     return out
 
 

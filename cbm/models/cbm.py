@@ -92,6 +92,7 @@ from cbm.shadows import (
     biquadratic_features,
     fit_height_offsets,
     fit_height_scalars,
+    fit_light_residual,
     height_fit_weights,
     height_visibility,
     integrate_normals,
@@ -143,6 +144,7 @@ class CbmModel:
     channels: int = 3
     ambient: np.ndarray | None = None  # (H, W): fraction of the base left in cast shadow (plain RTI input)
     shadow_residual: LightResidual | None = None  # the shadow term's residual at the fit lights, carried over
+    _memo: dict[bool, np.ndarray] = field(default_factory=dict, repr=False)
 
     # ---- rendering ------------------------------------------------------------------------------------
     def shadow_mask(self, light_dirs: np.ndarray, ambient: bool = True) -> np.ndarray:
@@ -155,10 +157,23 @@ class CbmModel:
             v = self.shadow.mask(l)
             if ambient and self.ambient is not None:
                 v = v + (1.0 - v) * self.ambient[None]
-            return v if self.shadow_residual is None else self.shadow_residual.apply(v, l)
+            if self.shadow_residual is None:
+                return v
+            return self.shadow_residual.apply(v, l, self._fit_visibility(ambient))
         assert self.base is not None
         H, W = self.base.coef.shape[:2]
         return np.ones((len(l), H, W), np.float32)
+
+    def _fit_visibility(self, ambient: bool) -> np.ndarray:
+        """The shadow term's own visibility (N, H, W) at the residual's captured lights (cached)."""
+        assert self.shadow_residual is not None and isinstance(self.shadow, LogisticShadow | HeightShadow)
+        if ambient not in self._memo:
+            l = self.shadow_residual.light_dirs
+            v = self.shadow.mask(l)
+            if ambient and self.ambient is not None:
+                v = v + (1.0 - v) * self.ambient[None]
+            self._memo[ambient] = v
+        return self._memo[ambient]
 
     def render_direct(self, light_dirs: np.ndarray) -> np.ndarray:
         l = check_light_dirs(light_dirs)
@@ -389,7 +404,8 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
     res = None
     if "shadow.residual" in arrays:
         res = LightResidual(residual=np.asarray(arrays["shadow.residual"]),
-                            light_dirs=np.asarray(arrays["shadow.residual_dirs"]), width=float(p["residual_width"]),
+                            light_dirs=np.asarray(arrays["shadow.residual_dirs"]),
+                            width_el=float(p["residual_width_el"]), width_az=float(p["residual_width_az"]),
                             floor=float(p["residual_floor"]))
     return CbmModel(kind=str(meta["kind"]), base=base, shadow=sh, specular=spec, global_=glob, params=p,
                     diagnostics=dict(meta.get("diagnostics", {})), stack=arrays.get("interp.stack"),
@@ -528,6 +544,9 @@ def _height_scalars(inp: FitInput, cfg: CbmConfig, p: ImageParams, coef: np.ndar
         # the final lobe's noise levels, on the same pixels: their offsets, visibility and residual
         off = fit_height_offsets(th, y, w2, el, scale, softness)
         vis = height_visibility(th, off, el, scale, softness)
+        if cfg.shadow_residual:  # the lobe is fitted under the corrected visibility, as in the tiles
+            v3 = vis.reshape(N, 1, -1)
+            vis = fit_light_residual(target, vis, wt, light, (1, vis.shape[1])).apply(v3, light, v3).reshape(N, -1)
         lit_s = np.unpackbits(lit_b[rs][:, cs], axis=-1, count=N).reshape(-1, N).T.astype(np.float32)
         rec: dict[str, float] = {}
         S = lum_s.shape[1]
