@@ -8,10 +8,12 @@ For each scene: fit on the 30 hemisphere30 lights (true components, as ``bench/m
 
 - each CBM variant of ``--variants`` (``cbm-height``: height-field horizons alone; ``cbm``: with the
   shadow residual carried between the captured lights),
-- ``oracle-vis``: the ``cbm`` fit rendered with the true visibility masks at the held-out lights in place of
+- ``oracle-vis``: the first variant's fit rendered with the true visibility masks at the held-out lights in place of
   its shadow term (what a perfect shadow term buys that model),
-- ``oracle-global``: the ``cbm`` fit with the true global component at the held-out lights,
+- ``oracle-global``: that fit with the true global component at the held-out lights,
 - ``oracle-both``: both at once (what is left is the base and the highlight),
+- ``oracle-ratio``: the ideal soft shadow term of that fit (true direct over its unshadowed direct, in [0, 1]),
+- ``oracle-direct``: the true direct with the fit's global (the global term's own error),
 
 with the RMSE inside true cast shadows and the cosine-weighted visibility error of the shadow term (mean
 ``base * |v - v_true|`` over the base's mean at the held-out lights). Writes bench/out/hard_geometry.csv.
