@@ -49,6 +49,9 @@ __all__ = [
     "LogisticShadow",
     "fit_logistic",
     "interpolate_direct",
+    "LightResidual",
+    "residual_kernel",
+    "fit_light_residual",
 ]
 
 
@@ -555,8 +558,8 @@ class HeightShadow:
     n_coefficients = 2
 
 
-SCALES = tuple(float(x) for x in np.round(np.arange(0.5, 1.55, 0.05), 3))
-SOFTNESS_DEG = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0)
+SCALES = tuple(float(x) for x in np.round(np.arange(0.5, 3.05, 0.05), 3))
+SOFTNESS_DEG = (0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0)
 OFFSETS_DEG = tuple(float(x) for x in np.arange(-12.0, 12.1, 1.0))
 
 
@@ -682,3 +685,115 @@ def height_visibility(th: np.ndarray, offset: np.ndarray, el: np.ndarray, scale:
     z = np.asarray(el, np.float64)[:, None] - hor
     z /= max(softness, 1e-4)
     return _sigmoid(z, out=z).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The captured shadows' residual, interpolated between the captured lights (ours)
+
+
+@dataclass(frozen=True, eq=False)
+class LightResidual:
+    """What a shadow model got wrong at the captured lights, carried to new lights by a kernel in light direction.
+
+    ``residual`` (H, W, N) float16: the soft visibility target minus the model's visibility at each captured
+    light ``light_dirs`` (N, 3). A new light ``l`` gets ``sum_i k_i r_i / (sum_i k_i + floor)`` with
+    ``k_i = g_i exp(-(del_el / width_el)^2 / 2 - (del_az cos el / width_az)^2 / 2)`` (elevation and azimuth
+    differences to ``l_i``, the azimuth's scaled by the cosine of the mean elevation; ``g_i`` the gate of
+    :meth:`apply`): near a captured light its
+    residual, far from all of them (``floor`` is the kernel at one light spacing) a fading one. The kernel is
+    narrower in elevation than in azimuth: a pixel's visibility is a function of the light's elevation above a
+    horizon that changes slowly with azimuth. N numbers per pixel.
+
+    Why: at pixel scale the visibility is fractional (a pixel's footprint is partly lit) and where the surface
+    is not a height field (overhangs, undercuts, pores) the horizons are wrong; both errors are seen at the
+    captured lights, and they change little over the few degrees between a new light and its nearest captured
+    one (docs/decisions/hard-geometry.md).
+    """
+
+    residual: np.ndarray
+    light_dirs: np.ndarray
+    width_el: float
+    width_az: float
+    floor: float
+    gate: float = 0.3
+
+    def kernel(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, N) float32 kernel values ``k_i`` of the captured lights for ``light_dirs`` (M, 3) (unnormalized)."""
+        az, el = azimuth_elevation(light_dirs)
+        az_i, el_i = azimuth_elevation(self.light_dirs)
+        d_el = el[:, None] - el_i[None]
+        d_az = np.angle(np.exp(1j * (az[:, None] - az_i[None]))) * np.cos(0.5 * (el[:, None] + el_i[None]))
+        q = (d_el / max(self.width_el, 1e-6)) ** 2 + (d_az / max(self.width_az, 1e-6)) ** 2
+        return np.exp(-0.5 * q).astype(np.float32)
+
+    def apply(self, vis: np.ndarray, light_dirs: np.ndarray, vis_fit: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+        """``vis`` (M, H, W), the model's visibility at ``light_dirs`` (M, 3), corrected and clipped to [0, 1].
+
+        ``vis_fit`` (N, H, W) is the model's own visibility at the captured lights: a captured light's residual
+        is carried only as far as the model's visibility stays what it was there (a Gaussian gate of width
+        ``gate`` on the difference), since where the model moves a shadow edge between the two lights the
+        residual belongs to the old edge, not to the new one."""
+        H, W, N = self.residual.shape
+        P = H * W
+        k = self.kernel(light_dirs)  # (M, N)
+        v = np.asarray(vis, np.float32).reshape(len(k), P)
+        vf = np.asarray(vis_fit, np.float32).reshape(N, P)
+        r = self.residual.reshape(P, N)
+        out = v.copy()
+        inv_gate = np.float32(1.0 / max(self.gate, 1e-6))
+        for c0 in range(0, P, chunk):
+            sl = slice(c0, min(P, c0 + chunk))
+            rc = r[sl].astype(np.float32)  # (p, N)
+            vfc = vf[:, sl].T  # (p, N)
+            for j in range(len(k)):
+                g = (v[j, sl, None] - vfc) * inv_gate
+                np.square(g, out=g)
+                g *= np.float32(-0.5)
+                np.exp(g, out=g)
+                g *= k[j][None]
+                out[j, sl] += (g * rc).sum(axis=1) / (g.sum(axis=1) + np.float32(self.floor))
+        res = out.reshape(-1, H, W)
+        return np.clip(res, 0.0, 1.0, out=res)
+
+    @property
+    def n_coefficients(self) -> int:
+        return int(self.residual.shape[-1])
+
+
+# the residual kernel's widths in elevation and in azimuth, in light spacings (residual_kernel)
+RESIDUAL_WIDTH_EL = 0.24
+RESIDUAL_WIDTH_AZ = 0.57
+
+
+def residual_kernel(light_dirs: np.ndarray) -> tuple[float, float, float]:
+    """The kernel of :class:`LightResidual` for a captured light set: ``(width_el, width_az, floor)``, radians.
+
+    The widths are :data:`RESIDUAL_WIDTH_EL` and :data:`RESIDUAL_WIDTH_AZ` of the median angle between a
+    captured light and its nearest neighbour (21 deg for 30 lights over 15-80 deg: 5 and 12 deg); the floor is
+    the kernel's value one spacing away (at the widths' geometric mean). One light: a spacing of 25 deg.
+    """
+    l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-12)
+    if len(l) < 2:
+        spacing = float(np.radians(25.0))
+    else:
+        ang = np.arccos(np.clip(l @ l.T, -1.0, 1.0))
+        np.fill_diagonal(ang, np.inf)
+        spacing = max(float(np.median(ang.min(axis=1))), 1e-3)
+    w_el, w_az = RESIDUAL_WIDTH_EL * spacing, RESIDUAL_WIDTH_AZ * spacing
+    return w_el, w_az, float(np.exp(-0.5 * spacing**2 / (w_el * w_az)))
+
+
+def fit_light_residual(target: np.ndarray, vis: np.ndarray, weight: np.ndarray, light_dirs: np.ndarray,
+                       shape: tuple[int, int]) -> LightResidual:
+    """:class:`LightResidual` of a shadow model's visibility ``vis`` against soft targets ``target``, both (N, P).
+
+    Samples with no weight (``weight`` (N, P) <= 0: invalid, or the base predicts no light there) say nothing
+    about the visibility: their residual is 0.
+    """
+    H, W = shape
+    r = np.where(np.asarray(weight) > 0, finite(np.asarray(target, np.float32) - np.asarray(vis, np.float32)), 0.0)
+    w_el, w_az, floor = residual_kernel(light_dirs)
+    res = np.ascontiguousarray(r.T.reshape(H, W, -1)).astype(np.float16)
+    return LightResidual(residual=res, light_dirs=np.asarray(light_dirs, np.float32).reshape(-1, 3), width_el=w_el,
+                         width_az=w_az, floor=floor)
