@@ -74,11 +74,13 @@ from cbm.shadows import (
 from cbm.specular import (
     SHAPES,
     TAILS,
+    Anisotropy,
     SpecularLobe,
     camera_above_centre,
     choose_lobe,
     fit_microfacet,
     fit_specular,
+    with_metal,
 )
 
 __all__ = [
@@ -148,6 +150,7 @@ class CbmConfig:
     spec_camera: str | float = "auto"
     ambient: bool = False
     plain_global: bool = False
+    spec_metal: bool = True
 
     def __post_init__(self) -> None:
         if self.base not in BASES:
@@ -229,6 +232,7 @@ class ImageParams:
     lobe: tuple[str, float] | None = None
     global_cap: float | None = None
     plain_cap: float | None = None
+    metal: tuple[float, float] | None = None
 
     def copy(self) -> ImageParams:
         """A copy a tile may fill in without touching the recorded values."""
@@ -753,8 +757,17 @@ class MicrofacetHighlight:
                                   camera=camera, rows=band.row0 + np.arange(H))
         _record_final_noise(p, rec)
         # the base corrected for the highlights' tails (fitted jointly with the lobe)
-        return HighlightFit(spec, coef + dk, params=dict(spec_shape=shape_c, spec_camera=None if camera is None else
-                                                         [float(x) for x in camera]))
+        coef = coef + dk
+        extra: dict[str, Any] = {}
+        if cfg.spec_metal:  # where a lobe alone explains the direct light better: a metal (no base)
+            spec, coef, aniso = with_metal(spec, coef, band.lum, band.direct.reshape(N, H * W, C),
+                                           front_weight(band), ctx.vis, light, cfg.base, camera,
+                                           band.row0 + np.arange(H), None if p.metal is None else Anisotropy(*p.metal))
+            if aniso is not None:
+                p.metal = (aniso.angle_deg, aniso.ratio)
+                extra["spec_aniso"] = [aniso.angle_deg, aniso.ratio]
+        return HighlightFit(spec, coef, params=dict(spec_shape=shape_c, spec_camera=None if camera is None else
+                                                    [float(x) for x in camera], **extra))
 
 
 class Eq7Highlight:
@@ -771,6 +784,14 @@ class Eq7Highlight:
                             record=rec)
         _record_final_noise(p, rec)
         return HighlightFit(spec, coef)
+
+
+def front_weight(band: Band) -> np.ndarray:
+    """(N, P) float32: 1 where a sample counts for a model of the whole direct light (valid, light in front)."""
+    N, H, W, _ = band.shape
+    w = np.broadcast_to((band.light[:, 2] > 0)[:, None], (N, H * W)).astype(np.float32)
+    valid = band.valid_flat()
+    return w if valid is None else w * valid
 
 
 def _rgb_residual(ctx: HighlightContext) -> np.ndarray | None:

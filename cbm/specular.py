@@ -26,6 +26,8 @@ The lobe is fitted to the *residual* of the direct luminance after the shadowed 
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +54,8 @@ class SpecularLobe:
 
     camera: tuple[float, float, float] | None = None  # (column, row, height) in pixels; None: distant
     row0: int = 0  # image row of the first row (a tile's lobe)
+    metal: np.ndarray | None = None  # (H, W) bool: the lobe is all of the direct light (fit_metal); None: none
+    aniso: Anisotropy | None = None  # the metal pixels' anisotropy (None: isotropic)
 
     def luminance(self, light_dirs: np.ndarray) -> np.ndarray:
         """Highlight luminance (M, H, W)."""
@@ -62,6 +66,13 @@ class SpecularLobe:
             v = view_dirs(self.camera, np.arange(H) + self.row0, np.arange(W))
             c = half_cosines(l, n, v).reshape(len(l), H, W)
             s = self.eta[None] * microfacet_falloff(c, np.maximum(self.delta, 1e-6)[None], TAILS[self.shape])
+            if self.metal is not None and self.metal.any():  # fit_metal's lobe
+                px = np.flatnonzero(self.metal)
+                s = s.reshape(len(l), -1)
+                s[:, px] = self.eta.ravel()[px] * metal_lobe(l, n[px], None if v is None else v[px], self.aniso,
+                                                             np.maximum(self.delta.ravel()[px], 1e-6)[None],
+                                                             TAILS[self.shape])
+                s = s.reshape(len(l), H, W)
         else:
             q = _coords(l[:, :2], self.space)
             m = _coords(self.mu.reshape(-1, 2), self.space).reshape(self.mu.shape)
@@ -80,7 +91,7 @@ class SpecularLobe:
 
     @property
     def n_coefficients(self) -> int:
-        return 4 + (0 if self.tint is None else self.tint.shape[-1])
+        return 4 + (0 if self.tint is None else self.tint.shape[-1]) + (0 if self.metal is None else 1)
 
 
 def mirror_direction(normals: np.ndarray) -> np.ndarray:
@@ -949,3 +960,376 @@ def camera_above_centre(height_widths: float, image_shape: tuple[int, int]) -> t
     if not np.isfinite(height_widths):
         return None
     return ((W - 1) / 2.0, (H - 1) / 2.0, float(height_widths) * W)
+
+
+# ---- anisotropic lobes and the metal path ----------------------------------------------------------------
+@dataclass(frozen=True)
+class Anisotropy:
+    """The image-wide anisotropy of a microfacet lobe: the squared slope roughness is ``delta * ratio``
+    along the tangent ``t`` (the image direction at ``angle_deg`` from +x, projected onto the tangent plane
+    of the normal) and ``delta / ratio`` across it (``b = n x t``); ``ratio`` 1 is isotropic. GGX with
+    ``alpha_t / alpha_b = 4`` (brushed aluminium, alpha 0.4 / 0.1) is ``ratio`` 4 with the tangent along
+    the wide axis (``delta`` is ``alpha^2 / 2``, so the two widths differ by ``ratio^2``). One pair for the
+    image: a brushed material is brushed one way."""
+
+    angle_deg: float = 0.0
+    ratio: float = 1.0
+
+    @property
+    def isotropic(self) -> bool:
+        return bool(self.ratio == 1.0)
+
+
+def _frame(normals: np.ndarray, aniso: Anisotropy | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit normals (P, 3) and the tangent frame of :class:`Anisotropy` about them: ``t`` (the image
+    direction at its angle, projected onto the tangent plane) and ``b = n x t``."""
+    n = np.asarray(normals, np.float32)
+    a = np.radians(0.0 if aniso is None else aniso.angle_deg)
+    d = np.array([np.cos(a), np.sin(a), 0.0], np.float32)
+    t = d[None] - (n @ d)[:, None] * n
+    t /= np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+    return n, t, np.cross(n, t)
+
+
+def _slopes2(along: np.ndarray, across: np.ndarray, c: np.ndarray, ratio: float) -> np.ndarray:
+    """The anisotropic squared slope ``(along / c)^2 / ratio + (across / c)^2 ratio``."""
+    return (np.square(along / c) / ratio + np.square(across / c) * ratio).astype(np.float32)
+
+
+def lobe_slopes(light_dirs: np.ndarray, normals: np.ndarray, views: np.ndarray | None,
+                aniso: Anisotropy | None) -> tuple[np.ndarray, np.ndarray]:
+    """The (anisotropic) ``tan^2`` of the half vector about unit ``normals`` (P, 3) for lights (M, 3), and
+    ``1 / c^4`` (both (M, P)), ``c = n . h``: ``tan^2 = sx^2 / ratio + sy^2 ratio`` with the half vector's
+    slopes ``sx = (h . t) / c``, ``sy = (h . b) / c`` in the frame of :class:`Anisotropy`; the isotropic
+    ``(1 - c^2) / c^2`` for None or ``ratio`` 1 (:func:`microfacet_falloff`'s argument)."""
+    if aniso is None or aniso.isotropic:
+        return _tan2_invc4(half_cosines(light_dirs, normals, views))
+    t2, ic4, _, _ = _metal_geometry(light_dirs, normals, views, aniso)
+    return t2, ic4
+
+
+def _metal_geometry(light_dirs: np.ndarray, normals: np.ndarray, views: np.ndarray | None,
+                    aniso: Anisotropy | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`lobe_slopes`' ``tan^2`` and ``1 / c^4`` (M, P), and the squared slopes (in the same
+    anisotropic metric) of the light (M, P) and of the view (1, P) about the normal, which the masking-
+    shadowing term reads (:func:`metal_lobe`)."""
+    l = np.asarray(light_dirs, np.float32).reshape(-1, 3)
+    l = l / np.maximum(np.linalg.norm(l, axis=-1, keepdims=True), 1e-12)
+    n, t, b = _frame(normals, aniso)
+    ratio = 1.0 if aniso is None else float(aniso.ratio)
+    # h . x = (l . x + v . x) / |l + v| for x = n, t, b: (M, P) matrix products, no (M, P, 3) half vectors
+    if views is None:
+        inv = (1.0 / np.sqrt(np.maximum(2.0 + 2.0 * l[:, 2], 1e-12)))[:, None]
+        vx = [x[:, 2][None] for x in (n, t, b)]
+    else:
+        inv = 1.0 / np.sqrt(np.maximum(2.0 + 2.0 * (l @ views.T), 1e-12))
+        vx = [(views * x).sum(-1)[None] for x in (n, t, b)]
+    lx = [l @ x.T for x in (n, t, b)]
+    hn, ht, hb = ((a + v) * inv for a, v in zip(lx, vx, strict=True))
+    c = np.clip(hn, 1e-3, 1.0)
+    c2 = c * c
+    a_l = _slopes2(lx[1], lx[2], np.clip(lx[0], 1e-3, 1.0), ratio)
+    a_v = _slopes2(vx[1], vx[2], np.clip(vx[0], 1e-3, 1.0), ratio)
+    return _slopes2(ht, hb, c, ratio), (1.0 / (c2 * c2)).astype(np.float32), a_l, a_v
+
+
+def metal_lobe(light_dirs: np.ndarray, normals: np.ndarray, views: np.ndarray | None, aniso: Anisotropy | None,
+               delta: np.ndarray | float, tail: float) -> np.ndarray:
+    """A metal's lobe (M, P), 1 at the mirror direction seen head-on: the distribution
+    (:func:`microfacet_falloff`, anisotropic by ``aniso``) times the height-correlated Smith masking-
+    shadowing term ``(1 + Lambda(v)) / (1 + Lambda(l) + Lambda(v))`` with GGX's ``Lambda = (sqrt(1 +
+    alpha^2 tan^2) - 1) / 2`` and ``alpha^2 = 2 delta`` in the anisotropic metric (Heitz 2014; used for
+    Beckmann too). On a metal the lobe is all of the light, and at grazing light the masking takes a
+    fifth of it at alpha 0.3: a lobe without it over-predicts the low lights."""
+    return _metal_lobe(_metal_geometry(light_dirs, normals, views, aniso), delta, tail)
+
+
+def _metal_lobe(geometry: tuple[np.ndarray, ...], delta: np.ndarray | float, tail: float) -> np.ndarray:
+    """:func:`metal_lobe` from :func:`_metal_geometry`'s arrays (computed once for several widths)."""
+    t2, ic4, a_l, a_v = geometry
+    d2 = 2.0 * np.asarray(delta, np.float32)
+    lam_l = 0.5 * (np.sqrt(1.0 + d2 * a_l) - 1.0)
+    lam_v = 0.5 * (np.sqrt(1.0 + d2 * a_v) - 1.0)
+    return _falloff_t2(t2, ic4, np.asarray(delta, np.float32), tail) * (1.0 + lam_v) / (1.0 + lam_l + lam_v)
+
+
+@dataclass(frozen=True)
+class MetalFit:
+    """A lobe-only fit of D pixels (:func:`fit_metal`): unit ``normals`` (D, 3), peak ``eta``, width ``delta``,
+    colour ``tint`` (D, C) and the squared error over the weighted samples ``err`` (D,) (float64)."""
+
+    normals: np.ndarray
+    eta: np.ndarray
+    delta: np.ndarray
+    tint: np.ndarray
+    err: np.ndarray
+
+
+METAL_TILT_STEPS = (0.06, 0.02, 0.007)  # tangent-plane steps (~3.4, 1.1, 0.4 deg) of the normal search
+METAL_TILTS = 2  # offsets each side of the current normal at each step (a 5 x 5 grid)
+
+
+def _tangent_frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    e1 = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(n, e1)
+
+
+def _metal_errors(y: np.ndarray, wv: np.ndarray, yy: np.ndarray, lights: np.ndarray, m: np.ndarray,
+                  views: np.ndarray | None, deltas: np.ndarray, tail: float, aniso: Anisotropy | None,
+                  cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared error and least-squares peak (len(deltas), B) of the lobe around normals ``m`` (B, 3) for the
+    weighted targets ``y`` (N, B) (``wv`` (N, B): weight times shadow term, ``yy`` (B,) the weighted sum
+    of y^2), the peak at most ``cap`` (B,)."""
+    err = np.empty((len(deltas), m.shape[0]))
+    eta = np.empty_like(err)
+    geometry = _metal_geometry(lights, m, views, aniso)
+    for k, dl in enumerate(deltas):
+        S = wv * _metal_lobe(geometry, np.asarray(dl, np.float32), tail)  # w vis D G
+        sy = np.einsum("nb,nb->b", S, y, dtype=np.float64)
+        ss = np.maximum(np.einsum("nb,nb->b", S, S, dtype=np.float64), 1e-12)
+        et = np.clip(sy / ss, 0.0, cap)
+        eta[k] = et
+        err[k] = yy - 2 * et * sy + et * et * ss
+    return err, eta
+
+
+def _search_normals(y: np.ndarray, wv: np.ndarray, yy: np.ndarray, lights: np.ndarray, n0: np.ndarray,
+                    views: np.ndarray | None, deltas: np.ndarray, tail: float, aniso: Anisotropy | None,
+                    cap: np.ndarray, steps: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coarse-to-fine grid search of the normal (a (2 METAL_TILTS + 1)^2 grid in the tangent plane at each
+    step) for each width: the best normals (len(deltas), B, 3), their errors and peaks (len(deltas), B)."""
+    nd, B = len(deltas), n0.shape[0]
+    best_n = np.broadcast_to(n0, (nd, B, 3)).copy()
+    best_e = np.full((nd, B), np.inf)
+    best_eta = np.zeros((nd, B))
+    offs = np.arange(-METAL_TILTS, METAL_TILTS + 1)
+    for step in steps:
+        centres = best_n.copy()
+        for k in range(nd):  # each width around its own best normal so far
+            e1, e2 = _tangent_frame(centres[k])
+            for i in offs:
+                for j in offs:
+                    m = centres[k] + step * (i * e1 + j * e2)
+                    m /= np.linalg.norm(m, axis=1, keepdims=True)
+                    m[:, 2] = np.maximum(m[:, 2], 1e-3)
+                    e, et = _metal_errors(y, wv, yy, lights, m, views, deltas[k : k + 1], tail, aniso, cap)
+                    better = e[0] < best_e[k]
+                    best_e[k] = np.where(better, e[0], best_e[k])
+                    best_eta[k] = np.where(better, et[0], best_eta[k])
+                    best_n[k] = np.where(better[:, None], m, best_n[k])
+    return best_n, best_e, best_eta
+
+
+def fit_metal(lum: np.ndarray, rgb: np.ndarray, weight: np.ndarray, visibility: np.ndarray | None,
+              light_dirs: np.ndarray,
+              hw: tuple[int, int], shape: str = "ggx", camera: tuple[float, float, float] | None = None,
+              rows: np.ndarray | None = None, aniso: Anisotropy | None = None, deltas: np.ndarray | None = None,
+              window: int = 7, pixels: np.ndarray | None = None) -> MetalFit:
+    """A metal's direct light: a microfacet lobe alone (no diffuse base), its colour the material's.
+
+    ``lum`` (N, P) direct luminance, ``rgb`` (N, P, C), ``weight`` (N, P) the samples that count (valid,
+    light in front), ``visibility`` (N, P) the shadow term the lobe is multiplied by (None: 1), for an image band of
+    ``hw`` (H, W) at image ``rows``; ``shape`` one of :data:`TAILS`, ``camera`` as :func:`view_dirs`,
+    ``aniso`` the lobe's :class:`Anisotropy`. Per pixel ``lum ~ eta vis D(n, h)``.
+
+    A metal has no lambertian shading to give the normal, so the highlight gives it: started at the
+    half vector weighted by the squared brightness of each sample (the peak of a lobe the lights sample on
+    several sides), refined by a coarse-to-fine grid search in the tangent plane
+    (:data:`METAL_TILT_STEPS`), the peak ``eta`` in closed form at each candidate. The width is the
+    material's, chosen from the grid (default :func:`microfacet_deltas`, its top doubled: a metal's lobe
+    is all of its light, broad ones included) by the error pooled over a ``window`` neighbourhood, as
+    :func:`fit_microfacet` does; the peak is at most the largest sample of that neighbourhood (a
+    neighbour whose mirror direction met a light shows how high the material's highlights go).
+    ``pixels``: the flat indices fitted (default all; the widths pooled over those alone); the result's
+    arrays are of them, in that order.
+    """
+    N, P = lum.shape
+    H, W = hw
+    rows = np.arange(H) if rows is None else np.asarray(rows)
+    if deltas is None:
+        top = microfacet_deltas(light_dirs)[-1]
+        grid = np.geomspace(MICROFACET_DELTA_MIN, 4.0 * float(top), MICROFACET_STEPS + 2).astype(np.float32)
+    else:
+        grid = np.asarray(deltas, np.float32)
+    px = np.arange(P) if pixels is None else np.asarray(pixels)
+    D = px.size
+    tail = TAILS[shape]
+    lights = np.asarray(light_dirs, np.float32).reshape(-1, 3)
+    views = view_dirs(camera, rows, np.arange(W))
+    views = None if views is None else views[px]
+    w = np.clip(finite(np.asarray(weight, np.float32)[:, px]), 0.0, None)
+    y = finite(np.asarray(lum, np.float32)[:, px]) * (w > 0)
+    wv = w if visibility is None else (w * np.clip(finite(np.asarray(visibility, np.float32)[:, px]), 0.0, 1.0))
+    wv = wv.astype(np.float32)
+    yy = np.einsum("np,np,np->p", w, y, y, dtype=np.float64)
+    peak = np.zeros(P)
+    peak[px] = np.where(w > 0, y, 0.0).max(axis=0, initial=0.0)
+    cap = ndimage.maximum_filter(peak.reshape(H, W), size=window, mode="nearest").ravel()[px].astype(np.float64)
+    # start: the half vectors weighted by the squared brightness
+    vv = np.broadcast_to(np.array([0.0, 0.0, 1.0], np.float32), (D, 3)) if views is None else views
+    q = w * np.square(np.maximum(y, 0.0))
+    hsum = np.zeros((D, 3))
+    for j in range(N):
+        h = lights[j][None] + vv
+        hsum += q[j][:, None] * h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
+    hsum[:, 2] = np.where(np.linalg.norm(hsum, axis=1) > 0, hsum[:, 2], 1.0)
+    n0 = (hsum / np.linalg.norm(hsum, axis=1, keepdims=True)).astype(np.float32)
+
+    nd = len(grid)
+    E = np.zeros((nd, D))
+    Nn = np.zeros((nd, D, 3), np.float32)
+    Et = np.zeros((nd, D))
+
+    def coarse(b: slice) -> None:
+        Nn[:, b], E[:, b], Et[:, b] = _search_normals(y[:, b], wv[:, b], yy[b], lights, n0[b],
+                                                      None if views is None else views[b], grid, tail, aniso, cap[b],
+                                                      METAL_TILT_STEPS[:1])
+
+    parallel_map(coarse, _blocks(D))
+    # the width is the material's: the least error summed over the fitted neighbours
+    pooled = np.stack([window_mean(e, px, hw, window)[px] for e in E])
+    di = np.argmin(pooled + 1e-3 * E, axis=0)
+    delta = grid[di]
+    n1 = np.take_along_axis(Nn, di[None, :, None], axis=0)[0]
+    normals, err, eta = np.zeros((D, 3), np.float32), np.zeros(D), np.zeros(D)
+
+    def fine(b: slice) -> None:
+        nb, eb, tb = _search_normals(y[:, b], wv[:, b], yy[b], lights, n1[b], None if views is None else views[b],
+                                     delta[b][None], tail, aniso, cap[b], METAL_TILT_STEPS)
+        normals[b], err[b], eta[b] = nb[0], eb[0], tb[0]
+
+    parallel_map(fine, _blocks(D))
+    S = wv * metal_lobe(lights, normals, views, aniso, delta[None], tail)
+    den = np.einsum("np,np->p", S, y, dtype=np.float64)
+    num = np.einsum("np,npc->pc", S, np.nan_to_num(np.asarray(rgb, np.float32)[:, px]) * (w > 0)[..., None],
+                    dtype=np.float64)
+    C = num.shape[1]
+    tint = np.where(den[:, None] > 1e-12, num / np.maximum(den, 1e-12)[:, None], np.ones(C))
+    return MetalFit(normals, eta.astype(np.float32), delta.astype(np.float32),
+                    np.clip(tint, 0.0, 10.0).astype(np.float32), err)
+
+
+METAL_CANDIDATE_FRACTION = 0.02  # the dielectric fit's error over the pixel's energy above which a metal is tried
+ANISO_ANGLES = (0.0, 45.0, 90.0, 135.0)
+ANISO_RATIOS = (2.0, 4.0, 8.0)
+
+
+def dielectric_errors(lum: np.ndarray, weight: np.ndarray, visibility: np.ndarray, base_kind: str, coef: np.ndarray,
+                      lobe_fit: np.ndarray, light_dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel (P,) the squared error of the dielectric model (shadowed base ``coef`` (P, F) of
+    ``base_kind`` plus the lobe at the fit lights ``lobe_fit`` (N, P), shadowed as rendered) over the
+    weighted samples, and the weighted energy of the data."""
+    from cbm.direct_base import eval_base
+
+    pred = np.asarray(visibility, np.float32) * eval_base(base_kind, coef, light_dirs).T + lobe_fit
+    w = np.clip(finite(np.asarray(weight, np.float32)), 0.0, None)
+    y = finite(np.asarray(lum, np.float32))
+    return (np.einsum("np,np->p", w, np.square(y - pred), dtype=np.float64),
+            np.einsum("np,np->p", w, np.square(y), dtype=np.float64))
+
+
+def choose_anisotropy(lum: np.ndarray, rgb: np.ndarray, weight: np.ndarray, visibility: np.ndarray | None,
+                      light_dirs: np.ndarray, hw: tuple[int, int], shape: str,
+                      camera: tuple[float, float, float] | None, rows: np.ndarray,
+                      pixels: np.ndarray | None = None) -> Anisotropy:
+    """The image-wide :class:`Anisotropy` of the metal lobe, by the summed training error of
+    :func:`fit_metal` (arguments as there, ``pixels`` those fitted) over the isotropic lobe and the angles
+    :data:`ANISO_ANGLES` x the middle of :data:`ANISO_RATIOS`, then the ratios at the best angle, then the
+    angle half a step each way at the best ratio. Two
+    scalars for the whole image against 4 numbers a pixel: the training error does not overfit them."""
+
+    def err(a: Anisotropy) -> float:
+        return float(fit_metal(lum, rgb, weight, visibility, light_dirs, hw, shape, camera, rows, a,
+                               pixels=pixels).err.sum())
+
+    errs: dict[Anisotropy, float] = {}
+
+    def best_of(cands: list[Anisotropy]) -> Anisotropy:
+        for a in cands:
+            if a not in errs:
+                errs[a] = err(a)
+        return min(errs, key=lambda a: errs[a])
+
+    best = best_of([Anisotropy(), *(Anisotropy(ang, ANISO_RATIOS[1]) for ang in ANISO_ANGLES)])
+    if not best.isotropic:  # the ratio at that angle, then the angle at that ratio
+        best = best_of([Anisotropy(best.angle_deg, r) for r in ANISO_RATIOS])
+        half = (ANISO_ANGLES[1] - ANISO_ANGLES[0]) / 2.0
+        best = best_of([Anisotropy((best.angle_deg + d) % 180.0, best.ratio) for d in (-half, half)])
+    return best
+
+
+METAL_SAMPLE_PIXELS = 1024  # pixels (a strided grid) the anisotropy is chosen on
+METAL_MIN_PIXELS = 64  # fewer metal pixels than this in a band: an isotropic lobe (too few to tell a direction)
+
+
+def with_metal(lobe: SpecularLobe, coef: np.ndarray, lum: np.ndarray, rgb: np.ndarray, weight: np.ndarray,
+               visibility: np.ndarray, light_dirs: np.ndarray, base_kind: str,
+               camera: tuple[float, float, float] | None, rows: np.ndarray, aniso: Anisotropy | None = None,
+               window: int = 7) -> tuple[SpecularLobe, np.ndarray, Anisotropy | None]:
+    """The metal path: pixels whose direct light a lobe alone (:func:`fit_metal`) explains better than the
+    dielectric model (the base ``coef`` (P, F) of ``base_kind`` plus ``lobe``, :func:`fit_microfacet`'s),
+    by the squared error over the weighted samples pooled over a ``window`` neighbourhood (a material is
+    spatially coherent), get the metal lobe: base 0, normal from the highlight, colour the lobe's tint,
+    fitted (and rendered, ``CbmModel.render_direct``) without the shadow term: the shadow models are built
+    from the lambertian base's normals and labels, which a metal does not have (brushed: held-out RMSE 31.7
+    with them, 14.3 without; coin 5.1 and 4.9).
+
+    ``lum`` (N, P), ``rgb`` (N, P, C), ``weight`` (N, P) the samples that count, ``visibility`` (N, P) the
+    shadow term, ``camera``/``rows`` as :func:`fit_microfacet`'s. Only pixels where the dielectric model
+    misses more than :data:`METAL_CANDIDATE_FRACTION` of the data's energy are candidates (none: nothing
+    is fitted). ``aniso``: the metal lobe's anisotropy, or None to choose it (:func:`choose_anisotropy`,
+    on a strided sample of ~:data:`METAL_SAMPLE_PIXELS` pixels) where metal pixels are found.
+    Returns the lobe (``metal`` set where chosen; unchanged if none), the base coefficients (0 at metal
+    pixels) and the anisotropy used (None when no pixel is metal).
+    """
+    N, P = lum.shape
+    H, W = lobe.eta.shape
+    shape = lobe.shape
+    lobe_fit = lobe.luminance(light_dirs).reshape(N, P) * visibility
+    err_d, energy = dielectric_errors(lum, weight, visibility, base_kind, coef, lobe_fit, light_dirs)
+    cand = err_d > METAL_CANDIDATE_FRACTION * energy
+    if not cand.any():
+        return lobe, coef, None
+    px = np.flatnonzero(cand)
+
+    def decide(a: Anisotropy | None) -> tuple[MetalFit, np.ndarray]:
+        f = fit_metal(lum, rgb, weight, None, light_dirs, (H, W), shape, camera, rows, a, window=window, pixels=px)
+        metal = np.zeros(P, bool)
+        metal[px] = (window_mean(f.err, px, (H, W), window)[px] < window_mean(err_d[px], px, (H, W), window)[px]) & (
+            window_mean(np.ones(px.size), px, (H, W), window)[px] >= 0.5)
+        full = MetalFit(np.zeros((P, 3), np.float32), np.zeros(P, np.float32), np.zeros(P, np.float32),
+                        np.ones((P, rgb.shape[-1]), np.float32), np.zeros(P))
+        for name in ("normals", "eta", "delta", "tint", "err"):
+            getattr(full, name)[px] = getattr(f, name)
+        return full, metal
+
+    fit, metal = decide(aniso or Anisotropy())
+    if not metal.any():
+        return lobe, coef, None
+    if aniso is None and metal.sum() >= METAL_MIN_PIXELS:
+        k = max(1, math.ceil(math.sqrt(P / METAL_SAMPLE_PIXELS)))
+        g = np.zeros((H, W), bool)
+        g[::k, ::k] = True
+        hk, wk = len(range(0, H, k)), len(range(0, W, k))
+        sel = np.flatnonzero(g.ravel())
+        on = np.flatnonzero(metal[sel])  # the sample's metal pixels, indices into the strided grid
+        aniso = choose_anisotropy(lum[:, sel], rgb[:, sel], weight[:, sel], None, light_dirs,
+                                  (hk, wk), shape, None if camera is None else (camera[0] / k, camera[1] / k,
+                                                                                camera[2] / k),
+                                  np.asarray(rows)[::k] / k, on if on.size else None)
+        if not aniso.isotropic:
+            fit, metal = decide(aniso)
+    C = rgb.shape[-1]
+    tint = np.ones((P, C), np.float32) if lobe.tint is None else lobe.tint.reshape(P, C).copy()
+    tint[metal] = fit.tint[metal]
+    mu = lobe.mu.reshape(P, 2).copy()
+    mu[metal] = fit.normals[metal, :2]
+    eta, delta = lobe.eta.ravel().copy(), lobe.delta.ravel().copy()
+    eta[metal], delta[metal] = fit.eta[metal], fit.delta[metal]
+    coef = np.array(coef, copy=True)
+    coef[metal] = 0.0
+    out = dataclasses.replace(lobe, mu=mu.reshape(H, W, 2), eta=eta.reshape(H, W), delta=delta.reshape(H, W),
+                              tint=tint.reshape(H, W, C), present=(lobe.present.ravel() | metal).reshape(H, W),
+                              metal=metal.reshape(H, W), aniso=aniso)
+    return out, coef, aniso

@@ -94,7 +94,7 @@ from cbm.shadows import (
     ratio_visibility,
     tan_horizon,
 )
-from cbm.specular import SpecularLobe, choose_lobe, fit_specular
+from cbm.specular import Anisotropy, SpecularLobe, choose_lobe, fit_specular
 
 __all__ = ["CbmModel", "CbmConfig", "fit_cbm", "prepare_cbm", "register_variant", "CONFIGS", "VARIANTS",
            "march_floors"]
@@ -163,7 +163,10 @@ class CbmModel:
         if self.specular is not None:
             spec = self.specular.render(l, out.shape[-1])
             if self.specular.space == "normal":  # fitted as vis * D: a highlight needs the light to arrive
-                spec *= self.shadow_mask(l, ambient=False)[..., None]
+                vis = self.shadow_mask(l, ambient=False)
+                if self.specular.metal is not None:  # the shadows come from a base a metal does not have
+                    vis = np.where(self.specular.metal[None], 1.0, vis)
+                spec *= vis[..., None]
             out = out + spec
         return out.astype(np.float32)
 
@@ -198,6 +201,8 @@ class CbmModel:
             a["spec.present"] = self.specular.present
             if self.specular.tint is not None:
                 a["spec.tint"] = self.specular.tint
+            if self.specular.metal is not None:
+                a["spec.metal"] = self.specular.metal
         if self.global_ is not None:
             a["global.coef"] = self.global_.coef
             a["global.reason"] = self.global_.reason
@@ -362,7 +367,9 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> CbmModel:
                             delta=np.asarray(arrays["spec.delta"]), tint=arrays.get("spec.tint"),
                             present=np.asarray(arrays["spec.present"]), shape=p.get("spec_shape", "gaussian"),
                             space=p.get("spec_space", "light"),
-                            camera=None if p.get("spec_camera") is None else tuple(p["spec_camera"]))
+                            camera=None if p.get("spec_camera") is None else tuple(p["spec_camera"]),
+                            metal=arrays.get("spec.metal"),
+                            aniso=None if p.get("spec_aniso") is None else Anisotropy(*p["spec_aniso"]))
     glob = None
     if "global.coef" in arrays:
         glob = GlobalModel(kind=p["global_model"], coef=np.asarray(arrays["global.coef"]),
