@@ -710,6 +710,43 @@ def refine_normals_by_highlight(s: MicrofacetSamples, px: np.ndarray, normals: n
     return out
 
 
+LOO_KEEP = 0.5  # a lobe must remove at least this fraction of its peak sample's squared residual, left out
+LOO_NEAREST = 2  # ... and that sample be one of the this many where the lobe is highest
+
+
+def loo_supported(s: MicrofacetSamples, idx: np.ndarray, normals: np.ndarray, delta: np.ndarray, dk: np.ndarray,
+                  A: np.ndarray, C: np.ndarray, lam: np.ndarray, window: int) -> np.ndarray:
+    """Leave-one-out evidence for the lobes of the detected pixels ``idx`` (D,) (unit ``normals`` (D, 3),
+    widths ``delta`` (D,), base corrections ``dk`` (D, F), the pooled sums ``A``, ``C`` and prior weight
+    ``lam`` (D,) of :func:`fit_microfacet`): each pixel's brightest sample above the corrected base is left
+    out of the pooled peak, which then predicts it from the pixel's other samples and its neighbours'
+    (the material) at the pixel's own geometry. Kept (True) where that prediction removes at least
+    :data:`LOO_KEEP` of the sample's squared residual and the sample is one of the :data:`LOO_NEAREST`
+    where the lobe is highest (nearest the mirror direction of the pixel's normal): a lobe falls off
+    monotonically from there, so a brightest sample elsewhere is not its peak.
+
+    A highlight is where the normal puts it, so the neighbours' material predicts it; light that reaches a
+    pore's interior once the light is high enough (a step over the light directions, not a peak around the
+    mirror direction) is fitted by a lobe only through its own sample or its tail, and is refused."""
+    ok = np.zeros(idx.size, bool)
+    w2 = float(window * window)  # window_mean divides the window's sum by this
+
+    def block(b: slice) -> None:
+        d = pixel_design(s, idx[b], normals[b])
+        S = _falloff_t2(d.t2, d.vc4, np.asarray(delta[b], np.float32)[None], s.tail)  # (N, B): vis D
+        y = d.y - d.v * (dk[b].astype(np.float32) @ s.X.T).T
+        j = np.argmax(y, axis=0)
+        cols = np.arange(y.shape[1])
+        yj, sj = y[j, cols].astype(np.float64), S[j, cols].astype(np.float64)
+        eta = np.clip((A[b] - sj * yj / w2) / np.maximum(C[b] - sj * sj / w2 + lam[b], 1e-12), 0.0, None)
+        # the peak is where the geometry puts it: among the samples nearest the mirror direction
+        near = np.argsort(-S, axis=0)[:LOO_NEAREST]
+        ok[b] = (np.square(yj - eta * sj) <= (1.0 - LOO_KEEP) * np.square(yj)) & (near == j[None]).any(axis=0)
+
+    parallel_map(block, _blocks(idx.size))
+    return ok
+
+
 def fill_undetected(s: MicrofacetSamples, idx: np.ndarray, present: np.ndarray, a: np.ndarray, cc: np.ndarray,
                     delta: np.ndarray, sigma: np.ndarray, tau: np.ndarray, normals: np.ndarray,
                     window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -801,6 +838,7 @@ def fit_microfacet(
     camera: tuple[float, float, float] | None = None,
     rows: np.ndarray | None = None,
     cols: np.ndarray | None = None,
+    loo: bool = True,
 ) -> tuple[SpecularLobe, np.ndarray]:
     """A microfacet lobe around the surface normal, fitted jointly with a correction of the base.
 
@@ -824,7 +862,9 @@ def fit_microfacet(
     highlights' tails no longer bias (a tilt of 0.7 degrees broadens the chosen lobe by 20%). ``fill``:
     undetected pixels of the material (their highlight fell between the lights) take the window's material
     unless their samples contradict it. ``refine_normals``: each detected pixel's normal is refined by its
-    highlight (MAP Gauss-Newton on the tilt, the lambertian fit's covariance as the prior).
+    highlight (MAP Gauss-Newton on the tilt, the lambertian fit's covariance as the prior). ``loo``: a
+    detected pixel keeps its lobe only if the lobe fitted without its brightest sample predicts that
+    sample (:func:`loo_supported`).
 
     Why around the normal: the peak direction of a highlight is the mirror direction of the view about the
     normal, and the normal is known from the diffuse shading under every light. Eq. 7's per-pixel peak,
@@ -875,11 +915,20 @@ def fit_microfacet(
     delta[idx] = d_px
     normals = unit_normals(coef)
     normals[idx] = n
+    refused = np.zeros(P, bool)
+    if loo and idx.size:  # a lobe the rest of the data do not predict at its own peak is refused
+        ok = loo_supported(s, idx, n, d_px, dk[idx], A, C, lam, window)
+        refused[idx[~ok]] = True
+        present &= ~refused
+        if record is not None:
+            record["loo_refused"] = float((~ok).sum())
     present = present & (eta > 0)
     dk[~present] = 0.0
     eta[~present] = 0.0
     if fill and idx.size:
         sel, eta_s, delta_s, dk_s = fill_undetected(s, idx, present, a_f, cc_f, d_px, sigma, tau, normals, window)
+        keep = ~refused[sel]  # a refused lobe is not filled back in from its neighbours
+        sel, eta_s, delta_s, dk_s = sel[keep], eta_s[keep], delta_s[keep], dk_s[keep]
         eta[sel], delta[sel], dk[sel], present[sel] = eta_s, delta_s, dk_s, True
     lobe = SpecularLobe(mu=normals[:, :2].astype(np.float32).reshape(H, W, 2), eta=eta.reshape(H, W),
                         delta=delta.reshape(H, W), tint=_tint(residual_rgb, sig, rc, H, W),
@@ -1010,9 +1059,9 @@ def lobe_slopes(light_dirs: np.ndarray, normals: np.ndarray, views: np.ndarray |
 
 def _metal_geometry(light_dirs: np.ndarray, normals: np.ndarray, views: np.ndarray | None,
                     aniso: Anisotropy | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`lobe_slopes`' ``tan^2`` and ``1 / c^4`` (M, P), and the squared slopes (in the same
-    anisotropic metric) of the light (M, P) and of the view (1, P) about the normal, which the masking-
-    shadowing term reads (:func:`metal_lobe`)."""
+    """:func:`lobe_slopes`' ``tan^2`` and ``1 / c^4`` (M, P), and ``alpha^2 tan^2 / (2 delta)`` of the light
+    (M, P) and of the view (1, P) about the normal, which the masking-shadowing term reads
+    (:func:`metal_lobe`)."""
     l = np.asarray(light_dirs, np.float32).reshape(-1, 3)
     l = l / np.maximum(np.linalg.norm(l, axis=-1, keepdims=True), 1e-12)
     n, t, b = _frame(normals, aniso)
@@ -1028,8 +1077,9 @@ def _metal_geometry(light_dirs: np.ndarray, normals: np.ndarray, views: np.ndarr
     hn, ht, hb = ((a + v) * inv for a, v in zip(lx, vx, strict=True))
     c = np.clip(hn, 1e-3, 1.0)
     c2 = c * c
-    a_l = _slopes2(lx[1], lx[2], np.clip(lx[0], 1e-3, 1.0), ratio)
-    a_v = _slopes2(vx[1], vx[2], np.clip(vx[0], 1e-3, 1.0), ratio)
+    # the masking's alpha^2 tan^2 multiplies by the roughness where the distribution divides by it
+    a_l = _slopes2(lx[1], lx[2], np.clip(lx[0], 1e-3, 1.0), 1.0 / ratio)
+    a_v = _slopes2(vx[1], vx[2], np.clip(vx[0], 1e-3, 1.0), 1.0 / ratio)
     return _slopes2(ht, hb, c, ratio), (1.0 / (c2 * c2)).astype(np.float32), a_l, a_v
 
 
