@@ -123,7 +123,9 @@ class CbmConfig:
     ``spec_space`` ``normal`` (a microfacet lobe around the normal, ``spec_shape`` "auto" or one of
     :data:`cbm.specular.TAILS`, ``spec_camera`` "auto", "distant" or a height in image widths) or eq. 7's
     ``light`` / ``half`` (``spec_shape`` one of :data:`cbm.specular.SHAPES`, ``spec_fill``: fill unobserved
-    lobes); ``spec_tint``: a coloured highlight; ``use_normals``: the mirror direction as a peak candidate.
+    lobes); ``spec_tint``: a coloured highlight; ``use_normals``: the mirror direction as a peak candidate;
+    ``spec_metal``: the metal path (:func:`cbm.specular.with_metal`); ``spec_loo``: the lobe's leave-one-out
+    test (:func:`cbm.specular.loo_supported`).
     ``refine_base``: lobe/base refits before the shadows. ``global_model`` / ``global_color``: the separated
     global component's model. ``shadow_features``, ``prior``, ``spatial``: the logistic shadow's;
     ``soft_mask``: the classifier's distance soft mask. ``ambient``: the fraction of the base left in cast
@@ -151,6 +153,7 @@ class CbmConfig:
     ambient: bool = False
     plain_global: bool = False
     spec_metal: bool = True
+    spec_loo: bool = False
 
     def __post_init__(self) -> None:
         if self.base not in BASES:
@@ -754,7 +757,7 @@ class MicrofacetHighlight:
         rr = _rgb_residual(ctx)
         spec, dk = fit_microfacet(resid.reshape(N, H, W), lit.reshape(N, H, W), ctx.vis.reshape(N, H, W), light,
                                   coef, feats, shape=str(shape_c), residual_rgb=rr, image_noise=noise, record=rec,
-                                  camera=camera, rows=band.row0 + np.arange(H))
+                                  camera=camera, rows=band.row0 + np.arange(H), loo=cfg.spec_loo)
         _record_final_noise(p, rec)
         # the base corrected for the highlights' tails (fitted jointly with the lobe)
         coef = coef + dk

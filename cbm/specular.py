@@ -711,7 +711,6 @@ def refine_normals_by_highlight(s: MicrofacetSamples, px: np.ndarray, normals: n
 
 
 LOO_KEEP = 0.5  # a lobe must remove at least this fraction of its peak sample's squared residual, left out
-LOO_NEAREST = 2  # ... and that sample be one of the this many where the lobe is highest
 
 
 def loo_supported(s: MicrofacetSamples, idx: np.ndarray, normals: np.ndarray, delta: np.ndarray, dk: np.ndarray,
@@ -721,13 +720,14 @@ def loo_supported(s: MicrofacetSamples, idx: np.ndarray, normals: np.ndarray, de
     ``lam`` (D,) of :func:`fit_microfacet`): each pixel's brightest sample above the corrected base is left
     out of the pooled peak, which then predicts it from the pixel's other samples and its neighbours'
     (the material) at the pixel's own geometry. Kept (True) where that prediction removes at least
-    :data:`LOO_KEEP` of the sample's squared residual and the sample is one of the :data:`LOO_NEAREST`
-    where the lobe is highest (nearest the mirror direction of the pixel's normal): a lobe falls off
-    monotonically from there, so a brightest sample elsewhere is not its peak.
+    :data:`LOO_KEEP` of the sample's squared residual. (Also asking that sample to be one of the two
+    where the lobe is highest refused one pixel of the simulator's glossy scene and cost it 6% held-out
+    RMSE: docs/decisions/hard-geometry-highlights.md.)
 
     A highlight is where the normal puts it, so the neighbours' material predicts it; light that reaches a
     pore's interior once the light is high enough (a step over the light directions, not a peak around the
-    mirror direction) is fitted by a lobe only through its own sample or its tail, and is refused."""
+    mirror direction) in a pore a few pixels wide is fitted by a lobe only through its own sample, and is
+    refused."""
     ok = np.zeros(idx.size, bool)
     w2 = float(window * window)  # window_mean divides the window's sum by this
 
@@ -739,9 +739,7 @@ def loo_supported(s: MicrofacetSamples, idx: np.ndarray, normals: np.ndarray, de
         cols = np.arange(y.shape[1])
         yj, sj = y[j, cols].astype(np.float64), S[j, cols].astype(np.float64)
         eta = np.clip((A[b] - sj * yj / w2) / np.maximum(C[b] - sj * sj / w2 + lam[b], 1e-12), 0.0, None)
-        # the peak is where the geometry puts it: among the samples nearest the mirror direction
-        near = np.argsort(-S, axis=0)[:LOO_NEAREST]
-        ok[b] = (np.square(yj - eta * sj) <= (1.0 - LOO_KEEP) * np.square(yj)) & (near == j[None]).any(axis=0)
+        ok[b] = np.square(yj - eta * sj) <= (1.0 - LOO_KEEP) * np.square(yj)
 
     parallel_map(block, _blocks(idx.size))
     return ok
@@ -838,7 +836,7 @@ def fit_microfacet(
     camera: tuple[float, float, float] | None = None,
     rows: np.ndarray | None = None,
     cols: np.ndarray | None = None,
-    loo: bool = True,
+    loo: bool = False,
 ) -> tuple[SpecularLobe, np.ndarray]:
     """A microfacet lobe around the surface normal, fitted jointly with a correction of the base.
 
@@ -864,7 +862,8 @@ def fit_microfacet(
     unless their samples contradict it. ``refine_normals``: each detected pixel's normal is refined by its
     highlight (MAP Gauss-Newton on the tilt, the lambertian fit's covariance as the prior). ``loo``: a
     detected pixel keeps its lobe only if the lobe fitted without its brightest sample predicts that
-    sample (:func:`loo_supported`).
+    sample (:func:`loo_supported`); off by default (``CbmConfig.spec_loo``): on the simulator's cloth, whose
+    material has a lobe everywhere, it refused 128 of 16327 lobes and cost 0.4% held-out RMSE.
 
     Why around the normal: the peak direction of a highlight is the mirror direction of the view about the
     normal, and the normal is known from the diffuse shading under every light. Eq. 7's per-pixel peak,

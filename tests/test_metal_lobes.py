@@ -129,7 +129,7 @@ def pore_case(h: int = 24, w: int = 24):
 def test_abrupt_pore_brightening_on_a_lambertian_surface_gets_no_lobe_but_a_highlight_keeps_its_own():
     k, l, resid, pores, glossy = pore_case()
     args = (resid, np.ones(resid.shape, bool), np.ones(resid.shape, np.float32), l, k, base_features("lambert", l))
-    lobe, dk = fit_microfacet(*args)
+    lobe, dk = fit_microfacet(*args, loo=True)
     assert not lobe.present[pores].any()
     assert lobe.present[glossy].all()
     assert not lobe.present[~glossy & ~pores].any()
