@@ -1153,7 +1153,20 @@ def _search_normals(y: np.ndarray, wv: np.ndarray, yy: np.ndarray, lights: np.nd
     best_e = np.full((nd, B), np.inf)
     best_eta = np.zeros((nd, B))
     offs = np.arange(-METAL_TILTS, METAL_TILTS + 1)
-    for step in steps:
+    for si, step in enumerate(steps):
+        if si == 0:  # every width starts at n0: one geometry per candidate normal serves all widths
+            e1, e2 = _tangent_frame(n0)
+            for i in offs:
+                for j in offs:
+                    m = n0 + step * (i * e1 + j * e2)
+                    m /= np.linalg.norm(m, axis=1, keepdims=True)
+                    m[:, 2] = np.maximum(m[:, 2], 1e-3)
+                    e, et = _metal_errors(y, wv, yy, lights, m, views, deltas, tail, aniso, cap)
+                    better = e < best_e
+                    best_e = np.where(better, e, best_e)
+                    best_eta = np.where(better, et, best_eta)
+                    best_n = np.where(better[..., None], m[None], best_n)
+            continue
         centres = best_n.copy()
         for k in range(nd):  # each width around its own best normal so far
             e1, e2 = _tangent_frame(centres[k])

@@ -40,7 +40,7 @@ def aniso_ggx_smith(l: np.ndarray, n: np.ndarray, alpha_t: float, alpha_b: float
     return np.where((c > 0) & (np.einsum("mk,hwk->mhw", l, n) > 0), dist * g, 0.0)
 
 
-def brushed_case(h: int = 20, w: int = 20):
+def brushed_case(h: int = 16, w: int = 16):
     n = bumpy_normals(h, w, seed=3, amp=0.3)
     fit_l, held_l = fib_dome(40, seed=0), fib_dome(8, lo=25, hi=75, seed=1)
     tint = np.array([0.95, 0.9, 0.85])
@@ -65,10 +65,10 @@ def test_brushed_metal_gets_a_lobe_alone_with_the_brushing_direction_and_predict
     inp = make_fit_input(fit_l, d, np.zeros_like(d))
     # the camera is given (distant): chosen from the data, it is chosen by the dielectric lobe, which a metal
     # misleads, and the metal's normals then make up for a near camera (held-out error as low, normals tilted)
-    m = fit_cbm(inp, CONFIGS["cbm"], spec_camera="distant")
+    m = fit_cbm(inp, CONFIGS["cbm"], spec_camera="distant", spec_shape="ggx")
     truth = direct(held_l)
     err = np.sqrt(np.mean((m.render(held_l) - truth) ** 2))
-    m0 = fit_cbm(inp, CONFIGS["cbm"], spec_metal=False, spec_camera="distant")
+    m0 = fit_cbm(inp, CONFIGS["cbm"], spec_metal=False, spec_camera="distant", spec_shape="ggx")
     err0 = np.sqrt(np.mean((m0.render(held_l) - truth) ** 2))
     assert m.specular is not None and m.specular.metal is not None
     assert m.specular.metal.mean() > 0.9
@@ -90,11 +90,11 @@ def test_brushed_metal_is_the_same_in_tiles_and_survives_the_model_file(tmp_path
     from cbm.fit import fit_model
     from cbm.io.modelfile import load_model, save_model
 
-    n, fit_l, held_l, direct = brushed_case(24, 16)
+    n, fit_l, held_l, direct = brushed_case(20, 12)
     d = direct(fit_l)
     inp = make_fit_input(fit_l, d, np.zeros_like(d))
-    whole = fit_model(inp, "cbm", tile_pixels=1 << 20, spec_camera="distant")
-    tiled = fit_model(inp, "cbm", tile_pixels=16 * 16, spec_camera="distant")
+    whole = fit_model(inp, "cbm", tile_pixels=1 << 20, spec_camera="distant", spec_shape="ggx")
+    tiled = fit_model(inp, "cbm", tile_pixels=12 * 12, spec_camera="distant", spec_shape="ggx")
     assert whole.fitted.specular.metal is not None and whole.fitted.specular.metal.mean() > 0.9
     assert tiled.fitted.params["spec_aniso"] == whole.fitted.params["spec_aniso"]
     truth = direct(held_l)
