@@ -76,11 +76,13 @@ from cbm.shadows import (
 from cbm.specular import (
     SHAPES,
     TAILS,
+    Anisotropy,
     SpecularLobe,
     camera_above_centre,
     choose_lobe,
     fit_microfacet,
     fit_specular,
+    with_metal,
 )
 
 __all__ = [
@@ -123,7 +125,9 @@ class CbmConfig:
     ``spec_space`` ``normal`` (a microfacet lobe around the normal, ``spec_shape`` "auto" or one of
     :data:`cbm.specular.TAILS`, ``spec_camera`` "auto", "distant" or a height in image widths) or eq. 7's
     ``light`` / ``half`` (``spec_shape`` one of :data:`cbm.specular.SHAPES`, ``spec_fill``: fill unobserved
-    lobes); ``spec_tint``: a coloured highlight; ``use_normals``: the mirror direction as a peak candidate.
+    lobes); ``spec_tint``: a coloured highlight; ``use_normals``: the mirror direction as a peak candidate;
+    ``spec_metal``: the metal path (:func:`cbm.specular.with_metal`); ``spec_loo``: the lobe's leave-one-out
+    test (:func:`cbm.specular.loo_supported`).
     ``refine_base``: lobe/base refits before the shadows. ``global_model`` / ``global_color``: the separated
     global component's model. ``shadow_features``, ``prior``, ``spatial``: the logistic shadow's;
     ``soft_mask``: the classifier's distance soft mask. ``ambient``: the fraction of the base left in cast
@@ -153,6 +157,8 @@ class CbmConfig:
     ambient: bool = False
     plain_global: bool = False
     shadow_residual: bool = False
+    spec_metal: bool = True
+    spec_loo: bool = False
 
     def __post_init__(self) -> None:
         if self.base not in BASES:
@@ -234,6 +240,7 @@ class ImageParams:
     lobe: tuple[str, float] | None = None
     global_cap: float | None = None
     plain_cap: float | None = None
+    metal: tuple[float, float] | None = None
 
     def copy(self) -> ImageParams:
         """A copy a tile may fill in without touching the recorded values."""
@@ -766,11 +773,20 @@ class MicrofacetHighlight:
         rr = _rgb_residual(ctx)
         spec, dk = fit_microfacet(resid.reshape(N, H, W), lit.reshape(N, H, W), ctx.vis.reshape(N, H, W), light,
                                   coef, feats, shape=str(shape_c), residual_rgb=rr, image_noise=noise, record=rec,
-                                  camera=camera, rows=band.row0 + np.arange(H))
+                                  camera=camera, rows=band.row0 + np.arange(H), loo=cfg.spec_loo)
         _record_final_noise(p, rec)
         # the base corrected for the highlights' tails (fitted jointly with the lobe)
-        return HighlightFit(spec, coef + dk, params=dict(spec_shape=shape_c, spec_camera=None if camera is None else
-                                                         [float(x) for x in camera]))
+        coef = coef + dk
+        extra: dict[str, Any] = {}
+        if cfg.spec_metal:  # where a lobe alone explains the direct light better: a metal (no base)
+            spec, coef, aniso = with_metal(spec, coef, band.lum, band.direct.reshape(N, H * W, C),
+                                           front_weight(band), ctx.vis, light, cfg.base, camera,
+                                           band.row0 + np.arange(H), None if p.metal is None else Anisotropy(*p.metal))
+            if aniso is not None:
+                p.metal = (aniso.angle_deg, aniso.ratio)
+                extra["spec_aniso"] = [aniso.angle_deg, aniso.ratio]
+        return HighlightFit(spec, coef, params=dict(spec_shape=shape_c, spec_camera=None if camera is None else
+                                                    [float(x) for x in camera], **extra))
 
 
 class Eq7Highlight:
@@ -787,6 +803,14 @@ class Eq7Highlight:
                             record=rec)
         _record_final_noise(p, rec)
         return HighlightFit(spec, coef)
+
+
+def front_weight(band: Band) -> np.ndarray:
+    """(N, P) float32: 1 where a sample counts for a model of the whole direct light (valid, light in front)."""
+    N, H, W, _ = band.shape
+    w = np.broadcast_to((band.light[:, 2] > 0)[:, None], (N, H * W)).astype(np.float32)
+    valid = band.valid_flat()
+    return w if valid is None else w * valid
 
 
 def _rgb_residual(ctx: HighlightContext) -> np.ndarray | None:
