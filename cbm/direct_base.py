@@ -242,20 +242,28 @@ def _solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
+JOINT_BLOCK = 8192  # pixels per block of joint_lstsq: its float64 copies are (N, 8192, F), not (N, P, F)
+
+
 def joint_lstsq(X: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: np.ndarray) -> np.ndarray:
     """Per-pixel weighted least squares with a *per-pixel* design: ``X`` (N, P, F), ``y`` and ``w`` (N, P)
     -> (P, F). ``ridge`` (F,) is relative to the trace of each pixel's normal matrix / F, so a term the data
     cannot tell apart from another is resolved toward the one with the smaller ridge (batched normal
-    equations, einsum + solve)."""
-    X = np.nan_to_num(X.astype(np.float64))
-    w = np.clip(np.nan_to_num(w.astype(np.float64)), 0.0, None)
-    y = np.nan_to_num(y.astype(np.float64))
-    F = X.shape[2]
-    A = np.einsum("np,npf,npg->pfg", w, X, X)
-    b = np.einsum("np,npf,np->pf", w, X, y)
-    tr = np.trace(A, axis1=1, axis2=2) / F
-    A += (tr[:, None, None] + 1e-12) * np.diag(np.asarray(ridge, dtype=np.float64))[None] + 1e-12 * np.eye(F)
-    return np.linalg.solve(A, b[..., None])[..., 0].astype(np.float32)
+    equations, einsum + solve). Solved in blocks of ``JOINT_BLOCK`` pixels: the float64 copies of a block's
+    design, not of the whole band's, are held (every step is per pixel, so the result is the same)."""
+    N, P, F = X.shape
+    out = np.empty((P, F), np.float32)
+    for p0 in range(0, P, JOINT_BLOCK):
+        s = slice(p0, min(P, p0 + JOINT_BLOCK))
+        Xs = np.nan_to_num(X[:, s].astype(np.float64))
+        ws = np.clip(np.nan_to_num(w[:, s].astype(np.float64)), 0.0, None)
+        ys = np.nan_to_num(y[:, s].astype(np.float64))
+        A = np.einsum("np,npf,npg->pfg", ws, Xs, Xs)
+        b = np.einsum("np,npf,np->pf", ws, Xs, ys)
+        tr = np.trace(A, axis1=1, axis2=2) / F
+        A += (tr[:, None, None] + 1e-12) * np.diag(np.asarray(ridge, dtype=np.float64))[None] + 1e-12 * np.eye(F)
+        out[s] = np.linalg.solve(A, b[..., None])[..., 0]
+    return out
 
 
 def fit_chroma(rgb: np.ndarray, lum: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -183,10 +183,7 @@ def bands_of(src: Source, scratch: str | os.PathLike[str] | None) -> Iterator[Ba
                       False)
         return
     inp = src.whole()
-    base = Path(scratch) if scratch is not None else Path(tempfile.gettempdir())
-    base.mkdir(parents=True, exist_ok=True)
-    folder = Path(tempfile.mkdtemp(prefix=".cbm-staged-", dir=base)).resolve()
-    try:
+    with _staging(scratch) as folder:
         fields = []
         for k in ("direct", "global_", "valid", "reasons"):
             a = getattr(inp, k)
@@ -195,8 +192,55 @@ def bands_of(src: Source, scratch: str | os.PathLike[str] | None) -> Iterator[Ba
                 fields.append(k)
         yield StagedBands(str(folder), src.light_dirs, src.names, src.encoding, src.shape, src.separated,
                           tuple(fields))
+
+
+@contextlib.contextmanager
+def _staging(scratch: str | os.PathLike[str] | None) -> Iterator[Path]:
+    """A new temporary folder under ``scratch`` (the system's temporary folder if None), removed afterwards."""
+    base = Path(scratch) if scratch is not None else Path(tempfile.gettempdir())
+    base.mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(prefix=".cbm-staged-", dir=base)).resolve()
+    try:
+        yield folder
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+# --- image-wide state ------------------------------------------------------------------------------------
+MAP_BYTES = 1 << 20  # arrays of prepared state this large are staged as files and memory-mapped by the tasks
+
+
+@dataclass(frozen=True)
+class Mapped:
+    """A prepared value (a dataclass, e.g. CBM's :class:`cbm.parts.CbmPrepared`) whose large arrays were
+    staged as ``.npy`` files: each task memory-maps them, so a worker holds only the pages its tiles read
+    (a band's rows of the per-pixel state), not a copy of the whole image's."""
+
+    value: Any  # the dataclass with the staged fields set to None
+    paths: tuple[tuple[str, str], ...]  # (field, file)
+
+    def load(self) -> Any:
+        """The value with its arrays memory-mapped (read-only)."""
+        return dataclasses.replace(self.value, **{k: np.load(f, mmap_mode="r") for k, f in self.paths})
+
+
+def stage_state(opts: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """``opts`` with every dataclass value that holds arrays of at least ``MAP_BYTES`` as a :class:`Mapped`
+    (those arrays saved in ``folder``, on storage the workers share): what is broadcast to the workers."""
+    out = dict(opts)
+    for k, v in opts.items():
+        if not dataclasses.is_dataclass(v) or isinstance(v, type):
+            continue
+        big = [f.name for f in dataclasses.fields(v)
+               if isinstance(getattr(v, f.name), np.ndarray) and getattr(v, f.name).nbytes >= MAP_BYTES]
+        paths = []
+        for name in big:
+            f = folder / f"{k}.{name}.npy"
+            np.save(f, np.ascontiguousarray(getattr(v, name)), allow_pickle=False)
+            paths.append((name, str(f)))
+        if paths:
+            out[k] = Mapped(dataclasses.replace(v, **{name: None for name in big}), tuple(paths))
+    return out
 
 
 # --- the cluster ------------------------------------------------------------------------------------------
@@ -241,6 +285,7 @@ def _fit_tile(bands: Bands, kind: str, window: tuple[int, int], core: tuple[int,
     from cbm import direct_base
 
     a0, a1 = window
+    opts = {k: v.load() if isinstance(v, Mapped) else v for k, v in opts.items()}
     t = bands.rows(a0, a1)
     if as_image:
         t = t.as_image()
@@ -301,8 +346,11 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     if src.by_path:
         src.inp = None  # the tasks read their own rows
     token = uuid.uuid4().hex[:8]
-    with bands_of(src, scratch) as bands:
-        [shared] = client.scatter([fit_opts], broadcast=True, hash=False)
+    with bands_of(src, scratch) as bands, _staging(scratch) as folder:
+        staged = stage_state(fit_opts, folder)
+        del fit_opts  # the client keeps the files of the large prepared arrays, not the arrays
+        [shared] = client.scatter([staged], broadcast=True, hash=False)
+        del staged
         futures = [client.submit(_fit_tile, bands, kind, (a0, a1), (r0 - a0, r1 - a0) if tiled else None,
                                  as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}", retries=TASK_RETRIES,
                                  pure=False)

@@ -437,15 +437,18 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
     if t_max < 1 or H == 0:
         return best
     # the sample offset t * d is the same for every pixel, so bilinear sampling is four shifted views of
-    # the edge-padded height with constant weights (no per-pixel gather)
-    pad = t_max + 2
-    hp = np.pad(h_all, pad, mode="edge")
-    if sel is None:
-        _march(hp, pad, 0, h, dx, dy, t_max, best)
-    elif np.array_equal(sel, np.arange(sel[0], sel[0] + H)):  # a band of consecutive rows
-        _march(hp, pad, int(sel[0]), h, dx, dy, t_max, best)
-    else:
-        _march(hp, pad, sel, h, dx, dy, t_max, best)
+    # the edge-padded height with constant weights (no per-pixel gather). The march reaches t_max |dy| rows
+    # and t_max |dx| columns away: the field is edge-padded by that much (+ 2 for the interpolation) on each
+    # axis, and a band of rows takes only the rows it reaches (a band of a wide image: not the whole field
+    # padded by up to its width on all sides); the samples are the same values
+    pr = math.ceil(t_max * abs(dy)) + 2
+    pc = math.ceil(t_max * abs(dx)) + 2
+    if sel is not None and np.array_equal(sel, np.arange(sel[0], sel[0] + H)):  # a band of consecutive rows
+        near = h_all[np.clip(np.arange(int(sel[0]) - pr, int(sel[0]) + H + pr), 0, H_all - 1)]
+        _march(np.pad(near, ((0, 0), (pc, pc)), mode="edge"), pc, pr - pc, h, dx, dy, t_max, best)
+    else:  # _march indexes rows as pad + rows: shifted by the row pad's excess over the column pad
+        hp = np.pad(h_all, ((pr, pr), (pc, pc)), mode="edge")
+        _march(hp, pc, pr - pc if sel is None else sel + (pr - pc), h, dx, dy, t_max, best)
     return best
 
 

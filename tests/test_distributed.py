@@ -92,6 +92,30 @@ def test_distributed_fit_equals_local_fit_by_path(tmp_path, client, kind):
     _same(local, dist)
 
 
+def test_prepared_state_is_memory_mapped_by_the_tasks(tmp_path, client, monkeypatch):
+    # CBM's per-pixel prepared state (base, labels, height field) goes to the workers as staged files that
+    # each task memory-maps (its band's rows), not as a copy per worker; the model is the local fit's
+    import cbm.distributed as dist_mod
+
+    staged: list[dict] = []
+
+    def recording(opts, folder):
+        staged.append(real(opts, folder))
+        return staged[-1]
+
+    real = dist_mod.stage_state
+    monkeypatch.setattr(dist_mod, "MAP_BYTES", 0)
+    monkeypatch.setattr(dist_mod, "stage_state", recording)
+    lp = plain_lp(tmp_path / "m", size=(160, 32))
+    local = fit_model(read_input(lp), "cbm-rti", tile_pixels=400)
+    dist = fit_distributed(open_source(lp), "cbm-rti", client, tile_pixels=400, scratch=tmp_path / "scratch")
+    mapped = staged[0]["prepared"]
+    assert isinstance(mapped, dist_mod.Mapped) and mapped.value.height is None
+    assert {k for k, _ in mapped.paths} == {"coef", "lit", "fitw", "height"}
+    _same(local, dist)
+    assert list((tmp_path / "scratch").iterdir()) == []  # the staged state is removed
+
+
 def test_untileable_validated_fit_is_one_task_equal_to_local(tmp_path, client):
     lp = plain_lp(tmp_path / "v", size=(48, 40), n=16)
     dist = fit_distributed(open_source(lp), "validated", client)
