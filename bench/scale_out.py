@@ -4,12 +4,13 @@
 
 A synthetic plain input: the built-in simulator's scene (256 px) tiled up to ``--megapixels`` and rendered
 under ``--lights`` hemisphere lights, written as 16-bit TIFFs with an .lp (plain RTI: ``cbm`` fits as
-``cbm-rti``, as `cbm fit` does). Each fit runs in its own child process (so each peak is its own): the local
-tiled fit (``cbm.fit.fit_model``, tiles on one thread per CPU) and the distributed one
-(``cbm.distributed.fit_distributed`` on ``local:N``). Reported: wall time of the fit (reading included; the
-cluster's start not), the ratio to the local fit, peak resident memory of the fitting process (local), of the
-client and of each worker (their ``ru_maxrss``), and whether the two models are equal (every array bitwise).
-Prints a table and writes bench/out/scale_out.csv.
+``cbm-rti``, as `cbm fit` does), once: kept under bench/out/inputs/ and reused by later runs. Each fit runs
+in its own child process (so each peak is its own): the local tiled fit (``cbm.fit.fit_model``, tiles on
+one thread per CPU) and the distributed one (``cbm.distributed.fit_distributed`` on ``local:N``).
+Reported: wall time of the fit (reading included; the cluster's start not), the ratio to the local fit,
+peak resident memory of the fitting process (local), of the client and of each worker (their
+``ru_maxrss``), and whether the two models are equal (every array bitwise). Prints a table and writes
+bench/out/scale_out.csv.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import argparse
 import csv
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -54,6 +56,21 @@ def make_input(folder: Path, megapixels: float, lights: int, tile: int = 256) ->
         write_image(folder / names[-1], np.round(img * 65535).astype(np.uint16), fsync=False, verify=False,
                     compression="none")
     write_lp(folder / "big.lp", names, _dirs(lights))
+    return folder / "big.lp"
+
+
+def cached_input(megapixels: float, lights: int) -> Path:
+    """The input of ``megapixels`` x ``lights`` under bench/out/inputs/, written on first use (a 24 MP x 30
+    input is 4.3 GB of TIFFs and minutes to write)."""
+    folder = OUT / "inputs" / f"{megapixels:g}mp-{lights}"
+    if not (folder / "complete").is_file():
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        t0 = time.perf_counter()
+        make_input(folder, megapixels, lights)
+        (folder / "complete").write_text("", encoding="utf-8")
+        print(f"input: {megapixels} MP x {lights} lights, written in {time.perf_counter() - t0:.1f}s",
+              file=sys.stderr)
     return folder / "big.lp"
 
 
@@ -112,11 +129,8 @@ def main() -> None:
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
+    lp = cached_input(a.megapixels, a.lights)
     with tempfile.TemporaryDirectory(dir=OUT) as d:
-        t0 = time.perf_counter()
-        lp = make_input(Path(d), a.megapixels, a.lights)
-        print(f"input: {a.megapixels} MP x {a.lights} lights, written in {time.perf_counter() - t0:.1f}s",
-              file=sys.stderr)
         for kind in a.kinds:
             k = "cbm-rti" if kind == "cbm" else kind  # plain input, as `cbm fit` picks
             loc = _run_child("local", lp, k, a.workers, Path(d) / f"{k}-local.cbm")

@@ -34,7 +34,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -94,6 +94,73 @@ class StagedBands:
 
 
 Bands = LpBands | StagedBands
+
+
+class BandedInput:
+    """What a model's ``prepare`` reads of a plain ``.lp`` input, read band by band from its images
+    (:meth:`LpBands.rows`) instead of held whole: its rows (``rows``), a sparse sample (``strided``) and
+    ``direct`` / ``valid`` indexed by rows (``[:, a0:a1]``, ``[:, row_indices]``). Every value is decoded
+    per pixel as the whole input's, so ``prepare`` gives the numbers it gives on the whole input; the client
+    then holds the bands at work, not the N x H x W x C stack."""
+
+    global_ = None
+    reasons = None
+    separated = False
+    row0 = 0
+    core = None
+
+    def __init__(self, bands: LpBands) -> None:
+        self.bands = bands
+        self.shape = bands.shape
+        self.n_lights = len(bands.paths)
+        self.encoding = bands.encoding
+        self.names = bands.names
+        self.light_dirs = bands.rows(0, 1).light_dirs  # normalized as the reader normalizes them
+        self.direct = _RowsOf(self, "direct")
+        self.valid = _RowsOf(self, "valid")
+
+    def rows(self, start: int, stop: int) -> FitInput:
+        """Rows [start, stop) (``row0`` = start)."""
+        return self.bands.rows(int(start), int(stop))
+
+    def rows_at(self, index: np.ndarray) -> FitInput:
+        """The rows ``index`` (increasing, not necessarily consecutive) as one FitInput (``row0`` 0)."""
+        parts = [self.bands.rows(int(r), int(r) + 1) for r in index]
+        h, w, c = self.shape
+        valid = None
+        if any(t.valid is not None for t in parts):
+            valid = np.concatenate([np.ones((self.n_lights, 1, w), bool) if t.valid is None else t.valid
+                                    for t in parts], axis=1)
+        return FitInput(self.light_dirs, np.concatenate([t.direct for t in parts], axis=1), None, valid,
+                        self.encoding, self.names)
+
+    def strided(self, step: int) -> FitInput:
+        """Every ``step``-th row and column, as :meth:`cbm.data.FitInput.strided`."""
+        k = max(1, int(step))
+        t = self.rows_at(np.arange(0, self.shape[0], k))
+        return FitInput(t.light_dirs, t.direct[:, :, ::k], None, None if t.valid is None else t.valid[:, :, ::k],
+                        t.encoding, t.names)
+
+
+class _RowsOf:
+    """``direct`` or ``valid`` of a :class:`BandedInput`, read on indexing by rows: ``a[:, rows]``."""
+
+    def __init__(self, src: BandedInput, field: str) -> None:
+        self.src, self.field = src, field
+        n, (h, w, c) = src.n_lights, src.shape
+        self.shape = (n, h, w, c) if field == "direct" else (n, h, w)
+
+    def __getitem__(self, index: tuple[slice, slice | np.ndarray]) -> np.ndarray:
+        lead, rows = index
+        if lead != slice(None):
+            raise TypeError("BandedInput arrays are indexed [:, rows]")
+        if isinstance(rows, slice):
+            a0, a1, step = rows.indices(self.shape[1])
+            t = self.src.rows(a0, a1) if step == 1 else self.src.rows_at(np.arange(a0, a1, step))
+        else:
+            t = self.src.rows_at(np.asarray(rows))
+        a = getattr(t, self.field)
+        return np.ones(t.direct.shape[:3], bool) if a is None else a
 
 
 @dataclass
@@ -341,12 +408,13 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     plan = TilePlan.of(spec, opts, (h, w), tp, progress)  # the same tiles as the local fit
     tiled, windows = plan.tiled, plan.windows
     fit_opts = dict(opts)
-    if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
-        fit_opts = dict(spec.prepare(src.whole(), tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
-    if src.by_path:
-        src.inp = None  # the tasks read their own rows
     token = uuid.uuid4().hex[:8]
     with bands_of(src, scratch) as bands, _staging(scratch) as folder:
+        if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
+            # a plain .lp: read band by band as the tasks read it (the client never holds the whole stack)
+            whole = cast(FitInput, BandedInput(bands)) if isinstance(bands, LpBands) else src.whole()
+            fit_opts = dict(spec.prepare(whole, tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
+            del whole
         staged = stage_state(fit_opts, folder)
         del fit_opts  # the client keeps the files of the large prepared arrays, not the arrays
         [shared] = client.scatter([staged], broadcast=True, hash=False)

@@ -35,8 +35,8 @@ def _dirs(n: int) -> np.ndarray:
 
 
 def plain_lp(folder: Path, size: tuple[int, int] = (48, 40), n: int = 12, scene: str = "glossy",
-             seed: int = 1) -> Path:
-    """A plain .lp of 16-bit TIFFs of a simulator scene (direct + global)."""
+             seed: int = 1, gain: float = 1.0) -> Path:
+    """A plain .lp of 16-bit TIFFs of a simulator scene (direct + global, times ``gain``: > 1 saturates)."""
     from cbm.synth.scene import make_scene
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -44,7 +44,7 @@ def plain_lp(folder: Path, size: tuple[int, int] = (48, 40), n: int = 12, scene:
     names = []
     for i, x in enumerate(_dirs(n)):
         names.append(f"img{i:02d}.tif")
-        img = np.clip(s.direct(x) + s.global_(x), 0, 1)
+        img = np.clip(gain * (s.direct(x) + s.global_(x)), 0, 1)
         write_image(folder / names[-1], np.round(img * 65535).astype(np.uint16), fsync=False, verify=False)
     write_lp(folder / f"{folder.name}.lp", names, _dirs(n))
     return folder / f"{folder.name}.lp"
@@ -114,6 +114,27 @@ def test_prepared_state_is_memory_mapped_by_the_tasks(tmp_path, client, monkeypa
     assert {k for k, _ in mapped.paths} == {"coef", "lit", "fitw", "height"}
     _same(local, dist)
     assert list((tmp_path / "scratch").iterdir()) == []  # the staged state is removed
+
+
+@pytest.mark.parametrize("kind", ["cbm-rti", "rbf"])
+def test_prepare_on_bands_equals_prepare_on_the_whole_input(tmp_path, kind):
+    # the client prepares a plain .lp from its bands (never the whole stack): the same image-wide numbers
+    import pickle
+
+    from cbm import models as registry
+    from cbm.distributed import BandedInput, bands_of
+
+    lp = plain_lp(tmp_path / "p", size=(160, 32), gain=2.5)
+    inp = read_input(lp)
+    assert inp.valid is not None and not inp.valid.all()  # saturated samples: the mask is read too
+    spec = registry.get(kind)
+    assert spec.prepare is not None
+    whole = spec.prepare(inp, tile_pixels=400)
+    with bands_of(open_source(lp), None) as bands:
+        banded = spec.prepare(BandedInput(bands), tile_pixels=400)  # type: ignore[arg-type]
+    assert sorted(whole) == sorted(banded) and whole
+    # every number of the prepared state (arrays, image-wide parameters) bitwise: their pickles are equal
+    assert pickle.dumps(banded) == pickle.dumps(whole)
 
 
 def test_untileable_validated_fit_is_one_task_equal_to_local(tmp_path, client):
