@@ -8,9 +8,11 @@ under ``--lights`` hemisphere lights, written as 16-bit TIFFs with an .lp (plain
 in its own child process (so each peak is its own): the local tiled fit (``cbm.fit.fit_model``, tiles on
 one thread per CPU) and the distributed one (``cbm.distributed.fit_distributed`` on ``local:N``).
 Reported: wall time of the fit (reading included; the cluster's start not), the ratio to the local fit,
-peak resident memory of the fitting process (local), of the client and of each worker (their
-``ru_maxrss``), and whether the two models are equal (every array bitwise). Prints a table and writes
-bench/out/scale_out.csv.
+the CPU seconds of the fit's processes (local; client + workers: the work, which a shared machine's load
+does not change as it changes wall times), peak resident memory of the fitting process (local), of the
+client and of each worker (their ``ru_maxrss``), and whether the two models are equal (every array
+bitwise). Prints a table and writes bench/out/scale_out_<MP>mp_<kinds>.csv. ``--dask-only``: the
+distributed fit alone (its memory at sizes where the local fit would take too long).
 """
 
 from __future__ import annotations
@@ -74,6 +76,18 @@ def cached_input(megapixels: float, lights: int) -> Path:
     return folder / "big.lp"
 
 
+def _warm(kind: str) -> None:
+    """What a worker of a running cluster has done before it gets a fit: imported the model code."""
+    from cbm import models as registry
+
+    registry.get(kind)
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
@@ -86,21 +100,24 @@ def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
         from cbm.fit import fit_model
         from cbm.io.inputs import read_input
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         model = fit_model(read_input(lp), kind)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         save_model(model, save)
-        return {"wall_s": wall, "peak_mb": _peak_mb(), "workers_peak_mb": []}
+        return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": []}
     from cbm.distributed import connect, fit_distributed, open_source
 
     with connect(f"local:{workers}") as client:
-        client.run(lambda: None)  # workers up before the clock starts
+        client.run(_warm, kind)  # workers up, the model code imported, before the clock starts
+        c0 = _cpu_s() + sum(client.run(_cpu_s).values())
         t0 = time.perf_counter()
         model = fit_distributed(open_source(lp), kind, client)
         wall = time.perf_counter() - t0
+        cpu = _cpu_s() + sum(client.run(_cpu_s).values()) - c0  # the client's and the workers' processes
         peaks = sorted(client.run(_peak_mb).values())
     save_model(model, save)
-    return {"wall_s": wall, "peak_mb": _peak_mb(), "workers_peak_mb": peaks, "tasks": model.info["scheduler"]["tasks"]}
+    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": peaks,
+            "tasks": model.info["scheduler"]["tasks"]}
 
 
 def _run_child(mode: str, lp: Path, kind: str, workers: int, save: Path) -> dict:
@@ -126,6 +143,8 @@ def main() -> None:
     ap.add_argument("--lights", type=int, default=30)
     ap.add_argument("--kinds", nargs="+", default=["ptm", "cbm"])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--dask-only", action="store_true",
+                    help="only the distributed fit (its memory at sizes where the local fit takes too long)")
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -133,12 +152,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir=OUT) as d:
         for kind in a.kinds:
             k = "cbm-rti" if kind == "cbm" else kind  # plain input, as `cbm fit` picks
-            loc = _run_child("local", lp, k, a.workers, Path(d) / f"{k}-local.cbm")
+            loc = None if a.dask_only else _run_child("local", lp, k, a.workers, Path(d) / f"{k}-local.cbm")
             dis = _run_child("dask", lp, k, a.workers, Path(d) / f"{k}-dask.cbm")
-            same = _equal(Path(d) / f"{k}-local.cbm", Path(d) / f"{k}-dask.cbm")
+            same = None if loc is None else _equal(Path(d) / f"{k}-local.cbm", Path(d) / f"{k}-dask.cbm")
             rows.append({"kind": k, "megapixels": a.megapixels, "lights": a.lights, "workers": a.workers,
-                         "tasks": dis["tasks"], "local_s": round(loc["wall_s"], 2), "dask_s": round(dis["wall_s"], 2),
-                         "ratio": round(dis["wall_s"] / loc["wall_s"], 3), "local_peak_mb": round(loc["peak_mb"]),
+                         "tasks": dis["tasks"], "local_s": None if loc is None else round(loc["wall_s"], 2),
+                         "dask_s": round(dis["wall_s"], 2),
+                         "ratio": None if loc is None else round(dis["wall_s"] / loc["wall_s"], 3),
+                         "local_cpu_s": None if loc is None else round(loc["cpu_s"], 1),
+                         "dask_cpu_s": round(dis["cpu_s"], 1),
+                         "cpu_ratio": None if loc is None else round(dis["cpu_s"] / loc["cpu_s"], 3),
+                         "local_peak_mb": None if loc is None else round(loc["peak_mb"]),
                          "client_peak_mb": round(dis["peak_mb"]),
                          "worker_peak_mb": " ".join(str(round(p)) for p in dis["workers_peak_mb"]),
                          "bitwise_equal": same})
@@ -146,11 +170,12 @@ def main() -> None:
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(str(r[c]) for c in cols))
-    with open(OUT / "scale_out.csv", "w", newline="", encoding="utf-8") as f:
+    csv_path = OUT / f"scale_out_{a.megapixels:g}mp_{'_'.join(a.kinds)}{'_dask' if a.dask_only else ''}.csv"
+    with open(csv_path, "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
         w.writerows(rows)
-    print(OUT / "scale_out.csv")
+    print(csv_path)
 
 
 if __name__ == "__main__":
