@@ -4,12 +4,13 @@
 
 For each size, the input of bench/scale_out.py (cached under bench/out/inputs/) is prepared as the Dask
 client prepares it (``BandedInput``: from the bands, never the whole stack), its state staged as files
-(``stage_state``), and ``--tiles`` tiles from the middle of the image are fitted one after another in a fresh
-child process exactly as a worker runs them (``cbm.distributed._fit_tile``: the staged state memory-mapped,
-the band read by path). Reported per size: the band's pixels (its window, context rows included), the
-traced peak of each task (``tracemalloc``: numpy's allocations, above what the process held before the task),
-the child's peak resident memory (``ru_maxrss``: interpreter, libraries and the mapped pages included), and
-the prepare's CPU seconds. Prints a table and writes bench/out/task_memory.csv.
+(``stage_state``), and ``--tiles`` tiles from the middle of the image are fitted one after another in a
+fresh child process as a worker runs them (``cbm.distributed._fit_tiles``: the staged state memory-mapped,
+the band read by path; the environment a Dask nanny gives its workers). Reported per size: the band's
+pixels (its window, context rows included), the traced peak of each task (``tracemalloc``: numpy's
+allocations, above what the process held before the task), the child's peak resident memory
+(``ru_maxrss``: interpreter, libraries and the mapped pages included), and the prepare's CPU seconds.
+Prints a table and writes bench/out/task_memory.csv.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import pickle
 import resource
 import subprocess
@@ -31,7 +33,7 @@ OUT = Path(__file__).resolve().parent / "out"
 
 def child(state: str) -> dict[str, Any]:
     """Run the tasks described in the pickle ``state`` (bands, kind, windows, broadcast options)."""
-    from cbm.distributed import _fit_tile
+    from cbm.distributed import _fit_tiles
 
     with open(state, "rb") as f:
         job = pickle.load(f)
@@ -40,10 +42,20 @@ def child(state: str) -> dict[str, Any]:
     for a0, a1, r0, r1 in job["windows"]:
         tracemalloc.reset_peak()
         before = tracemalloc.get_traced_memory()[0]
-        tile = _fit_tile(job["bands"], job["kind"], (a0, a1), (r0 - a0, r1 - a0), False, job["opts"])
+        tile = _fit_tiles(job["bands"], job["kind"], ((a0, a1, (r0 - a0, r1 - a0)),), False, job["opts"])
         peaks.append((tracemalloc.get_traced_memory()[1] - before) / 1e6)
         del tile
     return {"traced_mb": peaks, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def _worker_environ() -> dict[str, str]:
+    """The environment a Dask nanny gives its worker process (``distributed.nanny.pre-spawn-environ``:
+    glibc's trim threshold, one BLAS thread)."""
+    import dask.config
+    import distributed  # noqa: F401 (its defaults into dask.config)
+
+    extra = dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {}
+    return {**os.environ, **{str(k): str(v) for k, v in extra.items()}}
 
 
 def measure(megapixels: float, lights: int, kind: str, tiles: int) -> dict[str, Any]:
@@ -73,7 +85,7 @@ def measure(megapixels: float, lights: int, kind: str, tiles: int) -> dict[str, 
         with open(state, "wb") as f:
             pickle.dump(job, f)
         out = subprocess.run([sys.executable, __file__, "--child", str(state)], capture_output=True, text=True,
-                             check=True)
+                             check=True, env=_worker_environ())
     res = json.loads(out.stdout.strip().splitlines()[-1])
     band_px = max((a1 - a0) * w for a0, a1, _, _ in windows)
     return {"kind": kind, "megapixels": megapixels, "shape": f"{h}x{w}", "tasks": len(plan.windows),

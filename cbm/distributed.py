@@ -343,29 +343,57 @@ def connect(scheduler: str) -> Iterator[Any]:
         yield client
 
 
-def _fit_tile(bands: Bands, kind: str, window: tuple[int, int], core: tuple[int, int] | None, as_image: bool,
-              opts: dict[str, Any]) -> Any:
-    """One task: read rows [a0, a1), fit them as the local fit fits a tile (one BLAS thread, the model's own
-    parallel steps serial) and return the tile's model."""
+def _fit_tiles(bands: Bands, kind: str, group: tuple[tuple[int, int, tuple[int, int] | None], ...],
+               as_image: bool, opts: dict[str, Any]) -> list[Any]:
+    """One task: the consecutive bands ``group`` ((a0, a1, core) each: a window of rows and the rows it owns
+    within it, None when untiled), their rows read at once, each fitted as the local fit fits a tile (one
+    BLAS thread, the model's own parallel steps serial); their models, in order."""
     from threadpoolctl import threadpool_limits
 
     from cbm import direct_base
 
-    a0, a1 = window
     opts = {k: v.load() if isinstance(v, Mapped) else v for k, v in opts.items()}
-    t = bands.rows(a0, a1)
-    if as_image:
-        t = t.as_image()
-    if core is not None:
-        t = dataclasses.replace(t, core=core)
+    first, last = group[0][0], max(a1 for _, a1, _ in group)
+    rows = bands.rows(first, last)
+    fit = registry.get(kind).fit
+    out = []
     # the local fit runs its tiles on pool threads, where nested parallel steps run serially
     was = getattr(direct_base._pool_worker, "active", False)
     direct_base._pool_worker.active = True
     try:
         with threadpool_limits(limits=1, user_api="blas"):
-            return registry.get(kind).fit(t, **opts)
+            for a0, a1, core in group:
+                t = rows.rows(a0 - first, a1 - first)  # row0 = a0, as a band read alone
+                if as_image:
+                    t = t.as_image()
+                if core is not None:
+                    t = dataclasses.replace(t, core=core)
+                out.append(fit(t, **opts))
     finally:
         direct_base._pool_worker.active = was
+    return out
+
+
+# a task fits consecutive bands of up to this many tiles' pixels in all (their windows): one read of their rows
+# and one result transfer for several small bands (PTM's 11-row bands of a 24 MP image: 4 per task); a band
+# larger than that (CBM's, >= 16 x its context rows) is a task alone
+TASK_TILES = 4
+
+
+def task_groups(windows: list[tuple[int, int, int, int]], width: int, tiled: bool,
+                task_pixels: int) -> list[tuple[tuple[int, int, tuple[int, int] | None], ...]]:
+    """The plan's bands (``TilePlan.windows``) in consecutive groups, one per task: bands are added to a group
+    while its windows' pixels stay within ``task_pixels`` (a band alone may exceed it)."""
+    groups: list[list[tuple[int, int, tuple[int, int] | None]]] = []
+    size = 0
+    for a0, a1, r0, r1 in windows:
+        px = (a1 - a0) * int(width)
+        if not groups or size + px > task_pixels:
+            groups.append([])
+            size = 0
+        groups[-1].append((a0, a1, (r0 - a0, r1 - a0) if tiled else None))
+        size += px
+    return [tuple(g) for g in groups]
 
 
 def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "total",
@@ -419,18 +447,21 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
         del fit_opts  # the client keeps the files of the large prepared arrays, not the arrays
         [shared] = client.scatter([staged], broadcast=True, hash=False)
         del staged
-        futures = [client.submit(_fit_tile, bands, kind, (a0, a1), (r0 - a0, r1 - a0) if tiled else None,
-                                 as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}", retries=TASK_RETRIES,
-                                 pure=False)
-                   for i, (a0, a1, r0, r1) in enumerate(windows)]
-        # each tile is fetched as it completes and its future dropped, so the workers do not keep every
-        # finished tile until the end (their memory stays that of the tiles at work)
-        order = {f.key: i for i, f in enumerate(futures)}
-        tiles: list[Any] = [None] * len(futures)
+        groups = task_groups(windows, w, tiled, TASK_TILES * tp)
+        futures = [client.submit(_fit_tiles, bands, kind, g, as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}",
+                                 retries=TASK_RETRIES, pure=False)
+                   for i, g in enumerate(groups)]
+        # each task's tiles are fetched as it completes and its future dropped, so the workers do not keep
+        # every finished tile until the end (their memory stays that of the tiles at work)
+        starts = np.cumsum([0] + [len(g) for g in groups])
+        first = {f.key: int(starts[i]) for i, f in enumerate(futures)}
+        tiles: list[Any] = [None] * len(windows)
         results = as_completed(futures, with_results=True)
         del futures
-        for done, (fut, tile) in enumerate(results, 1):
-            tiles[order[fut.key]] = tile
+        done = 0
+        for fut, part in results:
+            tiles[first[fut.key]:first[fut.key] + len(part)] = part
+            done += len(part)
             del fut
             plan.tile_progress(done, len(windows))
         del shared
@@ -439,5 +470,5 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     info = {"fit_seconds": round(seconds, 4),
             "fit_options": {k: _jsonable(v) for k, v in {"components": components, **opts}.items()},
             "cbm_version": _version(), "separated": src.separated,
-            "scheduler": {"address": str(client.scheduler.address), "tasks": len(windows)}}
+            "scheduler": {"address": str(client.scheduler.address), "tasks": len(groups), "tiles": len(windows)}}
     return Model(fitted, np.asarray(src.light_dirs, np.float64), src.shape, src.encoding, src.names, info)

@@ -167,7 +167,7 @@ def test_cli_fit_scheduler_equals_local_fit(tmp_path, client):
                  "--no-progress"]) == 0
     assert main(["fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "l.cbm"), "--no-progress"]) == 0
     d, l = load_model(tmp_path / "d.cbm", mmap=False), load_model(tmp_path / "l.cbm", mmap=False)
-    assert d.info["scheduler"]["tasks"] == 2
+    assert d.info["scheduler"]["tiles"] == 2 and d.info["scheduler"]["tasks"] == 1  # both bands in one task
     _same(l, d)
 
 
