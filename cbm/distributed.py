@@ -11,13 +11,16 @@ How a fit runs (see docs/decisions/distributed.md):
    folders, ``cbm separate`` output) need whole-image work to become components, so the client reads them
    once and stages the components as ``.npy`` files that workers memory-map band by band.
 2. Image-wide parameters (the model's ``prepare``: CBM's scalars, base state and height field) are computed
-   on the client, as in the local fit, and broadcast to every worker once (``Client.scatter``).
-3. Each tile (the same bands of rows, with the same ``halo`` of context, as the local fit) is one task: it
-   reads its rows, fits them with one BLAS thread (as the local fit's tiles do) and returns the tile's model.
-   A task whose worker dies is retried on another worker.
+   on the client, as in the local fit (for a plain ``.lp`` from its bands: :class:`BandedInput`); their
+   large arrays are staged as files that the tasks memory-map (:func:`stage_state`), the rest broadcast.
+3. The tiles (the same bands of rows, with the same ``halo`` of context, as the local fit) go to tasks, a
+   few consecutive small bands per task (:func:`task_groups`): a task reads their rows, fits each with one
+   BLAS thread (as the local fit's tiles are fitted) and returns their models. A task whose worker dies is
+   retried on another worker.
 4. The client stitches the tiles in order with :func:`cbm.fit.stitch`, so the result is the local fit's.
 
-Workers read inputs (and staged inputs) by path: those paths must be the same shared storage on every worker.
+Workers read inputs (and staged inputs and state) by path: those paths must be the same shared storage on every
+worker.
 """
 
 from __future__ import annotations
@@ -416,7 +419,8 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     progress : callable (done, total), optional
         Called as ``prepare`` reports and as tiles complete (one scale over both).
     scratch : path, optional
-        Where components of inputs that are not plain ``.lp`` sets are staged (shared storage).
+        Where the prepared state, and the components of inputs that are not plain ``.lp`` sets, are staged
+        (shared storage; removed after the fit).
     **opts
         Passed to the model's prepare and fit functions.
     """
