@@ -11,13 +11,16 @@ How a fit runs (see docs/decisions/distributed.md):
    folders, ``cbm separate`` output) need whole-image work to become components, so the client reads them
    once and stages the components as ``.npy`` files that workers memory-map band by band.
 2. Image-wide parameters (the model's ``prepare``: CBM's scalars, base state and height field) are computed
-   on the client, as in the local fit, and broadcast to every worker once (``Client.scatter``).
-3. Each tile (the same bands of rows, with the same ``halo`` of context, as the local fit) is one task: it
-   reads its rows, fits them with one BLAS thread (as the local fit's tiles do) and returns the tile's model.
-   A task whose worker dies is retried on another worker.
+   on the client, as in the local fit (for a plain ``.lp`` from its bands: :class:`BandedInput`); their
+   large arrays are staged as files that the tasks memory-map (:func:`stage_state`), the rest broadcast.
+3. The tiles (the same bands of rows, with the same ``halo`` of context, as the local fit) go to tasks, a
+   few consecutive small bands per task (:func:`task_groups`): a task reads their rows, fits each with one
+   BLAS thread (as the local fit's tiles are fitted) and returns their models. A task whose worker dies is
+   retried on another worker.
 4. The client stitches the tiles in order with :func:`cbm.fit.stitch`, so the result is the local fit's.
 
-Workers read inputs (and staged inputs) by path: those paths must be the same shared storage on every worker.
+Workers read inputs (and staged inputs and state) by path: those paths must be the same shared storage on every
+worker.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -94,6 +97,73 @@ class StagedBands:
 
 
 Bands = LpBands | StagedBands
+
+
+class BandedInput:
+    """What a model's ``prepare`` reads of a plain ``.lp`` input, read band by band from its images
+    (:meth:`LpBands.rows`) instead of held whole: its rows (``rows``), a sparse sample (``strided``) and
+    ``direct`` / ``valid`` indexed by rows (``[:, a0:a1]``, ``[:, row_indices]``). Every value is decoded
+    per pixel as the whole input's, so ``prepare`` gives the numbers it gives on the whole input; the client
+    then holds the bands at work, not the N x H x W x C stack."""
+
+    global_ = None
+    reasons = None
+    separated = False
+    row0 = 0
+    core = None
+
+    def __init__(self, bands: LpBands) -> None:
+        self.bands = bands
+        self.shape = bands.shape
+        self.n_lights = len(bands.paths)
+        self.encoding = bands.encoding
+        self.names = bands.names
+        self.light_dirs = bands.rows(0, 1).light_dirs  # normalized as the reader normalizes them
+        self.direct = _RowsOf(self, "direct")
+        self.valid = _RowsOf(self, "valid")
+
+    def rows(self, start: int, stop: int) -> FitInput:
+        """Rows [start, stop) (``row0`` = start)."""
+        return self.bands.rows(int(start), int(stop))
+
+    def rows_at(self, index: np.ndarray) -> FitInput:
+        """The rows ``index`` (increasing, not necessarily consecutive) as one FitInput (``row0`` 0)."""
+        parts = [self.bands.rows(int(r), int(r) + 1) for r in index]
+        h, w, c = self.shape
+        valid = None
+        if any(t.valid is not None for t in parts):
+            valid = np.concatenate([np.ones((self.n_lights, 1, w), bool) if t.valid is None else t.valid
+                                    for t in parts], axis=1)
+        return FitInput(self.light_dirs, np.concatenate([t.direct for t in parts], axis=1), None, valid,
+                        self.encoding, self.names)
+
+    def strided(self, step: int) -> FitInput:
+        """Every ``step``-th row and column, as :meth:`cbm.data.FitInput.strided`."""
+        k = max(1, int(step))
+        t = self.rows_at(np.arange(0, self.shape[0], k))
+        return FitInput(t.light_dirs, t.direct[:, :, ::k], None, None if t.valid is None else t.valid[:, :, ::k],
+                        t.encoding, t.names)
+
+
+class _RowsOf:
+    """``direct`` or ``valid`` of a :class:`BandedInput`, read on indexing by rows: ``a[:, rows]``."""
+
+    def __init__(self, src: BandedInput, field: str) -> None:
+        self.src, self.field = src, field
+        n, (h, w, c) = src.n_lights, src.shape
+        self.shape = (n, h, w, c) if field == "direct" else (n, h, w)
+
+    def __getitem__(self, index: tuple[slice, slice | np.ndarray]) -> np.ndarray:
+        lead, rows = index
+        if lead != slice(None):
+            raise TypeError("BandedInput arrays are indexed [:, rows]")
+        if isinstance(rows, slice):
+            a0, a1, step = rows.indices(self.shape[1])
+            t = self.src.rows(a0, a1) if step == 1 else self.src.rows_at(np.arange(a0, a1, step))
+        else:
+            t = self.src.rows_at(np.asarray(rows))
+        a = getattr(t, self.field)
+        return np.ones(t.direct.shape[:3], bool) if a is None else a
 
 
 @dataclass
@@ -183,10 +253,7 @@ def bands_of(src: Source, scratch: str | os.PathLike[str] | None) -> Iterator[Ba
                       False)
         return
     inp = src.whole()
-    base = Path(scratch) if scratch is not None else Path(tempfile.gettempdir())
-    base.mkdir(parents=True, exist_ok=True)
-    folder = Path(tempfile.mkdtemp(prefix=".cbm-staged-", dir=base)).resolve()
-    try:
+    with _staging(scratch) as folder:
         fields = []
         for k in ("direct", "global_", "valid", "reasons"):
             a = getattr(inp, k)
@@ -195,8 +262,55 @@ def bands_of(src: Source, scratch: str | os.PathLike[str] | None) -> Iterator[Ba
                 fields.append(k)
         yield StagedBands(str(folder), src.light_dirs, src.names, src.encoding, src.shape, src.separated,
                           tuple(fields))
+
+
+@contextlib.contextmanager
+def _staging(scratch: str | os.PathLike[str] | None) -> Iterator[Path]:
+    """A new temporary folder under ``scratch`` (the system's temporary folder if None), removed afterwards."""
+    base = Path(scratch) if scratch is not None else Path(tempfile.gettempdir())
+    base.mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(prefix=".cbm-staged-", dir=base)).resolve()
+    try:
+        yield folder
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+# --- image-wide state ------------------------------------------------------------------------------------
+MAP_BYTES = 1 << 20  # arrays of prepared state this large are staged as files and memory-mapped by the tasks
+
+
+@dataclass(frozen=True)
+class Mapped:
+    """A prepared value (a dataclass, e.g. CBM's :class:`cbm.parts.CbmPrepared`) whose large arrays were
+    staged as ``.npy`` files: each task memory-maps them, so a worker holds only the pages its tiles read
+    (a band's rows of the per-pixel state), not a copy of the whole image's."""
+
+    value: Any  # the dataclass with the staged fields set to None
+    paths: tuple[tuple[str, str], ...]  # (field, file)
+
+    def load(self) -> Any:
+        """The value with its arrays memory-mapped (read-only)."""
+        return dataclasses.replace(self.value, **{k: np.load(f, mmap_mode="r") for k, f in self.paths})
+
+
+def stage_state(opts: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """``opts`` with every dataclass value that holds arrays of at least ``MAP_BYTES`` as a :class:`Mapped`
+    (those arrays saved in ``folder``, on storage the workers share): what is broadcast to the workers."""
+    out = dict(opts)
+    for k, v in opts.items():
+        if not dataclasses.is_dataclass(v) or isinstance(v, type):
+            continue
+        big = [f.name for f in dataclasses.fields(v)
+               if isinstance(getattr(v, f.name), np.ndarray) and getattr(v, f.name).nbytes >= MAP_BYTES]
+        paths = []
+        for name in big:
+            f = folder / f"{k}.{name}.npy"
+            np.save(f, np.ascontiguousarray(getattr(v, name)), allow_pickle=False)
+            paths.append((name, str(f)))
+        if paths:
+            out[k] = Mapped(dataclasses.replace(v, **{name: None for name in big}), tuple(paths))
+    return out
 
 
 # --- the cluster ------------------------------------------------------------------------------------------
@@ -232,28 +346,57 @@ def connect(scheduler: str) -> Iterator[Any]:
         yield client
 
 
-def _fit_tile(bands: Bands, kind: str, window: tuple[int, int], core: tuple[int, int] | None, as_image: bool,
-              opts: dict[str, Any]) -> Any:
-    """One task: read rows [a0, a1), fit them as the local fit fits a tile (one BLAS thread, the model's own
-    parallel steps serial) and return the tile's model."""
+def _fit_tiles(bands: Bands, kind: str, group: tuple[tuple[int, int, tuple[int, int] | None], ...],
+               as_image: bool, opts: dict[str, Any]) -> list[Any]:
+    """One task: the consecutive bands ``group`` ((a0, a1, core) each: a window of rows and the rows it owns
+    within it, None when untiled), their rows read at once, each fitted as the local fit fits a tile (one
+    BLAS thread, the model's own parallel steps serial); their models, in order."""
     from threadpoolctl import threadpool_limits
 
     from cbm import direct_base
 
-    a0, a1 = window
-    t = bands.rows(a0, a1)
-    if as_image:
-        t = t.as_image()
-    if core is not None:
-        t = dataclasses.replace(t, core=core)
+    opts = {k: v.load() if isinstance(v, Mapped) else v for k, v in opts.items()}
+    first, last = group[0][0], max(a1 for _, a1, _ in group)
+    rows = bands.rows(first, last)
+    fit = registry.get(kind).fit
+    out = []
     # the local fit runs its tiles on pool threads, where nested parallel steps run serially
     was = getattr(direct_base._pool_worker, "active", False)
     direct_base._pool_worker.active = True
     try:
         with threadpool_limits(limits=1, user_api="blas"):
-            return registry.get(kind).fit(t, **opts)
+            for a0, a1, core in group:
+                t = rows.rows(a0 - first, a1 - first)  # row0 = a0, as a band read alone
+                if as_image:
+                    t = t.as_image()
+                if core is not None:
+                    t = dataclasses.replace(t, core=core)
+                out.append(fit(t, **opts))
     finally:
         direct_base._pool_worker.active = was
+    return out
+
+
+# a task fits consecutive bands of up to this many tiles' pixels in all (their windows): one read of their rows
+# and one result transfer for several small bands (PTM's 11-row bands of a 24 MP image: 4 per task); a band
+# larger than that (CBM's, >= 16 x its context rows) is a task alone
+TASK_TILES = 4
+
+
+def task_groups(windows: list[tuple[int, int, int, int]], width: int, tiled: bool,
+                task_pixels: int) -> list[tuple[tuple[int, int, tuple[int, int] | None], ...]]:
+    """The plan's bands (``TilePlan.windows``) in consecutive groups, one per task: bands are added to a group
+    while its windows' pixels stay within ``task_pixels`` (a band alone may exceed it)."""
+    groups: list[list[tuple[int, int, tuple[int, int] | None]]] = []
+    size = 0
+    for a0, a1, r0, r1 in windows:
+        px = (a1 - a0) * int(width)
+        if not groups or size + px > task_pixels:
+            groups.append([])
+            size = 0
+        groups[-1].append((a0, a1, (r0 - a0, r1 - a0) if tiled else None))
+        size += px
+    return [tuple(g) for g in groups]
 
 
 def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "total",
@@ -276,7 +419,8 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     progress : callable (done, total), optional
         Called as ``prepare`` reports and as tiles complete (one scale over both).
     scratch : path, optional
-        Where components of inputs that are not plain ``.lp`` sets are staged (shared storage).
+        Where the prepared state, and the components of inputs that are not plain ``.lp`` sets, are staged
+        (shared storage; removed after the fit).
     **opts
         Passed to the model's prepare and fit functions.
     """
@@ -296,25 +440,32 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     plan = TilePlan.of(spec, opts, (h, w), tp, progress)  # the same tiles as the local fit
     tiled, windows = plan.tiled, plan.windows
     fit_opts = dict(opts)
-    if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
-        fit_opts = dict(spec.prepare(src.whole(), tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
-    if src.by_path:
-        src.inp = None  # the tasks read their own rows
     token = uuid.uuid4().hex[:8]
-    with bands_of(src, scratch) as bands:
-        [shared] = client.scatter([fit_opts], broadcast=True, hash=False)
-        futures = [client.submit(_fit_tile, bands, kind, (a0, a1), (r0 - a0, r1 - a0) if tiled else None,
-                                 as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}", retries=TASK_RETRIES,
-                                 pure=False)
-                   for i, (a0, a1, r0, r1) in enumerate(windows)]
-        # each tile is fetched as it completes and its future dropped, so the workers do not keep every
-        # finished tile until the end (their memory stays that of the tiles at work)
-        order = {f.key: i for i, f in enumerate(futures)}
-        tiles: list[Any] = [None] * len(futures)
+    with bands_of(src, scratch) as bands, _staging(scratch) as folder:
+        if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
+            # a plain .lp: read band by band as the tasks read it (the client never holds the whole stack)
+            whole = cast(FitInput, BandedInput(bands)) if isinstance(bands, LpBands) else src.whole()
+            fit_opts = dict(spec.prepare(whole, tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
+            del whole
+        staged = stage_state(fit_opts, folder)
+        del fit_opts  # the client keeps the files of the large prepared arrays, not the arrays
+        [shared] = client.scatter([staged], broadcast=True, hash=False)
+        del staged
+        groups = task_groups(windows, w, tiled, TASK_TILES * tp)
+        futures = [client.submit(_fit_tiles, bands, kind, g, as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}",
+                                 retries=TASK_RETRIES, pure=False)
+                   for i, g in enumerate(groups)]
+        # each task's tiles are fetched as it completes and its future dropped, so the workers do not keep
+        # every finished tile until the end (their memory stays that of the tiles at work)
+        starts = np.cumsum([0] + [len(g) for g in groups])
+        first = {f.key: int(starts[i]) for i, f in enumerate(futures)}
+        tiles: list[Any] = [None] * len(windows)
         results = as_completed(futures, with_results=True)
         del futures
-        for done, (fut, tile) in enumerate(results, 1):
-            tiles[order[fut.key]] = tile
+        done = 0
+        for fut, part in results:
+            tiles[first[fut.key]:first[fut.key] + len(part)] = part
+            done += len(part)
             del fut
             plan.tile_progress(done, len(windows))
         del shared
@@ -323,5 +474,5 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     info = {"fit_seconds": round(seconds, 4),
             "fit_options": {k: _jsonable(v) for k, v in {"components": components, **opts}.items()},
             "cbm_version": _version(), "separated": src.separated,
-            "scheduler": {"address": str(client.scheduler.address), "tasks": len(windows)}}
+            "scheduler": {"address": str(client.scheduler.address), "tasks": len(groups), "tiles": len(windows)}}
     return Model(fitted, np.asarray(src.light_dirs, np.float64), src.shape, src.encoding, src.names, info)

@@ -35,8 +35,8 @@ def _dirs(n: int) -> np.ndarray:
 
 
 def plain_lp(folder: Path, size: tuple[int, int] = (48, 40), n: int = 12, scene: str = "glossy",
-             seed: int = 1) -> Path:
-    """A plain .lp of 16-bit TIFFs of a simulator scene (direct + global)."""
+             seed: int = 1, gain: float = 1.0) -> Path:
+    """A plain .lp of 16-bit TIFFs of a simulator scene (direct + global, times ``gain``: > 1 saturates)."""
     from cbm.synth.scene import make_scene
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -44,7 +44,7 @@ def plain_lp(folder: Path, size: tuple[int, int] = (48, 40), n: int = 12, scene:
     names = []
     for i, x in enumerate(_dirs(n)):
         names.append(f"img{i:02d}.tif")
-        img = np.clip(s.direct(x) + s.global_(x), 0, 1)
+        img = np.clip(gain * (s.direct(x) + s.global_(x)), 0, 1)
         write_image(folder / names[-1], np.round(img * 65535).astype(np.uint16), fsync=False, verify=False)
     write_lp(folder / f"{folder.name}.lp", names, _dirs(n))
     return folder / f"{folder.name}.lp"
@@ -92,6 +92,51 @@ def test_distributed_fit_equals_local_fit_by_path(tmp_path, client, kind):
     _same(local, dist)
 
 
+def test_prepared_state_is_memory_mapped_by_the_tasks(tmp_path, client, monkeypatch):
+    # CBM's per-pixel prepared state (base, labels, height field) goes to the workers as staged files that
+    # each task memory-maps (its band's rows), not as a copy per worker; the model is the local fit's
+    import cbm.distributed as dist_mod
+
+    staged: list[dict] = []
+
+    def recording(opts, folder):
+        staged.append(real(opts, folder))
+        return staged[-1]
+
+    real = dist_mod.stage_state
+    monkeypatch.setattr(dist_mod, "MAP_BYTES", 0)
+    monkeypatch.setattr(dist_mod, "stage_state", recording)
+    lp = plain_lp(tmp_path / "m", size=(160, 32))
+    local = fit_model(read_input(lp), "cbm-rti", tile_pixels=400)
+    dist = fit_distributed(open_source(lp), "cbm-rti", client, tile_pixels=400, scratch=tmp_path / "scratch")
+    mapped = staged[0]["prepared"]
+    assert isinstance(mapped, dist_mod.Mapped) and mapped.value.height is None
+    assert {k for k, _ in mapped.paths} == {"coef", "lit", "fitw", "height"}
+    _same(local, dist)
+    assert list((tmp_path / "scratch").iterdir()) == []  # the staged state is removed
+
+
+@pytest.mark.parametrize("kind", ["cbm-rti", "rbf"])
+def test_prepare_on_bands_equals_prepare_on_the_whole_input(tmp_path, kind):
+    # the client prepares a plain .lp from its bands (never the whole stack): the same image-wide numbers
+    import pickle
+
+    from cbm import models as registry
+    from cbm.distributed import BandedInput, bands_of
+
+    lp = plain_lp(tmp_path / "p", size=(160, 32), gain=2.5)
+    inp = read_input(lp)
+    assert inp.valid is not None and not inp.valid.all()  # saturated samples: the mask is read too
+    spec = registry.get(kind)
+    assert spec.prepare is not None
+    whole = spec.prepare(inp, tile_pixels=400)
+    with bands_of(open_source(lp), None) as bands:
+        banded = spec.prepare(BandedInput(bands), tile_pixels=400)  # type: ignore[arg-type]
+    assert sorted(whole) == sorted(banded) and whole
+    # every number of the prepared state (arrays, image-wide parameters) bitwise: their pickles are equal
+    assert pickle.dumps(banded) == pickle.dumps(whole)
+
+
 def test_untileable_validated_fit_is_one_task_equal_to_local(tmp_path, client):
     lp = plain_lp(tmp_path / "v", size=(48, 40), n=16)
     dist = fit_distributed(open_source(lp), "validated", client)
@@ -122,7 +167,7 @@ def test_cli_fit_scheduler_equals_local_fit(tmp_path, client):
                  "--no-progress"]) == 0
     assert main(["fit", str(lp), "--model", "ptm", "--out", str(tmp_path / "l.cbm"), "--no-progress"]) == 0
     d, l = load_model(tmp_path / "d.cbm", mmap=False), load_model(tmp_path / "l.cbm", mmap=False)
-    assert d.info["scheduler"]["tasks"] == 2
+    assert d.info["scheduler"]["tiles"] == 2 and d.info["scheduler"]["tasks"] == 1  # both bands in one task
     _same(l, d)
 
 
