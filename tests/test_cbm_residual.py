@@ -1,0 +1,168 @@
+"""CBM + residual component (cbm.models.cbm_residual): the LOO formula, what the residual captures and where it
+is dropped, the response and space options, the model file, tiling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbm.data import FitInput, make_fit_input
+from cbm.fit import fit, fit_model
+from cbm.io.modelfile import load_model, save_model
+from cbm.models.cbm_residual import ResidualModel, _kernel, loo_kernel_ridge, residual_grid
+from tests.test_validated import dome, held_lights  # the benches' fit set, and held-out lights
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2)))
+
+
+def lambert(l: np.ndarray, size: int = 24, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A tilted-normal Lambertian surface (no shadows, no lobe): images (N, H, W, 3) and the albedo."""
+    rng = np.random.default_rng(seed)
+    n = np.concatenate([rng.normal(0, 0.25, (size, size, 2)), np.ones((size, size, 1))], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    albedo = 0.25 + 0.5 * rng.uniform(size=(size, size, 3))
+    cos = np.maximum(np.einsum("mk,hwk->mhw", l, n), 0.0)
+    return (0.8 * albedo[None] * cos[..., None]).astype(np.float32), albedo
+
+
+def sheen(l: np.ndarray, size: int = 24, seed: int = 1) -> np.ndarray:
+    """A component no CBM term models: a broad bump of light around a per-pixel direction far from the normal
+    and the mirror direction (a retro-reflective sheen), smooth in l (wider than the light spacing)."""
+    rng = np.random.default_rng(seed)
+    az = rng.uniform(0, 2 * np.pi, (size, size))
+    c = np.stack([0.7 * np.cos(az), 0.7 * np.sin(az), np.full_like(az, np.sqrt(1 - 0.49))], axis=-1)
+    d2 = ((l[:, None, None, :] - c[None]) ** 2).sum(-1)
+    return (0.25 * np.exp(-d2 / 0.35**2))[..., None].astype(np.float32) * np.ones(3, np.float32)
+
+
+def split(images: np.ndarray, n: int) -> tuple[FitInput, np.ndarray]:
+    lf = dome(n)
+    return make_fit_input(lf, images[:n], None), images[n:]
+
+
+# ---- the closed form ----------------------------------------------------------------------------------------
+def test_leave_one_out_is_exact():
+    """The closed-form LOO error equals refitting the kernel ridge without each light, for every grid point."""
+    rng = np.random.default_rng(0)
+    l = dome(20).astype(np.float64)
+    r = rng.normal(size=(20, 5, 3))
+    w = (rng.uniform(size=(20, 5)) > 0.2).astype(float)
+    grid = residual_grid(l, (0.75, 2.0), (1e-3, 0.3))
+    sse, solvers = loo_kernel_ridge(l, r, grid, w)
+    np.testing.assert_allclose(sse[0], (w * (r**2).sum(-1)).sum(0))
+    for g, (eps, lam) in enumerate(grid):
+        brute = np.zeros(5)
+        for i in range(20):
+            keep = np.arange(20) != i
+            k = _kernel(l[keep], l[keep], eps)
+            alpha = np.linalg.solve(k + lam * np.eye(19), r[keep].reshape(19, -1))
+            pred = (_kernel(l[i:i + 1], l[keep], eps) @ alpha).reshape(5, 3)
+            brute += w[i] * ((r[i] - pred) ** 2).sum(-1)
+        np.testing.assert_allclose(sse[g + 1], brute, rtol=1e-6)
+        np.testing.assert_allclose(solvers[g], np.linalg.inv(_kernel(l, l, eps) + lam * np.eye(20)), atol=1e-8)
+
+
+# ---- what the residual does ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def with_sheen():
+    lf, lh = dome(40), held_lights()
+    l = np.concatenate([lf, lh])
+    d, _ = lambert(l)
+    img = d + sheen(l)
+    inp, truth = split(img, 40)
+    return inp, lh, truth, fit(inp, "cbm-rti-res"), fit(inp, "cbm-rti")
+
+
+def test_residual_captures_what_the_physics_does_not_model(with_sheen):
+    inp, lh, truth, res, phys = with_sheen
+    assert isinstance(res, ResidualModel) and res.params["physical_kind"] == "cbm-rti"
+    e_res, e_phys = rmse(res.render(lh), truth), rmse(phys.render(lh), truth)
+    assert e_res < 0.35 * e_phys, (e_res, e_phys)
+    assert e_res < 0.01  # of a signal up to ~0.65
+    share = res.diagnostics["residual_pixels"]
+    assert share["none"] < 0.05 * sum(share.values())
+    # the physical part inside is the plain cbm-rti fit
+    np.testing.assert_allclose(res.physical.render(lh), phys.render(lh), atol=1e-6)
+
+
+def test_residual_is_dropped_where_it_does_not_predict():
+    """Lambertian truth plus white noise: the physics is right, the residual would only fit the noise, so LOO
+    drops it on most pixels, and the render stays as close to the truth as the physics alone."""
+    lf, lh = dome(40), held_lights()
+    l = np.concatenate([lf, lh])
+    d, _ = lambert(l, size=32)
+    noisy = d + np.random.default_rng(2).normal(0, 0.02, d.shape).astype(np.float32)
+    inp, _ = split(noisy, 40)
+    m = fit(inp, "cbm-rti-res")
+    share = m.diagnostics["residual_pixels"]
+    assert share["none"] > 0.8 * sum(share.values()), share
+    phys = m.physical.render(lh)
+    assert rmse(m.render(lh), d[40:]) < 1.05 * rmse(phys, d[40:])
+
+
+def test_fit_lights_reproduced_up_to_the_chosen_smoothing(with_sheen):
+    """At the fit lights the physics + residual reproduces the input: exactly as lam -> 0 (here within the
+    smoothing the LOO chose, far below the physics' own error there)."""
+    inp, _, _, res, _ = with_sheen
+    lf = np.asarray(inp.light_dirs)
+    e_fit = rmse(res.render(lf), inp.direct)
+    assert e_fit < 0.2 * rmse(res.physical.render(lf), inp.direct)
+    exact = fit(inp, "cbm-rti-res", lambdas=(1e-9,), eps_factors=(1.0,), choice_radius=0)
+    share = exact.diagnostics["residual_pixels"]
+    assert share["none"] == 0
+    np.testing.assert_allclose(exact.render(lf), inp.direct, atol=2e-4)
+
+
+def test_stored_response_and_encoded_space_on_srgb_tagged_files():
+    """8-bit files tagged sRGB that hold linear values (RealRTI): with response='stored' the physical part
+    models the stored values, the residual lives in the stored (encoded) space, and held-out lights are
+    predicted better than with the sRGB curve undone first."""
+    from cbm.io.images import srgb_to_linear
+
+    lf, lh = dome(40), held_lights()
+    l = np.concatenate([lf, lh])
+    d, _ = lambert(l)
+    stored = np.round(np.clip(d + sheen(l), 0, 1) * 255) / 255
+    inp = make_fit_input(lf, srgb_to_linear(stored[:40]).astype(np.float32), None, encoding="srgb")
+    m_st = fit_model(inp, "cbm-rti-res", response="stored")
+    m_de = fit_model(inp, "cbm-rti-res", response="decoded")
+    assert m_st.fitted.space == "encoded" and m_st.fitted.response == "stored"
+    e_st = rmse(m_st.render(lh, encoded=True), stored[40:])
+    e_de = rmse(m_de.render(lh, encoded=True), stored[40:])
+    assert e_st < e_de and e_st < 0.01, (e_st, e_de)
+    with pytest.raises(Exception, match="response"):
+        fit(inp, "cbm-rti-res", response="gamma")
+
+
+# ---- storage and tiling -----------------------------------------------------------------------------------
+def test_model_file_round_trip(with_sheen, tmp_path):
+    inp, lh, _, _, _ = with_sheen
+    m = fit_model(inp, "cbm-rti-res")
+    back = load_model(save_model(m, tmp_path / "res.cbm"))
+    assert isinstance(back.fitted, ResidualModel) and back.kind == "cbm-rti-res"
+    np.testing.assert_allclose(back.render(lh), m.render(lh), atol=1e-6)
+    meta = m.fitted.meta()
+    n = inp.n_lights
+    assert meta["n_coefficients"] == meta["params"]["physical"]["n_coefficients"] + 3 * n + 1
+    assert "residual" in meta["components"]
+
+
+def test_tiled_fit_matches_whole_image(with_sheen):
+    inp, lh, _, whole, _ = with_sheen
+    tiled = fit(inp, "cbm-rti-res", tile_pixels=200)
+    assert rmse(tiled.render(lh), whole.render(lh)) < 2e-3
+
+
+def test_separated_input_gets_cbm_inside():
+    lf, lh = dome(30), held_lights()
+    l = np.concatenate([lf, lh])
+    d, _ = lambert(l, size=16)
+    g = (0.05 * np.ones_like(d) * (0.5 + 0.5 * l[:, 2])[:, None, None, None]).astype(np.float32)
+    s = sheen(l, size=16)
+    inp = make_fit_input(lf, d[:30] + s[:30], g[:30])
+    m = fit(inp, "cbm-res")
+    assert m.params["physical_kind"] == "cbm"
+    truth = d[30:] + s[30:] + g[30:]
+    assert rmse(m.render(lh), truth) < 0.5 * rmse(m.physical.render(lh), truth)
