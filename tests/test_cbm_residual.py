@@ -136,6 +136,24 @@ def test_stored_response_and_encoded_space_on_srgb_tagged_files():
         fit(inp, "cbm-rti-res", response="gamma")
 
 
+@pytest.mark.parametrize("files_hold", ["linear", "srgb"])
+def test_auto_response_follows_what_the_files_hold(files_hold):
+    """The default response is chosen by leave-one-out: the stored values where the files hold linear values,
+    the sRGB curve undone where they hold sRGB-encoded ones."""
+    from cbm.io.images import srgb_to_linear
+    from cbm.model import linear_to_srgb
+
+    lf = dome(40)
+    d, _ = lambert(lf, size=32)
+    radiance = np.clip(d + sheen(lf, size=32), 0, 1)
+    stored = np.round((radiance if files_hold == "linear" else linear_to_srgb(radiance)) * 255) / 255
+    inp = make_fit_input(lf, srgb_to_linear(stored).astype(np.float32), None, encoding="srgb")
+    m = fit(inp, "cbm-rti-res")
+    assert m.response == ("stored" if files_hold == "linear" else "decoded")
+    loo = m.params["response_loo_rmse"]
+    assert loo[m.response] < loo["decoded" if m.response == "stored" else "stored"]
+
+
 # ---- storage and tiling -----------------------------------------------------------------------------------
 def test_model_file_round_trip(with_sheen, tmp_path):
     inp, lh, _, _, _ = with_sheen

@@ -48,16 +48,17 @@ from cbm.errors import InputError
 from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
-__all__ = ["ResidualModel", "fit_residual_cbm", "residual_grid", "loo_kernel_ridge", "RESPONSES",
-           "EPS_FACTORS", "LAMBDAS"]
+__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "residual_grid",
+           "loo_kernel_ridge", "RESPONSES", "EPS_FACTORS", "LAMBDAS"]
 
-EPS_FACTORS = (0.75, 1.0, 1.5, 2.5)
+EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.5, 4.0)
 LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0)
 CHOICE_RADIUS = 2
-RESPONSES = ("decoded", "stored")
+RESPONSES = ("decoded", "stored", "auto")
+RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" response is chosen on
 PREFIX = "phys."
 # the options this module reads; everything else goes to the physical part's fit
-OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius")
+OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius", "response_loo_rmse")
 
 
 def _nearest_spacing(l: np.ndarray) -> float:
@@ -208,7 +209,7 @@ def _physical_kind(inp: FitInput, physical: str | None) -> str:
 
 
 def _physical_input(inp: FitInput, response: str) -> FitInput:
-    if response not in RESPONSES:
+    if response not in RESPONSES[:2]:
         raise InputError(f"response: expected one of {', '.join(RESPONSES)}, got {response!r}")
     if response == "stored" and inp.encoding == "srgb":
         from cbm.models.validated import stored_as_linear
@@ -227,9 +228,10 @@ def _choose(sse: np.ndarray, hw: tuple[int, int], radius: int) -> np.ndarray:
 
 
 def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | None = None,
-                     response: str = "decoded", space: str | None = None,
+                     response: str = "auto", space: str | None = None,
                      eps_factors: tuple[float, ...] = EPS_FACTORS, lambdas: tuple[float, ...] = LAMBDAS,
-                     choice_radius: int = CHOICE_RADIUS, **physical_opts: Any) -> ResidualModel:
+                     choice_radius: int = CHOICE_RADIUS, response_loo_rmse: dict[str, float] | None = None,
+                     **physical_opts: Any) -> ResidualModel:
     """Fit a CBM variant, then a kernel residual chosen per pixel by exact leave-one-out.
 
     Parameters
@@ -240,22 +242,65 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
         The registered name the model is stored as.
     physical : str, optional
         The physical part's registered kind (default ``cbm`` for separated input, ``cbm-rti`` for plain).
-    response : "decoded" | "stored"
+    response : "auto" | "decoded" | "stored"
         What the physical part models on an sRGB input: linear radiance, or the stored values taken as
-        linear. Ignored (the same thing) for linear inputs.
+        linear; ``"auto"``: the one that predicts left-out lights better (:func:`resolve_response`).
+        Ignored (the same thing) for linear inputs.
     space : "encoded" | "linear" | None
         The residual's space (default: encoded for sRGB inputs, :func:`cbm.fitspace.resolve_space`).
     eps_factors, lambdas : tuple of float
         The grid (:func:`residual_grid`).
     choice_radius : int
         Half-size of the box the LOO errors are pooled over before each pixel's choice.
+    response_loo_rmse : dict, optional
+        What an ``"auto"`` response was chosen on before tiling (recorded in the params).
     **physical_opts
         Passed to the physical part's fit (``prepared`` from this kind's prepare, for instance).
     """
     pk = _physical_kind(inp, physical)
-    sp = resolve_space(space, inp.encoding)
-    resp = response if inp.encoding == "srgb" else "decoded"
+    grid: dict[str, Any] = {"space": space, "eps_factors": eps_factors, "lambdas": lambdas,
+                            "choice_radius": choice_radius}
+    params: dict[str, Any] = {"physical_kind": pk}
+    resp, loo = resolve_response(inp, response, pk, **grid)
+    loo = loo or dict(response_loo_rmse or {})
+    if loo:
+        params["response_loo_rmse"] = loo
     phys = registry.get(pk).fit(_physical_input(inp, resp), **physical_opts)
+    return add_residual(inp, phys, kind=kind, response=resp, params=params, **grid)
+
+
+def resolve_response(inp: FitInput, response: str, physical: str, *,
+                     sample_pixels: int = RESPONSE_SAMPLE_PIXELS, **grid: Any) -> tuple[str, dict[str, float]]:
+    """The response the physical part models: ``"decoded"`` for linear inputs (the two are the same); for
+    sRGB inputs ``response`` itself, or with ``"auto"`` the one whose physics + residual has the lower
+    leave-one-out RMSE (in the residual's space) on a strided sample of about ``sample_pixels`` pixels, as
+    ``cbm.models.validated`` chooses its CBM candidate's response from held-out errors.
+
+    Returns the response and, for ``"auto"``, each one's LOO RMSE on the sample (else ``{}``)."""
+    if response not in RESPONSES:
+        raise InputError(f"response: expected one of {', '.join(RESPONSES)}, got {response!r}")
+    if inp.encoding != "srgb":
+        return "decoded", {}
+    if response != "auto":
+        return response, {}
+    h, w, _ = inp.shape
+    sample = inp.strided(max(1, int(np.ceil(np.sqrt(h * w / sample_pixels)))))
+    spec = registry.get(physical)
+    loo: dict[str, float] = {}
+    for resp in RESPONSES[:2]:
+        m = add_residual(sample, spec.fit(_physical_input(sample, resp)), response=resp, **grid)
+        loo[resp] = float(m.diagnostics["loo_rmse"])
+    return min(loo, key=lambda k: loo[k]), loo
+
+
+def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", response: str = "decoded",
+                 space: str | None = None, eps_factors: tuple[float, ...] = EPS_FACTORS,
+                 lambdas: tuple[float, ...] = LAMBDAS, choice_radius: int = CHOICE_RADIUS,
+                 params: dict[str, Any] | None = None) -> ResidualModel:
+    """The residual component of :func:`fit_residual_cbm` on top of an already fitted physical model ``phys``
+    (fitted to ``inp``, or with ``response="stored"`` to its stored values taken as linear)."""
+    sp = resolve_space(space, inp.encoding)
+    resp = response
     l = np.asarray(inp.light_dirs, np.float64)
     n, (h, w, c) = inp.n_lights, inp.shape
     fin, target = fitted_values(inp, sp, resolve_saturated(None, sp))
@@ -285,7 +330,7 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
     diag = {"residual_pixels": share,
             "loo_rmse_physical": float(np.sqrt(core_sse[0].sum() / cnt)),
             "loo_rmse": float(np.sqrt(picked.sum() / cnt))}
-    params = {"physical_kind": pk, "choice_radius": int(choice_radius)}
+    params = {**(params or {}), "choice_radius": int(choice_radius)}
     return ResidualModel(kind, phys, l.astype(np.float32), alpha.reshape(h, w, n, c), choice.reshape(h, w),
                          grid, resp, sp, params, diag)
 
@@ -318,11 +363,17 @@ def _register(name: str, physical: str, description: str) -> None:
     def prepare(inp: FitInput, *, tile_pixels: int, progress: Callable[[int, int], None] | None = None,
                 **opts: Any) -> dict[str, Any]:
         own, rest = _split(opts)
-        spec = registry.get(str(own.get("physical", physical)))
+        pk = str(own.get("physical", physical))
+        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius") if k in own}
+        # one response for the whole image, chosen before tiling (every tile must model the same values)
+        own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), pk, **grid)
+        if loo:
+            own["response_loo_rmse"] = loo
+        spec = registry.get(pk)
         if spec.prepare is None:
-            return opts
-        resp = str(own.get("response", "decoded")) if inp.encoding == "srgb" else "decoded"
-        got = spec.prepare(_physical_input(inp, resp), tile_pixels=tile_pixels, progress=progress, **rest)
+            return {**own, **rest}
+        got = spec.prepare(_physical_input(inp, own["response"]), tile_pixels=tile_pixels, progress=progress,
+                           **rest)
         return {**own, **got}
 
     def halo(opts: dict[str, Any]) -> int:
