@@ -50,7 +50,7 @@ def test_leave_one_out_is_exact():
     r = rng.normal(size=(20, 5, 3))
     w = (rng.uniform(size=(20, 5)) > 0.2).astype(float)
     grid = residual_grid(l, (0.75, 2.0), (1e-3, 0.3))
-    sse, solvers = loo_kernel_ridge(l, r, grid, w)
+    sse, solvers = loo_kernel_ridge(l, r, grid, w, dtype=np.float64)
     np.testing.assert_allclose(sse[0], (w * (r**2).sum(-1)).sum(0))
     for g, (eps, lam) in enumerate(grid):
         brute = np.zeros(5)
@@ -99,7 +99,8 @@ def test_residual_is_dropped_where_it_does_not_predict():
     share = m.diagnostics["residual_pixels"]
     assert share["none"] > 0.8 * sum(share.values()), share
     phys = m.physical.render(lh)
-    assert rmse(m.render(lh), d[40:]) < 1.05 * rmse(phys, d[40:])
+    assert rmse(m.render(lh), d[40:]) < 1.1 * rmse(phys, d[40:])
+    assert m.diagnostics["base_pixels"]["full"] > 0.95 * sum(share.values())
 
 
 def test_fit_lights_reproduced_up_to_the_chosen_smoothing(with_sheen):
@@ -154,6 +155,28 @@ def test_auto_response_follows_what_the_files_hold(files_hold):
     assert loo[m.response] < loo["decoded" if m.response == "stored" else "stored"]
 
 
+def test_pixels_where_the_physics_is_wrong_drop_it_for_a_trend():
+    """Left half Lambertian, right half a response no CBM term holds (bright from one side whatever the
+    elevation, a constant plus a plane in lx): the right half's pixels add the residual to the per-pixel
+    plane instead of the physics, the left half keeps the physics, and held-out lights on the right are
+    predicted far better than with the physics forced everywhere."""
+    lf, lh = dome(40), held_lights()
+    l = np.concatenate([lf, lh])
+    d, albedo = lambert(l)
+    odd = (albedo[None] * (0.35 + 0.3 * l[:, 0, None, None, None])).astype(np.float32)
+    d[:, :, 12:] = odd[:, :, 12:]
+    inp, truth = split(d, 40)
+    m = fit(inp, "cbm-rti-res")
+    forced = fit(inp, "cbm-rti-res", alternatives="full")
+    assert m.alternatives[-1] == "trend" and forced.alternatives == ("full",)
+    trend = m.alternatives.index("trend")
+    assert (m.base[:, 14:] == trend).mean() > 0.8 and (m.base[:, :10] == 0).mean() > 0.8
+    right = (slice(None), slice(None), slice(12, None))
+    assert rmse(m.render(lh)[right], truth[right]) < 0.5 * rmse(forced.render(lh)[right], truth[right])
+    with pytest.raises(Exception, match="alternatives"):
+        fit(inp, "cbm-rti-res", alternatives="full+gloss")
+
+
 # ---- storage and tiling -----------------------------------------------------------------------------------
 def test_model_file_round_trip(with_sheen, tmp_path):
     inp, lh, _, _, _ = with_sheen
@@ -163,7 +186,8 @@ def test_model_file_round_trip(with_sheen, tmp_path):
     np.testing.assert_allclose(back.render(lh), m.render(lh), atol=1e-6)
     meta = m.fitted.meta()
     n = inp.n_lights
-    assert meta["n_coefficients"] == meta["params"]["physical"]["n_coefficients"] + 3 * n + 1
+    # alpha (N per channel), the choice, the base and the trend plane (3 per channel)
+    assert meta["n_coefficients"] == meta["params"]["physical"]["n_coefficients"] + 3 * n + 1 + 1 + 9
     assert "residual" in meta["components"]
 
 

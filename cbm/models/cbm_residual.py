@@ -48,17 +48,21 @@ from cbm.errors import InputError
 from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
-__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "residual_grid",
+__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "alternatives_of", "residual_grid",
            "loo_kernel_ridge", "RESPONSES", "EPS_FACTORS", "LAMBDAS"]
 
 EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.5, 4.0)
 LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0)
 CHOICE_RADIUS = 2
+# an alternative to the physical model as fitted must predict left-out lights this much better (relative
+# squared error, pooled) to replace it: with several alternatives, LOO alone picks among near-ties by noise
+ALTERNATIVE_MARGIN = 0.1
 RESPONSES = ("decoded", "stored", "auto")
 RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" response is chosen on
 PREFIX = "phys."
 # the options this module reads; everything else goes to the physical part's fit
-OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius", "response_loo_rmse")
+OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius", "response_loo_rmse",
+               "alternatives")
 
 
 def _nearest_spacing(l: np.ndarray) -> float:
@@ -83,7 +87,7 @@ def residual_grid(light_dirs: np.ndarray, eps_factors: tuple[float, ...] = EPS_F
 
 
 def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[float, float]],
-                     weight: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+                     weight: np.ndarray | None = None, dtype: type = np.float32) -> tuple[np.ndarray, list[np.ndarray]]:
     """Exact leave-one-out errors of kernel ridge on the residuals ``r``, for every grid point.
 
     Parameters
@@ -96,6 +100,8 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
         From :func:`residual_grid`.
     weight : (N, P), optional
         1 where a sample counts in the error (valid), 0 where not; default all.
+    dtype : numpy float type
+        Of the products over the pixels (float32: half the time; the eigendecompositions are float64).
 
     Returns
     -------
@@ -107,22 +113,27 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
     """
     l = np.asarray(light_dirs, np.float64)
     n, p, c = r.shape
-    rr = np.asarray(r, np.float64).reshape(n, p * c)
-    w = np.ones((n, p)) if weight is None else np.asarray(weight, np.float64)
+    rr: np.ndarray = np.asarray(r, dtype).reshape(n, p * c)
+    w: np.ndarray = np.ones((n, p), dtype) if weight is None else np.asarray(weight, dtype)
+
+    def pooled(e: np.ndarray) -> np.ndarray:
+        e3 = e.reshape(n, p, c)
+        return np.einsum("np,npc,npc->p", w, e3, e3, dtype=np.float64)
+
     sse = np.empty((1 + len(grid), p))
-    sse[0] = (w * (rr.reshape(n, p, c) ** 2).sum(-1)).sum(0)
+    sse[0] = pooled(rr)
     solvers: list[np.ndarray] = []
-    eig: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    current: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
     for g, (eps, lam) in enumerate(grid):
-        if eps not in eig:
+        if current is None or current[0] != eps:  # one eigendecomposition per width, shared by all pixels
             s, u = np.linalg.eigh(_kernel(l, l, eps))
             s = np.maximum(s, 0.0)  # a Gaussian kernel is positive semi-definite; round-off below 0
-            eig[eps] = (s, u, u.T @ rr)
-        s, u, z = eig[eps]
+            current = (eps, s, u, u.T.astype(dtype) @ rr)
+        _, s, u, z = current
         shrink = lam / (s + lam)  # I - H in the eigenbasis
         one_minus_h = (u * u) @ shrink  # diag(I - H) >= lam / (s_max + lam) > 0
-        loo = (u @ (shrink[:, None] * z)) / one_minus_h[:, None]
-        sse[g + 1] = (w * (loo.reshape(n, p, c) ** 2).sum(-1)).sum(0)
+        m = (u / one_minus_h[:, None]).astype(dtype)
+        sse[g + 1] = pooled(m @ (shrink.astype(dtype)[:, None] * z))
         solvers.append((u / (s + lam)) @ u.T)
     return sse, solvers
 
@@ -141,6 +152,10 @@ class ResidualModel:
         0 = no residual, g >= 1: ``grid[g - 1]``.
     grid : list of (eps, lam)
     response, space : str
+    base : (H, W) uint8
+        Per pixel, the index into ``alternatives`` of what the residual is added to (:func:`alternatives_of`).
+    trend : (H, W, 3, C) float32
+        The ``"trend"`` alternative's plane ``c0 + c1 lx + c2 ly`` per pixel (0 where another is chosen).
     """
 
     kind: str
@@ -153,11 +168,26 @@ class ResidualModel:
     space: str = "linear"
     params: dict[str, Any] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    base: np.ndarray | None = None
+    trend: np.ndarray | None = None
+    alternatives: tuple[str, ...] = ("full",)
 
     def physical_values(self, light_dirs: np.ndarray) -> np.ndarray:
-        """(M, H, W, C) the physical part's values in the residual's space."""
-        v = self.physical.render(light_dirs)
-        return encode(v) if (self.space == "encoded" and self.response == "decoded") else v
+        """(M, H, W, C) what the residual is added to, in the residual's space: per pixel, the physical part
+        or the alternative of it that was chosen there."""
+        l = check_light_dirs(light_dirs)
+        if self.base is None:
+            return alternative_values(self.physical, "full", l, self.response, self.space, None)
+        base = np.asarray(self.base)
+        out: np.ndarray | None = None
+        for a, name in enumerate(self.alternatives):
+            sel = base == a
+            if not sel.any():
+                continue
+            v = alternative_values(self.physical, name, l, self.response, self.space, self.trend)
+            out = v if out is None else np.where(sel[None, :, :, None], v, out)
+        assert out is not None
+        return out
 
     def residual(self, light_dirs: np.ndarray) -> np.ndarray:
         """(M, H, W, C) the residual component in its space."""
@@ -186,6 +216,10 @@ class ResidualModel:
     def arrays(self) -> dict[str, np.ndarray]:
         a = {PREFIX + k: v for k, v in self.physical.arrays().items()}
         a.update({"res.alpha": self.alpha, "res.choice": self.choice, "res.centers": self.centers})
+        if self.base is not None:
+            a["res.base"] = self.base
+        if self.trend is not None:
+            a["res.trend"] = self.trend
         return a
 
     def meta(self) -> dict[str, Any]:
@@ -195,13 +229,58 @@ class ResidualModel:
         return {
             "kind": self.kind,
             "params": {**self.params, "response": self.response, "space": self.space,
-                       "grid": [list(x) for x in self.grid], "physical": inner_params},
+                       "grid": [list(x) for x in self.grid], "alternatives": list(self.alternatives),
+                       "physical": inner_params},
             "diagnostics": {**self.diagnostics, "physical": pm.get("diagnostics", {})},
             "components": list(pm.get("components", [])) + ["residual"],
-            "n_coefficients": int(pm.get("n_coefficients", 0)) + n * c + 1,
-            "coefficient_breakdown": {**pm.get("coefficient_breakdown", {}), "residual": n * c + 1},
+            "n_coefficients": int(pm.get("n_coefficients", 0)) + self._own_numbers(),
+            "coefficient_breakdown": {**pm.get("coefficient_breakdown", {}), "residual": self._own_numbers()},
             "shared_arrays": [PREFIX + k for k in pm.get("shared_arrays", [])] + ["res.centers"],
         }
+
+
+    def _own_numbers(self) -> int:
+        """Stored numbers per pixel of the residual part: alpha, the choice, the base and the trend."""
+        n, c = self.alpha.shape[2:]
+        return int(n * c + 1 + (self.base is not None) + (0 if self.trend is None else 3 * c))
+
+
+def _trend_features(l: np.ndarray) -> np.ndarray:
+    return np.stack([np.ones(len(l)), l[:, 0], l[:, 1]], axis=1)
+
+
+def alternatives_of(phys: FittedModel) -> tuple[str, ...]:
+    """What a residual may be added to, per pixel, for this physical model: ``"full"`` (the model as fitted),
+    ``"no_lobe"`` / ``"no_shadow"`` (a CBM without its highlight lobe / its cast-shadow term, where it has one)
+    and ``"trend"`` (a plane in (lx, ly) fitted to the pixel's values: no physics, an RBF with a trend)."""
+    from cbm.models.cbm import CbmModel
+
+    out = ["full"]
+    if isinstance(phys, CbmModel) and phys.stack is None and phys.base is not None:
+        if phys.specular is not None:
+            out.append("no_lobe")
+        if phys.shadow is not None:
+            out.append("no_shadow")
+    return (*out, "trend")
+
+
+def alternative_values(phys: FittedModel, name: str, l: np.ndarray, response: str, space: str,
+                       trend: np.ndarray | None) -> np.ndarray:
+    """(M, H, W, C) alternative ``name`` (:func:`alternatives_of`) at lights ``l``, in the residual's space."""
+    from dataclasses import replace
+
+    if name == "trend":
+        assert trend is not None
+        return np.einsum("mk,hwkc->mhwc", _trend_features(l).astype(np.float32), np.asarray(trend), optimize=True)
+    m: Any = phys
+    if name == "no_lobe":
+        m = replace(phys, specular=None)  # type: ignore[type-var]
+    elif name == "no_shadow":
+        m = replace(phys, shadow=None, ambient=None)  # type: ignore[type-var]
+    elif name != "full":
+        raise ValueError(f"unknown alternative {name!r}")
+    v = m.render(l)
+    return encode(v) if (space == "encoded" and response == "decoded") else v
 
 
 def _physical_kind(inp: FitInput, physical: str | None) -> str:
@@ -224,14 +303,14 @@ def _choose(sse: np.ndarray, hw: tuple[int, int], radius: int) -> np.ndarray:
     if radius > 0:
         size = 2 * radius + 1
         sse = np.stack([ndimage.uniform_filter(s.reshape(h, w), size=size, mode="nearest").ravel() for s in sse])
-    return np.argmin(sse, axis=0).astype(np.uint8)
+    return np.argmin(sse, axis=0)
 
 
 def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | None = None,
                      response: str = "auto", space: str | None = None,
                      eps_factors: tuple[float, ...] = EPS_FACTORS, lambdas: tuple[float, ...] = LAMBDAS,
                      choice_radius: int = CHOICE_RADIUS, response_loo_rmse: dict[str, float] | None = None,
-                     **physical_opts: Any) -> ResidualModel:
+                     alternatives: tuple[str, ...] | str | None = None, **physical_opts: Any) -> ResidualModel:
     """Fit a CBM variant, then a kernel residual chosen per pixel by exact leave-one-out.
 
     Parameters
@@ -252,6 +331,8 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
         The grid (:func:`residual_grid`).
     choice_radius : int
         Half-size of the box the LOO errors are pooled over before each pixel's choice.
+    alternatives : tuple of str, optional
+        What each pixel may add the residual to (:func:`add_residual`; default every one).
     response_loo_rmse : dict, optional
         What an ``"auto"`` response was chosen on before tiling (recorded in the params).
     **physical_opts
@@ -259,7 +340,7 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
     """
     pk = _physical_kind(inp, physical)
     grid: dict[str, Any] = {"space": space, "eps_factors": eps_factors, "lambdas": lambdas,
-                            "choice_radius": choice_radius}
+                            "choice_radius": choice_radius, "alternatives": alternatives}
     params: dict[str, Any] = {"physical_kind": pk}
     resp, loo = resolve_response(inp, response, pk, **grid)
     loo = loo or dict(response_loo_rmse or {})
@@ -296,43 +377,78 @@ def resolve_response(inp: FitInput, response: str, physical: str, *,
 def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", response: str = "decoded",
                  space: str | None = None, eps_factors: tuple[float, ...] = EPS_FACTORS,
                  lambdas: tuple[float, ...] = LAMBDAS, choice_radius: int = CHOICE_RADIUS,
+                 alternatives: tuple[str, ...] | str | None = None,
                  params: dict[str, Any] | None = None) -> ResidualModel:
     """The residual component of :func:`fit_residual_cbm` on top of an already fitted physical model ``phys``
-    (fitted to ``inp``, or with ``response="stored"`` to its stored values taken as linear)."""
+    (fitted to ``inp``, or with ``response="stored"`` to its stored values taken as linear).
+
+    ``alternatives``: what each pixel may add its residual to (default: every one of :func:`alternatives_of`;
+    ``("full",)`` or ``"full"``: the physical model everywhere; a string joins names with ``+``). Each pixel
+    takes the (alternative, grid point) pair of least pooled LOO error, an alternative other than ``"full"``
+    only where it is ``ALTERNATIVE_MARGIN`` better."""
     sp = resolve_space(space, inp.encoding)
-    resp = response
+    alts = alternatives_of(phys) if alternatives is None else (
+        tuple(alternatives.split("+")) if isinstance(alternatives, str) else tuple(alternatives))
+    unknown = sorted(set(alts) - set(alternatives_of(phys)))
+    if unknown or not alts:
+        raise InputError(f"alternatives: {'+'.join(unknown) or 'none given'}: expected some of "
+                         f"{', '.join(alternatives_of(phys))} for {phys.kind}")
     l = np.asarray(inp.light_dirs, np.float64)
     n, (h, w, c) = inp.n_lights, inp.shape
     fin, target = fitted_values(inp, sp, resolve_saturated(None, sp))
-    pv = phys.render(l)
-    pred = encode(pv) if (sp == "encoded" and resp == "decoded") else pv
-    r = np.asarray(target, np.float64) - pred
+    target = np.asarray(target, np.float32)
     valid = fin.valid_or_none()
-    ok = np.isfinite(r).all(-1)
+    ok = np.isfinite(target).all(-1)
     if valid is not None:
         ok &= valid
-    r = np.where(ok[..., None], r, 0.0).reshape(n, h * w, c)
+    trend = _fit_trend(l, target, ok) if "trend" in alts else None
     grid = residual_grid(l, tuple(eps_factors), tuple(lambdas))
-    sse, solvers = loo_kernel_ridge(l, r, grid, ok.reshape(n, h * w))
-    choice = _choose(sse, (h, w), int(choice_radius))
+    rs, sses = [], []
+    solvers: list[np.ndarray] = []
+    for name in alts:
+        r = target - alternative_values(phys, name, l, response, sp, trend)
+        r = np.where((ok & np.isfinite(r).all(-1))[..., None], r, np.float32(0.0)).reshape(n, h * w, c)
+        sse, solvers = loo_kernel_ridge(l, r, grid, ok.reshape(n, h * w))
+        rs.append(r)
+        sses.append(sse)
+    sse_all = np.concatenate(sses)  # (A (1 + G), P)
+    handicap = np.repeat([1.0 if a == "full" else 1.0 + ALTERNATIVE_MARGIN for a in alts], 1 + len(grid))
+    pick = _choose(sse_all * handicap[:, None], (h, w), int(choice_radius))
+    base, choice = (pick // (1 + len(grid))).astype(np.uint8), (pick % (1 + len(grid))).astype(np.uint8)
     alpha = np.zeros((h * w, n, c), np.float32)
-    for g, m in enumerate(solvers):
-        sel = np.flatnonzero(choice == g + 1)
-        if sel.size:
-            alpha[sel] = np.einsum("ij,jpc->pic", m, r[:, sel], optimize=True).astype(np.float32)
+    for a, r in enumerate(rs):
+        for g, m in enumerate(solvers):
+            sel = np.flatnonzero((choice == g + 1) & (base == a))
+            if sel.size:
+                alpha[sel] = np.einsum("ij,jpc->pic", m, r[:, sel].astype(np.float64),
+                                       optimize=True).astype(np.float32)
+    if trend is not None:
+        trend[(base != alts.index("trend")).reshape(h, w)] = 0.0
     r0, r1 = inp.core if inp.core is not None else (0, h)
-    core = choice.reshape(h, w)[r0:r1]
-    share = {"none": int((core == 0).sum())}
-    share.update({f"eps{e:.3g}_lam{lm:g}": int((core == g + 1).sum()) for g, (e, lm) in enumerate(grid)})
-    core_sse = sse.reshape(len(sse), h, w)[:, r0:r1].reshape(len(sse), -1)
+    core_c, core_b = choice.reshape(h, w)[r0:r1], base.reshape(h, w)[r0:r1]
+    share = {"none": int((core_c == 0).sum())}
+    share.update({f"eps{e:.3g}_lam{lm:g}": int((core_c == g + 1).sum()) for g, (e, lm) in enumerate(grid)})
+    core_sse = sse_all.reshape(len(sse_all), h, w)[:, r0:r1].reshape(len(sse_all), -1)
     cnt = max(1, int(ok.reshape(n, h, w)[:, r0:r1].sum()) * c)
-    picked = np.take_along_axis(core_sse, core.reshape(1, -1).astype(np.intp), 0)
+    picked = np.take_along_axis(core_sse, pick.reshape(h, w)[r0:r1].reshape(1, -1), 0)
     diag = {"residual_pixels": share,
+            "base_pixels": {a: int((core_b == i).sum()) for i, a in enumerate(alts)},
             "loo_rmse_physical": float(np.sqrt(core_sse[0].sum() / cnt)),
             "loo_rmse": float(np.sqrt(picked.sum() / cnt))}
     params = {**(params or {}), "choice_radius": int(choice_radius)}
     return ResidualModel(kind, phys, l.astype(np.float32), alpha.reshape(h, w, n, c), choice.reshape(h, w),
-                         grid, resp, sp, params, diag)
+                         grid, response, sp, params, diag, base=base.reshape(h, w), trend=trend, alternatives=alts)
+
+
+def _fit_trend(l: np.ndarray, target: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """(H, W, 3, C) per-pixel least-squares plane c0 + c1 lx + c2 ly through the valid samples (a tiny ridge
+    keeps pixels with fewer than 3 valid lights finite)."""
+    n, h, w, c = target.shape
+    f = _trend_features(l)
+    wt = ok.reshape(n, -1).astype(np.float64)
+    gram = np.einsum("np,nk,nl->pkl", wt, f, f) + 1e-6 * np.eye(3)
+    rhs = np.einsum("np,nk,npc->pkc", wt, f, target.reshape(n, -1, c).astype(np.float64))
+    return np.linalg.solve(gram, rhs).astype(np.float32).reshape(h, w, 3, c)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ResidualModel:
@@ -345,8 +461,10 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ResidualModel:
     grid = [(float(e), float(lm)) for e, lm in p.pop("grid")]
     response = str(p.pop("response"))
     space = str(p.pop("space"))
+    alts = tuple(str(a) for a in p.pop("alternatives", ["full"]))
     return ResidualModel(str(meta["kind"]), phys, np.asarray(arrays["res.centers"]), np.asarray(arrays["res.alpha"]),
-                         np.asarray(arrays["res.choice"]), grid, response, space, p, diag)
+                         np.asarray(arrays["res.choice"]), grid, response, space, p, diag,
+                         base=arrays.get("res.base"), trend=arrays.get("res.trend"), alternatives=alts)
 
 
 def _split(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -364,7 +482,7 @@ def _register(name: str, physical: str, description: str) -> None:
                 **opts: Any) -> dict[str, Any]:
         own, rest = _split(opts)
         pk = str(own.get("physical", physical))
-        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius") if k in own}
+        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives") if k in own}
         # one response for the whole image, chosen before tiling (every tile must model the same values)
         own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), pk, **grid)
         if loo:
