@@ -1,0 +1,510 @@
+"""CBM completed by a residual component: the physical terms where they hold, the data where they do not.
+
+    render(l) = out( phys(l) + r(l) ),   r(l) = sum_i alpha_i exp(-|l - l_i|^2 / eps^2)
+
+per pixel and channel, with the fit lights l_i as centres (docs/decisions/cbm-residual.md):
+
+1. **Physical part**: a CBM variant (``cbm`` for separated input, ``cbm-rti`` for plain images) fitted as the
+   registry fits it. ``response`` says which values it models on an sRGB input: ``"decoded"`` (linear
+   radiance, the sRGB curve undone, as ``cbm-rti``) or ``"stored"`` (the stored values taken as linear, as
+   ``cbm-rti@linear`` of :mod:`cbm.models.validated`; RealRTI's JPEGs hold nearly linear values).
+2. **Residual** in ``space`` (``"encoded"``: the stored sRGB values, where the error is seen and the RTI
+   baselines fit, the default for sRGB inputs; ``"linear"`` otherwise): ``r_i`` = the stored value at fit
+   light i minus the physical part's value there, 0 at samples that are invalid (missing, not saturated:
+   saturated samples are fitted in the encoded space, as ``cbm.fitspace`` does for the baselines).
+3. **Kernel ridge, chosen by exact leave-one-out**: for each width ``eps`` (``EPS_FACTORS`` x the median
+   nearest-light spacing) and smoothing ``lam`` (``LAMBDAS``; the kernel's diagonal is 1), ``alpha = (K + lam
+   I)^-1 r``, one eigendecomposition of K per width shared by every pixel. The leave-one-out residual is
+   exact in closed form, ``e = (I - H) r / (1 - diag H)`` with ``H = K (K + lam I)^-1``. Each pixel takes
+   the (eps, lam), or **no residual at all**, whose squared LOO error (valid samples, all channels), box-
+   filtered over ``(2 CHOICE_RADIUS + 1)^2`` pixels, is least: the residual is dropped where it does not
+   predict unseen lights, so the model is no more than the data support. No trend: far from every fit light
+   the residual decays to 0 and the physics alone renders, which is the point (a light between or beyond
+   the samples gets the physics' shadow edge and highlight, corrected by what the neighbours saw).
+
+``out`` is the decoding of the encoded value (clamped at 0, as :func:`cbm.fitspace.decode`) or, in the
+linear space, the value clamped at 0. Renders are linear, as the registry's contract asks.
+
+Registered as ``cbm-res`` (physical part ``cbm``) and ``cbm-rti-res`` (physical part ``cbm-rti``). Stores
+the physical part's numbers plus ``N C + 1`` per pixel (alpha, the choice), like an RBF.
+
+Model file: the physical part's arrays prefixed ``phys.`` (its meta in ``params.physical``), ``res.alpha``
+(H, W, N, C) float32, ``res.choice`` (H, W) uint8 (0 = no residual, g >= 1: grid point g - 1 of
+``params.grid``, the (eps, lam) pairs), ``res.centers`` (N, 3) (shared).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from cbm import models as registry
+from cbm.data import FitInput
+from cbm.errors import InputError
+from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
+from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
+
+__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "alternatives_of", "residual_grid",
+           "loo_kernel_ridge", "RESPONSES", "EPS_FACTORS", "LAMBDAS"]
+
+EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.5, 4.0)
+LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0)
+CHOICE_RADIUS = 2
+# an alternative to the physical model as fitted must predict left-out lights this much better (relative
+# squared error, pooled) to replace it: with several alternatives, LOO alone picks among near-ties by noise
+ALTERNATIVE_MARGIN = 0.1
+RESPONSES = ("decoded", "stored", "auto")
+RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" response is chosen on
+PREFIX = "phys."
+# the options this module reads; everything else goes to the physical part's fit
+OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius", "response_loo_rmse",
+               "alternatives")
+
+
+def _nearest_spacing(l: np.ndarray) -> float:
+    d = np.sqrt(np.maximum(((l[:, None] - l[None]) ** 2).sum(-1), 0.0))
+    np.fill_diagonal(d, np.inf)
+    nn = d.min(axis=1)
+    med = float(np.median(nn[np.isfinite(nn)])) if np.isfinite(nn).any() else 0.0
+    return med if med > 1e-6 else 0.5
+
+
+def _kernel(a: np.ndarray, b: np.ndarray, eps: float) -> np.ndarray:
+    d2 = np.maximum(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1), 0.0)
+    return np.exp(-d2 / (eps * eps))
+
+
+def residual_grid(light_dirs: np.ndarray, eps_factors: tuple[float, ...] = EPS_FACTORS,
+                  lambdas: tuple[float, ...] = LAMBDAS) -> list[tuple[float, float]]:
+    """The (eps, lam) pairs the residual chooses between, for a fit light set: widths in units of the
+    median nearest-light spacing (chord distance), so the grid follows the light set, not a scene."""
+    h0 = _nearest_spacing(np.asarray(light_dirs, np.float64))
+    return [(float(k * h0), float(lm)) for k in eps_factors for lm in lambdas]
+
+
+def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[float, float]],
+                     weight: np.ndarray | None = None, dtype: type = np.float32) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Exact leave-one-out errors of kernel ridge on the residuals ``r``, for every grid point.
+
+    Parameters
+    ----------
+    light_dirs : (N, 3)
+        The fit lights (the kernel's centres).
+    r : (N, P, C)
+        Residuals per light, pixel and channel.
+    grid : list of (eps, lam)
+        From :func:`residual_grid`.
+    weight : (N, P), optional
+        1 where a sample counts in the error (valid), 0 where not; default all.
+    dtype : numpy float type
+        Of the products over the pixels (float32: half the time; the eigendecompositions are float64).
+
+    Returns
+    -------
+    sse : (1 + G, P) float64
+        Sum over lights and channels of the squared LOO errors: row 0 for no residual (``r`` itself), row
+        g + 1 for grid point g.
+    solvers : list of (N, N) float64
+        ``(K + lam I)^-1`` per grid point: ``alpha = solvers[g] @ r``.
+    """
+    l = np.asarray(light_dirs, np.float64)
+    n, p, c = r.shape
+    rr: np.ndarray = np.asarray(r, dtype).reshape(n, p * c)
+    w: np.ndarray = np.ones((n, p), dtype) if weight is None else np.asarray(weight, dtype)
+
+    def pooled(e: np.ndarray) -> np.ndarray:
+        e3 = e.reshape(n, p, c)
+        return np.einsum("np,npc,npc->p", w, e3, e3, dtype=np.float64)
+
+    sse = np.empty((1 + len(grid), p))
+    sse[0] = pooled(rr)
+    solvers: list[np.ndarray] = []
+    current: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+    for g, (eps, lam) in enumerate(grid):
+        if current is None or current[0] != eps:  # one eigendecomposition per width, shared by all pixels
+            s, u = np.linalg.eigh(_kernel(l, l, eps))
+            s = np.maximum(s, 0.0)  # a Gaussian kernel is positive semi-definite; round-off below 0
+            current = (eps, s, u, u.T.astype(dtype) @ rr)
+        _, s, u, z = current
+        shrink = lam / (s + lam)  # I - H in the eigenbasis
+        one_minus_h = (u * u) @ shrink  # diag(I - H) >= lam / (s_max + lam) > 0
+        m = (u / one_minus_h[:, None]).astype(dtype)
+        sse[g + 1] = pooled(m @ (shrink.astype(dtype)[:, None] * z))
+        solvers.append((u / (s + lam)) @ u.T)
+    return sse, solvers
+
+
+@dataclass(frozen=True, eq=False)
+class ResidualModel:
+    """A physical model plus a per-pixel kernel residual (see the module docstring).
+
+    physical : FittedModel
+        The CBM part; with ``response="stored"`` it models the stored values taken as linear.
+    centers : (N, 3) float32
+        The fit lights.
+    alpha : (H, W, N, C) float32
+        Kernel weights (0 where the choice is no residual).
+    choice : (H, W) uint8
+        0 = no residual, g >= 1: ``grid[g - 1]``.
+    grid : list of (eps, lam)
+    response, space : str
+    base : (H, W) uint8
+        Per pixel, the index into ``alternatives`` of what the residual is added to (:func:`alternatives_of`).
+    trend : (H, W, 3, C) float32
+        The ``"trend"`` alternative's plane ``c0 + c1 lx + c2 ly`` per pixel (0 where another is chosen).
+    """
+
+    kind: str
+    physical: FittedModel
+    centers: np.ndarray
+    alpha: np.ndarray
+    choice: np.ndarray
+    grid: list[tuple[float, float]]
+    response: str = "decoded"
+    space: str = "linear"
+    params: dict[str, Any] = field(default_factory=dict)
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+    base: np.ndarray | None = None
+    trend: np.ndarray | None = None
+    alternatives: tuple[str, ...] = ("full",)
+
+    def physical_values(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, H, W, C) what the residual is added to, in the residual's space: per pixel, the physical part
+        or the alternative of it that was chosen there."""
+        l = check_light_dirs(light_dirs)
+        if self.base is None:
+            return alternative_values(self.physical, "full", l, self.response, self.space, None)
+        base = np.asarray(self.base)
+        out: np.ndarray | None = None
+        for a, name in enumerate(self.alternatives):
+            sel = base == a
+            if not sel.any():
+                continue
+            v = alternative_values(self.physical, name, l, self.response, self.space, self.trend)
+            out = v if out is None else np.where(sel[None, :, :, None], v, out)
+        assert out is not None
+        return out
+
+    def residual(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, H, W, C) the residual component in its space."""
+        l = check_light_dirs(light_dirs)
+        h, w, n, c = self.alpha.shape
+        out = np.zeros((len(l), h, w, c), np.float32)
+        centers = np.asarray(self.centers, np.float64)
+        alpha = np.asarray(self.alpha)
+        choice = np.asarray(self.choice)
+        for eps in sorted({e for e, _ in self.grid}):
+            codes = [g + 1 for g, (e, _) in enumerate(self.grid) if e == eps]
+            sel = np.isin(choice, codes)
+            if not sel.any():
+                continue
+            k = _kernel(l, centers, eps).astype(np.float32)  # (M, N)
+            out[:, sel] = np.einsum("mn,pnc->mpc", k, alpha[sel], optimize=True)
+        return out
+
+    def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
+               combine: bool = False) -> np.ndarray:
+        l = check_light_dirs(light_dirs)
+        v = self.physical_values(l) + self.residual(l)
+        lin = decode(v) if self.space == "encoded" else np.maximum(v, np.float32(0.0))
+        return apply_intensities(lin, intensities, combine)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a = {PREFIX + k: v for k, v in self.physical.arrays().items()}
+        a.update({"res.alpha": self.alpha, "res.choice": self.choice, "res.centers": self.centers})
+        if self.base is not None:
+            a["res.base"] = self.base
+        if self.trend is not None:
+            a["res.trend"] = self.trend
+        return a
+
+    def meta(self) -> dict[str, Any]:
+        pm = self.physical.meta()
+        n, c = self.alpha.shape[2:]
+        inner_params = {k: v for k, v in pm.items() if k != "diagnostics"}
+        return {
+            "kind": self.kind,
+            "params": {**self.params, "response": self.response, "space": self.space,
+                       "grid": [list(x) for x in self.grid], "alternatives": list(self.alternatives),
+                       "physical": inner_params},
+            "diagnostics": {**self.diagnostics, "physical": pm.get("diagnostics", {})},
+            "components": list(pm.get("components", [])) + ["residual"],
+            "n_coefficients": int(pm.get("n_coefficients", 0)) + self._own_numbers(),
+            "coefficient_breakdown": {**pm.get("coefficient_breakdown", {}), "residual": self._own_numbers()},
+            "shared_arrays": [PREFIX + k for k in pm.get("shared_arrays", [])] + ["res.centers"],
+        }
+
+
+    def _own_numbers(self) -> int:
+        """Stored numbers per pixel of the residual part: alpha, the choice, the base and the trend."""
+        n, c = self.alpha.shape[2:]
+        return int(n * c + 1 + (self.base is not None) + (0 if self.trend is None else 3 * c))
+
+
+def _trend_features(l: np.ndarray) -> np.ndarray:
+    return np.stack([np.ones(len(l)), l[:, 0], l[:, 1]], axis=1)
+
+
+def alternatives_of(phys: FittedModel) -> tuple[str, ...]:
+    """What a residual may be added to, per pixel, for this physical model: ``"full"`` (the model as fitted),
+    ``"no_lobe"`` / ``"no_shadow"`` (a CBM without its highlight lobe / its cast-shadow term, where it has one)
+    and ``"trend"`` (a plane in (lx, ly) fitted to the pixel's values: no physics, an RBF with a trend)."""
+    from cbm.models.cbm import CbmModel
+
+    out = ["full"]
+    if isinstance(phys, CbmModel) and phys.stack is None and phys.base is not None:
+        if phys.specular is not None:
+            out.append("no_lobe")
+        if phys.shadow is not None:
+            out.append("no_shadow")
+    return (*out, "trend")
+
+
+def alternative_values(phys: FittedModel, name: str, l: np.ndarray, response: str, space: str,
+                       trend: np.ndarray | None) -> np.ndarray:
+    """(M, H, W, C) alternative ``name`` (:func:`alternatives_of`) at lights ``l``, in the residual's space."""
+    from dataclasses import replace
+
+    if name == "trend":
+        assert trend is not None
+        return np.einsum("mk,hwkc->mhwc", _trend_features(l).astype(np.float32), np.asarray(trend), optimize=True)
+    m: Any = phys
+    if name == "no_lobe":
+        m = replace(phys, specular=None)  # type: ignore[type-var]
+    elif name == "no_shadow":
+        m = replace(phys, shadow=None, ambient=None)  # type: ignore[type-var]
+    elif name != "full":
+        raise ValueError(f"unknown alternative {name!r}")
+    v = m.render(l)
+    return encode(v) if (space == "encoded" and response == "decoded") else v
+
+
+def _physical_kind(inp: FitInput, physical: str | None) -> str:
+    return physical if physical is not None else ("cbm" if inp.global_ is not None else "cbm-rti")
+
+
+def _physical_input(inp: FitInput, response: str) -> FitInput:
+    if response not in RESPONSES[:2]:
+        raise InputError(f"response: expected one of {', '.join(RESPONSES)}, got {response!r}")
+    if response == "stored" and inp.encoding == "srgb":
+        from cbm.models.validated import stored_as_linear
+
+        return stored_as_linear(inp)
+    return inp
+
+
+def _choose(sse: np.ndarray, hw: tuple[int, int], radius: int) -> np.ndarray:
+    """Per pixel, the row of ``sse`` (1 + G, H W) least after a box filter over the neighbourhood."""
+    h, w = hw
+    if radius > 0:
+        size = 2 * radius + 1
+        sse = np.stack([ndimage.uniform_filter(s.reshape(h, w), size=size, mode="nearest").ravel() for s in sse])
+    return np.argmin(sse, axis=0)
+
+
+def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | None = None,
+                     response: str = "auto", space: str | None = None,
+                     eps_factors: tuple[float, ...] = EPS_FACTORS, lambdas: tuple[float, ...] = LAMBDAS,
+                     choice_radius: int = CHOICE_RADIUS, response_loo_rmse: dict[str, float] | None = None,
+                     alternatives: tuple[str, ...] | str | None = None, **physical_opts: Any) -> ResidualModel:
+    """Fit a CBM variant, then a kernel residual chosen per pixel by exact leave-one-out.
+
+    Parameters
+    ----------
+    inp : FitInput
+        Plain or separated input (a band of rows of a tiled fit, or the whole image).
+    kind : str
+        The registered name the model is stored as.
+    physical : str, optional
+        The physical part's registered kind (default ``cbm`` for separated input, ``cbm-rti`` for plain).
+    response : "auto" | "decoded" | "stored"
+        What the physical part models on an sRGB input: linear radiance, or the stored values taken as
+        linear; ``"auto"``: the one that predicts left-out lights better (:func:`resolve_response`).
+        Ignored (the same thing) for linear inputs.
+    space : "encoded" | "linear" | None
+        The residual's space (default: encoded for sRGB inputs, :func:`cbm.fitspace.resolve_space`).
+    eps_factors, lambdas : tuple of float
+        The grid (:func:`residual_grid`).
+    choice_radius : int
+        Half-size of the box the LOO errors are pooled over before each pixel's choice.
+    alternatives : tuple of str, optional
+        What each pixel may add the residual to (:func:`add_residual`; default every one).
+    response_loo_rmse : dict, optional
+        What an ``"auto"`` response was chosen on before tiling (recorded in the params).
+    **physical_opts
+        Passed to the physical part's fit (``prepared`` from this kind's prepare, for instance).
+    """
+    pk = _physical_kind(inp, physical)
+    grid: dict[str, Any] = {"space": space, "eps_factors": eps_factors, "lambdas": lambdas,
+                            "choice_radius": choice_radius, "alternatives": alternatives}
+    params: dict[str, Any] = {"physical_kind": pk}
+    resp, loo = resolve_response(inp, response, pk, **grid)
+    loo = loo or dict(response_loo_rmse or {})
+    if loo:
+        params["response_loo_rmse"] = loo
+    phys = registry.get(pk).fit(_physical_input(inp, resp), **physical_opts)
+    return add_residual(inp, phys, kind=kind, response=resp, params=params, **grid)
+
+
+def resolve_response(inp: FitInput, response: str, physical: str, *,
+                     sample_pixels: int = RESPONSE_SAMPLE_PIXELS, **grid: Any) -> tuple[str, dict[str, float]]:
+    """The response the physical part models: ``"decoded"`` for linear inputs (the two are the same); for
+    sRGB inputs ``response`` itself, or with ``"auto"`` the one whose physics + residual has the lower
+    leave-one-out RMSE (in the residual's space) on a strided sample of about ``sample_pixels`` pixels, as
+    ``cbm.models.validated`` chooses its CBM candidate's response from held-out errors.
+
+    Returns the response and, for ``"auto"``, each one's LOO RMSE on the sample (else ``{}``)."""
+    if response not in RESPONSES:
+        raise InputError(f"response: expected one of {', '.join(RESPONSES)}, got {response!r}")
+    if inp.encoding != "srgb":
+        return "decoded", {}
+    if response != "auto":
+        return response, {}
+    h, w, _ = inp.shape
+    sample = inp.strided(max(1, int(np.ceil(np.sqrt(h * w / sample_pixels)))))
+    spec = registry.get(physical)
+    loo: dict[str, float] = {}
+    for resp in RESPONSES[:2]:
+        m = add_residual(sample, spec.fit(_physical_input(sample, resp)), response=resp, **grid)
+        loo[resp] = float(m.diagnostics["loo_rmse"])
+    return min(loo, key=lambda k: loo[k]), loo
+
+
+def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", response: str = "decoded",
+                 space: str | None = None, eps_factors: tuple[float, ...] = EPS_FACTORS,
+                 lambdas: tuple[float, ...] = LAMBDAS, choice_radius: int = CHOICE_RADIUS,
+                 alternatives: tuple[str, ...] | str | None = None,
+                 params: dict[str, Any] | None = None) -> ResidualModel:
+    """The residual component of :func:`fit_residual_cbm` on top of an already fitted physical model ``phys``
+    (fitted to ``inp``, or with ``response="stored"`` to its stored values taken as linear).
+
+    ``alternatives``: what each pixel may add its residual to (default: every one of :func:`alternatives_of`;
+    ``("full",)`` or ``"full"``: the physical model everywhere; a string joins names with ``+``). Each pixel
+    takes the (alternative, grid point) pair of least pooled LOO error, an alternative other than ``"full"``
+    only where it is ``ALTERNATIVE_MARGIN`` better."""
+    sp = resolve_space(space, inp.encoding)
+    alts = alternatives_of(phys) if alternatives is None else (
+        tuple(alternatives.split("+")) if isinstance(alternatives, str) else tuple(alternatives))
+    unknown = sorted(set(alts) - set(alternatives_of(phys)))
+    if unknown or not alts:
+        raise InputError(f"alternatives: {'+'.join(unknown) or 'none given'}: expected some of "
+                         f"{', '.join(alternatives_of(phys))} for {phys.kind}")
+    l = np.asarray(inp.light_dirs, np.float64)
+    n, (h, w, c) = inp.n_lights, inp.shape
+    fin, target = fitted_values(inp, sp, resolve_saturated(None, sp))
+    target = np.asarray(target, np.float32)
+    valid = fin.valid_or_none()
+    ok = np.isfinite(target).all(-1)
+    if valid is not None:
+        ok &= valid
+    trend = _fit_trend(l, target, ok) if "trend" in alts else None
+    grid = residual_grid(l, tuple(eps_factors), tuple(lambdas))
+    rs, sses = [], []
+    solvers: list[np.ndarray] = []
+    for name in alts:
+        r = target - alternative_values(phys, name, l, response, sp, trend)
+        r = np.where((ok & np.isfinite(r).all(-1))[..., None], r, np.float32(0.0)).reshape(n, h * w, c)
+        sse, solvers = loo_kernel_ridge(l, r, grid, ok.reshape(n, h * w))
+        rs.append(r)
+        sses.append(sse)
+    sse_all = np.concatenate(sses)  # (A (1 + G), P)
+    handicap = np.repeat([1.0 if a == "full" else 1.0 + ALTERNATIVE_MARGIN for a in alts], 1 + len(grid))
+    pick = _choose(sse_all * handicap[:, None], (h, w), int(choice_radius))
+    base, choice = (pick // (1 + len(grid))).astype(np.uint8), (pick % (1 + len(grid))).astype(np.uint8)
+    alpha = np.zeros((h * w, n, c), np.float32)
+    for a, r in enumerate(rs):
+        for g, m in enumerate(solvers):
+            sel = np.flatnonzero((choice == g + 1) & (base == a))
+            if sel.size:
+                alpha[sel] = np.einsum("ij,jpc->pic", m, r[:, sel].astype(np.float64),
+                                       optimize=True).astype(np.float32)
+    if trend is not None:
+        trend[(base != alts.index("trend")).reshape(h, w)] = 0.0
+    r0, r1 = inp.core if inp.core is not None else (0, h)
+    core_c, core_b = choice.reshape(h, w)[r0:r1], base.reshape(h, w)[r0:r1]
+    share = {"none": int((core_c == 0).sum())}
+    share.update({f"eps{e:.3g}_lam{lm:g}": int((core_c == g + 1).sum()) for g, (e, lm) in enumerate(grid)})
+    core_sse = sse_all.reshape(len(sse_all), h, w)[:, r0:r1].reshape(len(sse_all), -1)
+    cnt = max(1, int(ok.reshape(n, h, w)[:, r0:r1].sum()) * c)
+    picked = np.take_along_axis(core_sse, pick.reshape(h, w)[r0:r1].reshape(1, -1), 0)
+    diag = {"residual_pixels": share,
+            "base_pixels": {a: int((core_b == i).sum()) for i, a in enumerate(alts)},
+            "loo_rmse_physical": float(np.sqrt(core_sse[0].sum() / cnt)),
+            "loo_rmse": float(np.sqrt(picked.sum() / cnt))}
+    params = {**(params or {}), "choice_radius": int(choice_radius)}
+    return ResidualModel(kind, phys, l.astype(np.float32), alpha.reshape(h, w, n, c), choice.reshape(h, w),
+                         grid, response, sp, params, diag, base=base.reshape(h, w), trend=trend, alternatives=alts)
+
+
+def _fit_trend(l: np.ndarray, target: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """(H, W, 3, C) per-pixel least-squares plane c0 + c1 lx + c2 ly through the valid samples (a tiny ridge
+    keeps pixels with fewer than 3 valid lights finite)."""
+    n, h, w, c = target.shape
+    f = _trend_features(l)
+    wt = ok.reshape(n, -1).astype(np.float64)
+    gram = np.einsum("np,nk,nl->pkl", wt, f, f) + 1e-6 * np.eye(3)
+    rhs = np.einsum("np,nk,npc->pkc", wt, f, target.reshape(n, -1, c).astype(np.float64))
+    return np.linalg.solve(gram, rhs).astype(np.float32).reshape(h, w, 3, c)
+
+
+def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ResidualModel:
+    p = dict(meta.get("params", {}))
+    pm = dict(p.pop("physical"))
+    diag = dict(meta.get("diagnostics", {}))
+    pm["diagnostics"] = diag.pop("physical", {})
+    sub = {k[len(PREFIX):]: v for k, v in arrays.items() if k.startswith(PREFIX)}
+    phys = registry.load(pm, sub)
+    grid = [(float(e), float(lm)) for e, lm in p.pop("grid")]
+    response = str(p.pop("response"))
+    space = str(p.pop("space"))
+    alts = tuple(str(a) for a in p.pop("alternatives", ["full"]))
+    return ResidualModel(str(meta["kind"]), phys, np.asarray(arrays["res.centers"]), np.asarray(arrays["res.alpha"]),
+                         np.asarray(arrays["res.choice"]), grid, response, space, p, diag,
+                         base=arrays.get("res.base"), trend=arrays.get("res.trend"), alternatives=alts)
+
+
+def _split(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    own = {k: v for k, v in opts.items() if k in OWN_OPTIONS}
+    return own, {k: v for k, v in opts.items() if k not in OWN_OPTIONS}
+
+
+def _register(name: str, physical: str, description: str) -> None:
+    def fit_fn(inp: FitInput, **opts: Any) -> FittedModel:
+        own, rest = _split(opts)
+        own.setdefault("physical", physical)
+        return fit_residual_cbm(inp, kind=name, **own, **rest)
+
+    def prepare(inp: FitInput, *, tile_pixels: int, progress: Callable[[int, int], None] | None = None,
+                **opts: Any) -> dict[str, Any]:
+        own, rest = _split(opts)
+        pk = str(own.get("physical", physical))
+        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives") if k in own}
+        # one response for the whole image, chosen before tiling (every tile must model the same values)
+        own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), pk, **grid)
+        if loo:
+            own["response_loo_rmse"] = loo
+        spec = registry.get(pk)
+        if spec.prepare is None:
+            return {**own, **rest}
+        got = spec.prepare(_physical_input(inp, own["response"]), tile_pixels=tile_pixels, progress=progress,
+                           **rest)
+        return {**own, **got}
+
+    def halo(opts: dict[str, Any]) -> int:
+        own, rest = _split(opts)
+        return max(registry.get(str(own.get("physical", physical))).halo_for(rest),
+                   int(own.get("choice_radius", CHOICE_RADIUS)))
+
+    fit_fn.__name__ = f"fit_{name.replace('-', '_')}"
+    fit_fn.__module__ = __name__
+    register(name, fit_fn, _load, description=description, input="components", halo=halo, prepare=prepare)
+
+
+_register("cbm-res", "cbm", "CBM (ours) + a residual kernel component, width/smoothing or none per pixel by "
+          "leave-one-out")
+_register("cbm-rti-res", "cbm-rti", "cbm-rti (plain RTI images) + a residual kernel component, chosen per pixel "
+          "by leave-one-out")
