@@ -70,11 +70,16 @@ def _export_viewer(args: argparse.Namespace, model: object) -> object:
     from pathlib import Path
 
     from cbm.io.loaders import load_any
-    from cbm.io.viewer import heldout_error, write_viewer
+    import sys
+
+    from cbm.io.viewer import heldout_error, undrawn_terms, write_viewer
 
     models = [(Path(args.model).name, model)]
     if args.other:
         models.insert(0, (Path(args.other).name, load_any(args.other, encoding=args.input_encoding)))
+    for name, m in models:
+        for what in undrawn_terms(m):
+            print(f"cbm: warning: viewer: {name}: not drawn: {what}; `cbm render` is exact", file=sys.stderr)
     heldout = {}
     if args.truth:
         from cbm.io.inputs import read_input

@@ -256,6 +256,32 @@ def _lambert_projection(basis: int, order: int, margin: float) -> np.ndarray:
     return np.asarray((np.linalg.pinv(l) @ b).T)
 
 
+def undrawn_terms(model: Any) -> list[str]:
+    """What of ``model`` the page does not draw (one phrase each; empty when it draws all of it).
+
+    The page's CBM shader has the height-field shadows and the isotropic lobe. It does not have the shadow
+    residual carried between the captured lights (`cbm.shadows.LightResidual`) nor the metal lobes
+    (`cbm.specular.fit_metal`); `cbm render` has both. `cbm export --format viewer` says so on stderr rather
+    than leaving the difference unsaid.
+    """
+    fitted = getattr(model, "fitted", model)
+    fitted = getattr(fitted, "inner", None) or fitted
+    from cbm.models.validated import ValidatedModel
+
+    if isinstance(fitted, ValidatedModel):
+        won = [k for k in fitted.won() if _renderable(fitted.parts[k])]
+        return undrawn_terms(fitted.parts[won[0]]) if won else []
+    out = []
+    if getattr(fitted, "shadow_residual", None) is not None:
+        out.append("the shadow residual at the captured lights (drawn: the height-field shadows alone, as "
+                   "cbm-height)")
+    spec = getattr(fitted, "specular", None)
+    metal = getattr(spec, "metal", None)
+    if metal is not None and np.any(metal):
+        out.append(f"the metal lobes of {int(np.count_nonzero(metal))} pixels (drawn: the isotropic lobe)")
+    return out
+
+
 def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
     from cbm.shadows import HeightShadow
 
