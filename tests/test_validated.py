@@ -10,14 +10,17 @@ import numpy as np
 import pytest
 
 from cbm.data import FitInput, make_fit_input
+from cbm.errors import InputError
 from cbm.fit import fit, fit_model
 from cbm.io.modelfile import load_model, save_model
 from cbm.models.validated import (
     ValidatedModel,
     blend_weight,
     default_candidates,
+    distance_factor,
     dome_folds,
     part_box,
+    query_directions,
     summary_line,
 )
 
@@ -86,7 +89,8 @@ def odd():
 @pytest.fixture(scope="module")
 def mixed():
     inp, lh, truth = split(half_and_half)
-    return inp, lh, truth, fit_model(inp, "validated", sample_fraction=1.0)  # every tile scored
+    # every tile scored, at one held-out distance (at a new light's, rbf wins both halves: see the test)
+    return inp, lh, truth, fit_model(inp, "validated", sample_fraction=1.0, target="captured")
 
 
 @pytest.fixture(scope="module")
@@ -176,18 +180,60 @@ def test_per_region_cbm_on_the_stone_half_classic_on_the_other(mixed):
     single = {c: rmse(fit(inp, c).render(lh), truth) for c in default_candidates(inp)}
     v = rmse(m.render(lh), truth)
     assert v < 0.5 * single["cbm"] and v < single["hsh3"] and v < single["ptm"], single
-    # rbf alone is 15% better here: 4-fold CV scores fits on 3/4 of the lights, which costs an interpolating
-    # model more than the others (docs/decisions/validated-fit.md, "Known limits")
+    # rbf alone is 15% better here: a held-out light is one light spacing from the fitted ones, which costs an
+    # interpolating model more than the others (docs/decisions/validated-fit.md); at a new light's distance
+    # on the dome (the default target) rbf is the best on both halves, and the default takes it
     assert v <= 1.25 * min(single.values()), single
+    on_dome = fit(inp, "validated", sample_fraction=1.0)
+    assert on_dome.won().get("rbf", 0.0) >= 0.9, on_dome.won()
+    assert rmse(on_dome.render(lh), truth) <= 1.02 * min(single.values()), single
+
+
+def glossy_and_odd(l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """64 x 64: the simulator's glossy scene on the left, the plane with shadows no height field casts on the
+    right."""
+    from cbm.synth.scene import make_scene
+
+    s = make_scene("glossy", size=(64, 64), seed=0)
+    d = np.stack([s.direct(x) for x in l]).astype(np.float32)
+    g = np.stack([s.global_(x) for x in l]).astype(np.float32)
+    od, og = odd_shadows(l, size=64, seed=5)
+    d[:, :, 32:], g[:, :, 32:] = od[:, :, 32:], og[:, :, 32:]
+    return d, g
+
+
+def test_per_region_at_the_default_target_cbm_on_the_glossy_half_rbf_on_the_other():
+    inp, lh, truth = split(glossy_and_odd)
+    m = fit(inp, "validated", sample_fraction=1.0)
+    assert m.params["target"] == "dome"
+    idx = m.pixel_choice()
+    assert (idx[:, :32] == 0).mean() >= 0.75 and (idx[:, 32:] == 3).mean() >= 0.75  # cbm left, rbf right
+    single = {c: rmse(fit(inp, c).render(lh), truth) for c in ("cbm", "rbf")}
+    assert rmse(m.render(lh), truth) < 0.6 * min(single.values()), single
 
 
 def test_cross_validated_error_never_above_any_single_candidate(odd, on_stone):
-    for _, _, _, m in (odd, on_stone):
+    # scored at one held-out distance (target "captured"), the choice minimizes the K-fold error itself
+    for inp, _, _, _ in (odd, on_stone):
+        m = fit(inp, "validated", target="captured")
+        assert m.params["distance_factor"] == 1.0
+        np.testing.assert_allclose(m.score_rmse(), m.cv_rmse, rtol=1e-6)
         cv = m.diagnostics["cv_rmse"]
         assert cv["validated"] <= min(v for k, v in cv.items() if k != "validated") + 1e-12
         # per tile: the chosen candidate's error is the least
         chosen = np.take_along_axis(m.cv_rmse, m.choice[..., None].astype(int), axis=2)[..., 0]
         assert np.all(chosen <= m.cv_rmse.min(axis=2) + 1e-7)
+    # the default scores at a new light's distance on the dome: the same holds of that score
+    for _, _, _, m in (odd, on_stone):
+        assert m.params["target"] == "dome" and 0.0 < m.params["distance_factor"] < 1.0
+        sc = m.diagnostics["score_rmse"]
+        assert sc["validated"] <= min(v for k, v in sc.items() if k != "validated") + 1e-12
+        score = m.score_rmse()
+        chosen = np.take_along_axis(score, m.choice[..., None].astype(int), axis=2)[..., 0]
+        assert np.all(chosen <= score.min(axis=2) + 1e-6)
+        # between the fold fits' error at their own lights and their held-out error
+        assert np.all(score >= np.minimum(m.fit_rmse, m.cv_rmse) - 1e-6)
+        assert np.all(score <= np.maximum(m.fit_rmse, m.cv_rmse) + 1e-6)
 
 
 def test_scored_in_the_encoding_the_error_is_seen_in():
@@ -232,6 +278,72 @@ def test_too_few_lights_to_hold_out_fits_the_cbm_variant_alone():
     assert summary_line(m) == "validated: cbm 100% of pixels (too few lights to hold any out: 5 lights)"
 
 
+# ---- the distance a new light has ------------------------------------------------------------------------
+def _nearest_deg(q: np.ndarray, l: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip((q @ l.T).max(axis=1), -1.0, 1.0)))
+
+
+def test_distance_factor_is_the_mean_squared_distance_of_new_lights_over_the_held_out_ones():
+    """Against a Monte-Carlo of its definition: random directions, uniform in solid angle over the band of
+    elevations of the lights, to the nearest light; each light to the nearest light of the other folds."""
+    lf = dome(30)
+    fold = dome_folds(lf, 4)
+    z = lf[:, 2]
+    rng = np.random.default_rng(0)
+    qz = rng.uniform(z.min(), z.max(), 40000)
+    az = rng.uniform(0, 2 * np.pi, 40000)
+    q = np.stack([np.sqrt(1 - qz ** 2) * np.cos(az), np.sqrt(1 - qz ** 2) * np.sin(az), qz], axis=1)
+    held = np.array([_nearest_deg(lf[i:i + 1], lf[fold != fold[i]])[0] for i in range(30)])
+    want = float(np.mean(_nearest_deg(q, lf) ** 2) / np.mean(held ** 2))
+    assert 18 < held.mean() < 24  # a held-out light is one light spacing from the fitted ones ...
+    assert 7 < _nearest_deg(q, lf).mean() < 11  # ... a new one on the dome less than half of that
+    assert distance_factor(lf, fold) == pytest.approx(want, rel=0.03)
+    assert distance_factor(lf, fold, "captured") == 1.0
+    qd = query_directions(lf)
+    assert np.allclose(np.linalg.norm(qd, axis=1), 1) and qd[:, 2].min() >= z.min() and qd[:, 2].max() <= z.max()
+    # a light set with a hole: new lights there lie farther than a held-out one; not extrapolated past it
+    gap = lf[lf[:, 0] < 0.2]
+    assert distance_factor(gap, dome_folds(gap, 4)) == 1.0
+    with pytest.raises(InputError, match="target must be one of dome, captured"):
+        distance_factor(lf, fold, "near")
+
+
+def stone_tilted(l: np.ndarray, size: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """The stone, plus a per-pixel term linear in (lx, ly) that no shading of a height field makes: the
+    classic models fit it exactly, CBM not; what is left of CBM's error is flat in the light's distance."""
+    d, g = stone(l, size=size)
+    u = np.random.default_rng(1).normal(size=(2, size, size, 1))
+    tilt = 0.3 * d.mean(axis=0, keepdims=True) * (u[0][None] * l[:, 0, None, None, None]
+                                                  + u[1][None] * l[:, 1, None, None, None])
+    return np.maximum(d + tilt, 0.0).astype(np.float32), g
+
+
+def test_the_score_picks_by_the_distance_of_the_new_lights():
+    """An interpolator (rbf) that wins near the fitted lights and a physical model (cbm) that wins one light
+    spacing away: scored at a new light on the dome (the default) the selector takes rbf and is the best at
+    random dome lights; scored at one spacing (target "captured") it takes cbm and is the best at held-out
+    captured lights. Each target's choice loses at the other's lights."""
+    all_ = dome(36)
+    held = np.arange(36) % 6 == 3  # captured lights held out (RealRTI's protocol)
+    lf, far = all_[~held], all_[held]
+    near = held_lights(16, seed=5)
+    assert _nearest_deg(near, lf).mean() < 12 and _nearest_deg(far, lf).mean() > 17
+    d, g = stone_tilted(np.concatenate([lf, near, far]))
+    n = len(lf)
+    inp = make_fit_input(lf, d[:n], g[:n])
+    truth = d + g
+    t_near, t_far = truth[n:n + len(near)], truth[n + len(near):]
+    single = {c: fit(inp, c) for c in ("cbm", "rbf")}
+    err = {c: (rmse(m.render(near), t_near), rmse(m.render(far), t_far)) for c, m in single.items()}
+    assert err["rbf"][0] < 0.9 * err["cbm"][0] and err["cbm"][1] < 0.85 * err["rbf"][1], err  # the scene
+    on_dome, captured = fit(inp, "validated"), fit(inp, "validated", target="captured")
+    assert on_dome.won().get("rbf", 0) >= 0.75 and captured.won().get("cbm", 0) >= 0.75
+    v_near = (rmse(on_dome.render(near), t_near), rmse(captured.render(near), t_near))
+    v_far = (rmse(on_dome.render(far), t_far), rmse(captured.render(far), t_far))
+    assert v_near[0] <= 1.02 * min(e[0] for e in err.values()) and v_near[0] < 0.85 * v_near[1], (v_near, err)
+    assert v_far[1] <= 1.02 * min(e[1] for e in err.values()) and v_far[1] < 0.85 * v_far[0], (v_far, err)
+
+
 # ---- the model file, render, viewer, CLI -----------------------------------------------------------------
 def test_choice_map_survives_the_model_file_and_render_is_the_parts_blend(mixed, tmp_path):
     _, lh, _, model = mixed
@@ -243,6 +355,10 @@ def test_choice_map_survives_the_model_file_and_render_is_the_parts_blend(mixed,
     assert isinstance(back.fitted, ValidatedModel)
     np.testing.assert_array_equal(np.asarray(back.fitted.choice), model.fitted.choice)
     np.testing.assert_array_equal(np.asarray(back.fitted.cv_rmse), model.fitted.cv_rmse)
+    np.testing.assert_array_equal(np.asarray(back.fitted.fit_rmse), model.fitted.fit_rmse)
+    np.testing.assert_array_equal(back.fitted.score_rmse(), model.fitted.score_rmse())
+    assert back.fitted.params["target"] == "captured"
+    assert back.fitted.params["distance_factor"] == model.fitted.params["distance_factor"]
     assert back.fitted.won() == model.fitted.won()
     a, b = model.render(lh), back.render(lh)
     np.testing.assert_allclose(a, b, atol=1e-6)
@@ -359,13 +475,19 @@ def test_fold_fits_see_spread_full_resolution_blocks_and_unsampled_tiles_are_est
     # on an image of 4 blocks, 2 are seen; every other tile's errors are estimated from those around it, and
     # it takes the least of them; the estimate between two samples lies between their errors
     inp, lh, _ = split(half_and_half)
-    m = fit(inp, "validated", sample_fraction=0.5)
+    m = fit(inp, "validated", sample_fraction=0.5, target="captured")
     assert m.sampled.mean() == 0.5 and m.params["sample_fraction"] == 0.5
     un = ~m.sampled
     np.testing.assert_array_equal(m.choice[un], np.argmin(m.cv_rmse[un], axis=-1))
     lo = m.cv_rmse[m.sampled].min(axis=0)
     hi = m.cv_rmse[m.sampled].max(axis=0)
     assert np.all(m.cv_rmse[un] >= lo - 1e-6) and np.all(m.cv_rmse[un] <= hi + 1e-6)
+    # at the default target, the estimated errors at the fitted lights too, and the choice is the least score
+    m = fit(inp, "validated", sample_fraction=0.5)
+    un = ~m.sampled
+    np.testing.assert_array_equal(m.choice[un], np.argmin(m.score_rmse()[un], axis=-1))
+    for a in (m.cv_rmse, m.fit_rmse):
+        assert np.all(a[un] >= a[m.sampled].min(axis=0) - 1e-6) and np.all(a[un] <= a[m.sampled].max(axis=0) + 1e-6)
     back = load_model(save_model(fit_model(inp, "validated", sample_fraction=0.5), tmp_path / "s.cbm"))
     np.testing.assert_array_equal(back.fitted.sampled, m.sampled)
 
@@ -394,7 +516,11 @@ def test_response_is_chosen_by_held_out_error_on_srgb_tagged_files(files_hold, t
     inp = _tagged_srgb(stored[:30], lf)
     truth = np.round(np.clip(stored[30:], 0, 1) * 255) / 255  # the held-out files' stored values
     assert default_candidates(inp)[:2] == ["cbm-rti", "cbm-rti@linear"]
-    m = fit_model(inp, "validated")
+    default = fit_model(inp, "validated")
+    # this smooth stone is one where, at a new light's distance on the dome, rbf and hsh3 win every region
+    # (at 0.47 against 0.60 x255 for the choice at one held-out distance): the response's part is checked on
+    # the choice at one held-out distance, where CBM wins some
+    m = fit_model(inp, "validated", target="captured") if files_hold == "linear" else default
     v = m.fitted
     cv = v.diagnostics["cv_rmse"]
     decoded = fit_model(inp, "cbm-rti")
@@ -410,6 +536,8 @@ def test_response_is_chosen_by_held_out_error_on_srgb_tagged_files(files_hold, t
         back = load_model(save_model(m, tmp_path / "v.cbm"))
         assert isinstance(back.fitted.parts["cbm-rti@linear"], StoredAsLinear)
         np.testing.assert_allclose(back.render(lh, encoded=True), m.render(lh, encoded=True), atol=1e-6)
+        assert default.fitted.params["response"] == "stored-as-linear"
+        assert rmse(default.render(lh, encoded=True), truth) <= err
     else:
         assert v.params["response"] == "srgb-decoded" and "cbm-rti@linear" not in v.parts
         assert cv["cbm-rti"] < 0.5 * cv["cbm-rti@linear"]

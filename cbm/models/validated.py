@@ -44,7 +44,8 @@ from cbm.errors import InputError
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
 __all__ = ["ValidatedModel", "StoredAsLinear", "fit_validated", "dome_folds", "blend_weight", "part_box",
-           "candidate_options", "default_candidates", "summary_line", "AS_LINEAR"]
+           "candidate_options", "default_candidates", "summary_line", "AS_LINEAR", "TARGETS", "distance_factor",
+           "query_directions"]
 
 CLASSIC = ("ptm", "hsh3", "rbf")
 FOLDS = 4
@@ -54,6 +55,12 @@ MIN_SAMPLE_PIXELS = 2048  # ... but at least this many pixels (small images)
 FOLD_TILE_PIXELS = 8192  # tile size of the fold fits
 MIN_LIGHTS_PER_FOLD = 3
 AS_LINEAR = "@linear"  # candidate suffix: fitted to an sRGB input's stored values taken as linear
+# the distance of the new lights each candidate is scored at: "dome" = a light anywhere on the fitted range
+# of elevations (a user relighting interactively); "captured" = one light spacing, like a light held out of
+# the captured set (the K-fold's own distance)
+TARGETS = ("dome", "captured")
+TARGET = "dome"
+QUERY_DIRECTIONS = 4096  # the dome target's sample of new-light directions
 
 # fit options of each candidate, read from this one place (the classic models' encoded-space fit for 8-bit
 # sRGB inputs goes here once it is registered)
@@ -174,6 +181,61 @@ def dome_folds(light_dirs: np.ndarray, folds: int) -> np.ndarray:
     return fold
 
 
+def query_directions(light_dirs: np.ndarray, count: int = QUERY_DIRECTIONS) -> np.ndarray:
+    """(count, 3) directions spread uniformly in solid angle (a Fibonacci spiral) over the band of elevations
+    the lights span, at every azimuth: where a user may put a new light on the dome."""
+    z = np.clip(np.asarray(light_dirs, np.float64)[:, 2], -1.0, 1.0)
+    z0, z1 = float(z.min()), float(z.max())
+    i = np.arange(count) + 0.5
+    zz = z0 + (z1 - z0) * i / count
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    r = np.sqrt(np.maximum(0.0, 1.0 - zz * zz))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), zz], axis=1)
+
+
+def _nearest_angle(q: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """Angle (radians) from each direction of ``q`` to the nearest of ``l``."""
+    return np.arccos(np.clip((q @ l.T).max(axis=1), -1.0, 1.0))
+
+
+def distance_factor(light_dirs: np.ndarray, fold: np.ndarray, target: str = TARGET) -> float:
+    """Where between the fold fits' error at their own lights (0) and their held-out error (1) the error at
+    a new light of ``target`` lies.
+
+    A model's squared error at a light grows from its residual at a fitted light (distance 0) with the
+    square of the distance to the nearest fitted light (an interpolant's error vanishes to the residual at
+    the nodes and is smooth: first order in the distance); a light held out of fold ``f`` lies at ``d_i``
+    from the nearest light of the other folds, so the held-out error measures the growth at ``d_i``. The
+    factor is ``mean(d_q ** 2) / mean(d_i ** 2)`` over the new lights ``q`` of the target, clipped to 0..1
+    (past one held-out distance the growth is not extrapolated): ``"dome"``, every direction of
+    :func:`query_directions` against all lights; ``"captured"``, 1 (a held-out captured light is one light
+    spacing away, as in the folds).
+
+    Parameters
+    ----------
+    light_dirs : (N, 3) array
+    fold : (N,) int array
+        Fold of each light (:func:`dome_folds`).
+    target : {"dome", "captured"}
+
+    Returns
+    -------
+    float in [0, 1].
+    """
+    if target not in TARGETS:
+        raise InputError(f"validated: target must be one of {', '.join(TARGETS)}, got {target!r}")
+    if target == "captured":
+        return 1.0
+    l = np.asarray(light_dirs, np.float64)
+    l = l / np.linalg.norm(l, axis=1, keepdims=True)
+    f = np.asarray(fold)
+    held = np.array([_nearest_angle(l[i:i + 1], l[f != f[i]])[0] for i in range(len(l))])
+    cv = float(np.mean(held ** 2))
+    if cv <= 0.0:
+        return 1.0
+    return float(np.clip(np.mean(_nearest_angle(query_directions(l), l) ** 2) / cv, 0.0, 1.0))
+
+
 def _box(a: np.ndarray, width: int, axis: int) -> np.ndarray:
     """Mean over a centred window of ``width`` (odd) along ``axis``, edges replicated."""
     r = width // 2
@@ -233,18 +295,23 @@ class ValidatedModel:
     sampled : (tiles_y, tiles_x) bool, optional
         Tiles the fold fits saw; the others' errors are estimated from the sampled tiles around them (all
         True when omitted).
+    fit_rmse : (tiles_y, tiles_x, J) float32, optional
+        RMSE of each candidate's fold fits at the lights they were fitted to, per tile (``cv_rmse`` when
+        omitted: a model file from before it was stored, scored at the held-out distance alone).
     """
 
     kind = "validated"
 
     def __init__(self, parts: dict[str, FittedModel], candidates: list[str], choice: np.ndarray,
                  cv_rmse: np.ndarray, shape: tuple[int, int, int], params: dict[str, Any],
-                 diagnostics: dict[str, Any], sampled: np.ndarray | None = None):
+                 diagnostics: dict[str, Any], sampled: np.ndarray | None = None,
+                 fit_rmse: np.ndarray | None = None):
         self.parts = dict(parts)
         self.candidates = list(candidates)
         self.choice = np.asarray(choice, np.uint8)
         self.cv_rmse = np.asarray(cv_rmse, np.float32)
         self.sampled = np.ones(self.choice.shape, bool) if sampled is None else np.asarray(sampled, bool)
+        self.fit_rmse = self.cv_rmse if fit_rmse is None else np.asarray(fit_rmse, np.float32)
         self.shape = tuple(int(x) for x in shape)
         self.params = dict(params)
         self.diagnostics = dict(diagnostics)
@@ -276,6 +343,13 @@ class ValidatedModel:
         h, w, _ = self.shape
         return pixel_choice(self.choice, self.tile, (h, w))
 
+    def score_rmse(self) -> np.ndarray:
+        """(tiles_y, tiles_x, J) each candidate's estimated RMSE at a new light of ``params["target"]``: the
+        choice map takes the least (:func:`distance_factor`)."""
+        g = float(self.params.get("distance_factor", 1.0))
+        f2, h2 = self.fit_rmse.astype(np.float64) ** 2, self.cv_rmse.astype(np.float64) ** 2
+        return np.sqrt(np.maximum(f2 + g * (h2 - f2), 0.0)).astype(np.float32)
+
     def won(self) -> dict[str, float]:
         """Fraction of the image's pixels each chosen candidate won, largest first."""
         idx = self.pixel_choice()
@@ -294,7 +368,7 @@ class ValidatedModel:
         return apply_intensities(out, intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        a: dict[str, np.ndarray] = {"choice": self.choice, "cv_rmse": self.cv_rmse,
+        a: dict[str, np.ndarray] = {"choice": self.choice, "cv_rmse": self.cv_rmse, "fit_rmse": self.fit_rmse,
                                     "cv_sampled": self.sampled.astype(np.uint8)}
         a.update({f"{name}.{k}": v for name, m in self.parts.items() for k, v in m.arrays().items()})
         return a
@@ -313,7 +387,7 @@ class ValidatedModel:
             "diagnostics": diag,
             "components": comps,
             "n_coefficients": int(sum(int(m.get("n_coefficients", 0)) for m in pm.values())),
-            "shared_arrays": ["choice", "cv_rmse", "cv_sampled"] + [f"{name}.{k}" for name, m in pm.items()
+            "shared_arrays": ["choice", "cv_rmse", "fit_rmse", "cv_sampled"] + [f"{name}.{k}" for name, m in pm.items()
                                                      for k in m.get("shared_arrays", [])],
         }
 
@@ -353,9 +427,10 @@ def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel
             parts[name] = registry.load(m, sub)
     if len(shape) != 3:
         raise InputError(f"validated model: params.shape must be [H, W, C], got {list(shape)}")
-    sampled = arrays.get("cv_sampled")
+    sampled, fit_rmse = arrays.get("cv_sampled"), arrays.get("fit_rmse")
     return ValidatedModel(parts, candidates, np.asarray(arrays["choice"]), np.asarray(arrays["cv_rmse"]),
-                          (shape[0], shape[1], shape[2]), p, diag, None if sampled is None else np.asarray(sampled) > 0)
+                          (shape[0], shape[1], shape[2]), p, diag, None if sampled is None else np.asarray(sampled) > 0,
+                          None if fit_rmse is None else np.asarray(fit_rmse))
 
 
 # ---- fitting --------------------------------------------------------------------------------------------
@@ -433,19 +508,23 @@ def _per_tile(px: np.ndarray, index: tuple[np.ndarray, np.ndarray], tiles: tuple
 
 def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str,
                  index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
-    """Squared held-out error of ``kind`` on fold ``k``, summed per tile: (tiles_y, tiles_x) float64."""
+    """Squared error of ``kind`` fitted without fold ``k``, summed per tile: (2, tiles_y, tiles_x) float64,
+    [0] at the held-out lights (fold ``k``), [1] at the lights it was fitted to."""
     train, test = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
     # tiled, so that a CBM's image-wide scalars are chosen on a sparse sample as in a large image's fit (a
     # whole-image fit chooses them on every pixel: 2.9 s against 1.3 s on a 160 x 128 mosaic)
     m = _fit_candidate(sample.lights(train), kind, tile_pixels=FOLD_TILE_PIXELS, **opts)
-    held = sample.lights(test)
-    pred = _encode(m.render(held.light_dirs), encoding)
-    truth = _encode(held.total(), encoding)
-    err = ((pred - truth) ** 2).sum(axis=-1)  # (n_test, hs, ws)
-    v = held.total_valid()
-    if v is not None:
-        err = err * v
-    return _per_tile(err.sum(axis=0, dtype=np.float64), index, tiles)
+    out = np.zeros((2, *tiles), np.float64)
+    step = max(1, len(test))  # renders of at most a fold's count of lights at a time (memory as before)
+    for row, lights in ((0, test), (1, train)):
+        for s0 in range(0, len(lights), step):
+            part = sample.lights(lights[s0:s0 + step])
+            err = ((_encode(m.render(part.light_dirs), encoding) - _encode(part.total(), encoding)) ** 2).sum(axis=-1)
+            v = part.total_valid()
+            if v is not None:
+                err = err * v
+            out[row] += _per_tile(err.sum(axis=0, dtype=np.float64), index, tiles)
+    return out
 
 
 def _fold_counts(sample: FitInput, index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int],
@@ -474,7 +553,7 @@ def _interpolate(sse: np.ndarray, cnt: np.ndarray, sampled: np.ndarray) -> np.nd
 
 def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | None = None, folds: int = FOLDS,
                   tile: int = TILE, blend: int | None = None, block: int | None = None,
-                  sample_fraction: float | None = None, tile_pixels: int | None = None,
+                  sample_fraction: float | None = None, tile_pixels: int | None = None, target: str = TARGET,
                   progress: Callable[[int, int], None] | None = None) -> ValidatedModel:
     """Fit the validated default model (see the module docstring).
 
@@ -496,6 +575,11 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         pixels on small images); 1 = the whole image.
     tile_pixels : int, optional
         Passed to ``cbm.fit.fit`` for the refits (memory bound).
+    target : {"dome", "captured"}
+        The distance of the new lights each candidate is scored at (:func:`distance_factor`): ``"dome"``
+        (default), a light anywhere on the fitted range of elevations, as a user relighting drags it;
+        ``"captured"``, one light spacing from the fitted ones, as a held-out captured light (the K-fold
+        error itself).
     progress : callable (done, total), optional
     """
     from cbm.direct_base import parallel_map
@@ -521,8 +605,10 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     tiles = (-(-h // t), -(-w // t))
     tp = int(tile_pixels or DEFAULT_TILE_PIXELS)
     encoding = inp.encoding
+    if target not in TARGETS:
+        raise InputError(f"validated: target must be one of {', '.join(TARGETS)}, got {target!r}")
     params: dict[str, Any] = dict(folds=k, tile=t, blend=b, block=bs, lights=n, score_encoding=encoding,
-                                  cv=k >= 2)
+                                  cv=k >= 2, target=target, distance_factor=1.0)
     jobs_cv = [(c, f) for f in range(k) for c in cands] if k >= 2 else []
     done = [0]
     total = [len(jobs_cv) + len(cands)]
@@ -538,6 +624,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
     if k < 2:  # too few lights to hold any out: the CBM variant alone
         choice = np.zeros(tiles, np.uint8)
         cv = np.zeros((*tiles, len(cands)), np.float32)
+        fit_rmse = cv
         params["fold_of_light"] = []
         params["sample_fraction"] = 0.0
     else:
@@ -571,25 +658,38 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         out = parallel_map(job, ([(early, -1)] if early else []) + jobs_cv)
         if early:
             prefit[early] = out.pop(0)  # type: ignore[assignment]
-        sse = np.zeros((len(cands), *tiles), np.float64)
+        sse = np.zeros((2, len(cands), *tiles), np.float64)
         for (c, _), e in zip(jobs_cv, out, strict=True):
-            sse[cands.index(c)] += np.asarray(e)
-        off = _one_response(sse, cands, params)  # candidates that may not be chosen
+            sse[:, cands.index(c)] += np.asarray(e)
+        held_sse, fit_sse = sse[0], sse[1] / (k - 1)  # each light is a fitted one in k - 1 folds
+        g = distance_factor(inp.light_dirs, fold, target)
+        params["distance_factor"] = round(g, 6)
+        # each candidate's squared error at a new light of the target distance: between its error at the
+        # lights it was fitted to and its error one held-out distance away
+        score = fit_sse + g * (held_sse - fit_sse)
+        off = _one_response(score, cands, params)  # candidates that may not be chosen
         cnt = _fold_counts(sample, index, tiles, ch)
         sampled = cnt > 0
         total_cnt = max(float(cnt.sum()), 1.0)
         # first minimum: earlier candidates win ties
-        choice = np.argmin(np.where(off[:, None, None], np.inf, sse), axis=0).astype(np.uint8)
-        best = np.take_along_axis(sse, choice[None].astype(np.int64), 0)[0]
-        diag["cv_rmse"] = {**{c: float(np.sqrt(sse[j].sum() / total_cnt)) for j, c in enumerate(cands)},
-                           "validated": float(np.sqrt(best.sum() / total_cnt))}
-        mse = sse / np.maximum(cnt, 1.0)[None]
+        choice = np.argmin(np.where(off[:, None, None], np.inf, score), axis=0).astype(np.uint8)
+
+        def image_rmse(a: np.ndarray) -> dict[str, float]:
+            chosen_ = np.take_along_axis(a, choice[None].astype(np.int64), 0)[0]
+            return {**{c: float(np.sqrt(a[j].sum() / total_cnt)) for j, c in enumerate(cands)},
+                    "validated": float(np.sqrt(chosen_.sum() / total_cnt))}
+
+        diag["cv_rmse"], diag["fit_rmse"], diag["score_rmse"] = (image_rmse(held_sse), image_rmse(fit_sse),
+                                                                 image_rmse(score))
+        mse, mse_fit = held_sse / np.maximum(cnt, 1.0)[None], fit_sse / np.maximum(cnt, 1.0)[None]
         if not sampled.all():  # a tile no fold fit saw: its errors estimated from the sampled tiles around it
-            est = _interpolate(sse, cnt, sampled)
-            mse = np.where(sampled[None], mse, est)
-            choice = np.where(sampled, choice, np.argmin(np.where(off[:, None, None], np.inf, est), axis=0)
-                              ).astype(np.uint8)
+            est = _interpolate(np.concatenate([held_sse, fit_sse]), cnt, sampled)
+            est_held, est_fit = est[:len(cands)], est[len(cands):]
+            mse, mse_fit = np.where(sampled[None], mse, est_held), np.where(sampled[None], mse_fit, est_fit)
+            est_score = np.where(off[:, None, None], np.inf, est_fit + g * (est_held - est_fit))
+            choice = np.where(sampled, choice, np.argmin(est_score, axis=0)).astype(np.uint8)
         cv = np.sqrt(mse).transpose(1, 2, 0).astype(np.float32)
+        fit_rmse = np.sqrt(mse_fit).transpose(1, 2, 0).astype(np.float32)
     chosen = [cands[int(j)] for j in np.unique(choice)]
     total[0] = len(jobs_cv) + len(chosen)
     parts: dict[str, FittedModel] = {}
@@ -607,7 +707,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
             tick()
         boxes[c] = list(box)
     params["boxes"] = boxes
-    return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag, sampled)
+    return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag, sampled, fit_rmse)
 
 
 def _one_response(sse: np.ndarray, cands: list[str], params: dict[str, Any]) -> np.ndarray:
