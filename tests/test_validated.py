@@ -308,6 +308,36 @@ def test_distance_factor_is_the_mean_squared_distance_of_new_lights_over_the_hel
         distance_factor(lf, fold, "near")
 
 
+def test_a_cbm_variant_that_wins_a_sliver_gives_it_to_the_next_best():
+    """Its refit on the whole image would cost a whole CBM fit for under 5% of it; per-pixel models keep any
+    share, and a CBM already fitted (the early refit of a one-tile image) keeps its sliver."""
+    from cbm.models.validated import MIN_WHOLE_SHARE, _choose
+
+    cands = ["cbm", "ptm", "hsh3", "rbf"]
+    rng = np.random.default_rng(0)
+    score = rng.uniform(1.0, 2.0, (4, 8, 8))
+    score[0] += 5.0
+    score[0, 0, 0] = score[1, 0, 0] = 0.1  # cbm wins one tile of 64 (tie with ptm: the earlier wins)
+    score[2, 0, 0] = 0.2  # hsh3 next
+    score[3, 7, 7] = 0.0  # rbf wins one tile too
+    off = np.zeros(4, bool)
+    choice, dropped = _choose(score, off, cands, set())
+    assert 1 / 64 < MIN_WHOLE_SHARE and dropped == {"cbm": pytest.approx(1 / 64)}
+    masked = score.copy()
+    masked[0] = np.inf
+    np.testing.assert_array_equal(choice, np.argmin(masked, axis=0))  # ptm (tie) takes cbm's tile
+    assert choice[0, 0] == 1 and choice[7, 7] == 3 and not off.any()
+    choice, dropped = _choose(score, off, cands, {"cbm"})
+    assert dropped == {} and choice[0, 0] == 0
+    score[0, 0, :3] = 0.0  # 3 tiles of 64 (4.7%): still a sliver; 8 (12.5%) are not
+    assert _choose(score, off, cands, set())[1] == {"cbm": pytest.approx(3 / 64)}
+    score[0, :2, :4] = 0.0
+    choice, dropped = _choose(score, off, cands, set())
+    assert dropped == {} and (choice == 0).sum() == 8
+    only = _choose(score[:1], np.zeros(1, bool), ["cbm"], set())[0]
+    assert (only == 0).all()
+
+
 def stone_tilted(l: np.ndarray, size: int = 48) -> tuple[np.ndarray, np.ndarray]:
     """The stone, plus a per-pixel term linear in (lx, ly) that no shading of a height field makes: the
     classic models fit it exactly, CBM not; what is left of CBM's error is flat in the light's distance."""

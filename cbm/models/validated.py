@@ -12,19 +12,27 @@ the image gets the one that predicted them best (docs/decisions/validated-fit.md
    surface): a 16th of its ``block`` x ``block`` squares (2 x 2 tiles), spread by farthest-point
    sampling and laid side by side in a mosaic, with (K-1)/K of the lights, in parallel. Each scores its
    held-out lights in the encoding the error is seen in (sRGB values for sRGB inputs, linear values for
-   linear ones). With K = 4 they cost about 4 x 3/4 x 1/16 of a CBM fit, plus the fixed costs of a fit.
-4. **Per region**: squared held-out errors summed over ``tile`` x ``tile`` pixel tiles; each sampled tile
-   takes the candidate with the least (ties: the earlier candidate, CBM first), so the selection's CV error
-   is never above any single candidate's; a tile outside the sample takes the candidate with the least error
+   linear ones), and the lights of the next fold, which it was fitted to. With K = 4 they cost about
+   4 x 3/4 x 1/16 of a CBM fit, plus the fixed costs of a fit.
+4. **At a new light's distance** (:func:`distance_factor`): a held-out light is one light spacing from the
+   fitted ones, a new light on the dome much nearer, and an interpolator's error grows with the distance.
+   Each candidate's score is its squared error interpolated in the squared distance between its fold fits'
+   error at their own lights (0) and their held-out error, at the mean of the target's new lights
+   (``target="dome"``, the default; ``"captured"`` scores the held-out error itself).
+5. **Per region**: scores summed over ``tile`` x ``tile`` pixel tiles; each sampled tile takes the
+   candidate with the least (ties: the earlier candidate, CBM first), so the selection's score is never
+   above any single candidate's; a tile outside the sample takes the candidate with the least score
    estimated from the sampled tiles around it (a normalized Gaussian average, as wide as their spacing).
-5. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
+6. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
    their renders weighted by the choice map box-filtered over ``blend`` pixels (a partition of unity), so a
    tile border never shows a seam and a tile's interior renders exactly as its chosen model.
 
 The model file stores the parts (prefixed ``NAME.``), ``choice`` (tiles_y, tiles_x) uint8 (index into
 ``params.candidates``), ``cv_rmse`` (tiles_y, tiles_x, J) float32: each candidate's held-out RMSE per
-tile in the scoring encoding (0..1), and ``cv_sampled`` (tiles_y, tiles_x) uint8: 1 where the fold fits
-saw the tile (elsewhere the errors are estimated from the sampled tiles around it). See
+tile in the scoring encoding (0..1), ``fit_rmse`` (tiles_y, tiles_x, J) float32: the fold fits' RMSE at
+their own lights, and ``cv_sampled`` (tiles_y, tiles_x) uint8: 1 where the fold fits saw the tile (elsewhere
+the errors are estimated from the sampled tiles around it); ``params.target`` and
+``params.distance_factor`` give the score the choice minimizes (:meth:`ValidatedModel.score_rmse`). See
 docs/decisions/model-file.md.
 """
 
@@ -54,6 +62,7 @@ SAMPLE_FRACTION = 1 / 16  # of the image's blocks the fold fits see (at full res
 MIN_SAMPLE_PIXELS = 2048  # ... but at least this many pixels (small images)
 FOLD_TILE_PIXELS = 8192  # tile size of the fold fits
 MIN_LIGHTS_PER_FOLD = 3
+MIN_WHOLE_SHARE = 0.05  # a CBM variant (refitted on the whole image) must win this share of the tiles
 AS_LINEAR = "@linear"  # candidate suffix: fitted to an sRGB input's stored values taken as linear
 # the distance of the new lights each candidate is scored at: "dome" = a light anywhere on the fitted range
 # of elevations (a user relighting interactively); "captured" = one light spacing, like a light held out of
@@ -509,21 +518,22 @@ def _per_tile(px: np.ndarray, index: tuple[np.ndarray, np.ndarray], tiles: tuple
 def _fold_errors(sample: FitInput, kind: str, fold: np.ndarray, k: int, encoding: str,
                  index: tuple[np.ndarray, np.ndarray], tiles: tuple[int, int], opts: dict[str, Any]) -> np.ndarray:
     """Squared error of ``kind`` fitted without fold ``k``, summed per tile: (2, tiles_y, tiles_x) float64,
-    [0] at the held-out lights (fold ``k``), [1] at the lights it was fitted to."""
+    [0] at the held-out lights (fold ``k``), [1] at the lights of the next fold, which it was fitted to (over
+    the folds every light is held out once and a fitted one once: two renders of each light, not K)."""
+    folds = int(fold.max()) + 1
     train, test = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
+    fitted = np.flatnonzero(fold == (k + 1) % folds)
     # tiled, so that a CBM's image-wide scalars are chosen on a sparse sample as in a large image's fit (a
     # whole-image fit chooses them on every pixel: 2.9 s against 1.3 s on a 160 x 128 mosaic)
     m = _fit_candidate(sample.lights(train), kind, tile_pixels=FOLD_TILE_PIXELS, **opts)
     out = np.zeros((2, *tiles), np.float64)
-    step = max(1, len(test))  # renders of at most a fold's count of lights at a time (memory as before)
-    for row, lights in ((0, test), (1, train)):
-        for s0 in range(0, len(lights), step):
-            part = sample.lights(lights[s0:s0 + step])
-            err = ((_encode(m.render(part.light_dirs), encoding) - _encode(part.total(), encoding)) ** 2).sum(axis=-1)
-            v = part.total_valid()
-            if v is not None:
-                err = err * v
-            out[row] += _per_tile(err.sum(axis=0, dtype=np.float64), index, tiles)
+    for row, lights in ((0, test), (1, fitted)):
+        part = sample.lights(lights)
+        err = ((_encode(m.render(part.light_dirs), encoding) - _encode(part.total(), encoding)) ** 2).sum(axis=-1)
+        v = part.total_valid()
+        if v is not None:
+            err = err * v
+        out[row] = _per_tile(err.sum(axis=0, dtype=np.float64), index, tiles)
     return out
 
 
@@ -661,7 +671,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         sse = np.zeros((2, len(cands), *tiles), np.float64)
         for (c, _), e in zip(jobs_cv, out, strict=True):
             sse[:, cands.index(c)] += np.asarray(e)
-        held_sse, fit_sse = sse[0], sse[1] / (k - 1)  # each light is a fitted one in k - 1 folds
+        held_sse, fit_sse = sse[0], sse[1]
         g = distance_factor(inp.light_dirs, fold, target)
         params["distance_factor"] = round(g, 6)
         # each candidate's squared error at a new light of the target distance: between its error at the
@@ -671,8 +681,14 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         cnt = _fold_counts(sample, index, tiles, ch)
         sampled = cnt > 0
         total_cnt = max(float(cnt.sum()), 1.0)
-        # first minimum: earlier candidates win ties
-        choice = np.argmin(np.where(off[:, None, None], np.inf, score), axis=0).astype(np.uint8)
+        mse, mse_fit = held_sse / np.maximum(cnt, 1.0)[None], fit_sse / np.maximum(cnt, 1.0)[None]
+        if not sampled.all():  # a tile no fold fit saw: its errors estimated from the sampled tiles around it
+            est = _interpolate(np.concatenate([held_sse, fit_sse]), cnt, sampled)
+            mse = np.where(sampled[None], mse, est[:len(cands)])
+            mse_fit = np.where(sampled[None], mse_fit, est[len(cands):])
+        choice, dropped = _choose(mse_fit + g * (mse - mse_fit), off, cands, set(prefit))
+        if dropped:
+            diag["not_refitted"] = dropped
 
         def image_rmse(a: np.ndarray) -> dict[str, float]:
             chosen_ = np.take_along_axis(a, choice[None].astype(np.int64), 0)[0]
@@ -681,13 +697,6 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
 
         diag["cv_rmse"], diag["fit_rmse"], diag["score_rmse"] = (image_rmse(held_sse), image_rmse(fit_sse),
                                                                  image_rmse(score))
-        mse, mse_fit = held_sse / np.maximum(cnt, 1.0)[None], fit_sse / np.maximum(cnt, 1.0)[None]
-        if not sampled.all():  # a tile no fold fit saw: its errors estimated from the sampled tiles around it
-            est = _interpolate(np.concatenate([held_sse, fit_sse]), cnt, sampled)
-            est_held, est_fit = est[:len(cands)], est[len(cands):]
-            mse, mse_fit = np.where(sampled[None], mse, est_held), np.where(sampled[None], mse_fit, est_fit)
-            est_score = np.where(off[:, None, None], np.inf, est_fit + g * (est_held - est_fit))
-            choice = np.where(sampled, choice, np.argmin(est_score, axis=0)).astype(np.uint8)
         cv = np.sqrt(mse).transpose(1, 2, 0).astype(np.float32)
         fit_rmse = np.sqrt(mse_fit).transpose(1, 2, 0).astype(np.float32)
     chosen = [cands[int(j)] for j in np.unique(choice)]
@@ -708,6 +717,27 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         boxes[c] = list(box)
     params["boxes"] = boxes
     return ValidatedModel(parts, cands, choice, cv, (h, w, ch), params, diag, sampled, fit_rmse)
+
+
+def _choose(score: np.ndarray, off: np.ndarray, cands: list[str],
+            fitted: set[str]) -> tuple[np.ndarray, dict[str, float]]:
+    """Per tile the candidate with the least ``score`` (J, tiles_y, tiles_x), ``off`` ones excluded (first
+    minimum: earlier candidates win ties). A candidate refitted on the whole image (a CBM variant, unless
+    already ``fitted``) that wins under ``MIN_WHOLE_SHARE`` of the tiles gives them to their next best: its
+    refit costs a whole CBM fit for a sliver of the image. Returns the choice (uint8) and the shares of the
+    candidates so dropped."""
+    off = np.asarray(off, bool).copy()
+    dropped: dict[str, float] = {}
+    while True:
+        choice = np.argmin(np.where(off[:, None, None], np.inf, score), axis=0)
+        sliver = {j: float((choice == j).mean()) for j, c in enumerate(cands)
+                  if not off[j] and c not in fitted and registry.get(base_kind(c)).input != "image"}
+        sliver = {j: v for j, v in sliver.items() if 0.0 < v < MIN_WHOLE_SHARE}
+        if not sliver or int((~off).sum()) <= len(sliver):
+            return choice.astype(np.uint8), dropped
+        for j, v in sliver.items():
+            off[j] = True
+            dropped[cands[j]] = round(v, 6)
 
 
 def _one_response(sse: np.ndarray, cands: list[str], params: dict[str, Any]) -> np.ndarray:
@@ -743,4 +773,5 @@ def _fit(inp: FitInput, **opts: Any) -> ValidatedModel:
 
 register("validated", _fit, _load, input="components", tileable=False,
          description="the default: each region gets the candidate (cbm, ptm, hsh3, rbf) with the least "
-                     "held-out error (K-fold over the lights), refitted on all lights, regions blended")
+                     "error at a new light (K-fold over the lights, scored at a new light's distance), "
+                     "refitted on all lights, regions blended")
