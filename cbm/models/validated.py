@@ -22,7 +22,9 @@ the image gets the one that predicted them best (docs/decisions/validated-fit.md
 5. **Per region**: scores summed over ``tile`` x ``tile`` pixel tiles; each sampled tile takes the
    candidate with the least (ties: the earlier candidate, CBM first), so the selection's score is never
    above any single candidate's; a tile outside the sample takes the candidate with the least score
-   estimated from the sampled tiles around it (a normalized Gaussian average, as wide as their spacing).
+   estimated from the sampled tiles around it (a normalized Gaussian average, as wide as their spacing). A
+   CBM variant that wins under ``MIN_WHOLE_SHARE`` of the tiles gives them to their next best (its refit on
+   the whole image would cost a CBM fit for a sliver; ``diagnostics["not_refitted"]``).
 6. **Refit and blend**: the chosen candidates are refitted on all lights and pixels; a render is the sum of
    their renders weighted by the choice map box-filtered over ``blend`` pixels (a partition of unity), so a
    tile border never shows a seam and a tile's interior renders exactly as its chosen model.
