@@ -67,11 +67,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _export_viewer(args: argparse.Namespace, model: object) -> object:
+    import sys
     from pathlib import Path
 
     from cbm.io.loaders import load_any
-    import sys
-
     from cbm.io.viewer import heldout_error, undrawn_terms, write_viewer
 
     models = [(Path(args.model).name, model)]
