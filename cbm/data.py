@@ -5,6 +5,10 @@
 RTI sets) decode them with `cbm.io.images.srgb_to_linear` first and record `encoding="srgb"`, so that a
 model fits physics (the cosine law is linear in radiance) and `cbm.model.Model` can encode its renders back
 into the encoding of the inputs.
+
+A reader of 8-bit files may also hand over what the files stored (:class:`StoredValues`: the codes and the
+table that decoded them), so that a fit in the files' own encoded space (``cbm.fitspace``) takes the stored
+values as they are instead of re-encoding the linear stack.
 """
 
 from __future__ import annotations
@@ -17,6 +21,34 @@ import numpy as np
 from cbm.errors import InputError
 
 ENCODINGS = ("linear", "srgb")
+
+
+@dataclass(frozen=True, eq=False)
+class StoredValues:
+    """The 8-bit codes that one ``direct`` stack was decoded from: ``direct == table[codes]``.
+
+    Attributes
+    ----------
+    codes : (N, H, W, C) uint8
+        The values the image files stored.
+    table : (256,) float32
+        Code -> the linear value in ``direct`` (the reader's decoding table).
+    of : (N, H, W, C) float32
+        The very array these codes decode to. A `FitInput` uses them only while its ``direct`` *is* this
+        array (:meth:`FitInput.stored_codes`), so a copy of the input with other images (``replace``,
+        :meth:`FitInput.with_components`) never pairs them with codes they did not come from.
+    """
+
+    codes: np.ndarray
+    table: np.ndarray
+    of: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.codes.dtype != np.uint8 or self.codes.shape != self.of.shape:
+            raise InputError(f"stored codes: expected uint8 {self.of.shape}, "
+                             f"got {self.codes.dtype} {self.codes.shape}")
+        if self.table.shape != (256,) or self.table.dtype != np.float32:
+            raise InputError(f"stored table: expected float32 (256,), got {self.table.dtype} {self.table.shape}")
 
 
 @dataclass(frozen=True)
@@ -49,6 +81,8 @@ class FitInput:
     core : (start, stop) or None
         In a tile with context rows, the rows (of this band) that the tile's result is kept for; models count
         per-pixel diagnostics there only. None: all rows.
+    stored : StoredValues or None
+        What the files stored, when a reader of 8-bit files kept it (see :meth:`stored_codes`).
     """
 
     light_dirs: np.ndarray
@@ -60,6 +94,7 @@ class FitInput:
     reasons: np.ndarray | None = None
     row0: int = 0
     core: tuple[int, int] | None = None
+    stored: StoredValues | None = None
 
     def __post_init__(self) -> None:
         l = np.asarray(self.light_dirs)
@@ -126,6 +161,19 @@ class FitInput:
         v = self.valid | ((self.reasons & ~split_only) == 0)
         return None if bool(v.all()) else v
 
+    def stored_codes(self) -> StoredValues | None:
+        """What the files of this plain-RTI input stored (``direct == table[codes]``), or None: none kept,
+        the input is separated, or ``direct`` is not the array they were decoded to."""
+        st = self.stored
+        if st is None or self.global_ is not None or st.of is not self.direct:
+            return None
+        return st
+
+    def with_stored(self, codes: np.ndarray, table: np.ndarray) -> FitInput:
+        """This input with the 8-bit ``codes`` (N, H, W, C) that ``direct`` was decoded from through
+        ``table`` (256,) kept beside it (the caller vouches that ``direct == table[codes]``)."""
+        return replace(self, stored=StoredValues(codes, np.asarray(table, np.float32), self.direct))
+
     # --- slicing ------------------------------------------------------------------------------------
     def _cut(self, index: Any, **changes: Any) -> FitInput:
         """The same input with every per-sample array (N, H, W, ...) indexed by ``index`` (views where numpy
@@ -134,8 +182,11 @@ class FitInput:
         def cut(a: np.ndarray | None) -> np.ndarray | None:
             return None if a is None else a[index]
 
-        return replace(self, direct=self.direct[index], global_=cut(self.global_), valid=cut(self.valid),
-                       reasons=cut(self.reasons), **changes)
+        direct = self.direct[index]
+        st = self.stored_codes()
+        stored = None if st is None else StoredValues(st.codes[index], st.table, direct)
+        return replace(self, direct=direct, global_=cut(self.global_), valid=cut(self.valid),
+                       reasons=cut(self.reasons), stored=stored, **changes)
 
     def rows(self, start: int, stop: int) -> FitInput:
         """The band of image rows [start, stop) (views, no copy)."""
@@ -155,13 +206,51 @@ class FitInput:
 
     def with_components(self, direct: np.ndarray, global_: np.ndarray | None) -> FitInput:
         """Same lights, mask, reasons and encoding; other images (e.g. one component as plain input)."""
-        return replace(self, direct=direct, global_=global_)
+        return replace(self, direct=direct, global_=global_, stored=None)
 
     def as_image(self) -> FitInput:
         """Plain-RTI view: the sum direct + global as the only stack, masked by :meth:`total_valid`."""
         if self.global_ is None:
             return self
-        return replace(self, direct=self.total(), global_=None, valid=self.total_valid(), reasons=None)
+        return replace(self, direct=self.total(), global_=None, valid=self.total_valid(), reasons=None,
+                       stored=None)
+
+
+def opencv() -> Any:
+    """The OpenCV module, or None where it cannot be imported: the fast kernels that use it (table look-ups,
+    channel range tests) have numpy fallbacks that give the same values. Imported on first use only (``import
+    cbm`` loads no OpenCV)."""
+    try:
+        import cv2
+    except ImportError:  # pragma: no cover - a core dependency; the fallbacks are tested on their own
+        return None
+    return cv2
+
+
+def all_below(codes: np.ndarray, limit: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Integer images (..., H, W, C) -> bool (..., H, W): True where every channel is below ``limit`` (a
+    sample with no channel at full scale). Written into ``out`` when given.
+
+    One OpenCV ``inRange`` pass per image where it can (C <= 4, uint8/uint16: several times the speed of
+    the per-channel numpy passes, which are the fallback and give the same mask)."""
+    a = np.asarray(codes)
+    res = np.empty(a.shape[:-1], bool) if out is None else out
+    c = a.shape[-1]
+    if limit <= 0 or limit > np.iinfo(a.dtype).max:
+        res[...] = limit > 0
+        return res
+    cv2 = opencv()
+    if cv2 is not None and a.ndim >= 3 and c <= 4 and a.dtype in (np.uint8, np.uint16) and res.flags.c_contiguous:
+        flat, dst = a.reshape(-1, *a.shape[-3:]), res.reshape(-1, *a.shape[-3:-1]).view(np.uint8)
+        lo, hi = (0,) * c, (int(limit) - 1,) * c
+        for img, d in zip(flat, dst, strict=True):
+            cv2.inRange(img, lo, hi, dst=d)  # 255 where inside: a true bool is 1
+        np.bitwise_and(dst, 1, out=dst)
+        return res
+    np.less(a[..., 0], limit, out=res)
+    for k in range(1, c):
+        res &= a[..., k] < limit
+    return res
 
 
 def _nonfinite_pixels(a: np.ndarray) -> np.ndarray:
@@ -175,9 +264,13 @@ def _nonfinite_pixels(a: np.ndarray) -> np.ndarray:
 
 def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarray | None = None,
                    valid: np.ndarray | None = None, encoding: str = "linear",
-                   names: tuple[str, ...] | list[str] = (), reasons: np.ndarray | None = None) -> FitInput:
+                   names: tuple[str, ...] | list[str] = (), reasons: np.ndarray | None = None, *,
+                   finite: bool = False) -> FitInput:
     """Build a FitInput from loose arrays: normalizes light vectors, casts to float32, replaces non-finite
-    pixels by 0 and marks them invalid (so no model ever sees NaN/inf)."""
+    pixels by 0 and marks them invalid (so no model ever sees NaN/inf).
+
+    ``finite=True``: the caller vouches that every value is finite (images decoded from integer codes), and
+    the scan for non-finite values (two passes over every array) is skipped."""
     l = np.asarray(light_dirs, np.float64)
     if l.ndim != 2 or l.shape[1] != 3:
         raise InputError(f"light_dirs: expected shape (N, 3), got {l.shape}")
@@ -191,18 +284,19 @@ def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarr
     g = None if global_ is None else np.asarray(global_, np.float32)
     if g is not None and g.ndim == 3:
         g = g[..., None]
-    bad = _nonfinite_pixels(d)
-    if g is not None and g.shape == d.shape:
-        bad |= _nonfinite_pixels(g)
     v = None if valid is None else np.asarray(valid, bool)
-    if bad.any():
-        d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
-        if g is not None:
-            g = np.where(np.isfinite(g), g, 0.0).astype(np.float32)
-        v = ~bad if v is None else (v & ~bad)
     r = None if reasons is None else np.asarray(reasons, np.uint8)
-    if r is not None and bad.any():
-        from cbm.separation import REASON_NONFINITE
+    if not finite:
+        bad = _nonfinite_pixels(d)
+        if g is not None and g.shape == d.shape:
+            bad |= _nonfinite_pixels(g)
+        if bad.any():
+            d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+            if g is not None:
+                g = np.where(np.isfinite(g), g, 0.0).astype(np.float32)
+            v = ~bad if v is None else (v & ~bad)
+            if r is not None:
+                from cbm.separation import REASON_NONFINITE
 
-        r = np.where(bad, r | np.uint8(REASON_NONFINITE), r).astype(np.uint8)
+                r = np.where(bad, r | np.uint8(REASON_NONFINITE), r).astype(np.uint8)
     return FitInput(l, d, g, v, encoding, tuple(names), r)

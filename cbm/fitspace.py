@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cbm.data import all_below, opencv
 from cbm.errors import InputError
 
 if TYPE_CHECKING:
@@ -100,9 +101,16 @@ def resolve_saturated(saturated: str | None, space: str) -> str:
 def fit_input(inp: FitInput, space: str, saturated: str, stored: np.ndarray | None = None) -> FitInput:
     """``inp`` with the samples the fit uses marked valid: with ``saturated="fit"``, invalid samples whose
     stored value is at full scale in some channel count again (non-finite samples, stored as 0, stay out).
-    ``stored``: the values the files held, when the caller has them (else computed from ``inp``)."""
+    ``stored``: the values the files held, when the caller has them (else taken from the codes the reader
+    kept, ``inp.stored_codes()``, or computed from ``inp``)."""
     if saturated == "mask" or inp.valid is None or bool(inp.valid.all()):
         return inp
+    st = inp.stored_codes()
+    if stored is None and st is not None:
+        full = _stored_table(st.table, inp.encoding) >= FULL_SCALE
+        first = int(np.argmax(full)) if full.any() else 256
+        if full[first:].all():  # the codes at full scale are the top ones (the table rises)
+            return replace(inp, valid=inp.valid | ~all_below(st.codes, first))
     if stored is None:
         stored = encode(inp.total()) if inp.encoding == "srgb" else inp.total()
     clipped = np.asarray((stored >= FULL_SCALE).any(axis=-1))
@@ -116,13 +124,51 @@ def fit_values(images: np.ndarray, space: str) -> np.ndarray:
 
 def fitted_values(inp: FitInput, space: str, saturated: str) -> tuple[FitInput, np.ndarray]:
     """``(fit_input(inp, space, saturated), fit_values(inp.total(), space))`` with the sRGB encoding of
-    the images computed once (the saturation test of an encoded-space fit reads the values it fits)."""
+    the images computed once (the saturation test of an encoded-space fit reads the values it fits).
+
+    When the reader kept the files' codes (``inp.stored_codes()``), an encoded-space fit takes its values
+    from them through a 256-entry table, ``encode(table)[codes]``: bitwise ``encode(inp.total())`` (encode
+    is elementwise, and the stack is ``table[codes]``), without a ``**(1/2.4)`` per value."""
+    st = inp.stored_codes()
+    if st is not None and space == "encoded" and inp.encoding == "srgb":
+        return fit_input(inp, space, saturated), lookup(st.codes, _stored_table(st.table, inp.encoding))
     total = inp.total()
     values = fit_values(total, space)
     if saturated == "mask" or inp.valid is None or bool(inp.valid.all()):
         return inp, values
     stored = values if (space == "encoded" and inp.encoding == "srgb") else None
     return fit_input(inp, space, saturated, stored=stored), values
+
+
+def _stored_table(table: np.ndarray, encoding: str) -> np.ndarray:
+    """The values a file stored, per code: the reader's linear ``table`` encoded back (sRGB files)."""
+    return encode(table) if encoding == "srgb" else np.asarray(table, np.float32)
+
+
+LOOKUP_PIXELS = 1 << 17  # per OpenCV LUT call: under its threading threshold (2^18), see `lookup`
+
+
+def lookup(codes: np.ndarray, table: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``table[codes]`` for uint8 ``codes`` (..., C) and a float32 (256,) ``table``, as float32 (into
+    ``out`` when given).
+
+    OpenCV's ``LUT`` where it can (C <= 4; ~6x ``np.take``, which is the fallback and gives the same
+    values), called on bands of at most ``LOOKUP_PIXELS`` pixels: a larger call hands the work to OpenCV's
+    own thread pool, whose spinning workers cost more CPU than they save when the caller's threads already
+    keep every CPU busy (a read decodes on one thread per CPU, tiles are fitted in parallel)."""
+    t = np.asarray(table, np.float32)
+    res = np.empty(codes.shape, np.float32) if out is None else out
+    cv2 = opencv()
+    if cv2 is None or codes.ndim < 3 or codes.shape[-1] > 4 or not res.flags.c_contiguous:
+        np.take(t, codes, out=res)
+        return res
+    lut = t.reshape(1, 256)
+    h, w = codes.shape[-3:-1]
+    step = max(1, LOOKUP_PIXELS // max(1, w))
+    for img, dst in zip(codes.reshape(-1, *codes.shape[-3:]), res.reshape(-1, *codes.shape[-3:]), strict=True):
+        for y in range(0, h, step):
+            cv2.LUT(img[y:y + step], lut, dst=dst[y:y + step])
+    return res
 
 
 def to_linear(values: np.ndarray, space: str) -> np.ndarray:

@@ -101,7 +101,7 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
             m = (t @ pinv).astype(np.float32)  # (K, N): full-layout coefficients from the data at once
             sel = np.flatnonzero(shared)
             if sel.size == p:
-                coef[:] = _apply(m, vals)
+                _apply(m, vals, out=coef)
             else:
                 coef[sel] = _apply(m, vals[:, sel])
             level[sel] = j
@@ -114,11 +114,20 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
     return coef, level
 
 
-def _apply(m: np.ndarray, vals: np.ndarray) -> np.ndarray:
-    """(K, N) @ (N, P, C) -> (P, K, C) as one BLAS matrix product (einsum's path is several times slower)."""
+def _apply(m: np.ndarray, vals: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(K, N) @ (N, P, C) -> (P, K, C) as one BLAS matrix product (einsum's path is several times slower),
+    written into ``out`` when given. The (K, P, C) -> (P, K, C) transposition is copied a pixel's C values
+    at a time (one item of C floats): ~2x numpy's value-by-value transposed copy, the same values."""
     n, p, c = vals.shape
-    out = m @ vals.reshape(n, p * c)
-    return out.reshape(m.shape[0], p, c).transpose(1, 0, 2)
+    k = m.shape[0]
+    prod = (m @ vals.reshape(n, p * c)).reshape(k, p, c)
+    res = np.empty((p, k, c), prod.dtype) if out is None else out
+    if res.dtype != prod.dtype or not (res.flags.c_contiguous and prod.flags.c_contiguous):
+        res[...] = prod.transpose(1, 0, 2)
+        return res
+    item = np.dtype((np.void, c * prod.itemsize))
+    np.copyto(res.view(item).reshape(p, k).T, prod.view(item).reshape(k, p))
+    return res
 
 
 def _solve_weighted(y: np.ndarray, vals: np.ndarray, w_all: np.ndarray, levels: list[np.ndarray],

@@ -24,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cbm.data import FitInput, make_fit_input
+from cbm.data import FitInput, all_below, make_fit_input
 from cbm.errors import InputError
+from cbm.fitspace import lookup
 from cbm.io.images import read_image, srgb_to_linear, to_float
 from cbm.lightcheck import pixel_warnings
 
@@ -45,6 +46,14 @@ def read_stack(paths: list[Path], workers: int | None = None,
     ``srgb_to_linear(to_float(raw))`` / ``to_float(raw)``. The first bad file in ``paths`` order is the one
     named in the error.
     """
+    stack, valid, enc, _ = read_stack_stored(paths, workers, rows, keep=False)
+    return stack, valid, enc
+
+
+def read_stack_stored(paths: list[Path], workers: int | None = None, rows: tuple[int, int] | None = None, *,
+                      keep: bool = True) -> tuple[np.ndarray, np.ndarray, str, np.ndarray | None]:
+    """:func:`read_stack`, and the 8-bit codes the files stored (N, H, W, C) uint8 when they are 8-bit
+    and ``keep`` (else None): the stack is ``_table8(encoding)[0][codes]``, bitwise."""
     from cbm.direct_base import available_cpus
     from cbm.io.images import _native_stderr_held, read_image_unheld
 
@@ -54,7 +63,9 @@ def read_stack(paths: list[Path], workers: int | None = None,
         first, enc = read_image_unheld(paths[0], rows)
     stack = np.empty((len(paths), *first.shape), np.float32)
     valid = np.empty((len(paths), *first.shape[:2]), bool)
+    codes = np.empty(stack.shape, np.uint8) if keep and first.dtype == np.uint8 else None
     warned: list[list[str]] = [[] for _ in paths]
+    mixed = [False]
 
     def one(i: int) -> None:
         p = paths[i]
@@ -66,6 +77,11 @@ def read_stack(paths: list[Path], workers: int | None = None,
         if raw.shape != first.shape:
             raise InputError(f"{p}: image is {raw.shape}, the first one was {first.shape}")
         _to_linear_into(raw, enc, stack[i], valid[i])
+        if codes is not None:
+            if raw.dtype == np.uint8:
+                codes[i] = raw
+            else:
+                mixed[0] = True  # one file of more than 8 bits: no set of codes decodes to the stack
 
     n_workers = max(1, min(len(paths), available_cpus() if workers is None else workers))
     with _native_stderr_held():
@@ -78,7 +94,7 @@ def read_stack(paths: list[Path], workers: int | None = None,
                     pass
     for w in (w for ws in warned for w in ws):
         logging.getLogger("cbm").warning("warning: %s", w)
-    return stack, valid, enc
+    return stack, valid, enc, None if mixed[0] else codes
 
 
 @functools.cache
@@ -93,30 +109,17 @@ def _to_linear_into(raw: np.ndarray, enc: str, out: np.ndarray, valid: np.ndarra
     """One decoded image -> linear float32 in ``out`` and its saturation mask in ``valid`` (in place)."""
     if raw.dtype == np.uint8:
         lut, sat = _table8(enc)
-        if raw.shape[-1] <= 4:
-            import cv2
-
-            cv2.LUT(raw, lut.reshape(1, 256), dst=out)  # a table copy, several times np.take's speed
-        else:
-            np.take(lut, raw, out=out)
-        _unsaturated_into(raw, sat, valid)
+        lookup(raw, lut, out=out)  # a table copy, several times np.take's speed
+        all_below(raw, sat, out=valid)
         return
     if raw.dtype == np.uint16 and enc != "srgb":
         np.divide(raw, np.float32(65535.0), out=out)  # what to_float does, without its temporary
-        _unsaturated_into(raw, _SAT16, valid)
+        all_below(raw, _SAT16, out=valid)
         return
     f = to_float(raw)
     integer = raw.dtype in (np.uint8, np.uint16)
     valid[...] = np.asarray(~(f >= SATURATION).any(axis=-1)) if integer else True
     out[...] = srgb_to_linear(f) if enc == "srgb" else f
-
-
-def _unsaturated_into(raw: np.ndarray, sat: int, valid: np.ndarray) -> None:
-    """valid = no channel at or above the code ``sat``; channel by channel (``any(axis=-1)`` over a short
-    last axis is ~9x slower)."""
-    np.less(raw[..., 0], sat, out=valid)
-    for k in range(1, raw.shape[-1]):
-        valid &= raw[..., k] < sat
 
 
 _SAT16 = int(np.argmax(to_float(np.arange(65536, dtype=np.uint16)) >= SATURATION))
@@ -163,7 +166,10 @@ def read_lp_input(lp_path: str | os.PathLike[str], black_level: float | None = N
     for p in lp.paths:
         if not p.is_file():
             raise InputError(f"{lp_path}: image {p} listed but not found")
-    stack, valid, enc = read_stack(list(lp.paths))
+    stack, valid, enc, codes = read_stack_stored(list(lp.paths), keep=lp.intensities is None)
+    if codes is not None:  # 8-bit files, nothing divided: the codes are what an encoded-space fit takes
+        inp = make_fit_input(lp.directions, stack, None, valid, enc, lp.names, finite=True)
+        return inp.with_stored(codes, _table8(enc)[0])
     stack = apply_intensities(stack, lp.intensities)
     return make_fit_input(lp.directions, stack, None, valid, enc, lp.names)
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
+from cbm.fitspace import fitted_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, level_counts
 from cbm.models import apply_intensities, check_light_dirs, register
 
@@ -88,8 +88,8 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
     h, w, c = inp.shape
     step = max(1, int(np.sqrt(h * w / max(1, sample_pixels))))
     sp = resolve_space(opts.get("space"), inp.encoding)
-    sub = fit_input(inp.strided(step), sp, resolve_saturated(opts.get("saturated"), sp))
-    f = fit_values(sub.total(), sp).astype(np.float64).reshape(n, -1)
+    sub, f32 = fitted_values(inp.strided(step), sp, resolve_saturated(opts.get("saturated"), sp))
+    f = f32.astype(np.float64).reshape(n, -1)
     if sub.valid is not None:  # LOO on fully valid pixels only (the closed form assumes the shared system)
         keep = sub.valid.reshape(n, -1).all(axis=0)
         keep = np.repeat(keep, c)
@@ -166,9 +166,8 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
         chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels, space=sp, saturated=sat)
         eps, lam, loo_rmse = chosen["eps"], chosen["lam"], chosen["loo_rmse"]
     assert eps is not None and lam is not None
-    inp = fit_input(inp, sp, sat)
+    inp, img = fitted_values(inp, sp, sat)
     l = np.asarray(inp.light_dirs, np.float64)
-    img = fit_values(inp.total(), sp)
     n, h, w, c = img.shape
     k = n + 3
     vals = img.reshape(n, h * w, c).astype(np.float64)
