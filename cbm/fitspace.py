@@ -27,7 +27,7 @@ lights too, so dropping it makes the baseline worse where it is compared). So by
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -172,5 +172,41 @@ def lookup(codes: np.ndarray, table: np.ndarray, out: np.ndarray | None = None) 
 
 
 def to_linear(values: np.ndarray, space: str) -> np.ndarray:
-    """A baseline's raw evaluation (in its space) -> linear values (what ``render`` returns)."""
-    return decode(values) if space == "encoded" else values
+    """A baseline's raw evaluation (in its space) -> linear values (what ``render`` returns). Encoded values
+    are decoded in place (``values`` is the caller's fresh render) by :func:`decode_fast`."""
+    return decode_fast(values) if space == "encoded" else values
+
+
+def decode_fast(encoded: np.ndarray) -> np.ndarray:
+    """:func:`decode` to within 1e-5 relative or 1e-8 absolute, overwriting ``encoded`` when it is a
+    C-contiguous float32 array (else, and without OpenCV: :func:`decode` itself). Clamped below at 0 and
+    never NaN, as :func:`decode`.
+
+    No per-value branch: with ``t = 0.04045`` (where the curve's two pieces meet, ``p(t) = t / 12.92`` for the
+    power piece ``p``), ``decode(x) = p(max(x, t)) + (min(x, t) - t) / 12.92`` on both sides; the power is
+    OpenCV's vectorized ``pow`` (``np.power`` on float32 is a scalar loop, ~3x slower), and the masked copies
+    of the two-branch formula (~3.5 ns a value each) are gone."""
+    cv2 = opencv()
+    x = encoded
+    if cv2 is None or not isinstance(x, np.ndarray) or x.dtype != np.float32 or not x.flags.c_contiguous \
+            or x.size == 0:
+        return decode(x)
+    flat = x.reshape(-1, x.shape[-1] if x.ndim > 1 else 1)
+    t = np.float32(0.04045)
+    np.maximum(flat, np.float32(0.0), out=flat)  # NaN stays NaN: cleaned at the end
+    low = np.minimum(flat, t)
+    np.maximum(flat, t, out=flat)
+    _power_piece(cv2, flat)
+    # minus p(t) as this very kernel computes it: black decodes to 0 exactly, x <= t to x / 12.92
+    cv2.addWeighted(flat, 1.0, low, 1 / 12.92, -float(_power_piece(cv2, np.full((1, 1), t))[0, 0]), dst=flat)
+    if not np.isfinite(flat.sum()):  # NaN/inf propagate into the sum; a rare case pays the mask
+        np.nan_to_num(flat, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    np.maximum(flat, np.float32(0.0), out=flat)
+    return x
+
+
+def _power_piece(cv2: Any, x: np.ndarray) -> np.ndarray:
+    """((x + 0.055) / 1.055) ** 2.4 in place (float32, 2-D)."""
+    cv2.addWeighted(x, 1 / 1.055, x, 0.0, 0.055 / 1.055, dst=x)
+    cv2.pow(x, 2.4, dst=x)
+    return x

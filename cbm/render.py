@@ -8,12 +8,12 @@ always holds linear float32, as EXR is linear by definition.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
 from cbm.errors import InputError
-from cbm.model import Model, linear_to_srgb
+from cbm.model import DEFAULT_RENDER_PIXELS, Model, linear_to_srgb
 
 FORMATS = ("png", "exr", "tif", "jpg")
 
@@ -35,9 +35,38 @@ def render_for_file(model: Model, light_dirs: np.ndarray, fmt: str, intensities:
         fmt = "jpg"
     if fmt not in FORMATS:
         raise InputError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    stored = _stored_values(model, fmt, intensities, combine)
+    if stored is not None:  # a chunk of lights at a time, as Model.render bounds its memory
+        l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+        step = max(1, int(max_pixels or DEFAULT_RENDER_PIXELS) // max(1, int(np.prod(model.shape))))
+        return [stored_file_array(img, fmt) for i in range(0, len(l), step) for img in stored(l[i:i + step])]
     kw = {} if max_pixels is None else {"max_pixels": max_pixels}
     lin = model.render(light_dirs, intensities, combine=combine, encoded=False, **kw)
     return [to_file_array(img, fmt, model.encoding) for img in lin]
+
+
+def _stored_values(model: Model, fmt: str, intensities: np.ndarray | None,
+                   combine: bool) -> Callable[[np.ndarray], np.ndarray] | None:
+    """The model's own evaluation when it gives the values an sRGB file stores as they are: a baseline
+    fitted in the encoded space of sRGB inputs (``cbm.fitspace``), rendered one image per light into an
+    sRGB-encoded format. Its polynomial's values, clamped to 0..1, are what the file holds (what an RTI
+    viewer shows); decoding them to linear and encoding back costs two powers per value and gives the
+    same codes to within one rounding. None otherwise."""
+    from cbm.fitspace import values_encoding
+
+    fitted = model.fitted
+    if (fmt == "exr" or model.encoding != "srgb" or intensities is not None or combine
+            or values_encoding(fitted) != "srgb" or not hasattr(fitted, "render_values")):
+        return None
+    return fitted.render_values  # type: ignore[no-any-return]
+
+
+def stored_file_array(encoded: np.ndarray, fmt: str) -> np.ndarray:
+    """One sRGB-encoded (H, W, C) render -> the array a ``fmt`` file stores (as :func:`to_file_array` makes
+    of the same image in linear values, for sRGB inputs)."""
+    x = np.nan_to_num(np.asarray(encoded, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    np.clip(x, 0.0, 1.0, out=x)
+    return _quantized(x, fmt, "srgb")
 
 
 RENDER_CHUNK_VALUES = 1 << 25  # values (lights x H x W x C) rendered in one pass: 128 MB of float32
@@ -62,7 +91,11 @@ def to_file_array(linear: np.ndarray, fmt: str, encoding: str) -> np.ndarray:
         return x.astype(np.float32)
     if encoding == "srgb":
         x = linear_to_srgb(x)
-    x = np.clip(x, 0.0, 1.0)
+    return _quantized(np.clip(x, 0.0, 1.0), fmt, encoding)
+
+
+def _quantized(x: np.ndarray, fmt: str, encoding: str) -> np.ndarray:
+    """Values in 0..1 -> the integer codes of a ``fmt`` file for inputs of ``encoding``."""
     if fmt == "jpg" or (fmt == "png" and encoding == "srgb"):
         return np.round(x * 255.0).astype(np.uint8)
     return np.round(x * 65535.0).astype(np.uint16)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cbm.data import make_fit_input
 from cbm.fitspace import decode, encode, fit_input, fit_values, fitted_values
@@ -77,3 +78,44 @@ def test_render_many_for_file_is_each_light_alone() -> None:
     assert len(many) == len(held)
     for i, got in enumerate(many):
         np.testing.assert_array_equal(got, render_for_file(model, held[i:i + 1], "png")[0])
+
+
+def test_decode_fast_is_decode_within_its_tolerance_and_never_nan() -> None:
+    from cbm.fitspace import decode_fast
+
+    x = _samples()
+    for a in (x, np.tile(x, 3).reshape(-1, 3), x[:24000].reshape(40, 200, 3)):
+        want = _decode_formula(a)
+        got = decode_fast(a.copy())
+        assert got.dtype == np.float32 and not np.isnan(got).any()
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8)
+    zero = decode_fast(np.zeros((4, 3), np.float32))
+    assert (zero == 0).all()  # black stays black exactly
+    strided = x[:24000].reshape(-1, 4)[:, ::2]  # not contiguous, float64: decode itself, bitwise
+    np.testing.assert_array_equal(decode_fast(strided), decode(strided))
+    np.testing.assert_array_equal(decode_fast(x.astype(np.float64)), decode(x.astype(np.float64)))
+
+
+@pytest.mark.parametrize("kind", ["ptm", "ptm-lrgb", "hsh3", "rbf"])
+def test_files_from_stored_values_are_the_linear_paths_codes(kind: str) -> None:
+    from cbm.fit import fit_model
+    from cbm.render import render_for_file, to_file_array
+
+    l = directions(hemisphere(14))
+    img = np.random.default_rng(8).uniform(0.0, 1.2, (14, 30, 20, 3)).astype(np.float32)
+    model = fit_model(make_fit_input(l, img, None, None, "srgb"), kind)
+    held = directions([(a, e) for a in range(0, 360, 45) for e in (20.0, 70.0)])
+    lin = model.render(held, encoded=False)
+    for fmt in ("png", "jpg", "tif", "exr"):
+        got = render_for_file(model, held, fmt)
+        want = [to_file_array(x, fmt, "srgb") for x in lin]
+        for g, w in zip(got, want, strict=True):
+            assert g.dtype == w.dtype
+            if fmt == "exr":  # linear: no shortcut
+                np.testing.assert_array_equal(g, w)
+            else:  # the same codes but where x * 255 (65535) rounds at a hair from a half
+                assert np.abs(g.astype(np.int64) - w).max() <= 1
+                assert np.mean(g != w) < (1e-3 if g.dtype == np.uint8 else 2e-2)
+    k = np.full(len(held), 0.5, np.float32)  # intensities: the linear path, unchanged
+    np.testing.assert_array_equal(render_for_file(model, held, "png", k)[0],
+                                  to_file_array(model.render(held, k, encoded=False)[0], "png", "srgb"))

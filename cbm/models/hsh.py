@@ -88,10 +88,13 @@ class HshModel:
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
+        return apply_intensities(to_linear(self.render_values(light_dirs), self.space), intensities, combine)
+
+    def render_values(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, 3) lights -> the HSH's values (M, H, W, C) float32 in the fit ``space`` (as a PTM's)."""
         margin = float(self.params.get("theta_margin", THETA_MARGIN))
         b = hsh_basis(check_light_dirs(light_dirs), self.order, margin).astype(np.float32)
-        out = render_basis(b, self._coef_t, self.coef.shape)
-        return apply_intensities(to_linear(out, self.space), intensities, combine)
+        return render_basis(b, self._coef_t, self.coef.shape)
 
     @functools.cached_property
     def _coef_t(self) -> np.ndarray:  # the coefficients in render order, made on the first render

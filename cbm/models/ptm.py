@@ -85,11 +85,16 @@ class PtmModel:
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
+        return apply_intensities(to_linear(self.render_values(light_dirs), self.space), intensities, combine)
+
+    def render_values(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, 3) lights -> the polynomial's values (M, H, W, C) float32 in the fit ``space``: for an
+        encoded-space model the sRGB-encoded values a viewer shows (before it clamps them to 0..1)."""
         b = ptm_basis(check_light_dirs(light_dirs)).astype(np.float32)
         out = render_basis(b, self._coef_t, self.coef.shape)
         if self.rgb is not None:
             out = out * self.rgb[None]
-        return apply_intensities(to_linear(out, self.space), intensities, combine)
+        return out
 
     @functools.cached_property
     def _coef_t(self) -> np.ndarray:  # the coefficients in render order, made on the first render

@@ -20,6 +20,7 @@ width is made in the same space.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +30,7 @@ from cbm.data import FitInput
 from cbm.fitspace import fitted_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, level_counts
 from cbm.models import apply_intensities, check_light_dirs, register
+from cbm.models.basis_render import coef_t, render_basis
 
 LEVELS = ("full", "constant_trend", "no_data")
 EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
@@ -133,9 +135,16 @@ class RbfModel:
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
-        b = self.weights(light_dirs).astype(np.float32)
-        out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
-        return apply_intensities(to_linear(out, self.space), intensities, combine)
+        return apply_intensities(to_linear(self.render_values(light_dirs), self.space), intensities, combine)
+
+    def render_values(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, 3) lights -> the interpolant's values (M, H, W, C) float32 in the fit ``space``: one matrix
+        product over the coefficients laid out once (``cbm.models.basis_render``)."""
+        return render_basis(self.weights(light_dirs).astype(np.float32), self._coef_t, self.coef.shape)
+
+    @functools.cached_property
+    def _coef_t(self) -> np.ndarray:  # the coefficients in render order, made on the first render
+        return coef_t(self.coef)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"centers": self.centers, "coef": self.coef, "level": self.level}
