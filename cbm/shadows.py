@@ -541,16 +541,18 @@ class HeightShadow:
     def horizon(self, light_dirs: np.ndarray) -> np.ndarray:
         """Horizon elevation (M, H, W) in radians, offset included."""
         az, _ = azimuth_elevation(light_dirs)
-        out = [np.arctan(self.scale * t) + self.offset for t in self.tan_horizons(az)]
-        if not out:
-            return np.zeros((0, *self.height.shape), np.float32)
-        return np.stack(out).astype(np.float32, copy=False)
+        out = np.empty((len(az), *self.height.shape), np.float32)
+        for o, t in zip(out, self.tan_horizons(az), strict=True):  # into one array: no stack copy
+            np.arctan(np.multiply(t, np.float32(self.scale), out=o), out=o)
+            o += self.offset
+        return out
 
     def mask(self, light_dirs: np.ndarray) -> np.ndarray:
         _, el = azimuth_elevation(light_dirs)
-        z = el[:, None, None] - self.horizon(light_dirs)
-        z /= max(self.softness, 1e-4)
-        return _sigmoid(z, out=z).astype(np.float32)
+        # float32 throughout: the float64 elevations made the whole (M, H, W) sigmoid float64 (tanh ~5x slower)
+        z = np.subtract(el.astype(np.float32)[:, None, None], self.horizon(light_dirs))
+        z *= np.float32(1.0 / max(self.softness, 1e-4))
+        return _sigmoid(z, out=z)
 
     n_coefficients = 2
 

@@ -119,3 +119,21 @@ def test_files_from_stored_values_are_the_linear_paths_codes(kind: str) -> None:
     k = np.full(len(held), 0.5, np.float32)  # intensities: the linear path, unchanged
     np.testing.assert_array_equal(render_for_file(model, held, "png", k)[0],
                                   to_file_array(model.render(held, k, encoded=False)[0], "png", "srgb"))
+
+
+def test_height_shadow_mask_in_float32_is_the_float64_formula() -> None:
+    from cbm.shadows import HeightShadow, azimuth_elevation, tan_horizon
+
+    rng = np.random.default_rng(9)
+    y, x = np.mgrid[0:24, 0:20] / 6.0
+    height = (3 * np.sin(x) * np.cos(y) + rng.normal(0, 0.1, x.shape)).astype(np.float32)
+    sh = HeightShadow(height=height, offset=rng.normal(0, 0.05, x.shape).astype(np.float32), scale=0.9,
+                      softness=0.03)
+    l = directions([(a, e) for a in (10.0, 100.0, 250.0) for e in (15.0, 40.0, 75.0)])
+    az, el = azimuth_elevation(l)
+    hz = np.stack([np.arctan(0.9 * tan_horizon(height, a).astype(np.float64)) for a in az]) + sh.offset
+    want = 1.0 / (1.0 + np.exp(-(el[:, None, None] - hz) / 0.03))
+    got = sh.mask(l)
+    assert got.dtype == np.float32 and got.shape == (9, 24, 20)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    np.testing.assert_allclose(sh.horizon(l), hz, atol=1e-6)
