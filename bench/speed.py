@@ -2,19 +2,25 @@
 
     .venv/bin/python -m bench.speed [--size 1024] [--lights 30] [--repeats 3] [--out bench/out] [--quick]
                                     [--models ptm hsh3 cbm validated] [--profile]
+                                    [--capture MODEL [--arm-speed 60] [--capture-only]]
 
 Simulates a 30-light RTI capture (a bumpy, glossy, colour-varying surface) as 16-bit PNG and as JPEG, then
-measures, each the best of ``--repeats`` runs (one for the slow fits, cbm and validated), in CPU seconds
-(``time.process_time``) and wall seconds:
+measures in CPU seconds (``time.process_time``, all threads) and wall seconds:
 
 - the **read floor**: one process reading the same files once with OpenImageIO into a float32 stack;
-- ``read_input`` (the project's reader: decode, sRGB -> linear, saturation mask);
-- each model's fit (``cbm.fit.fit_model``) on what ``read_input`` gave, and read + fit together as a ratio
-  to the read floor (what ``cbm fit X.lp --model M`` costs beyond writing the model);
-- rendering each model at the capture's lights (``Model.render``, linear), in Mpx/s per core of CPU time.
+- ``read_input`` (the project's reader: decode, sRGB -> linear, saturation mask), taken in turns with the
+  floor (the best of ``--repeats`` each), so a change of the machine's load shows in both;
+- each model's fit (``cbm.fit.fit_model``) on what ``read_input`` gave (the best of ``--repeats``; one run
+  for the slow fits, cbm and validated), and read + fit together as a ratio to the read floor (what
+  ``cbm fit X.lp --model M`` costs beyond writing the model);
+- rendering each model at the capture's lights in Mpx/s per core of CPU time: ``Model.render`` (linear
+  values) and the file arrays ``cbm render --lp`` writes (PNG for the JPEGs' sRGB, 16-bit TIFF otherwise);
+- with ``--capture MODEL``: ``rig capture --fit`` on the simulated rig at ``--size`` with an arm of
+  ``--arm-speed`` degrees per second, and how long after the last frame the model was on disk.
 
-Prints the table and writes ``speed.csv`` under ``--out``. ``--profile`` also prints cProfile's top
-functions of ``cbm fit X.lp --model ptm`` per format.
+Prints the table, then one line per acceptance goal of issue 17 that the run measured, and writes
+``speed.csv`` under ``--out``. Rows of other tools (relight-cli) come from ``reference_rows``.
+``--profile`` also prints cProfile's top functions of ``cbm fit X.lp --model ptm`` per format.
 """
 
 from __future__ import annotations
@@ -130,21 +136,133 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
     for fmt, lp_path in lps.items():
         lp = read_lp(lp_path)
         dirs = np.asarray(lp.directions)
-        fc, fw, stack = best_of(partial(read_floor, list(lp.paths)), repeats)
-        npx = stack.shape[1] * stack.shape[2]
-        del stack
+        (fc, fw), (rc, rw), inp = _floor_and_read(list(lp.paths), partial(read_input, lp_path), repeats)
+        npx = inp.shape[0] * inp.shape[1]
         rows.append(_row(fmt, "read floor (OIIO -> float32)", fc, fw, fc, fw))
-        rc, rw, inp = best_of(partial(read_input, lp_path), repeats)
         rows.append(_row(fmt, "read_input", rc, rw, fc, fw))
+        file_fmt = "png" if inp.encoding == "srgb" else "tif"  # what `cbm render --lp` writes by default
         for kind in models:
             c, w, model = best_of(partial(fit_model, inp, kind), 1 if kind in SLOW else repeats)
             rows.append(_row(fmt, f"{kind}: read + fit", rc + c, rw + w, fc, fw))
             c2, w2, _ = best_of(partial(model.render, dirs, encoded=False), repeats)
             rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights", c2, w2, None, None,
                              len(dirs) * npx / 1e6 / max(c2, 1e-9)))
+            c3, w3, _ = best_of(partial(_render_files, model, dirs, file_fmt), repeats)
+            rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights to {file_fmt} arrays", c3, w3, None,
+                             None, len(dirs) * npx / 1e6 / max(c3, 1e-9)))
             del model
         del inp
+    rows += reference_rows(lps, repeats)
     return rows
+
+
+def reference_rows(lps: dict[str, Path], repeats: int) -> list[dict[str, Any]]:
+    """Rows of other tools on the same files, in this table's columns (``format``, ``what``, ``cpu_s``, ...):
+    relight-cli's, from ``bench/relight_cli.py`` when it is there and has ``rows(lps, repeats)``. The
+    acceptance lines (:func:`acceptance`) compare with the rows named ``relight-cli ptm``."""
+    try:
+        from bench import relight_cli  # type: ignore[attr-defined]
+    except ImportError:
+        return []
+    rows_of = getattr(relight_cli, "rows", None)
+    return list(rows_of(lps, repeats)) if callable(rows_of) else []
+
+
+def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int
+                    ) -> tuple[tuple[float, float], tuple[float, float], Any]:
+    """The best (CPU, wall) seconds of the read floor and of ``read``, taken in turns (floor, read, floor,
+    read, ...) so that a change of the machine's load between them shows in both; and ``read``'s result."""
+    floor_c, floor_w, read_c, read_w, res = [], [], [], [], None
+    read_floor(paths[:1])  # OpenImageIO's import is not the floor
+    for _ in range(max(1, repeats)):
+        c, w, stack = best_of(partial(read_floor, paths), 1)
+        del stack
+        floor_c.append(c)
+        floor_w.append(w)
+        res = None
+        c, w, res = best_of(read, 1)
+        read_c.append(c)
+        read_w.append(w)
+    return (min(floor_c), min(floor_w)), (min(read_c), min(read_w)), res
+
+
+GOALS = (  # (format, row, column, "<=" or ">=", goal): issue 17's acceptance, as this table measures it
+    ("png16", "ptm: read + fit", "cpu_x_floor", "<=", 1.2),
+    ("jpg", "ptm: read + fit", "cpu_x_floor", "<=", 1.2),
+    ("png16", "validated: read + fit", "cpu_x_floor", "<=", 3.0),
+    ("jpg", "validated: read + fit", "cpu_x_floor", "<=", 3.0),
+    ("png16", "ptm: render", "mpx_s_core", ">=", 50.0),
+    ("jpg", "ptm: render", "mpx_s_core", ">=", 50.0),
+    ("png16", "cbm: render", "mpx_s_core", ">=", 10.0),
+    ("jpg", "cbm: render", "mpx_s_core", ">=", 10.0),
+    ("capture", "model on disk after the last frame", "wall_s", "<=", 2.0),
+)
+
+
+def acceptance(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One line per goal of :data:`GOALS` that this run measured (a row whose ``what`` starts with the goal's
+    row name; the best of several, e.g. a render and a render to file arrays), and against relight-cli's
+    PTM where :func:`reference_rows` gave it (``--model ptm`` <= 0.7x, validated <= 2x its CPU seconds)."""
+    out = []
+    for fmt, what, col, op, goal in GOALS:
+        vals = [float(r[col]) for r in rows if r["format"] == fmt and str(r["what"]).startswith(what)
+                and r[col] != ""]
+        if vals:
+            v = min(vals) if op == "<=" else max(vals)
+            out.append({"goal": f"{fmt} {what} {col} {op} {goal:g}", "value": v,
+                        "ok": v <= goal if op == "<=" else v >= goal})
+    for fmt in ("png16", "jpg"):
+        ref = [float(r["cpu_s"]) for r in rows if r["format"] == fmt and r["what"] == "relight-cli ptm"]
+        for kind, goal in (("ptm", 0.7), ("validated", 2.0)):
+            ours = [float(r["cpu_s"]) for r in rows if r["format"] == fmt and r["what"] == f"{kind}: read + fit"]
+            if ref and ours:
+                v = ours[0] / ref[0]
+                out.append({"goal": f"{fmt} {kind} read + fit x relight-cli ptm <= {goal:g}", "value": v,
+                            "ok": v <= goal})
+    return out
+
+
+def _render_files(model: Any, dirs: np.ndarray, fmt: str) -> int:
+    """What ``cbm render MODEL --lp`` computes before writing: the file arrays of every light."""
+    from cbm.render import render_many_for_file
+
+    return sum(1 for _ in render_many_for_file(model, dirs, fmt))
+
+
+def capture_rows(size: int, model: str, arm_speed: float, out: Path,
+                 positions: str = "hemisphere30.yaml") -> list[dict[str, Any]]:
+    """``rig capture --fit --model MODEL`` on the simulated rig at ``size`` x ``size`` with an arm that moves
+    at ``arm_speed`` degrees per second and waits the positions' settle times: the rows say what was left
+    after the last frame (the wait for the last separations, then fit and write) from ``fit-summary.json``."""
+    import json
+
+    from cbm.io.session import SessionWriter
+    from cbm.patterns import PatternConfig
+    from cbm.plan import Plan
+    from cbm.synth.capture import SimOptics
+    from cbm.synth.spec import simulation_from_spec, simulation_spec
+    from rig.capture import rig_snapshot, run_capture
+    from rig.positions import load_positions
+    from rig.sim.devices import sim_rig
+
+    spec = simulation_spec("stone", 0, (size, size), SimOptics())
+    scene, optics = simulation_from_spec(spec)
+    rig = sim_rig(scene, optics=optics, seed=0, arm_speed_deg_s=arm_speed)
+    plan = Plan(tuple(load_positions(positions)), PatternConfig(), frame_format="tif")
+    rig.connect()
+    writer = SessionWriter.create(out / f"capture-fit-{size}", plan, {"simulation": spec, "rig": rig_snapshot(rig)},
+                                  overwrite=True)
+    c0, w0 = time.process_time(), time.perf_counter()
+    result, summary = run_capture(rig, writer, fit=model, sleep=time.sleep, progress=False, connected=True)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    assert summary is not None
+    json.dumps(summary)
+    what = f"{model}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s"
+    return [_row("capture", f"capture + fit ({what})", cpu, wall, None, None),
+            _row("capture", "separations still running at the last frame", 0.0, summary["separation_wait_s"],
+                 None, None),
+            _row("capture", "model on disk after the last frame", 0.0, summary["ready_after_last_frame_s"],
+                 None, None)]
 
 
 def _row(fmt: str, what: str, cpu: float, wall: float, floor_cpu: float | None, floor_wall: float | None,
@@ -208,6 +326,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", action="store_true", help="also print cProfile of cbm fit --model ptm")
     ap.add_argument("--accuracy", action="store_true",
                     help="only print held-out RMSE (cbm.heldout) of --models on two scenes")
+    ap.add_argument("--capture", metavar="MODEL", default=None,
+                    help="also run rig capture --fit --model MODEL on the simulated rig at --size (slow: the "
+                         "simulated camera renders every frame; ~10 min at 1024 on 2 busy cores)")
+    ap.add_argument("--arm-speed", type=float, default=60.0,
+                    help="simulated arm speed for --capture, degrees per second (default 60)")
+    ap.add_argument("--capture-only", action="store_true", help="with --capture: skip the read/fit/render rows")
     a = ap.parse_args(argv)
     if a.accuracy:
         for r in accuracy(a.models, ["stone", "cloth"]):
@@ -216,10 +340,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.quick:
         a.size, a.repeats, a.models = 256, 1, ["ptm", "hsh3"]
     out = Path(a.out)
-    lps = make_capture(out / f"speed-capture-{a.size}", a.size, a.lights)
+    lps = {} if a.capture_only else make_capture(out / f"speed-capture-{a.size}", a.size, a.lights)
     if a.profile:
         profile(lps, out)
-    rows = measure(lps, a.models, a.repeats)
+    rows = [] if a.capture_only else measure(lps, a.models, a.repeats)
+    if a.capture:
+        rows += capture_rows(a.size, a.capture, a.arm_speed, out)
     keys = ["format", "what", "cpu_s", "wall_s", "cpu_x_floor", "wall_x_floor", "mpx_s_core"]
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "speed.csv", "w", newline="") as f:
@@ -230,6 +356,9 @@ def main(argv: list[str] | None = None) -> int:
     print(" | ".join(keys))
     for r in rows:
         print(" | ".join(_fmt(r[k]) for k in keys))
+    print("\nacceptance (issue 17) | measured | met")
+    for g in acceptance(rows):
+        print(f"{g['goal']} | {g['value']:.2f} | {'yes' if g['ok'] else 'NO'}")
     print(f"wrote {out / 'speed.csv'}")
     return 0
 

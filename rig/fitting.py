@@ -1,5 +1,8 @@
 """The fit after capture: `LiveFitter` gets each position's frames from the sequencer as soon as they are
 complete, separates them on a worker thread while the arm moves on, and fits right after the last frame.
+Each separation is copied into its slot of the fit's stacks on that thread too, so after the last frame
+only the last position's separation, the fit and the write are left (stacking 30 positions of 1024 x 1024
+direct and global components is ~750 MB of copies).
 Separation goes through `cbm.io.session_components.separate_frames` (the owner of session -> components),
 with the session's recorded radiometric correction, so a live fit and a later `cbm fit SESSION` see
 identical components.
@@ -9,11 +12,13 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cbm.data import FitInput
 from cbm.io.session import merge_exposures
 from cbm.io.session_components import Correction, LitFractions, SeparatedSession, separate_frames
 from cbm.separation import Separation
@@ -38,6 +43,9 @@ class LiveFitter:
         self.fit_light_dirs = fit_light_dirs or light_dirs  # calibrated directions, when recorded
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="separate")
         self._futures: dict[str, Future[Separation]] = {}
+        self._slot = {n: i for i, n in enumerate(light_dirs)}  # plan order: a position's row in the stacks
+        self._stacks: dict[str, np.ndarray] = {}  # direct, global_, valid, reasons (P, ...), made on first use
+        self._filled: set[str] = set()
 
     def position_done(self, name: str, frames: dict[str, np.ndarray]) -> None:
         if name == "":  # the ambient (projector off) frame opens the session
@@ -50,8 +58,34 @@ class LiveFitter:
 
     def _separate(self, name: str, frames: dict[str, np.ndarray]) -> Separation:
         lit = self.lit_of(self.light_dirs[name]) if self.lit_of is not None else None
-        return separate_frames(frames, self.checker_ids, self.ambient, self.black_level, correct=self.correct,
-                               lit=lit)
+        sep = separate_frames(frames, self.checker_ids, self.ambient, self.black_level, correct=self.correct,
+                              lit=lit)
+        return self._keep(name, sep)
+
+    def _keep(self, name: str, sep: Separation) -> Separation:
+        """Copy ``sep`` into its slot of the stacks (on the worker thread: separations run one at a time)
+        and return it with its arrays as views of the stacks (the copies are not held twice)."""
+        parts = {"direct": sep.direct, "global_": sep.global_, "valid": sep.valid, "reasons": sep.reasons}
+        if not self._stacks:
+            self._stacks = {k: np.empty((len(self._slot), *a.shape), a.dtype) for k, a in parts.items()}
+        i = self._slot.get(name)
+        if i is None or any(self._stacks[k].shape[1:] != a.shape or self._stacks[k].dtype != a.dtype
+                            for k, a in parts.items()):
+            return sep  # not a planned position, or another shape: finish() stacks the separations itself
+        for k, a in parts.items():
+            self._stacks[k][i] = a
+        self._filled.add(name)
+        return replace(sep, **{k: self._stacks[k][i] for k in parts})
+
+    def _fit_input(self, ss: SeparatedSession) -> FitInput:
+        """The components of ``ss`` as one FitInput: the stacks filled while capturing when every position
+        of ``ss`` is in them in plan order (no copy), else stacked now."""
+        if self._stacks and self._filled == set(ss.names) and [self._slot[n] for n in ss.names] == list(
+                range(len(self._slot))):
+            st = self._stacks
+            return FitInput(light_dirs=ss.light_dirs, direct=st["direct"], global_=st["global_"],
+                            valid=st["valid"], reasons=st["reasons"], names=tuple(ss.names))
+        return ss.fit_input()
 
     def finish(self, order: list[str], out: Path, last_frame_time: float) -> dict[str, Any]:
         """Wait for the separations, fit, save the model at `out`; returns a summary with the seconds from
@@ -66,11 +100,13 @@ class LiveFitter:
         ss = SeparatedSession(np.asarray([self.fit_light_dirs[n] for n in order]), order, seps)
         self.separated = ss
         t_sep = time.monotonic()
-        model = fit_model(ss.fit_input(), self.model)
+        model = fit_model(self._fit_input(ss), self.model)
+        t_fit = time.monotonic()
         save_model(model, out)
         t_end = time.monotonic()
         from cbm.models.validated import summary_line
 
         return {**ss.summary(), "model": str(out), "model_kind": self.model, "choice": summary_line(model),
-                "separation_wait_s": round(t_sep - last_frame_time, 3),
+                "separation_wait_s": round(t_sep - last_frame_time, 3), "fit_s": round(t_fit - t_sep, 3),
+                "write_s": round(t_end - t_fit, 3),
                 "ready_after_last_frame_s": round(t_end - last_frame_time, 3)}
