@@ -229,12 +229,15 @@ def _render_files(model: Any, dirs: np.ndarray, fmt: str) -> int:
     return sum(1 for _ in render_many_for_file(model, dirs, fmt))
 
 
-def capture_rows(size: int, model: str, arm_speed: float, out: Path,
-                 positions: str = "hemisphere30.yaml") -> list[dict[str, Any]]:
+def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: str = "hemisphere30.yaml",
+                 scene_name: str = "matte") -> list[dict[str, Any]]:
     """``rig capture --fit --model MODEL`` on the simulated rig at ``size`` x ``size`` with an arm that moves
     at ``arm_speed`` degrees per second and waits the positions' settle times: the rows say what was left
-    after the last frame (the wait for the last separations, then fit and write) from ``fit-summary.json``."""
-    import json
+    after the last frame (the wait for the last separations, then fit and write) from ``fit-summary.json``.
+
+    The scene is the flat matte one by default: the simulated camera renders every frame on the same CPUs
+    (a real camera does not), and the other scenes' cast shadows cost it seconds per frame at 1024^2; the
+    separation and the fit do the same work per pixel on any scene."""
 
     from cbm.io.session import SessionWriter
     from cbm.patterns import PatternConfig
@@ -245,7 +248,7 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path,
     from rig.positions import load_positions
     from rig.sim.devices import sim_rig
 
-    spec = simulation_spec("stone", 0, (size, size), SimOptics())
+    spec = simulation_spec(scene_name, 0, (size, size), SimOptics())
     scene, optics = simulation_from_spec(spec)
     rig = sim_rig(scene, optics=optics, seed=0, arm_speed_deg_s=arm_speed)
     plan = Plan(tuple(load_positions(positions)), PatternConfig(), frame_format="tif")
@@ -256,11 +259,12 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path,
     result, summary = run_capture(rig, writer, fit=model, sleep=time.sleep, progress=False, connected=True)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     assert summary is not None
-    json.dumps(summary)
-    what = f"{model}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s"
+    what = f"{model}, {scene_name}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s"
     return [_row("capture", f"capture + fit ({what})", cpu, wall, None, None),
             _row("capture", "separations still running at the last frame", 0.0, summary["separation_wait_s"],
                  None, None),
+            _row("capture", "fit after the last frame", 0.0, summary["fit_s"], None, None),
+            _row("capture", "model write after the last frame", 0.0, summary["write_s"], None, None),
             _row("capture", "model on disk after the last frame", 0.0, summary["ready_after_last_frame_s"],
                  None, None)]
 
