@@ -187,14 +187,14 @@ def speed_rows(fmt: str, lp_path: Path, repeats: int) -> list[dict[str, Any]]:
             r = fit(lp_path.parent, Path(td) / "rti", "ptm")
         best = r if best is None else Run(min(best.cpu_s, r.cpu_s), min(best.wall_s, r.wall_s))
     assert best is not None
-    return [{"format": fmt, "what": "relight-cli ptm (all cores)", "cpu_s": best.cpu_s, "wall_s": best.wall_s}]
+    return [{"format": fmt, "what": "relight-cli ptm", "cpu_s": best.cpu_s, "wall_s": best.wall_s}]
 
 
 def speed_ratios(rows: list[dict[str, Any]]) -> list[str]:
     """Lines for bench/speed.py: each "KIND: read + fit" row of a format over relight-cli's PTM row of the same
     format (CPU and wall, measured in the same run)."""
     out = []
-    for ref in (r for r in rows if r["what"] == "relight-cli ptm (all cores)"):
+    for ref in (r for r in rows if r["what"] == "relight-cli ptm"):
         for r in rows:
             if r["format"] == ref["format"] and r["what"].endswith(": read + fit"):
                 out.append(f"{r['format']} | {r['what']} / relight-cli ptm | CPU {r['cpu_s'] / ref['cpu_s']:.2f}x"

@@ -20,15 +20,17 @@ width is made in the same space.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from cbm.data import FitInput
-from cbm.fitspace import fit_input, fit_values, resolve_saturated, resolve_space, to_linear
+from cbm.fitspace import fitted_values, resolve_saturated, resolve_space, to_linear
 from cbm.linear import DEFAULT_MAX_VARIANCE, level_counts
 from cbm.models import apply_intensities, check_light_dirs, register
+from cbm.models.basis_render import coef_t, render_basis
 
 LEVELS = ("full", "constant_trend", "no_data")
 EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0)
@@ -88,8 +90,8 @@ def prepare_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = 
     h, w, c = inp.shape
     step = max(1, int(np.sqrt(h * w / max(1, sample_pixels))))
     sp = resolve_space(opts.get("space"), inp.encoding)
-    sub = fit_input(inp.strided(step), sp, resolve_saturated(opts.get("saturated"), sp))
-    f = fit_values(sub.total(), sp).astype(np.float64).reshape(n, -1)
+    sub, f32 = fitted_values(inp.strided(step), sp, resolve_saturated(opts.get("saturated"), sp))
+    f = f32.astype(np.float64).reshape(n, -1)
     if sub.valid is not None:  # LOO on fully valid pixels only (the closed form assumes the shared system)
         keep = sub.valid.reshape(n, -1).all(axis=0)
         keep = np.repeat(keep, c)
@@ -133,9 +135,16 @@ class RbfModel:
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
-        b = self.weights(light_dirs).astype(np.float32)
-        out = np.einsum("mk,hwkc->mhwc", b, self.coef, optimize=True)
-        return apply_intensities(to_linear(out, self.space), intensities, combine)
+        return apply_intensities(to_linear(self.render_values(light_dirs), self.space), intensities, combine)
+
+    def render_values(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, 3) lights -> the interpolant's values (M, H, W, C) float32 in the fit ``space``: one matrix
+        product over the coefficients laid out once (``cbm.models.basis_render``)."""
+        return render_basis(self.weights(light_dirs).astype(np.float32), self._coef_t, self.coef.shape)
+
+    @functools.cached_property
+    def _coef_t(self) -> np.ndarray:  # the coefficients in render order, made on the first render
+        return coef_t(self.coef)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"centers": self.centers, "coef": self.coef, "level": self.level}
@@ -166,9 +175,8 @@ def fit_rbf(inp: FitInput, *, eps: float | None = None, lam: float | None = None
         chosen = prepare_rbf(inp, eps=eps, lam=lam, sample_pixels=sample_pixels, space=sp, saturated=sat)
         eps, lam, loo_rmse = chosen["eps"], chosen["lam"], chosen["loo_rmse"]
     assert eps is not None and lam is not None
-    inp = fit_input(inp, sp, sat)
+    inp, img = fitted_values(inp, sp, sat)
     l = np.asarray(inp.light_dirs, np.float64)
-    img = fit_values(inp.total(), sp)
     n, h, w, c = img.shape
     k = n + 3
     vals = img.reshape(n, h * w, c).astype(np.float64)
