@@ -177,15 +177,20 @@ def test_per_region_cbm_on_the_stone_half_classic_on_the_other(mixed):
     left, right = idx[:, :32], idx[:, 32:]
     assert (left == 0).mean() >= 0.75  # candidate 0 is cbm
     assert (right != 0).mean() >= 0.75
-    single = {c: rmse(fit(inp, c).render(lh), truth) for c in default_candidates(inp)}
+    renders = {c: fit(inp, c).render(lh) for c in default_candidates(inp)}
+    single = {c: rmse(r, truth) for c, r in renders.items()}
     v = rmse(m.render(lh), truth)
     assert v < 0.5 * single["cbm"] and v < single["hsh3"] and v < single["ptm"], single
-    # rbf alone is 15% better here: a held-out light is one light spacing from the fitted ones, which costs an
-    # interpolating model more than the others (docs/decisions/validated-fit.md); at a new light's distance
-    # on the dome (the default target) rbf is the best on both halves, and the default takes it
+    # a held-out light is one light spacing from the fitted ones, which costs an interpolating model (rbf) more
+    # than the others (docs/decisions/validated-fit.md): scored there, the selection may trail the best single
+    # model; at a new light's distance on the dome (the default target) each half takes the model that is best
+    # there at the held-out lights, and the whole is at least as good as any single model
     assert v <= 1.25 * min(single.values()), single
     on_dome = fit(inp, "validated", sample_fraction=1.0)
-    assert on_dome.won().get("rbf", 0.0) >= 0.9, on_dome.won()
+    choice = on_dome.pixel_choice()
+    for cols in (slice(0, 32), slice(32, 64)):
+        best = min(renders, key=lambda c: rmse(renders[c][:, :, cols], truth[:, :, cols]))
+        assert (choice[:, cols] == on_dome.candidates.index(best)).mean() >= 0.75, (best, on_dome.won())
     assert rmse(on_dome.render(lh), truth) <= 1.02 * min(single.values()), single
 
 
