@@ -357,7 +357,8 @@ def test_the_score_picks_by_the_distance_of_the_new_lights():
     """An interpolator (rbf) that wins near the fitted lights and a physical model (cbm) that wins one light
     spacing away: scored at a new light on the dome (the default) the selector takes rbf and is the best at
     random dome lights; scored at one spacing (target "captured") it takes cbm and is the best at held-out
-    captured lights. Each target's choice loses at the other's lights."""
+    captured lights. Each target's choice loses at the other's lights. The physical model is `cbm-height`:
+    `cbm`'s shadow residual is itself carried between the captured lights, so it no longer loses near them."""
     all_ = dome(36)
     held = np.arange(36) % 6 == 3  # captured lights held out (RealRTI's protocol)
     lf, far = all_[~held], all_[held]
@@ -368,11 +369,14 @@ def test_the_score_picks_by_the_distance_of_the_new_lights():
     inp = make_fit_input(lf, d[:n], g[:n])
     truth = d + g
     t_near, t_far = truth[n:n + len(near)], truth[n + len(near):]
-    single = {c: fit(inp, c) for c in ("cbm", "rbf")}
+    cands = ["cbm-height", "rbf"]
+    single = {c: fit(inp, c) for c in cands}
     err = {c: (rmse(m.render(near), t_near), rmse(m.render(far), t_far)) for c, m in single.items()}
-    assert err["rbf"][0] < 0.9 * err["cbm"][0] and err["cbm"][1] < 0.85 * err["rbf"][1], err  # the scene
-    on_dome, captured = fit(inp, "validated"), fit(inp, "validated", target="captured")
-    assert on_dome.won().get("rbf", 0) >= 0.75 and captured.won().get("cbm", 0) >= 0.75
+    # the scene: rbf wins near the fitted lights, the physical model one spacing away
+    assert err["rbf"][0] < 0.9 * err["cbm-height"][0] and err["cbm-height"][1] < 0.85 * err["rbf"][1], err
+    on_dome = fit(inp, "validated", candidates=cands)
+    captured = fit(inp, "validated", candidates=cands, target="captured")
+    assert on_dome.won().get("rbf", 0) >= 0.75 and captured.won().get("cbm-height", 0) >= 0.75
     v_near = (rmse(on_dome.render(near), t_near), rmse(captured.render(near), t_near))
     v_far = (rmse(on_dome.render(far), t_far), rmse(captured.render(far), t_far))
     assert v_near[0] <= 1.02 * min(e[0] for e in err.values()) and v_near[0] < 0.85 * v_near[1], (v_near, err)
