@@ -5,6 +5,7 @@ WebGL2 viewer folder over a tile pyramid (`--with OTHER` shows a second model be
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -67,7 +68,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _export_viewer(args: argparse.Namespace, model: object) -> object:
-    import sys
     from pathlib import Path
 
     from cbm.io.loaders import load_any

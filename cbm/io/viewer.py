@@ -189,14 +189,19 @@ def pack_model(model: Any, name: str = "model", bits: int = 8) -> dict[str, Any]
     return d
 
 
+def _drawn(model: Any) -> Any:
+    """The fitted model the page draws: a `cbm.model.Model`'s fit, and a DecodedModel's (sRGB file) inner
+    model, since the viewer shows the file's values, as RTIViewer does."""
+    fitted = getattr(model, "fitted", model)
+    inner = getattr(fitted, "inner", None)
+    return fitted if inner is None else inner
+
+
 def _pack(model: Any, name: str, bits: int) -> dict[str, Any]:
     from cbm.models.hsh import HshModel
     from cbm.models.ptm import PtmModel
 
-    fitted = getattr(model, "fitted", model)
-    inner = getattr(fitted, "inner", None)
-    if inner is not None:  # a DecodedModel (sRGB file): the viewer shows the file's values, as RTIViewer does
-        fitted = inner
+    fitted = _drawn(model)
     from cbm.models.validated import ValidatedModel
 
     if isinstance(fitted, ValidatedModel):
@@ -264,8 +269,7 @@ def undrawn_terms(model: Any) -> list[str]:
     (`cbm.specular.fit_metal`); `cbm render` has both. `cbm export --format viewer` says so on stderr rather
     than leaving the difference unsaid.
     """
-    fitted = getattr(model, "fitted", model)
-    fitted = getattr(fitted, "inner", None) or fitted
+    fitted = _drawn(model)
     from cbm.models.validated import ValidatedModel
 
     if isinstance(fitted, ValidatedModel):
