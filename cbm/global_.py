@@ -73,7 +73,8 @@ class GlobalModel:
     def render(self, light_dirs: np.ndarray) -> np.ndarray:
         """Global component (M, H, W, C) at lights (M, 3)."""
         X = global_features(self.kind, light_dirs)
-        z = np.einsum("hwkf,mf->mhwk", self.coef, X)
+        H, W, K, F = self.coef.shape  # one BLAS product, (M, F) x (F, H W K): einsum's loop was ~8x slower
+        z = (X @ np.asarray(self.coef).reshape(H * W * K, F).T).reshape(len(X), H, W, K)
         # (H, W) reason codes (one for all channels, older files) broadcast like (H, W, 1)
         reason = self.reason if self.reason.ndim == 3 else self.reason[..., None]
         if self.kind == "gaussian":

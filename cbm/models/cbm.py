@@ -145,6 +145,7 @@ class CbmModel:
     ambient: np.ndarray | None = None  # (H, W): fraction of the base left in cast shadow (plain RTI input)
     shadow_residual: LightResidual | None = None  # the shadow term's residual at the fit lights, carried over
     _memo: dict[bool, np.ndarray] = field(default_factory=dict, repr=False)
+    _render_cache: dict[str, Any] = field(default_factory=dict, repr=False)  # cbm.models.cbm_render's
 
     # ---- rendering ------------------------------------------------------------------------------------
     def shadow_mask(self, light_dirs: np.ndarray, ambient: bool = True) -> np.ndarray:
@@ -196,7 +197,11 @@ class CbmModel:
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
+        from cbm.models import cbm_render
+
         l = check_light_dirs(light_dirs)
+        if cbm_render.supported(self):  # the same values, in cache-sized bands, each term once
+            return apply_intensities(cbm_render.render_parts(self, l)["full"], intensities, combine)
         out = self.render_direct(l)
         if self.global_ is not None:
             out = out + self.global_.render(l)
