@@ -116,3 +116,31 @@ def test_exp_and_sigmoid_within_float_rounding_of_the_formulas() -> None:
     e = cbm_render.exp(x, out)
     assert e is out
     np.testing.assert_allclose(out, np.exp(x.astype(np.float64)), rtol=3e-7)
+
+
+def test_residual_model_render_equals_its_formula() -> None:
+    """cbm-res: per pixel the alternative it chose (the CBM, without lobe, without shadow, or a plane) plus the
+    kernel residual of its width, as the einsum of the formula; the alternatives now come from one banded pass."""
+    from cbm.models.cbm_residual import ResidualModel, _kernel
+
+    rng = np.random.default_rng(6)
+    m = _model(rng, tint=True)
+    grid = [(0.3, 0.01), (0.3, 0.1), (0.6, 0.01)]
+    choice = rng.integers(0, len(grid) + 1, (H, W)).astype(np.uint8)
+    alpha = rng.normal(0, 0.05, (H, W, len(FIT), 3)).astype(np.float32) * (choice > 0)[..., None, None]
+    alts = ("full", "no_lobe", "no_shadow", "trend")
+    base = rng.integers(0, len(alts), (H, W)).astype(np.uint8)
+    trend = rng.normal(0, 0.2, (H, W, 3, 3)).astype(np.float32)
+    rm = ResidualModel(kind="cbm-res", physical=m, centers=FIT.astype(np.float32), alpha=alpha, choice=choice,
+                       grid=grid, base=base, trend=trend, alternatives=alts)
+    l = np.concatenate([FIT, NEW])
+    feats = np.stack([np.ones(len(l)), l[:, 0], l[:, 1]], axis=1).astype(np.float32)
+    options = [_reference(m, l), _reference(replace(m, specular=None), l),
+               _reference(replace(m, shadow=None, ambient=None), l), np.einsum("mk,hwkc->mhwc", feats, trend)]
+    want = np.choose(base[None, :, :, None], options)
+    for g, (eps, _) in enumerate(grid):
+        k = _kernel(l, FIT, eps)
+        want += np.einsum("mn,hwnc->mhwc", k, alpha) * (choice == g + 1)[None, :, :, None]
+    want = np.maximum(want, 0.0)
+    _close(rm.render(l), want.astype(np.float32))
+    _close(rm.render(l), want.astype(np.float32))  # cached layouts

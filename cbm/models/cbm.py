@@ -145,7 +145,7 @@ class CbmModel:
     ambient: np.ndarray | None = None  # (H, W): fraction of the base left in cast shadow (plain RTI input)
     shadow_residual: LightResidual | None = None  # the shadow term's residual at the fit lights, carried over
     _memo: dict[bool, np.ndarray] = field(default_factory=dict, repr=False)
-    _render_cache: dict[str, Any] = field(default_factory=dict, repr=False)  # cbm.models.cbm_render's
+    _render_cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False)  # cbm_render's (not replace()d)
 
     # ---- rendering ------------------------------------------------------------------------------------
     def shadow_mask(self, light_dirs: np.ndarray, ambient: bool = True) -> np.ndarray:

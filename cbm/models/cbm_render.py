@@ -255,11 +255,7 @@ def residual_correction(res: LightResidual, vis: np.ndarray, vis_fit: np.ndarray
 
 
 def _cache(m: CbmModel) -> dict[str, Any]:
-    c = getattr(m, "_render_cache", None)
-    if c is None:  # a model made before the field existed (unpickled)
-        c = {}
-        object.__setattr__(m, "_render_cache", c)
-    return c
+    return vars(m).setdefault("_render_cache", {})  # type: ignore[no-any-return]  # (unpickled from before it: none)
 
 
 def _residual_t(m: CbmModel) -> np.ndarray:

@@ -171,20 +171,24 @@ class ResidualModel:
     base: np.ndarray | None = None
     trend: np.ndarray | None = None
     alternatives: tuple[str, ...] = ("full",)
+    _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False)  # render layouts (residual)
 
     def physical_values(self, light_dirs: np.ndarray) -> np.ndarray:
         """(M, H, W, C) what the residual is added to, in the residual's space: per pixel, the physical part
         or the alternative of it that was chosen there."""
         l = check_light_dirs(light_dirs)
         if self.base is None:
-            return alternative_values(self.physical, "full", l, self.response, self.space, None)
+            pre = _physical_renders(self.physical, l, ("full",), self.response, self.space)
+            return pre["full"] if pre else alternative_values(self.physical, "full", l, self.response, self.space,
+                                                               None)
         base = np.asarray(self.base)
+        used = [(a, name, base == a) for a, name in enumerate(self.alternatives)]
+        used = [u for u in used if u[2].any()]
+        pre = _physical_renders(self.physical, l, [name for _, name, _ in used], self.response, self.space)
         out: np.ndarray | None = None
-        for a, name in enumerate(self.alternatives):
-            sel = base == a
-            if not sel.any():
-                continue
-            v = alternative_values(self.physical, name, l, self.response, self.space, self.trend)
+        for _, name, sel in used:
+            v = pre[name] if name in pre else alternative_values(self.physical, name, l, self.response, self.space,
+                                                                 self.trend)
             out = v if out is None else np.where(sel[None, :, :, None], v, out)
         assert out is not None
         return out
@@ -193,24 +197,45 @@ class ResidualModel:
         """(M, H, W, C) the residual component in its space."""
         l = check_light_dirs(light_dirs)
         h, w, n, c = self.alpha.shape
-        out = np.zeros((len(l), h, w, c), np.float32)
         centers = np.asarray(self.centers, np.float64)
-        alpha = np.asarray(self.alpha)
-        choice = np.asarray(self.choice)
-        for eps in sorted({e for e, _ in self.grid}):
-            codes = [g + 1 for g, (e, _) in enumerate(self.grid) if e == eps]
-            sel = np.isin(choice, codes)
-            if not sel.any():
-                continue
+        groups, order = self._residual_groups()
+        z = np.empty((len(l), len(order) * c), np.float32)  # the pixels with a residual, group after group
+        o = 0
+        for eps, a_t in groups:
             k = _kernel(l, centers, eps).astype(np.float32)  # (M, N)
-            out[:, sel] = np.einsum("mn,pnc->mpc", k, alpha[sel], optimize=True)
+            z[:, o:o + a_t.shape[1]] = k @ a_t
+            o += a_t.shape[1]
+        out = np.zeros((len(l), h, w, c), np.float32)
+        if len(order):  # back into image order: one scatter of whole pixels (one per group was slower)
+            flat = out.reshape(len(l), h * w, c)
+            flat[:, order] = z.reshape(len(l), len(order), c)
         return out
+
+    def _residual_groups(self) -> tuple[list[tuple[float, np.ndarray]], np.ndarray]:
+        """Per kernel width ``eps``, the weights of the pixels that chose it as (N, pixels * C) float32, the
+        layout of one BLAS product per render; and those pixels' flat indices, group after group (cached:
+        gathering and transposing the weights per render cost more than the product)."""
+        cache = vars(self).setdefault("_cache", {})  # (an object unpickled from before the field: none)
+        if "groups" not in cache:
+            h, w, n, c = self.alpha.shape
+            alpha = np.asarray(self.alpha).reshape(h * w, n, c)
+            choice = np.asarray(self.choice).ravel()
+            groups, order = [], []
+            for eps in sorted({e for e, _ in self.grid}):
+                codes = [g + 1 for g, (e, _) in enumerate(self.grid) if e == eps]
+                idx = np.flatnonzero(np.isin(choice, codes))
+                if len(idx):
+                    groups.append((eps, np.ascontiguousarray(alpha[idx].transpose(1, 0, 2), np.float32).reshape(n, -1)))
+                    order.append(idx)
+            cache["groups"] = groups, np.concatenate(order) if order else np.zeros(0, np.intp)
+        return cache["groups"]  # type: ignore[no-any-return]
 
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
         l = check_light_dirs(light_dirs)
-        v = self.physical_values(l) + self.residual(l)
-        lin = decode(v) if self.space == "encoded" else np.maximum(v, np.float32(0.0))
+        v = np.asarray(self.physical_values(l), np.float32)
+        v += self.residual(l)  # (a fresh array: in place, one pass less over the renders)
+        lin = decode(v) if self.space == "encoded" else np.maximum(v, np.float32(0.0), out=v)
         return apply_intensities(lin, intensities, combine)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -279,8 +304,26 @@ def alternative_values(phys: FittedModel, name: str, l: np.ndarray, response: st
         m = replace(phys, shadow=None, ambient=None)  # type: ignore[type-var]
     elif name != "full":
         raise ValueError(f"unknown alternative {name!r}")
-    v = m.render(l)
+    return _in_space(m.render(l), response, space)
+
+
+def _in_space(v: np.ndarray, response: str, space: str) -> np.ndarray:
+    """A physical render ``v`` (linear) in the residual's space."""
     return encode(v) if (space == "encoded" and response == "decoded") else v
+
+
+def _physical_renders(phys: FittedModel, l: np.ndarray, names: list[str] | tuple[str, ...], response: str,
+                      space: str) -> dict[str, np.ndarray]:
+    """The alternatives ``names`` (but ``trend``) of a CBM in one banded pass (``cbm.models.cbm_render``: the
+    terms they share evaluated once), as :func:`alternative_values` gives them; {} for other physical models."""
+    from cbm.models import cbm_render
+    from cbm.models.cbm import CbmModel
+
+    want = [n for n in names if n in cbm_render.ALTERNATIVES]
+    if not (want and isinstance(phys, CbmModel) and cbm_render.supported(phys)):
+        return {}
+    parts = cbm_render.render_parts(phys, l, want)
+    return {n: _in_space(apply_intensities(v, None, False), response, space) for n, v in parts.items()}
 
 
 def _physical_kind(inp: FitInput, physical: str | None) -> str:
