@@ -1,7 +1,7 @@
 """Speed: fits against the read floor, renders in Mpx/s, measured side by side in one run.
 
     .venv/bin/python -m bench.speed [--size 1024] [--lights 30] [--repeats 3] [--out bench/out] [--quick]
-                                    [--models ptm hsh3 cbm validated] [--profile]
+                                    [--models ptm hsh3 cbm validated] [--formats png16 jpg] [--profile]
                                     [--capture MODEL [--arm-speed 60] [--capture-only]]
 
 Simulates a 30-light RTI capture (a bumpy, glossy, colour-varying surface) as 16-bit PNG and as JPEG, then
@@ -39,7 +39,7 @@ import numpy as np
 from bench import relight_cli
 from cbm.lights import directions, hemisphere
 
-SLOW = ("cbm", "validated")  # fitted once per format (tens of seconds each at 1024^2 on 2 cores)
+SLOW = ("cbm", "cbm-res", "validated")  # fitted once per format (tens of seconds each at 1024^2 on 2 cores)
 
 
 def surface(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -186,6 +186,8 @@ GOALS = (  # (format, row, column, "<=" or ">=", goal): issue 17's acceptance, a
     ("jpg", "ptm: render", "mpx_s_core", ">=", 50.0),
     ("png16", "cbm: render", "mpx_s_core", ">=", 10.0),
     ("jpg", "cbm: render", "mpx_s_core", ">=", 10.0),
+    ("png16", "cbm-res: render", "mpx_s_core", ">=", 10.0),
+    ("jpg", "cbm-res: render", "mpx_s_core", ">=", 10.0),
     ("capture", "model on disk after the last frame", "wall_s", "<=", 2.0),
 )
 
@@ -317,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--models", nargs="+", default=["ptm", "hsh3", "cbm", "validated"])
     ap.add_argument("--out", default="bench/out")
+    ap.add_argument("--formats", nargs="+", default=["png16", "jpg"], choices=["png16", "jpg"],
+                    help="which of the capture's two encodings to measure (default both)")
     ap.add_argument("--quick", action="store_true", help="256x256, 1 repeat, ptm and hsh3 only")
     ap.add_argument("--profile", action="store_true", help="also print cProfile of cbm fit --model ptm")
     ap.add_argument("--accuracy", action="store_true",
@@ -336,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         a.size, a.repeats, a.models = 256, 1, ["ptm", "hsh3"]
     out = Path(a.out)
     lps = {} if a.capture_only else make_capture(out / f"speed-capture-{a.size}", a.size, a.lights)
+    lps = {k: v for k, v in lps.items() if k in a.formats}
     if a.profile:
         profile(lps, out)
     rows = [] if a.capture_only else measure(lps, a.models, a.repeats)

@@ -39,7 +39,7 @@ def render_for_file(model: Model, light_dirs: np.ndarray, fmt: str, intensities:
     if stored is not None:  # a chunk of lights at a time, as Model.render bounds its memory
         l = np.asarray(light_dirs, np.float64).reshape(-1, 3)
         step = max(1, int(max_pixels or DEFAULT_RENDER_PIXELS) // max(1, int(np.prod(model.shape))))
-        return [stored_file_array(img, fmt) for i in range(0, len(l), step) for img in stored(l[i:i + step])]
+        return [_stored_codes(img, fmt) for i in range(0, len(l), step) for img in stored(l[i:i + step])]
     kw = {} if max_pixels is None else {"max_pixels": max_pixels}
     lin = model.render(light_dirs, intensities, combine=combine, encoded=False, **kw)
     return [to_file_array(img, fmt, model.encoding) for img in lin]
@@ -67,6 +67,31 @@ def stored_file_array(encoded: np.ndarray, fmt: str) -> np.ndarray:
     x = np.nan_to_num(np.asarray(encoded, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     np.clip(x, 0.0, 1.0, out=x)
     return _quantized(x, fmt, "srgb")
+
+
+CODES_BAND = 1 << 17  # values per OpenCV call (larger ones go to its thread pool, which only spins here)
+
+
+def _stored_codes(x: np.ndarray, fmt: str) -> np.ndarray:
+    """:func:`stored_file_array` of a render the caller hands over (``x`` is overwritten), in three passes for
+    8-bit files: ``max(x, 0)`` (NaN stays), one ``max`` to see that all is finite, and OpenCV's saturating
+    ``convertScaleAbs(x, 255)`` (rounds half to even, as ``np.round``: the same codes). Anything else, or a
+    value that is not finite, takes :func:`stored_file_array` (on ``max(x, 0)``: the same codes)."""
+    from cbm.data import opencv
+
+    cv2 = opencv()
+    if (cv2 is None or x.dtype != np.float32 or not x.flags.c_contiguous or x.ndim != 3 or x.size == 0
+            or not (fmt == "jpg" or fmt == "png")):
+        return stored_file_array(x, fmt)
+    np.maximum(x, np.float32(0.0), out=x)
+    if not np.isfinite(x.max()):
+        return stored_file_array(x, fmt)
+    h, w, c = x.shape
+    out = np.empty((h, w, c), np.uint8)
+    rows = max(1, CODES_BAND // max(1, w * c))
+    for r0 in range(0, h, rows):
+        cv2.convertScaleAbs(x[r0:r0 + rows].reshape(-1, w * c), alpha=255.0, dst=out[r0:r0 + rows].reshape(-1, w * c))
+    return out
 
 
 RENDER_CHUNK_VALUES = 1 << 25  # values (lights x H x W x C) rendered in one pass: 128 MB of float32
