@@ -13,7 +13,7 @@ def test_stored_codes_are_stored_file_arrays_codes(fmt: str, monkeypatch: pytest
     monkeypatch.setattr(render, "CODES_BAND", 96)  # several OpenCV calls, a shorter last one
     k = np.arange(256, dtype=np.float32) / np.float32(255)
     half = (np.arange(255, dtype=np.float32) + np.float32(0.5)) / np.float32(255)  # ties after the product
-    edges = np.float32([0.0, -0.0, -1e-8, -3.0, 1.0, 1.5, 1e30, np.nan, np.inf, -np.inf])
+    edges = np.array([0.0, -0.0, -1e-8, -3.0, 1.0, 1.5, 1e30, np.nan, np.inf, -np.inf], np.float32)
     rnd = np.random.default_rng(2).uniform(-0.1, 1.1, 4000).astype(np.float32)
     vals = np.concatenate([k, np.nextafter(k, np.float32(2)), np.nextafter(k, np.float32(-1)), half,
                            np.nextafter(half, np.float32(2)), np.nextafter(half, np.float32(-1)), edges, rnd])
