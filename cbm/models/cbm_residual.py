@@ -189,7 +189,10 @@ class ResidualModel:
         for _, name, sel in used:
             v = pre[name] if name in pre else alternative_values(self.physical, name, l, self.response, self.space,
                                                                  self.trend)
-            out = v if out is None else np.where(sel[None, :, :, None], v, out)
+            if out is None:
+                out = np.array(v, np.float32, copy=None)
+            else:  # in place (each v is a fresh render): no new (M, H, W, C) array per alternative
+                np.copyto(out, v, where=sel[None, :, :, None])
         assert out is not None
         return out
 
