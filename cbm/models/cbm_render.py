@@ -153,8 +153,8 @@ def _lit_spec(m: CbmModel, spec: np.ndarray, vis: np.ndarray | None, r0: int, r1
     assert m.specular is not None
     if m.specular.space != "normal":
         return spec
-    if vis is None:
-        return spec * np.float32(1.0)
+    if vis is None:  # no shadow term: the visibility is 1
+        return spec
     if m.specular.metal is not None:  # the shadows come from a base a metal does not have
         vis = np.where(m.specular.metal[r0:r1][None], np.float32(1.0), vis)
     return spec * vis[..., None]
