@@ -17,7 +17,8 @@ How a fit runs (see docs/decisions/distributed.md):
    few consecutive small bands per task (:func:`task_groups`): a task reads their rows, fits each with one
    BLAS thread (as the local fit's tiles are fitted) and returns their models. A task whose worker dies is
    retried on another worker.
-4. The client stitches the tiles in order with :func:`cbm.fit.stitch`, so the result is the local fit's.
+4. The client copies the tiles into the model as they arrive (:class:`cbm.fit.Stitcher`, which
+   :func:`cbm.fit.stitch` and the local fit use), so the result is the local fit's.
 
 Workers read inputs (and staged inputs and state) by path: those paths must be the same shared storage on every
 worker.
@@ -314,6 +315,16 @@ def stage_state(opts: dict[str, Any], folder: Path) -> dict[str, Any]:
 
 
 # --- the cluster ------------------------------------------------------------------------------------------
+# A LocalCluster's settings (its worker processes get them from their nannies): what only the dashboard shows
+# (the workers' statistical profiler, sampling every 10 ms; the event loop's GIL contention monitor) is off,
+# and the resource monitors sample less often. Measured idle on 2 workers: 0.148 CPU s per second of wall in
+# all with Dask's defaults, 0.088 with these (docs/decisions/distributed.md); on 2 cores shared with the fit.
+QUIET_CLUSTER = {"distributed.worker.profile.enabled": False,
+                 "distributed.admin.system-monitor.gil.enabled": False,
+                 "distributed.admin.system-monitor.interval": "2s",
+                 "distributed.worker.memory.monitor-interval": "1s"}
+
+
 @contextlib.contextmanager
 def connect(scheduler: str) -> Iterator[Any]:
     """A ``distributed.Client`` for ``scheduler``: ``local:N`` starts a LocalCluster of N single-threaded
@@ -330,10 +341,14 @@ def connect(scheduler: str) -> Iterator[Any]:
         n = scheduler.removeprefix("local:")
         if not n.isdigit() or int(n) < 1:
             raise InputError(f"--scheduler: expected local:N with N >= 1 workers, got {scheduler!r}")
-        # loopback only, no dashboard: nothing is served beyond this machine
-        with LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
-                          worker_dashboard_address=None) as cluster, Client(cluster) as client:
+        import dask.config
+
+        # loopback only, no dashboard: nothing is served beyond this machine; without the dashboard's
+        # monitors (QUIET_CLUSTER), which cost CPU on the fit's own cores
+        with dask.config.set(QUIET_CLUSTER), LocalCluster(
+                n_workers=int(n), threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                worker_dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
         return
     try:
@@ -426,7 +441,7 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     """
     from distributed import as_completed
 
-    from cbm.fit import DEFAULT_TILE_PIXELS, TilePlan, _jsonable, _version, stitch
+    from cbm.fit import DEFAULT_TILE_PIXELS, Stitcher, TilePlan, _jsonable, _version
 
     spec = registry.get(kind)
     if components not in ("total", "separate"):
@@ -456,20 +471,26 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
                                  retries=TASK_RETRIES, pure=False)
                    for i, g in enumerate(groups)]
         # each task's tiles are fetched as it completes and its future dropped, so the workers do not keep
-        # every finished tile until the end (their memory stays that of the tiles at work)
+        # every finished tile until the end (their memory stays that of the tiles at work); the client copies
+        # them into the model as they come (Stitcher), so it holds the model, not every tile as well
         starts = np.cumsum([0] + [len(g) for g in groups])
         first = {f.key: int(starts[i]) for i, f in enumerate(futures)}
-        tiles: list[Any] = [None] * len(windows)
+        joined = Stitcher(plan.crops, (h, w))
+        one: Any = None
         results = as_completed(futures, with_results=True)
         del futures
         done = 0
         for fut, part in results:
-            tiles[first[fut.key]:first[fut.key] + len(part)] = part
+            for j, tile in enumerate(part):
+                if tiled:
+                    joined.add(first[fut.key] + j, tile)
+                else:
+                    one = tile
             done += len(part)
-            del fut
+            del fut, part
             plan.tile_progress(done, len(windows))
         del shared
-    fitted = stitch(tiles, plan.crops, (h, w)) if tiled else tiles[0]
+    fitted = joined.result() if tiled else one
     seconds = time.perf_counter() - t0
     info = {"fit_seconds": round(seconds, 4),
             "fit_options": {k: _jsonable(v) for k, v in {"components": components, **opts}.items()},

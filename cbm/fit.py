@@ -15,10 +15,11 @@ Models registered with ``input="components"`` (CBM) always get the FitInput as i
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Callable
 from importlib import metadata
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -77,15 +78,16 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         return one
 
     crops = plan.crops
+    joined = Stitcher(crops, (h, w))
 
-    def fit_band(i: int) -> FittedModel:
+    def fit_band(i: int) -> None:
         a0, a1 = plan.windows[i][:2]
-        return spec.fit(dataclasses.replace(part(inp.rows(a0, a1)), core=crops[i]), **opts)
+        joined.add(i, spec.fit(dataclasses.replace(part(inp.rows(a0, a1)), core=crops[i]), **opts))
 
-    # tiles are independent: fitted on parallel threads (their own steps then run serially), so memory is
-    # bounded by (threads x tile)
-    tiles = parallel_map(fit_band, range(len(plan.windows)), plan.tile_progress)
-    return stitch(tiles, crops, (h, w))
+    # tiles are independent: fitted on parallel threads (their own steps then run serially) and copied into
+    # the model as each completes, so memory is bounded by (threads x tile) beside the model
+    parallel_map(fit_band, range(len(plan.windows)), plan.tile_progress)
+    return joined.result()
 
 
 @dataclasses.dataclass
@@ -142,17 +144,24 @@ def tile_windows(height: int, rows: int, halo: int) -> list[tuple[int, int, int,
             for r0 in range(0, height, max(1, rows))]
 
 
-# a band is at least this many times its context rows high: a wide image's thin bands would otherwise spend
+# a band is at least this many times its context rows high where the image is narrow enough: thin bands spend
 # most of their work on context (6000 px wide, 65536 px tiles: 10 rows + 2 x 3 context rows)
 MIN_ROWS_PER_HALO = 16
+# but a band's window (its rows and their context) stays within this many tiles' pixels: past ~2400 px of width
+# the floor above would make a band's pixels (and a task's memory) grow with the image's width (305k px at
+# 24 MP); so a wide image's bands get fewer rows, at the cost of more context work (docs/decisions/distributed.md)
+MAX_WINDOW_TILES = 2
 
 
 def tile_rows(tile_pixels: int, width: int, height: int, halo: int = 0) -> int:
     """Rows per tile band: within the pixel budget (at least 1 row, and at least ``MIN_ROWS_PER_HALO`` x
-    ``halo``: context costs at most 2 / 16 of the work), in bands of equal size in a number the CPUs share
-    evenly (3 bands on 2 CPUs would leave one idle a third of the time)."""
-    least = MIN_ROWS_PER_HALO * int(halo)
-    most = max(1, int(tile_pixels) // max(int(width), 1), least)
+    ``halo`` while the window, context included, stays within ``MAX_WINDOW_TILES`` x ``tile_pixels``: context
+    costs at most 2 / 16 of the work where the image is narrow enough, and a band's pixels are bounded by the
+    budget, not by the width), in bands of equal size in a number the CPUs share evenly (3 bands on 2 CPUs
+    would leave one idle a third of the time)."""
+    w = max(int(width), 1)
+    least = min(MIN_ROWS_PER_HALO * int(halo), max(1, MAX_WINDOW_TILES * int(tile_pixels) // w - 2 * int(halo)))
+    most = max(1, int(tile_pixels) // w, least)
     if most >= height:
         return most
     cpus = available_cpus()
@@ -195,22 +204,69 @@ def stitch(tiles: list[FittedModel], crops: list[tuple[int, int]], hw: tuple[int
     Per-pixel arrays (leading dims = the tile's rows and W) are cropped to ``crops`` and concatenated;
     arrays named in ``meta()["shared_arrays"]`` are taken from the first tile; diagnostics are merged.
     """
-    metas = [t.meta() for t in tiles]
-    shared = set(metas[0].get("shared_arrays", []))
-    first = tiles[0].arrays()
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in first if k not in shared}
-    weights: list[int] = []
-    for t, (c0, c1) in zip(tiles, crops, strict=True):
-        arrs = t.arrays()
-        for k in parts:
-            a = np.asarray(arrs[k])
-            if a.ndim < 2 or a.shape[1] != hw[1]:
-                raise ValueError(f"stitch: array {k!r} of {metas[0]['kind']} is not per-pixel (shape "
-                                 f"{a.shape}); name it in meta()['shared_arrays']")
-            parts[k].append(a[c0:c1])
-        weights.append((c1 - c0) * hw[1])
-    arrays = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
-    arrays.update({k: first[k] for k in shared if k in first})
-    meta = dict(metas[0])
-    meta["diagnostics"] = merge_diagnostics([m.get("diagnostics", {}) for m in metas], weights)
-    return registry.load(meta, arrays)
+    st = Stitcher(crops, hw)
+    for i, t in enumerate(tiles):
+        st.add(i, t)
+    return st.result()
+
+
+class Stitcher:
+    """:func:`stitch` as the tiles arrive, in any order: each tile's per-pixel arrays are cropped to its own
+    rows and copied into the image-size arrays at once, so that the tiles need not all be held until the last
+    one (a fit then holds the model and the tiles at work, not every tile as well); the same model, bitwise.
+    ``add`` may be called from several threads.
+
+    Parameters
+    ----------
+    crops : list of (c0, c1)
+        Per tile, its own rows within its window (:attr:`TilePlan.crops`).
+    hw : (H, W)
+    """
+
+    def __init__(self, crops: list[tuple[int, int]], hw: tuple[int, int]) -> None:
+        self.crops, self.hw = list(crops), (int(hw[0]), int(hw[1]))
+        self.starts = np.cumsum([0] + [c1 - c0 for c0, c1 in self.crops]).tolist()
+        self.metas: list[dict[str, Any] | None] = [None] * len(self.crops)
+        self.arrays: dict[str, np.ndarray] | None = None
+        self.shared: dict[str, np.ndarray] = {}
+        self.lock = threading.Lock()
+
+    def add(self, i: int, tile: FittedModel) -> None:
+        """Tile ``i`` (in the order of ``crops``): its rows copied into place."""
+        meta, arrs = tile.meta(), tile.arrays()
+        (c0, c1), r0 = self.crops[i], self.starts[i]
+        with self.lock:
+            shared = set(meta.get("shared_arrays", []))
+            if self.arrays is None:
+                self.arrays = {}
+                for k, v in arrs.items():
+                    if k not in shared:
+                        a = self._per_pixel(k, v, meta)
+                        self.arrays[k] = np.empty((self.starts[-1], *a.shape[1:]), a.dtype)
+            for k, out in self.arrays.items():
+                a = self._per_pixel(k, arrs[k], meta)[c0:c1]
+                if a.dtype != out.dtype or a.shape[1:] != out.shape[1:]:  # as np.concatenate would join them
+                    out = self.arrays[k] = out.astype(np.result_type(out, a))
+                out[r0:r0 + len(a)] = a
+            if i == 0:
+                self.shared = {k: arrs[k] for k in shared if k in arrs}
+            self.metas[i] = meta
+
+    def _per_pixel(self, k: str, v: Any, meta: dict[str, Any]) -> np.ndarray:
+        a = np.asarray(v)
+        if a.ndim < 2 or a.shape[1] != self.hw[1]:
+            raise ValueError(f"stitch: array {k!r} of {meta['kind']} is not per-pixel (shape {a.shape}); name it "
+                             "in meta()['shared_arrays']")
+        return a
+
+    def result(self) -> FittedModel:
+        """The joined model (every tile added)."""
+        missing = [i for i, m in enumerate(self.metas) if m is None]
+        if missing or self.arrays is None:
+            raise ValueError(f"stitch: tiles {missing} were not added")
+        metas = cast(list[dict[str, Any]], self.metas)
+        arrays = {**self.arrays, **self.shared}
+        meta = dict(metas[0])
+        meta["diagnostics"] = merge_diagnostics([m.get("diagnostics", {}) for m in metas],
+                                                [(c1 - c0) * self.hw[1] for c0, c1 in self.crops])
+        return registry.load(meta, arrays)

@@ -29,7 +29,7 @@ def test_tiling_rows_compare_tiled_and_whole_fits(bench_models):
     for r in rows:
         # the same held-out error either way (sampled image-wide scalars move CBM by well under 1%)
         assert abs(r["tiled_rmse"] - r["whole_rmse"]) <= 0.01 * r["whole_rmse"] + 1e-6, r
-        # cbm's shadow residual: its tiled peak at 80 px varied 8.1-10.1 MB between runs against 9.9-10.2 whole
-        # (known; the residual's per-tile state is to be bounded), so the memory claim is checked without it
-        if r["kind"] != "cbm":
-            assert r["tiled_peak_mb"] < r["whole_peak_mb"], r
+        # cbm's shadow residual too: its tiled peak had varied 8.1-10.1 MB against 9.9-10.2 whole while the
+        # 48-row floor made two concurrent bands 2/3 of this 80-row image each; a band's window is now at most
+        # 2 tiles' pixels (cbm.fit.MAX_WINDOW_TILES): 6-7 MB
+        assert r["tiled_peak_mb"] < r["whole_peak_mb"], r

@@ -81,9 +81,14 @@ def test_tile_rows_balance_the_cpus_within_the_budget(monkeypatch):
     r = tile_rows(170 * 384, 384, 384)  # 3 bands of 170 rows would leave a CPU idle: 4 of 96
     assert r == 96 and r * 384 <= 170 * 384
     assert tile_rows(1, 100, 7) == 1
-    # a wide image: bands stay high enough that context rows are a small part of the work
-    r = tile_rows(1 << 16, 6000, 4000, halo=3)
-    assert r >= 48 and r < 64
+    # a wide image: bands high enough that context rows are a small part of the work would be 54 x 6000 px;
+    # the window (rows + 2 x 3 context rows) stays within 2 tiles' pixels instead, whatever the width
+    for w, h in ((6000, 4000), (5657, 4243), (10000, 7500)):
+        r = tile_rows(1 << 16, w, h, halo=3)
+        assert r >= (1 << 16) // w and (r + 6) * w <= 2 * (1 << 16), (w, r)
+    assert tile_rows(1 << 16, 6000, 4000, halo=3) == 15
+    assert tile_rows(1 << 16, 2400, 1800, halo=3) == 48  # up to ~2400 px wide the 48-row floor holds
+    assert tile_rows(1 << 16, 60000, 100, halo=3) == 1  # wider than the budget: one row and its context
     assert tile_rows(1 << 16, 1000, 120, halo=3) == 60  # 2 equal bands (the 48-row floor holds)
     assert tile_rows(48 * 100, 100, 144, halo=3) == 48  # balancing to 4 bands of 36 would break the floor
 
@@ -215,3 +220,24 @@ def test_degenerate_inputs_tiled_never_nan_and_counted_once(kind, lights, thin_b
     diag = m.meta()["diagnostics"]
     assert diag["global_zero"] == 64  # every pixel once, whatever the bands' context rows
     np.testing.assert_allclose(out[:, 0, 0], 0.0, atol=1e-6)  # never lit stays dark
+
+
+def test_stitcher_joins_tiles_in_any_order_as_stitch_does():
+    from cbm.fit import Stitcher, TilePlan, stitch
+
+    inp, _ = scene_input("stone", 40, seed=3, separated=False)
+    plan = TilePlan.of(models.get("ptm"), {}, (40, 40), 40 * 7)
+    assert len(plan.windows) >= 4
+    tiles = [models.get("ptm").fit(inp.rows(a0, a1)) for a0, a1, _, _ in plan.windows]
+    want = stitch(tiles, plan.crops, (40, 40)).arrays()
+    st = Stitcher(plan.crops, (40, 40))
+    for i in reversed(range(len(tiles))):  # as a cluster's tasks may complete
+        st.add(i, tiles[i])
+    got = st.result().arrays()
+    assert sorted(got) == sorted(want) and all(np.array_equal(got[k], want[k]) for k in want)
+    # PTM is per pixel: the joined rows are the whole image's (up to BLAS blocking)
+    assert np.allclose(got["coef"], fit(inp, "ptm", tile_pixels=1 << 30).arrays()["coef"], rtol=1e-5, atol=1e-6)
+    part = Stitcher(plan.crops, (40, 40))
+    part.add(0, tiles[0])
+    with pytest.raises(ValueError, match="not added"):
+        part.result()
