@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import resource
 import shutil
 import subprocess
@@ -101,23 +102,44 @@ def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
         from cbm.io.inputs import read_input
 
         t0, c0 = time.perf_counter(), _cpu_s()
-        model = fit_model(read_input(lp), kind)
+        inp = read_input(lp)
+        read = time.perf_counter() - t0
+        model = fit_model(inp, kind)
         wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         save_model(model, save)
-        return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": []}
+        return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": [], "read_s": read}
+    from distributed import get_task_stream
+
     from cbm.distributed import connect, fit_distributed, open_source
 
     with connect(f"local:{workers}") as client:
         client.run(_warm, kind)  # workers up, the model code imported, before the clock starts
-        c0 = _cpu_s() + sum(client.run(_cpu_s).values())
-        t0 = time.perf_counter()
-        model = fit_distributed(open_source(lp), kind, client)
-        wall = time.perf_counter() - t0
-        cpu = _cpu_s() + sum(client.run(_cpu_s).values()) - c0  # the client's and the workers' processes
+        cc0, cw0 = _cpu_s(), sum(client.run(_cpu_s).values())
+        t0, e0 = time.perf_counter(), time.time()
+        with get_task_stream(client) as ts:
+            model = fit_distributed(open_source(lp), kind, client)
+        wall, e1 = time.perf_counter() - t0, time.time()
+        cpu_client = _cpu_s() - cc0
+        cpu_workers = sum(client.run(_cpu_s).values()) - cw0
         peaks = sorted(client.run(_peak_mb).values())
     save_model(model, save)
-    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": peaks,
-            "tasks": model.info["scheduler"]["tasks"]}
+    return {"wall_s": wall, "cpu_s": cpu_client + cpu_workers, "peak_mb": _peak_mb(), "workers_peak_mb": peaks,
+            "tasks": model.info["scheduler"]["tasks"], "client_cpu_s": cpu_client, "workers_cpu_s": cpu_workers,
+            **_phases(ts.data, e0, e1, workers)}
+
+
+def _phases(records: list[dict], e0: float, e1: float, workers: int) -> dict:
+    """Where a distributed fit's wall time went, from the scheduler's task stream: before the first task
+    computes (opening, prepare, staging, broadcast), the span of the tasks, after the last (the last
+    results' transfer, stitching), the workers' compute seconds in all, and their idle share of the span."""
+    comp = [s for r in records for s in r.get("startstops", ()) if s.get("action") == "compute"]
+    if not comp:
+        return {}
+    first, last = min(s["start"] for s in comp), max(s["stop"] for s in comp)
+    busy = sum(s["stop"] - s["start"] for s in comp)
+    span = last - first
+    return {"before_tasks_s": first - e0, "tasks_span_s": span, "after_tasks_s": e1 - last, "compute_s": busy,
+            "idle_share": 1.0 - busy / max(workers * span, 1e-9)}
 
 
 def _run_child(mode: str, lp: Path, kind: str, workers: int, save: Path) -> dict:
@@ -165,7 +187,12 @@ def main() -> None:
                          "local_peak_mb": None if loc is None else round(loc["peak_mb"]),
                          "client_peak_mb": round(dis["peak_mb"]),
                          "worker_peak_mb": " ".join(str(round(p)) for p in dis["workers_peak_mb"]),
-                         "bitwise_equal": same})
+                         "bitwise_equal": same,
+                         "local_read_s": None if loc is None else round(loc["read_s"], 2),
+                         "client_cpu_s": round(dis["client_cpu_s"], 1), "workers_cpu_s": round(dis["workers_cpu_s"], 1),
+                         **{k: round(dis[k], 3) for k in ("before_tasks_s", "tasks_span_s", "after_tasks_s",
+                                                          "compute_s", "idle_share") if k in dis},
+                         "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg())})
     cols = list(rows[0])
     print(" | ".join(cols))
     for r in rows:

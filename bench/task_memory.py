@@ -1,6 +1,7 @@
 """Memory of one distributed tile task, per image size: what a Dask worker holds while it fits a band.
 
     .venv/bin/python bench/task_memory.py [--megapixels 1 2 4] [--lights 30] [--kind cbm-rti] [--tiles 2]
+        [--environ NAME=VALUE ...]
 
 For each size, the input of bench/scale_out.py (cached under bench/out/inputs/) is prepared as the Dask
 client prepares it (``BandedInput``: from the bands, never the whole stack), its state staged as files
@@ -9,7 +10,8 @@ fresh child process as a worker runs them (``cbm.distributed._fit_tiles``: the s
 the band read by path; the environment a Dask nanny gives its workers). Reported per size: the band's
 pixels (its window, context rows included), the traced peak of each task (``tracemalloc``: numpy's
 allocations, above what the process held before the task), the child's peak resident memory
-(``ru_maxrss``: interpreter, libraries and the mapped pages included), and the prepare's CPU seconds.
+(``ru_maxrss``: interpreter, libraries and the mapped pages included), the task's CPU seconds and the
+prepare's. ``--environ``: the same tasks again with each variable set (glibc's malloc knobs, say).
 Prints a table and writes bench/out/task_memory.csv.
 """
 
@@ -37,15 +39,18 @@ def child(state: str) -> dict[str, Any]:
 
     with open(state, "rb") as f:
         job = pickle.load(f)
-    peaks = []
+    peaks, cpu = [], []
     tracemalloc.start()
     for a0, a1, r0, r1 in job["windows"]:
         tracemalloc.reset_peak()
         before = tracemalloc.get_traced_memory()[0]
+        c0 = time.process_time()
         tile = _fit_tiles(job["bands"], job["kind"], ((a0, a1, (r0 - a0, r1 - a0)),), False, job["opts"])
+        cpu.append(time.process_time() - c0)
         peaks.append((tracemalloc.get_traced_memory()[1] - before) / 1e6)
         del tile
-    return {"traced_mb": peaks, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    return {"traced_mb": peaks, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "cpu_s": cpu}
 
 
 def _worker_environ() -> dict[str, str]:
@@ -58,7 +63,8 @@ def _worker_environ() -> dict[str, str]:
     return {**os.environ, **{str(k): str(v) for k, v in extra.items()}}
 
 
-def measure(megapixels: float, lights: int, kind: str, tiles: int) -> dict[str, Any]:
+def measure(megapixels: float, lights: int, kind: str, tiles: int,
+            environs: list[dict[str, str]]) -> list[dict[str, Any]]:
     from scale_out import cached_input
 
     from cbm import models as registry
@@ -84,14 +90,18 @@ def measure(megapixels: float, lights: int, kind: str, tiles: int) -> dict[str, 
         state = folder / "job.pickle"
         with open(state, "wb") as f:
             pickle.dump(job, f)
-        out = subprocess.run([sys.executable, __file__, "--child", str(state)], capture_output=True, text=True,
-                             check=True, env=_worker_environ())
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+        runs = []
+        for extra in environs:
+            out = subprocess.run([sys.executable, __file__, "--child", str(state)], capture_output=True, text=True,
+                                 check=True, env={**_worker_environ(), **extra})
+            runs.append((extra, json.loads(out.stdout.strip().splitlines()[-1])))
     band_px = max((a1 - a0) * w for a0, a1, _, _ in windows)
-    return {"kind": kind, "megapixels": megapixels, "shape": f"{h}x{w}", "tasks": len(plan.windows),
-            "band_px": band_px, "traced_peak_mb": round(max(res["traced_mb"]), 1),
-            "traced_kb_per_band_px": round(max(res["traced_mb"]) * 1e3 / band_px, 2),
-            "task_rss_mb": round(res["rss_mb"]), "prepare_cpu_s": round(prepare_cpu, 1)}
+    return [{"kind": kind, "megapixels": megapixels, "shape": f"{h}x{w}", "tasks": len(plan.windows),
+             "band_px": band_px, "environ": " ".join(f"{k}={v}" for k, v in extra.items()) or "nanny",
+             "traced_peak_mb": round(max(res["traced_mb"]), 1),
+             "traced_kb_per_band_px": round(max(res["traced_mb"]) * 1e3 / band_px, 2),
+             "task_rss_mb": round(res["rss_mb"]), "task_cpu_s": round(max(res.get("cpu_s", [0.0])), 1),
+             "prepare_cpu_s": round(prepare_cpu, 1)} for extra, res in runs]
 
 
 def main() -> None:
@@ -103,13 +113,18 @@ def main() -> None:
     ap.add_argument("--lights", type=int, default=30)
     ap.add_argument("--kind", default="cbm-rti")
     ap.add_argument("--tiles", type=int, default=2)
+    ap.add_argument("--environ", nargs="*", default=[], metavar="NAME=VALUE",
+                    help="also run the tasks with each of these set (e.g. MALLOC_MMAP_THRESHOLD_=131072)")
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     rows = []
+    environs: list[dict[str, str]] = [{}]
+    environs += [{k: v} for k, v in (e.split("=", 1) for e in a.environ)]
     for mp in a.megapixels:
-        rows.append(measure(mp, a.lights, a.kind, a.tiles))
-        print(" | ".join(f"{k}={v}" for k, v in rows[-1].items()), file=sys.stderr, flush=True)
+        for r in measure(mp, a.lights, a.kind, a.tiles, environs):
+            rows.append(r)
+            print(" | ".join(f"{k}={v}" for k, v in r.items()), file=sys.stderr, flush=True)
     cols = list(rows[0])
     print(" | ".join(cols))
     for r in rows:
