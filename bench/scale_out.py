@@ -11,7 +11,11 @@ Reported: wall time of the fit (reading included; the cluster's start not), the 
 the CPU seconds of the fit's processes (local; client + workers: the work, which a shared machine's load
 does not change as it changes wall times), peak resident memory of the fitting process (local), of the
 client and of each worker (their ``ru_maxrss``), and whether the two models are equal (every array
-bitwise). Prints a table and writes bench/out/scale_out_<MP>mp_<kinds>.csv. ``--dask-only``: the
+bitwise). Before each fit the input's files are read through once (the page cache then holds them for
+both, where memory allows; ``cache_read_s``: how long that took). Also: where the distributed fit's wall
+time went (the scheduler's task stream: before the first task computes, the tasks' span, after the last;
+the workers' compute seconds and idle share), the client's and the workers' CPU apart, and the load
+average. Prints a table and writes bench/out/scale_out_<MP>mp_<kinds>.csv. ``--dask-only``: the
 distributed fit alone (its memory at sizes where the local fit would take too long).
 """
 
@@ -142,10 +146,24 @@ def _phases(records: list[dict], e0: float, e1: float, workers: int) -> dict:
             "idle_share": 1.0 - busy / max(workers * span, 1e-9)}
 
 
+def _read_through(lp: Path) -> float:
+    """Read every image of the input once (seconds taken): each fit then starts with the input in the page
+    cache (if memory allows), so neither pays for the disk the other did not (a 24 MP x 30 input is 4.3 GB)."""
+    from cbm.io.lp import read_lp
+
+    t0 = time.perf_counter()
+    for p in read_lp(lp).paths:
+        with open(p, "rb") as f:
+            while f.read(1 << 24):
+                pass
+    return time.perf_counter() - t0
+
+
 def _run_child(mode: str, lp: Path, kind: str, workers: int, save: Path) -> dict:
+    cached_s = _read_through(lp)
     out = subprocess.run([sys.executable, __file__, "--child", mode, str(lp), kind, str(workers), str(save)],
                          capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return {**json.loads(out.stdout.strip().splitlines()[-1]), "cache_read_s": cached_s}
 
 
 def _equal(a: Path, b: Path) -> bool:
@@ -192,6 +210,7 @@ def main() -> None:
                          "client_cpu_s": round(dis["client_cpu_s"], 1), "workers_cpu_s": round(dis["workers_cpu_s"], 1),
                          **{k: round(dis[k], 3) for k in ("before_tasks_s", "tasks_span_s", "after_tasks_s",
                                                           "compute_s", "idle_share") if k in dis},
+                         "cache_read_s": " ".join(f"{x['cache_read_s']:.1f}" for x in (loc, dis) if x is not None),
                          "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg())})
     cols = list(rows[0])
     print(" | ".join(cols))
