@@ -10,7 +10,7 @@ one thread per CPU) and the distributed one (``cbm.distributed.fit_distributed``
 Reported: wall time of the fit (reading included; the cluster's start not), the ratio to the local fit,
 the CPU seconds of the fit's processes (local; client + workers: the work, which a shared machine's load
 does not change as it changes wall times), peak resident memory of the fitting process (local), of the
-client and of each worker (their ``ru_maxrss``), and whether the two models are equal (every array
+client and of each worker (their ``VmHWM``), and whether the two models are equal (every array
 bitwise). Before each fit the input's files are read through once (the page cache then holds them for
 both, where memory allows; ``cache_read_s``: how long that took). Also: where the distributed fit's wall
 time went (the scheduler's task stream: before the first task computes, the tasks' span, after the last;
@@ -93,8 +93,21 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _peak_mb() -> float:
+def hwm_mb() -> float:
+    """This process's peak resident memory since it started its program (``VmHWM``, MB). Not ``ru_maxrss``:
+    Linux keeps that across ``execve``, so a child started from a large parent reports the parent's size."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _peak_mb() -> float:
+    return hwm_mb()
 
 
 def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:

@@ -10,7 +10,7 @@ fresh child process as a worker runs them (``cbm.distributed._fit_tiles``: the s
 the band read by path; the environment a Dask nanny gives its workers). Reported per size: the band's
 pixels (its window, context rows included), the traced peak of each task (``tracemalloc``: numpy's
 allocations, above what the process held before the task), the child's peak resident memory
-(``ru_maxrss``: interpreter, libraries and the mapped pages included), the task's CPU seconds and the
+(``VmHWM``: interpreter, libraries and the mapped pages included), the task's CPU seconds and the
 prepare's. ``--environ``: the same tasks again with each variable set (glibc's malloc knobs, say).
 Prints a table and writes bench/out/task_memory.csv.
 """
@@ -22,7 +22,6 @@ import csv
 import json
 import os
 import pickle
-import resource
 import subprocess
 import sys
 import time
@@ -35,6 +34,8 @@ OUT = Path(__file__).resolve().parent / "out"
 
 def child(state: str) -> dict[str, Any]:
     """Run the tasks described in the pickle ``state`` (bands, kind, windows, broadcast options)."""
+    from scale_out import hwm_mb
+
     from cbm.distributed import _fit_tiles
 
     with open(state, "rb") as f:
@@ -49,8 +50,7 @@ def child(state: str) -> dict[str, Any]:
         cpu.append(time.process_time() - c0)
         peaks.append((tracemalloc.get_traced_memory()[1] - before) / 1e6)
         del tile
-    return {"traced_mb": peaks, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "cpu_s": cpu}
+    return {"traced_mb": peaks, "rss_mb": hwm_mb(), "cpu_s": cpu}
 
 
 def _worker_environ() -> dict[str, str]:
