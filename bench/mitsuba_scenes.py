@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/mitsuba_scenes.py [--scenes cloth,gravel] [--size 64] [--spp 64] [--separated]
                                              [--models ptm,hsh3,rbf,cbm,default] [--noise] [--sweeps]
+                                             [--candidates cbm-res,ptm,hsh3,rbf] [--target dome|captured]
 
 Needs the optional extra (``pip install -e '.[mitsuba]'``); without it the script says so and exits 0.
 
@@ -13,7 +14,9 @@ one bounce, global = the rest); with ``--separated`` also ``sep`` = components s
 camera noise, b = 0.02, known projector-camera mapping as in ``rig capture --fit``) and ``plain`` = the
 captured full (white) frames, which the classic models are fitted to (``sep`` rows are compared with them).
 ``default`` is the model ``cbm fit`` uses when no ``--model`` is given (read from its parser), fitted through
-``cbm.fit``.
+``cbm.fit``; ``--candidates`` gives it another candidate list (e.g. ``cbm-res`` as its CBM variant) and
+``--target`` the distance its candidates are scored at (``cbm fit --target``). ``default`` may also be named
+in ``--sweep-models``.
 
 Reported per scene and input: held-out RMSE (x255), its ratio to the best classic model (PTM, HSH3, RBF)
 on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE inside true cast shadows.
@@ -169,38 +172,54 @@ def sweep_datasets(ds: bm.Dataset, seed: int) -> dict[str, list[tuple[Any, bm.Da
     return out
 
 
-def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int) -> dict[str, list[dict[str, Any]]]:
+def run_default(kind: str, ds: bm.Dataset, default: str, default_opts: dict[str, Any]) -> dict[str, Any]:
+    """``bm.run_method`` of ``kind``, ``"default"`` being the default model fitted with ``default_opts``; the
+    row's ``kind`` stays ``"default"`` for the latter."""
+    if kind != "default":
+        return bm.run_method(kind, ds, repeats=1)
+    r = bm.run_method(default, ds, repeats=1, **default_opts)
+    r["kind"] = "default"
+    return r
+
+
+def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int, default: str = "validated",
+               default_opts: dict[str, Any] | None = None) -> dict[str, list[dict[str, Any]]]:
     rows: dict[str, list[dict[str, Any]]] = {}
     for name, conds in sweep_datasets(ds, seed).items():
         rows[name] = []
         for value, d in conds:
             for k in kinds:
-                r = bm.run_method(k, d, repeats=1)
+                r = run_default(k, d, default, default_opts or {})
                 r.update(sweep=name, condition=str(value), x=float(value))
+                print(f"  sweep {name:10s} {str(value):6s} {k:10s} "
+                      + ("FAILED" if r.get("rmse") is None else f"rmse {255 * r['rmse']:6.2f}"),
+                      file=sys.stderr, flush=True)
                 rows[name].append(r)
     return rows
 
 
-def run_scene(ds: bm.Dataset, kinds: list[str], default: str,
-              classic_rmse: float | None = None) -> list[dict[str, Any]]:
+def run_scene(ds: bm.Dataset, kinds: list[str], default: str, classic_rmse: float | None = None,
+              default_opts: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Every method on one dataset; ``vs_best_classic`` against ``classic_rmse`` when given (the classic models
     on the captured full frames, for separated components), else against the classic models on ``ds``."""
     rows = []
     for k in kinds:
-        r = bm.run_method(default if k == "default" else k, ds, repeats=1)
+        r = run_default(k, ds, default, default_opts or {})
+        r["kind"] = default if k == "default" else k
         r["method"] = k if k != "default" else f"default({default})"
         rows.append(r)
         rm = r.get("rmse")
         print(f"  {ds.name:16s} {r['method']:18s} " + ("FAILED " + str(r.get("error")) if rm is None else
-              f"rmse {255 * rm:6.2f}  sharp {r['sharpness']:.2f}  fit {r['fit_s']:6.2f}s"), file=sys.stderr,
-              flush=True)
+              f"rmse {255 * rm:6.2f}  sharp {r['sharpness']:.2f}  fit {r['fit_s']:6.2f}s  {r.get('choice', '')}"),
+              file=sys.stderr, flush=True)
     best = classic_rmse or min((r["rmse"] for r in rows if r["kind"] in CLASSIC and r.get("rmse")), default=None)
     for r in rows:
         r["vs_best_classic"] = (r["rmse"] / best) if best and r.get("rmse") else None
     return rows
 
 
-def render_png(datasets: list[bm.Dataset], kinds: list[str], default: str, path: Path) -> None:
+def render_png(datasets: list[bm.Dataset], kinds: list[str], default: str, path: Path,
+               default_opts: dict[str, Any] | None = None) -> None:
     """Held-out light 0 of each (true-component) dataset: truth, then each method's render."""
     import matplotlib
 
@@ -215,7 +234,7 @@ def render_png(datasets: list[bm.Dataset], kinds: list[str], default: str, path:
         peak = float(np.percentile(ds.truth[0], 99.5)) or 1.0
         ims = [("truth", ds.truth[0])]
         for k in kinds:
-            m = fit_model(ds.fit, default if k == "default" else k)
+            m = fit_model(ds.fit, default, **(default_opts or {})) if k == "default" else fit_model(ds.fit, k)
             ims.append((k, m.render(ds.held_dirs[:1], encoded=False)[0]))
         for j, (label, im) in enumerate(ims):
             ax = axes[i, j]
@@ -245,7 +264,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise", action="store_true", help="measure render noise (two sampler seeds)")
     ap.add_argument("--sweeps", action="store_true",
                     help="stability sweeps on the rendered truth: noise, fewer lights, grazing only, saturation")
-    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm")
+    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm", help="comma list; 'default' is the default fit")
+    ap.add_argument("--candidates", default="",
+                    help="comma list of the default fit's candidates (default: its own, cbm first); "
+                         "e.g. cbm-res,ptm,hsh3,rbf")
+    ap.add_argument("--target", choices=("dome", "captured"), default=None,
+                    help="distance the default fit scores its candidates at (as cbm fit --target)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
@@ -258,6 +282,16 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--scenes: expected a comma list from {','.join(SCENES)}, got {bad[0]!r}")
     kinds = [k for k in args.models.split(",") if k]
     default = default_kind()
+    default_opts: dict[str, Any] = {}
+    if args.candidates:
+        from cbm import models
+
+        default_opts["candidates"] = [c for c in args.candidates.split(",") if c]
+        for c in default_opts["candidates"]:
+            if c not in models.names():
+                ap.error(f"--candidates: unknown model kind {c!r}; known: {','.join(models.names())}")
+    if args.target:
+        default_opts["target"] = args.target
     out = Path(args.out)
     rows, infos, noise, all_ds = [], [], [], []
     sweep_out: list[tuple[str, dict[str, list[dict[str, Any]]], list[str]]] = []
@@ -272,14 +306,14 @@ def main(argv: list[str] | None = None) -> int:
             if ds.info["input"] == "sep":
                 ref = min((r["rmse"] for r in by_input["plain"] if r.get("rmse")), default=None)
             ks = [k for k in kinds if k in CLASSIC] if ds.info["input"] == "plain" else kinds
-            by_input[ds.info["input"]] = run_scene(ds, ks, default, ref)
+            by_input[ds.info["input"]] = run_scene(ds, ks, default, ref, default_opts)
             for r in by_input[ds.info["input"]]:
                 r.update(scene=name, size=args.size, spp=args.spp, input=ds.info["input"])
                 rows.append(r)
         all_ds += datasets
         if args.sweeps:
             sk = [k for k in args.sweep_models.split(",") if k]
-            sweep_out.append((name, run_sweeps(datasets[0], sk, args.seed), sk))
+            sweep_out.append((name, run_sweeps(datasets[0], sk, args.seed, default, default_opts), sk))
             write_csv([dict(r, scene=n) for n, sw, _ in sweep_out for rs in sw.values() for r in rs],
                       out / "mitsuba_stability.csv")
         if args.noise:
@@ -288,9 +322,14 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(infos, out / "mitsuba_scenes_info.csv")
     if noise:
         write_csv(noise, out / "mitsuba_noise.csv")
-    render_png([d for d in all_ds if d.info["input"] == "true"], kinds, default, out / "mitsuba_scenes.png")
+    render_png([d for d in all_ds if d.info["input"] == "true"], kinds, default, out / "mitsuba_scenes.png",
+               default_opts)
     print(f"\nHeld-out RMSE x255 (ratio to the best of PTM/HSH3/RBF on the same input; sharpness), "
-          f"{args.size}x{args.size}, {args.spp} spp, 30 fit + {HELD} held-out lights; default = {default}")
+          f"{args.size}x{args.size}, {args.spp} spp, 30 fit + {HELD} held-out lights; default = {default}"
+          + (f" {default_opts}" if default_opts else ""))
+    for r in rows:
+        if r.get("choice"):
+            print(f"  {r['dataset']:16s} {r['choice']}")
     print(f"{'dataset':16s} " + " ".join(f"{k:>20s}" for k in kinds))
     for ds in all_ds:
         cells = []

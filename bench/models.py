@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.models [--size 128] [--cost-size 384] [--scenes stone,cloth] [--separated]
                                      [--models ptm,hsh3] [--memory] [--tiling 256,512]
+                                     [--candidates cbm-res,ptm,hsh3,rbf]
 
 For each scene, under the light protocol ``dome{--lights}+{--held}random`` of ``cbm.heldout`` (default
 ``dome30+8random``, as ``cbm bench``: 30 Fibonacci lights over 15-85 deg, 8 random held-out ones over 20-75 deg):
@@ -14,7 +15,10 @@ Measured: held-out RMSE (x255: 8-bit units), |error| p50/p75/p99 and boxplot out
 SSIM, RMSE inside true cast shadows (visibility < 0.5), sharpness ratio, coefficients per pixel, fit time,
 render throughput, and the fitting cost ratio: fit seconds / seconds to read the inputs once from disk
 (N full images for single-stack baselines, 2N component images for component models; 16-bit PNG), at
-``--cost-size``; and what the validated default costs against the ``cbm`` fit alone (budget 2x).
+``--cost-size``; and what the validated default costs against the ``cbm`` fit alone (budget 2x), in wall
+and in process CPU seconds (``time.process_time``: less sensitive to a shared machine's load).
+``--candidates`` gives the validated fit another candidate list; its first (CBM) candidate is then the
+one it is costed against (e.g. ``cbm-res,ptm,hsh3,rbf`` with ``--models cbm-res,validated``).
 
 Writes bench/out/models.csv, bench/out/models_cost.csv and bench/out/models_boxplot.png (``--tiling``:
 bench/out/models_tiling.csv).
@@ -65,9 +69,23 @@ def separated_input(scene: Scene, lf: np.ndarray, seed: int) -> FitInput:
     return make_fit_input(lf, c.direct, c.global_, c.valid, reasons=c.reasons)
 
 
+# options of the validated fit (``--candidates``)
+VALIDATED_OPTS: dict[str, Any] = {}
+
+
+def fit_opts(kind: str) -> dict[str, Any]:
+    """The options the bench fits ``kind`` with."""
+    return dict(VALIDATED_OPTS) if kind == "validated" else {}
+
+
+def cbm_reference() -> str:
+    """The CBM fit the validated default is costed against: its first candidate."""
+    return str(VALIDATED_OPTS.get("candidates", ["cbm"])[0])
+
+
 def run_one(kind: str, case: Case) -> dict[str, Any]:
     """One model on one case (cbm.heldout.run), with its render throughput and |error| values."""
-    done = heldout.run(case, kind)
+    done = heldout.run(case, kind, **fit_opts(kind))
     m = done.model
     t0 = time.perf_counter()
     m.render(case.held_dirs, encoded=False)  # the loop's render warmed it
@@ -115,17 +133,19 @@ def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False,
         t_comp = read_seconds(inp.direct, Path(td), "d") + read_seconds(inp.global_, Path(td), "g")
     for kind in kinds:
         spec = models.get(kind)
-        fit_s = _timed_fit(inp, kind)
-        if fit_s < 5.0 or kind in ("cbm", "validated"):  # noisy (and the ratio of these two is budgeted): best of two
-            fit_s = min(fit_s, _timed_fit(inp, kind))
+        fit_s, cpu_s = _timed_fit(inp, kind)
+        if fit_s < 5.0 or kind in (cbm_reference(), "validated"):  # noisy (the ratio of these two is budgeted)
+            again = _timed_fit(inp, kind)
+            fit_s, cpu_s = min(fit_s, again[0]), min(cpu_s, again[1])  # best of two
         read_s = t_full if spec.input == "image" else t_comp
-        row = {"scene": scene, "kind": kind, "size": size, "lights": n, "fit_s": fit_s, "read_s": read_s,
+        row = {"scene": scene, "kind": kind, "size": size, "lights": n, "fit_s": fit_s, "cpu_s": cpu_s,
+               "read_s": read_s,
                "reads": "N full images" if spec.input == "image" else "2N components", "ratio": fit_s / read_s}
         if memory:  # a separate, traced run: tracemalloc slows allocation down
             import tracemalloc
 
             tracemalloc.start()
-            m = fit_model(inp, kind)
+            m = fit_model(inp, kind, **fit_opts(kind))
             row["peak_mb"] = tracemalloc.get_traced_memory()[1] / 1e6
             tracemalloc.stop()
             row["model_mb"] = sum(np.asarray(a).nbytes for a in m.fitted.arrays().values()) / 1e6
@@ -135,12 +155,14 @@ def cost(kinds: list[str], size: int, n: int, seed: int, memory: bool = False,
 
 
 def validated_ratio(rows: list[dict[str, Any]]) -> None:
-    """The validated default's fit seconds over the ``cbm`` fit's on the same scene (``vs_cbm`` on the
-    validated row): its budget is 2x."""
+    """The validated default's fit seconds over its CBM candidate's fit alone on the same scene (``vs_cbm``,
+    wall, and ``vs_cbm_cpu``, process CPU seconds, on the validated row; ``cbm_kind`` names it): its budget
+    is 2x."""
     for r in rows:
-        ref = next((x for x in rows if x["scene"] == r["scene"] and x["kind"] == "cbm"), None)
+        ref = next((x for x in rows if x["scene"] == r["scene"] and x["kind"] == cbm_reference()), None)
         if r["kind"] == "validated" and ref is not None:
-            r["vs_cbm"] = r["fit_s"] / ref["fit_s"]
+            r.update(vs_cbm=r["fit_s"] / ref["fit_s"], vs_cbm_cpu=r["cpu_s"] / max(ref["cpu_s"], 1e-9),
+                     cbm_kind=cbm_reference())
 
 
 def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: int) -> list[dict[str, Any]]:
@@ -181,10 +203,11 @@ def tiling(kinds: list[str], sizes: list[int], n: int, seed: int, tile_pixels: i
     return rows
 
 
-def _timed_fit(inp: FitInput, kind: str) -> float:
-    t0 = time.perf_counter()
-    fit_model(inp, kind)
-    return time.perf_counter() - t0
+def _timed_fit(inp: FitInput, kind: str) -> tuple[float, float]:
+    """(wall, process CPU) seconds of one fit."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fit_model(inp, kind, **fit_opts(kind))
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def global_table(scenes: list[str], size: int, seed: int, split: LightSplit) -> None:
@@ -274,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tiling", type=_sizes, default=[], metavar="SIZES",
                     help="only compare tiled and whole-image fits at these sizes (e.g. 256,512), stone")
     ap.add_argument("--tile-pixels", type=int, default=1 << 16)
+    ap.add_argument("--candidates", default="",
+                    help="comma list of the validated fit's candidates, CBM variant first (default: its own)")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     kinds = [k for k in args.models.split(",") if k] or models.names()
@@ -282,6 +307,14 @@ def main(argv: list[str] | None = None) -> int:
             models.get(k)
     except InputError as exc:
         ap.error(f"--models: {exc}")
+    VALIDATED_OPTS.clear()
+    if args.candidates:
+        VALIDATED_OPTS["candidates"] = [c for c in args.candidates.split(",") if c]
+        try:
+            for k in VALIDATED_OPTS["candidates"]:
+                models.get(k)
+        except InputError as exc:
+            ap.error(f"--candidates: {exc}")
     bad = [sc for sc in args.cost_scenes if sc not in SCENES]
     if bad or not args.cost_scenes:
         ap.error(f"--cost-scenes: expected a comma list from {','.join(SCENES)}, got {bad or 'nothing'}")
@@ -353,12 +386,13 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows:
             mem = (f"  peak {r['peak_mb']:6.0f} MB (input {r['input_mb']:.0f}, model {r['model_mb']:.0f})"
                    if "peak_mb" in r else "")
-            print(f"  {r['scene']:7s} {r['kind']:18s} fit {r['fit_s']:7.3f}s  read {r['read_s']:6.3f}s "
+            print(f"  {r['scene']:7s} {r['kind']:18s} fit {r['fit_s']:7.3f}s (cpu {r['cpu_s']:7.3f}s)  "
+                  f"read {r['read_s']:6.3f}s "
                   f"({r['reads']})  ratio {r['ratio']:5.2f}{mem}")
         for r in rows:
             if "vs_cbm" in r:
-                print(f"  {r['scene']:7s} validated costs {r['vs_cbm']:.2f} x the cbm fit on the same input "
-                      "(budget: 2x)")
+                print(f"  {r['scene']:7s} validated costs {r['vs_cbm']:.2f} x the {r['cbm_kind']} fit on the same "
+                      f"input, {r['vs_cbm_cpu']:.2f} x in CPU seconds (budget: 2x)")
     print(f"\nwrote {OUT / 'models.csv'}, {OUT / 'models_boxplot.png'}"
           + ("" if args.no_cost else f", {OUT / 'models_cost.csv'}"))
     return 0

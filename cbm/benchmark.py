@@ -140,6 +140,10 @@ def run_method(kind: str, ds: Dataset, *, repeats: int = 3,
     if size_on_disk is not None:
         row["disk_bytes"] = int(size_on_disk(m))
     row["fallbacks"] = ";".join(f"{k}={v}" for k, v in _flat_counts(m.diagnostics).items())
+    if m.kind == "validated":
+        from cbm.models.validated import summary_line
+
+        row["choice"] = summary_line(m)
     return row
 
 

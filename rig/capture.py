@@ -35,18 +35,20 @@ def rig_snapshot(rig: Rig) -> dict[str, Any]:
 
 def run_capture(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Callable[[float], None],
                 progress: bool, retry: RetryPolicy | None = None,
-                report: bool = False, connected: bool = False) -> tuple[CaptureResult, dict[str, Any] | None]:
-    """Capture the rest of `writer`'s plan on `rig`; with `fit`, separate as positions complete and fit."""
+                report: bool = False, connected: bool = False, fit_options: dict[str, Any] | None = None
+                ) -> tuple[CaptureResult, dict[str, Any] | None]:
+    """Capture the rest of `writer`'s plan on `rig`; with `fit`, separate as positions complete and fit
+    (with `fit_options`, e.g. ``{"target": "captured"}`` for the validated fit)."""
     try:
         return _capture_and_fit(rig, writer, fit=fit, sleep=sleep, progress=progress, retry=retry, report=report,
-                                connected=connected)
+                                connected=connected, fit_options=fit_options)
     finally:
         writer.release()  # the session's lock is held until the model and report are written too
 
 
 def _capture_and_fit(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep: Callable[[float], None],
-                     progress: bool, retry: RetryPolicy | None, report: bool, connected: bool
-                     ) -> tuple[CaptureResult, dict[str, Any] | None]:
+                     progress: bool, retry: RetryPolicy | None, report: bool, connected: bool,
+                     fit_options: dict[str, Any] | None = None) -> tuple[CaptureResult, dict[str, Any] | None]:
     plan: Plan = writer.plan
     fitter = None
     if fit:
@@ -56,7 +58,7 @@ def _capture_and_fit(rig: Rig, writer: SessionWriter, *, fit: str | None, sleep:
                             [p.id for p in plan.patterns.patterns()], model=fit,
                             lit_of=lit_fraction_source(writer.manifest, plan.patterns.patterns()),
                             fit_light_dirs=_calibrated_dirs(writer.manifest, plan), exposures=plan.exposures,
-                            correct=radiometric_correction(writer.manifest))
+                            correct=radiometric_correction(writer.manifest), fit_options=fit_options)
         amb = [f for f in plan.frames() if f.position is None]
         if amb and all(f.index < writer.done for f in amb):  # resumed after the ambient frame(s)
             from cbm.io.images import read_image

@@ -30,10 +30,12 @@ class LiveFitter:
     def __init__(self, light_dirs: dict[str, np.ndarray], checker_ids: list[str], *, model: str = "ptm",
                  black_level: float | None = None, ambient: np.ndarray | None = None,
                  lit_of: LitFractions | None = None, fit_light_dirs: dict[str, np.ndarray] | None = None,
-                 exposures: tuple[float, ...] = (1.0,), correct: Correction | None = None) -> None:
+                 exposures: tuple[float, ...] = (1.0,), correct: Correction | None = None,
+                 fit_options: dict[str, Any] | None = None) -> None:
         self.light_dirs = light_dirs
         self.checker_ids = checker_ids
         self.model = model
+        self.fit_options = dict(fit_options or {})  # passed to the fit (e.g. the validated fit's target)
         self.black_level = black_level
         self.ambient = ambient
         self.lit_of = lit_of
@@ -100,7 +102,7 @@ class LiveFitter:
         ss = SeparatedSession(np.asarray([self.fit_light_dirs[n] for n in order]), order, seps)
         self.separated = ss
         t_sep = time.monotonic()
-        model = fit_model(self._fit_input(ss), self.model)
+        model = fit_model(self._fit_input(ss), self.model, **self.fit_options)
         t_fit = time.monotonic()
         save_model(model, out)
         t_end = time.monotonic()

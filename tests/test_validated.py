@@ -21,6 +21,7 @@ from cbm.models.validated import (
     dome_folds,
     part_box,
     query_directions,
+    region_errors,
     summary_line,
 )
 
@@ -457,6 +458,29 @@ def test_cbm_fit_defaults_to_validated_and_the_other_commands_take_it(tmp_path, 
     assert (tmp_path / "m.ptm").stat().st_size > 0
     assert main(["fit", str(tmp_path / "fit.lp"), "--model", "ptm", "--out", str(tmp_path / "p")]) == 0
     assert load_model(tmp_path / "p").kind == "ptm"  # an explicit --model fits that model alone
+    # --target: the distance the candidates are scored at, recorded in the model; the line says which
+    dome_model = load_model(tmp_path / "m").fitted
+    assert dome_model.params["target"] == "dome" and "at a new light on the dome" in line
+    assert main(["fit", str(tmp_path / "fit.lp"), "--target", "captured", "--out", str(tmp_path / "c"),
+                 "--no-progress"]) == 0
+    line = next(x for x in capsys.readouterr().err.splitlines() if x.startswith("validated: "))
+    got = load_model(tmp_path / "c").fitted
+    assert got.params["target"] == "captured" and got.params["distance_factor"] == 1.0
+    assert "at a held-out captured light" in line and ", K-fold " not in line
+    np.testing.assert_allclose(got.score_rmse(), got.cv_rmse, rtol=1e-6)
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--target", "near"], "argument --target: invalid choice: 'near'"),
+    (["--target", "captured", "--model", "ptm"], "--target applies to the validated fit"),
+])
+def test_cbm_fit_target_bad_values_are_one_line_errors(tmp_path, argv, says):
+    from tests.conftest import run_cli
+
+    (tmp_path / "fit.lp").write_text("1\nmissing.png 0 0 1\n")
+    r = run_cli("cbm", "fit", str(tmp_path / "fit.lp"), "--out", str(tmp_path / "m"), *argv)
+    assert r.returncode == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "m").exists()
 
 
 def test_rig_capture_fit_defaults_to_validated(tmp_path: Path):
@@ -475,6 +499,34 @@ def test_rig_capture_fit_defaults_to_validated(tmp_path: Path):
     assert len(won) == 1 and "of pixels (" in won[0]  # the fit says how much of the image each model won
 
 
+def test_rig_capture_and_replay_fit_take_the_target(tmp_path: Path):
+    from cbm.lights import hemisphere
+    from rig.positions import positions_yaml
+    from tests.conftest import run_cli
+
+    pos = tmp_path / "pos.yaml"
+    pos.write_text(positions_yaml(hemisphere(12), settle_s=0.0))
+    base = ("capture", "--positions", str(pos), "--size", "24", "--scene", "stone", "--no-progress")
+    for argv, says in ((("--target", "captured"), "--target applies to the fit: give --fit too"),
+                       (("--fit", "--model", "ptm", "--target", "dome"), "--target applies to the validated fit"),
+                       (("--fit", "--target", "far"), "argument --target: invalid choice: 'far'")):
+        r = run_cli("rig", *base, "--out", str(tmp_path / "bad"), *argv)
+        assert r.returncode == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert not (tmp_path / "bad").exists()  # checked before the rig connects
+    r = run_cli("rig", *base, "--out", str(tmp_path / "S"), "--fit", "--no-report", "--target", "captured")
+    assert r.returncode == 0, r.stderr
+    assert load_model(tmp_path / "S" / "model.cbm").fitted.params["target"] == "captured"
+    assert any("at a held-out captured light" in x for x in r.stdout.splitlines() if x.startswith("rig: validated"))
+    r = run_cli("rig", "replay", str(tmp_path / "S"), "--out", str(tmp_path / "R"), "--fit", "--model", "ptm",
+                "--target", "captured", "--no-progress")
+    assert r.returncode == 2 and "--target applies to the validated fit" in r.stderr, r.stderr
+    assert not (tmp_path / "R").exists()
+    r = run_cli("rig", "replay", str(tmp_path / "S"), "--out", str(tmp_path / "R"), "--fit", "--target", "dome",
+                "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert load_model(tmp_path / "R" / "model.cbm").fitted.params["target"] == "dome"
+
+
 def test_report_shows_the_choice_map(mixed, tmp_path):
     import base64
     import io
@@ -491,6 +543,15 @@ def test_report_shows_the_choice_map(mixed, tmp_path):
     assert summary_line(model) in page
     for name, share in model.fitted.won().items():
         assert f"{name}</td><td>{100 * share:.1f} %</td>" in page
+    # the score the choice minimized beside the K-fold error, over the sample and over each model's regions
+    v = model.fitted
+    errs = region_errors(v)
+    for name in v.won():
+        e = errs[name]
+        assert (f"<td>{255 * v.diagnostics['score_rmse'][name]:.2f}</td><td>{255 * v.diagnostics['cv_rmse'][name]:.2f}"
+                f"</td><td>{255 * e[1]:.2f}</td><td>{255 * e[2]:.2f}</td>") in page
+    assert 'alt="score of the chosen model per region (RMSE at a held-out captured light)' in page
+    assert 'alt="K-fold held-out RMSE of the chosen model per region' in page
     # the map image: each pixel in its region's model colour
     import matplotlib.pyplot as plt
 
@@ -588,3 +649,27 @@ def test_linear_inputs_get_one_response():
     d, g = odd_shadows(lf, size=8)
     assert not any(c.endswith("@linear") for c in default_candidates(make_fit_input(lf, d + g, None)))
     assert not any(c.endswith("@linear") for c in default_candidates(make_fit_input(lf, d, g, encoding="srgb")))
+
+
+def test_region_errors_and_summary_line_give_the_score_and_the_k_fold_error(odd, mixed):
+    # recomputed from the stored per-region arrays: each model over the regions it won, pixel-weighted
+    for v in (odd[3], mixed[3].fitted):
+        errs = region_errors(v)
+        j = v.pixel_choice()
+        tiles = np.arange(v.shape[0]) // v.tile, np.arange(v.shape[1]) // v.tile
+        for name, (share, score, kfold) in errs.items():
+            on = np.ones(j.shape, bool) if name == "validated" else j == v.candidates.index(name)
+            want = [float(np.sqrt(np.mean((np.take_along_axis(a, v.choice[..., None].astype(int), 2)[..., 0]
+                                           [tiles[0]][:, tiles[1]] ** 2)[on]))) for a in (v.score_rmse(), v.cv_rmse)]
+            assert share == pytest.approx(on.mean()) and score == pytest.approx(want[0], rel=1e-5)
+            assert kfold == pytest.approx(want[1], rel=1e-5)
+        line = summary_line(v)
+        whole = errs["validated"]
+        if v.params["target"] == "dome":  # the score is not the K-fold error: both are given
+            assert whole[1] < whole[2]
+            assert line.startswith(f"validated: RMSE x255 at a new light on the dome {255 * whole[1]:.2f}, "
+                                   f"K-fold {255 * whole[2]:.2f} (")
+        else:
+            assert line.startswith(f"validated: RMSE x255 at a held-out captured light {255 * whole[2]:.2f} (")
+        for name in v.won():
+            assert f"{name} {255 * errs[name][1 if v.params['target'] == 'dome' else 2]:.2f}" in line

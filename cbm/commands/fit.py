@@ -26,12 +26,37 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--space", choices=("encoded", "linear"), default=None,
                    help="baselines (ptm, hsh, rbf): fit the stored encoded values (default for 8-bit sRGB "
                         "inputs, as RTIBuilder/Relight do) or linear values")
+    add_target_argument(p)
     p.add_argument("--scheduler", metavar="local:N|ADDRESS",
                    help="fit the tiles on Dask: local:N starts a LocalCluster of N workers, ADDRESS is a running "
                         "scheduler (tcp://host:8786); needs cbm-rig[dask]. Default: this process")
     p.add_argument("--list", action="store_true", help="list the model kinds and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=run)
+
+
+TARGETS = ("dome", "captured")  # cbm.models.validated.TARGETS (not imported here: the CLI starts without numpy)
+
+
+def add_target_argument(p: argparse.ArgumentParser) -> None:
+    """``--target dome|captured``: where the validated fit scores its candidates (``cbm fit``, ``rig capture
+    --fit``, ``rig replay --fit``); read it with :func:`target_option`."""
+    p.add_argument("--target", choices=TARGETS, default=None,
+                   help="validated fit: score each candidate at a new light anywhere on the dome (dome, the "
+                        "default: interactive relighting) or one light spacing from the captured ones (captured: "
+                        "the K-fold error, for new lights like held-out captured ones)")
+
+
+def target_option(model: str, target: str | None) -> dict[str, Any]:
+    """The fit option of ``--target`` (``{}`` when not given); a one-line :class:`InputError` when ``model``
+    is not the validated fit, which alone scores candidates."""
+    from cbm.errors import InputError
+
+    if target is None:
+        return {}
+    if model != "validated":
+        raise InputError(f"--target applies to the validated fit (the default --model), not {model!r}")
+    return {"target": target}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     space = {} if args.space is None else {"space": args.space}
     if space and models.get(args.model).input != "image":
         raise InputError(f"--space applies to the single-stack baselines (ptm, hsh, rbf), not {args.model!r}")
+    opts = {**space, **target_option(args.model, args.target)}
     if args.scheduler:
         from cbm.distributed import open_source
 
@@ -73,11 +99,11 @@ def run(args: argparse.Namespace) -> int:
 
     def fit_it(**kw: Any) -> Model:
         if not args.scheduler:
-            return fit_model(inp, kind, components=args.components, **space, **kw)
+            return fit_model(inp, kind, components=args.components, **opts, **kw)
         from cbm.distributed import connect, fit_distributed
 
         with connect(args.scheduler) as client:
-            return fit_distributed(src, kind, client, components=args.components, **space,
+            return fit_distributed(src, kind, client, components=args.components, **opts,
                                    scratch=Path(args.out).resolve().parent, **kw)
 
     if args.no_progress or not sys.stderr.isatty():

@@ -148,31 +148,49 @@ def choice_map_uri(fitted: Any) -> str:
 
 
 def choice_section(fitted: Any) -> str:
-    """The section for a validated model: its choice map, each model's share and cross-validated error, and
-    the chosen model's held-out error per region (a heat map)."""
+    """The section for a validated model: its choice map; each model's share, the score the choice minimized
+    (the error at a new light of the fit's target) and the K-fold held-out error, over the fold fits' sample
+    and over the regions it won; and the chosen model's score and K-fold error per region (heat maps)."""
     from cbm.io.viewer import CHOICE_COLORS
+    from cbm.models.validated import region_errors, summary_line, target_words
 
     won = fitted.won()
     cv = fitted.diagnostics.get("cv_rmse", {})
+    sc = fitted.diagnostics.get("score_rmse", cv)
+    regions = region_errors(fitted)
+
+    def x255(d: dict[str, Any], name: str) -> str:
+        return f"{255 * d[name]:.2f}" if name in d else "n/a"
+
+    def by_region(name: str) -> list[str]:
+        e = regions.get(name)
+        return ["-", "-"] if e is None else [f"{255 * e[1]:.2f}", f"{255 * e[2]:.2f}"]
+
     rows = []
     for j, name in enumerate(fitted.candidates):
         col = ",".join(str(int(255 * x)) for x in CHOICE_COLORS[j % len(CHOICE_COLORS)])
         sw = f'<span style="display:inline-block;width:12px;height:12px;background:rgb({col})"></span>'
-        rows.append([f"{sw} {html.escape(name)}", f"{100 * won.get(name, 0.0):.1f} %",
-                     f"{255 * cv[name]:.2f}" if name in cv else "n/a"])
+        rows.append([f"{sw} {html.escape(name)}", f"{100 * won.get(name, 0.0):.1f} %", x255(sc, name),
+                     x255(cv, name), *by_region(name)])
     if "validated" in cv:
-        rows.append(["the choice", "100 %", f"{255 * cv['validated']:.2f}"])
-    from cbm.models.validated import summary_line
-
-    chosen = np.take_along_axis(np.asarray(fitted.cv_rmse), np.asarray(fitted.choice)[..., None].astype(int),
-                                axis=2)[..., 0]
-    per_px = chosen[np.arange(fitted.shape[0]) // fitted.tile][:, np.arange(fitted.shape[1]) // fitted.tile]
-    items = [("choice map (one colour per model)", choice_map_uri(fitted)),
-             (f"cross-validated RMSE of the chosen model per region, 0 to {255 * float(per_px.max()):.1f} / 255",
-              _heat_uri(per_px, float(per_px.max())))]
-    tab = _table(rows, ["model", "pixels won", f"{fitted.params.get('score_encoding', '')} CV RMSE (8-bit)"])
+        rows.append(["the choice", "100 %", x255(sc, "validated"), x255(cv, "validated"), *by_region("validated")])
+    tiles = np.arange(fitted.shape[0]) // fitted.tile, np.arange(fitted.shape[1]) // fitted.tile
+    idx = np.asarray(fitted.choice)[..., None].astype(int)
+    target = target_words(fitted.params)
+    items = [("choice map (one colour per model)", choice_map_uri(fitted))]
+    for what, a in ((f"score of the chosen model per region (RMSE {target})", fitted.score_rmse()),
+                    ("K-fold held-out RMSE of the chosen model per region", fitted.cv_rmse)):
+        per_px = np.take_along_axis(np.asarray(a), idx, axis=2)[..., 0][tiles[0]][:, tiles[1]]
+        items.append((f"{what}, 0 to {255 * float(per_px.max()):.1f} / 255", _heat_uri(per_px, float(per_px.max()))))
+    enc = fitted.params.get("score_encoding", "")
+    tab = _table(rows, ["model", "pixels won", f"score: {enc} RMSE {target} (8-bit)",
+                        f"{enc} K-fold CV RMSE (8-bit)", "score, its regions", "K-fold, its regions"])
     return (f"<p>{html.escape(summary_line(fitted))}; regions of {fitted.tile} x {fitted.tile} px, blended over "
-            f"{fitted.params.get('blend')} px.</p>" + _figure_grid(items) + tab)
+            f"{fitted.params.get('blend')} px. The choice minimizes the score: each candidate's error estimated "
+            f"{html.escape(target)} (distance factor {fitted.params.get('distance_factor', 1.0)}: from its "
+            "fold fits' error at their own lights towards their K-fold held-out error). The first two error "
+            "columns are over the pixels the fold fits saw, the last two over the regions the model won.</p>"
+            + _figure_grid(items) + tab)
 
 
 def report_for_input(inp: Any, *, title: str, summary: dict[str, Any] | None = None,

@@ -54,8 +54,8 @@ from cbm.errors import InputError
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
 __all__ = ["ValidatedModel", "StoredAsLinear", "fit_validated", "dome_folds", "blend_weight", "part_box",
-           "candidate_options", "default_candidates", "summary_line", "AS_LINEAR", "TARGETS", "distance_factor",
-           "query_directions"]
+           "candidate_options", "default_candidates", "summary_line", "region_errors", "target_words", "AS_LINEAR",
+           "TARGETS", "distance_factor", "query_directions"]
 
 CLASSIC = ("ptm", "hsh3", "rbf")
 FOLDS = 4
@@ -403,18 +403,62 @@ class ValidatedModel:
         }
 
 
+def region_errors(fitted: ValidatedModel) -> dict[str, tuple[float, float, float]]:
+    """Per chosen candidate, over the regions it won: (share of the pixels, RMSE of the score the choice
+    minimized (:meth:`ValidatedModel.score_rmse`), K-fold held-out RMSE), both in the scoring encoding (0..1);
+    ``"validated"``: the same over the whole image (each region its chosen candidate's). Regions are weighted
+    by their pixels; regions the fold fits did not see count with their estimated errors."""
+    h, w, _ = fitted.shape
+    t = fitted.tile
+    ty, tx = fitted.choice.shape
+    area = (np.minimum(np.arange(1, ty + 1) * t, h) - np.arange(ty) * t)[:, None] * \
+        (np.minimum(np.arange(1, tx + 1) * t, w) - np.arange(tx) * t)[None, :]
+    idx = fitted.choice[..., None].astype(np.int64)
+    chosen = [np.take_along_axis(a.astype(np.float64), idx, axis=2)[..., 0] ** 2
+              for a in (fitted.score_rmse(), fitted.cv_rmse)]
+
+    def rms(a: np.ndarray, where: np.ndarray) -> float:
+        return float(np.sqrt((a * area)[where].sum() / max(float(area[where].sum()), 1.0)))
+
+    out: dict[str, tuple[float, float, float]] = {}
+    for name in fitted.won():
+        on = fitted.choice == fitted.candidates.index(name)
+        out[name] = (float(area[on].sum()) / (h * w), rms(chosen[0], on), rms(chosen[1], on))
+    every = np.ones(fitted.choice.shape, bool)
+    out["validated"] = (1.0, rms(chosen[0], every), rms(chosen[1], every))
+    return out
+
+
+def target_words(params: dict[str, Any]) -> str:
+    """What the choice's score estimates, in words (``params["target"]``)."""
+    return {"dome": "at a new light on the dome", "captured": "at a held-out captured light"}.get(
+        str(params.get("target", "captured")), str(params.get("target")))
+
+
 def summary_line(model: Any) -> str:
-    """One line: how much of the image each model won, and how it was validated."""
+    """One line: the error the choice minimized and the K-fold held-out error (8-bit RMSE in the scoring
+    encoding; the whole image, then over each model's regions), how much of the image each model won, and how
+    it was validated."""
     fitted = getattr(model, "fitted", model)
     if not isinstance(fitted, ValidatedModel):
         return f"{getattr(fitted, 'kind', '?')}: one model for the whole image"
-    won = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fitted.won().items())
     p = fitted.params
     if not p.get("cv", True):
+        won = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fitted.won().items())
         return f"validated: {won} of pixels (too few lights to hold any out: {p.get('lights')} lights)"
+    errs = region_errors(fitted)
+    whole = errs.pop("validated")
+    captured = str(p.get("target", "captured")) == "captured"
+
+    def pair(e: tuple[float, float, float]) -> str:
+        return f"{255 * e[2]:.2f}" if captured else f"{255 * e[1]:.2f}, K-fold {255 * e[2]:.2f}"
+
+    won = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fitted.won().items())
+    per = "; ".join(f"{k} {pair(e)}" for k, e in errs.items())
     resp = {"stored-as-linear": "; CBM on the stored values taken as linear",
             "srgb-decoded": "; CBM on sRGB-decoded values"}.get(str(p.get("response")), "")
-    return f"validated: {won} of pixels ({p['folds']}-fold CV over {p['lights']} lights{resp})"
+    return (f"validated: RMSE x255 {target_words(p)} {pair(whole)} ({per}); {won} of pixels "
+            f"({p['folds']}-fold CV over {p['lights']} lights{resp})")
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ValidatedModel:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
+from cbm.commands.fit import add_target_argument
 from cbm.scenes import MITSUBA_SCENES, SCENES
 from rig.errors import ConfigError
 
@@ -39,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--fit", action="store_true", help="separate while capturing and fit a model at the end")
     p.add_argument("--model", default="validated",
                    help="model kind for --fit (default validated; see `cbm fit x --list`)")
+    add_target_argument(p)
     p.add_argument("--no-report", action="store_true", help="with --fit: skip the HTML report (report.html)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     p.add_argument("--overwrite", action="store_true", help="replace an existing session folder")
@@ -79,6 +82,20 @@ def _brackets(text: str | None) -> tuple[float, ...]:
     return ex
 
 
+def fit_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The options of --fit's fit (``--target``); ConfigError (exit 2) for one given without --fit or for a
+    model that does not take it."""
+    from cbm.commands.fit import target_option
+    from cbm.errors import InputError
+
+    if args.target is not None and not args.fit:
+        raise ConfigError("--target applies to the fit: give --fit too")
+    try:
+        return target_option(args.model, args.target)
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def check_before_capture(args: argparse.Namespace) -> None:
     """Everything about the options that can be checked before the rig connects and the arm moves:
     the model kind of --fit, the pattern options, an --out that is a file. ConfigError (exit 2) otherwise."""
@@ -95,6 +112,7 @@ def check_before_capture(args: argparse.Namespace) -> None:
             models.get(args.model)
         except InputError as exc:
             raise ConfigError(f"--model: {exc}") from None
+    fit_options(args)
     if not args.resume:
         try:
             PatternConfig(square=args.square, step=args.step)
@@ -218,7 +236,8 @@ def _capture(rig, writer, args, sleep, retry=None, connected=False, fit=True,  #
         with hint_on_error(f"continue with: rig capture --resume {writer.root}"):  # disk full, read-only...
             result, summary = run_capture(rig, writer, fit=args.model if args.fit and fit else None,
                                           sleep=sleep or time.sleep, progress=not args.no_progress, retry=retry,
-                                          report=not getattr(args, "no_report", True), connected=connected)
+                                          report=not getattr(args, "no_report", True), connected=connected,
+                                          fit_options=fit_options(args))
     except KeyboardInterrupt:
         print(f"rig: interrupted at frame {writer.done} of {len(writer.plan.frames())}; projector dark, arm "
               f"parked; resume with: rig capture --resume {writer.root}", file=sys.stderr)

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from cbm.commands.fit import add_target_argument
+from rig.commands.capture import fit_options
 from rig.errors import ConfigError, ReplayError
 
 
@@ -17,6 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--fit", action="store_true", help="separate and fit as in a live capture")
     p.add_argument("--model", default="validated",
                    help="model kind for --fit (default validated, as rig capture --fit)")
+    add_target_argument(p)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=run)
@@ -36,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
             models.get(args.model)
         except InputError as exc:
             raise ConfigError(f"--model: {exc}") from None
+    opts = fit_options(args)
     src = read_session(args.session, require_complete=True)  # holds the source's shared lock from here on
     check = verify_session(src.root, lock=False)
     if not check.ok:
@@ -58,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
                                   resume_hint=again)
     try:
         result, summary = run_capture(rig, writer, fit=args.model if args.fit else None, sleep=no_sleep,
-                                      progress=not args.no_progress)
+                                      progress=not args.no_progress, fit_options=opts)
     except CaptureAborted as exc:
         cause = exc.__cause__
         raise ReplayError(str(cause) if isinstance(cause, ReplayError) else str(exc)) from None
