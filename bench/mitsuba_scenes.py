@@ -25,7 +25,7 @@ seeds at two lights, relative RMS of direct, global and full (RMS difference / s
 ``--sweeps`` runs stability sweeps on the rendered truth, no new renders: camera noise (sigma 0, 0.01, 0.05),
 fewer lights (30, 12, 6 of the 30, nearest to ``hemisphere(n)``), grazing lights only (elevation <= 80,
 <= 35 deg), saturation (gain 1, 4, clipped samples masked), and prints each method's breakdown point
-(``cbm.benchmark.breakdown``).
+(``cbm.benchmark.breakdown``), charted in bench/out/mitsuba_stability_SCENE.png (X: the breakdown point).
 
 Renders are cached (``cbm.synth.mitsuba3.cache_dir()``); a second run only fits. Writes
 bench/out/mitsuba_scenes.csv, bench/out/mitsuba_noise.csv and bench/out/mitsuba_scenes.png.
@@ -316,6 +316,9 @@ def main(argv: list[str] | None = None) -> int:
             sweep_out.append((name, run_sweeps(datasets[0], sk, args.seed, default, default_opts), sk))
             write_csv([dict(r, scene=n) for n, sw, _ in sweep_out for rs in sw.values() for r in rs],
                       out / "mitsuba_stability.csv")
+            from cbm.io.benchreport import stability_grid_png
+
+            stability_grid_png(sweep_out[-1][1], sk, out / f"mitsuba_stability_{name}.png")
         if args.noise:
             noise += noise_rows(name, args.size, args.seed, args.spp)
     write_csv(rows, out / "mitsuba_scenes.csv")
@@ -352,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nBreakdown points on {name} (first condition with RMSE > 2x the benign end and > 1/255):")
         print(bm.format_breakdowns(sw, sk))
     print(f"\nwrote {out}/mitsuba_scenes.csv, mitsuba_scenes_info.csv, mitsuba_scenes.png"
-          + (", mitsuba_stability.csv" if sweep_out else ""))
+          + (", mitsuba_stability.csv, mitsuba_stability_*.png" if sweep_out else ""))
     return 0
 
 
