@@ -76,10 +76,10 @@ def true_specular(scene: Any, l: np.ndarray) -> np.ndarray:
 
 # ---- variants -------------------------------------------------------------------------------------------
 # name -> (registered kind, options over its defaults): the registered CBM variants, then ablations of the best
-_CBM = "cbm"
+_CBM = "cbm-phys"
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     **{k: (k, {}) for k in models.names() if k.startswith("cbm")},
-    # ablations (cbm.study.ABLATIONS): each a full option set of the variant it changes, fitted as "cbm"
+    # ablations (cbm.study.ABLATIONS): each a full option set of the variant it changes, fitted as "cbm-phys"
     **{name: (_CBM, opts) for name, opts in ABLATIONS.items()},
 }
 

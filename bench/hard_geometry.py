@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", default="cloth,gravel,foam,painted")
-    ap.add_argument("--variants", default="cbm-height,cbm", help="CBM variants (cbm.models.cbm.CONFIGS); the "
+    ap.add_argument("--variants", default="cbm-height,cbm-phys", help="CBM variants (cbm.models.cbm.CONFIGS); the "
                     "oracles replace the first one's shadow / global terms")
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)

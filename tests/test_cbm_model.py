@@ -53,7 +53,7 @@ def test_all_variants_registered():
 
 def test_cbm_beats_ptm_and_hsh3_at_held_out_lights(cloth):
     inp, lt, truth, _ = cloth
-    best = rmse(fit(inp, "cbm").render(lt), truth)
+    best = rmse(fit(inp, "cbm-phys").render(lt), truth)
     ptm = rmse(fit(inp, "ptm").render(lt), truth)
     hsh = rmse(fit(inp, "hsh3").render(lt), truth)
     assert best < 0.8 * min(ptm, hsh)
@@ -61,16 +61,16 @@ def test_cbm_beats_ptm_and_hsh3_at_held_out_lights(cloth):
 
 def test_true_shadows_bound_and_shadow_term_matters(cloth):
     inp, lt, truth, vis = cloth
-    m = fit_cbm(inp, **VARIANTS["cbm"])
-    oracle = TrueShadowOracle(fit_cbm(inp, **{**VARIANTS["cbm"], "shadow": "true"}), vis)
-    none = fit_cbm(inp, **{**VARIANTS["cbm"], "shadow": "none"})
+    m = fit_cbm(inp, **VARIANTS["cbm-phys"])
+    oracle = TrueShadowOracle(fit_cbm(inp, **{**VARIANTS["cbm-phys"], "shadow": "true"}), vis)
+    none = fit_cbm(inp, **{**VARIANTS["cbm-phys"], "shadow": "none"})
     e, eo, en = (rmse(x.render(lt), truth) for x in (m, oracle, none))
     assert eo < e < en
 
 
 def test_shadow_mask_follows_the_true_visibility(cloth):
     inp, lt, _, vis = cloth
-    m = fit_cbm(inp, **VARIANTS["cbm"])
+    m = fit_cbm(inp, **VARIANTS["cbm-phys"])
     pred = m.shadow_mask(lt)
     assert np.abs(pred - vis).mean() < 0.5 * np.abs(1 - vis).mean()
 
@@ -102,7 +102,7 @@ def test_paper_count_is_19_for_luminance_only():
 def test_plain_rti_input_and_multi_light_render(cloth):
     inp, lt, truth, _ = cloth
     rti = make_fit_input(inp.light_dirs, inp.total())
-    assert fit(rti, "cbm").meta()["components"] == ["direct"]
+    assert fit(rti, "cbm-phys").meta()["components"] == ["direct"]
     m = fit(rti, "cbm-rti")
     # global light still reaches cast shadows in whole images: a linear global term, fitted jointly
     assert m.meta()["params"]["plain_global"] is True and m.meta()["n_coefficients"] == 30 - 18 + 9
@@ -167,5 +167,5 @@ def test_nan_input_is_masked_not_propagated():
     d = np.random.default_rng(6).random((len(l), 6, 6, 3)).astype(np.float32)
     d[3, 2, 2] = np.nan
     d[5, 1, 1] = np.inf
-    m = fit(make_fit_input(l, d, 0.1 * d), "cbm")
+    m = fit(make_fit_input(l, d, 0.1 * d), "cbm-phys")
     assert np.isfinite(m.render(held_out())).all()

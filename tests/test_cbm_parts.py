@@ -46,11 +46,11 @@ def lambert_input(h: int = 12, w: int = 10):
 def test_variant_configs_keep_their_options() -> None:
     assert VARIANTS["cbm-height"] == {"shadow": "height", "global_model": "cosine", "spec_shape": "auto",
                                       "spec_space": "normal"}
-    assert VARIANTS["cbm"] == {**VARIANTS["cbm-height"], "shadow_residual": True}
+    assert VARIANTS["cbm-phys"] == {**VARIANTS["cbm-height"], "shadow_residual": True}
     assert CbmConfig.from_options(**VARIANTS["cbm-compact"]) == CONFIGS["cbm-compact"]
     assert CONFIGS["cbm-rti"].plain_global and CONFIGS["cbm-logistic"].shadow == "logistic"
     with pytest.raises(dataclasses.FrozenInstanceError):
-        CONFIGS["cbm"].shadow = "none"  # type: ignore[misc]
+        CONFIGS["cbm-phys"].shadow = "none"  # type: ignore[misc]
 
 
 @pytest.mark.parametrize("options,match", [
@@ -73,10 +73,10 @@ def test_config_is_validated(options, match) -> None:
 
 def test_options_override_the_config_and_unknown_ones_fail() -> None:
     inp = lambert_input()
-    m = fit_cbm(inp, CONFIGS["cbm"], global_model="gaussian")
+    m = fit_cbm(inp, CONFIGS["cbm-phys"], global_model="gaussian")
     assert m.params["global_model"] == "gaussian" and m.params["shadow"] == "height"
     with pytest.raises(ValueError, match="unknown CBM option"):
-        fit_cbm(inp, CONFIGS["cbm"], shadw="none")
+        fit_cbm(inp, CONFIGS["cbm-phys"], shadw="none")
 
 
 def test_a_registered_shadow_model_is_used_by_name() -> None:

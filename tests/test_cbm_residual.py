@@ -197,14 +197,73 @@ def test_tiled_fit_matches_whole_image(with_sheen):
     assert rmse(tiled.render(lh), whole.render(lh)) < 2e-3
 
 
-def test_separated_input_gets_cbm_inside():
+def separated_sheen() -> tuple[FitInput, np.ndarray, np.ndarray]:
+    """Separated input of a Lambertian surface with a sheen and a smooth global term: (input, held-out lights,
+    their truth)."""
     lf, lh = dome(30), held_lights()
     l = np.concatenate([lf, lh])
     d, _ = lambert(l, size=16)
     g = (0.05 * np.ones_like(d) * (0.5 + 0.5 * l[:, 2])[:, None, None, None]).astype(np.float32)
     s = sheen(l, size=16)
-    inp = make_fit_input(lf, d[:30] + s[:30], g[:30])
-    m = fit(inp, "cbm-res")
-    assert m.params["physical_kind"] == "cbm"
-    truth = d[30:] + s[30:] + g[30:]
+    return make_fit_input(lf, d[:30] + s[:30], g[:30]), lh, d[30:] + s[30:] + g[30:]
+
+
+def test_separated_input_gets_cbm_inside():
+    inp, lh, truth = separated_sheen()
+    m = fit(inp, "cbm")
+    assert m.kind == "cbm" and m.params["physical_kind"] in ("cbm-phys", "cbm-horizon")
+    assert set(m.params["physical_loo_rmse"]) == {"cbm-phys", "cbm-horizon"}
     assert rmse(m.render(lh), truth) < 0.5 * rmse(m.physical.render(lh), truth)
+    # the earlier name fits the same model
+    alias = fit(inp, "cbm-res")
+    assert alias.kind == "cbm-res" and rmse(alias.render(lh), m.render(lh)) < 1e-6
+
+
+def test_cbm_on_separated_input_survives_the_model_file_and_tiling(tmp_path):
+    inp, lh, _ = separated_sheen()
+    whole = fit_model(inp, "cbm")
+    assert isinstance(whole.fitted, ResidualModel)
+    back = load_model(save_model(whole, tmp_path / "m"))
+    np.testing.assert_allclose(back.render(lh, encoded=False), whole.render(lh, encoded=False), atol=1e-6)
+    tiled = fit_model(inp, "cbm", tile_pixels=4 * 16)
+    assert rmse(tiled.render(lh, encoded=False), whole.render(lh, encoded=False)) < 2e-3
+
+
+def test_a_file_of_the_earlier_cbm_loads_as_its_physical_terms(tmp_path):
+    from dataclasses import replace
+
+    from cbm.models.cbm import CbmModel
+
+    lf, lh = dome(30), held_lights()
+    d, _ = lambert(np.concatenate([lf, lh]), size=12)
+    phys = fit_model(make_fit_input(lf, d[:30], 0.1 * d[:30]), "cbm-phys")
+    old = replace(phys, fitted=replace(phys.fitted, kind="cbm"))  # what `cbm` stored before it had a residual
+    back = load_model(save_model(old, tmp_path / "old"))
+    assert isinstance(back.fitted, CbmModel) and back.kind == "cbm"
+    np.testing.assert_allclose(back.render(lh, encoded=False), phys.render(lh, encoded=False), atol=1e-6)
+
+
+def test_physical_part_is_the_candidate_that_predicts_left_out_lights():
+    from cbm.data import make_fit_input as mk
+    from cbm.synth.scene import make_scene
+    from tests.test_hard_geometry import H, W, block_direct, block_visibility, fit_lights
+
+    lf = fit_lights()
+    lh = held_lights()
+    # a block whose walls fall between pixels: the normals integrate to a flat field that casts no shadow;
+    # per-pixel horizons fitted to the shadows seen at the captured lights do cast them
+    block = mk(lf, block_direct(lf), np.zeros((len(lf), H, W, 3), np.float32))
+    m = fit(block, "cbm")
+    assert m.params["physical_kind"] == "cbm-horizon"
+    loo = m.params["physical_loo_rmse"]
+    assert loo["cbm-horizon"] < 0.95 * loo["cbm-phys"]
+    other = fit(block, "cbm", physical="cbm-phys")
+    truth = block_direct(lh)
+    assert (np.stack([block_visibility(x) for x in lh]) < 0.5).mean() > 0.05
+    assert rmse(m.render(lh), truth) < rmse(other.render(lh), truth)
+    # a height field (the simulator's sponge): its integrated heights cast the shadows, and are kept
+    s = make_scene("sponge", size=(32, 32), seed=0)
+    sponge = mk(lf, np.stack([s.direct(x) for x in lf]), np.stack([s.global_(x) for x in lf]))
+    m = fit(sponge, "cbm")
+    assert m.params["physical_kind"] == "cbm-phys"
+    assert m.params["physical_loo_rmse"]["cbm-phys"] < 0.9 * m.params["physical_loo_rmse"]["cbm-horizon"]

@@ -126,10 +126,10 @@ def test_tiled_height_field_sees_shadows_cast_across_tile_borders(thin_bands):
     # low lights from up and down the image: long shadows cast across the row bands
     low = np.array([light(a, e) for a, e in ((90, 12), (270, 12), (80, 18), (260, 18), (100, 25), (280, 25))])
     vis = np.stack([s.visibility(x) for x in low])
-    whole = fit(inp, "cbm", tile_pixels=1 << 30).shadow_mask(low)
-    tiled = fit(inp, "cbm", tile_pixels=48 * 6).shadow_mask(low)  # 8 bands of 6 rows
+    whole = fit(inp, "cbm-phys", tile_pixels=1 << 30).shadow_mask(low)
+    tiled = fit(inp, "cbm-phys", tile_pixels=48 * 6).shadow_mask(low)  # 8 bands of 6 rows
     # each band fitted alone, with no context beyond its rows: shadows cast across the borders are lost
-    alone = np.concatenate([fit(inp.rows(r, r + 6), "cbm", tile_pixels=1 << 30).shadow_mask(low)
+    alone = np.concatenate([fit(inp.rows(r, r + 6), "cbm-phys", tile_pixels=1 << 30).shadow_mask(low)
                             for r in range(0, 48, 6)], axis=1)
     err_whole, err_tiled, err_alone = (float(np.abs(m - vis).mean()) for m in (whole, tiled, alone))
     assert err_tiled < 1.1 * err_whole + 0.005, (err_tiled, err_whole)
@@ -146,7 +146,7 @@ def test_tiled_cbm_memory_is_bounded_by_the_tile_not_the_image():
         assert d.shape[1:3] == (rows, 96)
         inp = make_fit_input(FIT, d, np.stack([s.global_(x) for x in FIT]))
         tracemalloc.start()
-        fit(inp, "cbm", tile_pixels=96 * 48)
+        fit(inp, "cbm-phys", tile_pixels=96 * 48)
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
         inputs.append(inp.direct.nbytes + inp.global_.nbytes)
@@ -177,7 +177,7 @@ def test_rows_and_strided_views_carry_their_place():
 def test_progress_covers_prepare_and_tiles_and_ends_complete():
     inp, _ = scene_input("stone", 100)
     seen: list[tuple[int, int]] = []
-    fit(inp, "cbm", tile_pixels=100 * 10, progress=lambda d, t: seen.append((d, t)))  # bands of >= 48 rows
+    fit(inp, "cbm-phys", tile_pixels=100 * 10, progress=lambda d, t: seen.append((d, t)))  # bands of >= 48 rows
     assert seen[-1][0] == seen[-1][1]  # ends at 100%
     fractions = [d / t for d, t in seen]
     assert fractions == sorted(fractions) and len(seen) >= 4  # never goes back; prepare's tiles count too
@@ -190,14 +190,14 @@ def test_progress_covers_prepare_and_tiles_and_ends_complete():
 
 def test_tiled_diagnostics_count_each_pixel_once(thin_bands):
     inp, _ = scene_input("glossy", 48, seed=0)
-    whole = fit(inp, "cbm", tile_pixels=1 << 30).meta()["diagnostics"]
-    tiled = fit(inp, "cbm", tile_pixels=48 * 8).meta()["diagnostics"]  # 6 bands, 3 context rows each side
+    whole = fit(inp, "cbm-phys", tile_pixels=1 << 30).meta()["diagnostics"]
+    tiled = fit(inp, "cbm-phys", tile_pixels=48 * 8).meta()["diagnostics"]  # 6 bands, 3 context rows each side
     assert whole["specular_pixels"] > 500
     # tiles overlap by their context rows; their counts must not (sampled scalars may move a few pixels)
     assert abs(tiled["specular_pixels"] - whole["specular_pixels"]) <= 0.03 * whole["specular_pixels"]
 
 
-@pytest.mark.parametrize("kind", ["cbm", "cbm-rti", "cbm-logistic", "cbm-paper-class"])
+@pytest.mark.parametrize("kind", ["cbm", "cbm-phys", "cbm-rti", "cbm-logistic", "cbm-paper-class"])
 @pytest.mark.parametrize("lights", ["ring", "few", "hemisphere"])
 def test_degenerate_inputs_tiled_never_nan_and_counted_once(kind, lights, thin_bands):
     from test_cbm_model import _degenerate, fit_set, held_out
@@ -213,5 +213,6 @@ def test_degenerate_inputs_tiled_never_nan_and_counted_once(kind, lights, thin_b
     out = m.render(np.vstack([held_out(), light_dir(0, 90), light_dir(45, 5)]))
     assert np.isfinite(out).all()
     diag = m.meta()["diagnostics"]
+    diag = diag.get("physical", diag)  # `cbm`: its physical part's
     assert diag["global_zero"] == 64  # every pixel once, whatever the bands' context rows
     np.testing.assert_allclose(out[:, 0, 0], 0.0, atol=1e-6)  # never lit stays dark

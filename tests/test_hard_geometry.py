@@ -86,7 +86,7 @@ def test_block_shadows_at_unseen_lights_recovered_by_the_residual_not_by_the_hei
     vis_true = np.stack([block_visibility(l) for l in lh])
     assert (vis_true < 0.5).mean() > 0.08  # the held-out lights see real cast shadows
     errs = {}
-    for name in ("cbm-height", "cbm"):
+    for name in ("cbm-height", "cbm-phys"):
         m = fit_cbm(inp, CONFIGS[name], kind=name)
         pred = m.render_direct(lh)
         assert np.isfinite(pred).all()
@@ -94,8 +94,8 @@ def test_block_shadows_at_unseen_lights_recovered_by_the_residual_not_by_the_hei
         errs[name + " vis"] = float(np.abs(m.shadow_mask(lh) - vis_true).mean())
     # the flat field cannot cast the block's shadows; the residual carries them from the nearby captured lights
     assert errs["cbm-height vis"] > 0.05
-    assert errs["cbm vis"] < 0.45 * errs["cbm-height vis"]
-    assert errs["cbm"] < 0.6 * errs["cbm-height"]
+    assert errs["cbm-phys vis"] < 0.45 * errs["cbm-height vis"]
+    assert errs["cbm-phys"] < 0.6 * errs["cbm-height"]
 
 
 def test_residual_survives_the_model_file_and_a_tiled_fit(tmp_path):
@@ -105,10 +105,10 @@ def test_residual_survives_the_model_file_and_a_tiled_fit(tmp_path):
     lf = fit_lights()
     lh = random_dome(4, 2, avoid=lf)
     inp = make_fit_input(lf, block_direct(lf), np.zeros((len(lf), H, W, 3), np.float32))
-    whole = fit_model(inp, "cbm")
+    whole = fit_model(inp, "cbm-phys")
     assert whole.fitted.shadow_residual is not None
     assert whole.meta["coefficient_breakdown"]["shadow_residual"] == len(lf)
     back = load_model(save_model(whole, tmp_path / "m"))
     np.testing.assert_allclose(back.render(lh, encoded=False), whole.render(lh, encoded=False), atol=1e-6)
-    tiled = fit_model(inp, "cbm", tile_pixels=8 * W)
+    tiled = fit_model(inp, "cbm-phys", tile_pixels=8 * W)
     np.testing.assert_allclose(tiled.render(lh, encoded=False), whole.render(lh, encoded=False), atol=2e-3)

@@ -65,10 +65,10 @@ def test_brushed_metal_gets_a_lobe_alone_with_the_brushing_direction_and_predict
     inp = make_fit_input(fit_l, d, np.zeros_like(d))
     # the camera is given (distant): chosen from the data, it is chosen by the dielectric lobe, which a metal
     # misleads, and the metal's normals then make up for a near camera (held-out error as low, normals tilted)
-    m = fit_cbm(inp, CONFIGS["cbm"], spec_camera="distant", spec_shape="ggx")
+    m = fit_cbm(inp, CONFIGS["cbm-phys"], spec_camera="distant", spec_shape="ggx")
     truth = direct(held_l)
     err = np.sqrt(np.mean((m.render(held_l) - truth) ** 2))
-    m0 = fit_cbm(inp, CONFIGS["cbm"], spec_metal=False, spec_camera="distant", spec_shape="ggx")
+    m0 = fit_cbm(inp, CONFIGS["cbm-phys"], spec_metal=False, spec_camera="distant", spec_shape="ggx")
     err0 = np.sqrt(np.mean((m0.render(held_l) - truth) ** 2))
     assert m.specular is not None and m.specular.metal is not None
     assert m.specular.metal.mean() > 0.9

@@ -164,7 +164,7 @@ def test_the_cbm_highlight_needs_the_light_to_arrive():
     l = fib_dome(30)
     inp = FitInput(light_dirs=l, direct=np.stack([s.direct(x) for x in l]),
                    global_=np.stack([s.global_(x) for x in l]))
-    m = get("cbm").fit(inp)
+    m = get("cbm-phys").fit(inp)
     assert m.specular is not None and m.specular.space == "normal"
     low = fib_dome(60, 10, 25, seed=5)  # grazing: cast shadows
     vis = m.shadow_mask(low, ambient=False)
@@ -228,10 +228,10 @@ def test_camera_option_is_checked_and_a_fixed_camera_is_used():
                    global_=np.stack([s.global_(x) for x in l]))
     for bad in ("near", -1.0, 0):
         with pytest.raises(ValueError, match="spec_camera"):
-            get("cbm").fit(inp, spec_camera=bad)
+            get("cbm-phys").fit(inp, spec_camera=bad)
     with pytest.raises(ValueError, match="spec_shape"):
-        get("cbm").fit(inp, spec_shape="gaussian")  # eq. 7's shape, not a distribution around the normal
-    m = get("cbm").fit(inp, spec_camera=3.0, spec_shape="beckmann")
+        get("cbm-phys").fit(inp, spec_shape="gaussian")  # eq. 7's shape, not a distribution around the normal
+    m = get("cbm-phys").fit(inp, spec_camera=3.0, spec_shape="beckmann")
     assert m.specular.shape == "beckmann" and m.specular.camera == (11.5, 11.5, 72.0)
     assert m.params["spec_camera"] == [11.5, 11.5, 72.0]
 
@@ -253,9 +253,9 @@ def test_a_camera_fit_is_the_same_in_tiles_and_survives_the_model_file(tmp_path)
     d = np.stack([s.direct(x) for x in l])
     d = d - (0.6 * vis * s.ks * np.stack([s.specular_lobe(x) for x in l]))[..., None] + (vis * spec)[..., None]
     inp = make_fit_input(l, d.astype(np.float32), np.stack([s.global_(x) for x in l]))
-    whole = fit_model(inp, "cbm", tile_pixels=1 << 20)
-    tiled = fit_model(inp, "cbm", tile_pixels=40 * 48)
-    assert tile_rows(40 * 48, 40, 120, tile_halo(VARIANTS["cbm"])) < 120  # really in bands
+    whole = fit_model(inp, "cbm-phys", tile_pixels=1 << 20)
+    tiled = fit_model(inp, "cbm-phys", tile_pixels=40 * 48)
+    assert tile_rows(40 * 48, 40, 120, tile_halo(VARIANTS["cbm-phys"])) < 120  # really in bands
     assert whole.fitted.specular.camera is not None
     assert whole.fitted.specular.camera[2] == pytest.approx(80.0, rel=0.25)  # 2 widths of 40 px
     assert tiled.fitted.specular.camera == whole.fitted.specular.camera

@@ -39,7 +39,7 @@ def test_single_ring_is_recorded_in_the_cbm_diagnostics():
 
     ds = bm.SWEEPS["elevation"].build(SRC, (45.0, 45.0), 16, 0)
     m = fit(ds.fit, "cbm")
-    assert m.meta()["diagnostics"].get("global_rank_deficient") is True
+    assert m.meta()["diagnostics"]["physical"].get("global_rank_deficient") is True  # its physical part's
 
 
 def test_six_lights_breakdown_of_hsh3_is_its_order2_fallback_on_every_pixel():

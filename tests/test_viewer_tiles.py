@@ -49,7 +49,7 @@ def fitted() -> dict[str, Any]:
     return {"lights": l, "scene": sc, "ptm": get("ptm").fit(FitInput(light_dirs=l, direct=d + g)),
             # the page draws the height-field shadows, not `cbm`'s shadow residual (test below): cbm-height
             "cbm": get("cbm-height").fit(FitInput(light_dirs=l, direct=d, global_=g)),
-            "cbm-full": get("cbm").fit(FitInput(light_dirs=l, direct=d, global_=g))}
+            "cbm-full": get("cbm-phys").fit(FitInput(light_dirs=l, direct=d, global_=g))}
 
 
 def read_tile(path: Path) -> tuple[tuple[int, ...], bytes]:

@@ -194,7 +194,9 @@ def _drawn(model: Any) -> Any:
     model, since the viewer shows the file's values, as RTIViewer does."""
     fitted = getattr(model, "fitted", model)
     inner = getattr(fitted, "inner", None)
-    return fitted if inner is None else inner
+    fitted = fitted if inner is None else inner
+    # `cbm` (cbm.models.cbm_residual.ResidualModel): the page draws its physical part, `cbm-phys`
+    return getattr(fitted, "physical", fitted)
 
 
 def _pack(model: Any, name: str, bits: int) -> dict[str, Any]:
@@ -276,6 +278,9 @@ def undrawn_terms(model: Any) -> list[str]:
         won = [k for k in fitted.won() if _renderable(fitted.parts[k])]
         return undrawn_terms(fitted.parts[won[0]]) if won else []
     out = []
+    outer = getattr(model, "fitted", model)
+    if hasattr(getattr(outer, "inner", None) or outer, "physical"):
+        out.append("the residual component (drawn: the physical terms alone, as cbm-phys)")
     if getattr(fitted, "shadow_residual", None) is not None:
         out.append("the shadow residual at the captured lights (drawn: the height-field shadows alone, as "
                    "cbm-height)")

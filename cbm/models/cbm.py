@@ -111,10 +111,14 @@ _OURS = CbmConfig(shadow="height", labels="ratio", base="lambert", specular=True
                   spec_space="normal", spec_shape="auto", spec_camera="auto")
 # the product's variants (the paper's, cbm-paper-class and cbm-paper-interp, are cbm.study's)
 CONFIGS: dict[str, CbmConfig] = {
-    # the shadow residual on `cbm` alone (measured on the Mitsuba scenes: docs/decisions/hard-geometry.md); the
-    # other variants keep the height-field term of issue 15 as it was, 30 numbers per pixel
-    "cbm": CbmConfig.from_options(_OURS, shadow_residual=True),
+    # the shadow residual on `cbm-phys` alone (measured on the Mitsuba scenes: docs/decisions/hard-geometry.md);
+    # the other variants keep the height-field term of issue 15 as it was, 30 numbers per pixel. The name `cbm`
+    # is `cbm-phys` completed by a residual component (cbm.models.cbm_residual)
+    "cbm-phys": CbmConfig.from_options(_OURS, shadow_residual=True),
     "cbm-height": _OURS,
+    # the other physical candidate of `cbm` (cbm.models.cbm_residual.PHYSICAL_CANDIDATES): per-pixel horizons
+    # fitted to the shadow observations, where the surface is no height field (undercut pores)
+    "cbm-horizon": CbmConfig.from_options(_OURS, shadow="logistic", shadow_residual=True),
     "cbm-compact": CbmConfig.from_options(_OURS, global_color="lrgb"),
     "cbm-rti": CbmConfig.from_options(_OURS, plain_global=True),
     "cbm-logistic": CbmConfig.from_options(_OURS, shadow="logistic"),
@@ -290,7 +294,7 @@ class CbmModel:
 
 
 # ---------------------------------------------------------------------------------------------------------
-def fit_cbm(inp: FitInput, config: CbmConfig | None = None, *, kind: str = "cbm",
+def fit_cbm(inp: FitInput, config: CbmConfig | None = None, *, kind: str = "cbm-phys",
             prepared: CbmPrepared | None = None, params: ImageParams | None = None, **options: Any) -> CbmModel:
     """Fit a CBM variant to ``inp`` (see the module docstring and :data:`CONFIGS`).
 
@@ -300,7 +304,7 @@ def fit_cbm(inp: FitInput, config: CbmConfig | None = None, *, kind: str = "cbm"
         The direct (and, when separated, global) component of a band of rows or the whole image.
     config : CbmConfig, optional
         The variant's options (default: ``CbmConfig()``); ``options`` replace single fields of it
-        (``fit_cbm(inp, **VARIANTS["cbm"])``; unknown names are a ValueError).
+        (``fit_cbm(inp, **VARIANTS["cbm-phys"])``; unknown names are a ValueError).
     kind : str
         The registered name the model is stored as.
     prepared : CbmPrepared, optional
@@ -450,7 +454,7 @@ def tile_halo(opts: dict[str, Any] | CbmConfig) -> int:
     return max(h, shadow_model(cfg.shadow).halo)
 
 
-def prepare_cbm(inp: FitInput, config: CbmConfig | None = None, *, tile_pixels: int, kind: str = "cbm",
+def prepare_cbm(inp: FitInput, config: CbmConfig | None = None, *, tile_pixels: int, kind: str = "cbm-phys",
                 progress: Callable[[int, int], None] | None = None, **options: Any) -> CbmPrepared | None:
     """Image-wide state a tiled fit of ``inp`` shares between its tiles (None when one tile holds it all).
 
@@ -604,9 +608,12 @@ def register_variant(name: str, config: CbmConfig, description: str) -> None:
 
 
 _DESCRIPTIONS = {
-    "cbm": "CBM, ours: height-field horizon shadows, lambertian base, eq.7 highlights, cosine global per channel",
+    "cbm-phys": "CBM's physical terms alone (the cbm of issue 16's first round): height-field horizon shadows + their "
+                "residual between the captured lights, lambertian base, microfacet/metal lobes, cosine global",
     "cbm-compact": "CBM, ours, luminance x chroma global (21 coefficients per pixel)",
     "cbm-height": "CBM, ours, without the shadow residual: height-field horizons alone (the cbm of issue 15)",
+    "cbm-horizon": "CBM's physical terms with per-pixel horizon-logistic shadows (no height field) + their residual "
+                   "between the captured lights",
     "cbm-rti": "CBM for plain RTI images (no separation): cbm + a linear global term fitted jointly with the base",
     "cbm-logistic": "CBM, ours, per-pixel horizon-logistic shadows (no height field; purely per pixel)",
     "cbm-gaussian": "CBM (ours) with the paper's Gaussian global model (eq. 8)",

@@ -4,7 +4,7 @@
 
 per pixel and channel, with the fit lights l_i as centres (docs/decisions/cbm-residual.md):
 
-1. **Physical part**: a CBM variant (``cbm`` for separated input, ``cbm-rti`` for plain images) fitted as the
+1. **Physical part**: a CBM variant (``cbm-phys`` for separated input, ``cbm-rti`` for plain images) fitted as the
    registry fits it. ``response`` says which values it models on an sRGB input: ``"decoded"`` (linear
    radiance, the sRGB curve undone, as ``cbm-rti``) or ``"stored"`` (the stored values taken as linear, as
    ``cbm-rti@linear`` of :mod:`cbm.models.validated`; RealRTI's JPEGs hold nearly linear values).
@@ -25,7 +25,12 @@ per pixel and channel, with the fit lights l_i as centres (docs/decisions/cbm-re
 ``out`` is the decoding of the encoded value (clamped at 0, as :func:`cbm.fitspace.decode`) or, in the
 linear space, the value clamped at 0. Renders are linear, as the registry's contract asks.
 
-Registered as ``cbm-res`` (physical part ``cbm``) and ``cbm-rti-res`` (physical part ``cbm-rti``). Stores
+Registered as ``cbm`` (the product's CBM; physical part ``"auto"``: on separated input ``cbm-phys``, the height-
+field shadows, or ``cbm-horizon``, per-pixel horizons, whichever predicts left-out lights better over the image,
+:func:`resolve_physical`; ``cbm-rti`` on plain images), ``cbm-res`` (the same fit under its earlier name,
+unlisted, so model files written as ``cbm-res`` load) and ``cbm-rti-res`` (physical part ``cbm-rti``).
+A model file of the earlier ``cbm`` (the physical terms alone, kind ``cbm``) loads as that physical model
+(:func:`_load`). Stores
 the physical part's numbers plus ``N C + 1`` per pixel (alpha, the choice), like an RBF.
 
 Model file: the physical part's arrays prefixed ``phys.`` (its meta in ``params.physical``), ``res.alpha``
@@ -36,7 +41,7 @@ Model file: the physical part's arrays prefixed ``phys.`` (its meta in ``params.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -48,8 +53,9 @@ from cbm.errors import InputError
 from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
-__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "alternatives_of", "residual_grid",
-           "loo_kernel_ridge", "RESPONSES", "EPS_FACTORS", "LAMBDAS"]
+__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "resolve_physical",
+           "alternatives_of", "residual_grid", "loo_kernel_ridge", "RESPONSES", "EPS_FACTORS", "LAMBDAS",
+           "PHYSICAL_CANDIDATES"]
 
 EPS_FACTORS = (0.5, 0.75, 1.0, 1.5, 2.5, 4.0)
 LAMBDAS = (1e-3, 1e-2, 1e-1, 1.0)
@@ -62,7 +68,19 @@ RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" respons
 PREFIX = "phys."
 # the options this module reads; everything else goes to the physical part's fit
 OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius", "response_loo_rmse",
-               "alternatives")
+               "alternatives", "physical_loo_rmse", "whole_fit")
+# what ``physical="auto"`` (`cbm`) chooses between on separated input, image-wide, by the residual's LOO RMSE: the
+# height-field shadows (right where the surface is a height field: cloth, gravel, the simulator) and per-pixel
+# horizons fitted to the shadow observations (right where it is not: undercut pores), each with its shadow
+# residual carried between the captured lights (docs/decisions/cbm-residual.md, "Mitsuba scenes")
+PHYSICAL_CANDIDATES = ("cbm-phys", "cbm-horizon")
+# the fit option through which prepare hands a whole-image fit it already made to the fit (small images: the
+# physical part was chosen on the whole image)
+WHOLE_FIT = "whole_fit"
+# `cbm`'s alternatives: every one but the plane in (lx, ly), which no Mitsuba scene took (docs/decisions/
+# cbm-residual.md) and which, where the lights leave a direction unobserved (one ring), extrapolates as a
+# polynomial does instead of as the physics does
+PHYSICAL_ONLY = "physical"
 
 
 def _nearest_spacing(l: np.ndarray) -> float:
@@ -267,8 +285,6 @@ def alternatives_of(phys: FittedModel) -> tuple[str, ...]:
 def alternative_values(phys: FittedModel, name: str, l: np.ndarray, response: str, space: str,
                        trend: np.ndarray | None) -> np.ndarray:
     """(M, H, W, C) alternative ``name`` (:func:`alternatives_of`) at lights ``l``, in the residual's space."""
-    from dataclasses import replace
-
     if name == "trend":
         assert trend is not None
         return np.einsum("mk,hwkc->mhwc", _trend_features(l).astype(np.float32), np.asarray(trend), optimize=True)
@@ -284,7 +300,11 @@ def alternative_values(phys: FittedModel, name: str, l: np.ndarray, response: st
 
 
 def _physical_kind(inp: FitInput, physical: str | None) -> str:
-    return physical if physical is not None else ("cbm" if inp.global_ is not None else "cbm-rti")
+    """The physical kind for ``physical`` given (None: the default for the input; ``"auto"``: its first
+    candidate, which an sRGB input's response is chosen with)."""
+    if physical == "auto" and inp.global_ is not None:
+        return PHYSICAL_CANDIDATES[0]
+    return physical if physical not in (None, "auto") else ("cbm-phys" if inp.global_ is not None else "cbm-rti")
 
 
 def _physical_input(inp: FitInput, response: str) -> FitInput:
@@ -306,11 +326,12 @@ def _choose(sse: np.ndarray, hw: tuple[int, int], radius: int) -> np.ndarray:
     return np.argmin(sse, axis=0)
 
 
-def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | None = None,
+def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm", physical: str | None = None,
                      response: str = "auto", space: str | None = None,
                      eps_factors: tuple[float, ...] = EPS_FACTORS, lambdas: tuple[float, ...] = LAMBDAS,
                      choice_radius: int = CHOICE_RADIUS, response_loo_rmse: dict[str, float] | None = None,
-                     alternatives: tuple[str, ...] | str | None = None, **physical_opts: Any) -> ResidualModel:
+                     alternatives: tuple[str, ...] | str | None = None,
+                     physical_loo_rmse: dict[str, float] | None = None, **physical_opts: Any) -> ResidualModel:
     """Fit a CBM variant, then a kernel residual chosen per pixel by exact leave-one-out.
 
     Parameters
@@ -320,7 +341,9 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
     kind : str
         The registered name the model is stored as.
     physical : str, optional
-        The physical part's registered kind (default ``cbm`` for separated input, ``cbm-rti`` for plain).
+        The physical part's registered kind (default ``cbm-phys`` for separated input, ``cbm-rti`` for plain);
+        ``"auto"``: on separated input the one of :data:`PHYSICAL_CANDIDATES` that predicts left-out lights
+        better (:func:`resolve_physical`), on plain input ``cbm-rti``.
     response : "auto" | "decoded" | "stored"
         What the physical part models on an sRGB input: linear radiance, or the stored values taken as
         linear; ``"auto"``: the one that predicts left-out lights better (:func:`resolve_response`).
@@ -333,19 +356,22 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
         Half-size of the box the LOO errors are pooled over before each pixel's choice.
     alternatives : tuple of str, optional
         What each pixel may add the residual to (:func:`add_residual`; default every one).
-    response_loo_rmse : dict, optional
-        What an ``"auto"`` response was chosen on before tiling (recorded in the params).
+    response_loo_rmse, physical_loo_rmse : dict, optional
+        What an ``"auto"`` response / physical part was chosen on before tiling (recorded in the params).
     **physical_opts
         Passed to the physical part's fit (``prepared`` from this kind's prepare, for instance).
     """
-    pk = _physical_kind(inp, physical)
     grid: dict[str, Any] = {"space": space, "eps_factors": eps_factors, "lambdas": lambdas,
                             "choice_radius": choice_radius, "alternatives": alternatives}
+    resp, loo = resolve_response(inp, response, _physical_kind(inp, physical), **grid)
+    pk, ploo = resolve_physical(inp, physical, resp, physical_opts=physical_opts, **grid)
     params: dict[str, Any] = {"physical_kind": pk}
-    resp, loo = resolve_response(inp, response, pk, **grid)
     loo = loo or dict(response_loo_rmse or {})
     if loo:
         params["response_loo_rmse"] = loo
+    ploo = ploo or dict(physical_loo_rmse or {})
+    if ploo:
+        params["physical_loo_rmse"] = ploo
     phys = registry.get(pk).fit(_physical_input(inp, resp), **physical_opts)
     return add_residual(inp, phys, kind=kind, response=resp, params=params, **grid)
 
@@ -364,8 +390,7 @@ def resolve_response(inp: FitInput, response: str, physical: str, *,
         return "decoded", {}
     if response != "auto":
         return response, {}
-    h, w, _ = inp.shape
-    sample = inp.strided(max(1, int(np.ceil(np.sqrt(h * w / sample_pixels)))))
+    sample = _sample(inp, sample_pixels)
     spec = registry.get(physical)
     loo: dict[str, float] = {}
     for resp in RESPONSES[:2]:
@@ -374,7 +399,40 @@ def resolve_response(inp: FitInput, response: str, physical: str, *,
     return min(loo, key=lambda k: loo[k]), loo
 
 
-def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", response: str = "decoded",
+def _sample(inp: FitInput, sample_pixels: int) -> FitInput:
+    h, w, _ = inp.shape
+    return inp.strided(max(1, int(np.ceil(np.sqrt(h * w / sample_pixels)))))
+
+
+def resolve_physical(inp: FitInput, physical: str | None, response: str, *,
+                     sample_pixels: int = RESPONSE_SAMPLE_PIXELS, physical_opts: dict[str, Any] | None = None,
+                     **grid: Any) -> tuple[str, dict[str, float]]:
+    """The physical part's kind: ``physical`` itself, the input's default for None, and for ``"auto"`` on
+    separated input the one of :data:`PHYSICAL_CANDIDATES` whose physics + residual has the lower leave-one-
+    out RMSE on a strided sample of about ``sample_pixels`` pixels (the whole image up to 16k pixels), for
+    the whole image (every tile must model the same terms), as :func:`resolve_response` chooses the response.
+
+    Returns the kind and, for ``"auto"`` on separated input, each candidate's LOO RMSE (else ``{}``)."""
+    kind, loo, _ = _resolve_physical(inp, physical, response, sample_pixels, physical_opts or {}, grid)
+    return kind, loo
+
+
+def _resolve_physical(inp: FitInput, physical: str | None, response: str, sample_pixels: int,
+                      physical_opts: dict[str, Any], grid: dict[str, Any]) -> tuple[
+                          str, dict[str, float], ResidualModel | None]:
+    """:func:`resolve_physical`, and the chosen candidate's fit when the sample was the whole input."""
+    if physical != "auto" or inp.global_ is None:
+        return _physical_kind(inp, physical), {}, None
+    sample = _sample(inp, sample_pixels)
+    opts = {k: v for k, v in physical_opts.items() if k != "prepared"}
+    fits = {pk: add_residual(sample, registry.get(pk).fit(_physical_input(sample, response), **opts),
+                             response=response, **grid) for pk in PHYSICAL_CANDIDATES}
+    loo = {pk: float(m.diagnostics["loo_rmse"]) for pk, m in fits.items()}
+    kind = min(loo, key=lambda k: loo[k])
+    return kind, loo, (fits[kind] if sample.shape == inp.shape else None)
+
+
+def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", response: str = "decoded",
                  space: str | None = None, eps_factors: tuple[float, ...] = EPS_FACTORS,
                  lambdas: tuple[float, ...] = LAMBDAS, choice_radius: int = CHOICE_RADIUS,
                  alternatives: tuple[str, ...] | str | None = None,
@@ -383,12 +441,16 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", res
     (fitted to ``inp``, or with ``response="stored"`` to its stored values taken as linear).
 
     ``alternatives``: what each pixel may add its residual to (default: every one of :func:`alternatives_of`;
-    ``("full",)`` or ``"full"``: the physical model everywhere; a string joins names with ``+``). Each pixel
+    ``("full",)`` or ``"full"``: the physical model everywhere; a string joins names with ``+``;
+    ``"physical"``: every one but ``"trend"``, what ``cbm`` uses). Each pixel
     takes the (alternative, grid point) pair of least pooled LOO error, an alternative other than ``"full"``
     only where it is ``ALTERNATIVE_MARGIN`` better."""
     sp = resolve_space(space, inp.encoding)
-    alts = alternatives_of(phys) if alternatives is None else (
-        tuple(alternatives.split("+")) if isinstance(alternatives, str) else tuple(alternatives))
+    if alternatives == PHYSICAL_ONLY:
+        alts = tuple(a for a in alternatives_of(phys) if a != "trend")
+    else:
+        alts = alternatives_of(phys) if alternatives is None else (
+            tuple(alternatives.split("+")) if isinstance(alternatives, str) else tuple(alternatives))
     unknown = sorted(set(alts) - set(alternatives_of(phys)))
     if unknown or not alts:
         raise InputError(f"alternatives: {'+'.join(unknown) or 'none given'}: expected some of "
@@ -451,8 +513,10 @@ def _fit_trend(l: np.ndarray, target: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return np.linalg.solve(gram, rhs).astype(np.float32).reshape(h, w, 3, c)
 
 
-def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ResidualModel:
+def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> FittedModel:
     p = dict(meta.get("params", {}))
+    if "physical" not in p:  # a file of the earlier `cbm`, the physical terms alone: it loads as what it holds
+        return registry.get("cbm-phys").load(meta, arrays)
     pm = dict(p.pop("physical"))
     diag = dict(meta.get("diagnostics", {}))
     pm["diagnostics"] = diag.pop("physical", {})
@@ -472,22 +536,45 @@ def _split(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return own, {k: v for k, v in opts.items() if k not in OWN_OPTIONS}
 
 
-def _register(name: str, physical: str, description: str) -> None:
-    def fit_fn(inp: FitInput, **opts: Any) -> FittedModel:
+def _register(name: str, physical: str, description: str, listed: bool = True,
+              alternatives: str | None = None) -> None:
+    def _split_own(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
         own, rest = _split(opts)
+        if alternatives is not None:
+            own.setdefault("alternatives", alternatives)
+        return own, rest
+
+    def fit_fn(inp: FitInput, **opts: Any) -> FittedModel:
+        own, rest = _split_own(opts)
+        whole = own.pop(WHOLE_FIT, None)
+        if isinstance(whole, ResidualModel) and inp.row0 == 0 and inp.core is None and \
+                tuple(whole.alpha.shape[:2]) == tuple(inp.shape[:2]):
+            return whole  # prepare chose the physical part on the whole image: that fit is this one
         own.setdefault("physical", physical)
         return fit_residual_cbm(inp, kind=name, **own, **rest)
 
     def prepare(inp: FitInput, *, tile_pixels: int, progress: Callable[[int, int], None] | None = None,
                 **opts: Any) -> dict[str, Any]:
-        own, rest = _split(opts)
+        own, rest = _split_own(opts)
         pk = str(own.get("physical", physical))
-        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives") if k in own}
-        # one response for the whole image, chosen before tiling (every tile must model the same values)
-        own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), pk, **grid)
+        grid: dict[str, Any] = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives")
+                                if k in own}
+        # one response and one physical part for the whole image, chosen before tiling (every tile must model
+        # the same values with the same terms)
+        own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), _physical_kind(inp, pk),
+                                                **grid)
         if loo:
             own["response_loo_rmse"] = loo
-        spec = registry.get(pk)
+        own["physical"], ploo, whole = _resolve_physical(inp, pk, own["response"], RESPONSE_SAMPLE_PIXELS, rest,
+                                                         grid)
+        if ploo:
+            own["physical_loo_rmse"] = ploo
+        if whole is not None:  # a small image: the chosen candidate's fit is the whole-image fit
+            whole_params = {**whole.params, "physical_kind": own["physical"], "physical_loo_rmse": ploo}
+            if loo:
+                whole_params["response_loo_rmse"] = loo
+            own[WHOLE_FIT] = replace(whole, kind=name, params=whole_params)
+        spec = registry.get(own["physical"])
         if spec.prepare is None:
             return {**own, **rest}
         got = spec.prepare(_physical_input(inp, own["response"]), tile_pixels=tile_pixels, progress=progress,
@@ -496,15 +583,19 @@ def _register(name: str, physical: str, description: str) -> None:
 
     def halo(opts: dict[str, Any]) -> int:
         own, rest = _split(opts)
-        return max(registry.get(str(own.get("physical", physical))).halo_for(rest),
-                   int(own.get("choice_radius", CHOICE_RADIUS)))
+        pk = str(own.get("physical", physical))
+        kinds = PHYSICAL_CANDIDATES if pk == "auto" else (pk,)
+        return max(*(registry.get(k).halo_for(rest) for k in kinds), int(own.get("choice_radius", CHOICE_RADIUS)))
 
     fit_fn.__name__ = f"fit_{name.replace('-', '_')}"
     fit_fn.__module__ = __name__
-    register(name, fit_fn, _load, description=description, input="components", halo=halo, prepare=prepare)
+    register(name, fit_fn, _load, description=description, input="components", halo=halo, prepare=prepare,
+             listed=listed)
 
 
-_register("cbm-res", "cbm", "CBM (ours) + a residual kernel component, width/smoothing or none per pixel by "
-          "leave-one-out")
+_register("cbm", "auto", "CBM (ours): physical terms (cbm-phys or cbm-horizon, by leave-one-out) + a residual kernel "
+          "component, width/smoothing or none per pixel by leave-one-out", alternatives=PHYSICAL_ONLY)
+_register("cbm-res", "auto", "cbm under its earlier name (model files written as cbm-res)", listed=False,
+          alternatives=PHYSICAL_ONLY)
 _register("cbm-rti-res", "cbm-rti", "cbm-rti (plain RTI images) + a residual kernel component, chosen per pixel "
           "by leave-one-out")
