@@ -180,7 +180,10 @@ def test_per_region_cbm_on_the_stone_half_classic_on_the_other(mixed):
     renders = {c: fit(inp, c).render(lh) for c in default_candidates(inp)}
     single = {c: rmse(r, truth) for c, r in renders.items()}
     v = rmse(m.render(lh), truth)
-    assert v < 0.5 * single["cbm"] and v < single["hsh3"] and v < single["ptm"], single
+    # `cbm` now completes its physics by a LOO residual (it is 1.3x the selection here); the physical terms
+    # alone (`cbm-phys`, the `cbm` this test was written for) are still twice the selection's error
+    assert v < 0.5 * rmse(fit(inp, "cbm-phys").render(lh), truth)
+    assert v < single["cbm"] and v < single["hsh3"] and v < single["ptm"], single
     # a held-out light is one light spacing from the fitted ones, which costs an interpolating model (rbf) more
     # than the others (docs/decisions/validated-fit.md): scored there, the selection may trail the best single
     # model; at a new light's distance on the dome (the default target) each half takes the model that is best
