@@ -39,7 +39,8 @@ def models() -> dict[str, object]:
         out[kind] = get(kind).fit(FitInput(light_dirs=l, direct=d + g))
     # the shader has the height-field term, not yet the shadow residual carried between the captured lights
     # (cbm.shadows.LightResidual): the model it renders is `cbm` without it
-    out["cbm"] = dataclasses.replace(get("cbm-phys").fit(FitInput(light_dirs=l, direct=d, global_=g)), shadow_residual=None)
+    out["cbm"] = dataclasses.replace(get("cbm-phys").fit(FitInput(light_dirs=l, direct=d, global_=g)),
+                                     shadow_residual=None, kind="cbm")
     return out
 
 

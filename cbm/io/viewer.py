@@ -418,6 +418,7 @@ def _renderable(part: Any) -> bool:
 
     if isinstance(part, PtmModel | HshModel):
         return True
+    part = getattr(part, "physical", part)  # `cbm`: the page draws its physical part (_drawn)
     return (isinstance(part, CbmModel) and part.stack is None and part.base is not None
             and (part.shadow is None or isinstance(part.shadow, HeightShadow)))
 
