@@ -47,7 +47,8 @@ def fitted() -> dict[str, Any]:
     d = np.stack([sc.direct(x) for x in l])
     g = np.stack([sc.global_(x) for x in l])
     return {"lights": l, "scene": sc, "ptm": get("ptm").fit(FitInput(light_dirs=l, direct=d + g)),
-            # the page draws the height-field shadows, not `cbm`'s shadow residual (test below): cbm-height
+            # cbm-height: the tests of the height-field term alone; `cbm` (its shadow residual too) in
+            # tests/test_viewer_terms.py
             "cbm": get("cbm-height").fit(FitInput(light_dirs=l, direct=d, global_=g)),
             "cbm-full": get("cbm").fit(FitInput(light_dirs=l, direct=d, global_=g))}
 
@@ -190,19 +191,20 @@ def _cbm_render(tmp_path: Path, model: Path, light: np.ndarray) -> np.ndarray:
     return img.astype(np.int16)
 
 
-def test_export_names_what_the_page_does_not_draw(tmp_path: Path, fitted: dict[str, Any],
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_export_warns_of_nothing_for_cbm_and_its_shadow_residual(tmp_path: Path, fitted: dict[str, Any],
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     from cbm.cli import main
     from cbm.io.viewer import undrawn_terms
 
+    # the page draws `cbm`'s shadow residual now (tests/test_viewer_terms.py checks its pixels)
     assert fitted["cbm-full"].shadow_residual is not None
     assert undrawn_terms(fitted["cbm"]) == [] and undrawn_terms(fitted["ptm"]) == []
-    assert any("shadow residual" in t for t in undrawn_terms(fitted["cbm-full"]))
-    for kind, warned in (("cbm", False), ("cbm-full", True)):
+    assert undrawn_terms(fitted["cbm-full"]) == []
+    for kind in ("cbm", "cbm-full"):
         model = _saved(tmp_path, fitted, kind)
         assert main(["export", str(model), "--format", "viewer", "--out", str(tmp_path / f"v-{kind}")]) == 0
         err = capsys.readouterr().err
-        assert ("not drawn: the shadow residual" in err) is warned, err
+        assert "not drawn" not in err, err
 
 
 @NEEDS_BROWSER

@@ -44,7 +44,7 @@ import numpy as np
 
 from cbm.errors import InputError
 
-MAX_PLANES = 64
+MAX_PLANES = 1024  # 256 RGBA layers: WebGL2's least MAX_ARRAY_TEXTURE_LAYERS
 TILE = 256  # tile side (pixels) of every level
 MAX_APRON = 256  # the height field's border around a tile; the horizon march is cut beyond it
 BITS = (8, 16)
@@ -212,7 +212,12 @@ def _pack(model: Any, name: str, bits: int) -> dict[str, Any]:
 
     if isinstance(fitted, CbmModel):
         return _pack_cbm(fitted, name, bits)
-    raise InputError(f"viewer: model kind {getattr(fitted, 'kind', '?')!r} is not supported (PTM, HSH, CBM)")
+    from cbm.models.cbm_residual import ResidualModel
+
+    if isinstance(fitted, ResidualModel):
+        return _pack_residual(fitted, name, bits)
+    raise InputError(f"viewer: model kind {getattr(fitted, 'kind', '?')!r} is not supported (PTM, HSH, CBM, "
+                     "CBM with a kernel residual)")
 
 
 def _pack_linear(m: Any, name: str, bits: int) -> dict[str, Any]:
@@ -264,10 +269,11 @@ def _lambert_projection(basis: int, order: int, margin: float) -> np.ndarray:
 def undrawn_terms(model: Any) -> list[str]:
     """What of ``model`` the page does not draw (one phrase each; empty when it draws all of it).
 
-    The page's CBM shader has the height-field shadows and the isotropic lobe. It does not have the shadow
-    residual carried between the captured lights (`cbm.shadows.LightResidual`) nor the metal lobes
-    (`cbm.specular.fit_metal`); `cbm render` has both. `cbm export --format viewer` says so on stderr rather
-    than leaving the difference unsaid.
+    The page draws every term of the CBM models it accepts: the height-field shadows with the shadow
+    residual carried between the captured lights (`cbm.shadows.LightResidual`), the plain-RTI ambient, the
+    microfacet lobe and the metal lobes (`cbm.specular.fit_metal`, anisotropic), the global part and a
+    `cbm-res` residual (its alternatives and trend); `cbm export --format viewer` warns on stderr for any
+    term listed here, rather than leaving a difference from `cbm render` unsaid.
     """
     fitted = _drawn(model)
     from cbm.models.validated import ValidatedModel
@@ -275,15 +281,7 @@ def undrawn_terms(model: Any) -> list[str]:
     if isinstance(fitted, ValidatedModel):
         won = [k for k in fitted.won() if _renderable(fitted.parts[k])]
         return undrawn_terms(fitted.parts[won[0]]) if won else []
-    out = []
-    if getattr(fitted, "shadow_residual", None) is not None:
-        out.append("the shadow residual at the captured lights (drawn: the height-field shadows alone, as "
-                   "cbm-height)")
-    spec = getattr(fitted, "specular", None)
-    metal = getattr(spec, "metal", None)
-    if metal is not None and np.any(metal):
-        out.append(f"the metal lobes of {int(np.count_nonzero(metal))} pixels (drawn: the isotropic lobe)")
-    return out
+    return []  # every term of the models _pack accepts (it refuses the others with a clear message)
 
 
 def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
@@ -317,6 +315,7 @@ def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
         u["t_max"] = int(min(max(h, w), np.ceil(span / np.tan(np.radians(5.0))) + 2))
         u["shadow_scale"] = float(sh.scale)
         u["softness"] = float(max(sh.softness, 1e-4))
+        _pack_ambient_and_residual(m, pl, u)
     u["has_spec"] = int(m.specular is not None)
     if m.specular is not None:
         sp = m.specular
@@ -331,6 +330,12 @@ def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
             u["spec_shape"] = {"ggx": 2, "beckmann": 3}[sp.shape]
             cam = sp.camera if sp.camera is not None else (0.0, 0.0, 0.0)
             u["cam_x"], u["cam_y"], u["cam_h"] = (float(x) for x in cam)
+            u["metal"] = -1
+            if sp.metal is not None and np.any(sp.metal):  # fit_metal's lobe: anisotropic, with masking
+                u["metal"] = pl.add("metal", np.asarray(sp.metal, np.float64), code=True)
+                a = sp.aniso
+                u["aniso_angle"] = float(np.radians(0.0 if a is None else a.angle_deg))
+                u["aniso_ratio"] = float(1.0 if a is None else a.ratio)
         else:
             u["spec_mu"] = pl.add("mu_x", mu[..., 0])
             pl.add("mu_y", mu[..., 1])
@@ -373,6 +378,107 @@ def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
     return _describe(name, str(m.kind), pl, u)
 
 
+def _pack_ambient_and_residual(m: Any, pl: _Planes, u: dict[str, Any]) -> None:
+    """A height-field CBM's plain-RTI ambient (``v + (1 - v) ambient``) and shadow residual
+    (`cbm.shadows.LightResidual`): per captured light i its residual r_i and the shadow term's own visibility
+    there vf_i (the gate), planes; the kernel over the lights depends on the light alone, so the page
+    computes it per frame (``lr_dirs``, widths, floor) and the shader takes, per pixel,
+    ``v + sum_i g_i k_i r_i / (sum_i g_i k_i + floor)``, ``g_i = exp(-((v - vf_i) / gate)^2 / 2)``."""
+    u["ambient"] = -1
+    if m.ambient is not None:
+        u["ambient"] = pl.add("ambient", np.asarray(m.ambient, np.float64))
+    lr = m.shadow_residual
+    u["lr_n"] = 0
+    if lr is None:
+        return
+    res = np.asarray(lr.residual)
+    n = res.shape[2]
+    ld = np.asarray(lr.light_dirs, np.float64).reshape(-1, 3)
+    vis = np.asarray(m.shadow.mask(ld), np.float64)  # (N, H, W): without the ambient
+    u["lr_n"], u["lr_dirs"] = int(n), [[round(float(x), 9) for x in row] for row in ld]
+    u["lr_width_el"], u["lr_width_az"] = float(lr.width_el), float(lr.width_az)
+    u["lr_floor"], u["lr_gate"] = float(lr.floor), float(lr.gate)
+    u["lr_res"] = pl.add("lr.r0", res[..., 0])
+    for i in range(1, n):
+        pl.add(f"lr.r{i}", res[..., i])
+    # the gate compares with the visibility the residual was taken against: with the ambient for the base,
+    # without it for the highlight (CbmModel.shadow_mask(ambient=...)); one set when there is no ambient
+    sets = [vis] if m.ambient is None else [vis + (1.0 - vis) * np.asarray(m.ambient, np.float64)[None], vis]
+    for j, v in enumerate(sets):
+        u["lr_vf" if j == 0 else "lr_vf0"] = pl.add(f"lr.vf{j}.0", v[0])
+        for i in range(1, n):
+            pl.add(f"lr.vf{j}.{i}", v[i])
+    if m.ambient is None:
+        u["lr_vf0"] = u["lr_vf"]
+
+
+ALTERNATIVES = ("full", "no_lobe", "no_shadow", "trend")  # the shader's codes of cbm_residual's alternatives
+MAX_RES_GRID = 31  # (eps, lam) grid points a residual may use: rows of the page's kernel texture
+
+
+def _pack_residual(m: Any, name: str, bits: int) -> dict[str, Any]:
+    """`cbm-res` (`cbm.models.cbm_residual.ResidualModel`): the physical CBM's planes, then the residual.
+
+    The model renders ``sum_i k_i(l) alpha_i``, ``k_i(l) = exp(-|l - c_i|^2 / eps^2)``, with ``alpha = (K + lam
+    I)^-1 r`` for the pixel's grid point (eps, lam) and ``r`` its residuals at the fit lights. The alphas of the
+    wide kernels are large and cancel (|alpha| ~ 50 where r is ~ 0.1): 8-bit alpha planes were 0.56 off in a
+    render, 16-bit 0.002. So the planes hold ``r = (K + lam I) alpha`` per light and channel (bounded by the
+    data; 8 bits: 0.001 off) and the page takes ``w(l) = (K + lam I)^-1 k(l)``, which depends on the light and
+    the grid point alone, per frame on the CPU: the shader's sum is ``w(l) . r``. A code plane says which grid
+    point (0: no residual, s: the s-th of ``res_grid``), another the alternative the residual is added to
+    (``ALTERNATIVES``), and 3 planes per channel the trend."""
+    from cbm.models.cbm import CbmModel
+    from cbm.models.cbm_residual import _kernel
+
+    phys = _drawn(m.physical)
+    if not isinstance(phys, CbmModel):
+        raise InputError(f"viewer: the residual's physical part {getattr(phys, 'kind', '?')!r} is not a CBM")
+    d = _pack_cbm(phys, name, bits)
+    pl: _Planes = d["_planes"]
+    u = d["uniforms"]
+    alpha = np.asarray(m.alpha, np.float64)  # (H, W, N, C)
+    n, c = alpha.shape[2:]
+    if c not in (1, 3):
+        raise InputError(f"viewer: residual of {c} channels; expected 1 or 3")
+    centers = np.asarray(m.centers, np.float64)
+    choice = np.asarray(m.choice)
+    used = [int(g) for g in np.unique(choice) if g > 0]
+    code = np.zeros(choice.shape, np.float64)
+    r = np.zeros_like(alpha)
+    for slot, g in enumerate(used):
+        sel = choice == g
+        eps, lam = m.grid[g - 1]
+        code[sel] = slot + 1
+        r[sel] = np.einsum("nm,pmc->pnc", _kernel(centers, centers, eps) + lam * np.eye(n), alpha[sel])
+    u.update({"has_res": 1, "res_n": int(n), "res_c": int(c),
+              "res_grid": [[float(m.grid[g - 1][0]), float(m.grid[g - 1][1])] for g in used],
+              "res_centers": [[round(float(x), 9) for x in row] for row in centers],
+              "res_encoded": int(m.space == "encoded"),
+              "res_encode_phys": int(m.space == "encoded" and m.response == "decoded")})
+    if len(used) > MAX_RES_GRID:
+        raise InputError(f"viewer: the residual uses {len(used)} (eps, lam) grid points; the page takes "
+                         f"{MAX_RES_GRID}")
+    u["res_width"] = pl.add("res.grid", code, code=True)
+    u["res_alpha"] = pl.add("res.r0.0", r[:, :, 0, 0])
+    for i in range(n):
+        for ch in range(c):
+            if i or ch:
+                pl.add(f"res.r{i}.{ch}", r[:, :, i, ch])
+    u["res_alt"] = -1
+    if m.base is not None:
+        ids = np.array([ALTERNATIVES.index(a) for a in m.alternatives], np.float64)
+        u["res_alt"] = pl.add("res.alt", ids[np.asarray(m.base, np.intp)], code=True)
+    u["res_trend"] = -1
+    if m.trend is not None:
+        t = np.asarray(m.trend, np.float64)  # (H, W, 3, C)
+        for k in range(3):
+            for ch in range(c):
+                j = pl.add(f"res.t{k}.{ch}", t[:, :, k, ch])
+                u["res_trend"] = j if u["res_trend"] < 0 else u["res_trend"]
+    d["kind"] = str(m.kind)
+    return d
+
+
 # colours of the choice-map layer, by candidate index (the report uses the same)
 CHOICE_COLORS = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
                  (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5))
@@ -413,6 +519,10 @@ def _renderable(part: Any) -> bool:
 
     if isinstance(part, PtmModel | HshModel):
         return True
+    from cbm.models.cbm_residual import ResidualModel
+
+    if isinstance(part, ResidualModel):
+        return _renderable(_drawn(part.physical))
     return (isinstance(part, CbmModel) and part.stack is None and part.base is not None
             and (part.shadow is None or isinstance(part.shadow, HeightShadow)))
 
@@ -550,7 +660,7 @@ def write_viewer(folder: str | os.PathLike[str], models: list[tuple[str, Any]], 
                     data = _half_level(pl, data)
                 _write_level(out / f"m{mi}", mi, k, pl, data, aprons[k], d["uniforms"], tile, compress, pool)
             entries.append(_manifest_entry(d, f"m{mi}", sizes, aprons, tile))
-    manifest = {"format": "cbm-viewer-tiles", "version": 2, "title": title, "tile": tile, "bits": bits,
+    manifest = {"format": "cbm-viewer-tiles", "version": 3, "title": title, "tile": tile, "bits": bits,
                 "compression": "zlib" if compress else "none", "models": entries}
     atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=1).encode("utf-8"))
     path = out / "index.html"
