@@ -34,7 +34,11 @@ def fitted() -> dict[str, Any]:
     inp = FitInput(light_dirs=l, direct=np.stack([sc.direct(x) for x in l]),
                    global_=np.stack([sc.global_(x) for x in l]))
     cbm = get("cbm").fit(inp)
-    return {"lights": l, "cbm": cbm, "cbm-res": add_residual(inp, cbm), "metal": metal_model(cbm)}
+    # plain images with the ambient (the base's share left in cast shadow) and the shadow residual: the
+    # residual's gate then has two visibilities, with the ambient (base) and without (highlight)
+    rti = get("cbm-rti").fit(FitInput(light_dirs=l, direct=inp.direct + inp.global_), ambient=True,
+                             shadow_residual=True)
+    return {"lights": l, "cbm": cbm, "cbm-res": add_residual(inp, cbm), "metal": metal_model(cbm), "cbm-rti": rti}
 
 
 def metal_model(cbm: Any) -> Any:
@@ -68,7 +72,9 @@ def test_the_models_have_the_terms_and_nothing_is_left_undrawn(fitted: dict[str,
     assert cbm.shadow_residual is not None and res.physical.shadow_residual is not None
     assert (res.choice > 0).mean() > 0.5 and res.base is not None and res.trend is not None
     assert metal.specular.metal is not None and metal.specular.aniso.ratio == 3.5
-    for m in (cbm, res, metal):
+    rti = fitted["cbm-rti"]
+    assert rti.ambient is not None and rti.ambient.max() > 0.05 and rti.shadow_residual is not None
+    for m in (cbm, res, metal, fitted["cbm-rti"]):
         assert undrawn_terms(m) == []
     d = pack_model(res)
     n = len(fitted["lights"])
@@ -90,7 +96,8 @@ def test_the_models_have_the_terms_and_nothing_is_left_undrawn(fitted: dict[str,
 
 @NEEDS_BROWSER
 @pytest.mark.parametrize(("kind", "bits", "light"), [("cbm", 16, LOW), ("cbm", 8, LIGHT), ("cbm-res", 8, LIGHT),
-                                                     ("cbm-res", 16, LOW), ("metal", 8, LIGHT), ("metal", 16, MID)])
+                                                     ("cbm-res", 16, LOW), ("metal", 8, LIGHT), ("metal", 16, MID),
+                                                     ("cbm-rti", 16, LOW)])
 def test_one_to_one_pixels_are_cbm_render_within_2_of_255(tmp_path: Path, fitted: dict[str, Any], kind: str,
                                                            bits: int, light: np.ndarray,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
@@ -113,7 +120,7 @@ def test_one_to_one_pixels_are_cbm_render_within_2_of_255(tmp_path: Path, fitted
         phys = np.rint(np.clip(_srgb(m.physical_values(light[None])[0]), 0, 1) * 255)[8:56, 16:80]
         assert np.abs(phys - want[8:56, 16:80]).max() > 4
     else:
-        plain = replace(m, shadow_residual=None, _memo={})
+        plain = replace(m, ambient=None, shadow_residual=None, _memo={})
         off = np.rint(_srgb(plain.render(light[None])[0]) * 255)[8:56, 16:80]
         assert np.abs(off - want[8:56, 16:80]).max() > 4
 

@@ -185,6 +185,7 @@ def pack_model(model: Any, name: str = "model", bits: int = 8) -> dict[str, Any]
         uint8 (uint16 for 16 bits), four planes a layer.
     """
     d = _pack(model, name, bits)
+    d["nplanes"] = len(d["_planes"].data)
     d["layers"] = d["_planes"].layers()
     return d
 
@@ -394,7 +395,6 @@ def _pack_ambient_and_residual(m: Any, pl: _Planes, u: dict[str, Any]) -> None:
     res = np.asarray(lr.residual)
     n = res.shape[2]
     ld = np.asarray(lr.light_dirs, np.float64).reshape(-1, 3)
-    vis = np.asarray(m.shadow.mask(ld), np.float64)  # (N, H, W): without the ambient
     u["lr_n"], u["lr_dirs"] = int(n), [[round(float(x), 9) for x in row] for row in ld]
     u["lr_width_el"], u["lr_width_az"] = float(lr.width_el), float(lr.width_az)
     u["lr_floor"], u["lr_gate"] = float(lr.floor), float(lr.gate)
@@ -402,14 +402,18 @@ def _pack_ambient_and_residual(m: Any, pl: _Planes, u: dict[str, Any]) -> None:
     for i in range(1, n):
         pl.add(f"lr.r{i}", res[..., i])
     # the gate compares with the visibility the residual was taken against: with the ambient for the base,
-    # without it for the highlight (CbmModel.shadow_mask(ambient=...)); one set when there is no ambient
-    sets = [vis] if m.ambient is None else [vis + (1.0 - vis) * np.asarray(m.ambient, np.float64)[None], vis]
-    for j, v in enumerate(sets):
-        u["lr_vf" if j == 0 else "lr_vf0"] = pl.add(f"lr.vf{j}.0", v[0])
-        for i in range(1, n):
-            pl.add(f"lr.vf{j}.{i}", v[i])
-    if m.ambient is None:
-        u["lr_vf0"] = u["lr_vf"]
+    # without it for the highlight (CbmModel.shadow_mask(ambient=...)); one set when there is no ambient.
+    # One light at a time (a 24 MP model's N visibilities in float64 would be 6 GB)
+    amb = None if m.ambient is None else np.asarray(m.ambient, np.float64)
+    vf = [pl.add(f"lr.vf{i}", _visibility(m, ld[i], amb)) for i in range(n)]
+    u["lr_vf"] = u["lr_vf0"] = vf[0]
+    if amb is not None:  # without the ambient, for the highlight's gate
+        u["lr_vf0"] = [pl.add(f"lr.vf0.{i}", _visibility(m, ld[i], None)) for i in range(n)][0]
+
+
+def _visibility(m: Any, light: np.ndarray, ambient: np.ndarray | None) -> np.ndarray:
+    v = np.asarray(m.shadow.mask(light[None])[0], np.float64)
+    return v if ambient is None else v + (1.0 - v) * ambient
 
 
 ALTERNATIVES = ("full", "no_lobe", "no_shadow", "trend")  # the shader's codes of cbm_residual's alternatives
@@ -566,7 +570,8 @@ def _manifest_entry(d: dict[str, Any], folder: str, sizes: list[tuple[int, int]]
                     tile: int) -> dict[str, Any]:
     out = {k: v for k, v in d.items() if not k.startswith("_")}
     pl: _Planes = d["_planes"]
-    out.update({"dir": folder, "nlayers": pl.nlayers(), "levels": [list(s) for s in sizes], "aprons": aprons,
+    out.update({"dir": folder, "nlayers": pl.nlayers(), "nplanes": len(pl.data),
+                "levels": [list(s) for s in sizes], "aprons": aprons,
                 "tiles": [[-(-hh // tile), -(-ww // tile)] for hh, ww in sizes]})
     return out
 
