@@ -18,8 +18,12 @@ The fragment shader evaluates the same formulas as the Python renderers:
 
 - PTM (``ptm``, ``ptm-lrgb``) and HSH (``hsh2``, ``hsh3``) bases;
 - CBM (``cbm.models.cbm.CbmModel``) with a lambert/lambert4/bilinear base, height-field horizon shadows or
-  none, the eq. 7 lobe (Gaussian or Cauchy, or GGX/Beckmann around the normal), and a
+  none, with the plain-RTI ambient and the shadow residual over the captured lights
+  (``cbm.shadows.LightResidual``), the eq. 7 lobe (Gaussian or Cauchy, or GGX/Beckmann around the normal,
+  and the metal path's anisotropic lobes with masking), and a
   cosine/linear/biquadratic/paraboloid/Gaussian global model;
+- ``cbm-res`` (``cbm.models.cbm_residual.ResidualModel``): such a CBM plus the kernel residual over the fit
+  lights, per pixel its (eps, lam) grid point, the alternative it is added to and the trend;
 - a validated model (``cbm.models.validated``): the part that won the most pixels among those above, with its
   choice map and cross-validated error as layers.
 
