@@ -212,12 +212,14 @@ def glossy_and_odd(l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_per_region_at_the_default_target_cbm_on_the_glossy_half_rbf_on_the_other():
+    # the CBM candidate is the physical model (`cbm-phys`): `cbm`'s residual component learns the odd half's
+    # non-physical shading too (it then wins a third of that half), so it no longer poses the question
     inp, lh, truth = split(glossy_and_odd)
-    m = fit(inp, "validated", sample_fraction=1.0)
+    m = fit(inp, "validated", sample_fraction=1.0, candidates=["cbm-phys", "ptm", "hsh3", "rbf"])
     assert m.params["target"] == "dome"
     idx = m.pixel_choice()
     assert (idx[:, :32] == 0).mean() >= 0.75 and (idx[:, 32:] == 3).mean() >= 0.75  # cbm left, rbf right
-    single = {c: rmse(fit(inp, c).render(lh), truth) for c in ("cbm", "rbf")}
+    single = {c: rmse(fit(inp, c).render(lh), truth) for c in ("cbm-phys", "rbf")}
     assert rmse(m.render(lh), truth) < 0.6 * min(single.values()), single
 
 
