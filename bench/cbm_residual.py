@@ -1,7 +1,7 @@
 """CBM + residual component against the classic models on RealRTI (docs/decisions/cbm-residual.md).
 
     .venv/bin/python bench/cbm_residual.py [--items 2,5] [--scale 0.5]
-        [--models hsh3,rbf,cbm-rti,cbm-rti-res,cbm-rti-res/response=stored]
+        [--models hsh3,rbf,cbm-rti,cbm-rti-res,cbm-rti-res/response=stored,cbm-rti-res/reference=full]
 
 The split, the scores and the data are those of ``bench/real.py`` (development items 2, 4, 5, 6, 8, 10 only;
 light i held out when i % 6 == 3; PSNR of the pooled RMSE of the 8-bit sRGB renders). A model name may carry
@@ -25,7 +25,9 @@ from cbm.errors import InputError
 from cbm.io.benchreport import write_csv
 
 CLASSIC = ("ptm", "hsh3", "rbf")
-DEFAULT_MODELS = ("hsh3", "rbf", "cbm-rti", "cbm-rti@linear", "cbm-rti-res", "cbm-rti-res/response=stored")
+# the last one: cbm-rti-res before rbf's interpolant became its reference (the physics as fitted was)
+DEFAULT_MODELS = ("hsh3", "rbf", "cbm-rti", "cbm-rti@linear", "cbm-rti-res", "cbm-rti-res/response=stored",
+                  "cbm-rti-res/alternatives=all/reference=full")
 
 
 def parse(name: str) -> tuple[str, dict[str, Any]]:

@@ -9,7 +9,8 @@ import pytest
 from cbm.data import FitInput, make_fit_input
 from cbm.fit import fit, fit_model
 from cbm.io.modelfile import load_model, save_model
-from cbm.models.cbm_residual import ResidualModel, _kernel, loo_kernel_ridge, residual_grid
+from cbm.models.cbm_residual import ResidualModel, _kernel, loo_kernel_ridge, rbf_loo, residual_grid
+from cbm.models.rbf import fit_rbf
 from tests.test_validated import dome, held_lights  # the benches' fit set, and held-out lights
 
 
@@ -64,6 +65,38 @@ def test_leave_one_out_is_exact():
         np.testing.assert_allclose(solvers[g], np.linalg.inv(_kernel(l, l, eps) + lam * np.eye(20)), atol=1e-8)
 
 
+def test_rbf_leave_one_out_is_exact():
+    """rbf_loo's closed form equals refitting rbf's interpolant (kernel + plane, jointly) without each light,
+    and its coefficients are rbf's own; a pixel with an invalid sample may not take it."""
+    rng = np.random.default_rng(1)
+    l = dome(20).astype(np.float64)
+    t = rng.normal(size=(20, 2, 3, 3)).astype(np.float32)
+    ok = np.ones((20, 2, 3), bool)
+    ok[4, 1, 2] = False
+    eps, lam = 0.6, 1e-3
+    sse, coef = rbf_loo(l, t, ok, (eps, lam))
+    inp = make_fit_input(l, t, None)
+    ref = fit_rbf(inp, eps=eps, lam=lam, space="linear")
+    np.testing.assert_allclose(coef[:, :5].transpose(1, 0, 2), ref.coef.reshape(6, 23, 3)[:5], atol=2e-4)
+    brute = np.zeros(6)
+    for i in range(20):
+        keep = np.arange(20) != i
+        m = fit_rbf(make_fit_input(l[keep], t[keep], None), eps=eps, lam=lam, space="linear")
+        brute += ((m.render_values(l[i:i + 1])[0] - t[i]) ** 2).sum(-1).ravel()
+    np.testing.assert_allclose(sse[:5], brute[:5], rtol=1e-3)
+    assert sse[5] >= 1e29
+
+
+def test_rbf_alternative_alone_is_rbf(with_sheen):
+    """With rbf's interpolant as the only alternative the model renders what rbf renders (same kernel), clamped
+    at 0 as every residual render is."""
+    inp, lh, _, _, _ = with_sheen
+    ref = fit(inp, "rbf")
+    m = fit(inp, "cbm-rti-res", alternatives="rbf", reference="rbf", rbf_kernel=(ref.eps, ref.params["lam"]))
+    assert m.alternatives == ("rbf",) and (m.choice == len(m.grid)).all() and m.grid[-1][0] == ref.eps
+    np.testing.assert_allclose(m.render(lh), np.maximum(ref.render(lh), 0.0), atol=2e-4)  # renders clamp at 0
+
+
 # ---- what the residual does ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def with_sheen():
@@ -87,6 +120,16 @@ def test_residual_captures_what_the_physics_does_not_model(with_sheen):
     np.testing.assert_allclose(res.physical.render(lh), phys.render(lh), atol=1e-6)
 
 
+def test_physics_kept_against_rbf_where_it_predicts_better(with_sheen):
+    """The plain-image default has rbf's interpolant as its reference: on a Lambertian surface with a sheen the
+    physics + residual predicts left-out lights better, so it keeps nearly every pixel, and held-out lights
+    are predicted better than by rbf itself."""
+    inp, lh, truth, res, _ = with_sheen
+    assert res.alternatives[-1] == "rbf" and res.params["reference"] == "rbf"
+    assert res.diagnostics["base_pixels"]["rbf"] < 0.1 * inp.shape[0] * inp.shape[1]
+    assert rmse(res.render(lh), truth) < 0.9 * rmse(fit(inp, "rbf").render(lh), truth)
+
+
 def test_residual_is_dropped_where_it_does_not_predict():
     """Lambertian truth plus white noise: the physics is right, the residual would only fit the noise, so LOO
     drops it on most pixels, and the render stays as close to the truth as the physics alone."""
@@ -95,7 +138,7 @@ def test_residual_is_dropped_where_it_does_not_predict():
     d, _ = lambert(l, size=32)
     noisy = d + np.random.default_rng(2).normal(0, 0.02, d.shape).astype(np.float32)
     inp, _ = split(noisy, 40)
-    m = fit(inp, "cbm-rti-res")
+    m = fit(inp, "cbm-rti-res", alternatives="all", reference="full")  # the residual alone, not rbf's interpolant
     share = m.diagnostics["residual_pixels"]
     assert share["none"] > 0.8 * sum(share.values()), share
     phys = m.physical.render(lh)
@@ -110,7 +153,7 @@ def test_fit_lights_reproduced_up_to_the_chosen_smoothing(with_sheen):
     lf = np.asarray(inp.light_dirs)
     e_fit = rmse(res.render(lf), inp.direct)
     assert e_fit < 0.2 * rmse(res.physical.render(lf), inp.direct)
-    exact = fit(inp, "cbm-rti-res", lambdas=(1e-9,), eps_factors=(1.0,), choice_radius=0)
+    exact = fit(inp, "cbm-rti-res", lambdas=(1e-9,), eps_factors=(1.0,), choice_radius=0, alternatives="all")
     share = exact.diagnostics["residual_pixels"]
     assert share["none"] == 0
     np.testing.assert_allclose(exact.render(lf), inp.direct, atol=2e-4)
@@ -166,7 +209,7 @@ def test_pixels_where_the_physics_is_wrong_drop_it_for_a_trend():
     odd = (albedo[None] * (0.35 + 0.3 * l[:, 0, None, None, None])).astype(np.float32)
     d[:, :, 12:] = odd[:, :, 12:]
     inp, truth = split(d, 40)
-    m = fit(inp, "cbm-rti-res")
+    m = fit(inp, "cbm-rti-res", alternatives="all", reference="full")  # the options before rbf's interpolant
     forced = fit(inp, "cbm-rti-res", alternatives="full")
     assert m.alternatives[-1] == "trend" and forced.alternatives == ("full",)
     trend = m.alternatives.index("trend")

@@ -58,11 +58,12 @@ CHOICE_RADIUS = 2
 # squared error, pooled) to replace it: with several alternatives, LOO alone picks among near-ties by noise
 ALTERNATIVE_MARGIN = 0.1
 RESPONSES = ("decoded", "stored", "auto")
+UNAVAILABLE = 1e30  # the pooled LOO error of a choice a pixel may not take (finite: the box filter sums it)
 RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" response is chosen on
 PREFIX = "phys."
 # the options this module reads; everything else goes to the physical part's fit
 OWN_OPTIONS = ("response", "space", "physical", "eps_factors", "lambdas", "choice_radius", "response_loo_rmse",
-               "alternatives")
+               "alternatives", "reference", "margin", "rbf_kernel")
 
 
 def _nearest_spacing(l: np.ndarray) -> float:
@@ -264,12 +265,15 @@ def alternatives_of(phys: FittedModel) -> tuple[str, ...]:
     return (*out, "trend")
 
 
+OPT_IN = ("rbf",)  # alternatives a pixel may take only when asked for (``alternatives=...+rbf``)
+
+
 def alternative_values(phys: FittedModel, name: str, l: np.ndarray, response: str, space: str,
                        trend: np.ndarray | None) -> np.ndarray:
     """(M, H, W, C) alternative ``name`` (:func:`alternatives_of`) at lights ``l``, in the residual's space."""
     from dataclasses import replace
 
-    if name == "trend":
+    if name in ("trend", "rbf"):
         assert trend is not None
         return np.einsum("mk,hwkc->mhwc", _trend_features(l).astype(np.float32), np.asarray(trend), optimize=True)
     m: Any = phys
@@ -310,7 +314,9 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
                      response: str = "auto", space: str | None = None,
                      eps_factors: tuple[float, ...] = EPS_FACTORS, lambdas: tuple[float, ...] = LAMBDAS,
                      choice_radius: int = CHOICE_RADIUS, response_loo_rmse: dict[str, float] | None = None,
-                     alternatives: tuple[str, ...] | str | None = None, **physical_opts: Any) -> ResidualModel:
+                     alternatives: tuple[str, ...] | str | None = None, reference: tuple[str, ...] | str = ("full",),
+                     margin: float = ALTERNATIVE_MARGIN, rbf_kernel: tuple[float, float] | None = None,
+                     **physical_opts: Any) -> ResidualModel:
     """Fit a CBM variant, then a kernel residual chosen per pixel by exact leave-one-out.
 
     Parameters
@@ -340,14 +346,15 @@ def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm-res", physical: str | No
     """
     pk = _physical_kind(inp, physical)
     grid: dict[str, Any] = {"space": space, "eps_factors": eps_factors, "lambdas": lambdas,
-                            "choice_radius": choice_radius, "alternatives": alternatives}
+                            "choice_radius": choice_radius, "alternatives": alternatives, "reference": reference,
+                            "margin": margin}
     params: dict[str, Any] = {"physical_kind": pk}
     resp, loo = resolve_response(inp, response, pk, **grid)
     loo = loo or dict(response_loo_rmse or {})
     if loo:
         params["response_loo_rmse"] = loo
     phys = registry.get(pk).fit(_physical_input(inp, resp), **physical_opts)
-    return add_residual(inp, phys, kind=kind, response=resp, params=params, **grid)
+    return add_residual(inp, phys, kind=kind, response=resp, params=params, rbf_kernel=rbf_kernel, **grid)
 
 
 def resolve_response(inp: FitInput, response: str, physical: str, *,
@@ -377,22 +384,28 @@ def resolve_response(inp: FitInput, response: str, physical: str, *,
 def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", response: str = "decoded",
                  space: str | None = None, eps_factors: tuple[float, ...] = EPS_FACTORS,
                  lambdas: tuple[float, ...] = LAMBDAS, choice_radius: int = CHOICE_RADIUS,
-                 alternatives: tuple[str, ...] | str | None = None,
+                 alternatives: tuple[str, ...] | str | None = None, reference: tuple[str, ...] | str = ("full",),
+                 margin: float = ALTERNATIVE_MARGIN, rbf_kernel: tuple[float, float] | None = None,
                  params: dict[str, Any] | None = None) -> ResidualModel:
     """The residual component of :func:`fit_residual_cbm` on top of an already fitted physical model ``phys``
     (fitted to ``inp``, or with ``response="stored"`` to its stored values taken as linear).
 
     ``alternatives``: what each pixel may add its residual to (default: every one of :func:`alternatives_of`;
-    ``("full",)`` or ``"full"``: the physical model everywhere; a string joins names with ``+``). Each pixel
-    takes the (alternative, grid point) pair of least pooled LOO error, an alternative other than ``"full"``
-    only where it is ``ALTERNATIVE_MARGIN`` better."""
+    ``("full",)`` or ``"full"``: the physical model everywhere; a string joins names with ``+``; ``"all"``: every
+    one of :func:`alternatives_of`; ``"rbf"``,
+    opt-in: :mod:`cbm.models.rbf`'s own interpolant, its kernel and plane fitted jointly with ``rbf_kernel``,
+    the (eps, lam) rbf chooses for the image (default: chosen on ``inp``), scored by its exact LOO,
+    :func:`rbf_loo`). Each pixel takes the (alternative, grid point) pair of least pooled LOO error, an
+    alternative not in ``reference`` only where it is ``margin`` better (relative squared error)."""
     sp = resolve_space(space, inp.encoding)
-    alts = alternatives_of(phys) if alternatives is None else (
+    named = ("all",) if alternatives is None else (
         tuple(alternatives.split("+")) if isinstance(alternatives, str) else tuple(alternatives))
-    unknown = sorted(set(alts) - set(alternatives_of(phys)))
+    alts = tuple(dict.fromkeys(x for a in named for x in (alternatives_of(phys) if a == "all" else (a,))))
+    allowed = (*alternatives_of(phys), *OPT_IN)
+    unknown = sorted(set(alts) - set(allowed))
     if unknown or not alts:
         raise InputError(f"alternatives: {'+'.join(unknown) or 'none given'}: expected some of "
-                         f"{', '.join(alternatives_of(phys))} for {phys.kind}")
+                         f"{', '.join(allowed)} for {phys.kind}")
     l = np.asarray(inp.light_dirs, np.float64)
     n, (h, w, c) = inp.n_lights, inp.shape
     fin, target = fitted_values(inp, sp, resolve_saturated(None, sp))
@@ -403,16 +416,30 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", res
         ok &= valid
     trend = _fit_trend(l, target, ok) if "trend" in alts else None
     grid = residual_grid(l, tuple(eps_factors), tuple(lambdas))
+    extra = 0
+    if "rbf" in alts:  # rbf's own (eps, lam), image-wide as rbf chooses them: one more grid point
+        rbf_kernel = _rbf_kernel(inp, sp) if rbf_kernel is None else (float(rbf_kernel[0]), float(rbf_kernel[1]))
+        grid, extra = [*grid, rbf_kernel], 1
     rs, sses = [], []
     solvers: list[np.ndarray] = []
+    rbf_coef: np.ndarray | None = None
     for name in alts:
+        if name == "rbf":
+            sse, rbf_coef = rbf_loo(l, target, ok, grid[-1])
+            sse = np.concatenate([np.full((len(grid), h * w), UNAVAILABLE), sse[None]])
+            rs.append(np.zeros((n, 0, c), np.float32))
+            sses.append(sse)
+            continue
         r = target - alternative_values(phys, name, l, response, sp, trend)
         r = np.where((ok & np.isfinite(r).all(-1))[..., None], r, np.float32(0.0)).reshape(n, h * w, c)
-        sse, solvers = loo_kernel_ridge(l, r, grid, ok.reshape(n, h * w))
+        sse, solvers = loo_kernel_ridge(l, r, grid[:len(grid) - extra], ok.reshape(n, h * w))
+        if extra:
+            sse = np.concatenate([sse, np.full((1, h * w), UNAVAILABLE)])
         rs.append(r)
         sses.append(sse)
     sse_all = np.concatenate(sses)  # (A (1 + G), P)
-    handicap = np.repeat([1.0 if a == "full" else 1.0 + ALTERNATIVE_MARGIN for a in alts], 1 + len(grid))
+    refs = set(reference.split("+") if isinstance(reference, str) else reference)
+    handicap = np.repeat([1.0 if a in refs else 1.0 + float(margin) for a in alts], 1 + len(grid))
     pick = _choose(sse_all * handicap[:, None], (h, w), int(choice_radius))
     base, choice = (pick // (1 + len(grid))).astype(np.uint8), (pick % (1 + len(grid))).astype(np.uint8)
     alpha = np.zeros((h * w, n, c), np.float32)
@@ -422,8 +449,16 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", res
             if sel.size:
                 alpha[sel] = np.einsum("ij,jpc->pic", m, r[:, sel].astype(np.float64),
                                        optimize=True).astype(np.float32)
+    if trend is None and rbf_coef is not None:
+        trend = np.zeros((h, w, 3, c), np.float32)
     if trend is not None:
-        trend[(base != alts.index("trend")).reshape(h, w)] = 0.0
+        keep = np.isin(base, [i for i, a in enumerate(alts) if a == "trend"]).reshape(h, w)
+        trend[~keep] = 0.0
+    if rbf_coef is not None:
+        sel = np.flatnonzero(base == alts.index("rbf"))
+        alpha[sel] = rbf_coef[:n, sel].transpose(1, 0, 2)
+        assert trend is not None
+        trend.reshape(h * w, 3, c)[sel] = rbf_coef[n:, sel].transpose(1, 0, 2)
     r0, r1 = inp.core if inp.core is not None else (0, h)
     core_c, core_b = choice.reshape(h, w)[r0:r1], base.reshape(h, w)[r0:r1]
     share = {"none": int((core_c == 0).sum())}
@@ -435,9 +470,60 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm-res", res
             "base_pixels": {a: int((core_b == i).sum()) for i, a in enumerate(alts)},
             "loo_rmse_physical": float(np.sqrt(core_sse[0].sum() / cnt)),
             "loo_rmse": float(np.sqrt(picked.sum() / cnt))}
-    params = {**(params or {}), "choice_radius": int(choice_radius)}
+    params = {**(params or {}), "choice_radius": int(choice_radius), "reference": "+".join(sorted(refs)),
+              "margin": float(margin)}
     return ResidualModel(kind, phys, l.astype(np.float32), alpha.reshape(h, w, n, c), choice.reshape(h, w),
                          grid, response, sp, params, diag, base=base.reshape(h, w), trend=trend, alternatives=alts)
+
+
+def _rbf_kernel(inp: FitInput, space: str) -> tuple[float, float]:
+    """The (eps, lam) that :mod:`cbm.models.rbf` chooses for this input (leave-one-out on a subsample)."""
+    from cbm.models.rbf import prepare_rbf
+
+    got = prepare_rbf(inp, space=space)
+    return float(got["eps"]), float(got["lam"])
+
+
+def rbf_loo(light_dirs: np.ndarray, target: np.ndarray, ok: np.ndarray, kernel: tuple[float, float]
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact leave-one-out errors and coefficients of :mod:`cbm.models.rbf`'s interpolant (Gaussian kernel +
+    plane in (lx, ly), one (eps, lam)) per pixel, by Rippa's closed form ``e_i = c_i / (A^-1)_ii``.
+
+    Parameters
+    ----------
+    light_dirs : (N, 3)
+    target : (N, H, W, C)
+        The values interpolated.
+    ok : (N, H, W) bool
+        Valid samples; a pixel with any invalid sample gets the error ``UNAVAILABLE`` (the shared system does not
+        hold there) and zero coefficients.
+    kernel : (eps, lam)
+
+    Returns
+    -------
+    sse : (P,) float64
+        Per pixel, the sum over lights and channels of the squared LOO errors.
+    coef : (N + 3, P, C) float32
+        Kernel weights then the plane (1, lx, ly).
+    """
+    from cbm.models.rbf import _constant_trend, _system, _trend_ok
+
+    l = np.asarray(light_dirs, np.float64)
+    n = len(l)
+    c = target.shape[-1]
+    a = _system(l, *kernel)
+    if not _trend_ok(l):
+        _constant_trend(a, n)
+    ainv = np.linalg.inv(a)
+    f = np.asarray(target, np.float32).reshape(n, -1, c)
+    full = np.asarray(np.asarray(ok).reshape(n, -1).all(axis=0) & np.isfinite(f).all(axis=(0, 2)), bool)
+    f = np.where(full[None, :, None], f, np.float32(0.0))
+    coef = (ainv[:, :n].astype(np.float32) @ f.reshape(n, -1)).reshape(n + 3, -1, c)
+    e = coef[:n] / np.diag(ainv)[:n, None, None].astype(np.float32)
+    sse = np.einsum("npc,npc->p", e, e, dtype=np.float64)
+    sse[~full] = UNAVAILABLE
+    coef[:, ~full] = 0.0
+    return sse, coef
 
 
 def _fit_trend(l: np.ndarray, target: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -472,17 +558,20 @@ def _split(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return own, {k: v for k, v in opts.items() if k not in OWN_OPTIONS}
 
 
-def _register(name: str, physical: str, description: str) -> None:
+def _register(name: str, physical: str, description: str, defaults: dict[str, Any] | None = None) -> None:
     def fit_fn(inp: FitInput, **opts: Any) -> FittedModel:
-        own, rest = _split(opts)
+        own, rest = _split({**(defaults or {}), **opts})
         own.setdefault("physical", physical)
         return fit_residual_cbm(inp, kind=name, **own, **rest)
 
     def prepare(inp: FitInput, *, tile_pixels: int, progress: Callable[[int, int], None] | None = None,
                 **opts: Any) -> dict[str, Any]:
-        own, rest = _split(opts)
+        own, rest = _split({**(defaults or {}), **opts})
         pk = str(own.get("physical", physical))
-        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives") if k in own}
+        grid = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives", "reference",
+                                    "margin") if k in own}
+        if "rbf_kernel" not in own:  # rbf's (eps, lam) for the whole image, as rbf chooses them before tiling
+            own["rbf_kernel"] = _rbf_kernel(inp, resolve_space(own.get("space"), inp.encoding))
         # one response for the whole image, chosen before tiling (every tile must model the same values)
         own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), pk, **grid)
         if loo:
@@ -506,5 +595,8 @@ def _register(name: str, physical: str, description: str) -> None:
 
 _register("cbm-res", "cbm", "CBM (ours) + a residual kernel component, width/smoothing or none per pixel by "
           "leave-one-out")
+# plain images: rbf's own interpolant is an alternative and the reference the physics must beat by the margin
+# (on RealRTI the physics' in-sample LOO is optimistic: docs/decisions/cbm-residual.md)
+PLAIN_DEFAULTS: dict[str, Any] = {"alternatives": "all+rbf", "reference": "rbf"}
 _register("cbm-rti-res", "cbm-rti", "cbm-rti (plain RTI images) + a residual kernel component, chosen per pixel "
-          "by leave-one-out")
+          "by leave-one-out against rbf's own interpolant", PLAIN_DEFAULTS)
