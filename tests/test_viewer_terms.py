@@ -33,7 +33,9 @@ def fitted() -> dict[str, Any]:
     sc = make_scene("sponge", (H, W), seed=1)
     inp = FitInput(light_dirs=l, direct=np.stack([sc.direct(x) for x in l]),
                    global_=np.stack([sc.global_(x) for x in l]))
-    cbm = get("cbm").fit(inp)
+    # the physics with the shadow residual (`cbm` before it took the kernel residual, now `cbm-phys`); `cbm`
+    # itself is that plus the residual, as "cbm-res" here
+    cbm = get("cbm-phys").fit(inp)
     # plain images with the ambient (the base's share left in cast shadow) and the shadow residual: the
     # residual's gate then has two visibilities, with the ambient (base) and without (highlight)
     rti = get("cbm-rti").fit(FitInput(light_dirs=l, direct=inp.direct + inp.global_), ambient=True,
