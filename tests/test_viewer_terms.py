@@ -1,6 +1,7 @@
 """The page draws every term of `cbm` (issue 19): the shadow residual carried between the captured lights
-(`cbm.shadows.LightResidual`), the metal path's anisotropic lobes, and `cbm-res`'s kernel residual (its
-grid-point choice, alternatives and trend). 1:1 pixels in headless Chromium against `cbm render`'s 8-bit
+(`cbm.shadows.LightResidual`), the metal path's anisotropic lobes, `cbm-res`'s kernel residual (its
+grid-point choice, alternatives and trend) and the per-pixel logistic horizons of `cbm-horizon` (`cbm`'s other
+physical part, `cbm.shadows.LogisticShadow`). 1:1 pixels in headless Chromium against `cbm render`'s 8-bit
 sRGB PNG within 2/255, and `undrawn_terms` empty for each."""
 
 from __future__ import annotations
@@ -142,3 +143,78 @@ def test_two_lights_and_the_residual_toggle(tmp_path: Path, fitted: dict[str, An
     got, _ = browser_view(page, "view=48,32,1&res=0&light=" + ",".join(f"{v:.8f}" for v in MID))
     phys = np.maximum(res.physical_values(MID[None])[0], 0)  # linear space: the physics alone
     assert np.abs(got - np.rint(_srgb(phys) * 255)[8:56, 16:80]).max() <= 2
+
+
+@pytest.fixture(scope="module")
+def horizon() -> dict[str, Any]:
+    """`cbm-horizon` (per-pixel logistic horizons, `cbm.shadows.LogisticShadow`, and their residual) and a
+    `cbm` whose physical part is `cbm-horizon` (forced: on this scene "auto" picks `cbm-phys`)."""
+    from cbm.data import FitInput
+    from cbm.lights import hemisphere
+    from cbm.models import get
+    from cbm.synth.scene import light_dir, make_scene
+
+    l = np.array([light_dir(a, e) for a, e in hemisphere(30, 15, 80)])
+    sc = make_scene("sponge", (H, W), seed=1)
+    inp = FitInput(light_dirs=l, direct=np.stack([sc.direct(x) for x in l]),
+                   global_=np.stack([sc.global_(x) for x in l]))
+    return {"lights": l, "cbm-horizon": get("cbm-horizon").fit(inp),
+            "cbm": get("cbm").fit(inp, physical="cbm-horizon"),
+            # the paper's feature set, which the logistic fit takes as an option
+            "biquadratic": get("cbm-horizon").fit(inp, shadow_features="biquadratic")}
+
+
+def test_a_logistic_horizon_travels_as_six_coefficient_planes(horizon: dict[str, Any]) -> None:
+    from cbm.io.viewer import _renderable, pack_model
+    from cbm.shadows import LogisticShadow
+
+    m = horizon["cbm-horizon"]
+    assert isinstance(m.shadow, LogisticShadow) and m.shadow.features == "horizon"
+    assert isinstance(horizon["cbm"].physical.shadow, LogisticShadow)
+    assert horizon["biquadratic"].shadow.features == "biquadratic"
+    assert pack_model(horizon["biquadratic"])["uniforms"]["shadow_features"] == 1
+    assert _renderable(m) and _renderable(horizon["cbm"]) and undrawn_terms(horizon["cbm"]) == []
+    d = pack_model(m, bits=16)
+    u = d["uniforms"]
+    assert u["has_shadow"] == 1 and u["shadow_kind"] == 1 and u["shadow_features"] == 0 and "height" not in u
+    # 16-bit planes (a pair each in 8-bit storage), one per coefficient, in order
+    assert d["planes"][u["lcoef"]:u["lcoef"] + 12:2] == [f"lcoef{j}" for j in range(6)]
+    i = u["lcoef"] + 2 * 0  # the elevation's weight (the softness)
+    q = d["layers"][i // 4, 10, 20, i % 4] / 65535 * d["scale"][i] + d["bias"][i]
+    assert abs(q - m.shadow.coef[10, 20, 0]) <= d["scale"][i] / 65535
+    # the residual's gate planes are the logistic visibility at each captured light
+    n = len(horizon["lights"])
+    assert sum(p.startswith("lr.vf") for p in d["planes"]) == n
+    j = d["planes"].index("lr.vf3")
+    vf = d["layers"][j // 4, 10, 20, j % 4] / 65535 * d["scale"][j] + d["bias"][j]
+    assert abs(vf - m.shadow.mask(horizon["lights"][3:4])[0, 10, 20]) <= d["scale"][j] / 65535 * 1.001
+
+
+@NEEDS_BROWSER
+@pytest.mark.parametrize(("kind", "bits", "light"), [("cbm-horizon", 16, LOW), ("cbm-horizon", 8, LIGHT),
+                                                     ("cbm", 8, LOW), ("cbm", 16, MID),
+                                                     ("biquadratic", 16, LIGHT)])
+def test_one_to_one_pixels_with_a_logistic_horizon_are_cbm_render(tmp_path: Path, horizon: dict[str, Any],
+                                                                    kind: str, bits: int, light: np.ndarray,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from cbm.cli import main
+
+    model = _saved(tmp_path, horizon, kind)
+    out = tmp_path / "viewer"
+    assert main(["export", str(model), "--format", "viewer", "--bits", str(bits), "--out", str(out)]) == 0
+    assert "not drawn" not in capsys.readouterr().err
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["models"][0]["aprons"] == [0]  # per pixel: no height field travels
+    want = _cbm_render(tmp_path, model, light)
+    q = "light=" + ",".join(f"{v:.8f}" for v in light)
+    got, info = browser_view(out / "index.html", f"view=48,32,1&{q}", size=(64, 48))
+    assert info["level"] == 0
+    err = np.abs(got.astype(np.int16) - want[8:56, 16:80])
+    assert err.max() <= 2, (err.max(), (err > 2).mean())
+    # the logistic horizon (and its residual) are there to see: without either the page would be off by > 4/255
+    m = horizon[kind]
+    phys = m.physical if kind == "cbm" else m
+    for drop in ({"shadow": None, "shadow_residual": None}, {"shadow_residual": None}):
+        p = replace(phys, **drop, _memo={})
+        off = (replace(m, physical=p) if kind == "cbm" else p).render(light[None])[0]
+        assert np.abs(np.rint(_srgb(off) * 255)[8:56, 16:80] - want[8:56, 16:80]).max() > 4, drop

@@ -17,11 +17,11 @@ measures it). CBM's height field also travels with an apron around each tile (th
 The fragment shader evaluates the same formulas as the Python renderers:
 
 - PTM (``ptm``, ``ptm-lrgb``) and HSH (``hsh2``, ``hsh3``) bases;
-- CBM (``cbm.models.cbm.CbmModel``) with a lambert/lambert4/bilinear base, height-field horizon shadows or
-  none, with the plain-RTI ambient and the shadow residual over the captured lights
-  (``cbm.shadows.LightResidual``), the eq. 7 lobe (Gaussian or Cauchy, or GGX/Beckmann around the normal,
-  and the metal path's anisotropic lobes with masking), and a
-  cosine/linear/biquadratic/paraboloid/Gaussian global model;
+- CBM (``cbm.models.cbm.CbmModel``) with a lambert/lambert4/bilinear base, height-field horizon shadows,
+  per-pixel logistic horizons (``cbm.shadows.LogisticShadow``, ``cbm-horizon``) or none, with the plain-RTI
+  ambient and the shadow residual over the captured lights (``cbm.shadows.LightResidual``), the eq. 7 lobe
+  (Gaussian or Cauchy, or GGX/Beckmann around the normal, and the metal path's anisotropic lobes with
+  masking), and a cosine/linear/biquadratic/paraboloid/Gaussian global model;
 - ``cbm-res`` (``cbm.models.cbm_residual.ResidualModel``): such a CBM plus the kernel residual over the fit
   lights, per pixel its (eps, lam) grid point, the alternative it is added to and the trend;
 - a validated model (``cbm.models.validated``): the part that won the most pixels among those above, with its
@@ -177,7 +177,8 @@ def pack_model(model: Any, name: str = "model", bits: int = 8) -> dict[str, Any]
     Parameters
     ----------
     model : Model or FittedModel
-        PTM, HSH, CBM (height-field or no shadows) or a validated model with such a part.
+        PTM, HSH, CBM (height-field, logistic-horizon or no shadows), `cbm` (such a CBM with a kernel
+        residual) or a validated model with such a part.
     name : str
     bits : 8 or 16
         Bits per stored plane.
@@ -274,11 +275,12 @@ def _lambert_projection(basis: int, order: int, margin: float) -> np.ndarray:
 def undrawn_terms(model: Any) -> list[str]:
     """What of ``model`` the page does not draw (one phrase each; empty when it draws all of it).
 
-    The page draws every term of the CBM models it accepts: the height-field shadows with the shadow
-    residual carried between the captured lights (`cbm.shadows.LightResidual`), the plain-RTI ambient, the
-    microfacet lobe and the metal lobes (`cbm.specular.fit_metal`, anisotropic), the global part and a
-    `cbm-res` residual (its alternatives and trend); `cbm export --format viewer` warns on stderr for any
-    term listed here, rather than leaving a difference from `cbm render` unsaid.
+    The page draws every term of the CBM models it accepts: the height-field or per-pixel (logistic)
+    horizon shadows with the shadow residual carried between the captured lights
+    (`cbm.shadows.LightResidual`), the plain-RTI ambient, the microfacet lobe and the metal lobes
+    (`cbm.specular.fit_metal`, anisotropic), the global part and a `cbm-res` residual (its alternatives and
+    trend); `cbm export --format viewer` warns on stderr for any term listed here, rather than leaving a
+    difference from `cbm render` unsaid.
     """
     fitted = _drawn(model)
     from cbm.models.validated import ValidatedModel
@@ -290,13 +292,14 @@ def undrawn_terms(model: Any) -> list[str]:
 
 
 def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
-    from cbm.shadows import HeightShadow
+    from cbm.shadows import HeightShadow, LogisticShadow
 
     if m.stack is not None or m.base is None:
         raise InputError(f"viewer: CBM variant {m.kind!r} (interpolation of stored images) is not supported")
-    if m.shadow is not None and not isinstance(m.shadow, HeightShadow):
+    if m.shadow is not None and not isinstance(m.shadow, HeightShadow | LogisticShadow):
         raise InputError(f"viewer: CBM shadow model {type(m.shadow).__name__} is not supported "
-                         "(height-field shadows, as in 'cbm', or none)")
+                         "(height-field shadows, as in 'cbm-phys', per-pixel horizons, as in 'cbm-horizon', "
+                         "or none)")
     bc = np.asarray(m.base.coef, np.float64)
     h, w, f = bc.shape
     pl = _Planes(h, w, bits)
@@ -311,8 +314,12 @@ def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
     pl.add("chroma1", chroma[..., 1])
     pl.add("chroma2", chroma[..., 2])
     u["has_shadow"] = int(m.shadow is not None)
-    if m.shadow is not None:
+    if isinstance(m.shadow, LogisticShadow):
+        _pack_logistic(m.shadow, pl, u)
+        _pack_ambient_and_residual(m, pl, u)
+    elif m.shadow is not None:
         sh = m.shadow
+        u["shadow_kind"] = 0
         hgt = np.asarray(sh.height, np.float64)
         u["height"] = pl.add16("height", hgt)
         u["offset"] = pl.add16("offset", np.asarray(sh.offset, np.float64))
@@ -383,8 +390,26 @@ def _pack_cbm(m: Any, name: str, bits: int) -> dict[str, Any]:
     return _describe(name, str(m.kind), pl, u)
 
 
+LOGISTIC_FEATURES = ("horizon", "biquadratic")  # the shader's codes of cbm.shadows.shadow_features' sets
+
+
+def _pack_logistic(sh: Any, pl: _Planes, u: dict[str, Any]) -> None:
+    """A per-pixel horizon (`cbm.shadows.LogisticShadow`, ``cbm-horizon``): ``v = sigmoid(coef . f(l))``, the
+    6 coefficients as 16-bit planes (on the sponge, 8-bit ones moved the visibility by up to 0.014 at 200
+    random lights, 16-bit ones by 5e-5); the page computes the features of the light itself
+    (``shadow_features``)."""
+    coef = np.asarray(sh.coef, np.float64)  # (H, W, 6)
+    if sh.features not in LOGISTIC_FEATURES or coef.shape[2] != 6:
+        raise InputError(f"viewer: logistic shadow features {sh.features!r} with {coef.shape[2]} coefficients "
+                         f"are not supported (6, one of {', '.join(LOGISTIC_FEATURES)})")
+    u["shadow_kind"], u["shadow_features"] = 1, LOGISTIC_FEATURES.index(sh.features)
+    u["lcoef"] = pl.add16("lcoef0", coef[..., 0])
+    for j in range(1, 6):
+        pl.add16(f"lcoef{j}", coef[..., j])
+
+
 def _pack_ambient_and_residual(m: Any, pl: _Planes, u: dict[str, Any]) -> None:
-    """A height-field CBM's plain-RTI ambient (``v + (1 - v) ambient``) and shadow residual
+    """A height-field or per-pixel horizon CBM's plain-RTI ambient (``v + (1 - v) ambient``) and shadow residual
     (`cbm.shadows.LightResidual`): per captured light i its residual r_i and the shadow term's own visibility
     there vf_i (the gate), planes; the kernel over the lights depends on the light alone, so the page
     computes it per frame (``lr_dirs``, widths, floor) and the shader takes, per pixel,
@@ -523,7 +548,7 @@ def _renderable(part: Any) -> bool:
     from cbm.models.cbm import CbmModel
     from cbm.models.hsh import HshModel
     from cbm.models.ptm import PtmModel
-    from cbm.shadows import HeightShadow
+    from cbm.shadows import HeightShadow, LogisticShadow
 
     if isinstance(part, PtmModel | HshModel):
         return True
@@ -532,7 +557,8 @@ def _renderable(part: Any) -> bool:
     if isinstance(part, ResidualModel):
         return _renderable(_drawn(part.physical))
     return (isinstance(part, CbmModel) and part.stack is None and part.base is not None
-            and (part.shadow is None or isinstance(part.shadow, HeightShadow)))
+            and (part.shadow is None or isinstance(part.shadow, HeightShadow)
+                 or (isinstance(part.shadow, LogisticShadow) and part.shadow.features in LOGISTIC_FEATURES)))
 
 
 def _describe(name: str, kind: str, pl: _Planes, u: dict[str, Any]) -> dict[str, Any]:
@@ -583,7 +609,7 @@ def _manifest_entry(d: dict[str, Any], folder: str, sizes: list[tuple[int, int]]
 def _apron(pl: _Planes, u: dict[str, Any], level: int) -> int:
     """Border (pixels of ``level``) of the height field around each tile: the march's reach, at most
     MAX_APRON; 0 without shadows."""
-    if not u.get("has_shadow"):
+    if not u.get("has_shadow") or u.get("shadow_kind"):  # a per-pixel horizon needs no neighbours
         return 0
     return int(min(MAX_APRON, -(-int(u["t_max"]) // (1 << level)) + 2))
 
