@@ -155,12 +155,15 @@ MAX_WINDOW_TILES = 2
 
 def tile_rows(tile_pixels: int, width: int, height: int, halo: int = 0) -> int:
     """Rows per tile band: within the pixel budget (at least 1 row, and at least ``MIN_ROWS_PER_HALO`` x
-    ``halo`` while the window, context included, stays within ``MAX_WINDOW_TILES`` x ``tile_pixels``: context
+    ``halo`` while the window, context included, stays within ``MAX_WINDOW_TILES`` x ``tile_pixels`` (at least
+    the default's): context
     costs at most 2 / 16 of the work where the image is narrow enough, and a band's pixels are bounded by the
     budget, not by the width), in bands of equal size in a number the CPUs share evenly (3 bands on 2 CPUs
     would leave one idle a third of the time)."""
     w = max(int(width), 1)
-    least = min(MIN_ROWS_PER_HALO * int(halo), max(1, MAX_WINDOW_TILES * int(tile_pixels) // w - 2 * int(halo)))
+    # the budget is for memory: a tile budget below the default (tests, small images) keeps the floor
+    budget = MAX_WINDOW_TILES * max(int(tile_pixels), DEFAULT_TILE_PIXELS)
+    least = min(MIN_ROWS_PER_HALO * int(halo), max(1, budget // w - 2 * int(halo)))
     most = max(1, int(tile_pixels) // w, least)
     if most >= height:
         return most

@@ -93,8 +93,8 @@ def test_brushed_metal_is_the_same_in_tiles_and_survives_the_model_file(tmp_path
     n, fit_l, held_l, direct = brushed_case(20, 12)
     d = direct(fit_l)
     inp = make_fit_input(fit_l, d, np.zeros_like(d))
-    whole = fit_model(inp, "cbm", tile_pixels=1 << 20, spec_camera="distant", spec_shape="ggx")
-    tiled = fit_model(inp, "cbm", tile_pixels=12 * 12, spec_camera="distant", spec_shape="ggx")
+    whole = fit_model(inp, "cbm-phys", tile_pixels=1 << 20, spec_camera="distant", spec_shape="ggx")
+    tiled = fit_model(inp, "cbm-phys", tile_pixels=12 * 12, spec_camera="distant", spec_shape="ggx")
     assert whole.fitted.specular.metal is not None and whole.fitted.specular.metal.mean() > 0.9
     assert tiled.fitted.params["spec_aniso"] == whole.fitted.params["spec_aniso"]
     truth = direct(held_l)
