@@ -128,7 +128,9 @@ def test_ctrl_c_leaves_session_resumable(reference: tuple[Path, Path], tmp_path:
                              *ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     j = out / "journal.jsonl"
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (j.exists() and j.read_bytes().count(b"\n") >= 20):
+    # early in the capture (5 of 61 frames): a 32 px frame takes milliseconds, and a test process starved by a
+    # loaded machine had sent the signal after the last of them (the capture then ended complete, exit 0)
+    while time.monotonic() < deadline and not (j.exists() and j.read_bytes().count(b"\n") >= 5):
         time.sleep(0.002)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
