@@ -123,18 +123,28 @@ def test_existing_session_is_not_overwritten_without_asking(reference: tuple[Pat
 
 def test_ctrl_c_leaves_session_resumable(reference: tuple[Path, Path], tmp_path: Path) -> None:
     pos, ref = reference
-    out = tmp_path / "S"
-    proc = subprocess.Popen([sys.executable, "-m", "rig", "capture", "--positions", str(pos), "--out", str(out),
-                             *ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    j = out / "journal.jsonl"
-    deadline = time.monotonic() + 60
-    # early in the capture (5 of 61 frames): a 32 px frame takes milliseconds, and a test process starved by a
-    # loaded machine had sent the signal after the last of them (the capture then ended complete, exit 0)
-    while time.monotonic() < deadline and not (j.exists() and j.read_bytes().count(b"\n") >= 5):
-        time.sleep(0.002)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    seen = []
+    for attempt in range(3):
+        out = tmp_path / f"S{attempt}"
+        # SIGINT at its default in the child (an ignored SIGINT is inherited across exec)
+        proc = subprocess.Popen([sys.executable, "-m", "rig", "capture", "--positions", str(pos), "--out", str(out),
+                                 *ARGS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        j = out / "journal.jsonl"
+        deadline = time.monotonic() + 60
+        # early in the capture (5 of 61 frames): a 32 px frame takes milliseconds
+        lines = 0
+        while time.monotonic() < deadline and lines < 5:
+            lines = j.read_bytes().count(b"\n") if j.exists() else 0
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        seen.append((lines, proc.returncode))
+        # a test process starved on a loaded machine can signal after the capture's last frame (it then ends
+        # complete, exit 0): that attempt did not test Ctrl-C, so take another
+        if proc.returncode != 0:
+            break
+    assert proc.returncode == 130, (seen, err)
     assert "resume with: rig capture --resume" in err and "Traceback" not in err
     assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
     r = run_cli("rig", "capture", "--resume", str(out), "--no-progress")
