@@ -141,8 +141,14 @@ def test_tiled_height_field_sees_shadows_cast_across_tile_borders(thin_bands):
     assert err_alone > 2.0 * err_tiled, (err_alone, err_tiled)
 
 
-def test_tiled_cbm_memory_is_bounded_by_the_tile_not_the_image():
+def test_tiled_cbm_memory_is_bounded_by_the_tile_not_the_image(monkeypatch):
+    import cbm.direct_base
     from cbm.synth.scene import make_scene
+
+    # one tile at a time: with two in flight the traced peak depended on how the threads interleaved (a
+    # full-suite run once saw 12.4 MB of growth where the bound is 6.6; alone it passed), and the claim is
+    # about what one tile holds
+    monkeypatch.setattr(cbm.direct_base, "available_cpus", lambda: 1)
 
     peaks, inputs = [], []
     for rows in (96, 288):  # the same width, 3x the rows: the same tiles, three times as many
