@@ -18,7 +18,7 @@ def _csv(path):
 
 def test_quick_bench_runs_every_method_and_writes_csv_and_charts(tmp_path, capsys):
     out = tmp_path / "b"
-    assert main(["bench", "--quick", "--out", str(out), "--sweeps", "lights,saturation"]) == 0
+    assert main(["bench", "--quick", "--out", str(out), "--sweeps", "saturation"]) == 0
     text = capsys.readouterr().out
     rows = _csv(out / "bench.csv")
     assert {r["kind"] for r in rows} == set(models.names())
@@ -28,13 +28,13 @@ def test_quick_bench_runs_every_method_and_writes_csv_and_charts(tmp_path, capsy
         assert r["nonfinite"] == "False"
     ptm = next(r for r in rows if r["kind"] == "ptm")
     assert float(ptm["fit_vs_ptm"]) == 1.0
-    for name in ("pareto.png", "stability.png", "stability_lights.png", "stability_saturation.csv",
+    for name in ("pareto.png", "stability.png", "stability_saturation.png", "stability_saturation.csv",
                  "bench_summary.csv"):
         assert (out / name).stat().st_size > 0, name
     assert (out / "pareto.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "auto:" in text and "coefficients/pixel" in text and "Breakdown points" in text
     stab = _csv(out / "stability.csv")
-    assert {r["sweep"] for r in stab} == {"lights", "saturation"}
+    assert {r["sweep"] for r in stab} == {"saturation"}  # tests/test_stability.py runs every sweep
 
 
 def test_bench_unknown_sweep_is_a_one_line_error(tmp_path, capsys):

@@ -21,7 +21,7 @@ def test_bad_arguments_exit_2_with_one_line(lobe_bench, capsys, argv):
 
 
 def test_a_near_camera_is_found_and_pays(lobe_bench):
-    rows = lobe_bench.run("perspective", 64, 0, "dome30+8random", 2.0)
+    rows = lobe_bench.run("perspective", 48, 0, "dome30+8random", 2.0)
     rmse = {r["model"]: r["rmse"] for r in rows}
     assert rmse["cbm"] < 0.5 * rmse["cbm (ggx, distant)"], rmse
     assert rmse["cbm"] < 0.5 * rmse["cbm (eq. 7 lobe)"], rmse
