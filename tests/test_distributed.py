@@ -196,11 +196,11 @@ def test_batch_equals_per_input_fits_and_goes_on_past_a_failure(tmp_path, client
     rows = _summary(out)
     assert [r["status"] for r in rows][::2] == ["fitted", "fitted"]
     assert rows[1]["status"].startswith("failed: ") and "bad.lp" in rows[1]["status"]
-    assert {r["model"] for r in rows[::2]} == {"cbm-rti"}  # plain input: the variant `cbm fit` picks
+    assert {r["model"] for r in rows[::2]} == {"cbm-rti-res"}  # plain input: the variant `cbm fit` picks
     for lp, r in ((a, rows[0]), (b, rows[2])):
         inp = read_input(lp)
         keep = [i for i in range(inp.n_lights) if i % 4 != 3]
-        local = fit_model(inp.lights(keep), "cbm-rti", components="total")
+        local = fit_model(inp.lights(keep), "cbm-rti-res", components="total")
         got = load_model(out / f"{lp.stem}.cbm", mmap=False)
         _same(local, got)
         held = inp.lights([i for i in range(inp.n_lights) if i % 4 == 3])
@@ -256,5 +256,5 @@ def test_batch_resumes_after_a_kill(tmp_path, client):
     assert rows[0]["status"] == "skipped (complete)"
     assert rows[2]["status"] == "fitted"
     for lp in inputs:
-        _same(fit_model(read_input(lp), "cbm-rti", components="total"),
+        _same(fit_model(read_input(lp), "cbm-rti-res", components="total"),
               load_model(out / f"{lp.stem}.cbm", mmap=False))

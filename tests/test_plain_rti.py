@@ -48,7 +48,7 @@ def test_cbm_on_plain_images_fits_the_rti_variant_and_beats_ptm(rti_set: Path,
                      "--no-progress"]) == 0
     cbm = _eval(rti_set / "cbm.cbm", rti_set / "held.lp", capsys)
     ptm = _eval(rti_set / "ptm.cbm", rti_set / "held.lp", capsys)
-    assert cbm["kind"] == "cbm-rti" and cbm["units"] == "srgb"
+    assert cbm["kind"] == "cbm-rti-res" and cbm["units"] == "srgb"  # plain images: the physics + residual
     assert cbm["rmse"] < 0.95 * ptm["rmse"]
 
 

@@ -138,7 +138,9 @@ def _fit(path: str, args: argparse.Namespace, client: Any) -> tuple[str, float |
 
         inp = read_input(path, args.black_level)
         n, separated = inp.n_lights, inp.separated
-    kind = "cbm-rti" if args.model == "cbm" and not separated else args.model  # as `cbm fit` does
+    from cbm.commands.fit import plain_kind
+
+    kind = plain_kind(args.model, separated)  # as `cbm fit` does
     held = list(range(args.heldout - 1, n, args.heldout)) if args.heldout else []
     keep = [i for i in range(n) if i not in held]
     if held and len(keep) < 3:

@@ -59,6 +59,17 @@ def target_option(model: str, target: str | None) -> dict[str, Any]:
     return {"target": target}
 
 
+PLAIN_CBM = "cbm-rti-res"  # what `--model cbm` fits on plain images (cbm.models.validated.PLAIN_CBM[0])
+
+
+def plain_kind(model: str, separated: bool) -> str:
+    """The kind ``--model`` fits: ``cbm`` on plain (not separated) images is ``cbm-rti-res``, the physics with
+    a global term fitted jointly with the base, completed per pixel by a kernel residual chosen against rbf's
+    own interpolant (docs/decisions/real-captures.md); ``cbm-rti`` (the physics alone) stays selectable by
+    name. `cbm fit` and `cbm batch` both map it here."""
+    return PLAIN_CBM if model == "cbm" and not separated else model
+
+
 def run(args: argparse.Namespace) -> int:
     from cbm import models
     from cbm.errors import InputError
@@ -91,11 +102,9 @@ def run(args: argparse.Namespace) -> int:
     warnings = light_set_warnings(light_dirs, names)
     for w in warnings:
         print(f"cbm: warning: {w}", file=sys.stderr)
-    kind = args.model
-    if kind == "cbm" and not separated:
-        # plain RTI images (no separation): the variant that fits a global term jointly with the base
-        kind = "cbm-rti"
-        print("cbm: input is not separated (plain images): fitting cbm-rti", file=sys.stderr)
+    kind = plain_kind(args.model, separated)
+    if kind != args.model:
+        print(f"cbm: input is not separated (plain images): fitting {kind}", file=sys.stderr)
 
     def fit_it(**kw: Any) -> Model:
         if not args.scheduler:

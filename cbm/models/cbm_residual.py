@@ -40,9 +40,10 @@ Model file: the physical part's arrays prefixed ``phys.`` (its meta in ``params.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 from scipy import ndimage
@@ -53,7 +54,8 @@ from cbm.errors import InputError
 from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
 
-__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "resolve_physical",
+__all__ = ["ResidualModel", "fit_residual_cbm", "add_residual", "resolve_response", "resolve_physical", "kind_response",
+           "one_blas_thread", "KINDS",
            "alternatives_of", "residual_grid", "loo_kernel_ridge", "RESPONSES", "EPS_FACTORS", "LAMBDAS",
            "PHYSICAL_CANDIDATES"]
 
@@ -485,6 +487,26 @@ def _resolve_physical(inp: FitInput, physical: str | None, response: str, sample
     return kind, loo, (fits[kind] if sample.shape == inp.shape else None)
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def one_blas_thread(fn: F) -> F:
+    """Run ``fn`` with one BLAS thread. The residual's float32 products (``loo_kernel_ridge``, ``rbf_loo``)
+    round differently when OpenBLAS splits them over a different number of threads (relative 1e-6 in the
+    LOO errors), and the per-pixel choice between near-tied options then flips: an untiled local fit (all
+    BLAS threads) differed from the same fit as a tile or a Dask task (one thread each), so a resumed
+    ``cbm batch`` was not the local fit. On one thread everywhere the fit is the same wherever it runs."""
+    from cbm.direct_base import _blas_controller
+
+    @functools.wraps(fn)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return cast(F, wrapped)
+
+
+@one_blas_thread
 def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", response: str = "decoded",
                  space: str | None = None, eps_factors: tuple[float, ...] = EPS_FACTORS,
                  lambdas: tuple[float, ...] = LAMBDAS, choice_radius: int = CHOICE_RADIUS,
@@ -672,6 +694,32 @@ def _split(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     return own, {k: v for k, v in opts.items() if k not in OWN_OPTIONS}
 
 
+def _grid_options(own: dict[str, Any]) -> dict[str, Any]:
+    """The residual options of ``own`` that :func:`add_residual` takes (what a response is chosen with)."""
+    return {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives", "reference",
+                                "margin") if k in own}
+
+
+def _own_response(inp: FitInput, own: dict[str, Any], physical: str) -> tuple[str, dict[str, float]]:
+    """:func:`resolve_response` with this module's options ``own`` and physical part ``physical``."""
+    return resolve_response(inp, str(own.get("response", "auto")), _physical_kind(inp, physical),
+                            **_grid_options(own))
+
+
+# registered name -> (its physical part, its default options)
+KINDS: dict[str, tuple[str, dict[str, Any]]] = {}
+
+
+def kind_response(name: str, inp: FitInput, **opts: Any) -> tuple[str, dict[str, float]]:
+    """The response registered kind ``name`` (``cbm``, ``cbm-rti-res``...) models ``inp`` in when fitted with
+    ``opts``, chosen as its ``prepare`` chooses it for the whole image (:func:`resolve_response`), and each
+    response's LOO RMSE when ``"auto"`` chose. ``cbm.models.validated`` calls it once per fit, so that its
+    fold fits and its refit all model the values that the kind fitted alone would."""
+    physical, defaults = KINDS[name]
+    own, _ = _split({**defaults, **opts})
+    return _own_response(inp, own, str(own.get("physical", physical)))
+
+
 def _register(name: str, physical: str, description: str, listed: bool = True,
               defaults: dict[str, Any] | None = None) -> None:
     def _split_own(opts: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -690,16 +738,14 @@ def _register(name: str, physical: str, description: str, listed: bool = True,
                 **opts: Any) -> dict[str, Any]:
         own, rest = _split_own(opts)
         pk = str(own.get("physical", physical))
-        grid: dict[str, Any] = {k: own[k] for k in ("space", "eps_factors", "lambdas", "choice_radius", "alternatives",
-                                                    "reference", "margin") if k in own}
+        grid = _grid_options(own)
         alts = own.get("alternatives") or ""
         if "rbf" in (alts.split("+") if isinstance(alts, str) else alts) and "rbf_kernel" not in own:
             # rbf's (eps, lam) for the whole image, as rbf chooses them before tiling
             own["rbf_kernel"] = _rbf_kernel(inp, resolve_space(own.get("space"), inp.encoding))
         # one response and one physical part for the whole image, chosen before tiling (every tile must model
         # the same values with the same terms)
-        own["response"], loo = resolve_response(inp, str(own.get("response", "auto")), _physical_kind(inp, pk),
-                                                **grid)
+        own["response"], loo = _own_response(inp, own, pk)
         if loo:
             own["response_loo_rmse"] = loo
         own["physical"], ploo, whole = _resolve_physical(inp, pk, own["response"], RESPONSE_SAMPLE_PIXELS, rest,
@@ -724,6 +770,7 @@ def _register(name: str, physical: str, description: str, listed: bool = True,
         kinds = PHYSICAL_CANDIDATES if pk == "auto" else (pk,)
         return max(*(registry.get(k).halo_for(rest) for k in kinds), int(own.get("choice_radius", CHOICE_RADIUS)))
 
+    KINDS[name] = (physical, dict(defaults or {}))
     fit_fn.__name__ = f"fit_{name.replace('-', '_')}"
     fit_fn.__module__ = __name__
     register(name, fit_fn, _load, description=description, input="components", halo=halo, prepare=prepare,
