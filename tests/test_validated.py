@@ -620,12 +620,13 @@ def test_response_is_chosen_by_held_out_error_on_srgb_tagged_files(files_hold, t
     stored = radiance if files_hold == "linear" else linear_to_srgb(radiance)
     inp = _tagged_srgb(stored[:30], lf)
     truth = np.round(np.clip(stored[30:], 0, 1) * 255) / 255  # the held-out files' stored values
-    assert default_candidates(inp)[:2] == ["cbm-rti", "cbm-rti@linear"]
-    default = fit_model(inp, "validated")
+    # a CBM variant that does not choose its response itself (the physics alone) is offered on both
+    physics = ["cbm-rti", "cbm-rti@linear", "ptm", "hsh3", "rbf"]
+    default = fit_model(inp, "validated", candidates=physics)
     # this smooth stone is one where, at a new light's distance on the dome, rbf and hsh3 win every region
     # (at 0.47 against 0.60 x255 for the choice at one held-out distance): the response's part is checked on
     # the choice at one held-out distance, where CBM wins some
-    m = fit_model(inp, "validated", target="captured") if files_hold == "linear" else default
+    m = fit_model(inp, "validated", target="captured", candidates=physics) if files_hold == "linear" else default
     v = m.fitted
     cv = v.diagnostics["cv_rmse"]
     decoded = fit_model(inp, "cbm-rti")
@@ -647,6 +648,36 @@ def test_response_is_chosen_by_held_out_error_on_srgb_tagged_files(files_hold, t
         assert v.params["response"] == "srgb-decoded" and "cbm-rti@linear" not in v.parts
         assert cv["cbm-rti"] < 0.5 * cv["cbm-rti@linear"]
         assert err <= 1.01 * err_decoded
+
+
+@pytest.mark.parametrize("files_hold", ["linear", "srgb"])
+def test_default_plain_cbm_is_the_residual_cbm_with_its_response_chosen_once(files_hold, tmp_path):
+    """On plain sRGB-tagged images the default's CBM candidate is cbm-rti-res, offered once: its response is
+    chosen for the whole image before the folds, as the kind chooses it fitted alone, so the default's part
+    is that fit (bitwise) and predicts the held-out files as well."""
+    from cbm.model import linear_to_srgb
+    from cbm.models.cbm_residual import ResidualModel
+
+    lf, lh = dome(30), held_lights()
+    d, g = stone(np.concatenate([lf, lh]), size=32)
+    stored = (d + g) if files_hold == "linear" else linear_to_srgb(d + g)
+    inp = _tagged_srgb(stored[:30], lf)
+    truth = np.round(np.clip(stored[30:], 0, 1) * 255) / 255
+    assert default_candidates(inp) == ["cbm-rti-res", "ptm", "hsh3", "rbf"]
+    m = fit_model(inp, "validated", target="captured")
+    v = m.fitted
+    alone = fit_model(inp, "cbm-rti-res")
+    want = "stored" if files_hold == "linear" else "decoded"
+    assert alone.fitted.response == want
+    assert v.params["response"] == {"stored": "stored-as-linear", "decoded": "srgb-decoded"}[want]
+    assert set(v.params["response_loo_rmse"]) == {"stored", "decoded"}
+    part = v.parts["cbm-rti-res"]
+    assert isinstance(part, ResidualModel) and part.response == want
+    for k, a in alone.fitted.arrays().items():
+        assert np.array_equal(np.asarray(a), np.asarray(part.arrays()[k])), k
+    assert rmse(m.render(lh, encoded=True), truth) <= 1.05 * rmse(alone.render(lh, encoded=True), truth)
+    back = load_model(save_model(m, tmp_path / "v.cbm"))
+    assert back.fitted.parts["cbm-rti-res"].response == want
 
 
 def test_linear_inputs_get_one_response():

@@ -1,9 +1,10 @@
 """``validated``: the default fit. Every candidate model is scored on lights it did not see, and each region of
 the image gets the one that predicted them best (docs/decisions/validated-fit.md).
 
-1. **Candidates**: the CBM variant that fits the input (``cbm`` on components, ``cbm-rti`` on plain images
-   where registered) and the classic models ``ptm``, ``hsh3``, ``rbf``, fitted through the registry with the
-   options of :func:`candidate_options` (the one place they are read from).
+1. **Candidates**: the CBM variant that fits the input (``cbm`` on components, ``cbm-rti-res`` on plain
+   images) and the classic models ``ptm``, ``hsh3``, ``rbf``, fitted through the registry with the options
+   of :func:`candidate_options` (the one place they are read from) and, on sRGB inputs, the response the
+   CBM variant chooses for the whole image, once (:func:`fit_options`).
 2. **Folds spread over the dome** (:func:`dome_folds`): lights in bands of ``folds`` by elevation, each band
    dealt one light per fold, the azimuths of a band matched to the folds so that each fold's lights stay far
    apart: no fold is all grazing or all from one side.
@@ -55,9 +56,11 @@ from cbm.models import FittedModel, apply_intensities, check_light_dirs, registe
 
 __all__ = ["ValidatedModel", "StoredAsLinear", "fit_validated", "dome_folds", "blend_weight", "part_box",
            "candidate_options", "default_candidates", "summary_line", "region_errors", "target_words", "AS_LINEAR",
-           "TARGETS", "distance_factor", "query_directions"]
+           "TARGETS", "distance_factor", "query_directions", "fit_options", "PLAIN_CBM"]
 
 CLASSIC = ("ptm", "hsh3", "rbf")
+# the CBM variant of plain (not separated) images, the first one registered (docs/decisions/validated-fit.md)
+PLAIN_CBM = ("cbm-rti-res", "cbm-rti")
 FOLDS = 4
 TILE = 16
 SAMPLE_FRACTION = 1 / 16  # of the image's blocks the fold fits see (at full resolution)
@@ -86,14 +89,43 @@ def candidate_options(kind: str, inp: FitInput) -> dict[str, Any]:
 def default_candidates(inp: FitInput) -> list[str]:
     """The CBM variant that fits ``inp`` first, then the classic models that are registered.
 
-    On plain images from sRGB-tagged (8-bit) files the CBM variant is offered twice: on the sRGB-decoded
-    values, and (``"<kind>@linear"``, :class:`StoredAsLinear`) on the stored values taken as linear, for
-    captures whose files hold linear values under an sRGB tag (docs/decisions/real-captures.md). The held-out
-    error decides between them for the whole image (the response is the capture's, not a region's)."""
+    The CBM variant is ``cbm`` on separated input and ``cbm-rti-res`` (physics + a kernel residual, chosen
+    per pixel against rbf's own interpolant) on plain images, ``cbm-rti`` where that is not registered. On an
+    sRGB-tagged (8-bit) input these choose the response (sRGB-decoded values, or the stored values taken as
+    linear, as RealRTI's "calibrated" JPEGs hold: docs/decisions/real-captures.md) for the whole image
+    themselves, once per fit (:func:`fit_options`). A variant that does not (``cbm-rti``) is offered twice:
+    on the decoded values, and (``"<kind>@linear"``, :class:`StoredAsLinear`) on the stored values taken as
+    linear; the held-out error decides between them for the whole image (the response is the capture's, not
+    a region's)."""
+    from cbm.models.cbm_residual import KINDS
+
     known = registry.names()
-    cbm = "cbm-rti" if inp.global_ is None and "cbm-rti" in known else "cbm"
-    both = inp.encoding == "srgb" and inp.global_ is None and cbm in known
+    plain = [k for k in PLAIN_CBM if k in known]
+    cbm = plain[0] if inp.global_ is None and plain else "cbm"
+    both = inp.encoding == "srgb" and inp.global_ is None and cbm in known and cbm not in KINDS
     return [k for k in (cbm, *((cbm + AS_LINEAR,) if both else ()), *CLASSIC) if k in known or k.endswith(AS_LINEAR)]
+
+
+def fit_options(candidates: list[str], inp: FitInput, params: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each candidate's fit options for ``inp`` (:func:`candidate_options`), the same for its fold fits and
+    its refit. A CBM variant that chooses its own response on sRGB input (``cbm``, ``cbm-rti-res``:
+    :func:`cbm.models.cbm_residual.kind_response`) gets it chosen here, once, on the whole image, as it
+    would choose it fitted alone (a fold fit on a sample of the image and (K-1)/K of the lights could choose
+    otherwise, and then score a model the refit is not); recorded in ``params["response"]``
+    (``"stored-as-linear"`` or ``"srgb-decoded"``) and ``params["response_loo_rmse"]``."""
+    from cbm.models.cbm_residual import KINDS, kind_response
+
+    out: dict[str, dict[str, Any]] = {}
+    for c in candidates:
+        opts = candidate_options(base_kind(c), inp)
+        if c in KINDS and inp.encoding == "srgb" and "response" not in opts:
+            resp, loo = kind_response(c, inp, **opts)
+            opts.update(response=resp, response_loo_rmse=loo)
+            params["response"] = "stored-as-linear" if resp == "stored" else "srgb-decoded"
+            if loo:
+                params["response_loo_rmse"] = {k: round(v, 6) for k, v in loo.items()}
+        out[c] = opts
+    return out
 
 
 def base_kind(candidate: str) -> str:
@@ -665,6 +697,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         raise InputError(f"validated: target must be one of {', '.join(TARGETS)}, got {target!r}")
     params: dict[str, Any] = dict(folds=k, tile=t, blend=b, block=bs, lights=n, score_encoding=encoding,
                                   cv=k >= 2, target=target, distance_factor=1.0)
+    opts = fit_options(cands, inp, params)
     jobs_cv = [(c, f) for f in range(k) for c in cands] if k >= 2 else []
     done = [0]
     total = [len(jobs_cv) + len(cands)]
@@ -704,10 +737,10 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
         def job(cf: tuple[str, int]) -> np.ndarray | FittedModel:
             c, f = cf
             if f < 0:
-                m = _fit_candidate(inp, c, tile_pixels=tp, **candidate_options(base_kind(c), inp))
+                m = _fit_candidate(inp, c, tile_pixels=tp, **opts[c])
                 tick()
                 return m
-            e = _fold_errors(sample, c, fold, f, encoding, index, tiles, candidate_options(base_kind(c), inp))
+            e = _fold_errors(sample, c, fold, f, encoding, index, tiles, opts[c])
             tick()
             return e
 
@@ -758,7 +791,7 @@ def fit_validated(inp: FitInput, *, candidates: list[str] | tuple[str, ...] | No
             parts[c] = prefit[c]
         else:
             part = inp if box == (0, h, 0, w) else _crop(inp, box)
-            parts[c] = _fit_candidate(part, c, tile_pixels=tp, **candidate_options(base_kind(c), inp))
+            parts[c] = _fit_candidate(part, c, tile_pixels=tp, **opts[c])
             tick()
         boxes[c] = list(box)
     params["boxes"] = boxes
