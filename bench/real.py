@@ -281,11 +281,11 @@ def _fit_default(cap: Capture, sel: np.ndarray) -> Any:
         return load_model(out, mmap=False)
 
 
-def fit_one(name: str, cap: Capture, sel: np.ndarray) -> tuple[Any, float]:
-    """(Model, fit seconds) for a model name of ``--models``."""
+def fit_one(name: str, cap: Capture, sel: np.ndarray) -> tuple[Any, float, float]:
+    """(Model, fit seconds, fit CPU seconds of this process, every thread) for a model name of ``--models``."""
     from cbm.fit import fit_model
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     base, _, stored = name.partition("+")
     base, _, inp_as = base.partition("@")
     if inp_as not in ("", "linear"):
@@ -299,7 +299,18 @@ def fit_one(name: str, cap: Capture, sel: np.ndarray) -> tuple[Any, float]:
         model = fit_model(fit_input(cap, sel, as_linear=bool(inp_as)), kind, **opts)
     if stored == "relight":
         model = relight_storage(model)
-    return model, time.perf_counter() - t0
+    return model, time.perf_counter() - t0, time.process_time() - c0
+
+
+def choice_words(model: Any) -> str:
+    """A validated model's shares of the image (and the CBM variant's response); '' for other models."""
+    f = getattr(model, "fitted", None)
+    won = getattr(f, "won", None)
+    if won is None:
+        return ""
+    resp = {"stored-as-linear": " (CBM: stored as linear)", "srgb-decoded": " (CBM: sRGB-decoded)"}.get(
+        str(getattr(f, "params", {}).get("response")), "")
+    return ", ".join(f"{k} {100 * v:.0f}%" for k, v in won().items()) + resp
 
 
 def stored_truth(cap: Capture, held: np.ndarray) -> np.ndarray:
@@ -360,7 +371,7 @@ def run_capture(cap: Capture, names: list[str], every: int, offset: int,
     maps: dict[str, np.ndarray] = {}
     for name in names:
         try:
-            model, fit_s = fit_one(name, cap, sel)
+            model, fit_s, fit_cpu = fit_one(name, cap, sel)
         except InputError as exc:
             log(f"{cap.item} {name}: {exc}")
             continue
@@ -370,7 +381,8 @@ def run_capture(cap: Capture, names: list[str], every: int, offset: int,
                                "space": model.meta.get("params", {}).get("space", ""),
                                "encoding": cap.encoding, "fit_lights": int(sel.sum()),
                                "held_lights": int(held.sum()), "size": "x".join(map(str, cap.images.shape[1:3])),
-                               "fit_s": round(fit_s, 3), **res}
+                               "fit_s": round(fit_s, 3), "fit_cpu_s": round(fit_cpu, 3),
+                               "choice": choice_words(model), **res}
         num = realrti_item_number(cap.item)
         if cap.dataset == "RealRTI" and num in RELIGHT:
             ref = RELIGHT[num]
@@ -383,7 +395,7 @@ def run_capture(cap: Capture, names: list[str], every: int, offset: int,
         rows.append(row)
         log(f"  {cap.item:8s} {name:14s} " + (f"PSNR {res['psnr']:6.2f} dB  SSIM {res['ssim']:.4f}"
                                                if "psnr" in res else f"RMSE {res['rmse8']:7.3f}")
-            + f"  ({fit_s:.1f} s)")
+            + f"  ({fit_s:.1f} s, {fit_cpu:.1f} CPU s)" + (f"  {row['choice']}" if row["choice"] else ""))
     return rows, maps
 
 
