@@ -65,7 +65,7 @@ DEV_ITEMS = (2, 4, 5, 6, 8, 10)
 RELIGHT = {2: (29.32, 36.89, 27.40), 4: (18.43, 19.92, 22.96), 5: (30.46, 32.88, 27.13),
            6: (31.90, 39.95, 27.48), 8: (25.91, 31.35, 24.86), 10: (16.95, 19.08, 19.65)}
 DEFAULT_MODELS = ("ptm", "ptm-lrgb", "hsh2", "hsh3", "rbf", "ptm:linear", "hsh3:linear", "rbf:linear", "cbm-rti",
-                  "auto", "cbm-logistic", "cbm-paper-class", "cbm-paper-interp", "default")
+                  "cbm-rti-res", "auto", "cbm-logistic", "cbm-paper-class", "cbm-paper-interp", "default")
 SATURATION = 0.998  # as cbm.io.inputs: saturated integer samples are marked invalid
 REALRTI_EVERY, REALRTI_HELD = 6, 3
 DILIGENT_EVERY, DILIGENT_HELD = 8, 7
