@@ -361,11 +361,74 @@ def connect(scheduler: str) -> Iterator[Any]:
         yield client
 
 
+def _value(x: Any) -> Any:
+    return x
+
+
+# --- the model's arrays, written by the tasks ---------------------------------------------------------------
+@dataclass(frozen=True)
+class ArrayFile:
+    """One image-size array of the model, a ``.npy`` file in the model's staging folder (shared storage):
+    ``shape[0]`` rows of ``row_bytes`` bytes each from byte ``offset``; tasks write their rows into it."""
+
+    path: str
+    offset: int
+    dtype: str
+    shape: tuple[int, ...]
+
+    @property
+    def row_bytes(self) -> int:
+        return int(np.prod(self.shape[1:], dtype=np.int64)) * np.dtype(self.dtype).itemsize
+
+
+def create_arrays(folder: Path, layout: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> dict[str, ArrayFile]:
+    """The model's per-pixel arrays (``Stitcher.layout``) as ``.npy`` files of their full size in ``folder``
+    (sparse until written), named as the model file names them."""
+    from cbm.io.modelfile import HEADER, _file_name
+
+    used = {HEADER}
+    out = {}
+    for name, (dt, shape) in layout.items():
+        fp = folder / _file_name(name, used)
+        mm = np.lib.format.open_memmap(fp, mode="w+", dtype=np.dtype(dt).newbyteorder("<"), shape=shape)
+        out[name] = ArrayFile(str(fp), int(mm.offset), mm.dtype.str, tuple(int(v) for v in shape))
+        del mm
+    return out
+
+
+def write_rows(files: dict[str, ArrayFile], tile: Any, row: int, crop: tuple[int, int]) -> bool:
+    """Write ``tile``'s own rows (``crop`` of its window) at image row ``row`` of ``files``, each array as one
+    ``pwrite`` of exactly its bytes (no page of a neighbouring band's rows is rewritten: safe for writers on
+    several hosts of shared storage). False, writing nothing, when the tile's arrays are not laid out as the
+    files (another dtype, say): the caller joins that tile itself."""
+    meta, arrs = tile.meta(), tile.arrays()
+    shared = set(meta.get("shared_arrays", []))
+    own = {k: np.asarray(v) for k, v in arrs.items() if k not in shared}
+    if set(own) != set(files) or any(a.dtype.str != files[k].dtype or a.ndim < 2
+                                     or a.shape[1:] != files[k].shape[1:] for k, a in own.items()):
+        return False
+    c0, c1 = crop
+    for k, a in own.items():
+        f = files[k]
+        buf = np.ascontiguousarray(a[c0:c1]).data.cast("B")
+        at = f.offset + int(row) * f.row_bytes
+        fd = os.open(f.path, os.O_WRONLY)
+        try:
+            while len(buf):
+                n = os.pwrite(fd, buf, at)
+                buf, at = buf[n:], at + n
+        finally:
+            os.close(fd)
+    return True
+
+
 def _fit_tiles(bands: Bands, kind: str, group: tuple[tuple[int, int, tuple[int, int] | None], ...],
-               as_image: bool, opts: dict[str, Any]) -> list[Any]:
+               as_image: bool, opts: dict[str, Any], files: dict[str, ArrayFile] | None = None) -> list[Any]:
     """One task: the consecutive bands ``group`` ((a0, a1, core) each: a window of rows and the rows it owns
     within it, None when untiled), their rows read at once, each fitted as the local fit fits a tile (one
-    BLAS thread, the model's own parallel steps serial); their models, in order."""
+    BLAS thread, the model's own parallel steps serial). Per band, in order: its model, or, given the model's
+    array ``files``, its rows written there and only its ``meta()`` returned (a model whose arrays do not
+    match the files is returned whole)."""
     from threadpoolctl import threadpool_limits
 
     from cbm import direct_base
@@ -374,7 +437,7 @@ def _fit_tiles(bands: Bands, kind: str, group: tuple[tuple[int, int, tuple[int, 
     first, last = group[0][0], max(a1 for _, a1, _ in group)
     rows = bands.rows(first, last)
     fit = registry.get(kind).fit
-    out = []
+    out: list[Any] = []
     # the local fit runs its tiles on pool threads, where nested parallel steps run serially
     was = getattr(direct_base._pool_worker, "active", False)
     direct_base._pool_worker.active = True
@@ -386,10 +449,19 @@ def _fit_tiles(bands: Bands, kind: str, group: tuple[tuple[int, int, tuple[int, 
                     t = t.as_image()
                 if core is not None:
                     t = dataclasses.replace(t, core=core)
-                out.append(fit(t, **opts))
+                m = fit(t, **opts)
+                written = files is not None and core is not None and write_rows(files, m, a0 + core[0], core)
+                out.append(Written(m.meta()) if written else m)
     finally:
         direct_base._pool_worker.active = was
     return out
+
+
+@dataclass(frozen=True)
+class Written:
+    """What a task returns for a band whose rows it wrote into the model's files: the band model's meta."""
+
+    meta: dict[str, Any]
 
 
 # a task fits consecutive bands of up to this many tiles' pixels in all (their windows): one read of their rows
@@ -416,7 +488,8 @@ def task_groups(windows: list[tuple[int, int, int, int]], width: int, tiled: boo
 
 def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "total",
                     tile_pixels: int | None = None, progress: Callable[[int, int], None] | None = None,
-                    scratch: str | os.PathLike[str] | None = None, **opts: Any) -> Model:
+                    scratch: str | os.PathLike[str] | None = None, staged: Path | None = None,
+                    **opts: Any) -> Model:
     """Fit model ``kind`` to ``src`` on the cluster of ``client``; the same :class:`~cbm.model.Model` as
     ``cbm.fit.fit_model`` on the whole input.
 
@@ -436,12 +509,16 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     scratch : path, optional
         Where the prepared state, and the components of inputs that are not plain ``.lp`` sets, are staged
         (shared storage; removed after the fit).
+    staged : path, optional
+        The model folder's staging folder (``cbm.io.modelfile.staging_folder`` for the ``--out`` it will be
+        saved to, on shared storage): the tasks write the model's per-pixel arrays there, and the returned
+        model's arrays are memory maps of those files, which ``save_model(model, out, staged=staged)`` keeps
+        in place. Without it they are written to a temporary folder under ``scratch``, removed after the fit
+        (the maps stay readable).
     **opts
         Passed to the model's prepare and fit functions.
     """
-    from distributed import as_completed
-
-    from cbm.fit import DEFAULT_TILE_PIXELS, Stitcher, TilePlan, _jsonable, _version
+    from cbm.fit import DEFAULT_TILE_PIXELS, TilePlan, _jsonable, _version
 
     spec = registry.get(kind)
     if components not in ("total", "separate"):
@@ -453,47 +530,108 @@ def fit_distributed(src: Source, kind: str, client: Any, *, components: str = "t
     as_image = spec.input == "image" and src.separated
     h, w, _ = src.shape
     plan = TilePlan.of(spec, opts, (h, w), tp, progress)  # the same tiles as the local fit
-    tiled, windows = plan.tiled, plan.windows
-    fit_opts = dict(opts)
+    windows = plan.windows
     token = uuid.uuid4().hex[:8]
-    with bands_of(src, scratch) as bands, _staging(scratch) as folder:
-        if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
-            # a plain .lp: read band by band as the tasks read it (the client never holds the whole stack)
-            whole = cast(FitInput, BandedInput(bands)) if isinstance(bands, LpBands) else src.whole()
-            fit_opts = dict(spec.prepare(whole, tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
-            del whole
-        staged = stage_state(fit_opts, folder)
-        del fit_opts  # the client keeps the files of the large prepared arrays, not the arrays
-        [shared] = client.scatter([staged], broadcast=True, hash=False)
-        del staged
-        groups = task_groups(windows, w, tiled, TASK_TILES * tp)
-        futures = [client.submit(_fit_tiles, bands, kind, g, as_image, shared, key=f"cbm-tile-{kind}-{token}-{i}",
-                                 retries=TASK_RETRIES, pure=False)
-                   for i, g in enumerate(groups)]
-        # each task's tiles are fetched as it completes and its future dropped, so the workers do not keep
-        # every finished tile until the end (their memory stays that of the tiles at work); the client copies
-        # them into the model as they come (Stitcher), so it holds the model, not every tile as well
-        starts = np.cumsum([0] + [len(g) for g in groups])
-        first = {f.key: int(starts[i]) for i, f in enumerate(futures)}
-        joined = Stitcher(plan.crops, (h, w))
-        one: Any = None
-        results = as_completed(futures, with_results=True)
-        del futures
-        done = 0
-        for fut, part in results:
-            for j, tile in enumerate(part):
-                if tiled:
-                    joined.add(first[fut.key] + j, tile)
-                else:
-                    one = tile
-            done += len(part)
-            del fut, part
-            plan.tile_progress(done, len(windows))
-        del shared
-    fitted = joined.result() if tiled else one
+    try:
+        fitted, groups = _fit_on(client, src, spec, kind, plan, opts, tp, as_image, token, scratch, staged)
+    except BaseException:
+        if staged is not None:  # no model will be saved from it
+            shutil.rmtree(staged, ignore_errors=True)
+        raise
     seconds = time.perf_counter() - t0
     info = {"fit_seconds": round(seconds, 4),
             "fit_options": {k: _jsonable(v) for k, v in {"components": components, **opts}.items()},
             "cbm_version": _version(), "separated": src.separated,
             "scheduler": {"address": str(client.scheduler.address), "tasks": len(groups), "tiles": len(windows)}}
     return Model(fitted, np.asarray(src.light_dirs, np.float64), src.shape, src.encoding, src.names, info)
+
+
+def _fit_on(client: Any, src: Source, spec: Any, kind: str, plan: Any, opts: dict[str, Any], tp: int,
+            as_image: bool, token: str, scratch: str | os.PathLike[str] | None,
+            staged: Path | None) -> tuple[Any, list[Any]]:
+    """`fit_distributed`'s work: prepare, stage, run the tasks; (the fitted model, the tasks' groups)."""
+    h, w, _ = src.shape
+    fit_opts = dict(opts)
+    with bands_of(src, scratch) as bands, _staging(scratch) as folder:
+        if spec.prepare is not None:  # image-wide parameters, on the client, before any tile
+            # a plain .lp: read band by band as the tasks read it (the client never holds the whole stack)
+            whole = cast(FitInput, BandedInput(bands)) if isinstance(bands, LpBands) else src.whole()
+            fit_opts = dict(spec.prepare(whole, tile_pixels=tp, progress=plan.prepare_progress, **fit_opts))
+            del whole
+        state = stage_state(fit_opts, folder)
+        del fit_opts  # the client keeps the files of the large prepared arrays, not the arrays
+        # the state as a task's result, not scattered data: Dask keeps one replica of scattered data (its
+        # memory manager drops the others), and a worker lost with it loses it for good; a result is recomputed
+        shared = client.submit(_value, state, key=f"cbm-state-{kind}-{token}", pure=False)
+        del state
+        groups = task_groups(plan.windows, w, plan.tiled, TASK_TILES * tp)
+        if staged is None:  # the arrays' files go with the staged state; their maps outlive the folder
+            (folder / "model").mkdir()
+        fitted = _run_tasks(client, groups, plan, (h, w), folder / "model" if staged is None else Path(staged),
+                            lambda i, files: client.submit(
+                                _fit_tiles, bands, kind, groups[i], as_image, shared, files,
+                                key=f"cbm-tile-{kind}-{token}-{i}", retries=TASK_RETRIES, pure=False))
+    return fitted, groups
+
+
+def _run_tasks(client: Any, groups: list[Any], plan: Any, hw: tuple[int, int], folder: Path,
+               submit: Callable[[int, dict[str, ArrayFile] | None], Any]) -> Any:
+    """Run the tasks of ``groups`` (``submit(i, files)`` submits group i) and join their bands into the model.
+
+    The model's arrays are laid out by its kind's tiles, so the first tasks (one per worker thread) return
+    their bands' models; from the first that arrives the client creates the arrays' files in ``folder`` and
+    writes its rows there, then submits the other tasks, which write their rows themselves and return only
+    each band's meta. A band that does not match the files (another dtype) comes back whole and is joined at
+    the end, as :class:`cbm.fit.Stitcher` joins tiles. The client never holds the model's arrays: the result's
+    are memory maps of the files."""
+    from distributed import as_completed
+
+    from cbm.fit import Stitcher
+
+    if not plan.tiled:
+        [part] = client.gather([submit(0, None)])
+        plan.tile_progress(1, 1)
+        return part[0]
+    starts = np.cumsum([0] + [len(g) for g in groups]).tolist()
+    crops = plan.crops
+    joined = Stitcher(crops, hw)
+    lead = min(len(groups), max(1, sum(client.nthreads().values())))
+    first = {}
+    futures = []
+    for i in range(lead):
+        futures.append(submit(i, None))
+        first[futures[-1].key] = i
+    # each task's result is taken as it completes and its future dropped: workers keep nothing finished
+    results = as_completed(futures, with_results=True)
+    del futures
+    files: dict[str, ArrayFile] | None = None
+    held: list[tuple[int, Any]] = []
+    done = 0
+    for fut, part in results:
+        if isinstance(part, BaseException):  # a cancelled task: its exception, not raised by as_completed
+            raise part
+        g = first.pop(fut.key)
+        for j, band in enumerate(part):
+            i = starts[g] + j
+            if files is None:
+                files = create_arrays(folder, joined.layout(band))
+                for k in range(lead, len(groups)):
+                    f = submit(k, files)
+                    first[f.key] = k
+                    results.add(f)
+                    del f
+            if isinstance(band, Written):
+                joined.note(i, band.meta)
+                continue
+            row = plan.windows[i][2]
+            if not write_rows(files, band, row, crops[i]):
+                held.append((i, band))  # joined below, once every task has written its rows
+            joined.note(i, band.meta(), band.arrays())
+        done += len(part)
+        del fut, part
+        plan.tile_progress(done, len(plan.windows))
+    assert files is not None
+    joined.arrays = {k: np.load(f.path, mmap_mode="r+") for k, f in files.items()}
+    for i, band in held:
+        joined.add(i, band)
+    return joined.result()

@@ -224,36 +224,51 @@ class Stitcher:
     crops : list of (c0, c1)
         Per tile, its own rows within its window (:attr:`TilePlan.crops`).
     hw : (H, W)
+    arrays : dict of name -> array, optional
+        The image-size per-pixel arrays to copy the tiles into (e.g. memory maps of a model folder's files,
+        laid out by :meth:`layout`); allocated from the first tile when None.
     """
 
-    def __init__(self, crops: list[tuple[int, int]], hw: tuple[int, int]) -> None:
+    def __init__(self, crops: list[tuple[int, int]], hw: tuple[int, int],
+                 arrays: dict[str, np.ndarray] | None = None) -> None:
         self.crops, self.hw = list(crops), (int(hw[0]), int(hw[1]))
         self.starts = np.cumsum([0] + [c1 - c0 for c0, c1 in self.crops]).tolist()
         self.metas: list[dict[str, Any] | None] = [None] * len(self.crops)
-        self.arrays: dict[str, np.ndarray] | None = None
+        self.arrays: dict[str, np.ndarray] | None = arrays
         self.shared: dict[str, np.ndarray] = {}
         self.lock = threading.Lock()
+
+    def layout(self, tile: FittedModel) -> dict[str, tuple[np.dtype[Any], tuple[int, ...]]]:
+        """The image-size per-pixel arrays that ``tile``'s kind joins into: name -> (dtype, shape)."""
+        meta, arrs = tile.meta(), tile.arrays()
+        shared = set(meta.get("shared_arrays", []))
+        return {k: (a.dtype, (self.starts[-1], *a.shape[1:]))
+                for k, v in arrs.items() if k not in shared for a in [self._per_pixel(k, v, meta)]}
 
     def add(self, i: int, tile: FittedModel) -> None:
         """Tile ``i`` (in the order of ``crops``): its rows copied into place."""
         meta, arrs = tile.meta(), tile.arrays()
         (c0, c1), r0 = self.crops[i], self.starts[i]
         with self.lock:
-            shared = set(meta.get("shared_arrays", []))
             if self.arrays is None:
-                self.arrays = {}
-                for k, v in arrs.items():
-                    if k not in shared:
-                        a = self._per_pixel(k, v, meta)
-                        self.arrays[k] = np.empty((self.starts[-1], *a.shape[1:]), a.dtype)
+                self.arrays = {k: np.empty(shape, dt) for k, (dt, shape) in self.layout(tile).items()}
             for k, out in self.arrays.items():
                 a = self._per_pixel(k, arrs[k], meta)[c0:c1]
                 if a.dtype != out.dtype or a.shape[1:] != out.shape[1:]:  # as np.concatenate would join them
                     out = self.arrays[k] = out.astype(np.result_type(out, a))
                 out[r0:r0 + len(a)] = a
-            if i == 0:
-                self.shared = {k: arrs[k] for k in shared if k in arrs}
-            self.metas[i] = meta
+            self._note(i, meta, arrs)
+
+    def note(self, i: int, meta: dict[str, Any], arrays: dict[str, Any] | None = None) -> None:
+        """Tile ``i``'s rows were copied into the arrays elsewhere (a Dask worker wrote them to their files):
+        its ``meta`` (and, for tile 0, its ``arrays``, whose shared ones the model takes) recorded."""
+        with self.lock:
+            self._note(i, meta, arrays or {})
+
+    def _note(self, i: int, meta: dict[str, Any], arrays: dict[str, Any]) -> None:
+        if i == 0:
+            self.shared = {k: arrays[k] for k in meta.get("shared_arrays", []) if k in arrays}
+        self.metas[i] = meta
 
     def _per_pixel(self, k: str, v: Any, meta: dict[str, Any]) -> np.ndarray:
         a = np.asarray(v)

@@ -258,3 +258,112 @@ def test_batch_resumes_after_a_kill(tmp_path, client):
     for lp in inputs:
         _same(fit_model(read_input(lp), "cbm-rti", components="total"),
               load_model(out / f"{lp.stem}.cbm", mmap=False))
+
+
+class _Tile:
+    """A band model as `write_rows` sees it: its meta and arrays."""
+
+    def __init__(self, arrays: dict, shared: tuple[str, ...] = ()) -> None:
+        self._arrays, self._meta = arrays, {"kind": "fake", "shared_arrays": list(shared)}
+
+    def meta(self) -> dict:
+        return self._meta
+
+    def arrays(self) -> dict:
+        return self._arrays
+
+
+def test_write_rows_writes_exactly_its_rows_and_refuses_another_layout(tmp_path):
+    from cbm.distributed import create_arrays, write_rows
+
+    files = create_arrays(tmp_path, {"coef": (np.dtype(np.float32), (10, 3, 2)), "mask": (np.dtype(bool), (10, 3))})
+    for f in files.values():
+        np.load(f.path, mmap_mode="r+")[:] = 1
+    rng = np.random.default_rng(0)
+    coef = rng.random((6, 3, 2)).astype(np.float32)
+    mask = rng.random((6, 3)) < 0.5
+    tile = _Tile({"coef": coef, "mask": mask, "grid": np.zeros(4)}, shared=("grid",))
+    assert write_rows(files, tile, 4, (1, 4))  # its own rows 1..3 of its window go to image rows 4..6
+    got_c, got_m = np.load(files["coef"].path), np.load(files["mask"].path)
+    assert np.array_equal(got_c[4:7], coef[1:4]) and np.array_equal(got_m[4:7], mask[1:4])
+    assert (got_c[:4] == 1).all() and (got_c[7:] == 1).all() and got_m[:4].all() and got_m[7:].all()
+    # another dtype (or a missing array): nothing written, the caller joins the tile itself
+    assert not write_rows(files, _Tile({"coef": coef.astype(np.float64), "mask": mask}), 0, (0, 3))
+    assert not write_rows(files, _Tile({"coef": coef}), 0, (0, 3))
+    assert (np.load(files["coef"].path)[:4] == 1).all()
+
+
+def test_workers_write_the_model_into_its_folder_and_the_client_commits_it(tmp_path, client, monkeypatch):
+    # the tasks write their rows into the model folder's .npy files (the client only the first tasks', whose
+    # bands set the layout); save_model keeps those files in place (the same inodes) and renames the folder
+    import cbm.distributed as dist_mod
+    from cbm.io.modelfile import save_model, staging_folder
+
+    by_client: list[int] = []
+    real = dist_mod.write_rows
+
+    def counting(files, tile, row, crop):
+        by_client.append(row)
+        return real(files, tile, row, crop)
+
+    monkeypatch.setattr(dist_mod, "write_rows", counting)
+    lp = plain_lp(tmp_path / "w", size=(160, 32))
+    out = tmp_path / "models" / "w.cbm"
+    staged = staging_folder(out)
+    assert staged.parent == out.parent and staged.name.startswith(".w.cbm.")
+    dist = fit_distributed(open_source(lp), "ptm", client, tile_pixels=400, staged=staged)
+    tiles, tasks = dist.info["scheduler"]["tiles"], dist.info["scheduler"]["tasks"]
+    assert tasks >= 4 and 0 < len(by_client) < tiles  # most bands were written by the workers
+    assert not out.exists()  # nothing looks like a model before the commit
+    inodes = {p.name: p.stat().st_ino for p in staged.iterdir()}
+    assert inodes and not (staged / "model.json").exists()
+    save_model(dist, out, staged=staged)
+    assert not staged.exists() and sorted(p.name for p in out.parent.iterdir()) == ["w.cbm"]
+    assert {p.name: p.stat().st_ino for p in out.iterdir() if p.name != "model.json"} == inodes  # not copied
+    _same(fit_model(read_input(lp), "ptm", tile_pixels=400), load_model(out, mmap=False))
+
+
+def test_a_failed_distributed_fit_leaves_nothing(tmp_path, client, monkeypatch):
+    import errno
+
+    import cbm.distributed as dist_mod
+    from cbm.io.modelfile import staging_folder
+
+    def full(files, tile, row, crop):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(dist_mod, "write_rows", full)
+    lp = plain_lp(tmp_path / "f", size=(160, 32))
+    out = tmp_path / "models" / "f.cbm"
+    staged = staging_folder(out)
+    with pytest.raises(OSError):
+        fit_distributed(open_source(lp), "ptm", client, tile_pixels=400, staged=staged)
+    assert list(out.parent.iterdir()) == []  # the staging folder removed; no model
+
+
+def test_fit_killed_while_workers_write_leaves_no_model_and_reruns(tmp_path, client):
+    # the client killed mid-fit (what `cbm fit --scheduler` does, with small tiles so that there are many
+    # tasks): the rows already written are in a hidden staging folder without a header, nothing at --out
+    lp = plain_lp(tmp_path / "r", size=(192, 32), n=16)
+    out = tmp_path / "models" / "r.cbm"
+    script = ("import sys; from distributed import Client; from cbm.distributed import fit_distributed, open_source;"
+              "from cbm.io.modelfile import save_model, staging_folder\n"
+              "with Client(sys.argv[1]) as c:\n"
+              "    st = staging_folder(sys.argv[3])\n"
+              "    m = fit_distributed(open_source(sys.argv[2]), 'cbm-rti', c, tile_pixels=160, staged=st)\n"
+              "    save_model(m, sys.argv[3], staged=st)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script, client.scheduler.address, str(lp), str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while (not any(out.parent.glob(".r.cbm.*/*.npy")) and proc.poll() is None
+               and time.monotonic() < deadline):
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(30)
+    assert proc.returncode == -signal.SIGKILL, "the fit ended before the workers wrote"
+    assert not out.exists() and not any(out.parent.glob(".r.cbm.*/model.json"))
+    assert main(["fit", str(lp), "--model", "cbm", "--out", str(out), "--scheduler", client.scheduler.address,
+                 "--no-progress"]) == 0
+    _same(fit_model(read_input(lp), "cbm-rti"), load_model(out, mmap=False))

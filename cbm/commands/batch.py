@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import csv
 import io
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -98,13 +99,19 @@ def _one(path: str, target: Path, args: argparse.Namespace, client: Any) -> dict
         return row
     t0 = time.perf_counter()
     try:
-        kind, rmse, model = _fit(path, args, client)
-        model.info["source"] = str(path)
-        held = "" if rmse is None else f"{rmse:.6g}"
-        model.info["batch"] = {"model": args.model, "kind": kind, "heldout": args.heldout, "heldout_rmse": held}
-        from cbm.io.modelfile import save_model
+        from cbm.io.modelfile import save_model, staging_folder
 
-        save_model(model, target)
+        staged = None if client is None else staging_folder(target)  # the workers write the arrays there
+        try:
+            kind, rmse, model = _fit(path, args, client, staged)
+            model.info["source"] = str(path)
+            held = "" if rmse is None else f"{rmse:.6g}"
+            model.info["batch"] = {"model": args.model, "kind": kind, "heldout": args.heldout,
+                                   "heldout_rmse": held}
+            save_model(model, target, staged=staged)
+        finally:
+            if staged is not None:  # gone once saved; a fit that failed leaves nothing
+                shutil.rmtree(staged, ignore_errors=True)
         row.update(model=kind, heldout_rmse=held,
                    fit_seconds=model.info["fit_seconds"], status="fitted")
     except KeyboardInterrupt:
@@ -122,7 +129,8 @@ def _line(exc: BaseException) -> str:
     return s.replace("\n", " ")
 
 
-def _fit(path: str, args: argparse.Namespace, client: Any) -> tuple[str, float | None, Any]:
+def _fit(path: str, args: argparse.Namespace, client: Any, staged: Path | None = None
+         ) -> tuple[str, float | None, Any]:
     """(kind fitted, held-out RMSE or None, Model)."""
     import numpy as np
 
@@ -147,7 +155,7 @@ def _fit(path: str, args: argparse.Namespace, client: Any) -> tuple[str, float |
         raise InputError(f"{path}: {n} lights leave too few to fit after holding out every {args.heldout}th")
     if client is not None:
         fsrc = src.select(keep) if held else src
-        model = fit_distributed(fsrc, kind, client, scratch=Path(args.out).resolve())
+        model = fit_distributed(fsrc, kind, client, scratch=Path(args.out).resolve(), staged=staged)
         truth_inp = src.select(held).whole() if held else None
     else:
         from cbm.fit import fit_model

@@ -97,14 +97,19 @@ def run(args: argparse.Namespace) -> int:
         kind = "cbm-rti"
         print("cbm: input is not separated (plain images): fitting cbm-rti", file=sys.stderr)
 
+    staged: Path | None = None  # with --scheduler: the model folder's arrays, written there by the workers
+
     def fit_it(**kw: Any) -> Model:
+        nonlocal staged
         if not args.scheduler:
             return fit_model(inp, kind, components=args.components, **opts, **kw)
         from cbm.distributed import connect, fit_distributed
+        from cbm.io.modelfile import staging_folder
 
         with connect(args.scheduler) as client:
+            staged = staging_folder(args.out)
             return fit_distributed(src, kind, client, components=args.components, **opts,
-                                   scratch=Path(args.out).resolve().parent, **kw)
+                                   scratch=Path(args.out).resolve().parent, staged=staged, **kw)
 
     if args.no_progress or not sys.stderr.isatty():
         model = fit_it()
@@ -116,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             model = fit_it(progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
     model.info["warnings"] = warnings
-    path = save_model(model, args.out)
+    path = save_model(model, args.out, staged=staged)
     fb = model.diagnostics.get("fallback_pixels")
     logging.getLogger("cbm").info("fitted %s in %.2fs%s", model.kind, model.info["fit_seconds"],
                                   f"; fallbacks {fb}" if fb else "")

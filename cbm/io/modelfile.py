@@ -56,30 +56,83 @@ def _file_name(name: str, used: set[str]) -> str:
     return fn
 
 
-def save_model(model: Model, path: str | os.PathLike[str]) -> Path:
+def save_model(model: Model, path: str | os.PathLike[str], *, staged: Path | None = None) -> Path:
     """Write ``model`` as a model folder at ``path`` (replacing an existing model folder there).
+
+    ``staged``: a folder from :func:`staging_folder` for ``path`` whose ``.npy`` files already hold some of
+    the model's arrays (a Dask fit's workers wrote their rows there): an array that is such a file, memory-
+    mapped whole, is kept in place rather than copied; the header is written last and the folder renamed
+    into place, so until then nothing at ``path`` looks like a model. The folder is gone afterwards either way.
 
     Raises `EnvironmentFailure` naming ``path`` when the disk is full or the folder is not writable (the
     temporary folder is removed; an existing model at ``path`` stays as it was)."""
     try:
-        return _save_model(model, path)
+        return _save_model(model, path, staged)
     except OSError as exc:
         raise as_environment_failure(path, exc) from exc
 
 
-def _save_model(model: Model, path: str | os.PathLike[str]) -> Path:
+def _checked_target(path: str | os.PathLike[str]) -> Path:
     target = Path(path)
     if target.exists() and not (target / HEADER).is_file():
         raise InputError(f"{target}: exists and is not a model folder (no {HEADER}); refusing to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
-    meta = model.fitted.meta()
-    arrays = model.fitted.arrays()
+    return target
+
+
+def staging_folder(path: str | os.PathLike[str]) -> Path:
+    """A new, empty temporary folder beside model folder ``path`` (a hidden name), where a model's arrays can
+    be written before :func:`save_model` (``staged=``) commits it at ``path``; the caller removes it if the
+    model is never saved."""
+    try:
+        return _new_staging(_checked_target(path))
+    except OSError as exc:
+        raise as_environment_failure(path, exc) from exc
+
+
+def _new_staging(target: Path) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
     make_public(tmp, directory=True)
+    return tmp
+
+
+def _in_place(arr: Any, folder: Path) -> str | None:
+    """The file name of ``arr`` in ``folder`` when it is a whole C-order little-endian ``.npy`` there,
+    memory-mapped (a view of the whole map, e.g. through ``np.asarray``, counts)."""
+    m = arr
+    while m is not None and not isinstance(m, np.memmap):
+        m = getattr(m, "base", None)
+    if (m is None or m.filename is None or not isinstance(arr, np.ndarray) or not arr.flags.c_contiguous
+            or arr.shape != m.shape or arr.dtype != m.dtype or arr.dtype.byteorder == ">"
+            or arr.__array_interface__["data"][0] != m.__array_interface__["data"][0]):
+        return None
+    fp = Path(m.filename)
+    if fp.parent.resolve() != folder.resolve() or fp.suffix != ".npy":
+        return None
+    with open(fp, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(f)
+        offset = f.tell()
+    if tuple(shape) != arr.shape or dtype != arr.dtype or fortran or m.offset != offset:
+        return None
+    m.flush()  # rows the client wrote through the map are in the file before the header is
+    return fp.name
+
+
+def _save_model(model: Model, path: str | os.PathLike[str], staged: Path | None = None) -> Path:
+    target = _checked_target(path)
+    meta = model.fitted.meta()
+    arrays = model.fitted.arrays()
+    tmp = _new_staging(target) if staged is None else Path(staged)
     try:
         entries: dict[str, dict[str, Any]] = {}
-        used: set[str] = {HEADER}
+        used: set[str] = {HEADER} | {q.name.lower() for q in tmp.iterdir()}  # a staged file is never overwritten
+        kept = {name: fn for name, arr in arrays.items() if (fn := _in_place(arr, tmp)) is not None}
         for name, arr in arrays.items():
+            if name in kept:
+                entries[name] = {"file": kept[name], "dtype": arr.dtype.str, "shape": list(arr.shape)}
+                continue
             a = np.ascontiguousarray(arr)
             if a.dtype.byteorder == ">":
                 a = a.astype(a.dtype.newbyteorder("<"))
@@ -105,6 +158,9 @@ def _save_model(model: Model, path: str | os.PathLike[str]) -> Path:
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())
+        for q in tmp.iterdir():  # staged files the model did not keep as they were
+            if q.name != HEADER and q.name not in {e["file"] for e in entries.values()}:
+                q.unlink()
         old = None
         if target.exists():
             old = target.with_name(f".{target.name}.old-{os.getpid()}")
