@@ -7,14 +7,15 @@ under ``--lights`` hemisphere lights, written as 16-bit TIFFs with an .lp (plain
 ``cbm-rti``, as `cbm fit` does), once: kept under bench/out/inputs/ and reused by later runs. Each fit runs
 in its own child process (so each peak is its own): the local tiled fit (``cbm.fit.fit_model``, tiles on
 one thread per CPU) and the distributed one (``cbm.distributed.fit_distributed`` on ``local:N``).
-Reported: wall time of the fit (reading included; the cluster's start not), the ratio to the local fit,
-the CPU seconds of the fit's processes (local; client + workers: the work, which a shared machine's load
-does not change as it changes wall times), peak resident memory of the fitting process (local), of the
-client and of each worker (their ``VmHWM``), and whether the two models are equal (every array
-bitwise). Before each fit the input's files are read through once (the page cache then holds them for
-both, where memory allows; ``cache_read_s``: how long that took). Also: where the distributed fit's wall
-time went (the scheduler's task stream: before the first task computes, the tasks' span, after the last;
-the workers' compute seconds and idle share), the client's and the workers' CPU apart, and the load
+Reported: wall time of the fit (reading the input and writing the model folder included, the cluster's start
+not; the Dask fit's workers write the model's arrays into the folder, the client commits it), the ratio to the
+local fit, the CPU seconds of the fit's processes (local; client + workers: the work, which a shared machine's
+load does not change as it changes wall times), peak resident memory of the fitting process (local), of the
+client and of each worker (their ``VmHWM``), and whether the two models are equal (every array bitwise).
+Before each fit the input's files are read through once (the page cache then holds them for both, where memory
+allows; ``cache_read_s``: how long that took). Also: where the distributed fit's wall time went (the
+scheduler's task stream: before the first task computes, the tasks' span, after the last; the workers' compute
+seconds and idle share), the client's and the workers' CPU apart, and the load
 average. Prints a table and writes bench/out/scale_out_<MP>mp_<kinds>.csv. ``--dask-only``: the
 distributed fit alone (its memory at sizes where the local fit would take too long).
 """
@@ -122,24 +123,26 @@ def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
         inp = read_input(lp)
         read = time.perf_counter() - t0
         model = fit_model(inp, kind)
-        wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         save_model(model, save)
+        wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": [], "read_s": read}
     from distributed import get_task_stream
 
     from cbm.distributed import connect, fit_distributed, open_source
+    from cbm.io.modelfile import staging_folder
 
     with connect(f"local:{workers}") as client:
         client.run(_warm, kind)  # workers up, the model code imported, before the clock starts
         cc0, cw0 = _cpu_s(), sum(client.run(_cpu_s).values())
         t0, e0 = time.perf_counter(), time.time()
-        with get_task_stream(client) as ts:
-            model = fit_distributed(open_source(lp), kind, client)
+        with get_task_stream(client) as ts:  # as `cbm fit --scheduler`: the workers write the model's files
+            staged = staging_folder(save)
+            model = fit_distributed(open_source(lp), kind, client, staged=staged)
+            save_model(model, save, staged=staged)
         wall, e1 = time.perf_counter() - t0, time.time()
         cpu_client = _cpu_s() - cc0
         cpu_workers = sum(client.run(_cpu_s).values()) - cw0
         peaks = sorted(client.run(_peak_mb).values())
-    save_model(model, save)
     return {"wall_s": wall, "cpu_s": cpu_client + cpu_workers, "peak_mb": _peak_mb(), "workers_peak_mb": peaks,
             "tasks": model.info["scheduler"]["tasks"], "client_cpu_s": cpu_client, "workers_cpu_s": cpu_workers,
             **_phases(ts.data, e0, e1, workers)}
