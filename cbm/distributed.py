@@ -631,7 +631,7 @@ def _run_tasks(client: Any, groups: list[Any], plan: Any, hw: tuple[int, int], f
         del fut, part
         plan.tile_progress(done, len(plan.windows))
     assert files is not None
-    joined.arrays = {k: np.load(f.path, mmap_mode="r+") for k, f in files.items()}
+    joined.arrays = {k: np.load(f.path, mmap_mode="r+" if held else "r") for k, f in files.items()}
     for i, band in held:
         joined.add(i, band)
     return joined.result()
