@@ -322,7 +322,13 @@ def stage_state(opts: dict[str, Any], folder: Path) -> dict[str, Any]:
 QUIET_CLUSTER = {"distributed.worker.profile.enabled": False,
                  "distributed.admin.system-monitor.gil.enabled": False,
                  "distributed.admin.system-monitor.interval": "2s",
-                 "distributed.worker.memory.monitor-interval": "1s"}
+                 "distributed.worker.memory.monitor-interval": "1s",
+                 # the nanny's default environment without MALLOC_TRIM_THRESHOLD_=65536: setting it turns off
+                 # glibc's dynamic mmap threshold, so every numpy temporary over 128 KB is a fresh mmap, paged
+                 # in and zeroed again: measured, one cbm-rti task took 2x the CPU with it (the same band fitted
+                 # in one process: 4.5-6.0 s without, 8.9-11.9 s with; docs/decisions/distributed.md)
+                 "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
+                                                         "OPENBLAS_NUM_THREADS": 1}}
 
 
 @contextlib.contextmanager
