@@ -15,13 +15,15 @@ How a fit runs (see docs/decisions/distributed.md):
    large arrays are staged as files that the tasks memory-map (:func:`stage_state`), the rest broadcast.
 3. The tiles (the same bands of rows, with the same ``halo`` of context, as the local fit) go to tasks, a
    few consecutive small bands per task (:func:`task_groups`): a task reads their rows, fits each with one
-   BLAS thread (as the local fit's tiles are fitted) and returns their models. A task whose worker dies is
-   retried on another worker.
-4. The client copies the tiles into the model as they arrive (:class:`cbm.fit.Stitcher`, which
-   :func:`cbm.fit.stitch` and the local fit use), so the result is the local fit's.
+   BLAS thread (as the local fit's tiles are fitted) and writes their own rows into the model folder's
+   ``.npy`` arrays (:func:`write_rows`; the first tasks return their bands, from which the client lays the
+   files out: :func:`create_arrays`). A task whose worker dies is retried on another worker.
+4. The client joins the bands' metas (:class:`cbm.fit.Stitcher`, which :func:`cbm.fit.stitch` and the local
+   fit use) into a model whose arrays are memory maps of those files, so the result is the local fit's;
+   ``save_model(..., staged=)`` commits the folder without copying them.
 
-Workers read inputs (and staged inputs and state) by path: those paths must be the same shared storage on every
-worker.
+Workers read inputs (and staged inputs and state) by path and write the model's staging folder beside
+``--out``: those paths must be the same shared storage on every worker.
 """
 
 from __future__ import annotations
