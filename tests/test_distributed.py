@@ -364,6 +364,6 @@ def test_fit_killed_while_workers_write_leaves_no_model_and_reruns(tmp_path, cli
         proc.wait(30)
     assert proc.returncode == -signal.SIGKILL, "the fit ended before the workers wrote"
     assert not out.exists() and not any(out.parent.glob(".r.cbm.*/model.json"))
-    assert main(["fit", str(lp), "--model", "cbm", "--out", str(out), "--scheduler", client.scheduler.address,
+    assert main(["fit", str(lp), "--model", "cbm-rti", "--out", str(out), "--scheduler", client.scheduler.address,
                  "--no-progress"]) == 0
     _same(fit_model(read_input(lp), "cbm-rti"), load_model(out, mmap=False))
