@@ -16,7 +16,11 @@ import numpy as np
 from cbm.errors import InputError
 from cbm.models import FittedModel, check_light_dirs
 
-DEFAULT_RENDER_PIXELS = 1 << 22  # values per render chunk (lights x H x W x C)
+# values per render chunk (lights x H x W x C): 128 MB of float32, as `cbm render --lp` renders
+# (cbm.render.RENDER_CHUNK_VALUES). Work that does not depend on the light (a CBM's lobe normals and view
+# directions, the residual's weights read from memory) is done once per chunk: at 1024^2 a chunk of one light
+# (the earlier 4 M values) rendered `cbm` at a fifth of the speed of ten
+DEFAULT_RENDER_PIXELS = 1 << 25
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
@@ -73,6 +77,9 @@ class Model:
             raise InputError(f"intensities: expected ({m},) or ({m}, C), got {k.shape}")
         h, w, c = self.shape
         step = max(1, int(max_pixels) // max(1, h * w * c))
+        if 0 < m <= step:  # one chunk: the model's own result, not a copy of it
+            out = np.asarray(self.fitted.render(l, k, combine=combine), np.float32)
+            return linear_to_srgb(out) if encoded and self.encoding == "srgb" else out
         out = np.zeros((1 if combine else m, h, w, c), np.float32)
         for i in range(0, m, step):
             j = min(m, i + step)

@@ -144,3 +144,79 @@ def test_residual_model_render_equals_its_formula() -> None:
     want = np.maximum(want, 0.0)
     _close(rm.render(l), want.astype(np.float32))
     _close(rm.render(l), want.astype(np.float32))  # cached layouts
+
+
+def _residual_model(rng: np.random.Generator, space: str = "linear", response: str = "decoded", **opts: object):
+    """A cbm (physics + residual) on :func:`_model` with every alternative, a choice map with pixels of no
+    residual, whole bands of one kernel width (rows 0-3) and of no residual at all (rows 4-7)."""
+    from cbm.models.cbm_residual import ResidualModel
+
+    m = _model(rng, tint=True, **opts)  # type: ignore[arg-type]
+    grid = [(0.3, 0.01), (0.3, 0.1), (0.6, 0.01), (1.2, 0.1)]
+    choice = rng.integers(0, len(grid) + 1, (H, W)).astype(np.uint8)
+    choice[:4], choice[4:8] = 3, 0
+    alpha = rng.normal(0, 0.05, (H, W, len(FIT), 3)).astype(np.float32) * (choice > 0)[..., None, None]
+    alts = ("full", "no_lobe", "no_shadow", "trend")
+    base = rng.integers(0, len(alts), (H, W)).astype(np.uint8)
+    base[:2] = 0
+    trend = rng.normal(0, 0.2, (H, W, 3, 3)).astype(np.float32)
+    return ResidualModel(kind="cbm", physical=m, centers=FIT.astype(np.float32), alpha=alpha, choice=choice,
+                         grid=grid, base=base, trend=trend, alternatives=alts, space=space, response=response)
+
+
+def test_one_pass_alternatives_are_bitwise_those_rendered_apart(monkeypatch: pytest.MonkeyPatch) -> None:
+    """render_band: a visibility of exactly 1 (no_shadow) and a lobe of exactly 0 (no_lobe) per pixel give the
+    alternatives' own values, bitwise, with or without an ambient term, on bands of any height."""
+    monkeypatch.setattr(cbm_render, "MIN_BAND_PIXELS", 1)
+    l = np.concatenate([FIT, NEW])
+    for opts in (dict(), dict(ambient=True), dict(metal=True, residual=False), dict(shadow="logistic")):
+        m = _model(np.random.default_rng(8), **opts)
+        names = ("full", "no_lobe", "no_shadow")
+        parts = cbm_render.render_parts(m, l, names)
+        pick = np.random.default_rng(9).integers(0, 3, (H, W))
+        pick[5:9] = 2  # rows where every pixel is without its shadow: the shadow term is not evaluated there
+        want = np.choose(pick[None, :, :, None], [parts[n] for n in names])
+        shadow = cbm_render.shadow_term(m, l)
+        for rows in (4, H):
+            got = np.full_like(want, np.nan)
+            for r0 in range(0, H, rows):
+                p = pick[r0:r0 + rows]
+                cbm_render.render_band(m, l, r0, min(H, r0 + rows), shadow, got[:, r0:r0 + rows],
+                                       no_lobe=p == 1, no_shadow=p == 2)
+            np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize(("space", "response"), [("linear", "decoded"), ("encoded", "decoded"), ("encoded", "stored")])
+def test_banded_residual_render_equals_whole_image_render(space: str, response: str,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """cbm's render in bands (alternative, residual and decoding per band) gives the whole-image path's values:
+    physical_values + residual, decoded (within float32 rounding: the residual's products are BLAS products of
+    other shapes); bands of one width, of no residual, and a last shorter band; one light and many."""
+    from cbm.fitspace import decode
+
+    rm = _residual_model(np.random.default_rng(6), space, response)
+    l = np.concatenate([FIT, NEW])
+    v = rm.physical_values(l) + rm.residual(l)
+    want = decode(v) if space == "encoded" else np.maximum(v, 0.0)
+    for band_pixels in (4 * W, 1 << 14):
+        monkeypatch.setattr(cbm_render, "MIN_BAND_PIXELS", band_pixels)
+        banded = rm._render_banded(l)
+        assert banded is not None
+        _close(banded, want)
+        _close(rm.render(l), want)
+        _close(rm.render(l[7:8]), want[7:8])
+    assert rm._render_banded(l[:0]) is not None and rm.render(l[:0]).shape == (0, H, W, 3)
+
+
+def test_model_render_in_chunks_equals_one_chunk() -> None:
+    """Model.render: the default chunk renders all lights in one call (no copy); a small max_pixels renders them
+    a few at a time into the same values; combine sums them; no lights combine to black."""
+    from cbm.model import Model
+
+    rm = _residual_model(np.random.default_rng(7))
+    model = Model(rm, FIT, (H, W, 3))
+    l = np.concatenate([FIT, NEW])
+    one = model.render(l)
+    _close(model.render(l, max_pixels=3 * H * W * 3), one)
+    _close(model.render(l, combine=True, max_pixels=5 * H * W * 3), one.sum(0, keepdims=True))
+    assert np.array_equal(model.render(l[:0], combine=True), np.zeros((1, H, W, 3), np.float32))

@@ -95,11 +95,16 @@ def render_parts(m: CbmModel, light_dirs: np.ndarray, want: Collection[str] = ("
     out = {name: np.empty((M, H, W, C), np.float32) for name in want}
     if M == 0:
         return out
-    shadow = _ShadowTerm(m, l) if m.shadow is not None and ({"full", "no_lobe"} & set(want)) else None
+    shadow = shadow_term(m, l) if {"full", "no_lobe"} & set(want) else None
     rows = max(1, int(band_values) // max(1, M * W), MIN_BAND_PIXELS // max(1, W))
     for r0 in range(0, H, rows):
         _band(m, l, r0, min(H, r0 + rows), want, shadow, out)
     return out
+
+
+def shadow_term(m: CbmModel, l: np.ndarray) -> _ShadowTerm | None:
+    """The cast-shadow term of ``m`` at unit lights ``l`` (M, 3), evaluated band by band (None: no shadow term)."""
+    return None if m.shadow is None else _ShadowTerm(m, np.asarray(l, np.float64).reshape(-1, 3))
 
 
 def _band(m: CbmModel, l: np.ndarray, r0: int, r1: int, want: Collection[str], shadow: _ShadowTerm | None,
@@ -107,6 +112,44 @@ def _band(m: CbmModel, l: np.ndarray, r0: int, r1: int, want: Collection[str], s
     """:func:`render_parts` on image rows ``r0:r1`` into ``out[name][:, r0:r1]``, with the operations of
     ``CbmModel.render`` in its order (a white lobe times the visibility broadcast over the channels instead of
     repeated first: the same products)."""
+    lum, chroma, vis_amb, vis, spec, glob = _terms(m, l, r0, r1, shadow if {"full", "no_lobe"} & set(want) else None,
+                                                   bool({"full", "no_shadow"} & set(want)))
+    for name in want:
+        dst = out[name][:, r0:r1]
+        if name == "no_shadow":
+            _compose(m, dst, lum, chroma, None, None, spec, glob, r0, r1)
+        else:
+            _compose(m, dst, lum, chroma, vis_amb, vis, spec if name == "full" else None, glob, r0, r1)
+
+
+def render_band(m: CbmModel, l: np.ndarray, r0: int, r1: int, shadow: _ShadowTerm | None, dst: np.ndarray, *,
+                no_lobe: np.ndarray | None = None, no_shadow: np.ndarray | None = None) -> None:
+    """Rows ``r0:r1`` of the CBM ``m`` at lights ``l`` into ``dst`` (M, r1 - r0, W, C), per pixel the alternative
+    a mask picks: without the highlight where ``no_lobe`` (r1 - r0, W) is True, without the cast-shadow term
+    where ``no_shadow`` is, ``full`` elsewhere; bitwise :func:`render_parts`' values of each, in one pass (a
+    visibility of exactly 1 and a lobe of exactly 0 leave the other terms' products and sums unchanged).
+
+    ``shadow``: :func:`shadow_term` of ``m`` at ``l`` (None: ``m`` has no shadow term)."""
+    lobe = m.specular is not None and (no_lobe is None or not no_lobe.all())
+    shade = shadow is not None and (no_shadow is None or not no_shadow.all())
+    lum, chroma, vis_amb, vis, spec, glob = _terms(m, l, r0, r1, shadow if shade else None, lobe)
+    if vis_amb is not None and vis is not None and no_shadow is not None and no_shadow.any():
+        one, sel = np.float32(1.0), no_shadow[None]
+        both = vis is vis_amb
+        vis_amb = np.where(sel, one, vis_amb)
+        vis = vis_amb if both else np.where(sel, one, vis)
+    if spec is not None:
+        spec = _lit_spec(m, spec, vis, r0, r1)
+        if no_lobe is not None and no_lobe.any():
+            spec = np.where(no_lobe[None, :, :, None], np.float32(0.0), spec)
+    _compose(m, dst, lum, chroma, vis_amb, None, spec, glob, r0, r1)
+
+
+def _terms(m: CbmModel, l: np.ndarray, r0: int, r1: int, shadow: _ShadowTerm | None, lobe: bool) -> tuple[
+        np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """The terms of rows ``r0:r1``: luminance (M, h, W), chroma (1, h, W, C), visibility with and without the
+    ambient light (M, h, W) (None without ``shadow``), the highlight (M, h, W, 1 or C) (None without ``lobe``)
+    and the global term (M, h, W, C) (None without one)."""
     assert m.base is not None
     base = replace(m.base, coef=m.base.coef[r0:r1], chroma=m.base.chroma[r0:r1])
     lum = base.luminance(l)
@@ -115,7 +158,7 @@ def _band(m: CbmModel, l: np.ndarray, r0: int, r1: int, want: Collection[str], s
     if shadow is not None:
         vis_amb, vis = shadow.band(r0, r1)
     spec = None  # (M, h, W, 1) white or (M, h, W, C) tinted
-    if m.specular is not None and ({"full", "no_shadow"} & set(want)):
+    if m.specular is not None and lobe:
         s = m.specular
         band_spec = replace(s, mu=s.mu[r0:r1], eta=s.eta[r0:r1], delta=s.delta[r0:r1], present=s.present[r0:r1],
                             tint=None if s.tint is None else s.tint[r0:r1],
@@ -128,23 +171,21 @@ def _band(m: CbmModel, l: np.ndarray, r0: int, r1: int, want: Collection[str], s
         g = m.global_
         glob = replace(g, coef=g.coef[r0:r1], reason=g.reason[r0:r1],
                        chroma=None if g.chroma is None else g.chroma[r0:r1]).render(l)
-    shadowed = None
-    if {"full", "no_lobe"} & set(want):
-        shadowed = (lum if vis_amb is None else lum * vis_amb)[..., None] * chroma
-    for name in want:
-        dst = out[name][:, r0:r1]
-        if name == "no_shadow":
-            np.multiply(lum[..., None], chroma, out=dst)
-            if spec is not None:
-                dst += spec
-        else:
-            assert shadowed is not None
-            if name == "full" and spec is not None:
-                np.add(shadowed, _lit_spec(m, spec, vis, r0, r1), out=dst)
-            else:
-                dst[...] = shadowed
-        if glob is not None:
-            dst += glob
+    return lum, chroma, vis_amb, vis, spec, glob
+
+
+def _compose(m: CbmModel, dst: np.ndarray, lum: np.ndarray, chroma: np.ndarray, vis_amb: np.ndarray | None,
+             vis: np.ndarray | None, spec: np.ndarray | None, glob: np.ndarray | None, r0: int, r1: int) -> None:
+    """``dst = lum vis_amb chroma + lit(spec) + glob`` (a term that is None left out; ``vis`` lights the
+    highlight, :func:`_lit_spec`, unless None: ``spec`` is then taken as it is)."""
+    if vis_amb is None:
+        np.multiply(lum[..., None], chroma, out=dst)
+    else:
+        np.multiply((lum * vis_amb)[..., None], chroma, out=dst)
+    if spec is not None:
+        dst += spec if vis is None else _lit_spec(m, spec, vis, r0, r1)
+    if glob is not None:
+        dst += glob
 
 
 def _lit_spec(m: CbmModel, spec: np.ndarray, vis: np.ndarray | None, r0: int, r1: int) -> np.ndarray:

@@ -256,10 +256,88 @@ class ResidualModel:
     def render(self, light_dirs: np.ndarray, intensities: np.ndarray | None = None, *,
                combine: bool = False) -> np.ndarray:
         l = check_light_dirs(light_dirs)
+        lin = self._render_banded(l)
+        if lin is None:  # a physical part that cbm_render does not render: whole images, term after term
+            v = self._values_whole(l)
+            lin = decode(v) if self.space == "encoded" else np.maximum(v, np.float32(0.0), out=v)
+        return apply_intensities(lin, intensities, combine)
+
+    def render_values(self, light_dirs: np.ndarray) -> np.ndarray:
+        """(M, H, W, C) float32 physics + residual in the residual's space, not decoded (for ``space="encoded"``
+        the stored sRGB values an 8-bit file holds, :func:`cbm.render.render_for_file`), not clamped."""
+        l = check_light_dirs(light_dirs)
+        v = self._render_banded(l, decoded=False)
+        return self._values_whole(l) if v is None else v
+
+    def _values_whole(self, l: np.ndarray) -> np.ndarray:
         v = np.asarray(self.physical_values(l), np.float32)
         v += self.residual(l)  # (a fresh array: in place, one pass less over the renders)
-        lin = decode(v) if self.space == "encoded" else np.maximum(v, np.float32(0.0), out=v)
-        return apply_intensities(lin, intensities, combine)
+        return v
+
+    def _render_banded(self, l: np.ndarray, decoded: bool = True) -> np.ndarray | None:
+        """The render's linear values (M, H, W, C) computed in bands of whole rows that stay in cache, each band
+        taken to the end (alternative per pixel, residual, decoding) before the next: :meth:`physical_values`
+        (bitwise) + :meth:`residual` (to float32 rounding: BLAS products of other shapes), decoded (``decoded``
+        False: not decoded nor clamped, :meth:`render_values`). None where the physical part is not a CBM
+        that :mod:`cbm.models.cbm_render` renders."""
+        from cbm.models import cbm_render
+        from cbm.models.cbm import CbmModel
+
+        phys = self.physical
+        alts = self.alternatives if self.base is not None else ("full",)
+        if not (isinstance(phys, CbmModel) and cbm_render.supported(phys)) or \
+                not set(alts) <= {*cbm_render.ALTERNATIVES, "trend", "rbf"}:
+            return None
+        h, w, n, c = self.alpha.shape
+        m = len(l)
+        out = np.empty((m, h, w, c), np.float32)
+        if m == 0:
+            return out
+        rows = max(1, cbm_render.MIN_BAND_PIXELS // max(1, w))
+        bands = self._band_layout(rows)
+        centers = np.asarray(self.centers, np.float64)
+        kernels = [_kernel(l, centers, eps).astype(np.float32) for eps in bands.widths]
+        base = None if self.base is None else np.asarray(self.base)
+        index = {name: [a for a, x in enumerate(alts) if x == name] for name in ("no_lobe", "no_shadow")}
+        planes = [a for a, x in enumerate(alts) if x in ("trend", "rbf")]
+        feats = _trend_features(l).astype(np.float32)
+        shadow = cbm_render.shadow_term(phys, l) if base is None or not np.isin(base, [
+            a for a, x in enumerate(alts) if x not in ("full", "no_lobe")]).all() else None
+        encode_physics = self.space == "encoded" and self.response == "decoded"
+        z = np.empty(m * (rows * w + 1) * c, np.float32)  # the residual of a band, in the band's layout
+        flat = out.reshape(m, h * w, c)
+        for b, r0 in enumerate(range(0, h, rows)):
+            r1 = min(h, r0 + rows)
+            dst = out[:, r0:r1]
+            bb = None if base is None else base[r0:r1]
+            plane = None if bb is None or not planes else np.isin(bb, planes)
+            if plane is None or not plane.all():
+                masks = {k: (None if bb is None or not idx else np.isin(bb, idx)) for k, idx in index.items()}
+                cbm_render.render_band(phys, l, r0, r1, shadow, dst, **masks)
+                if not (np.isfinite(dst.min()) and np.isfinite(dst.max())):  # as apply_intensities cleans a part
+                    np.nan_to_num(dst, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+                if encode_physics:
+                    dst[...] = encode(dst)
+            if plane is not None and plane.any():
+                assert self.trend is not None
+                pv = np.einsum("mk,hwkc->mhwc", feats, np.asarray(self.trend[r0:r1]), optimize=True)
+                np.copyto(dst, pv, where=plane[None, :, :, None])
+            bands.add_residual(b, kernels, flat[:, r0 * w:r1 * w], z)
+            if not decoded:
+                continue
+            if self.space == "encoded":
+                dst[...] = decode(dst)
+            else:
+                np.maximum(dst, np.float32(0.0), out=dst)
+        return out
+
+    def _band_layout(self, rows: int) -> _BandResidual:
+        """The residual's weights laid out for bands of ``rows`` image rows (cached, one layout at a time)."""
+        cache = vars(self).setdefault("_cache", {})  # (an object unpickled from before the field: none)
+        got = cache.get("bands")
+        if got is None or got.rows != rows:
+            got = cache["bands"] = _BandResidual(self.alpha, self.choice, self.grid, rows)
+        return got  # type: ignore[no-any-return]
 
     def arrays(self) -> dict[str, np.ndarray]:
         a = {PREFIX + k: v for k, v in self.physical.arrays().items()}
@@ -291,6 +369,52 @@ class ResidualModel:
         """Stored numbers per pixel of the residual part: alpha, the choice, the base and the trend."""
         n, c = self.alpha.shape[2:]
         return int(n * c + 1 + (self.base is not None) + (0 if self.trend is None else 3 * c))
+
+
+class _BandResidual:
+    """The kernel residual's weights for a render in bands of ``rows`` image rows: per band, its pixels with a
+    residual sorted by kernel width, their weights as one (N, pixels * C) float32 block (one BLAS product per
+    width and band, on columns next to each other), and where each of the band's pixels finds its value in
+    the products (the pixels without a residual: a row of zeros after them)."""
+
+    def __init__(self, alpha: np.ndarray, choice: np.ndarray, grid: list[tuple[float, float]], rows: int) -> None:
+        h, w, n, c = alpha.shape
+        self.rows, self.c = rows, c
+        self.widths = sorted({e for e, _ in grid})
+        width_of = np.array([-1] + [self.widths.index(e) for e, _ in grid], np.intp)  # per choice code
+        a = np.asarray(alpha).reshape(h * w, n, c)
+        group = width_of[np.asarray(choice).ravel()]
+        self.bands: list[tuple[np.ndarray, list[tuple[int, int, int]], np.ndarray | None]] = []
+        for r0 in range(0, h, rows):
+            p0, p1 = r0 * w, min(h, r0 + rows) * w
+            g = group[p0:p1]
+            order = np.argsort(np.where(g < 0, len(self.widths), g), kind="stable")
+            counts = np.bincount(g[g >= 0], minlength=len(self.widths))
+            k = int(counts.sum())
+            block = np.ascontiguousarray(a[p0:p1][order[:k]].transpose(1, 0, 2), np.float32).reshape(n, k * c)
+            ends = np.cumsum(counts)
+            segs = [(i, int(e - cnt), int(e)) for i, (cnt, e) in enumerate(zip(counts, ends, strict=True)) if cnt]
+            where = np.full(p1 - p0, k, np.intp)  # the zero row
+            where[order[:k]] = np.arange(k)
+            ident = k == p1 - p0 and bool((order == np.arange(p1 - p0)).all())
+            self.bands.append((block, segs, None if ident else where))
+
+    def add_residual(self, b: int, kernels: list[np.ndarray], dst: np.ndarray, z: np.ndarray) -> None:
+        """``dst`` (M, h W, C), band ``b``'s values, += the residual at the lights whose kernels (M, N) per
+        width are ``kernels``; ``z`` is scratch of at least M (pixels + 1) C float32."""
+        block, segs, where = self.bands[b]
+        if not segs:
+            return
+        m, c = len(dst), self.c
+        k = block.shape[1] // c
+        zz = z[:m * (k + 1) * c].reshape(m, (k + 1) * c)
+        for i, s0, s1 in segs:
+            np.matmul(kernels[i], block[:, s0 * c:s1 * c], out=zz[:, s0 * c:s1 * c])
+        if where is None:
+            dst += zz.reshape(m, k + 1, c)[:, :k]
+        else:
+            zz[:, k * c:] = 0.0
+            dst += np.take(zz.reshape(m, k + 1, c), where, axis=1)
 
 
 def _trend_features(l: np.ndarray) -> np.ndarray:
