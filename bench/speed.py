@@ -10,6 +10,8 @@ measures in CPU seconds (``time.process_time``, all threads) and wall seconds:
 - the **read floor**: one process reading the same files once with OpenImageIO into a float32 stack;
 - ``read_input`` (the project's reader: decode, sRGB -> linear, saturation mask), taken in turns with the
   floor (the best of ``--repeats`` each), so a change of the machine's load shows in both;
+- on the JPEGs, the streamed fits of ``ptm`` and ``hsh3`` (``cbm.stream``: what ``cbm fit`` runs there, read and
+  fit in one pass with no image stack), taken in the same turns;
 - each model's fit (``cbm.fit.fit_model``) on what ``read_input`` gave (the best of ``--repeats``; one run
   for the slow fits, cbm and validated), and read + fit together as a ratio to the read floor (what
   ``cbm fit X.lp --model M`` costs beyond writing the model);
@@ -40,6 +42,7 @@ from bench import relight_cli
 from cbm.lights import directions, hemisphere
 
 SLOW = ("cbm", "cbm-res", "validated")  # fitted once per format (tens of seconds each at 1024^2 on 2 cores)
+STREAMED = ("ptm", "hsh3")  # kinds whose streamed fit (cbm.stream, what `cbm fit` runs on JPEGs) gets a JPEG row
 
 
 def surface(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,15 +135,20 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
     from cbm.fit import fit_model
     from cbm.io.inputs import read_input
     from cbm.io.lp import read_lp
+    from cbm.stream import fit_streamed
 
     rows: list[dict[str, Any]] = []
     for fmt, lp_path in lps.items():
         lp = read_lp(lp_path)
         dirs = np.asarray(lp.directions)
-        (fc, fw), (rc, rw), inp = _floor_and_read(list(lp.paths), partial(read_input, lp_path), repeats)
+        streamed: dict[str, Callable[[], Any]] = {
+            k: partial(fit_streamed, lp_path, k) for k in models if k in STREAMED} if fmt == "jpg" else {}
+        (fc, fw), (rc, rw), inp, turns = _floor_and_read(list(lp.paths), partial(read_input, lp_path), repeats,
+                                                         streamed)
         npx = inp.shape[0] * inp.shape[1]
         rows.append(_row(fmt, "read floor (OIIO -> float32)", fc, fw, fc, fw))
         rows.append(_row(fmt, "read_input", rc, rw, fc, fw))
+        rows += [_row(fmt, f"{k}, streamed: read + fit", c, w, fc, fw) for k, (c, w) in turns.items()]
         file_fmt = "png" if inp.encoding == "srgb" else "tif"  # what `cbm render --lp` writes by default
         for kind in models:
             c, w, model = best_of(partial(fit_model, inp, kind), 1 if kind in SLOW else repeats)
@@ -159,11 +167,14 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
     return rows
 
 
-def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int
-                    ) -> tuple[tuple[float, float], tuple[float, float], Any]:
-    """The best (CPU, wall) seconds of the read floor and of ``read``, taken in turns (floor, read, floor,
-    read, ...) so that a change of the machine's load between them shows in both; and ``read``'s result."""
+def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int,
+                    others: dict[str, Callable[[], Any]] | None = None
+                    ) -> tuple[tuple[float, float], tuple[float, float], Any, dict[str, tuple[float, float]]]:
+    """The best (CPU, wall) seconds of the read floor, of ``read`` and of each of ``others`` (streamed fits:
+    read + fit in one), taken in turns (floor, read, others, floor, read, ...) so that a change of the machine's
+    load between them shows in all; ``read``'s result; and the others' best (CPU, wall) by name."""
     floor_c, floor_w, read_c, read_w, res = [], [], [], [], None
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in others or {}}
     read_floor(paths[:1])  # OpenImageIO's import is not the floor
     for _ in range(max(1, repeats)):
         c, w, stack = best_of(partial(read_floor, paths), 1)
@@ -174,12 +185,17 @@ def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int
         c, w, res = best_of(read, 1)
         read_c.append(c)
         read_w.append(w)
-    return (min(floor_c), min(floor_w)), (min(read_c), min(read_w)), res
+        for k, fn in (others or {}).items():
+            c, w, _ = best_of(fn, 1)
+            times[k].append((c, w))
+    best = {k: (min(c for c, _ in v), min(w for _, w in v)) for k, v in times.items()}
+    return (min(floor_c), min(floor_w)), (min(read_c), min(read_w)), res, best
 
 
 GOALS = (  # (format, row, column, "<=" or ">=", goal): issue 17's acceptance, as this table measures it
     ("png16", "ptm: read + fit", "cpu_x_floor", "<=", 1.2),
     ("jpg", "ptm: read + fit", "cpu_x_floor", "<=", 1.2),
+    ("jpg", "ptm, streamed: read + fit", "cpu_x_floor", "<=", 1.2),
     ("png16", "validated: read + fit", "cpu_x_floor", "<=", 3.0),
     ("jpg", "validated: read + fit", "cpu_x_floor", "<=", 3.0),
     ("png16", "ptm: render", "mpx_s_core", ">=", 50.0),
@@ -206,7 +222,7 @@ def acceptance(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                         "ok": v <= goal if op == "<=" else v >= goal})
     for fmt in ("png16", "jpg"):
         ref = [float(r["cpu_s"]) for r in rows if r["format"] == fmt and r["what"] == "relight-cli ptm"]
-        for kind, goal in (("ptm", 0.7), ("validated", 2.0)):
+        for kind, goal in (("ptm", 0.7), ("ptm, streamed", 0.7), ("validated", 2.0)):
             ours = [float(r["cpu_s"]) for r in rows if r["format"] == fmt and r["what"] == f"{kind}: read + fit"]
             if ref and ours:
                 v = ours[0] / ref[0]

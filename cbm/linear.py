@@ -88,30 +88,41 @@ def solve_basis(design: np.ndarray, values: np.ndarray, valid: np.ndarray | None
         shared = np.asarray(vmask.all(axis=0))
         todo = ~shared
     if shared.any():
-        for j, t in enumerate(levels):
-            b = y @ t
-            if _scaled_rcond(b) < rcond:
-                continue
-            if ridge > 0:
-                a = b.T @ b
-                a += ridge * np.trace(a) / a.shape[0] * np.eye(a.shape[0])
-                pinv = np.linalg.solve(a, b.T)
-            else:
-                pinv = np.linalg.pinv(b)
-            m = (t @ pinv).astype(np.float32)  # (K, N): full-layout coefficients from the data at once
+        got = shared_solver(y, levels[1:], rcond, ridge)
+        if got is not None:
+            m, j = got
             sel = np.flatnonzero(shared)
             if sel.size == p:
                 _apply(m, vals, out=coef)
             else:
                 coef[sel] = _apply(m, vals[:, sel])
             level[sel] = j
-            break
         else:  # no level identifiable with all samples: per-pixel path (it ends at the zero level)
             todo |= shared
     if todo.any():
         w_all = np.ones((n, p), bool) if valid is None else np.asarray(valid, bool)
         _solve_weighted(y, vals, w_all, levels, rcond, ridge, max_variance, np.flatnonzero(todo), coef, level)
     return coef, level
+
+
+def shared_solver(design: np.ndarray, fallbacks: Sequence[np.ndarray] = (), rcond: float = DEFAULT_RCOND,
+                  ridge: float = 0.0) -> tuple[np.ndarray, int] | None:
+    """What :func:`solve_basis` applies to every pixel whose samples are all valid: ``(m, j)`` with ``m`` (K, N)
+    float32 such that the coefficients are ``m @ values`` (N, ...), at the first level ``j`` (0: the full
+    basis, j: ``fallbacks[j - 1]``) identifiable from the N lights; None when none is."""
+    y = np.asarray(design, np.float64)
+    for j, t in enumerate([np.eye(y.shape[1])] + [np.asarray(f, np.float64) for f in fallbacks]):
+        b = y @ t
+        if _scaled_rcond(b) < rcond:
+            continue
+        if ridge > 0:
+            a = b.T @ b
+            a += ridge * np.trace(a) / a.shape[0] * np.eye(a.shape[0])
+            pinv = np.linalg.solve(a, b.T)
+        else:
+            pinv = np.linalg.pinv(b)
+        return (t @ pinv).astype(np.float32), j  # (K, N): full-layout coefficients from the data at once
+    return None
 
 
 def _apply(m: np.ndarray, vals: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -121,6 +132,13 @@ def _apply(m: np.ndarray, vals: np.ndarray, out: np.ndarray | None = None) -> np
     n, p, c = vals.shape
     k = m.shape[0]
     prod = (m @ vals.reshape(n, p * c)).reshape(k, p, c)
+    return pixel_major(prod, out)
+
+
+def pixel_major(prod: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(K, P, C) -> (P, K, C), into ``out`` when given, copied a pixel's C values at a time (one item of C
+    floats): ~2x numpy's value-by-value transposed copy, the same values."""
+    k, p, c = prod.shape
     res = np.empty((p, k, c), prod.dtype) if out is None else out
     if res.dtype != prod.dtype or not (res.flags.c_contiguous and prod.flags.c_contiguous):
         res[...] = prod.transpose(1, 0, 2)

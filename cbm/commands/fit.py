@@ -78,7 +78,14 @@ def run(args: argparse.Namespace) -> int:
     if space and models.get(args.model).input != "image":
         raise InputError(f"--space applies to the single-stack baselines (ptm, hsh, rbf), not {args.model!r}")
     opts = {**space, **target_option(args.model, args.target)}
-    if args.scheduler:
+    streamed = None
+    if not args.scheduler and not opts and args.components == "total":
+        from cbm.stream import fit_streamed  # ptm/hsh on 8-bit sRGB files: no image stack (issue 17)
+
+        streamed = fit_streamed(args.input, args.model)
+    if streamed is not None:
+        light_dirs, names, separated = streamed.light_dirs, streamed.names, False
+    elif args.scheduler:
         from cbm.distributed import open_source
 
         src = open_source(args.input, args.black_level)
@@ -106,7 +113,9 @@ def run(args: argparse.Namespace) -> int:
             return fit_distributed(src, kind, client, components=args.components, **opts,
                                    scratch=Path(args.out).resolve().parent, **kw)
 
-    if args.no_progress or not sys.stderr.isatty():
+    if streamed is not None:
+        model = streamed
+    elif args.no_progress or not sys.stderr.isatty():
         model = fit_it()
     else:
         from rich.progress import Progress

@@ -70,12 +70,7 @@ def read_stack_stored(paths: list[Path], workers: int | None = None, rows: tuple
     def one(i: int) -> None:
         p = paths[i]
         raw, e = (first, enc) if i == 0 else read_image_unheld(p, rows)
-        if e != enc:  # refused, not guessed: see docs/decisions/inputs.md
-            raise InputError(f"{p}: {e}-encoded, but {paths[0].name} is {enc}: one capture's "
-                             "images must share one encoding (convert them alike)")
-        warned[i] = pixel_warnings(p.name, raw)
-        if raw.shape != first.shape:
-            raise InputError(f"{p}: image is {raw.shape}, the first one was {first.shape}")
+        warned[i] = check_frame(p, raw, e, paths[0].name, first.shape, enc)
         _to_linear_into(raw, enc, stack[i], valid[i])
         if codes is not None:
             if raw.dtype == np.uint8:
@@ -95,6 +90,19 @@ def read_stack_stored(paths: list[Path], workers: int | None = None, rows: tuple
     for w in (w for ws in warned for w in ws):
         logging.getLogger("cbm").warning("warning: %s", w)
     return stack, valid, enc, None if mixed[0] else codes
+
+
+def check_frame(p: Path, raw: np.ndarray, enc: str, first_name: str, shape: tuple[int, ...],
+                first_enc: str) -> list[str]:
+    """One decoded image of a capture against its first one (``first_name``: ``shape``, ``first_enc``): an
+    InputError naming ``p`` for another encoding or shape; else its pixel warnings."""
+    if enc != first_enc:  # refused, not guessed: see docs/decisions/inputs.md
+        raise InputError(f"{p}: {enc}-encoded, but {first_name} is {first_enc}: one capture's "
+                         "images must share one encoding (convert them alike)")
+    warned = pixel_warnings(p.name, raw)
+    if raw.shape != shape:
+        raise InputError(f"{p}: image is {raw.shape}, the first one was {tuple(shape)}")
+    return warned
 
 
 @functools.cache

@@ -128,14 +128,22 @@ def fit_hsh(inp: FitInput, *, order: int = 3, rcond: float = DEFAULT_RCOND, ridg
     inp, img = fitted_values(inp, sp, sat)
     n, h, w, c = img.shape
     valid = inp.valid_or_none()
-    fallbacks, labels = hsh_fallbacks(order)
+    fallbacks, _ = hsh_fallbacks(order)
     coef, level = solve_basis(hsh_basis(inp.light_dirs, order, theta_margin), img.reshape(n, h * w, c),
                               None if valid is None else valid.reshape(n, h * w), fallbacks, rcond, ridge,
                               max_variance)
-    return HshModel(coef.reshape(h, w, order * order, c), level.reshape(h, w), order,
+    return hsh_model(coef.reshape(h, w, order * order, c), level.reshape(h, w), order, rcond=rcond, ridge=ridge,
+                     theta_margin=theta_margin, max_variance=max_variance, saturated=sat, space=sp)
+
+
+def hsh_model(coef: np.ndarray, level: np.ndarray, order: int, *, rcond: float, ridge: float, theta_margin: float,
+              max_variance: float | None, saturated: str, space: str) -> HshModel:
+    """The HSH of solved coefficients (H, W, order^2, C) and levels (H, W), as :func:`fit_hsh` records it (a
+    streamed fit, :mod:`cbm.stream`, solves them without a stack)."""
+    return HshModel(coef, level, order,
                     {"rcond": rcond, "ridge": ridge, "theta_margin": theta_margin, "max_variance": max_variance,
-                     "saturated": sat},
-                    {"fallback_pixels": level_counts(level, labels)}, sp)
+                     "saturated": saturated},
+                    {"fallback_pixels": level_counts(level, hsh_fallbacks(order)[1])}, space)
 
 
 def _load(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> HshModel:

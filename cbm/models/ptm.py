@@ -134,8 +134,15 @@ def fit_ptm(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
     sat = resolve_saturated(saturated, sp)
     inp, values = fitted_values(inp, sp, sat)
     coef, level = _solve(inp, values, rcond, ridge, max_variance)
+    return rgb_ptm(coef, level, rcond=rcond, ridge=ridge, max_variance=max_variance, saturated=sat, space=sp)
+
+
+def rgb_ptm(coef: np.ndarray, level: np.ndarray, *, rcond: float, ridge: float, max_variance: float | None,
+            saturated: str, space: str) -> PtmModel:
+    """The RGB PTM of solved coefficients (H, W, 6, C) and levels (H, W), as :func:`fit_ptm` records it (a
+    streamed fit, :mod:`cbm.stream`, solves them without a stack)."""
     return PtmModel(coef, level, None, {"rcond": rcond, "ridge": ridge, "max_variance": max_variance,
-                                        "saturated": sat}, _diag(level), sp)
+                                        "saturated": saturated}, _diag(level), space)
 
 
 def fit_ptm_lrgb(inp: FitInput, *, rcond: float = DEFAULT_RCOND, ridge: float = 0.0,
