@@ -2,7 +2,7 @@
 
     .venv/bin/python -m bench.speed [--size 1024] [--lights 30] [--repeats 3] [--out bench/out] [--quick]
                                     [--models ptm hsh3 cbm validated] [--formats png16 jpg] [--profile]
-                                    [--capture MODEL [--arm-speed 60] [--capture-only]]
+                                    [--capture MODEL [--arm-speed 60] [--frame-s S] [--capture-only]]
 
 Simulates a 30-light RTI capture (a bumpy, glossy, colour-varying surface) as 16-bit PNG and as JPEG, then
 measures in CPU seconds (``time.process_time``, all threads) and wall seconds:
@@ -238,8 +238,32 @@ def _render_files(model: Any, dirs: np.ndarray, fmt: str) -> int:
     return sum(1 for _ in render_many_for_file(model, dirs, fmt))
 
 
+class _FramesOnce:
+    """A simulated camera that renders each pattern's frame once (at the first position it is shown) and
+    returns that frame at every later position, after ``frame_s`` seconds (a real camera's exposure and
+    readout): the simulator's own render of a 1024^2 frame takes seconds of the same CPUs the separations
+    and the fit need, which a real camera does not. The separation and the fit do the same work per pixel on
+    any frames; the frames' content is that of the first position."""
+
+    def __init__(self, camera: Any, frame_s: float) -> None:
+        self.camera, self.frame_s = camera, frame_s
+        self.frames: dict[tuple[str, float], np.ndarray] = {}
+
+    def capture(self, average: int = 1) -> np.ndarray:
+        pattern = self.camera.projector.current()
+        key = (str(getattr(pattern, "id", pattern)), float(self.camera.exposure_scale))
+        if key not in self.frames:
+            self.frames[key] = self.camera.capture(average)
+        else:
+            time.sleep(self.frame_s)
+        return self.frames[key].copy()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.camera, name)
+
+
 def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: str = "hemisphere30.yaml",
-                 scene_name: str = "matte") -> list[dict[str, Any]]:
+                 scene_name: str = "matte", frame_s: float | None = None) -> list[dict[str, Any]]:
     """``rig capture --fit --model MODEL`` on the simulated rig at ``size`` x ``size`` with an arm that moves
     at ``arm_speed`` degrees per second and waits the positions' settle times: the rows say what was left
     after the last frame (the wait for the last separations, then fit and write) from ``fit-summary.json``.
@@ -260,6 +284,10 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: 
     spec = simulation_spec(scene_name, 0, (size, size), SimOptics())
     scene, optics = simulation_from_spec(spec)
     rig = sim_rig(scene, optics=optics, seed=0, arm_speed_deg_s=arm_speed)
+    if frame_s is not None:
+        from rig.devices import Rig
+
+        rig = Rig(rig.arm, rig.projector, _FramesOnce(rig.camera, frame_s), rig.description)  # type: ignore[arg-type]
     plan = Plan(tuple(load_positions(positions)), PatternConfig(), frame_format="tif")
     rig.connect()
     writer = SessionWriter.create(out / f"capture-fit-{size}", plan, {"simulation": spec, "rig": rig_snapshot(rig)},
@@ -268,7 +296,8 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: 
     result, summary = run_capture(rig, writer, fit=model, sleep=time.sleep, progress=False, connected=True)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     assert summary is not None
-    what = f"{model}, {scene_name}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s"
+    what = f"{model}, {scene_name}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s" + (
+        "" if frame_s is None else f", frames rendered once, {frame_s:g} s a frame")
     return [_row("capture", f"capture + fit ({what})", cpu, wall, None, None),
             _row("capture", "separations still running at the last frame", 0.0, summary["separation_wait_s"],
                  None, None),
@@ -347,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arm-speed", type=float, default=60.0,
                     help="simulated arm speed for --capture, degrees per second (default 60)")
     ap.add_argument("--capture-only", action="store_true", help="with --capture: skip the read/fit/render rows")
+    ap.add_argument("--frame-s", type=float, default=None,
+                    help="with --capture: render each pattern's frame once and return it at every position after "
+                         "this many seconds (a real camera's frame time; the simulator's render is not one)")
     a = ap.parse_args(argv)
     if a.accuracy:
         for r in accuracy(a.models, ["stone", "cloth"]):
@@ -361,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         profile(lps, out)
     rows = [] if a.capture_only else measure(lps, a.models, a.repeats)
     if a.capture:
-        rows += capture_rows(a.size, a.capture, a.arm_speed, out)
+        rows += capture_rows(a.size, a.capture, a.arm_speed, out, frame_s=a.frame_s)
     keys = ["format", "what", "cpu_s", "wall_s", "cpu_x_floor", "wall_x_floor", "mpx_s_core"]
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "speed.csv", "w", newline="") as f:

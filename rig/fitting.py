@@ -22,6 +22,8 @@ from cbm.data import FitInput
 from cbm.io.session import merge_exposures
 from cbm.io.session_components import Correction, LitFractions, SeparatedSession, separate_frames
 from cbm.separation import Separation
+from cbm.stream import KINDS as STREAMED_KINDS
+from cbm.stream import LiveBasisFit
 
 
 class LiveFitter:
@@ -48,6 +50,12 @@ class LiveFitter:
         self._slot = {n: i for i, n in enumerate(light_dirs)}  # plan order: a position's row in the stacks
         self._stacks: dict[str, np.ndarray] = {}  # direct, global_, valid, reasons (P, ...), made on first use
         self._filled: set[str] = set()
+        # ptm/hsh with default options: accumulated position by position on the separation thread, so the fit
+        # after the last frame is that position's share, the pixels with an invalid sample and the layout
+        self._live: LiveBasisFit | None = None
+        if model in STREAMED_KINDS and not self.fit_options:
+            live = LiveBasisFit(model, np.asarray([self.fit_light_dirs[n] for n in light_dirs], np.float64))
+            self._live = live if live.usable else None
 
     def position_done(self, name: str, frames: dict[str, np.ndarray]) -> None:
         if name == "":  # the ambient (projector off) frame opens the session
@@ -77,13 +85,19 @@ class LiveFitter:
         for k, a in parts.items():
             self._stacks[k][i] = a
         self._filled.add(name)
+        if self._live is not None:
+            self._live.add(i, self._stacks["direct"][i], self._stacks["global_"][i])
         return replace(sep, **{k: self._stacks[k][i] for k in parts})
+
+    def _stacked(self, ss: SeparatedSession) -> bool:
+        """Whether every position of ``ss`` is in the stacks filled while capturing, in plan order."""
+        return bool(self._stacks) and self._filled == set(ss.names) and [self._slot[n] for n in ss.names] == list(
+            range(len(self._slot)))
 
     def _fit_input(self, ss: SeparatedSession) -> FitInput:
         """The components of ``ss`` as one FitInput: the stacks filled while capturing when every position
         of ``ss`` is in them in plan order (no copy), else stacked now."""
-        if self._stacks and self._filled == set(ss.names) and [self._slot[n] for n in ss.names] == list(
-                range(len(self._slot))):
+        if self._stacked(ss):
             st = self._stacks
             return FitInput(light_dirs=ss.light_dirs, direct=st["direct"], global_=st["global_"],
                             valid=st["valid"], reasons=st["reasons"], names=tuple(ss.names))
@@ -102,7 +116,17 @@ class LiveFitter:
         ss = SeparatedSession(np.asarray([self.fit_light_dirs[n] for n in order]), order, seps)
         self.separated = ss
         t_sep = time.monotonic()
-        model = fit_model(self._fit_input(ss), self.model, **self.fit_options)
+        inp = self._fit_input(ss)
+        live = self._live.model(inp) if self._live is not None and self._stacked(ss) else None
+        if live is not None:  # what fit_model gives, its sums made while the arm moved
+            from cbm.fit import _version
+            from cbm.model import Model
+
+            info = {"fit_seconds": round(time.monotonic() - t_sep, 4), "fit_options": {},
+                    "cbm_version": _version(), "separated": True, "live_accumulated": True}
+            model = Model(live, np.asarray(inp.light_dirs, np.float64), inp.shape, inp.encoding, inp.names, info)
+        else:
+            model = fit_model(inp, self.model, **self.fit_options)
         t_fit = time.monotonic()
         save_model(model, out)
         t_end = time.monotonic()

@@ -44,3 +44,38 @@ def test_missing_or_odd_positions_fall_back_to_stacking() -> None:
     got = fitter._fit_input(ss)  # not every planned position: stacked now
     np.testing.assert_array_equal(got.direct, ss.fit_input().direct)
     assert got.direct is not fitter._stacks["direct"]
+
+
+def test_live_ptm_and_hsh_are_the_fit_of_the_stacks(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """With ptm/hsh (default options) each separation is also summed into the model as it is kept; after the
+    last one finish() writes the model `fit` makes of the stacks: the pixels with an invalid sample solved
+    apart (fallback levels included), the others from the sums (to float32 rounding)."""
+    from concurrent.futures import Future
+
+    from cbm.fit import fit
+    from cbm.io.modelfile import load_model
+
+    dirs = {f"p{i}": d for i, d in enumerate(directions(hemisphere(12)))}
+    for kind in ("ptm", "hsh3"):
+        rng = np.random.default_rng(2)
+        fitter = LiveFitter(dirs, ["c0"], model=kind)
+        assert fitter._live is not None
+        seps = {n: _sep(rng, (9, 7)) for n in dirs}
+        for n in seps:
+            seps[n].valid[...] = True
+        seps["p0"].valid[:2] = False  # pixels with an invalid sample: weighted solves
+        seps["p3"].valid[:2, :3] = False
+        for n in reversed(list(dirs)):  # arrival order is not plan order
+            f: Future[Separation] = Future()
+            f.set_result(fitter._keep(n, seps[n]))
+            fitter._futures[n] = f
+        ss = SeparatedSession(np.asarray(list(dirs.values())), list(dirs), [seps[n] for n in dirs])
+        want = fit(ss.fit_input(), kind)
+        summary = fitter.finish(list(dirs), tmp_path / f"{kind}.cbm", 0.0)
+        got = load_model(tmp_path / f"{kind}.cbm", mmap=False)
+        assert got.info["live_accumulated"] is True and summary["model_kind"] == kind
+        g = got.fitted
+        assert np.abs(g.coef - want.coef).max() <= 2e-6 * np.abs(want.coef).max()
+        np.testing.assert_array_equal(g.level, want.level)
+        assert (g.level[2:] == 0).all() and g.params == want.params and g.diagnostics == want.diagnostics
+        np.testing.assert_array_equal(got.light_dirs, ss.light_dirs)
