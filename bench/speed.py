@@ -159,6 +159,10 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
             c3, w3, _ = best_of(partial(_render_files, model, dirs, file_fmt), repeats)
             rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights to {file_fmt} arrays", c3, w3, None,
                              None, len(dirs) * npx / 1e6 / max(c3, 1e-9)))
+            if kind in SLOW:  # what `cbm render MODEL --lp` does: nothing cached (a CBM marches its horizons)
+                c4, w4 = _cold_render(model, dirs, file_fmt)
+                rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights to {file_fmt} arrays, model from its file",
+                                 c4, w4, None, None, len(dirs) * npx / 1e6 / max(c4, 1e-9)))
             del model
         del inp
         if fmt == "jpg":  # relight-cli's PTM on the same JPEGs, in the same run (bench/relight_cli.py)
@@ -229,6 +233,21 @@ def acceptance(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 out.append({"goal": f"{fmt} {kind} read + fit x relight-cli ptm <= {goal:g}", "value": v,
                             "ok": v <= goal})
     return out
+
+
+def _cold_render(model: Any, dirs: np.ndarray, fmt: str) -> tuple[float, float]:
+    """CPU and wall seconds of :func:`_render_files` on ``model`` saved and loaded again (memory-mapped, as
+    ``cbm render`` loads it): the first render of a model, with none of the caches a render fills."""
+    import tempfile
+
+    from cbm.io.modelfile import load_model, save_model
+
+    with tempfile.TemporaryDirectory() as td:
+        path = save_model(model, Path(td) / "m.cbm")
+        loaded = load_model(path)
+        c0, w0 = time.process_time(), time.perf_counter()
+        _render_files(loaded, dirs, fmt)
+        return time.process_time() - c0, time.perf_counter() - w0
 
 
 def _render_files(model: Any, dirs: np.ndarray, fmt: str) -> int:
@@ -304,7 +323,11 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: 
             _row("capture", "fit after the last frame", 0.0, summary["fit_s"], None, None),
             _row("capture", "model write after the last frame", 0.0, summary["write_s"], None, None),
             _row("capture", "model on disk after the last frame", 0.0, summary["ready_after_last_frame_s"],
-                 None, None)]
+                 None, None),
+            _row("capture", "a position's separation (CPU s: slowest; wall: the last one's CPU s)",
+                 summary["separation_cpu_s"]["max"], summary["separation_cpu_s"]["last"], None, None),
+            _row("capture", "work after the last frame: last separation + fit + write (CPU s in both columns)",
+                 summary["ready_cpu_s"], summary["ready_cpu_s"], None, None)]
 
 
 def _row(fmt: str, what: str, cpu: float, wall: float, floor_cpu: float | None, floor_wall: float | None,

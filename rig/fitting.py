@@ -50,6 +50,7 @@ class LiveFitter:
         self._slot = {n: i for i, n in enumerate(light_dirs)}  # plan order: a position's row in the stacks
         self._stacks: dict[str, np.ndarray] = {}  # direct, global_, valid, reasons (P, ...), made on first use
         self._filled: set[str] = set()
+        self._cpu: dict[str, float] = {}  # CPU seconds of each position's work on the separation thread
         # ptm/hsh with default options: accumulated position by position on the separation thread, so the fit
         # after the last frame is that position's share, the pixels with an invalid sample and the layout
         self._live: LiveBasisFit | None = None
@@ -67,10 +68,13 @@ class LiveFitter:
         self._futures[name] = self._pool.submit(self._separate, name, merged)
 
     def _separate(self, name: str, frames: dict[str, np.ndarray]) -> Separation:
+        t0 = time.thread_time()
         lit = self.lit_of(self.light_dirs[name]) if self.lit_of is not None else None
         sep = separate_frames(frames, self.checker_ids, self.ambient, self.black_level, correct=self.correct,
                               lit=lit)
-        return self._keep(name, sep)
+        kept = self._keep(name, sep)
+        self._cpu[name] = time.thread_time() - t0  # this position's separation and its share of a live fit
+        return kept
 
     def _keep(self, name: str, sep: Separation) -> Separation:
         """Copy ``sep`` into its slot of the stacks (on the worker thread: separations run one at a time)
@@ -115,7 +119,7 @@ class LiveFitter:
             self._pool.shutdown(wait=True)
         ss = SeparatedSession(np.asarray([self.fit_light_dirs[n] for n in order]), order, seps)
         self.separated = ss
-        t_sep = time.monotonic()
+        t_sep, c_sep = time.monotonic(), time.process_time()
         inp = self._fit_input(ss)
         live = self._live.model(inp) if self._live is not None and self._stacked(ss) else None
         if live is not None:  # what fit_model gives, its sums made while the arm moved
@@ -127,12 +131,19 @@ class LiveFitter:
             model = Model(live, np.asarray(inp.light_dirs, np.float64), inp.shape, inp.encoding, inp.names, info)
         else:
             model = fit_model(inp, self.model, **self.fit_options)
-        t_fit = time.monotonic()
+        t_fit, c_fit = time.monotonic(), time.process_time()
         save_model(model, out)
-        t_end = time.monotonic()
+        t_end, c_end = time.monotonic(), time.process_time()
         from cbm.models.validated import summary_line
 
+        # the work left after the last frame in CPU seconds (the wall seconds above also hold the separations
+        # still queued when the machine could not keep up, and any other load): the last position's
+        # separation, the fit, the write
+        last = self._cpu.get(order[-1], 0.0) if order else 0.0
         return {**ss.summary(), "model": str(out), "model_kind": self.model, "choice": summary_line(model),
                 "separation_wait_s": round(t_sep - last_frame_time, 3), "fit_s": round(t_fit - t_sep, 3),
                 "write_s": round(t_end - t_fit, 3),
-                "ready_after_last_frame_s": round(t_end - last_frame_time, 3)}
+                "ready_after_last_frame_s": round(t_end - last_frame_time, 3),
+                "separation_cpu_s": {"last": round(last, 3), "max": round(max(self._cpu.values(), default=0.0), 3)},
+                "fit_cpu_s": round(c_fit - c_sep, 3), "write_cpu_s": round(c_end - c_fit, 3),
+                "ready_cpu_s": round(last + c_end - c_sep, 3)}
