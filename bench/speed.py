@@ -2,7 +2,7 @@
 
     .venv/bin/python -m bench.speed [--size 1024] [--lights 30] [--repeats 3] [--out bench/out] [--quick]
                                     [--models ptm hsh3 cbm validated] [--formats png16 jpg] [--profile]
-                                    [--capture MODEL [--arm-speed 60] [--capture-only]]
+                                    [--capture MODEL [--arm-speed 60] [--frame-s S] [--capture-only]]
 
 Simulates a 30-light RTI capture (a bumpy, glossy, colour-varying surface) as 16-bit PNG and as JPEG, then
 measures in CPU seconds (``time.process_time``, all threads) and wall seconds:
@@ -10,6 +10,8 @@ measures in CPU seconds (``time.process_time``, all threads) and wall seconds:
 - the **read floor**: one process reading the same files once with OpenImageIO into a float32 stack;
 - ``read_input`` (the project's reader: decode, sRGB -> linear, saturation mask), taken in turns with the
   floor (the best of ``--repeats`` each), so a change of the machine's load shows in both;
+- on the JPEGs, the streamed fits of ``ptm`` and ``hsh3`` (``cbm.stream``: what ``cbm fit`` runs there, read and
+  fit in one pass with no image stack), taken in the same turns;
 - each model's fit (``cbm.fit.fit_model``) on what ``read_input`` gave (the best of ``--repeats``; one run
   for the slow fits, cbm and validated), and read + fit together as a ratio to the read floor (what
   ``cbm fit X.lp --model M`` costs beyond writing the model);
@@ -40,6 +42,7 @@ from bench import relight_cli
 from cbm.lights import directions, hemisphere
 
 SLOW = ("cbm", "cbm-res", "validated")  # fitted once per format (tens of seconds each at 1024^2 on 2 cores)
+STREAMED = ("ptm", "hsh3")  # kinds whose streamed fit (cbm.stream, what `cbm fit` runs on JPEGs) gets a JPEG row
 
 
 def surface(size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,15 +135,20 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
     from cbm.fit import fit_model
     from cbm.io.inputs import read_input
     from cbm.io.lp import read_lp
+    from cbm.stream import fit_streamed
 
     rows: list[dict[str, Any]] = []
     for fmt, lp_path in lps.items():
         lp = read_lp(lp_path)
         dirs = np.asarray(lp.directions)
-        (fc, fw), (rc, rw), inp = _floor_and_read(list(lp.paths), partial(read_input, lp_path), repeats)
+        streamed: dict[str, Callable[[], Any]] = {
+            k: partial(fit_streamed, lp_path, k) for k in models if k in STREAMED} if fmt == "jpg" else {}
+        (fc, fw), (rc, rw), inp, turns = _floor_and_read(list(lp.paths), partial(read_input, lp_path), repeats,
+                                                         streamed)
         npx = inp.shape[0] * inp.shape[1]
         rows.append(_row(fmt, "read floor (OIIO -> float32)", fc, fw, fc, fw))
         rows.append(_row(fmt, "read_input", rc, rw, fc, fw))
+        rows += [_row(fmt, f"{k}, streamed: read + fit", c, w, fc, fw) for k, (c, w) in turns.items()]
         file_fmt = "png" if inp.encoding == "srgb" else "tif"  # what `cbm render --lp` writes by default
         for kind in models:
             c, w, model = best_of(partial(fit_model, inp, kind), 1 if kind in SLOW else repeats)
@@ -151,6 +159,10 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
             c3, w3, _ = best_of(partial(_render_files, model, dirs, file_fmt), repeats)
             rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights to {file_fmt} arrays", c3, w3, None,
                              None, len(dirs) * npx / 1e6 / max(c3, 1e-9)))
+            if kind in SLOW:  # what `cbm render MODEL --lp` does: nothing cached (a CBM marches its horizons)
+                c4, w4 = _cold_render(model, dirs, file_fmt)
+                rows.append(_row(fmt, f"{kind}: render {len(dirs)} lights to {file_fmt} arrays, model from its file",
+                                 c4, w4, None, None, len(dirs) * npx / 1e6 / max(c4, 1e-9)))
             del model
         del inp
         if fmt == "jpg":  # relight-cli's PTM on the same JPEGs, in the same run (bench/relight_cli.py)
@@ -159,11 +171,14 @@ def measure(lps: dict[str, Path], models: list[str], repeats: int) -> list[dict[
     return rows
 
 
-def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int
-                    ) -> tuple[tuple[float, float], tuple[float, float], Any]:
-    """The best (CPU, wall) seconds of the read floor and of ``read``, taken in turns (floor, read, floor,
-    read, ...) so that a change of the machine's load between them shows in both; and ``read``'s result."""
+def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int,
+                    others: dict[str, Callable[[], Any]] | None = None
+                    ) -> tuple[tuple[float, float], tuple[float, float], Any, dict[str, tuple[float, float]]]:
+    """The best (CPU, wall) seconds of the read floor, of ``read`` and of each of ``others`` (streamed fits:
+    read + fit in one), taken in turns (floor, read, others, floor, read, ...) so that a change of the machine's
+    load between them shows in all; ``read``'s result; and the others' best (CPU, wall) by name."""
     floor_c, floor_w, read_c, read_w, res = [], [], [], [], None
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in others or {}}
     read_floor(paths[:1])  # OpenImageIO's import is not the floor
     for _ in range(max(1, repeats)):
         c, w, stack = best_of(partial(read_floor, paths), 1)
@@ -174,12 +189,17 @@ def _floor_and_read(paths: list[Path], read: Callable[[], Any], repeats: int
         c, w, res = best_of(read, 1)
         read_c.append(c)
         read_w.append(w)
-    return (min(floor_c), min(floor_w)), (min(read_c), min(read_w)), res
+        for k, fn in (others or {}).items():
+            c, w, _ = best_of(fn, 1)
+            times[k].append((c, w))
+    best = {k: (min(c for c, _ in v), min(w for _, w in v)) for k, v in times.items()}
+    return (min(floor_c), min(floor_w)), (min(read_c), min(read_w)), res, best
 
 
 GOALS = (  # (format, row, column, "<=" or ">=", goal): issue 17's acceptance, as this table measures it
     ("png16", "ptm: read + fit", "cpu_x_floor", "<=", 1.2),
     ("jpg", "ptm: read + fit", "cpu_x_floor", "<=", 1.2),
+    ("jpg", "ptm, streamed: read + fit", "cpu_x_floor", "<=", 1.2),
     ("png16", "validated: read + fit", "cpu_x_floor", "<=", 3.0),
     ("jpg", "validated: read + fit", "cpu_x_floor", "<=", 3.0),
     ("png16", "ptm: render", "mpx_s_core", ">=", 50.0),
@@ -206,13 +226,28 @@ def acceptance(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                         "ok": v <= goal if op == "<=" else v >= goal})
     for fmt in ("png16", "jpg"):
         ref = [float(r["cpu_s"]) for r in rows if r["format"] == fmt and r["what"] == "relight-cli ptm"]
-        for kind, goal in (("ptm", 0.7), ("validated", 2.0)):
+        for kind, goal in (("ptm", 0.7), ("ptm, streamed", 0.7), ("validated", 2.0)):
             ours = [float(r["cpu_s"]) for r in rows if r["format"] == fmt and r["what"] == f"{kind}: read + fit"]
             if ref and ours:
                 v = ours[0] / ref[0]
                 out.append({"goal": f"{fmt} {kind} read + fit x relight-cli ptm <= {goal:g}", "value": v,
                             "ok": v <= goal})
     return out
+
+
+def _cold_render(model: Any, dirs: np.ndarray, fmt: str) -> tuple[float, float]:
+    """CPU and wall seconds of :func:`_render_files` on ``model`` saved and loaded again (memory-mapped, as
+    ``cbm render`` loads it): the first render of a model, with none of the caches a render fills."""
+    import tempfile
+
+    from cbm.io.modelfile import load_model, save_model
+
+    with tempfile.TemporaryDirectory() as td:
+        path = save_model(model, Path(td) / "m.cbm")
+        loaded = load_model(path)
+        c0, w0 = time.process_time(), time.perf_counter()
+        _render_files(loaded, dirs, fmt)
+        return time.process_time() - c0, time.perf_counter() - w0
 
 
 def _render_files(model: Any, dirs: np.ndarray, fmt: str) -> int:
@@ -222,8 +257,32 @@ def _render_files(model: Any, dirs: np.ndarray, fmt: str) -> int:
     return sum(1 for _ in render_many_for_file(model, dirs, fmt))
 
 
+class _FramesOnce:
+    """A simulated camera that renders each pattern's frame once (at the first position it is shown) and
+    returns that frame at every later position, after ``frame_s`` seconds (a real camera's exposure and
+    readout): the simulator's own render of a 1024^2 frame takes seconds of the same CPUs the separations
+    and the fit need, which a real camera does not. The separation and the fit do the same work per pixel on
+    any frames; the frames' content is that of the first position."""
+
+    def __init__(self, camera: Any, frame_s: float) -> None:
+        self.camera, self.frame_s = camera, frame_s
+        self.frames: dict[tuple[str, float], np.ndarray] = {}
+
+    def capture(self, average: int = 1) -> np.ndarray:
+        pattern = self.camera.projector.current()
+        key = (str(getattr(pattern, "id", pattern)), float(self.camera.exposure_scale))
+        if key not in self.frames:
+            self.frames[key] = self.camera.capture(average)
+        else:
+            time.sleep(self.frame_s)
+        return self.frames[key].copy()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.camera, name)
+
+
 def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: str = "hemisphere30.yaml",
-                 scene_name: str = "matte") -> list[dict[str, Any]]:
+                 scene_name: str = "matte", frame_s: float | None = None) -> list[dict[str, Any]]:
     """``rig capture --fit --model MODEL`` on the simulated rig at ``size`` x ``size`` with an arm that moves
     at ``arm_speed`` degrees per second and waits the positions' settle times: the rows say what was left
     after the last frame (the wait for the last separations, then fit and write) from ``fit-summary.json``.
@@ -244,6 +303,10 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: 
     spec = simulation_spec(scene_name, 0, (size, size), SimOptics())
     scene, optics = simulation_from_spec(spec)
     rig = sim_rig(scene, optics=optics, seed=0, arm_speed_deg_s=arm_speed)
+    if frame_s is not None:
+        from rig.devices import Rig
+
+        rig = Rig(rig.arm, rig.projector, _FramesOnce(rig.camera, frame_s), rig.description)  # type: ignore[arg-type]
     plan = Plan(tuple(load_positions(positions)), PatternConfig(), frame_format="tif")
     rig.connect()
     writer = SessionWriter.create(out / f"capture-fit-{size}", plan, {"simulation": spec, "rig": rig_snapshot(rig)},
@@ -252,14 +315,19 @@ def capture_rows(size: int, model: str, arm_speed: float, out: Path, positions: 
     result, summary = run_capture(rig, writer, fit=model, sleep=time.sleep, progress=False, connected=True)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     assert summary is not None
-    what = f"{model}, {scene_name}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s"
+    what = f"{model}, {scene_name}, {len(plan.positions)} positions, arm {arm_speed:g} deg/s" + (
+        "" if frame_s is None else f", frames rendered once, {frame_s:g} s a frame")
     return [_row("capture", f"capture + fit ({what})", cpu, wall, None, None),
             _row("capture", "separations still running at the last frame", 0.0, summary["separation_wait_s"],
                  None, None),
             _row("capture", "fit after the last frame", 0.0, summary["fit_s"], None, None),
             _row("capture", "model write after the last frame", 0.0, summary["write_s"], None, None),
             _row("capture", "model on disk after the last frame", 0.0, summary["ready_after_last_frame_s"],
-                 None, None)]
+                 None, None),
+            _row("capture", "a position's separation (CPU s: slowest; wall: the last one's CPU s)",
+                 summary["separation_cpu_s"]["max"], summary["separation_cpu_s"]["last"], None, None),
+            _row("capture", "work after the last frame: last separation + fit + write (CPU s in both columns)",
+                 summary["ready_cpu_s"], summary["ready_cpu_s"], None, None)]
 
 
 def _row(fmt: str, what: str, cpu: float, wall: float, floor_cpu: float | None, floor_wall: float | None,
@@ -331,6 +399,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arm-speed", type=float, default=60.0,
                     help="simulated arm speed for --capture, degrees per second (default 60)")
     ap.add_argument("--capture-only", action="store_true", help="with --capture: skip the read/fit/render rows")
+    ap.add_argument("--frame-s", type=float, default=None,
+                    help="with --capture: render each pattern's frame once and return it at every position after "
+                         "this many seconds (a real camera's frame time; the simulator's render is not one)")
     a = ap.parse_args(argv)
     if a.accuracy:
         for r in accuracy(a.models, ["stone", "cloth"]):
@@ -345,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
         profile(lps, out)
     rows = [] if a.capture_only else measure(lps, a.models, a.repeats)
     if a.capture:
-        rows += capture_rows(a.size, a.capture, a.arm_speed, out)
+        rows += capture_rows(a.size, a.capture, a.arm_speed, out, frame_s=a.frame_s)
     keys = ["format", "what", "cpu_s", "wall_s", "cpu_x_floor", "wall_x_floor", "mpx_s_core"]
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "speed.csv", "w", newline="") as f:
