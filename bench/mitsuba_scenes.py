@@ -144,31 +144,78 @@ def spread_subset(dirs: np.ndarray, n: int) -> np.ndarray:
     return np.sort(np.asarray(chosen))
 
 
-def sweep_datasets(ds: bm.Dataset, seed: int) -> dict[str, list[tuple[Any, bm.Dataset]]]:
+NOISE = (0.0, 0.01, 0.02, 0.05)
+LIGHTS = (30, 18, 12, 6)
+GRAZING = (80.0, 50.0, 35.0)
+GAINS = (1.0, 2.0, 4.0)
+BLACK_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35)
+RENDERED_BLACK = 0.02  # the black level of the cached checkerboard frames (the separated captures')
+FACTOR = 1.5  # a method breaks down where its RMSE first exceeds FACTOR x its benign-end RMSE (and 1/255)
+SWEEP_LABELS = {"noise": "camera noise sigma (full scale 1)", "lights": "fit lights (of the 30)",
+                "grazing": "fit lights at elevation <= (deg)", "saturation": "exposure gain (clipped masked)",
+                "black_level": "projector black level b (separated)"}
+
+
+def black_level_datasets(scene: Any, ds: bm.Dataset, seed: int,
+                         levels: tuple[float, ...] = BLACK_LEVELS) -> list[tuple[Any, bm.Dataset]]:
+    """Separated captures at each projector black level, as the product separates them (8 shifted 8 px
+    checkerboards, camera noise, least squares with the known projector-camera mapping; the defaults of
+    ``SimOptics`` otherwise). The frames at each level come from those cached at ``RENDERED_BLACK`` by
+    linearity (``cbm.synth.black_level``): no new renders when they are cached."""
+    from cbm.synth.black_level import ReleveledScene
+    from cbm.synth.capture import SimOptics, separated_captures
+
+    f = ds.fit
+    assert f.global_ is not None
+    out = []
+    wrapped: Any = ReleveledScene(scene, RENDERED_BLACK)  # a Scene by duck typing, as the Mitsuba scene is
+    for b in levels:
+        n0 = scene.renderer.renders
+        c = separated_captures(wrapped, np.asarray(f.light_dirs), seed=seed, optics=SimOptics(black_level=b),
+                               known_lit_fraction=True)
+        info = {"sep_direct_rmse": float(np.sqrt(np.mean((c.direct - f.direct) ** 2))),
+                "sep_global_rmse": float(np.sqrt(np.mean((c.global_ - f.global_) ** 2))),
+                "sep_invalid": float(1 - c.valid.mean()), "separation_warnings": ",".join(c.warning_codes),
+                "frame_renders": scene.renderer.renders - n0}
+        out.append((b, bm.Dataset(ds.name, make_fit_input(f.light_dirs, c.direct, c.global_, c.valid),
+                                  ds.held_dirs, ds.truth, ds.shadow, info=info)))
+    return out
+
+
+def sweep_datasets(ds: bm.Dataset, seed: int, scene: Any = None) -> dict[str, list[tuple[Any, bm.Dataset]]]:
     """Harsher inputs built from one scene's rendered truth (no new renders): camera noise, fewer lights
     (subsets of the 30 spread over the dome), grazing lights only (elevation at most a bound) and saturation
-    (``cbm.benchmark.saturate``: exposure gain, clipped samples masked). Benign end first."""
+    (``cbm.benchmark.saturate``: exposure gain, clipped samples masked); with ``scene``, the projector's black
+    level too (:func:`black_level_datasets`). Benign end first; the benign conditions of the noise, lights and
+    grazing sweeps are ``ds`` itself (one fit serves them)."""
     f = ds.fit
     assert f.global_ is not None
     el = np.degrees(np.arcsin(np.asarray(f.light_dirs)[:, 2]))
     out: dict[str, list[tuple[Any, bm.Dataset]]] = {"noise": [], "lights": [], "grazing": [], "saturation": []}
     rng = np.random.default_rng(seed + 7)
-    for sigma in (0.0, 0.01, 0.05):
+    for sigma in NOISE:
+        if sigma == 0:
+            out["noise"].append((sigma, ds))
+            continue
         s = sigma / np.sqrt(2.0)  # split between the components: the full image gets sigma
         d = f.direct + rng.normal(0, s, f.direct.shape).astype(np.float32)
         g = f.global_ + rng.normal(0, s, f.global_.shape).astype(np.float32)
         out["noise"].append((sigma, bm.Dataset(ds.name, make_fit_input(f.light_dirs, d, g), ds.held_dirs, ds.truth,
                                                ds.shadow)))
-    for n in (30, 12, 6):
+    for n in LIGHTS:
         idx = spread_subset(np.asarray(f.light_dirs), n)
-        out["lights"].append((n, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
-    for top in (80.0, 35.0):
+        out["lights"].append((n, ds if len(idx) == f.n_lights else
+                              bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
+    for top in GRAZING:
         idx = np.flatnonzero(el <= top + 1e-6)
-        out["grazing"].append((top, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
-    for gain in (1.0, 4.0):
+        out["grazing"].append((top, ds if len(idx) == f.n_lights else
+                               bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
+    for gain in GAINS:
         inp, frac = bm.saturate(f, gain)
         out["saturation"].append((gain, bm.Dataset(ds.name, inp, ds.held_dirs, ds.truth, ds.shadow, scale=gain,
                                                    info={"saturated_fraction": frac})))
+    if scene is not None:
+        out["black_level"] = black_level_datasets(scene, ds, seed)
     return out
 
 
@@ -183,19 +230,86 @@ def run_default(kind: str, ds: bm.Dataset, default: str, default_opts: dict[str,
 
 
 def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int, default: str = "validated",
-               default_opts: dict[str, Any] | None = None) -> dict[str, list[dict[str, Any]]]:
+               default_opts: dict[str, Any] | None = None, scene: Any = None) -> dict[str, list[dict[str, Any]]]:
     rows: dict[str, list[dict[str, Any]]] = {}
-    for name, conds in sweep_datasets(ds, seed).items():
+    done: dict[tuple[int, str], dict[str, Any]] = {}  # a dataset shared by several sweeps is fitted once
+    for name, conds in sweep_datasets(ds, seed, scene).items():
         rows[name] = []
         for value, d in conds:
             for k in kinds:
-                r = run_default(k, d, default, default_opts or {})
-                r.update(sweep=name, condition=str(value), x=float(value))
-                print(f"  sweep {name:10s} {str(value):6s} {k:10s} "
+                if (id(d), k) not in done:
+                    done[(id(d), k)] = run_default(k, d, default, default_opts or {})
+                r = dict(done[(id(d), k)], sweep=name, condition=str(value), x=float(value))
+                print(f"  sweep {name:11s} {str(value):6s} {k:10s} "
                       + ("FAILED" if r.get("rmse") is None else f"rmse {255 * r['rmse']:6.2f}"),
                       file=sys.stderr, flush=True)
                 rows[name].append(r)
     return rows
+
+
+def first_loss(rows: list[dict[str, Any]], kind: str) -> dict[str, Any] | None:
+    """First condition (benign to harsh) where ``kind`` fails or is worse than the best classic model (PTM,
+    HSH3, RBF) at that condition; None when it never is. Classic models themselves: None."""
+    if kind in CLASSIC:
+        return None
+    for r in (x for x in rows if x["kind"] == kind):
+        classic = [x["rmse"] for x in rows if x["kind"] in CLASSIC and x["condition"] == r["condition"]
+                   and x.get("rmse") is not None]
+        if r.get("rmse") is None or (classic and r["rmse"] > min(classic)):
+            return r
+    return None
+
+
+def breakdown_table(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str]) -> str:
+    """Markdown: per scene and sweep, each method's breakdown condition (``FACTOR`` x its benign RMSE) and,
+    for ``cbm`` and the default, the first condition where it loses to the best classic model."""
+    hdr = "| scene | sweep | " + " | ".join(kinds) + " |"
+    lines = [hdr, "|" + "---|" * (len(kinds) + 2)]
+    for scene, sweeps in per_scene.items():
+        for name, rows in sweeps.items():
+            cells = []
+            for k in kinds:
+                b = bm.breakdown(rows, k, FACTOR)
+                cell = "holds" if b is None else (f"{b['condition']} (failed)" if b.get("rmse") is None
+                                                  else f"{b['condition']} ({255 * b['rmse']:.1f})")
+                if k not in CLASSIC:
+                    lost = first_loss(rows, k)
+                    cell += "; wins" if lost is None else f"; loses at {lost['condition']}"
+                cells.append(cell)
+            lines.append(f"| {scene} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def load_sweep_csv(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """Rows of one scene's ``mitsuba_stability_SCENE.csv`` by sweep, with numbers and flags typed again."""
+    import csv
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    with open(path, newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            row: dict[str, Any] = dict(r)
+            for key in ("rmse", "x", "sharpness"):
+                row[key] = float(r[key]) if r.get(key) else None
+            row["nonfinite"] = r.get("nonfinite") == "True"
+            out.setdefault(r["sweep"], []).append(row)
+    return out
+
+
+def sweep_report(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str], out: Path) -> None:
+    """The chart of every scene's sweeps (``mitsuba_stability.png``) and the breakdown table, printed and
+    written to ``mitsuba_breakdowns.md``."""
+    from cbm.io.benchreport import scenes_stability_png
+
+    losses = {sc: {n: {k: first_loss(rows, k) for k in kinds} for n, rows in sw.items()}
+              for sc, sw in per_scene.items()}
+    scenes_stability_png(per_scene, kinds, out / "mitsuba_stability.png", factor=FACTOR, labels=SWEEP_LABELS,
+                         losses=losses)
+    table = breakdown_table(per_scene, kinds)
+    (out / "mitsuba_breakdowns.md").write_text(table + "\n", encoding="utf-8")
+    print(f"\nBreakdown points (first condition with RMSE > {FACTOR:g}x the method's benign end and > 1/255, "
+          f"its RMSE x255 in brackets; for {', '.join(k for k in kinds if k not in CLASSIC)}: the first condition "
+          "where it is worse than the best classic model there):")
+    print(table)
 
 
 def run_scene(ds: bm.Dataset, kinds: list[str], default: str, classic_rmse: float | None = None,
@@ -263,8 +377,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=",".join(METHODS))
     ap.add_argument("--noise", action="store_true", help="measure render noise (two sampler seeds)")
     ap.add_argument("--sweeps", action="store_true",
-                    help="stability sweeps on the rendered truth: noise, fewer lights, grazing only, saturation")
-    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm", help="comma list; 'default' is the default fit")
+                    help="stability sweeps: noise, fewer lights, grazing only, saturation on the rendered truth; "
+                         "projector black level on separated captures (cached frames, by linearity)")
+    ap.add_argument("--sweeps-only", action="store_true", help="with --sweeps: skip the held-out table")
+    ap.add_argument("--sweep-report", action="store_true",
+                    help="no fits: the chart and breakdown table from the per-scene CSVs already under --out")
+    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm,default",
+                    help="comma list; 'default' is the default fit")
     ap.add_argument("--candidates", default="",
                     help="comma list of the default fit's candidates (default: its own, cbm first); "
                          "e.g. cbm-res,ptm,hsh3,rbf")
@@ -281,6 +400,16 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         ap.error(f"--scenes: expected a comma list from {','.join(SCENES)}, got {bad[0]!r}")
     kinds = [k for k in args.models.split(",") if k]
+    sk = [k for k in args.sweep_models.split(",") if k]
+    out = Path(args.out)
+    if args.sweep_report:
+        have = [n for n in scenes if (out / f"mitsuba_stability_{n}.csv").exists()]
+        if not have:
+            print(f"mitsuba_scenes: no mitsuba_stability_SCENE.csv under {out}; run with --sweeps first",
+                  file=sys.stderr)
+            return 2
+        sweep_report({n: load_sweep_csv(out / f"mitsuba_stability_{n}.csv") for n in have}, sk, out)
+        return 0
     default = default_kind()
     default_opts: dict[str, Any] = {}
     if args.candidates:
@@ -292,16 +421,16 @@ def main(argv: list[str] | None = None) -> int:
                 ap.error(f"--candidates: unknown model kind {c!r}; known: {','.join(models.names())}")
     if args.target:
         default_opts["target"] = args.target
-    out = Path(args.out)
     rows, infos, noise, all_ds = [], [], [], []
-    sweep_out: list[tuple[str, dict[str, list[dict[str, Any]]], list[str]]] = []
+    sweep_out: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for name in scenes:
         print(f"{name}: rendering (cached renders are reused)", file=sys.stderr, flush=True)
         datasets, info = scene_datasets(name, args.size, args.seed, args.spp, args.frame_spp, args.separated)
         infos.append(info)
         print(f"{name}: {info}", file=sys.stderr, flush=True)
         by_input: dict[str, list[dict[str, Any]]] = {}
-        for ds in sorted(datasets, key=lambda d: d.info["input"] != "plain"):  # plain first: sep is compared to it
+        # plain first: sep is compared to it
+        for ds in sorted(datasets, key=lambda d: d.info["input"] != "plain") if not args.sweeps_only else []:
             ref = None
             if ds.info["input"] == "sep":
                 ref = min((r["rmse"] for r in by_input["plain"] if r.get("rmse")), default=None)
@@ -312,15 +441,20 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(r)
         all_ds += datasets
         if args.sweeps:
-            sk = [k for k in args.sweep_models.split(",") if k]
-            sweep_out.append((name, run_sweeps(datasets[0], sk, args.seed, default, default_opts), sk))
-            write_csv([dict(r, scene=n) for n, sw, _ in sweep_out for rs in sw.values() for r in rs],
-                      out / "mitsuba_stability.csv")
             from cbm.io.benchreport import stability_grid_png
+            from cbm.synth.scene import make_scene
 
-            stability_grid_png(sweep_out[-1][1], sk, out / f"mitsuba_stability_{name}.png")
+            scene = make_scene(f"mitsuba:{name}", args.size, args.seed, spp=args.spp, frame_spp=args.frame_spp)
+            sweep_out[name] = run_sweeps(datasets[0], sk, args.seed, default, default_opts, scene)
+            write_csv([dict(r, scene=name) for rs in sweep_out[name].values() for r in rs],
+                      out / f"mitsuba_stability_{name}.csv")
+            stability_grid_png(sweep_out[name], sk, out / f"mitsuba_stability_{name}.png", factor=FACTOR)
         if args.noise:
             noise += noise_rows(name, args.size, args.seed, args.spp)
+    if args.sweeps_only:
+        sweep_report(sweep_out, sk, out)
+        print(f"\nwrote {out}/mitsuba_stability_SCENE.csv and .png, mitsuba_stability.png, mitsuba_breakdowns.md")
+        return 0
     write_csv(rows, out / "mitsuba_scenes.csv")
     write_csv(infos, out / "mitsuba_scenes_info.csv")
     if noise:
@@ -351,11 +485,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {n['scene']:8s} light {n['light']:7s} direct {n['direct_rel_rms']:.3f} "
                   f"({n['direct_abs_rms_x255']:.2f})  global {n['global_rel_rms']:.3f} ({n['global_abs_rms_x255']:.2f})"
                   f"  full {n['full_rel_rms']:.3f} ({n['full_abs_rms_x255']:.2f})")
-    for name, sw, sk in sweep_out:
-        print(f"\nBreakdown points on {name} (first condition with RMSE > 2x the benign end and > 1/255):")
-        print(bm.format_breakdowns(sw, sk))
+    if sweep_out:
+        sweep_report(sweep_out, sk, out)
     print(f"\nwrote {out}/mitsuba_scenes.csv, mitsuba_scenes_info.csv, mitsuba_scenes.png"
-          + (", mitsuba_stability.csv, mitsuba_stability_*.png" if sweep_out else ""))
+          + (", mitsuba_stability_SCENE.csv and .png, mitsuba_stability.png, mitsuba_breakdowns.md"
+             if sweep_out else ""))
     return 0
 
 

@@ -87,7 +87,11 @@ def _save(plt: Any, fig: Any, path: str | os.PathLike[str], dpi: int) -> Path:
     return p
 
 
-def _sweep_axes(ax: Any, name: str, rows: Sequence[dict[str, Any]], kinds: Sequence[str]) -> None:
+def _sweep_axes(ax: Any, name: str, rows: Sequence[dict[str, Any]], kinds: Sequence[str], *,
+                factor: float = 2.0, label: str | None = None,
+                losses: dict[str, dict[str, Any] | None] | None = None) -> None:
+    """One sweep's panel: a line per method, X at its breakdown point (:func:`cbm.benchmark.breakdown` at
+    ``factor``), and an open circle where a method in ``losses`` first loses (that row)."""
     sw = SWEEPS.get(name)
     conds = list(dict.fromkeys(r["condition"] for r in rows))
     pos = {c: i for i, c in enumerate(conds)}
@@ -96,14 +100,18 @@ def _sweep_axes(ax: Any, name: str, rows: Sequence[dict[str, Any]], kinds: Seque
         xs = [pos[r["condition"]] for r in rs if r.get("rmse") is not None]
         ys = [255 * r["rmse"] for r in rs if r.get("rmse") is not None]
         ax.plot(xs, ys, marker="o", ms=3, lw=1.2, label=k, c=f"C{j}")
-        b = breakdown(rows, k)
+        b = breakdown(rows, k, factor)
         if b is not None:
             yb = 255 * b["rmse"] if b.get("rmse") is not None else (max(ys) if ys else 1.0)
             ax.scatter([pos[b["condition"]]], [yb], marker="X", s=70, c=f"C{j}", edgecolors="k", zorder=4)
+        lost = (losses or {}).get(k)
+        if lost is not None and lost.get("rmse") is not None:
+            ax.scatter([pos[lost["condition"]]], [255 * lost["rmse"]], marker="o", s=110, facecolors="none",
+                       edgecolors=f"C{j}", linewidths=1.5, zorder=5)
     ax.set_xticks(range(len(conds)), [c.replace("(", "").replace(")", "").replace(", ", "-") for c in conds],
                   fontsize=6, rotation=30)
     ax.set_yscale("log")
-    ax.set_title(f"{name}: {sw.label if sw else ''}", fontsize=8)
+    ax.set_title(f"{name}: {label if label is not None else (sw.label if sw else '')}", fontsize=8)
     ax.set_ylabel("held-out RMSE (8-bit)", fontsize=7)
     ax.tick_params(axis="y", labelsize=6)
     ax.grid(True, which="both", alpha=0.25)
@@ -121,18 +129,44 @@ def sweep_png(name: str, rows: Sequence[dict[str, Any]], kinds: Sequence[str], p
 
 
 def stability_grid_png(sweeps: dict[str, list[dict[str, Any]]], kinds: Sequence[str],
-                       path: str | os.PathLike[str], dpi: int = 80) -> Path:
-    """All sweeps in one figure (for the README)."""
+                       path: str | os.PathLike[str], dpi: int = 80, factor: float = 2.0) -> Path:
+    """All sweeps in one figure (for the README); X marks breakdowns at ``factor`` x the benign error."""
     plt = _plt()
     n = len(sweeps)
     cols = 4 if n > 4 else max(n, 1)
     nrows = max(1, math.ceil(n / cols))
     fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 3.0 * nrows), squeeze=False)
     for ax, (name, rows) in zip(axes.ravel(), sweeps.items(), strict=False):
-        _sweep_axes(ax, name, rows, kinds)
+        _sweep_axes(ax, name, rows, kinds, factor=factor)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
     handles, labels = axes.ravel()[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(kinds), fontsize=8)
     fig.tight_layout(rect=(0, 0.05, 1, 1))
+    return _save(plt, fig, path, dpi)
+
+
+def scenes_stability_png(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: Sequence[str],
+                         path: str | os.PathLike[str], *, factor: float, labels: dict[str, str],
+                         losses: dict[str, dict[str, dict[str, dict[str, Any] | None]]] | None = None,
+                         dpi: int = 70) -> Path:
+    """A grid: one row per scene, one panel per sweep (``labels``: sweep name -> axis label); X marks each
+    method's breakdown at ``factor`` x its benign error, an open circle where it first loses
+    (``losses[scene][sweep][kind]``: that row, e.g. the first condition it is worse than the best classic)."""
+    plt = _plt()
+    names = list(dict.fromkeys(n for sw in per_scene.values() for n in sw))
+    fig, axes = plt.subplots(len(per_scene), len(names), figsize=(3.3 * len(names), 2.6 * len(per_scene)),
+                             squeeze=False)
+    for i, (scene, sweeps) in enumerate(per_scene.items()):
+        for j, name in enumerate(names):
+            ax = axes[i, j]
+            if name not in sweeps:
+                ax.axis("off")
+                continue
+            _sweep_axes(ax, name, sweeps[name], kinds, factor=factor, label=labels.get(name, ""),
+                        losses=((losses or {}).get(scene) or {}).get(name))
+            ax.set_title(f"{scene} / {ax.get_title()}", fontsize=7)
+    handles, hl = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, hl, loc="lower center", ncol=len(kinds), fontsize=8)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     return _save(plt, fig, path, dpi)
