@@ -1,7 +1,8 @@
 """Relighting on scenes rendered by Mitsuba 3 (meshes of real geometry, an independent renderer).
 
     .venv/bin/python bench/mitsuba_scenes.py [--scenes cloth,gravel] [--size 64] [--spp 64] [--separated]
-                                             [--models ptm,hsh3,rbf,cbm,default] [--noise] [--sweeps]
+                                             [--models ptm,hsh3,rbf,cbm,default] [--noise]
+                                             [--sweeps [--sweeps-only]] [--sweep-report]
                                              [--candidates cbm-res,ptm,hsh3,rbf] [--target dome|captured]
 
 Needs the optional extra (``pip install -e '.[mitsuba]'``); without it the script says so and exits 0.
@@ -22,10 +23,18 @@ Reported per scene and input: held-out RMSE (x255), its ratio to the best classi
 on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE inside true cast shadows.
 ``--noise`` also measures the render noise left at these sample counts: two renders with different sampler
 seeds at two lights, relative RMS of direct, global and full (RMS difference / sqrt 2 over the mean).
-``--sweeps`` runs stability sweeps on the rendered truth, no new renders: camera noise (sigma 0, 0.01, 0.05),
-fewer lights (30, 12, 6 of the 30, nearest to ``hemisphere(n)``), grazing lights only (elevation <= 80,
-<= 35 deg), saturation (gain 1, 4, clipped samples masked), and prints each method's breakdown point
-(``cbm.benchmark.breakdown``), charted in bench/out/mitsuba_stability_SCENE.png (X: the breakdown point).
+``--sweeps`` runs stability sweeps, no new renders where the cache holds the separated captures' frames:
+on the rendered truth camera noise (sigma 0, 0.01, 0.02, 0.05), fewer lights (30, 18, 12, 6 of the 30, nearest
+to ``hemisphere(n)``), grazing lights only (elevation <= 80 = all, <= 50, <= 35 deg) and saturation (gain 1, 2,
+4, clipped samples masked); on separated captures the projector's black level b (0, 0.02, 0.05, 0.1, 0.2,
+0.35: the checkerboard frames cached at b = 0.02 made into frames at b by linearity of light transport,
+``cbm.synth.black_level``, then separated as ``--separated`` does). A method breaks down at the first condition
+where its held-out RMSE exceeds 1.5x its benign-end RMSE (and 1/255); for ``cbm`` and ``default`` the table
+also gives the first condition where they are worse than the best classic model there. Per scene
+bench/out/mitsuba_stability_SCENE.csv and .png; all scenes in bench/out/mitsuba_stability.png (X: breakdown,
+open circle: first loss to the best classic) and the table in bench/out/mitsuba_breakdowns.md.
+``--sweeps-only`` skips the held-out table; ``--sweep-report`` rebuilds chart and table from the CSVs (scenes
+run in separate processes, e.g. ``--scenes cloth,foam,coin`` and ``--scenes gravel,painted,brushed``).
 
 Renders are cached (``cbm.synth.mitsuba3.cache_dir()``); a second run only fits. Writes
 bench/out/mitsuba_scenes.csv, bench/out/mitsuba_noise.csv and bench/out/mitsuba_scenes.png.
@@ -269,6 +278,9 @@ def breakdown_table(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds
         for name, rows in sweeps.items():
             cells = []
             for k in kinds:
+                if not any(r["kind"] == k for r in rows):
+                    cells.append("-")
+                    continue
                 b = bm.breakdown(rows, k, FACTOR)
                 cell = "holds" if b is None else (f"{b['condition']} (failed)" if b.get("rmse") is None
                                                   else f"{b['condition']} ({255 * b['rmse']:.1f})")
@@ -392,9 +404,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
-    if not available():
-        print("mitsuba_scenes: Mitsuba 3 is not installed (pip install -e '.[mitsuba]'); nothing to do")
-        return 0
     scenes = [s for s in args.scenes.split(",") if s]
     bad = [s for s in scenes if s not in SCENES]
     if bad:
@@ -402,13 +411,16 @@ def main(argv: list[str] | None = None) -> int:
     kinds = [k for k in args.models.split(",") if k]
     sk = [k for k in args.sweep_models.split(",") if k]
     out = Path(args.out)
-    if args.sweep_report:
+    if args.sweep_report:  # from the CSVs: no Mitsuba needed
         have = [n for n in scenes if (out / f"mitsuba_stability_{n}.csv").exists()]
         if not have:
-            print(f"mitsuba_scenes: no mitsuba_stability_SCENE.csv under {out}; run with --sweeps first",
-                  file=sys.stderr)
+            print(f"mitsuba_scenes: --sweep-report: no mitsuba_stability_SCENE.csv under {out}; run with --sweeps "
+                  "first", file=sys.stderr)
             return 2
         sweep_report({n: load_sweep_csv(out / f"mitsuba_stability_{n}.csv") for n in have}, sk, out)
+        return 0
+    if not available():
+        print("mitsuba_scenes: Mitsuba 3 is not installed (pip install -e '.[mitsuba]'); nothing to do")
         return 0
     default = default_kind()
     default_opts: dict[str, Any] = {}
