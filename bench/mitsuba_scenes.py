@@ -24,10 +24,10 @@ on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE i
 ``--noise`` also measures the render noise left at these sample counts: two renders with different sampler
 seeds at two lights, relative RMS of direct, global and full (RMS difference / sqrt 2 over the mean).
 ``--sweeps`` runs stability sweeps, no new renders where the cache holds the separated captures' frames:
-on the rendered truth camera noise (sigma 0, 0.01, 0.02, 0.05), fewer lights (30, 18, 12, 6 of the 30, nearest
-to ``hemisphere(n)``), grazing lights only (elevation <= 80 = all, <= 50, <= 35 deg) and saturation (gain 1, 2,
-4, clipped samples masked); on separated captures the projector's black level b (0, 0.02, 0.05, 0.1, 0.2,
-0.35: the checkerboard frames cached at b = 0.02 made into frames at b by linearity of light transport,
+on the rendered truth camera noise (sigma 0, 0.01, 0.05), fewer lights (30, 12, 6 of the 30, nearest to
+``hemisphere(n)``), grazing lights only (elevation <= 80 = all, <= 35 deg) and saturation (gain 1, 4, clipped
+samples masked); on separated captures the projector's black level b (0, 0.02, 0.1, 0.2, 0.35: the checkerboard
+frames cached at b = 0.02 made into frames at b by linearity of light transport,
 ``cbm.synth.black_level``, then separated as ``--separated`` does). A method breaks down at the first condition
 where its held-out RMSE exceeds 1.5x its benign-end RMSE (and 1/255); for ``cbm`` and ``default`` the table
 also gives the first condition where they are worse than the best classic model there. Per scene
@@ -153,11 +153,11 @@ def spread_subset(dirs: np.ndarray, n: int) -> np.ndarray:
     return np.sort(np.asarray(chosen))
 
 
-NOISE = (0.0, 0.01, 0.02, 0.05)
-LIGHTS = (30, 18, 12, 6)
-GRAZING = (80.0, 50.0, 35.0)
-GAINS = (1.0, 2.0, 4.0)
-BLACK_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35)
+NOISE = (0.0, 0.01, 0.05)
+LIGHTS = (30, 12, 6)
+GRAZING = (80.0, 35.0)
+GAINS = (1.0, 4.0)
+BLACK_LEVELS = (0.0, 0.02, 0.1, 0.2, 0.35)
 RENDERED_BLACK = 0.02  # the black level of the cached checkerboard frames (the separated captures')
 FACTOR = 1.5  # a method breaks down where its RMSE first exceeds FACTOR x its benign-end RMSE (and 1/255)
 SWEEP_LABELS = {"noise": "camera noise sigma (full scale 1)", "lights": "fit lights (of the 30)",
