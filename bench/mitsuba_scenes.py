@@ -28,9 +28,11 @@ on the rendered truth camera noise (sigma 0, 0.01, 0.05), fewer lights (30, 12, 
 ``hemisphere(n)``), grazing lights only (elevation <= 80 = all, <= 35 deg) and saturation (gain 1, 4, clipped
 samples masked); on separated captures the projector's black level b (0, 0.02, 0.1, 0.2, 0.35: the checkerboard
 frames cached at b = 0.02 made into frames at b by linearity of light transport,
-``cbm.synth.black_level``, then separated as ``--separated`` does). A method breaks down at the first condition
-where its held-out RMSE exceeds 1.5x its benign-end RMSE (and 1/255); for ``cbm`` and ``default`` the table
-also gives the first condition where they are worse than the best classic model there. Per scene
+``cbm.synth.black_level``, then separated as ``--separated`` does; its benign end is b = 0.02, the product's
+default, and b = 0 is reported apart: an ideal projector is harder for the separation). A method breaks down
+at the first condition where its held-out RMSE exceeds 1.5x its benign-end RMSE (and 1/255); for ``cbm`` and
+``default`` the table also gives the first condition where they are worse than the best classic model there.
+Per scene
 bench/out/mitsuba_stability_SCENE.csv and .png; all scenes in bench/out/mitsuba_stability.png (X: breakdown,
 open circle: first loss to the best classic) and the table in bench/out/mitsuba_breakdowns.md.
 ``--sweeps-only`` skips the held-out table; ``--sweep-report`` rebuilds chart and table from the CSVs (scenes
@@ -307,21 +309,45 @@ def load_sweep_csv(path: Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+def split_ideal(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str]) -> tuple[
+        dict[str, dict[str, list[dict[str, Any]]]], str]:
+    """The black-level sweeps from ``RENDERED_BLACK`` on, and a markdown table of each method's RMSE at b = 0
+    against b = ``RENDERED_BLACK``. The benign end of the black level is the product's default b, not 0: an
+    ideal projector is no easier for the separation (its noise weights on samples that are exactly dark)."""
+    trimmed: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    lines = ["| scene | " + " | ".join(kinds) + " |", "|" + "---|" * (len(kinds) + 1)]
+    for scene, sweeps in per_scene.items():
+        trimmed[scene] = dict(sweeps)
+        rows = sweeps.get("black_level")
+        if not rows:
+            continue
+        trimmed[scene]["black_level"] = [r for r in rows if float(r["x"]) >= RENDERED_BLACK - 1e-9]
+        cells = []
+        for k in kinds:
+            at = {float(r["x"]): r.get("rmse") for r in rows if r["kind"] == k}
+            a, b = at.get(0.0), at.get(RENDERED_BLACK)
+            cells.append("-" if a is None or b is None else f"{255 * a:.2f} / {255 * b:.2f}")
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return trimmed, "\n".join(lines)
+
+
 def sweep_report(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str], out: Path) -> None:
     """The chart of every scene's sweeps (``mitsuba_stability.png``) and the breakdown table, printed and
-    written to ``mitsuba_breakdowns.md``."""
+    written to ``mitsuba_breakdowns.md`` with the table of b = 0 (:func:`split_ideal`)."""
     from cbm.io.benchreport import scenes_stability_png
 
+    per_scene, ideal = split_ideal(per_scene, kinds)
     losses = {sc: {n: {k: first_loss(rows, k) for k in kinds} for n, rows in sw.items()}
               for sc, sw in per_scene.items()}
     scenes_stability_png(per_scene, kinds, out / "mitsuba_stability.png", factor=FACTOR, labels=SWEEP_LABELS,
                          losses=losses)
     table = breakdown_table(per_scene, kinds)
-    (out / "mitsuba_breakdowns.md").write_text(table + "\n", encoding="utf-8")
-    print(f"\nBreakdown points (first condition with RMSE > {FACTOR:g}x the method's benign end and > 1/255, "
-          f"its RMSE x255 in brackets; for {', '.join(k for k in kinds if k not in CLASSIC)}: the first condition "
-          "where it is worse than the best classic model there):")
-    print(table)
+    head = (f"Breakdown points (first condition with RMSE > {FACTOR:g}x the method's benign end and > 1/255, "
+            f"its RMSE x255 in brackets; for {', '.join(k for k in kinds if k not in CLASSIC)}: the first condition "
+            "where it is worse than the best classic model there):")
+    tail = f"Projector black level 0 against {RENDERED_BLACK:g} (the black-level sweep's benign end), RMSE x255:"
+    (out / "mitsuba_breakdowns.md").write_text(f"{head}\n\n{table}\n\n{tail}\n\n{ideal}\n", encoding="utf-8")
+    print(f"\n{head}\n{table}\n\n{tail}\n{ideal}")
 
 
 def run_scene(ds: bm.Dataset, kinds: list[str], default: str, classic_rmse: float | None = None,

@@ -40,14 +40,16 @@ def test_breakdown_is_the_first_condition_past_1_5x_and_loss_the_first_behind_th
 
 def test_sweep_report_rebuilds_chart_and_table_from_the_csvs(ms, tmp_path, capsys):
     rows = (_rows("noise", {"rbf": [2.0, 3.5], "cbm": [1.5, 2.0]}, ["0", "0.05"])
-            + _rows("black_level", {"rbf": [3.0, 3.1], "cbm": [2.0, 3.2]}, ["0", "0.35"]))
+            + _rows("black_level", {"rbf": [9.0, 3.0, 3.1], "cbm": [8.0, 2.0, 3.2]}, ["0", "0.02", "0.35"]))
     write_csv([dict(r, scene="coin") for r in rows], tmp_path / "mitsuba_stability_coin.csv")
     assert ms.main(["--sweep-report", "--scenes", "coin,cloth", "--sweep-models", "rbf,cbm",
                     "--out", str(tmp_path)]) == 0
     assert (tmp_path / "mitsuba_stability.png").stat().st_size > 1000
     md = (tmp_path / "mitsuba_breakdowns.md").read_text().splitlines()
-    assert md[2:] == ["| coin | noise | 0.05 (3.5) | holds; wins |",
-                      "| coin | black_level | holds | 0.35 (3.2); loses at 0.35 |"]
+    # the black level's benign end is 0.02 (b = 0 breaks the separation's noise weights): its own table
+    assert md[4:6] == ["| coin | noise | 0.05 (3.5) | holds; wins |",
+                       "| coin | black_level | holds | 0.35 (3.2); loses at 0.35 |"]
+    assert md[-1] == "| coin | 9.00 / 3.00 | 8.00 / 2.00 |"
     assert "| coin | noise |" in capsys.readouterr().out
     assert ms.main(["--sweep-report", "--scenes", "cloth", "--out", str(tmp_path)]) == 2
     assert "no mitsuba_stability_SCENE.csv" in capsys.readouterr().err
