@@ -240,22 +240,27 @@ def run_default(kind: str, ds: bm.Dataset, default: str, default_opts: dict[str,
     return r
 
 
+def run_conditions(name: str, conds: list[tuple[Any, bm.Dataset]], kinds: list[str], default: str,
+                   default_opts: dict[str, Any], done: dict[tuple[int, str], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows of one sweep: every method at every condition; ``done`` keeps fits of datasets seen before."""
+    rows = []
+    for value, d in conds:
+        for k in kinds:
+            if (id(d), k) not in done:
+                done[(id(d), k)] = run_default(k, d, default, default_opts)
+            r = dict(done[(id(d), k)], sweep=name, condition=str(value), x=float(value))
+            print(f"  sweep {name:11s} {str(value):6s} {k:10s} "
+                  + ("FAILED" if r.get("rmse") is None else f"rmse {255 * r['rmse']:6.2f}"),
+                  file=sys.stderr, flush=True)
+            rows.append(r)
+    return rows
+
+
 def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int, default: str = "validated",
                default_opts: dict[str, Any] | None = None, scene: Any = None) -> dict[str, list[dict[str, Any]]]:
-    rows: dict[str, list[dict[str, Any]]] = {}
     done: dict[tuple[int, str], dict[str, Any]] = {}  # a dataset shared by several sweeps is fitted once
-    for name, conds in sweep_datasets(ds, seed, scene).items():
-        rows[name] = []
-        for value, d in conds:
-            for k in kinds:
-                if (id(d), k) not in done:
-                    done[(id(d), k)] = run_default(k, d, default, default_opts or {})
-                r = dict(done[(id(d), k)], sweep=name, condition=str(value), x=float(value))
-                print(f"  sweep {name:11s} {str(value):6s} {k:10s} "
-                      + ("FAILED" if r.get("rmse") is None else f"rmse {255 * r['rmse']:6.2f}"),
-                      file=sys.stderr, flush=True)
-                rows[name].append(r)
-    return rows
+    return {name: run_conditions(name, conds, kinds, default, default_opts or {}, done)
+            for name, conds in sweep_datasets(ds, seed, scene).items()}
 
 
 def first_loss(rows: list[dict[str, Any]], kind: str) -> dict[str, Any] | None:
@@ -420,6 +425,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sweeps-only", action="store_true", help="with --sweeps: skip the held-out table")
     ap.add_argument("--sweep-report", action="store_true",
                     help="no fits: the chart and breakdown table from the per-scene CSVs already under --out")
+    ap.add_argument("--more-black-levels", default="",
+                    help="with --sweeps: only the black-level sweep at these levels (comma list in [0, 1)), its "
+                         "rows added to the scene's CSV from an earlier --sweeps run")
     ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm,default",
                     help="comma list; 'default' is the default fit")
     ap.add_argument("--candidates", default="",
@@ -437,6 +445,12 @@ def main(argv: list[str] | None = None) -> int:
     kinds = [k for k in args.models.split(",") if k]
     sk = [k for k in args.sweep_models.split(",") if k]
     out = Path(args.out)
+    try:
+        more_black = tuple(float(v) for v in args.more_black_levels.split(",") if v.strip())
+    except ValueError:
+        ap.error(f"--more-black-levels: expected a comma list of numbers, got {args.more_black_levels!r}")
+    if any(not 0.0 <= b < 1.0 for b in more_black):
+        ap.error(f"--more-black-levels: expected black levels in [0, 1), got {args.more_black_levels!r}")
     if args.sweep_report:  # from the CSVs: no Mitsuba needed
         have = [n for n in scenes if (out / f"mitsuba_stability_{n}.csv").exists()]
         if not have:
@@ -483,9 +497,15 @@ def main(argv: list[str] | None = None) -> int:
             from cbm.synth.scene import make_scene
 
             scene = make_scene(f"mitsuba:{name}", args.size, args.seed, spp=args.spp, frame_spp=args.frame_spp)
-            sweep_out[name] = run_sweeps(datasets[0], sk, args.seed, default, default_opts, scene)
-            write_csv([dict(r, scene=name) for rs in sweep_out[name].values() for r in rs],
-                      out / f"mitsuba_stability_{name}.csv")
+            csv_path = out / f"mitsuba_stability_{name}.csv"
+            if more_black:
+                sweep_out[name] = load_sweep_csv(csv_path) if csv_path.exists() else {}
+                sweep_out[name].setdefault("black_level", []).extend(run_conditions(
+                    "black_level", black_level_datasets(scene, datasets[0], args.seed, more_black), sk, default,
+                    default_opts, {}))
+            else:
+                sweep_out[name] = run_sweeps(datasets[0], sk, args.seed, default, default_opts, scene)
+            write_csv([dict(r, scene=name) for rs in sweep_out[name].values() for r in rs], csv_path)
             stability_grid_png(sweep_out[name], sk, out / f"mitsuba_stability_{name}.png", factor=FACTOR)
         if args.noise:
             noise += noise_rows(name, args.size, args.seed, args.spp)
