@@ -99,7 +99,8 @@ def _sweep_axes(ax: Any, name: str, rows: Sequence[dict[str, Any]], kinds: Seque
         rs = [r for r in rows if r["kind"] == k]
         xs = [pos[r["condition"]] for r in rs if r.get("rmse") is not None]
         ys = [255 * r["rmse"] for r in rs if r.get("rmse") is not None]
-        ax.plot(xs, ys, marker="o", ms=3, lw=1.2, label=k, c=f"C{j}")
+        # the default often is one of the others: dashed, so that both show
+        ax.plot(xs, ys, marker="o", ms=3, lw=1.2, label=k, c=f"C{j}", ls="--" if k == "default" else "-")
         b = breakdown(rows, k, factor)
         if b is not None:
             yb = 255 * b["rmse"] if b.get("rmse") is not None else (max(ys) if ys else 1.0)
@@ -111,6 +112,10 @@ def _sweep_axes(ax: Any, name: str, rows: Sequence[dict[str, Any]], kinds: Seque
     ax.set_xticks(range(len(conds)), [c.replace("(", "").replace(")", "").replace(", ", "-") for c in conds],
                   fontsize=6, rotation=30)
     ax.set_yscale("log")
+    from matplotlib.ticker import FormatStrFormatter
+
+    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
     ax.set_title(f"{name}: {label if label is not None else (sw.label if sw else '')}", fontsize=8)
     ax.set_ylabel("held-out RMSE (8-bit)", fontsize=7)
     ax.tick_params(axis="y", labelsize=6)
