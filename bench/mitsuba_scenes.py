@@ -257,10 +257,14 @@ def run_conditions(name: str, conds: list[tuple[Any, bm.Dataset]], kinds: list[s
 
 
 def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int, default: str = "validated",
-               default_opts: dict[str, Any] | None = None, scene: Any = None) -> dict[str, list[dict[str, Any]]]:
+               default_opts: dict[str, Any] | None = None, scene: Any = None,
+               only: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Every sweep's rows (``only``: these sweeps; the black level needs ``scene``)."""
     done: dict[tuple[int, str], dict[str, Any]] = {}  # a dataset shared by several sweeps is fitted once
+    wanted = set(only or SWEEP_LABELS)
     return {name: run_conditions(name, conds, kinds, default, default_opts or {}, done)
-            for name, conds in sweep_datasets(ds, seed, scene).items()}
+            for name, conds in sweep_datasets(ds, seed, scene if "black_level" in wanted else None).items()
+            if name in wanted}
 
 
 def first_loss(rows: list[dict[str, Any]], kind: str) -> dict[str, Any] | None:
@@ -425,6 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sweeps-only", action="store_true", help="with --sweeps: skip the held-out table")
     ap.add_argument("--sweep-report", action="store_true",
                     help="no fits: the chart and breakdown table from the per-scene CSVs already under --out")
+    ap.add_argument("--only-sweeps", default=",".join(SWEEP_LABELS),
+                    help=f"with --sweeps: comma list of the sweeps to run (of {','.join(SWEEP_LABELS)})")
     ap.add_argument("--more-black-levels", default="",
                     help="with --sweeps: only the black-level sweep at these levels (comma list in [0, 1)), its "
                          "rows added to the scene's CSV from an earlier --sweeps run")
@@ -445,6 +451,9 @@ def main(argv: list[str] | None = None) -> int:
     kinds = [k for k in args.models.split(",") if k]
     sk = [k for k in args.sweep_models.split(",") if k]
     out = Path(args.out)
+    only = [n for n in args.only_sweeps.split(",") if n]
+    if any(n not in SWEEP_LABELS for n in only):
+        ap.error(f"--only-sweeps: expected a comma list from {','.join(SWEEP_LABELS)}, got {args.only_sweeps!r}")
     try:
         more_black = tuple(float(v) for v in args.more_black_levels.split(",") if v.strip())
     except ValueError:
@@ -504,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
                     "black_level", black_level_datasets(scene, datasets[0], args.seed, more_black), sk, default,
                     default_opts, {}))
             else:
-                sweep_out[name] = run_sweeps(datasets[0], sk, args.seed, default, default_opts, scene)
+                sweep_out[name] = run_sweeps(datasets[0], sk, args.seed, default, default_opts, scene, only)
             write_csv([dict(r, scene=name) for rs in sweep_out[name].values() for r in rs], csv_path)
             stability_grid_png(sweep_out[name], sk, out / f"mitsuba_stability_{name}.png", factor=FACTOR)
         if args.noise:
