@@ -303,6 +303,31 @@ def breakdown_table(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds
     return "\n".join(lines)
 
 
+def harsh_table(per_scene: dict[str, dict[str, list[dict[str, Any]]]]) -> str:
+    """Markdown: per scene, each sweep's harsh end: the best classic model there / ``cbm`` / the default
+    (RMSE x255; ``-`` where a method was not run)."""
+    names = list(dict.fromkeys(n for sw in per_scene.values() for n in sw))
+    hdr = ["| scene | benign | " + " | ".join(f"{n} (harsh end)" for n in names) + " |",
+           "|" + "---|" * (len(names) + 2)]
+
+    def cell(rows: list[dict[str, Any]], cond: str) -> str:
+        at = {r["kind"]: r.get("rmse") for r in rows if r["condition"] == cond}
+        cl = [(v, k) for k, v in at.items() if k in CLASSIC and v is not None]
+        best = f"{min(cl)[1].upper()} {255 * min(cl)[0]:.1f}" if cl else "-"
+        rest = [f"{255 * v:.1f}" if (v := at.get(k)) is not None else "-" for k in ("cbm", "default")]
+        return f"{best} / {rest[0]} / {rest[1]}"
+
+    lines = list(hdr)
+    for scene, sweeps in per_scene.items():
+        first = next(iter(sweeps.values()))
+        cells = [cell(first, first[0]["condition"])]
+        for n in names:
+            rows = sweeps.get(n, [])
+            cells.append(f"{rows[-1]['condition']}: {cell(rows, rows[-1]['condition'])}" if rows else "-")
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def load_sweep_csv(path: Path) -> dict[str, list[dict[str, Any]]]:
     """Rows of one scene's ``mitsuba_stability_SCENE.csv`` by sweep, with numbers and flags typed again."""
     import csv
@@ -355,8 +380,10 @@ def sweep_report(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: l
             f"its RMSE x255 in brackets; for {', '.join(k for k in kinds if k not in CLASSIC)}: the first condition "
             "where it is worse than the best classic model there):")
     tail = f"Projector black level 0 against {RENDERED_BLACK:g} (the black-level sweep's benign end), RMSE x255:"
-    (out / "mitsuba_breakdowns.md").write_text(f"{head}\n\n{table}\n\n{tail}\n\n{ideal}\n", encoding="utf-8")
-    print(f"\n{head}\n{table}\n\n{tail}\n{ideal}")
+    harsh = "Harsh ends, best classic model / cbm / default, RMSE x255:\n\n" + harsh_table(per_scene)
+    (out / "mitsuba_breakdowns.md").write_text(f"{head}\n\n{table}\n\n{tail}\n\n{ideal}\n\n{harsh}\n",
+                                               encoding="utf-8")
+    print(f"\n{head}\n{table}\n\n{tail}\n{ideal}\n\n{harsh}")
 
 
 def run_scene(ds: bm.Dataset, kinds: list[str], default: str, classic_rmse: float | None = None,
