@@ -49,7 +49,10 @@ def test_sweep_report_rebuilds_chart_and_table_from_the_csvs(ms, tmp_path, capsy
     # the black level's benign end is 0.02 (b = 0 breaks the separation's noise weights): its own table
     assert md[4:6] == ["| coin | noise | 0.05 (3.5) | holds; wins |",
                        "| coin | black_level | holds | 0.35 (3.2); loses at 0.35 |"]
-    assert md[-1] == "| coin | 9.00 / 3.00 | 8.00 / 2.00 |"
+    assert "| coin | 9.00 / 3.00 | 8.00 / 2.00 |" in md  # b = 0 / b = 0.02
+    # the harsh ends: the best classic model there / cbm / the default (not run: -)
+    assert md[-1] == ("| coin | RBF 2.0 / 1.5 / - | 0.05: RBF 3.5 / 2.0 / - | "
+                      "0.35: RBF 3.1 / 3.2 / - |")
     assert "| coin | noise |" in capsys.readouterr().out
     assert ms.main(["--sweep-report", "--scenes", "cloth", "--out", str(tmp_path)]) == 2
     assert "no mitsuba_stability_SCENE.csv" in capsys.readouterr().err
