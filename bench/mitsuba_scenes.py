@@ -1,7 +1,8 @@
 """Relighting on scenes rendered by Mitsuba 3 (meshes of real geometry, an independent renderer).
 
     .venv/bin/python bench/mitsuba_scenes.py [--scenes cloth,gravel] [--size 64] [--spp 64] [--separated]
-                                             [--models ptm,hsh3,rbf,cbm,default] [--noise] [--sweeps]
+                                             [--models ptm,hsh3,rbf,cbm,default] [--noise]
+                                             [--sweeps [--sweeps-only]] [--sweep-report]
                                              [--candidates cbm-res,ptm,hsh3,rbf] [--target dome|captured]
 
 Needs the optional extra (``pip install -e '.[mitsuba]'``); without it the script says so and exits 0.
@@ -22,10 +23,20 @@ Reported per scene and input: held-out RMSE (x255), its ratio to the best classi
 on the same input, SSIM, sharpness (render gradient energy over truth's), RMSE inside true cast shadows.
 ``--noise`` also measures the render noise left at these sample counts: two renders with different sampler
 seeds at two lights, relative RMS of direct, global and full (RMS difference / sqrt 2 over the mean).
-``--sweeps`` runs stability sweeps on the rendered truth, no new renders: camera noise (sigma 0, 0.01, 0.05),
-fewer lights (30, 12, 6 of the 30, nearest to ``hemisphere(n)``), grazing lights only (elevation <= 80,
-<= 35 deg), saturation (gain 1, 4, clipped samples masked), and prints each method's breakdown point
-(``cbm.benchmark.breakdown``), charted in bench/out/mitsuba_stability_SCENE.png (X: the breakdown point).
+``--sweeps`` runs stability sweeps, no new renders where the cache holds the separated captures' frames:
+on the rendered truth camera noise (sigma 0, 0.01, 0.05), fewer lights (30, 12, 6 of the 30, nearest to
+``hemisphere(n)``), grazing lights only (elevation <= 80 = all, <= 35 deg) and saturation (gain 1, 4, clipped
+samples masked); on separated captures the projector's black level b (0, 0.02, 0.1, 0.2, 0.35: the checkerboard
+frames cached at b = 0.02 made into frames at b by linearity of light transport,
+``cbm.synth.black_level``, then separated as ``--separated`` does; its benign end is b = 0.02, the product's
+default, and b = 0 is reported apart: an ideal projector is harder for the separation). A method breaks down
+at the first condition where its held-out RMSE exceeds 1.5x its benign-end RMSE (and 1/255); for ``cbm`` and
+``default`` the table also gives the first condition where they are worse than the best classic model there.
+Per scene
+bench/out/mitsuba_stability_SCENE.csv and .png; all scenes in bench/out/mitsuba_stability.png (X: breakdown,
+open circle: first loss to the best classic) and the table in bench/out/mitsuba_breakdowns.md.
+``--sweeps-only`` skips the held-out table; ``--sweep-report`` rebuilds chart and table from the CSVs (scenes
+run in separate processes, e.g. ``--scenes cloth,foam,coin`` and ``--scenes gravel,painted,brushed``).
 
 Renders are cached (``cbm.synth.mitsuba3.cache_dir()``); a second run only fits. Writes
 bench/out/mitsuba_scenes.csv, bench/out/mitsuba_noise.csv and bench/out/mitsuba_scenes.png.
@@ -144,31 +155,78 @@ def spread_subset(dirs: np.ndarray, n: int) -> np.ndarray:
     return np.sort(np.asarray(chosen))
 
 
-def sweep_datasets(ds: bm.Dataset, seed: int) -> dict[str, list[tuple[Any, bm.Dataset]]]:
+NOISE = (0.0, 0.01, 0.05)
+LIGHTS = (30, 12, 6)
+GRAZING = (80.0, 35.0)
+GAINS = (1.0, 4.0)
+BLACK_LEVELS = (0.0, 0.02, 0.1, 0.2, 0.35)
+RENDERED_BLACK = 0.02  # the black level of the cached checkerboard frames (the separated captures')
+FACTOR = 1.5  # a method breaks down where its RMSE first exceeds FACTOR x its benign-end RMSE (and 1/255)
+SWEEP_LABELS = {"noise": "camera noise sigma (full scale 1)", "lights": "fit lights (of the 30)",
+                "grazing": "fit lights at elevation <= (deg)", "saturation": "exposure gain (clipped masked)",
+                "black_level": "projector black level b (separated)"}
+
+
+def black_level_datasets(scene: Any, ds: bm.Dataset, seed: int,
+                         levels: tuple[float, ...] = BLACK_LEVELS) -> list[tuple[Any, bm.Dataset]]:
+    """Separated captures at each projector black level, as the product separates them (8 shifted 8 px
+    checkerboards, camera noise, least squares with the known projector-camera mapping; the defaults of
+    ``SimOptics`` otherwise). The frames at each level come from those cached at ``RENDERED_BLACK`` by
+    linearity (``cbm.synth.black_level``): no new renders when they are cached."""
+    from cbm.synth.black_level import ReleveledScene
+    from cbm.synth.capture import SimOptics, separated_captures
+
+    f = ds.fit
+    assert f.global_ is not None
+    out = []
+    wrapped: Any = ReleveledScene(scene, RENDERED_BLACK)  # a Scene by duck typing, as the Mitsuba scene is
+    for b in levels:
+        n0 = scene.renderer.renders
+        c = separated_captures(wrapped, np.asarray(f.light_dirs), seed=seed, optics=SimOptics(black_level=b),
+                               known_lit_fraction=True)
+        info = {"sep_direct_rmse": float(np.sqrt(np.mean((c.direct - f.direct) ** 2))),
+                "sep_global_rmse": float(np.sqrt(np.mean((c.global_ - f.global_) ** 2))),
+                "sep_invalid": float(1 - c.valid.mean()), "separation_warnings": ",".join(c.warning_codes),
+                "frame_renders": scene.renderer.renders - n0}
+        out.append((b, bm.Dataset(ds.name, make_fit_input(f.light_dirs, c.direct, c.global_, c.valid),
+                                  ds.held_dirs, ds.truth, ds.shadow, info=info)))
+    return out
+
+
+def sweep_datasets(ds: bm.Dataset, seed: int, scene: Any = None) -> dict[str, list[tuple[Any, bm.Dataset]]]:
     """Harsher inputs built from one scene's rendered truth (no new renders): camera noise, fewer lights
     (subsets of the 30 spread over the dome), grazing lights only (elevation at most a bound) and saturation
-    (``cbm.benchmark.saturate``: exposure gain, clipped samples masked). Benign end first."""
+    (``cbm.benchmark.saturate``: exposure gain, clipped samples masked); with ``scene``, the projector's black
+    level too (:func:`black_level_datasets`). Benign end first; the benign conditions of the noise, lights and
+    grazing sweeps are ``ds`` itself (one fit serves them)."""
     f = ds.fit
     assert f.global_ is not None
     el = np.degrees(np.arcsin(np.asarray(f.light_dirs)[:, 2]))
     out: dict[str, list[tuple[Any, bm.Dataset]]] = {"noise": [], "lights": [], "grazing": [], "saturation": []}
     rng = np.random.default_rng(seed + 7)
-    for sigma in (0.0, 0.01, 0.05):
+    for sigma in NOISE:
+        if sigma == 0:
+            out["noise"].append((sigma, ds))
+            continue
         s = sigma / np.sqrt(2.0)  # split between the components: the full image gets sigma
         d = f.direct + rng.normal(0, s, f.direct.shape).astype(np.float32)
         g = f.global_ + rng.normal(0, s, f.global_.shape).astype(np.float32)
         out["noise"].append((sigma, bm.Dataset(ds.name, make_fit_input(f.light_dirs, d, g), ds.held_dirs, ds.truth,
                                                ds.shadow)))
-    for n in (30, 12, 6):
+    for n in LIGHTS:
         idx = spread_subset(np.asarray(f.light_dirs), n)
-        out["lights"].append((n, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
-    for top in (80.0, 35.0):
+        out["lights"].append((n, ds if len(idx) == f.n_lights else
+                              bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
+    for top in GRAZING:
         idx = np.flatnonzero(el <= top + 1e-6)
-        out["grazing"].append((top, bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
-    for gain in (1.0, 4.0):
+        out["grazing"].append((top, ds if len(idx) == f.n_lights else
+                               bm.Dataset(ds.name, f.lights(idx), ds.held_dirs, ds.truth, ds.shadow)))
+    for gain in GAINS:
         inp, frac = bm.saturate(f, gain)
         out["saturation"].append((gain, bm.Dataset(ds.name, inp, ds.held_dirs, ds.truth, ds.shadow, scale=gain,
                                                    info={"saturated_fraction": frac})))
+    if scene is not None:
+        out["black_level"] = black_level_datasets(scene, ds, seed)
     return out
 
 
@@ -182,20 +240,150 @@ def run_default(kind: str, ds: bm.Dataset, default: str, default_opts: dict[str,
     return r
 
 
-def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int, default: str = "validated",
-               default_opts: dict[str, Any] | None = None) -> dict[str, list[dict[str, Any]]]:
-    rows: dict[str, list[dict[str, Any]]] = {}
-    for name, conds in sweep_datasets(ds, seed).items():
-        rows[name] = []
-        for value, d in conds:
-            for k in kinds:
-                r = run_default(k, d, default, default_opts or {})
-                r.update(sweep=name, condition=str(value), x=float(value))
-                print(f"  sweep {name:10s} {str(value):6s} {k:10s} "
-                      + ("FAILED" if r.get("rmse") is None else f"rmse {255 * r['rmse']:6.2f}"),
-                      file=sys.stderr, flush=True)
-                rows[name].append(r)
+def run_conditions(name: str, conds: list[tuple[Any, bm.Dataset]], kinds: list[str], default: str,
+                   default_opts: dict[str, Any], done: dict[tuple[int, str], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows of one sweep: every method at every condition; ``done`` keeps fits of datasets seen before."""
+    rows = []
+    for value, d in conds:
+        for k in kinds:
+            if (id(d), k) not in done:
+                done[(id(d), k)] = run_default(k, d, default, default_opts)
+            r = dict(done[(id(d), k)], sweep=name, condition=str(value), x=float(value))
+            print(f"  sweep {name:11s} {str(value):6s} {k:10s} "
+                  + ("FAILED" if r.get("rmse") is None else f"rmse {255 * r['rmse']:6.2f}"),
+                  file=sys.stderr, flush=True)
+            rows.append(r)
     return rows
+
+
+def run_sweeps(ds: bm.Dataset, kinds: list[str], seed: int, default: str = "validated",
+               default_opts: dict[str, Any] | None = None, scene: Any = None,
+               only: list[str] | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Every sweep's rows (``only``: these sweeps; the black level needs ``scene``)."""
+    done: dict[tuple[int, str], dict[str, Any]] = {}  # a dataset shared by several sweeps is fitted once
+    wanted = set(only or SWEEP_LABELS)
+    return {name: run_conditions(name, conds, kinds, default, default_opts or {}, done)
+            for name, conds in sweep_datasets(ds, seed, scene if "black_level" in wanted else None).items()
+            if name in wanted}
+
+
+def first_loss(rows: list[dict[str, Any]], kind: str) -> dict[str, Any] | None:
+    """First condition (benign to harsh) where ``kind`` fails or is worse than the best classic model (PTM,
+    HSH3, RBF) at that condition; None when it never is. Classic models themselves: None."""
+    if kind in CLASSIC:
+        return None
+    for r in (x for x in rows if x["kind"] == kind):
+        classic = [x["rmse"] for x in rows if x["kind"] in CLASSIC and x["condition"] == r["condition"]
+                   and x.get("rmse") is not None]
+        if r.get("rmse") is None or (classic and r["rmse"] > min(classic)):
+            return r
+    return None
+
+
+def breakdown_table(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str]) -> str:
+    """Markdown: per scene and sweep, each method's breakdown condition (``FACTOR`` x its benign RMSE) and,
+    for ``cbm`` and the default, the first condition where it loses to the best classic model."""
+    hdr = "| scene | sweep | " + " | ".join(kinds) + " |"
+    lines = [hdr, "|" + "---|" * (len(kinds) + 2)]
+    for scene, sweeps in per_scene.items():
+        for name, rows in sweeps.items():
+            cells = []
+            for k in kinds:
+                if not any(r["kind"] == k for r in rows):
+                    cells.append("-")
+                    continue
+                b = bm.breakdown(rows, k, FACTOR)
+                cell = "holds" if b is None else (f"{b['condition']} (failed)" if b.get("rmse") is None
+                                                  else f"{b['condition']} ({255 * b['rmse']:.1f})")
+                if k not in CLASSIC:
+                    lost = first_loss(rows, k)
+                    cell += "; wins" if lost is None else f"; loses at {lost['condition']}"
+                cells.append(cell)
+            lines.append(f"| {scene} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def harsh_table(per_scene: dict[str, dict[str, list[dict[str, Any]]]]) -> str:
+    """Markdown: per scene, each sweep's harsh end: the best classic model there / ``cbm`` / the default
+    (RMSE x255; ``-`` where a method was not run)."""
+    names = list(dict.fromkeys(n for sw in per_scene.values() for n in sw))
+    hdr = ["| scene | benign | " + " | ".join(f"{n} (harsh end)" for n in names) + " |",
+           "|" + "---|" * (len(names) + 2)]
+
+    def cell(rows: list[dict[str, Any]], cond: str) -> str:
+        at = {r["kind"]: r.get("rmse") for r in rows if r["condition"] == cond}
+        cl = [(v, k) for k, v in at.items() if k in CLASSIC and v is not None]
+        best = f"{min(cl)[1].upper()} {255 * min(cl)[0]:.1f}" if cl else "-"
+        rest = [f"{255 * v:.1f}" if (v := at.get(k)) is not None else "-" for k in ("cbm", "default")]
+        return f"{best} / {rest[0]} / {rest[1]}"
+
+    lines = list(hdr)
+    for scene, sweeps in per_scene.items():
+        first = next(iter(sweeps.values()))
+        cells = [cell(first, first[0]["condition"])]
+        for n in names:
+            rows = sweeps.get(n, [])
+            cells.append(f"{rows[-1]['condition']}: {cell(rows, rows[-1]['condition'])}" if rows else "-")
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def load_sweep_csv(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """Rows of one scene's ``mitsuba_stability_SCENE.csv`` by sweep, with numbers and flags typed again."""
+    import csv
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    with open(path, newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            row: dict[str, Any] = dict(r)
+            for key in ("rmse", "x", "sharpness"):
+                row[key] = float(r[key]) if r.get(key) else None
+            row["nonfinite"] = r.get("nonfinite") == "True"
+            out.setdefault(r["sweep"], []).append(row)
+    return out
+
+
+def split_ideal(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str]) -> tuple[
+        dict[str, dict[str, list[dict[str, Any]]]], str]:
+    """The black-level sweeps from ``RENDERED_BLACK`` on, and a markdown table of each method's RMSE at b = 0
+    against b = ``RENDERED_BLACK``. The benign end of the black level is the product's default b, not 0: an
+    ideal projector is no easier for the separation (its noise weights on samples that are exactly dark)."""
+    trimmed: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    lines = ["| scene | " + " | ".join(kinds) + " |", "|" + "---|" * (len(kinds) + 1)]
+    for scene, sweeps in per_scene.items():
+        trimmed[scene] = dict(sweeps)
+        rows = sweeps.get("black_level")
+        if not rows:
+            continue
+        trimmed[scene]["black_level"] = [r for r in rows if float(r["x"]) >= RENDERED_BLACK - 1e-9]
+        cells = []
+        for k in kinds:
+            at = {float(r["x"]): r.get("rmse") for r in rows if r["kind"] == k}
+            a, b = at.get(0.0), at.get(RENDERED_BLACK)
+            cells.append("-" if a is None or b is None else f"{255 * a:.2f} / {255 * b:.2f}")
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return trimmed, "\n".join(lines)
+
+
+def sweep_report(per_scene: dict[str, dict[str, list[dict[str, Any]]]], kinds: list[str], out: Path) -> None:
+    """The chart of every scene's sweeps (``mitsuba_stability.png``) and the breakdown table, printed and
+    written to ``mitsuba_breakdowns.md`` with the table of b = 0 (:func:`split_ideal`)."""
+    from cbm.io.benchreport import scenes_stability_png
+
+    per_scene, ideal = split_ideal(per_scene, kinds)
+    losses = {sc: {n: {k: first_loss(rows, k) for k in kinds} for n, rows in sw.items()}
+              for sc, sw in per_scene.items()}
+    scenes_stability_png(per_scene, kinds, out / "mitsuba_stability.png", factor=FACTOR, labels=SWEEP_LABELS,
+                         losses=losses)
+    table = breakdown_table(per_scene, kinds)
+    head = (f"Breakdown points (first condition with RMSE > {FACTOR:g}x the method's benign end and > 1/255, "
+            f"its RMSE x255 in brackets; for {', '.join(k for k in kinds if k not in CLASSIC)}: the first condition "
+            "where it is worse than the best classic model there):")
+    tail = f"Projector black level 0 against {RENDERED_BLACK:g} (the black-level sweep's benign end), RMSE x255:"
+    harsh = "Harsh ends, best classic model / cbm / default, RMSE x255:\n\n" + harsh_table(per_scene)
+    (out / "mitsuba_breakdowns.md").write_text(f"{head}\n\n{table}\n\n{tail}\n\n{ideal}\n\n{harsh}\n",
+                                               encoding="utf-8")
+    print(f"\n{head}\n{table}\n\n{tail}\n{ideal}\n\n{harsh}")
 
 
 def run_scene(ds: bm.Dataset, kinds: list[str], default: str, classic_rmse: float | None = None,
@@ -263,8 +451,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=",".join(METHODS))
     ap.add_argument("--noise", action="store_true", help="measure render noise (two sampler seeds)")
     ap.add_argument("--sweeps", action="store_true",
-                    help="stability sweeps on the rendered truth: noise, fewer lights, grazing only, saturation")
-    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm", help="comma list; 'default' is the default fit")
+                    help="stability sweeps: noise, fewer lights, grazing only, saturation on the rendered truth; "
+                         "projector black level on separated captures (cached frames, by linearity)")
+    ap.add_argument("--sweeps-only", action="store_true", help="with --sweeps: skip the held-out table")
+    ap.add_argument("--sweep-report", action="store_true",
+                    help="no fits: the chart and breakdown table from the per-scene CSVs already under --out")
+    ap.add_argument("--only-sweeps", default=",".join(SWEEP_LABELS),
+                    help=f"with --sweeps: comma list of the sweeps to run (of {','.join(SWEEP_LABELS)})")
+    ap.add_argument("--more-black-levels", default="",
+                    help="with --sweeps: only the black-level sweep at these levels (comma list in [0, 1)), its "
+                         "rows added to the scene's CSV from an earlier --sweeps run")
+    ap.add_argument("--sweep-models", default="ptm,hsh3,rbf,cbm,default",
+                    help="comma list; 'default' is the default fit")
     ap.add_argument("--candidates", default="",
                     help="comma list of the default fit's candidates (default: its own, cbm first); "
                          "e.g. cbm-res,ptm,hsh3,rbf")
@@ -273,14 +471,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
-    if not available():
-        print("mitsuba_scenes: Mitsuba 3 is not installed (pip install -e '.[mitsuba]'); nothing to do")
-        return 0
     scenes = [s for s in args.scenes.split(",") if s]
     bad = [s for s in scenes if s not in SCENES]
     if bad:
         ap.error(f"--scenes: expected a comma list from {','.join(SCENES)}, got {bad[0]!r}")
     kinds = [k for k in args.models.split(",") if k]
+    sk = [k for k in args.sweep_models.split(",") if k]
+    out = Path(args.out)
+    only = [n for n in args.only_sweeps.split(",") if n]
+    if any(n not in SWEEP_LABELS for n in only):
+        ap.error(f"--only-sweeps: expected a comma list from {','.join(SWEEP_LABELS)}, got {args.only_sweeps!r}")
+    try:
+        more_black = tuple(float(v) for v in args.more_black_levels.split(",") if v.strip())
+    except ValueError:
+        ap.error(f"--more-black-levels: expected a comma list of numbers, got {args.more_black_levels!r}")
+    if any(not 0.0 <= b < 1.0 for b in more_black):
+        ap.error(f"--more-black-levels: expected black levels in [0, 1), got {args.more_black_levels!r}")
+    if args.sweep_report:  # from the CSVs: no Mitsuba needed
+        have = [n for n in scenes if (out / f"mitsuba_stability_{n}.csv").exists()]
+        if not have:
+            print(f"mitsuba_scenes: --sweep-report: no mitsuba_stability_SCENE.csv under {out}; run with --sweeps "
+                  "first", file=sys.stderr)
+            return 2
+        sweep_report({n: load_sweep_csv(out / f"mitsuba_stability_{n}.csv") for n in have}, sk, out)
+        return 0
+    if not available():
+        print("mitsuba_scenes: Mitsuba 3 is not installed (pip install -e '.[mitsuba]'); nothing to do")
+        return 0
     default = default_kind()
     default_opts: dict[str, Any] = {}
     if args.candidates:
@@ -292,16 +509,16 @@ def main(argv: list[str] | None = None) -> int:
                 ap.error(f"--candidates: unknown model kind {c!r}; known: {','.join(models.names())}")
     if args.target:
         default_opts["target"] = args.target
-    out = Path(args.out)
     rows, infos, noise, all_ds = [], [], [], []
-    sweep_out: list[tuple[str, dict[str, list[dict[str, Any]]], list[str]]] = []
+    sweep_out: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for name in scenes:
         print(f"{name}: rendering (cached renders are reused)", file=sys.stderr, flush=True)
         datasets, info = scene_datasets(name, args.size, args.seed, args.spp, args.frame_spp, args.separated)
         infos.append(info)
         print(f"{name}: {info}", file=sys.stderr, flush=True)
         by_input: dict[str, list[dict[str, Any]]] = {}
-        for ds in sorted(datasets, key=lambda d: d.info["input"] != "plain"):  # plain first: sep is compared to it
+        # plain first: sep is compared to it
+        for ds in sorted(datasets, key=lambda d: d.info["input"] != "plain") if not args.sweeps_only else []:
             ref = None
             if ds.info["input"] == "sep":
                 ref = min((r["rmse"] for r in by_input["plain"] if r.get("rmse")), default=None)
@@ -312,15 +529,26 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(r)
         all_ds += datasets
         if args.sweeps:
-            sk = [k for k in args.sweep_models.split(",") if k]
-            sweep_out.append((name, run_sweeps(datasets[0], sk, args.seed, default, default_opts), sk))
-            write_csv([dict(r, scene=n) for n, sw, _ in sweep_out for rs in sw.values() for r in rs],
-                      out / "mitsuba_stability.csv")
             from cbm.io.benchreport import stability_grid_png
+            from cbm.synth.scene import make_scene
 
-            stability_grid_png(sweep_out[-1][1], sk, out / f"mitsuba_stability_{name}.png")
+            scene = make_scene(f"mitsuba:{name}", args.size, args.seed, spp=args.spp, frame_spp=args.frame_spp)
+            csv_path = out / f"mitsuba_stability_{name}.csv"
+            if more_black:
+                sweep_out[name] = load_sweep_csv(csv_path) if csv_path.exists() else {}
+                sweep_out[name].setdefault("black_level", []).extend(run_conditions(
+                    "black_level", black_level_datasets(scene, datasets[0], args.seed, more_black), sk, default,
+                    default_opts, {}))
+            else:
+                sweep_out[name] = run_sweeps(datasets[0], sk, args.seed, default, default_opts, scene, only)
+            write_csv([dict(r, scene=name) for rs in sweep_out[name].values() for r in rs], csv_path)
+            stability_grid_png(sweep_out[name], sk, out / f"mitsuba_stability_{name}.png", factor=FACTOR)
         if args.noise:
             noise += noise_rows(name, args.size, args.seed, args.spp)
+    if args.sweeps_only:
+        sweep_report(sweep_out, sk, out)
+        print(f"\nwrote {out}/mitsuba_stability_SCENE.csv and .png, mitsuba_stability.png, mitsuba_breakdowns.md")
+        return 0
     write_csv(rows, out / "mitsuba_scenes.csv")
     write_csv(infos, out / "mitsuba_scenes_info.csv")
     if noise:
@@ -351,11 +579,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {n['scene']:8s} light {n['light']:7s} direct {n['direct_rel_rms']:.3f} "
                   f"({n['direct_abs_rms_x255']:.2f})  global {n['global_rel_rms']:.3f} ({n['global_abs_rms_x255']:.2f})"
                   f"  full {n['full_rel_rms']:.3f} ({n['full_abs_rms_x255']:.2f})")
-    for name, sw, sk in sweep_out:
-        print(f"\nBreakdown points on {name} (first condition with RMSE > 2x the benign end and > 1/255):")
-        print(bm.format_breakdowns(sw, sk))
+    if sweep_out:
+        sweep_report(sweep_out, sk, out)
     print(f"\nwrote {out}/mitsuba_scenes.csv, mitsuba_scenes_info.csv, mitsuba_scenes.png"
-          + (", mitsuba_stability.csv, mitsuba_stability_*.png" if sweep_out else ""))
+          + (", mitsuba_stability_SCENE.csv and .png, mitsuba_stability.png, mitsuba_breakdowns.md"
+             if sweep_out else ""))
     return 0
 
 
