@@ -4,7 +4,8 @@
 
 A synthetic plain input: the built-in simulator's scene (256 px) tiled up to ``--megapixels`` and rendered
 under ``--lights`` hemisphere lights, written as 16-bit TIFFs with an .lp (plain RTI: ``cbm`` fits as
-``cbm-rti``, as `cbm fit` does), once: kept under bench/out/inputs/ and reused by later runs. Each fit runs
+``cbm-rti-res``, as `cbm fit` does; ``--kinds cbm-rti`` for the physics alone), once: kept under
+bench/out/inputs/ and reused by later runs. Each fit runs
 in its own child process (so each peak is its own): the local tiled fit (``cbm.fit.fit_model``, tiles on
 one thread per CPU) and the distributed one (``cbm.distributed.fit_distributed`` on ``local:N``).
 Reported: wall time of the fit (reading the input and writing the model folder included, the cluster's start
@@ -207,7 +208,9 @@ def main() -> None:
     lp = cached_input(a.megapixels, a.lights)
     with tempfile.TemporaryDirectory(dir=OUT) as d:
         for kind in a.kinds:
-            k = "cbm-rti" if kind == "cbm" else kind  # plain input, as `cbm fit` picks
+            from cbm.commands.fit import plain_kind
+
+            k = plain_kind(kind, separated=False)  # plain input, as `cbm fit` picks
             loc = None if a.dask_only else _run_child("local", lp, k, a.workers, Path(d) / f"{k}-local.cbm")
             dis = _run_child("dask", lp, k, a.workers, Path(d) / f"{k}-dask.cbm")
             same = None if loc is None else _equal(Path(d) / f"{k}-local.cbm", Path(d) / f"{k}-dask.cbm")
