@@ -59,15 +59,14 @@ def target_option(model: str, target: str | None) -> dict[str, Any]:
     return {"target": target}
 
 
-PLAIN_CBM = "cbm-rti-res"  # what `--model cbm` fits on plain images (cbm.models.validated.PLAIN_CBM[0])
-
-
 def plain_kind(model: str, separated: bool) -> str:
     """The kind ``--model`` fits: ``cbm`` on plain (not separated) images is ``cbm-rti-res``, the physics with
     a global term fitted jointly with the base, completed per pixel by a kernel residual chosen against rbf's
     own interpolant (docs/decisions/real-captures.md); ``cbm-rti`` (the physics alone) stays selectable by
     name. `cbm fit` and `cbm batch` both map it here."""
-    return PLAIN_CBM if model == "cbm" and not separated else model
+    from cbm.models.validated import PLAIN_CBM  # the default's plain-image CBM candidates, this one first
+
+    return PLAIN_CBM[0] if model == "cbm" and not separated else model
 
 
 def run(args: argparse.Namespace) -> int:
@@ -139,7 +138,13 @@ def run(args: argparse.Namespace) -> int:
             model = fit_it(progress=lambda done, total: bar.update(task, completed=done, total=total))
     model.info["source"] = str(args.input)
     model.info["warnings"] = warnings
-    path = save_model(model, args.out, staged=staged)
+    try:
+        path = save_model(model, args.out, staged=staged)
+    finally:
+        if staged is not None:  # renamed into place once saved; a save that failed leaves no staging folder
+            import shutil
+
+            shutil.rmtree(staged, ignore_errors=True)
     fb = model.diagnostics.get("fallback_pixels")
     logging.getLogger("cbm").info("fitted %s in %.2fs%s", model.kind, model.info["fit_seconds"],
                                   f"; fallbacks {fb}" if fb else "")
