@@ -67,6 +67,7 @@ CHOICE_RADIUS = 2
 ALTERNATIVE_MARGIN = 0.1
 RESPONSES = ("decoded", "stored", "auto")
 UNAVAILABLE = 1e30  # the pooled LOO error of a choice a pixel may not take (finite: the box filter sums it)
+LOO_BLOCK_PIXELS = 4096  # pixels per block of loo_kernel_ridge's products (see there)
 RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" response is chosen on
 PREFIX = "phys."
 # the options this module reads; everything else goes to the physical part's fit
@@ -137,26 +138,46 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
     n, p, c = r.shape
     rr: np.ndarray = np.asarray(r, dtype).reshape(n, p * c)
     w: np.ndarray = np.ones((n, p), dtype) if weight is None else np.asarray(weight, dtype)
-
-    def pooled(e: np.ndarray) -> np.ndarray:
-        e3 = e.reshape(n, p, c)
-        return np.einsum("np,npc,npc->p", w, e3, e3, dtype=np.float64)
-
-    sse = np.empty((1 + len(grid), p))
-    sse[0] = pooled(rr)
+    # per grid point, from one eigendecomposition per width shared by all pixels: the LOO errors are
+    # m @ (shrink * z), z = u^T r, m = u / diag(I - H) (I - H in the eigenbasis is diag(shrink))
     solvers: list[np.ndarray] = []
-    current: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
-    for g, (eps, lam) in enumerate(grid):
-        if current is None or current[0] != eps:  # one eigendecomposition per width, shared by all pixels
+    steps: list[tuple[int, np.ndarray, np.ndarray]] = []  # (width index, shrink[:, None], m) per grid point
+    widths: list[np.ndarray] = []  # u^T per width, in ``dtype``
+    current: tuple[float, np.ndarray, np.ndarray] | None = None
+    for eps, lam in grid:
+        if current is None or current[0] != eps:
             s, u = np.linalg.eigh(_kernel(l, l, eps))
             s = np.maximum(s, 0.0)  # a Gaussian kernel is positive semi-definite; round-off below 0
-            current = (eps, s, u, u.T.astype(dtype) @ rr)
-        _, s, u, z = current
-        shrink = lam / (s + lam)  # I - H in the eigenbasis
+            current = (eps, s, u)
+            widths.append(u.T.astype(dtype))
+        _, s, u = current
+        shrink = lam / (s + lam)
         one_minus_h = (u * u) @ shrink  # diag(I - H) >= lam / (s_max + lam) > 0
-        m = (u / one_minus_h[:, None]).astype(dtype)
-        sse[g + 1] = pooled(m @ (shrink.astype(dtype)[:, None] * z))
+        steps.append((len(widths) - 1, shrink.astype(dtype)[:, None], (u / one_minus_h[:, None]).astype(dtype)))
         solvers.append((u / (s + lam)) @ u.T)
+
+    def pooled(e: np.ndarray, wk: np.ndarray) -> np.ndarray:
+        # sum over lights and channels of w e^2 in float64, as channel passes (a float32 value's square is
+        # exact in float64), ~3x faster than a three-operand einsum
+        e3 = e.reshape(n, wk.shape[1], c)
+        sq = np.square(e3[..., 0], dtype=np.float64)
+        for k in range(1, c):
+            sq += np.square(e3[..., k], dtype=np.float64)
+        sq *= wk
+        return sq.sum(axis=0)
+
+    # in blocks of pixels, so that each block's products and their squares stay in the CPU's cache: 2x
+    # faster than whole-image passes. The blocks start at the input's first pixel, so a band fits alike
+    # wherever it runs (a local tile, a Dask task); BLAS rounds a block's products like the whole's to 1e-7.
+    sse = np.empty((1 + len(grid), p))
+    for p0 in range(0, p, LOO_BLOCK_PIXELS):
+        p1 = min(p, p0 + LOO_BLOCK_PIXELS)
+        rk = np.ascontiguousarray(rr[:, p0 * c:p1 * c])
+        wk = w[:, p0:p1]
+        sse[0, p0:p1] = pooled(rk, wk)
+        zs = [ut @ rk for ut in widths]
+        for g, (wi, shrink_k, m) in enumerate(steps):
+            sse[g + 1, p0:p1] = pooled(m @ (shrink_k * zs[wi]), wk)
     return sse, solvers
 
 
