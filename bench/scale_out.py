@@ -114,7 +114,7 @@ def _peak_mb() -> float:
 
 def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
     """One fit in this (fresh) process; its model saved to ``save`` for the comparison."""
-    from cbm.io.modelfile import save_model
+    from cbm.io.modelfile import save_model, staging_folder
 
     if mode == "local":
         from cbm.fit import fit_model
@@ -123,14 +123,14 @@ def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
         t0, c0 = time.perf_counter(), _cpu_s()
         inp = read_input(lp)
         read = time.perf_counter() - t0
-        model = fit_model(inp, kind)
-        save_model(model, save)
+        staged = staging_folder(save)  # as `cbm fit` does: the tiles' rows go into the model folder's files
+        model = fit_model(inp, kind, staged=staged)
+        save_model(model, save, staged=staged)
         wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         return {"wall_s": wall, "cpu_s": cpu, "peak_mb": _peak_mb(), "workers_peak_mb": [], "read_s": read}
     from distributed import get_task_stream
 
     from cbm.distributed import connect, fit_distributed, open_source
-    from cbm.io.modelfile import staging_folder
 
     with connect(f"local:{workers}") as client:
         client.run(_warm, kind)  # workers up, the model code imported, before the clock starts

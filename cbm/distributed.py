@@ -392,15 +392,12 @@ class ArrayFile:
 def create_arrays(folder: Path, layout: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> dict[str, ArrayFile]:
     """The model's per-pixel arrays (``Stitcher.layout``) as ``.npy`` files of their full size in ``folder``
     (sparse until written), named as the model file names them."""
-    from cbm.io.modelfile import HEADER, _file_name
+    from cbm.io.modelfile import open_arrays
 
-    used = {HEADER}
-    out = {}
-    for name, (dt, shape) in layout.items():
-        fp = folder / _file_name(name, used)
-        mm = np.lib.format.open_memmap(fp, mode="w+", dtype=np.dtype(dt).newbyteorder("<"), shape=shape)
-        out[name] = ArrayFile(str(fp), int(mm.offset), mm.dtype.str, tuple(int(v) for v in shape))
-        del mm
+    maps = open_arrays(folder, layout)
+    out = {name: ArrayFile(str(mm.filename), int(mm.offset), mm.dtype.str, tuple(int(v) for v in mm.shape))
+           for name, mm in maps.items()}
+    del maps
     return out
 
 

@@ -15,10 +15,12 @@ Models registered with ``input="components"`` (CBM) always get the FitInput as i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 from collections.abc import Callable
 from importlib import metadata
+from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
@@ -27,6 +29,7 @@ from cbm import models as registry
 from cbm.data import FitInput
 from cbm.direct_base import available_cpus, parallel_map
 from cbm.errors import InputError
+from cbm.io.modelfile import open_arrays
 from cbm.model import Model
 from cbm.models import FittedModel, merge_diagnostics
 from cbm.models.composite import SumModel
@@ -35,7 +38,8 @@ DEFAULT_TILE_PIXELS = 1 << 16
 
 
 def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int = DEFAULT_TILE_PIXELS,
-        progress: Callable[[int, int], None] | None = None, **opts: Any) -> FittedModel:
+        progress: Callable[[int, int], None] | None = None, staged: Path | None = None,
+        **opts: Any) -> FittedModel:
     """Fit model ``kind`` to ``inp``.
 
     Parameters
@@ -49,6 +53,11 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         Pixels per tile (bands of whole rows); bounds memory.
     progress : callable (done, total), optional
         Called after each tile (the CLI draws a progress bar with it).
+    staged : path, optional
+        A staging folder of the model folder it will be saved as (:func:`cbm.io.modelfile.staging_folder`):
+        a tiled fit copies each tile's rows into the model's arrays as files there (memory-mapped), as a Dask
+        fit's workers write them, so the fit holds the input and the tiles at work but not the model (at 24
+        MP a `cbm` model is 10 GB); ``save_model(model, out, staged=staged)`` keeps them in place.
     **opts
         Passed to the model's fit function.
     """
@@ -78,7 +87,7 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         return one
 
     crops = plan.crops
-    joined = Stitcher(crops, (h, w))
+    joined = Stitcher(crops, (h, w), allocate=None if staged is None else functools.partial(open_arrays, staged))
 
     def fit_band(i: int) -> None:
         a0, a1 = plan.windows[i][:2]
@@ -174,10 +183,11 @@ def tile_rows(tile_pixels: int, width: int, height: int, halo: int = 0) -> int:
     return balanced if balanced >= least else most
 
 
-def fit_model(inp: FitInput, kind: str, **opts: Any) -> Model:
-    """`fit` wrapped in the container: fit light set, encoding, shape, provenance (fit seconds, options)."""
+def fit_model(inp: FitInput, kind: str, *, staged: Path | None = None, **opts: Any) -> Model:
+    """`fit` wrapped in the container: fit light set, encoding, shape, provenance (fit seconds, options).
+    ``staged``: as :func:`fit`'s (not an option of the model, so not recorded)."""
     t0 = time.perf_counter()
-    fitted = fit(inp, kind, **opts)
+    fitted = fit(inp, kind, staged=staged, **opts)
     seconds = time.perf_counter() - t0
     info = {"fit_seconds": round(seconds, 4), "fit_options": {k: _jsonable(v) for k, v in opts.items()},
             "cbm_version": _version(), "separated": inp.separated}
@@ -227,10 +237,15 @@ class Stitcher:
     arrays : dict of name -> array, optional
         The image-size per-pixel arrays to copy the tiles into (e.g. memory maps of a model folder's files,
         laid out by :meth:`layout`); allocated from the first tile when None.
+    allocate : callable, optional
+        How they are allocated from the first tile: ``allocate(layout)`` -> arrays (default: ``np.empty``).
     """
 
     def __init__(self, crops: list[tuple[int, int]], hw: tuple[int, int],
-                 arrays: dict[str, np.ndarray] | None = None) -> None:
+                 arrays: dict[str, np.ndarray] | None = None,
+                 allocate: Callable[[dict[str, tuple[np.dtype[Any], tuple[int, ...]]]], dict[str, Any]] | None = None
+                 ) -> None:
+        self.allocate = allocate
         self.crops, self.hw = list(crops), (int(hw[0]), int(hw[1]))
         self.starts = np.cumsum([0] + [c1 - c0 for c0, c1 in self.crops]).tolist()
         self.metas: list[dict[str, Any] | None] = [None] * len(self.crops)
@@ -251,7 +266,9 @@ class Stitcher:
         (c0, c1), r0 = self.crops[i], self.starts[i]
         with self.lock:
             if self.arrays is None:
-                self.arrays = {k: np.empty(shape, dt) for k, (dt, shape) in self.layout(tile).items()}
+                layout = self.layout(tile)
+                self.arrays = (dict(self.allocate(layout)) if self.allocate is not None
+                               else {k: np.empty(shape, dt) for k, (dt, shape) in layout.items()})
             for k, out in self.arrays.items():
                 a = self._per_pixel(k, arrs[k], meta)[c0:c1]
                 if a.dtype != out.dtype or a.shape[1:] != out.shape[1:]:  # as np.concatenate would join them

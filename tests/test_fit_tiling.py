@@ -248,3 +248,31 @@ def test_stitcher_joins_tiles_in_any_order_as_stitch_does():
     part.add(0, tiles[0])
     with pytest.raises(ValueError, match="not added"):
         part.result()
+
+
+@pytest.mark.parametrize("kind", ["ptm", "cbm-rti-res"])
+def test_a_staged_fit_writes_the_model_into_its_folder_as_the_tiles_complete(tmp_path, kind):
+    """``fit(staged=)``: the tiles' rows go straight into the model folder's files (as a Dask fit's workers
+    write them), the model equals the one held in memory, and saving it keeps those files in place."""
+    import os
+
+    from cbm.fit import fit_model
+    from cbm.io.modelfile import load_model, save_model, staging_folder
+
+    size, tile = (48, 600) if kind == "ptm" else (96, 2000)  # cbm tiles carry context rows: larger ones
+    inp, _ = scene_input("stone", size, separated=False)
+    out = tmp_path / "m.cbm"
+    staged = staging_folder(out)
+    held = fit_model(inp, kind, tile_pixels=tile)
+    model = fit_model(inp, kind, tile_pixels=tile, staged=staged)
+    assert "staged" not in model.info["fit_options"]
+    maps = {k: a for k, a in model.fitted.arrays().items() if isinstance(a, np.memmap)}
+    assert maps, "a tiled fit's per-pixel arrays are files in the staging folder"
+    assert all(os.path.dirname(a.filename) == str(staged) for a in maps.values())
+    inodes = {os.path.basename(a.filename): os.stat(a.filename).st_ino for a in maps.values()}
+    save_model(model, out, staged=staged)
+    assert not staged.exists()
+    assert {fn: os.stat(out / fn).st_ino for fn in inodes} == inodes  # kept in place, not copied
+    a, b = held.fitted.arrays(), load_model(out).fitted.arrays()
+    assert sorted(a) == sorted(b) and all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
+    assert np.array_equal(load_model(out).render(HELD), held.render(HELD))

@@ -112,36 +112,40 @@ def run(args: argparse.Namespace) -> int:
     if kind != args.model:
         print(f"cbm: input is not separated (plain images): fitting {kind}", file=sys.stderr)
 
-    staged: Path | None = None  # with --scheduler: the model folder's arrays, written there by the workers
+    # the model folder's arrays are written in its staging folder as the tiles complete (by this process, or
+    # by the workers with --scheduler), so the fit never holds the model as well as the input
+    staged: Path | None = None
 
     def fit_it(**kw: Any) -> Model:
         nonlocal staged
-        if not args.scheduler:
-            return fit_model(inp, kind, components=args.components, **opts, **kw)
-        from cbm.distributed import connect, fit_distributed
         from cbm.io.modelfile import staging_folder
+
+        if not args.scheduler:
+            staged = staging_folder(args.out)
+            return fit_model(inp, kind, components=args.components, staged=staged, **opts, **kw)
+        from cbm.distributed import connect, fit_distributed
 
         with connect(args.scheduler) as client:
             staged = staging_folder(args.out)
             return fit_distributed(src, kind, client, components=args.components, **opts,
                                    scratch=Path(args.out).resolve().parent, staged=staged, **kw)
 
-    if streamed is not None:
-        model = streamed
-    elif args.no_progress or not sys.stderr.isatty():
-        model = fit_it()
-    else:
-        from rich.progress import Progress
-
-        with Progress(transient=True) as bar:
-            task = bar.add_task(f"fitting {kind}", total=None)
-            model = fit_it(progress=lambda done, total: bar.update(task, completed=done, total=total))
-    model.info["source"] = str(args.input)
-    model.info["warnings"] = warnings
     try:
+        if streamed is not None:
+            model = streamed
+        elif args.no_progress or not sys.stderr.isatty():
+            model = fit_it()
+        else:
+            from rich.progress import Progress
+
+            with Progress(transient=True) as bar:
+                task = bar.add_task(f"fitting {kind}", total=None)
+                model = fit_it(progress=lambda done, total: bar.update(task, completed=done, total=total))
+        model.info["source"] = str(args.input)
+        model.info["warnings"] = warnings
         path = save_model(model, args.out, staged=staged)
     finally:
-        if staged is not None:  # renamed into place once saved; a save that failed leaves no staging folder
+        if staged is not None:  # renamed into place once saved; a fit or save that failed leaves none
             import shutil
 
             shutil.rmtree(staged, ignore_errors=True)

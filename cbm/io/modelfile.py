@@ -56,6 +56,18 @@ def _file_name(name: str, used: set[str]) -> str:
     return fn
 
 
+def open_arrays(folder: Path, layout: dict[str, tuple[Any, tuple[int, ...]]]) -> dict[str, np.memmap]:
+    """A model's arrays as new ``.npy`` files of their full size in staging ``folder`` (sparse until written),
+    memory-mapped for writing and named as :func:`save_model` names them: name -> (dtype, shape) in
+    ``layout``. Arrays of a model that are these maps, whole, are kept in place when it is saved there."""
+    used = {HEADER}
+    out = {}
+    for name, (dt, shape) in layout.items():
+        out[name] = np.lib.format.open_memmap(folder / _file_name(name, used), mode="w+",
+                                              dtype=np.dtype(dt).newbyteorder("<"), shape=tuple(shape))
+    return out
+
+
 def save_model(model: Model, path: str | os.PathLike[str], *, staged: Path | None = None) -> Path:
     """Write ``model`` as a model folder at ``path`` (replacing an existing model folder there).
 
