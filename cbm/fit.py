@@ -72,6 +72,7 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
             return SumModel({"direct": d, "global": g})
     # image models see direct + global, summed tile by tile so that no full-size sum is ever held
     as_image = spec.input == "image" and inp.global_ is not None
+    _check_usable(inp, kind, as_image)
 
     def part(t: FitInput) -> FitInput:
         return t.as_image() if as_image else t
@@ -181,6 +182,23 @@ def tile_rows(tile_pixels: int, width: int, height: int, halo: int = 0) -> int:
     n = -(-n // cpus) * cpus
     balanced = max(1, -(-int(height) // n))
     return balanced if balanced >= least else most
+
+
+def _check_usable(inp: FitInput, kind: str, as_image: bool) -> None:
+    """A one-line :class:`InputError` when the input marks every sample ``kind`` would see invalid (a model
+    fitted to none renders black): the mask of the sum for models of direct + global, the split's otherwise."""
+    mask = inp.total_valid() if as_image else inp.valid
+    if mask is None or bool(mask.any()):
+        return
+    why = ""
+    if inp.reasons is not None:
+        from cbm.separation import REASONS
+
+        bits = int(np.bitwise_or.reduce(np.asarray(inp.reasons, np.uint8), axis=None))
+        why = " (" + ", ".join(name for bit, name in REASONS.items() if bits & bit) + ")"
+    hint = ("; a separated capture whose patterns show too little contrast (a projector black level near 1, "
+            "--black-level) cannot be split" if inp.global_ is not None and not as_image else "")
+    raise InputError(f"input: every sample is marked invalid{why}: nothing to fit {kind} to{hint}")
 
 
 def fit_model(inp: FitInput, kind: str, *, staged: Path | None = None, **opts: Any) -> Model:

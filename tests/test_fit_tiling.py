@@ -4,6 +4,7 @@ so a tile sees shadows cast from beyond its rows."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import tracemalloc
 
@@ -276,3 +277,25 @@ def test_a_staged_fit_writes_the_model_into_its_folder_as_the_tiles_complete(tmp
     a, b = held.fitted.arrays(), load_model(out).fitted.arrays()
     assert sorted(a) == sorted(b) and all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
     assert np.array_equal(load_model(out).render(HELD), held.render(HELD))
+
+
+def test_an_input_with_every_sample_invalid_is_a_one_line_error_not_a_black_model():
+    """At a projector black level near 1 the separation marks every sample invalid: `cbm` on the split says
+    so (naming the reason) instead of fitting a model that renders black; a model of the sum still fits
+    where the sum is usable (low contrast concerns the split alone)."""
+    from cbm.errors import InputError
+    from cbm.separation import REASON_LOW_CONTRAST
+
+    inp, _ = scene_input("stone", 24)
+    n, h, w, _c = inp.direct.shape
+    bad = dataclasses.replace(inp, valid=np.zeros((n, h, w), bool),
+                              reasons=np.full((n, h, w), REASON_LOW_CONTRAST, np.uint8))
+    with pytest.raises(InputError, match=r"every sample is marked invalid \(low_contrast\): nothing to fit "
+                                         r"cbm-phys to; .*black level") as e:
+        fit(bad, "cbm-phys")
+    assert "\n" not in str(e.value)
+    m = fit(bad, "ptm")  # the sum is usable: low contrast only spoils the split
+    assert np.isfinite(m.render(HELD)).all() and m.render(HELD).max() > 0.05
+    plain = dataclasses.replace(inp.as_image(), valid=np.zeros((n, h, w), bool))
+    with pytest.raises(InputError, match="nothing to fit ptm to$"):
+        fit(plain, "ptm")
