@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -299,3 +300,34 @@ def test_an_input_with_every_sample_invalid_is_a_one_line_error_not_a_black_mode
     plain = dataclasses.replace(inp.as_image(), valid=np.zeros((n, h, w), bool))
     with pytest.raises(InputError, match="nothing to fit ptm to$"):
         fit(plain, "ptm")
+
+
+def test_the_staging_folder_of_a_killed_fit_is_removed_by_the_next_one(tmp_path):
+    """A fit killed by SIGKILL (or the OOM killer) cannot remove its staging folder, which holds the model's
+    arrays as the tiles complete (10 GB for `cbm` at 24 MP): the next staging folder for the same model
+    removes it. A running writer's folder and another host's are kept."""
+    import signal
+    import subprocess
+    import sys
+
+    from cbm.io.modelfile import remove_stale_staging, staging_folder
+
+    out = tmp_path / "m.cbm"
+    code = ("import sys, time; from cbm.io.modelfile import staging_folder; p = staging_folder(sys.argv[1]); "
+            "(p / 'coef.npy').write_bytes(bytes(4096)); print(p, flush=True); time.sleep(120)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    killed = Path(proc.stdout.readline().strip())
+    assert killed.is_dir() and killed.name.startswith(".m.cbm.") and f"-{proc.pid}." in killed.name
+    assert remove_stale_staging(out) == []  # its writer still runs
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc.stdout.close()
+    other_host = tmp_path / ".m.cbm.elsewhere-1.abc123"
+    other_host.mkdir()
+    unrelated = tmp_path / ".m.cbm2.x-1.abc123"
+    unrelated.mkdir()
+    mine = staging_folder(out)  # this process's: alive
+    assert not killed.exists()
+    assert mine.is_dir() and other_host.is_dir() and unrelated.is_dir()
+    assert remove_stale_staging(out) == []

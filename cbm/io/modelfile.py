@@ -102,10 +102,54 @@ def staging_folder(path: str | os.PathLike[str]) -> Path:
         raise as_environment_failure(path, exc) from exc
 
 
+def _host() -> str:
+    import socket
+
+    return re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname().split(".")[0]) or "host"
+
+
 def _new_staging(target: Path) -> Path:
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    """A staging folder named after its writer (``.NAME.HOST-PID.XXXXXX``), once the stale ones of ``target``
+    are removed (:func:`remove_stale_staging`)."""
+    remove_stale_staging(target)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.{_host()}-{os.getpid()}.", dir=target.parent))
     make_public(tmp, directory=True)
     return tmp
+
+
+def remove_stale_staging(target: Path) -> list[Path]:
+    """Remove the staging folders beside model folder ``target`` whose writer, a process of this host, is gone
+    (a fit killed by SIGKILL or the OOM killer has no chance to remove its own: at 24 MP a `cbm` model's
+    arrays are 10 GB). Folders of other hosts (a cluster's client elsewhere on shared storage) and of
+    running processes are kept. Returns those removed."""
+    prefix, host = f".{target.name}.", _host()
+    gone: list[Path] = []
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return gone
+    for p in entries:
+        if not p.name.startswith(prefix) or not p.is_dir():
+            continue
+        writer, _, rand = p.name[len(prefix):].rpartition(".")
+        who, _, pid = writer.rpartition("-")
+        if who != host or not pid.isdigit() or not rand or _alive(int(pid)):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        gone.append(p)
+    return gone
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, another user's
+        return True
+    return True
 
 
 def _in_place(arr: Any, folder: Path) -> str | None:
