@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from cbm import _kernels
 from cbm.direct_base import finite, parallel_map, percentile_high
 
 __all__ = [
@@ -457,12 +458,51 @@ def tan_horizon(height: np.ndarray, azimuth: float, min_elevation_deg: float = 5
 
 # distance (px) beyond which the march samples the nearest pixel instead of interpolating
 NEAREST_BEYOND = 32.0
+# a field at least this large loads the compiled march (numba's import, 0.5 s, is ~15 numpy marches of 256^2)
+KERNEL_MIN_PIXELS = 1 << 16
 
 
 def _march(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: float, dy: float, t_max: int,
            best: np.ndarray) -> None:
     """:func:`tan_horizon` into ``best`` of the rows ``rows`` (the first of a consecutive band, or scattered
-    row indices) with heights ``h`` (rows, W), from the whole field edge-padded by ``pad`` (``hp``)."""
+    row indices) with heights ``h`` (rows, W), from the whole field edge-padded by ``pad`` (``hp``): compiled
+    where numba is installed (:mod:`cbm._kernels`: the same values, bitwise), else :func:`_march_numpy`."""
+    k = _kernels.kernels(load=h.size >= KERNEL_MIN_PIXELS)
+    if k is None or h.size == 0:
+        _march_numpy(hp, pad, rows, h, dx, dy, t_max, best)
+        return
+    row_idx = (np.arange(h.shape[0], dtype=np.int64) + rows if isinstance(rows, int)
+               else np.asarray(rows, dtype=np.int64))
+    k["march"](np.ascontiguousarray(hp, dtype=np.float32), np.ascontiguousarray(h, dtype=np.float32), row_idx,
+               pad, *_march_steps(dx, dy, t_max), best)
+
+
+def _march_steps(dx: float, dy: float, t_max: int) -> tuple[np.ndarray, ...]:
+    """The steps of :func:`_march_numpy` as arrays, for the compiled march: per step whether it interpolates
+    (``near``), its column and row offsets (floored where it interpolates, rounded where it takes the nearest
+    pixel), and the float32 factors ``1 - fx, fx, 1 - fy, fy, 1 / t`` as the numpy code computes them."""
+    near, ixs, iys, w = [], [], [], []
+    t = 1.0
+    while t <= t_max:
+        ox, oy = t * dx, t * dy
+        if t > NEAREST_BEYOND:
+            ix, iy, fx, fy = round(ox), round(oy), np.float32(0.0), np.float32(0.0)
+        else:
+            ix, iy = math.floor(ox), math.floor(oy)
+            fx, fy = np.float32(ox - ix), np.float32(oy - iy)
+        near.append(t <= NEAREST_BEYOND)
+        ixs.append(ix)
+        iys.append(iy)
+        w.append((1 - fx, fx, 1 - fy, fy, np.float32(1.0 / t)))
+        t += max(1.0, math.floor(t / 16.0))
+    f = np.array(w, dtype=np.float32).reshape(-1, 5)
+    return (np.array(near, dtype=np.bool_), np.array(ixs, dtype=np.int64), np.array(iys, dtype=np.int64),
+            *(np.ascontiguousarray(f[:, i]) for i in range(5)))
+
+
+def _march_numpy(hp: np.ndarray, pad: int, rows: int | np.ndarray, h: np.ndarray, dx: float, dy: float,
+                 t_max: int, best: np.ndarray) -> None:
+    """:func:`_march` in whole-array numpy passes: the fallback, and the reference the kernel is tested on."""
     H, W = h.shape
     # a band: the horizontal interpolation of rows r0 + 1.. is that of rows r0.. one row on, done once on
     # H + 1 rows; scattered rows: the two rows each sample needs are gathered (the same arithmetic)

@@ -137,3 +137,44 @@ def test_height_shadow_mask_in_float32_is_the_float64_formula() -> None:
     assert got.dtype == np.float32 and got.shape == (9, 24, 20)
     np.testing.assert_allclose(got, want, atol=2e-5)
     np.testing.assert_allclose(sh.horizon(l), hz, atol=1e-6)
+
+
+def _fields() -> list[np.ndarray]:
+    rng = np.random.default_rng(11)
+    yy, xx = np.mgrid[0:53, 0:71].astype(np.float32)
+    bumps = 9.0 * np.exp(-((yy - 20) ** 2 + (xx - 40) ** 2) / 30.0) + 4.0 * (np.sin(xx / 5.0) > 0.6)
+    noise = rng.normal(0.0, 3.0, (40, 47)).astype(np.float32).cumsum(axis=1)  # tall ridges: long marches
+    return [bumps.astype(np.float32), noise, np.zeros((5, 9), np.float32)]
+
+
+@pytest.mark.parametrize("azimuth", [0.0, 0.37, np.pi / 2, 2.2, -np.pi, -0.9, -np.pi / 2])
+def test_compiled_march_is_the_numpy_march_bitwise(azimuth: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The numba horizon march (cbm._kernels) gives tan_horizon's numpy values bitwise: whole fields, bands of
+    consecutive rows and scattered rows; and CBM_NUMBA=0 runs the numpy code (the fallback tested here)."""
+    from cbm import _kernels, shadows
+
+    monkeypatch.delenv("CBM_NUMBA", raising=False)
+    monkeypatch.setattr(shadows, "KERNEL_MIN_PIXELS", 0)  # small fields load the kernel too
+    if _kernels.kernels() is None:
+        pytest.skip("numba not installed (the 'fast' extra): only the numpy march exists")
+    seen: list[str] = []
+    numpy_march = shadows._march_numpy
+    monkeypatch.setattr(shadows, "_march_numpy", lambda *a: (seen.append("numpy"), numpy_march(*a))[1])
+    for h in _fields():
+        monkeypatch.setenv("CBM_NUMBA", "0")
+        ref = shadows.tan_horizon(h, azimuth)
+        ref_band = shadows.tan_horizon(h, azimuth, rows=slice(2, 4))
+        ref_rows = shadows.tan_horizon(h, azimuth, rows=np.array([4, 0, 3]))
+        assert seen == ["numpy"] * 3
+        seen.clear()
+        monkeypatch.setenv("CBM_NUMBA", "1")
+        got = shadows.tan_horizon(h, azimuth)
+        assert not seen  # the kernel ran
+        assert got.dtype == np.float32 and np.array_equal(got, ref)
+        assert np.array_equal(shadows.tan_horizon(h, azimuth, rows=slice(2, 4)), ref_band)
+        assert np.array_equal(shadows.tan_horizon(h, azimuth, rows=np.array([4, 0, 3])), ref_rows)
+    # the values are horizons, not a shared wrong answer: a wall east of a pixel is seen from it looking east
+    wall = np.zeros((3, 12), np.float32)
+    wall[:, 8] = 4.0
+    t = shadows.tan_horizon(wall, 0.0)
+    assert t[1, 4] == pytest.approx(1.0) and t[1, 0] == pytest.approx(0.5) and t[1, 10] == 0.0  # flat beyond the wall

@@ -1,0 +1,75 @@
+"""Compiled kernels (numba), each beside the pure-numpy code it replaces, which stays as the fallback.
+
+Only where a profile showed numpy cannot get there (docs/decisions/speed.md, fifth round). The horizon march
+of :func:`cbm.shadows.tan_horizon` is ~400 whole-image numpy passes per azimuth; at 1024^2 the arrays leave
+the L2 cache, and a render of new lights from a model file spent 63% of its time there. Compiled, each row of
+the result stays in L1 while every step is applied to it: 3.9x faster at 1024^2.
+
+The kernels do the fallback's float32 operations in its order, without fast-math (so no fused multiply-adds).
+The results are bitwise the same, and the tests compare them.
+
+numba is the optional extra ``fast`` (``pip install .[fast]``; the ``dev`` extra includes it). Without it,
+or with ``CBM_NUMBA=0`` in the environment, the numpy code runs. numba is imported on first use, not with
+``cbm``, and only for work that repays it: a command that marches no horizon, or only small ones (under
+:data:`cbm.shadows.KERNEL_MIN_PIXELS`), does not pay for the import (0.5 s, 2 s the first time, when numba
+compiles the kernel into its cache beside the source).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+_KERNELS: dict[str, Callable[..., Any]] | None = None
+
+
+def kernels(load: bool = True) -> dict[str, Callable[..., Any]] | None:
+    """The compiled kernels by name; None where numba is not installed or ``CBM_NUMBA=0``, and, with ``load``
+    False, where they are not loaded yet (small work that would not repay numba's import, 0.5 s with the
+    compiled code's cache)."""
+    global _KERNELS
+    if os.environ.get("CBM_NUMBA", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    if _KERNELS is None and load:
+        try:
+            import numba
+        except ImportError:
+            _KERNELS = {}
+        else:
+            _KERNELS = _compile(numba)
+    return _KERNELS or None
+
+
+def _compile(numba: Any) -> dict[str, Callable[..., Any]]:
+    njit = numba.njit(nogil=True, cache=True, fastmath=False, boundscheck=False)
+
+    @njit  # type: ignore[untyped-decorator]
+    def march(hp, h, row_idx, pad, near, ixs, iys, w0x, w1x, w0y, w1y, inv, best):  # type: ignore[no-untyped-def]
+        # cbm.shadows._march_numpy one output row at a time: per step, the bilinear (near) or nearest (far)
+        # sample of the padded field at the step's offset, minus the pixel's height, over the distance; the
+        # row's running maximum stays in L1 across the steps. Column slices: indices from 0, no wraparound
+        H, W = h.shape
+        for i in range(H):
+            base = pad + row_idx[i]
+            b = best[i]
+            hi = h[i]
+            for k in range(near.shape[0]):
+                c0 = pad + ixs[k]
+                t_inv = inv[k]
+                if near[k]:
+                    a0 = hp[base + iys[k], c0:c0 + W]
+                    a1 = hp[base + iys[k], c0 + 1:c0 + 1 + W]
+                    b0 = hp[base + iys[k] + 1, c0:c0 + W]
+                    b1 = hp[base + iys[k] + 1, c0 + 1:c0 + 1 + W]
+                    ax, bx, ay, by = w0x[k], w1x[k], w0y[k], w1y[k]
+                    for j in range(W):
+                        s = ((a0[j] * ax + a1[j] * bx) * ay + (b0[j] * ax + b1[j] * bx) * by - hi[j]) * t_inv
+                        b[j] = s if s > b[j] else b[j]
+                else:
+                    r = hp[base + iys[k], c0:c0 + W]
+                    for j in range(W):
+                        s = (r[j] - hi[j]) * t_inv
+                        b[j] = s if s > b[j] else b[j]
+
+    return {"march": march}
