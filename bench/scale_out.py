@@ -34,6 +34,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -116,12 +117,15 @@ def child(mode: str, lp: str, kind: str, workers: int, save: str) -> dict:
     """One fit in this (fresh) process; its model saved to ``save`` for the comparison."""
     from cbm.io.modelfile import save_model, staging_folder
 
-    if mode == "local":
+    if mode in ("local", "local-whole"):
+        from cbm.data import FitInput
+        from cbm.distributed import banded_input
         from cbm.fit import fit_model
         from cbm.io.inputs import read_input
 
         t0, c0 = time.perf_counter(), _cpu_s()
-        inp = read_input(lp)
+        # as `cbm fit` reads it: a large .lp of TIFFs band by band (local-whole: the whole stack, as before)
+        inp = cast(FitInput, (banded_input(lp, kind) if mode == "local" else None) or read_input(lp))
         read = time.perf_counter() - t0
         staged = staging_folder(save)  # as `cbm fit` does: the tiles' rows go into the model folder's files
         model = fit_model(inp, kind, staged=staged)
@@ -202,7 +206,13 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--dask-only", action="store_true",
                     help="only the distributed fit (its memory at sizes where the local fit takes too long)")
+    ap.add_argument("--local-only", action="store_true", help="only the local fit (as `cbm fit` runs it)")
+    ap.add_argument("--local-whole", action="store_true",
+                    help="also the local fit from the whole image stack (how `cbm fit` read it before it read "
+                         "large TIFF inputs band by band): its time and peak memory")
     a = ap.parse_args()
+    if a.dask_only and a.local_only:
+        ap.error("--dask-only and --local-only exclude each other")
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
     lp = cached_input(a.megapixels, a.lights)
@@ -212,6 +222,22 @@ def main() -> None:
 
             k = plain_kind(kind, separated=False)  # plain input, as `cbm fit` picks
             loc = None if a.dask_only else _run_child("local", lp, k, a.workers, Path(d) / f"{k}-local.cbm")
+            whole = None
+            if a.local_whole:
+                whole = _run_child("local-whole", lp, k, a.workers, Path(d) / f"{k}-whole.cbm")
+                whole["bitwise_equal"] = None if loc is None else _equal(Path(d) / f"{k}-local.cbm",
+                                                                         Path(d) / f"{k}-whole.cbm")
+            extra = {} if whole is None else {"whole_s": round(whole["wall_s"], 2),
+                                              "whole_cpu_s": round(whole["cpu_s"], 1),
+                                              "whole_peak_mb": round(whole["peak_mb"]),
+                                              "whole_equal_local": whole["bitwise_equal"]}
+            if a.local_only:
+                assert loc is not None
+                rows.append({"kind": k, "megapixels": a.megapixels, "lights": a.lights,
+                             "local_s": round(loc["wall_s"], 2), "local_cpu_s": round(loc["cpu_s"], 1),
+                             "local_peak_mb": round(loc["peak_mb"]), **extra,
+                             "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg())})
+                continue
             dis = _run_child("dask", lp, k, a.workers, Path(d) / f"{k}-dask.cbm")
             same = None if loc is None else _equal(Path(d) / f"{k}-local.cbm", Path(d) / f"{k}-dask.cbm")
             rows.append({"kind": k, "megapixels": a.megapixels, "lights": a.lights, "workers": a.workers,
@@ -230,12 +256,13 @@ def main() -> None:
                          **{k: round(dis[k], 3) for k in ("before_tasks_s", "tasks_span_s", "after_tasks_s",
                                                           "compute_s", "idle_share") if k in dis},
                          "cache_read_s": " ".join(f"{x['cache_read_s']:.1f}" for x in (loc, dis) if x is not None),
-                         "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg())})
+                         **extra, "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg())})
     cols = list(rows[0])
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(str(r[c]) for c in cols))
-    csv_path = OUT / f"scale_out_{a.megapixels:g}mp_{'_'.join(a.kinds)}{'_dask' if a.dask_only else ''}.csv"
+    only = "_dask" if a.dask_only else "_local" if a.local_only else ""
+    csv_path = OUT / f"scale_out_{a.megapixels:g}mp_{'_'.join(a.kinds)}{only}.csv"
     with open(csv_path, "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()

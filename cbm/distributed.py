@@ -206,26 +206,75 @@ class Source:
 def open_source(path: str | os.PathLike[str], black_level: float | None = None) -> Source:
     """Open an input for a distributed fit: a plain ``.lp`` of image files by its headers only; anything
     else (sessions, pattern folders, ``cbm separate`` output) read whole, as ``cbm fit`` reads it."""
-    from cbm.io.images import image_encoding
     from cbm.io.inputs import read_input
 
     p = Path(path)
-    if p.is_file():
-        from cbm.io.lp import read_lp
-
-        lp = read_lp(p)
-        if lp.paths and all(q.is_file() for q in lp.paths):
-            enc = image_encoding(lp.paths[0])
-            shapes = {_image_shape(q) for q in lp.paths}
-            encs = {image_encoding(q) for q in lp.paths}
-            if len(shapes) == 1 and encs == {enc}:
-                d = lp.directions / np.linalg.norm(lp.directions, axis=1, keepdims=True)
-                return Source(str(p), np.asarray(d, np.float64), tuple(lp.names), enc, shapes.pop(), False,
-                              black_level, by_path=True)
+    plain = _plain_lp_source(p, black_level)
+    if plain is not None:
+        return plain
     # everything else, and every bad .lp, goes through the local reader (its one-line errors)
     inp = read_input(p, black_level)
     return Source(str(p), np.asarray(inp.light_dirs, np.float64), inp.names, inp.encoding, inp.shape,
                   inp.separated, black_level, inp)
+
+
+def _plain_lp_source(p: Path, black_level: float | None) -> Source | None:
+    """``p`` as a :class:`Source` read by path, from its images' headers only, where it is a plain ``.lp``
+    whose images all exist and share one shape and encoding; None otherwise (the local reader's case)."""
+    from cbm.io.images import image_encoding
+
+    if not p.is_file():
+        return None
+    from cbm.io.lp import read_lp
+
+    lp = read_lp(p)
+    if not lp.paths or not all(q.is_file() for q in lp.paths):
+        return None
+    enc = image_encoding(lp.paths[0])
+    shapes = {_image_shape(q) for q in lp.paths}
+    encs = {image_encoding(q) for q in lp.paths}
+    if len(shapes) != 1 or encs != {enc}:
+        return None
+    d = lp.directions / np.linalg.norm(lp.directions, axis=1, keepdims=True)
+    return Source(str(p), np.asarray(d, np.float64), tuple(lp.names), enc, shapes.pop(), False, black_level,
+                  by_path=True)
+
+
+# image files whose band of scanlines OpenImageIO reads without decoding the rows above it (a PNG or a JPEG is
+# decoded from its first row: a band read of it costs the rows above the band too)
+RANDOM_ACCESS_SUFFIXES = (".tif", ".tiff", ".exr")
+# a local fit of a plain .lp of such files reads it band by band, each tile its rows, once its stack would be
+# this large (float32): a 24 MP x 30-light capture is 8.6 GB read whole
+BANDED_MIN_BYTES = 1 << 30
+
+
+def banded_input(path: str | os.PathLike[str], kind: str) -> BandedInput | None:
+    """What a local fit of ``kind`` reads of ``path`` instead of its whole image stack, or None to read it
+    whole: a plain ``.lp`` of TIFF or EXR files of at least :data:`BANDED_MIN_BYTES`, for a tileable model.
+
+    ``cbm.fit.fit`` then reads each tile's rows (with their context rows) from the files as it fits them, and
+    ``prepare`` reads the image-wide parameters' samples the same way, as a Dask fit's client and tasks do. The
+    model is bitwise the one fitted on the whole stack; the fit holds the tiles at work and never the stack."""
+    spec = registry.get(kind)
+    p = Path(path)
+    if not spec.tileable or not p.is_file() or p.suffix.lower() != ".lp":
+        return None
+    try:
+        src = _plain_lp_source(p, None)
+    except InputError:
+        return None  # the local reader says what is wrong, in its own words
+    if src is None:
+        return None
+    from cbm.io.lp import read_lp
+
+    lp = read_lp(p)
+    n, (h, w, c) = len(lp.paths), src.shape
+    if n * h * w * c * 4 < BANDED_MIN_BYTES or any(q.suffix.lower() not in RANDOM_ACCESS_SUFFIXES
+                                                   for q in lp.paths):
+        return None
+    with bands_of(src, None) as bands:  # a plain .lp's bands: nothing is staged, nothing to remove
+        assert isinstance(bands, LpBands)
+        return BandedInput(bands)
 
 
 def _image_shape(path: Path) -> tuple[int, int, int]:

@@ -83,6 +83,8 @@ def fit(inp: FitInput, kind: str, *, components: str = "total", tile_pixels: int
         opts = dict(spec.prepare(inp, tile_pixels=int(tile_pixels), progress=plan.prepare_progress, **opts))
 
     if not plan.tiled:
+        if not isinstance(inp, FitInput):  # a banded input (cbm.distributed.banded_input) of one band
+            inp = inp.rows(0, h)
         one = spec.fit(part(inp), **opts)
         plan.tile_progress(1, 1)
         return one
@@ -187,6 +189,8 @@ def tile_rows(tile_pixels: int, width: int, height: int, halo: int = 0) -> int:
 def _check_usable(inp: FitInput, kind: str, as_image: bool) -> None:
     """A one-line :class:`InputError` when the input marks every sample ``kind`` would see invalid (a model
     fitted to none renders black): the mask of the sum for models of direct + global, the split's otherwise."""
+    if not isinstance(inp, FitInput):  # a banded input: read tile by tile, never held whole to look at
+        return
     mask = inp.total_valid() if as_image else inp.valid
     if mask is None or bool(mask.any()):
         return

@@ -331,3 +331,79 @@ def test_the_staging_folder_of_a_killed_fit_is_removed_by_the_next_one(tmp_path)
     assert not killed.exists()
     assert mine.is_dir() and other_host.is_dir() and unrelated.is_dir()
     assert remove_stale_staging(out) == []
+
+
+# --- a large plain .lp of TIFFs: read band by band, never whole -------------------------------------------
+def _tiff_lp(folder: Path, suffix: str = ".tif", size: tuple[int, int] = (160, 32), n: int = 12) -> Path:
+    from cbm.io.images import write_image
+    from cbm.io.lp import write_lp
+    from cbm.synth.scene import make_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    s = make_scene("glossy", size=size, seed=1)
+    dirs = FIT[:n]
+    names = [f"img{i:02d}{suffix}" for i in range(n)]
+    for name, x in zip(names, dirs, strict=True):
+        img = np.clip(1.8 * (s.direct(x) + s.global_(x)), 0, 1)  # > 1 saturates: a mask to read per band too
+        write_image(folder / name, np.round(img * 65535).astype(np.uint16), fsync=False, verify=False)
+    write_lp(folder / "s.lp", names, dirs)
+    return folder / "s.lp"
+
+
+def _same_model(a, b) -> None:
+    aa, bb = a.fitted.arrays(), b.fitted.arrays()
+    assert sorted(aa) == sorted(bb) and aa
+    for k in aa:
+        assert np.array_equal(np.asarray(aa[k]), np.asarray(bb[k])), k
+    assert np.array_equal(a.render(HELD), b.render(HELD))
+
+
+@pytest.mark.parametrize("kind", ["ptm", "cbm-rti-res"])
+def test_a_large_tiff_lp_is_fitted_band_by_band_as_the_whole_stack(tmp_path: Path, kind: str,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import cbm.io.inputs
+    from cbm import distributed
+    from cbm.fit import fit_model
+    from cbm.io.inputs import read_input
+
+    lp = _tiff_lp(tmp_path / "s")
+    whole = fit_model(read_input(lp), kind, tile_pixels=400)
+    assert distributed.banded_input(lp, kind) is None  # 0.7 MB: read whole, as before
+    monkeypatch.setattr(distributed, "BANDED_MIN_BYTES", 0)
+    banded = distributed.banded_input(lp, kind)
+    assert banded is not None
+    reads: list[tuple[int, int] | None] = []
+    read_stack = cbm.io.inputs.read_stack
+    monkeypatch.setattr(cbm.io.inputs, "read_stack", lambda paths, workers=None, rows=None: (
+        reads.append(rows), read_stack(paths, workers, rows))[1])
+    got = fit_model(banded, kind, tile_pixels=400)  # type: ignore[arg-type]
+    _same_model(whole, got)
+    assert len(reads) >= 3 and all(r is not None and r[1] - r[0] < 160 for r in reads)  # bands, never the stack
+    assert got.info["fit_options"] == whole.info["fit_options"] and got.shape == whole.shape
+
+
+def test_only_large_tiff_or_exr_lps_for_tileable_models_are_read_in_bands(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from cbm import distributed
+    from cbm.cli import main
+    from cbm.fit import fit_model
+    from cbm.io.inputs import read_input
+    from cbm.io.modelfile import load_model
+
+    monkeypatch.setattr(distributed, "BANDED_MIN_BYTES", 0)
+    tif = _tiff_lp(tmp_path / "t")
+    png = _tiff_lp(tmp_path / "p", suffix=".png")
+    assert distributed.banded_input(png, "ptm") is None  # a band of a PNG decodes the rows above it
+    assert distributed.banded_input(tif, "validated") is None  # fitted whole: it needs the whole stack anyway
+    assert distributed.banded_input(tmp_path / "t", "ptm") is None  # a folder, not an .lp
+    # `cbm fit` takes the banded input (one band here: the CLI's default tiles hold the image) and never reads
+    # the stack whole through read_input; the model is the one fitted from the whole stack
+    whole = fit_model(read_input(tif), "ptm")
+    import cbm.io.inputs
+
+    def refuse(*a: object, **k: object) -> None:
+        raise AssertionError("read_input called: the stack was read whole")
+
+    monkeypatch.setattr(cbm.io.inputs, "read_input", refuse)
+    assert main(["fit", str(tif), "--model", "ptm", "--out", str(tmp_path / "m.cbm"), "--no-progress"]) == 0
+    _same_model(whole, load_model(tmp_path / "m.cbm"))

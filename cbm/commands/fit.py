@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 if TYPE_CHECKING:
+    from cbm.data import FitInput
     from cbm.model import Model
 
 
@@ -101,7 +103,14 @@ def run(args: argparse.Namespace) -> int:
         src = open_source(args.input, args.black_level)
         light_dirs, names, separated = src.light_dirs, src.names, src.separated
     else:
-        inp = read_input(args.input, args.black_level)
+        from cbm.distributed import banded_input
+
+        # a large plain .lp of TIFF/EXR files is read band by band as the tiles are fitted, not held whole
+        banded = banded_input(args.input, plain_kind(args.model, False)) if args.components == "total" else None
+        inp = read_input(args.input, args.black_level) if banded is None else cast("FitInput", banded)
+        if banded is not None:
+            logging.getLogger("cbm").info("reading %s band by band (a %.1f GB stack, not held whole)", args.input,
+                                          len(inp.light_dirs) * math.prod(inp.shape) * 4 / 1e9)
         light_dirs, names, separated = inp.light_dirs, inp.names, inp.separated
     from cbm.lightcheck import light_set_warnings
 
