@@ -243,6 +243,9 @@ def _plain_lp_source(p: Path, black_level: float | None) -> Source | None:
 # image files whose band of scanlines OpenImageIO reads without decoding the rows above it (a PNG or a JPEG is
 # decoded from its first row: a band read of it costs the rows above the band too)
 RANDOM_ACCESS_SUFFIXES = (".tif", ".tiff", ".exr")
+# ... when their strips or tiles are at most this many rows high: a band read decodes the strips it touches,
+# and a TIFF written as one strip (some writers do) would decode the whole image for every band
+MAX_BLOCK_ROWS = 256
 # a local fit of a plain .lp of such files reads it band by band, each tile its rows, once its stack would be
 # this large (float32): a 24 MP x 30-light capture is 8.6 GB read whole
 BANDED_MIN_BYTES = 1 << 30
@@ -269,12 +272,33 @@ def banded_input(path: str | os.PathLike[str], kind: str) -> BandedInput | None:
 
     lp = read_lp(p)
     n, (h, w, c) = len(lp.paths), src.shape
-    if n * h * w * c * 4 < BANDED_MIN_BYTES or any(q.suffix.lower() not in RANDOM_ACCESS_SUFFIXES
-                                                   for q in lp.paths):
+    if n * h * w * c * 4 < BANDED_MIN_BYTES or not all(_reads_in_bands(q) for q in lp.paths):
         return None
     with bands_of(src, None) as bands:  # a plain .lp's bands: nothing is staged, nothing to remove
         assert isinstance(bands, LpBands)
         return BandedInput(bands)
+
+
+def _reads_in_bands(path: Path) -> bool:
+    """Whether a band of ``path``'s rows is read without decoding much more: a TIFF or EXR file stored in
+    strips or tiles of at most :data:`MAX_BLOCK_ROWS` rows."""
+    if path.suffix.lower() not in RANDOM_ACCESS_SUFFIXES:
+        return False
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        return False
+    try:
+        s = inp.spec()
+        if s.tile_height > 0:
+            return int(s.tile_height) <= MAX_BLOCK_ROWS
+        if inp.format_name() == "tiff":
+            rows = s.getattribute("tiff:RowsPerStrip")
+            return rows is not None and 0 < int(rows) <= MAX_BLOCK_ROWS
+        return inp.format_name() == "openexr"  # scanline blocks of 1 to 256 rows, by its compression
+    finally:
+        inp.close()
 
 
 def _image_shape(path: Path) -> tuple[int, int, int]:

@@ -394,6 +394,22 @@ def test_only_large_tiff_or_exr_lps_for_tileable_models_are_read_in_bands(tmp_pa
     tif = _tiff_lp(tmp_path / "t")
     png = _tiff_lp(tmp_path / "p", suffix=".png")
     assert distributed.banded_input(png, "ptm") is None  # a band of a PNG decodes the rows above it
+    import OpenImageIO as oiio
+
+    from cbm.io.lp import write_lp
+
+    one = tmp_path / "one"  # TIFFs of 600 rows in one strip each: a band read decodes the whole image
+    one.mkdir()
+    for i in range(3):
+        out = oiio.ImageOutput.create(str(one / f"{i}.tif"))
+        spec = oiio.ImageSpec(8, 600, 3, oiio.UINT16)
+        spec.attribute("tiff:RowsPerStrip", 600)
+        assert out.open(str(one / f"{i}.tif"), spec) and out.write_image(np.full((600, 8, 3), 999, np.uint16))
+        out.close()
+        assert oiio.ImageInput.open(str(one / f"{i}.tif")).spec().getattribute("tiff:RowsPerStrip") == 600
+    write_lp(one / "s.lp", [f"{i}.tif" for i in range(3)], FIT[:3])
+    assert distributed.banded_input(one / "s.lp", "ptm") is None
+    assert distributed.banded_input(tif, "ptm") is not None
     assert distributed.banded_input(tif, "validated") is None  # fitted whole: it needs the whole stack anyway
     assert distributed.banded_input(tmp_path / "t", "ptm") is None  # a folder, not an .lp
     # `cbm fit` takes the banded input (one band here: the CLI's default tiles hold the image) and never reads
