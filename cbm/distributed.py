@@ -262,8 +262,11 @@ def banded_input(path: str | os.PathLike[str], kind: str) -> BandedInput | None:
     p = Path(path)
     if not spec.tileable or not p.is_file() or p.suffix.lower() != ".lp":
         return None
+    from cbm.io.images import _native_stderr_held
+
     try:
-        src = _plain_lp_source(p, None)
+        with _native_stderr_held():  # a decoder's lines about a bad file: the local reader's error says it
+            src = _plain_lp_source(p, None)
     except InputError:
         return None  # the local reader says what is wrong, in its own words
     if src is None:
