@@ -423,3 +423,8 @@ def test_only_large_tiff_or_exr_lps_for_tileable_models_are_read_in_bands(tmp_pa
     monkeypatch.setattr(cbm.io.inputs, "read_input", refuse)
     assert main(["fit", str(tif), "--model", "ptm", "--out", str(tmp_path / "m.cbm"), "--no-progress"]) == 0
     _same_model(whole, load_model(tmp_path / "m.cbm"))
+    # and `cbm batch` as `cbm fit` (without --heldout, which needs the held-out lights of a whole input)
+    assert main(["batch", str(tif), "--out", str(tmp_path / "b"), "--model", "ptm"]) == 0
+    _same_model(whole, load_model(tmp_path / "b" / "s.cbm"))
+    assert main(["batch", str(tif), "--out", str(tmp_path / "h"), "--model", "ptm", "--heldout", "4"]) == 1
+    assert "read_input called" in (tmp_path / "h" / "summary.csv").read_text()  # that one reads it whole

@@ -18,7 +18,10 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
+
+if TYPE_CHECKING:
+    from cbm.data import FitInput
 
 SUMMARY = "summary.csv"
 COLUMNS = ("input", "model", "heldout_rmse", "fit_seconds", "status")
@@ -142,9 +145,13 @@ def _fit(path: str, args: argparse.Namespace, client: Any, staged: Path | None =
         src = open_source(path, args.black_level)
         n, separated = len(src.light_dirs), src.separated
     else:
+        from cbm.commands.fit import plain_kind
+        from cbm.distributed import banded_input
         from cbm.io.inputs import read_input
 
-        inp = read_input(path, args.black_level)
+        # as `cbm fit`: a large plain .lp of TIFF/EXR files read band by band (held-out lights need it whole)
+        banded = None if args.heldout else banded_input(path, plain_kind(args.model, False))
+        inp = read_input(path, args.black_level) if banded is None else cast("FitInput", banded)
         n, separated = inp.n_lights, inp.separated
     from cbm.commands.fit import plain_kind
 
