@@ -263,19 +263,21 @@ def banded_input(path: str | os.PathLike[str], kind: str) -> BandedInput | None:
     if not spec.tileable or not p.is_file() or p.suffix.lower() != ".lp":
         return None
     from cbm.io.images import _native_stderr_held
+    from cbm.io.lp import read_lp
 
     try:
+        lp = read_lp(p)
+        # the names first: a PNG or JPEG set (the usual RTI capture) opens no image header here
+        if not lp.paths or any(q.suffix.lower() not in RANDOM_ACCESS_SUFFIXES for q in lp.paths):
+            return None
         with _native_stderr_held():  # a decoder's lines about a bad file: the local reader's error says it
             src = _plain_lp_source(p, None)
     except InputError:
         return None  # the local reader says what is wrong, in its own words
     if src is None:
         return None
-    from cbm.io.lp import read_lp
-
-    lp = read_lp(p)
-    n, (h, w, c) = len(lp.paths), src.shape
-    if n * h * w * c * 4 < BANDED_MIN_BYTES or not all(_reads_in_bands(q) for q in lp.paths):
+    h, w, c = src.shape
+    if len(src.light_dirs) * h * w * c * 4 < BANDED_MIN_BYTES or not all(_reads_in_bands(q) for q in lp.paths):
         return None
     with bands_of(src, None) as bands:  # a plain .lp's bands: nothing is staged, nothing to remove
         assert isinstance(bands, LpBands)

@@ -137,6 +137,7 @@ def _fit(path: str, args: argparse.Namespace, client: Any, staged: Path | None =
     """(kind fitted, held-out RMSE or None, Model)."""
     import numpy as np
 
+    from cbm.commands.fit import plain_kind
     from cbm.evaluate import rmse
 
     if client is not None:
@@ -145,7 +146,6 @@ def _fit(path: str, args: argparse.Namespace, client: Any, staged: Path | None =
         src = open_source(path, args.black_level)
         n, separated = len(src.light_dirs), src.separated
     else:
-        from cbm.commands.fit import plain_kind
         from cbm.distributed import banded_input
         from cbm.io.inputs import read_input
 
@@ -153,8 +153,6 @@ def _fit(path: str, args: argparse.Namespace, client: Any, staged: Path | None =
         banded = None if args.heldout else banded_input(path, plain_kind(args.model, False))
         inp = read_input(path, args.black_level) if banded is None else cast("FitInput", banded)
         n, separated = inp.n_lights, inp.separated
-    from cbm.commands.fit import plain_kind
-
     kind = plain_kind(args.model, separated)  # as `cbm fit` does
     held = list(range(args.heldout - 1, n, args.heldout)) if args.heldout else []
     keep = [i for i in range(n) if i not in held]
