@@ -5,8 +5,10 @@ of :func:`cbm.shadows.tan_horizon` is ~400 whole-image numpy passes per azimuth;
 the L2 cache, and a render of new lights from a model file spent 63% of its time there. Compiled, each row of
 the result stays in L1 while every step is applied to it: 3.9x faster at 1024^2.
 
-The kernels do the fallback's float32 operations in its order, without fast-math (so no fused multiply-adds).
-The results are bitwise the same, and the tests compare them.
+The kernels do the fallback's float32 operations in its order, without fast-math (so no fused multiply-adds),
+and take the running maximum with ``np.maximum`` as the fallback does (a ``a if a > b else b`` select is a
+branch that LLVM does not vectorize: 3x slower). The results are bitwise the same but for the sign of a zero
+where a +0 and a -0 sample tie (numpy's own SIMD and scalar loops differ there), and the tests compare them.
 
 numba is the optional extra ``fast`` (``pip install .[fast]``; the ``dev`` extra includes it). Without it,
 or with ``CBM_NUMBA=0`` in the environment, the numpy code runs. numba is imported on first use, not with
@@ -20,6 +22,8 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from typing import Any
+
+import numpy as np
 
 _KERNELS: dict[str, Callable[..., Any]] | None = None
 
@@ -65,11 +69,11 @@ def _compile(numba: Any) -> dict[str, Callable[..., Any]]:
                     ax, bx, ay, by = w0x[k], w1x[k], w0y[k], w1y[k]
                     for j in range(W):
                         s = ((a0[j] * ax + a1[j] * bx) * ay + (b0[j] * ax + b1[j] * bx) * by - hi[j]) * t_inv
-                        b[j] = s if s > b[j] else b[j]
+                        b[j] = np.maximum(b[j], s)
                 else:
                     r = hp[base + iys[k], c0:c0 + W]
                     for j in range(W):
                         s = (r[j] - hi[j]) * t_inv
-                        b[j] = s if s > b[j] else b[j]
+                        b[j] = np.maximum(b[j], s)
 
     return {"march": march}

@@ -144,7 +144,10 @@ def _fields() -> list[np.ndarray]:
     yy, xx = np.mgrid[0:53, 0:71].astype(np.float32)
     bumps = 9.0 * np.exp(-((yy - 20) ** 2 + (xx - 40) ** 2) / 30.0) + 4.0 * (np.sin(xx / 5.0) > 0.6)
     noise = rng.normal(0.0, 3.0, (40, 47)).astype(np.float32).cumsum(axis=1)  # tall ridges: long marches
-    return [bumps.astype(np.float32), noise, np.zeros((5, 9), np.float32)]
+    # signed zeros: ties between +0 and -0 samples. Their max's sign is not defined (numpy's own SIMD and scalar
+    # loops return different operands on a tie), so the comparisons below are of values, where -0 == +0
+    zeros = np.where(rng.random((6, 10)) < 0.5, np.float32(-0.0), np.float32(0.0)).astype(np.float32)
+    return [bumps.astype(np.float32), noise, np.zeros((5, 9), np.float32), zeros]
 
 
 @pytest.mark.parametrize("azimuth", [0.0, 0.37, np.pi / 2, 2.2, -np.pi, -0.9, -np.pi / 2])
