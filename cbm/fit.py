@@ -273,6 +273,7 @@ class Stitcher:
         self.metas: list[dict[str, Any] | None] = [None] * len(self.crops)
         self.arrays: dict[str, np.ndarray] | None = arrays
         self.shared: dict[str, np.ndarray] = {}
+        self.fills: dict[str, Any] = {}  # meta()["optional_arrays"] of the tiles seen
         self.lock = threading.Lock()
 
     def layout(self, tile: FittedModel) -> dict[str, tuple[np.dtype[Any], tuple[int, ...]]]:
@@ -283,20 +284,51 @@ class Stitcher:
                 for k, v in arrs.items() if k not in shared for a in [self._per_pixel(k, v, meta)]}
 
     def add(self, i: int, tile: FittedModel) -> None:
-        """Tile ``i`` (in the order of ``crops``): its rows copied into place."""
+        """Tile ``i`` (in the order of ``crops``): its rows copied into place.
+
+        Tiles may differ in the arrays a kind stores only where its data calls for them (a CBM's metal lobe:
+        ``spec.tint``, ``spec.metal``), named with the value that means "absent" in ``meta()["optional_arrays"]``:
+        an array one tile lacks gets that value in its rows, and one that first appears in a later tile is
+        allocated then, with that value in the rows of the tiles before it. Any other difference is an error
+        (tiles of one model joined into another model's arrays), never a dropped array."""
         meta, arrs = tile.meta(), tile.arrays()
         (c0, c1), r0 = self.crops[i], self.starts[i]
+        shared = set(meta.get("shared_arrays", []))
+        own = {k: self._per_pixel(k, v, meta) for k, v in arrs.items() if k not in shared}
         with self.lock:
+            self.fills.update(meta.get("optional_arrays", {}))
             if self.arrays is None:
-                layout = self.layout(tile)
-                self.arrays = (dict(self.allocate(layout)) if self.allocate is not None
-                               else {k: np.empty(shape, dt) for k, (dt, shape) in layout.items()})
+                self.arrays = self._allocate(self.layout(tile))
+            elif set(own) - set(self.arrays):
+                self._add_arrays({k: a for k, a in own.items() if k not in self.arrays}, meta)
             for k, out in self.arrays.items():
-                a = self._per_pixel(k, arrs[k], meta)[c0:c1]
+                if k not in own:
+                    if k not in self.fills:
+                        raise ValueError(f"stitch: tile {i} of {meta['kind']} has no array {k!r} that other tiles "
+                                         "have (a kind names such arrays in meta()['optional_arrays'])")
+                    out[r0:r0 + c1 - c0] = self.fills[k]
+                    continue
+                a = own[k][c0:c1]
                 if a.dtype != out.dtype or a.shape[1:] != out.shape[1:]:  # as np.concatenate would join them
                     out = self.arrays[k] = out.astype(np.result_type(out, a))
                 out[r0:r0 + len(a)] = a
             self._note(i, meta, arrs)
+
+    def _allocate(self, layout: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> dict[str, np.ndarray]:
+        return (dict(self.allocate(layout)) if self.allocate is not None
+                else {k: np.empty(shape, dt) for k, (dt, shape) in layout.items()})
+
+    def _add_arrays(self, new: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+        """Arrays that a tile has and the tiles before it did not: allocated, "absent" in every row."""
+        assert self.arrays is not None
+        unknown = sorted(k for k in new if k not in self.fills)
+        if unknown:
+            raise ValueError(f"stitch: a tile of {meta['kind']} has arrays {unknown} that earlier tiles do not "
+                             "(a kind names such arrays in meta()['optional_arrays'])")
+        added = self._allocate({k: (a.dtype, (self.starts[-1], *a.shape[1:])) for k, a in new.items()})
+        for k, out in added.items():
+            out[...] = self.fills[k]
+        self.arrays.update(added)
 
     def note(self, i: int, meta: dict[str, Any], arrays: dict[str, Any] | None = None) -> None:
         """Tile ``i``'s rows were copied into the arrays elsewhere (a Dask worker wrote them to their files):

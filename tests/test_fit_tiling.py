@@ -428,3 +428,81 @@ def test_only_large_tiff_or_exr_lps_for_tileable_models_are_read_in_bands(tmp_pa
     _same_model(whole, load_model(tmp_path / "b" / "s.cbm"))
     assert main(["batch", str(tif), "--out", str(tmp_path / "h"), "--model", "ptm", "--heldout", "4"]) == 1
     assert "read_input called" in (tmp_path / "h" / "summary.csv").read_text()  # that one reads it whole
+
+
+def _metal_top_input(size: int = 64, metal_rows: int = 16):
+    """A rough surface whose top rows are a gold metal (no diffuse term, a broad tinted lobe) and the rest a
+    glossy dielectric: only the tiles over the top rows find a metal lobe."""
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:size, 0:size].astype(np.float32) / np.float32(size)
+    hgt = sum(np.float32(rng.uniform(0.002, 0.01))
+              * np.sin(2 * np.pi * (rng.uniform(2, 24) * x + rng.uniform(2, 24) * y) + rng.uniform(0, 2 * np.pi))
+              for _ in range(12))
+    gy, gx = np.gradient(hgt * size)
+    n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    albedo = np.stack([0.55 + 0.3 * np.sin(7 * x), 0.45 + 0.3 * np.cos(5 * y), 0.4 + 0.2 * x], -1)
+    spec = 0.3 * (np.sin(11 * x + 3 * y) > 0)
+    dirs = np.array([light(a, e) for e in (15, 35, 55, 75) for a in np.arange(0, 360, 360 / 8) + e])[:30]
+    imgs = []
+    for l in dirs:
+        ndl = np.maximum(n @ l, 0.0)
+        h = (l + [0, 0, 1]) / np.linalg.norm(l + [0, 0, 1])
+        lobe = np.maximum(n @ h, 0.0) ** 8 * (ndl > 0)
+        im = albedo * ndl[..., None] + (spec * lobe)[..., None]
+        im[:metal_rows] = 0.9 * lobe[:metal_rows, :, None] * [1.0, 0.8, 0.4] + 0.005 * ndl[:metal_rows, :, None]
+        imgs.append(np.clip(0.8 * im, 0.0, 1.0))
+    return make_fit_input(dirs, np.asarray(imgs, np.float32))
+
+
+def test_tiles_that_differ_in_a_metal_lobe_are_joined_with_it_in_any_order(monkeypatch):
+    """A tile stores the metal lobe's arrays (spec.tint, spec.metal) only where it finds a metal. Joined, the
+    model has them wherever a tile had them, white and not metal in the other tiles' rows, whatever order the
+    tiles complete in: they were dropped when the first tile to complete had none, and the join failed when
+    it had them and a later one did not (a fit on one CPU)."""
+    from cbm import direct_base
+    from cbm.fit import Stitcher
+
+    inp = _metal_top_input()
+    whole = fit(inp, "cbm-rti-res", tile_pixels=1 << 30).arrays()
+    assert "phys.spec.metal" in whole and 400 < int(whole["phys.spec.metal"].sum()) < 16 * 64  # the top rows
+    monkeypatch.setattr(direct_base, "available_cpus", lambda: 1)  # tiles in order: the first has the metal
+    tiled = fit(inp, "cbm-rti-res", tile_pixels=64 * 16)
+    got = tiled.arrays()
+    metal = np.asarray(got["phys.spec.metal"])
+    assert metal.dtype == bool and metal[16:].sum() == 0
+    assert abs(int(metal.sum()) - int(whole["phys.spec.metal"].sum())) <= 16  # tiles decide on their windows
+    tint = np.asarray(got["phys.spec.tint"])
+    gold = tint[metal].mean(axis=0)  # the lobe's scale is its eta's: the tint is the gold's chromaticity
+    assert np.all(tint[~metal] == 1.0) and np.allclose(gold / gold[0], [1.0, 0.8, 0.4], atol=0.05)
+    # any order: the tiles of that fit, joined last to first, give the same arrays
+    seen: list[tuple[int, object]] = []
+
+    class Recording(Stitcher):
+        def add(self, i, tile):
+            seen.append((i, tile))
+            super().add(i, tile)
+
+    monkeypatch.setattr("cbm.fit.Stitcher", Recording)
+    again = fit(inp, "cbm-rti-res", tile_pixels=64 * 16).arrays()
+    assert len(seen) >= 2 and sorted(again) == sorted(got)
+    assert sum("phys.spec.metal" in t.arrays() for _, t in seen) < len(seen)  # the tiles do differ
+    backwards = Stitcher(_crops(), (64, 64))
+    for i, t in reversed(seen):
+        backwards.add(i, t)
+    back = backwards.result().arrays()
+    assert sorted(back) == sorted(got) and all(np.array_equal(back[k], again[k]) for k in got)
+    # a tile without an array the others have, that its kind does not name optional, is an error
+    plain = Stitcher(_crops(), (64, 64))
+    i0, t0 = seen[0]
+    plain.add(i0, t0)
+    del_meta = dataclasses.replace(t0.physical, specular=None)  # no lobe at all: no optional arrays either
+    with pytest.raises(ValueError, match="has no array 'phys.spec.mu'"):
+        plain.add(seen[-1][0], dataclasses.replace(t0, physical=del_meta))
+
+
+def _crops() -> list[tuple[int, int]]:
+    """The crops of the recorded tiles' fit (TilePlan's, for 64x64 at 16 rows a tile)."""
+    from cbm.fit import TilePlan
+
+    return TilePlan.of(models.get("cbm-rti-res"), {}, (64, 64), 64 * 16).crops

@@ -10,7 +10,9 @@ Contract of a model (see docs/decisions/models.md):
 - ``load_fn(meta: dict, arrays: dict[str, np.ndarray]) -> FittedModel`` rebuilds the model from what
   ``meta()``/``arrays()`` returned (arrays may be read-only memory maps: never write into them).
 - ``arrays()``: per-pixel arrays have shape ``(H, W, ...)``; arrays that are not per pixel (a shared light
-  set, a kernel width) are named in ``meta()["shared_arrays"]`` and must be equal in every tile.
+  set, a kernel width) are named in ``meta()["shared_arrays"]`` and must be equal in every tile. A per-pixel
+  array that a tile stores only where its data calls for it (a CBM's metal lobe) is named, with the value that
+  means "absent", in ``meta()["optional_arrays"]``: the stitched model has it wherever one tile had it.
 - ``meta()``: JSON-able dict with at least ``kind`` (the registered name), ``params`` (what was chosen),
   ``diagnostics`` (what went wrong where: integer counts are summed over tiles, floats averaged weighted by
   tile pixels, nested dicts merged the same way), ``components`` (list, e.g. ``["image"]`` or

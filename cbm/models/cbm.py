@@ -270,6 +270,8 @@ class CbmModel:
             "coefficient_breakdown": self.coefficient_breakdown(),
             "shared_arrays": (["interp.light_dirs"] if self.stack is not None else [])
             + (["shadow.residual_dirs"] if self.shadow_residual is not None else []),
+            # a tile without a metal pixel stores no metal lobe: its rows are white (tint) and not metal
+            "optional_arrays": {"spec.tint": 1.0, "spec.metal": False} if self.specular is not None else {},
             "channels": self.channels,
         }
 

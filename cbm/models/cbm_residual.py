@@ -385,6 +385,7 @@ class ResidualModel:
             "n_coefficients": int(pm.get("n_coefficients", 0)) + self._own_numbers(),
             "coefficient_breakdown": {**pm.get("coefficient_breakdown", {}), "residual": self._own_numbers()},
             "shared_arrays": [PREFIX + k for k in pm.get("shared_arrays", [])] + ["res.centers"],
+            "optional_arrays": {PREFIX + k: v for k, v in pm.get("optional_arrays", {}).items()},
         }
 
 

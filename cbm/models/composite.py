@@ -45,6 +45,8 @@ class SumModel:
             "components": list(self.parts),
             "n_coefficients": int(sum(int(m.get("n_coefficients", 0)) for m in pm.values())),
             "shared_arrays": [f"{name}.{k}" for name, m in pm.items() for k in m.get("shared_arrays", [])],
+            "optional_arrays": {f"{name}.{k}": v for name, m in pm.items()
+                                for k, v in m.get("optional_arrays", {}).items()},
         }
 
 
