@@ -110,17 +110,25 @@ def render_many_for_file(model: Model, light_dirs: np.ndarray, fmt: str,
 
 
 def to_file_array(linear: np.ndarray, fmt: str, encoding: str) -> np.ndarray:
-    """One linear (H, W, C) render -> the array a ``fmt`` file stores for inputs of ``encoding``."""
-    x = np.nan_to_num(np.asarray(linear, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    """One linear (H, W, C) render -> the array a ``fmt`` file stores for inputs of ``encoding``: NaN and
+    infinities 0, then the codes of the values clipped to 0..1.
+
+    In place on one copy (a render is finite, as the model contract says: one pass checks that before the
+    non-finite values are replaced): 4 passes over the image instead of 9, the same codes."""
+    x = np.array(linear, np.float32)
+    if not np.isfinite(x).all():
+        np.nan_to_num(x, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     if fmt == "exr":
-        return x.astype(np.float32)
+        return x
     if encoding == "srgb":
         x = linear_to_srgb(x)
-    return _quantized(np.clip(x, 0.0, 1.0), fmt, encoding)
+    return _quantized(np.clip(x, 0.0, 1.0, out=x), fmt, encoding)
 
 
 def _quantized(x: np.ndarray, fmt: str, encoding: str) -> np.ndarray:
-    """Values in 0..1 -> the integer codes of a ``fmt`` file for inputs of ``encoding``."""
-    if fmt == "jpg" or (fmt == "png" and encoding == "srgb"):
-        return np.round(x * 255.0).astype(np.uint8)
-    return np.round(x * 65535.0).astype(np.uint16)
+    """Values in 0..1 (float32; overwritten) -> the integer codes of a ``fmt`` file for inputs of ``encoding``:
+    ``round(x * 255)`` or ``round(x * 65535)`` in float32 (half to even), as integers."""
+    scale = 255.0 if fmt == "jpg" or (fmt == "png" and encoding == "srgb") else 65535.0
+    x = np.multiply(x, np.float32(scale), out=x) if x.dtype == np.float32 else x * scale
+    np.rint(x, out=x)
+    return x.astype(np.uint8 if scale == 255.0 else np.uint16)
