@@ -5,7 +5,8 @@ of :func:`cbm.shadows.tan_horizon` is ~400 whole-image numpy passes per azimuth;
 the L2 cache, and a render of new lights from a model file spent 63% of its time there. Compiled, each row of
 the result stays in L1 while every step is applied to it: 3.9x faster at 1024^2.
 
-The kernels do the fallback's float32 operations in its order, without fast-math (so no fused multiply-adds),
+The residual's render layout (``gather_rows_t``) is a copy: bitwise the fallback's. The march's kernel does the
+fallback's float32 operations in its order, without fast-math (so no fused multiply-adds),
 and take the running maximum with ``np.maximum`` as the fallback does (a ``a if a > b else b`` select is a
 branch that LLVM does not vectorize: 3x slower). The results are bitwise the same but for the sign of a zero
 where a +0 and a -0 sample tie (numpy's own SIMD and scalar loops differ there), and the tests compare them.
@@ -76,4 +77,16 @@ def _compile(numba: Any) -> dict[str, Callable[..., Any]]:
                         s = (r[j] - hi[j]) * t_inv
                         b[j] = np.maximum(b[j], s)
 
-    return {"march": march}
+    @njit  # type: ignore[untyped-decorator]
+    def gather_rows_t(a, p0, idx, out):  # type: ignore[no-untyped-def]
+        # cbm.models.cbm_residual._BandResidual's block: out[j, q * C + ch] = a[p0 + idx[q], j, ch], the rows
+        # idx of a (P, N, C) gathered and transposed in one pass (numpy: a gather, then a transposing copy of
+        # 12-byte pieces, 4-8x slower). Each source row is read once; the N output rows are written in step
+        n, c = a.shape[1], a.shape[2]
+        for q in range(idx.shape[0]):
+            src = a[p0 + idx[q]]
+            for j in range(n):
+                for ch in range(c):
+                    out[j, q * c + ch] = src[j, ch]
+
+    return {"march": march, "gather_rows_t": gather_rows_t}

@@ -181,3 +181,37 @@ def test_compiled_march_is_the_numpy_march_bitwise(azimuth: float, monkeypatch: 
     wall[:, 8] = 4.0
     t = shadows.tan_horizon(wall, 0.0)
     assert t[1, 4] == pytest.approx(1.0) and t[1, 0] == pytest.approx(0.5) and t[1, 10] == 0.0  # flat beyond the wall
+
+
+def test_compiled_residual_layout_is_the_numpy_layout(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The residual's render layout (cbm_residual._BandResidual: per band, its pixels with a residual sorted
+    by kernel width, their weights transposed to (N, pixels * C)) gathered by the numba kernel is the numpy
+    gather's, bitwise, and the pixels find their own weights in it."""
+    from cbm import _kernels
+    from cbm.models import cbm_residual
+
+    monkeypatch.delenv("CBM_NUMBA", raising=False)
+    if _kernels.kernels() is None:
+        pytest.skip("numba not installed (the 'fast' extra): only the numpy layout exists")
+    rng = np.random.default_rng(5)
+    h, w, n, c = 13, 17, 9, 3
+    alpha = rng.normal(size=(h, w, n, c)).astype(np.float32)
+    grid = [(0.3, 1e-3), (0.3, 1e-2), (0.6, 1e-3), (1.2, 1e-1)]
+    choice = rng.integers(0, len(grid) + 1, (h, w)).astype(np.uint8)
+    choice[:4] = 2  # a band where every pixel has a residual of one width
+    monkeypatch.setattr(cbm_residual, "LAYOUT_KERNEL_VALUES", 0)
+    got = cbm_residual._BandResidual(alpha, choice, grid, rows=4)
+    monkeypatch.setenv("CBM_NUMBA", "0")
+    want = cbm_residual._BandResidual(alpha, choice, grid, rows=4)
+    assert len(got.bands) == len(want.bands) == 4
+    for (gb, gs, gw), (wb, ws, ww) in zip(got.bands, want.bands, strict=True):
+        assert gb.dtype == np.float32 and np.array_equal(gb.view(np.uint32), wb.view(np.uint32)) and gs == ws
+        assert (gw is None and ww is None) or np.array_equal(gw, ww)
+    # band 1 (rows 4..7): each pixel with a residual finds its weights at its place in the block
+    block, _, where = got.bands[1]
+    flat = alpha[4:8].reshape(-1, n, c)
+    has = choice[4:8].ravel() > 0
+    assert where is not None and has.any()
+    cols = block.reshape(n, -1, c)
+    for p in np.flatnonzero(has):
+        assert np.array_equal(cols[:, where[p]], flat[p])

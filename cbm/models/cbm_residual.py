@@ -48,6 +48,7 @@ from typing import Any, TypeVar, cast
 import numpy as np
 from scipy import ndimage
 
+from cbm import _kernels
 from cbm import models as registry
 from cbm.data import FitInput
 from cbm.errors import InputError
@@ -395,6 +396,9 @@ class ResidualModel:
         return int(n * c + 1 + (self.base is not None) + (0 if self.trend is None else 3 * c))
 
 
+LAYOUT_KERNEL_VALUES = 1 << 24  # residual weights from which _BandResidual loads the compiled gather
+
+
 class _BandResidual:
     """The kernel residual's weights for a render in bands of ``rows`` image rows: per band, its pixels with a
     residual sorted by kernel width, their weights as one (N, pixels * C) float32 block (one BLAS product per
@@ -407,6 +411,9 @@ class _BandResidual:
         self.widths = sorted({e for e, _ in grid})
         width_of = np.array([-1] + [self.widths.index(e) for e, _ in grid], np.intp)  # per choice code
         a = np.asarray(alpha).reshape(h * w, n, c)
+        # the compiled gather (cbm._kernels; the same values) where the weights are float32 and many enough
+        # to repay numba's import: 4-8x the numpy gather and transposing copy, 0.9 of a cold 1024^2 render's s
+        fast = _kernels.kernels(load=a.size >= LAYOUT_KERNEL_VALUES) if a.dtype == np.float32 else None
         group = width_of[np.asarray(choice).ravel()]
         self.bands: list[tuple[np.ndarray, list[tuple[int, int, int]], np.ndarray | None]] = []
         for r0 in range(0, h, rows):
@@ -415,7 +422,11 @@ class _BandResidual:
             order = np.argsort(np.where(g < 0, len(self.widths), g), kind="stable")
             counts = np.bincount(g[g >= 0], minlength=len(self.widths))
             k = int(counts.sum())
-            block = np.ascontiguousarray(a[p0:p1][order[:k]].transpose(1, 0, 2), np.float32).reshape(n, k * c)
+            if fast is not None:
+                block = np.empty((n, k * c), np.float32)
+                fast["gather_rows_t"](a, p0, order[:k].astype(np.int64), block)
+            else:
+                block = np.ascontiguousarray(a[p0:p1][order[:k]].transpose(1, 0, 2), np.float32).reshape(n, k * c)
             ends = np.cumsum(counts)
             segs = [(i, int(e - cnt), int(e)) for i, (cnt, e) in enumerate(zip(counts, ends, strict=True)) if cnt]
             where = np.full(p1 - p0, k, np.intp)  # the zero row
