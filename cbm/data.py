@@ -253,11 +253,20 @@ def all_below(codes: np.ndarray, limit: int, out: np.ndarray | None = None) -> n
     return res
 
 
+def all_finite(a: np.ndarray) -> bool:
+    """True when no value of the float array ``a`` is NaN or infinite, in one fast reduction: its sum is
+    finite if every value is (NaN and infinities propagate). A sum that overflows says False for finite
+    values: callers then take their slow path (a mask, a replacement), which is right either way."""
+    if a.size == 0:
+        return True
+    with np.errstate(over="ignore", invalid="ignore"):  # inf - inf, an overflow: not finite, no warning
+        return bool(np.isfinite(np.add.reduce(a, axis=None)))
+
+
 def _nonfinite_pixels(a: np.ndarray) -> np.ndarray:
-    """(..., C) -> (...) True where some channel is NaN/inf. Two fast reductions first (min and max are
-    finite iff every value is; NaN propagates): the per-pixel mask, a slow reduce over the short last axis,
-    is only built when something is not finite."""
-    if a.size == 0 or (np.isfinite(a.min()) and np.isfinite(a.max())):
+    """(..., C) -> (...) True where some channel is NaN/inf. One fast reduction first (:func:`all_finite`):
+    the per-pixel mask, a slow reduce over the short last axis, is only built when something is not finite."""
+    if all_finite(a):
         return np.zeros(a.shape[:-1], bool)
     return np.asarray(~np.isfinite(a).all(axis=-1))
 

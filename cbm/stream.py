@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cbm.data import FitInput
+from cbm.data import FitInput, all_finite
 from cbm.model import Model
 
 KINDS = ("ptm", "hsh2", "hsh3")
@@ -170,7 +170,7 @@ class LiveBasisFit:
         acc = self._acc
         n = len(self.light_dirs)
         if self._solver is None or acc is None or self._added != set(range(n)) or inp.global_ is None or \
-                tuple(inp.shape) != tuple(self._shape) or not (np.isfinite(acc.min()) and np.isfinite(acc.max())):
+                tuple(inp.shape) != tuple(self._shape) or not all_finite(acc):
             return None
         m, level0 = self._solver
         h, w, c = self._shape

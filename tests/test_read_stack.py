@@ -64,3 +64,22 @@ def test_nonfinite_pixels_still_masked() -> None:
     assert inp.valid is not None and int((~inp.valid).sum()) == 2
     assert not inp.valid[1, 2, 3] and not inp.valid[0, 0, 0] and np.isfinite(inp.direct).all()
     assert make_fit_input(np.tile([0.0, 0.0, 1.0], (2, 1)), np.ones((2, 3, 4, 3), np.float32)).valid is None
+
+
+def test_finiteness_is_one_reduction_and_an_overflowing_sum_still_gives_the_right_answer() -> None:
+    """all_finite: False for any NaN or infinity (also +inf and -inf together); for finite values whose sum
+    overflows it says False, and its callers' slow paths then give what the values are (no mask, unchanged)."""
+    from cbm.data import all_finite
+    from cbm.models import apply_intensities
+
+    a = np.ones((2, 3, 4, 3), np.float32)
+    assert all_finite(a) and all_finite(np.zeros((0, 3), np.float32))
+    for bad in ([np.nan], [np.inf], [-np.inf], [np.inf, -np.inf]):
+        b = a.copy()
+        b.flat[[5, 17][:len(bad)]] = bad
+        assert not all_finite(b)
+    huge = np.full((2, 3, 4, 3), 3e38, np.float32)  # finite, but the sum overflows
+    assert not all_finite(huge)
+    inp = make_fit_input(np.tile([0.0, 0.0, 1.0], (2, 1)), huge)
+    assert inp.valid is None  # no sample masked
+    assert np.array_equal(apply_intensities(huge, None, False), huge)

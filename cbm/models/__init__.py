@@ -35,6 +35,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from cbm.data import all_finite
 from cbm.errors import InputError
 
 
@@ -207,7 +208,7 @@ def apply_intensities(images: np.ndarray, intensities: np.ndarray | None, combin
         out = out * k[:, None, None, :]
     if combine:
         out = out.sum(axis=0, keepdims=True, dtype=np.float32)
-    if out.size and not (np.isfinite(out.min()) and np.isfinite(out.max())):  # NaN propagates; no mask made
+    if not all_finite(out):  # one reduction; no mask made
         out = np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
     return out.astype(np.float32, copy=False)
 

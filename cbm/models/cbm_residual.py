@@ -50,7 +50,7 @@ from scipy import ndimage
 
 from cbm import _kernels
 from cbm import models as registry
-from cbm.data import FitInput
+from cbm.data import FitInput, all_finite
 from cbm.errors import InputError
 from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
@@ -338,7 +338,7 @@ class ResidualModel:
             if plane is None or not plane.all():
                 masks = {k: (None if bb is None or not idx else np.isin(bb, idx)) for k, idx in index.items()}
                 cbm_render.render_band(phys, l, r0, r1, shadow, dst, **masks)
-                if not (np.isfinite(dst.min()) and np.isfinite(dst.max())):  # as apply_intensities cleans a part
+                if not all_finite(dst):  # as apply_intensities cleans a part
                     np.nan_to_num(dst, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
                 if encode_physics:
                     dst[...] = encode(dst)
