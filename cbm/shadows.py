@@ -657,13 +657,13 @@ def fit_height_scalars(th: np.ndarray, y: np.ndarray, w: np.ndarray, el: np.ndar
     y_s, w_s = np.ascontiguousarray(y), np.ascontiguousarray(w)
 
     def grid_errors(s: float) -> list[float]:  # error of each softness at height scale s
-        z = np.empty(y_s.shape)  # float64, like el
+        # the sigmoid in float32, the precision of the error it feeds (float64's tanh is 5x slower: the grid's
+        # 408 passes over the sample were most of a small image's CBM fit)
         v = np.empty(y_s.shape, np.float32)
-        rel_s = el[:, None] - np.arctan(s * th)
+        rel_s = (el[:, None] - np.arctan(s * th)).astype(np.float32)
         out = []
         for sd in softness_deg:
-            _sigmoid(np.divide(rel_s, np.radians(sd), out=z), out=z)
-            np.copyto(v, z, casting="same_kind")
+            _sigmoid(np.divide(rel_s, np.float32(np.radians(sd)), out=v), out=v)
             v -= y_s
             np.square(v, out=v)
             v *= w_s
