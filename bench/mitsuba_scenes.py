@@ -571,7 +571,9 @@ def main(argv: list[str] | None = None) -> int:
             elif cell.get("rmse") is None:
                 cells.append(f"{'failed':>20s}")
             else:
-                cells.append(f"{255 * cell['rmse']:6.2f} ({cell['vs_best_classic']:4.2f}x; {cell['sharpness']:4.2f})")
+                ratio = cell["vs_best_classic"]  # None when --models names no classic model
+                cells.append(f"{255 * cell['rmse']:6.2f} ({'-' if ratio is None else f'{ratio:4.2f}'}x; "
+                             f"{cell['sharpness']:4.2f})")
         print(f"{ds.name:16s} " + " ".join(f"{c:>20s}" for c in cells))
     if noise:
         print("\nRender noise (two sampler seeds; relative RMS, and absolute x255):")

@@ -1329,6 +1329,31 @@ METAL_SAMPLE_PIXELS = 1024  # pixels (a strided grid) the anisotropy is chosen o
 METAL_MIN_PIXELS = 64  # fewer metal pixels than this in a band: an isotropic lobe (too few to tell a direction)
 
 
+METAL_SCREEN_MIN = 1 << 14  # metal candidates from which the search first runs on a sample of blocks
+METAL_SCREEN_BLOCK = 16  # the sample's blocks (px), one in METAL_SCREEN_STRIDE^2 of the image's
+METAL_SCREEN_STRIDE = 3
+
+
+def metal_screen(cand: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The screen of :func:`with_metal`: the candidates (flat indices of the (H, W) mask ``cand``) in every
+    :data:`METAL_SCREEN_STRIDE`-th block of :data:`METAL_SCREEN_BLOCK` px each way, and those of them whose
+    whole ``window`` lies in their block. The metal fit and decision of a pixel read only its window (the
+    pooled errors and widths, the peak cap), so the second set is decided on the sample as the search of all
+    the candidates decides it. None where the image holds no such block interior."""
+    H, W = cand.shape
+    b, k, r = METAL_SCREEN_BLOCK, METAL_SCREEN_STRIDE, window // 2
+
+    def axis(n: int) -> tuple[np.ndarray, np.ndarray]:
+        i = np.arange(n)
+        inside = (i // b) % k == k // 2
+        return inside, inside & (i % b >= r) & (i % b < b - r)
+
+    (rin, rcore), (cin, ccore) = axis(H), axis(W)
+    sample = np.flatnonzero(cand & rin[:, None] & cin[None, :])
+    core = np.flatnonzero(cand & rcore[:, None] & ccore[None, :])
+    return (sample, core) if core.size else None
+
+
 def with_metal(lobe: SpecularLobe, coef: np.ndarray, lum: np.ndarray, rgb: np.ndarray, weight: np.ndarray,
                visibility: np.ndarray, light_dirs: np.ndarray, base_kind: str,
                camera: tuple[float, float, float] | None, rows: np.ndarray, aniso: Anisotropy | None = None,
@@ -1346,6 +1371,12 @@ def with_metal(lobe: SpecularLobe, coef: np.ndarray, lum: np.ndarray, rgb: np.nd
     misses more than :data:`METAL_CANDIDATE_FRACTION` of the data's energy are candidates (none: nothing
     is fitted). ``aniso``: the metal lobe's anisotropy, or None to choose it (:func:`choose_anisotropy`,
     on a strided sample of ~:data:`METAL_SAMPLE_PIXELS` pixels) where metal pixels are found.
+    With :data:`METAL_SCREEN_MIN` candidates or more, the search first runs on a sample of blocks
+    (:func:`metal_screen`, a ninth of the image): where no block interior turns out metal, the image gets no
+    metal lobe and the rest is not searched (on real captures 90-100% of the pixels can be candidates, the
+    search was two thirds of a fit, and it found a pixel or none); otherwise every candidate is searched, as
+    without the screen. So a metal area that holds no block interior (under ~40 px across, between blocks)
+    is missed when it is the image's only one.
     Returns the lobe (``metal`` set where chosen; unchanged if none), the base coefficients (0 at metal
     pixels) and the anisotropy used (None when no pixel is metal).
     """
@@ -1359,7 +1390,7 @@ def with_metal(lobe: SpecularLobe, coef: np.ndarray, lum: np.ndarray, rgb: np.nd
         return lobe, coef, None
     px = np.flatnonzero(cand)
 
-    def decide(a: Anisotropy | None) -> tuple[MetalFit, np.ndarray]:
+    def decide(a: Anisotropy | None, px: np.ndarray = px) -> tuple[MetalFit, np.ndarray]:
         f = fit_metal(lum, rgb, weight, None, light_dirs, (H, W), shape, camera, rows, a, window=window, pixels=px)
         metal = np.zeros(P, bool)
         metal[px] = (window_mean(f.err, px, (H, W), window)[px] < window_mean(err_d[px], px, (H, W), window)[px]) & (
@@ -1370,6 +1401,9 @@ def with_metal(lobe: SpecularLobe, coef: np.ndarray, lum: np.ndarray, rgb: np.nd
             getattr(full, name)[px] = getattr(f, name)
         return full, metal
 
+    screen = metal_screen(cand.reshape(H, W), window) if px.size >= METAL_SCREEN_MIN else None
+    if screen is not None and not decide(aniso or Anisotropy(), screen[0])[1][screen[1]].any():
+        return lobe, coef, None  # no metal where the screen's blocks decide as the whole search would
     fit, metal = decide(aniso or Anisotropy())
     if not metal.any():
         return lobe, coef, None

@@ -139,3 +139,56 @@ def test_abrupt_pore_brightening_on_a_lambertian_surface_gets_no_lobe_but_a_high
     assert lobe0.present[pores].mean() > 0.5
     # the highlight is the same either way
     np.testing.assert_allclose(lobe.eta[glossy], lobe0.eta[glossy], rtol=1e-5)
+
+
+def test_the_metal_screen_samples_blocks_whose_interiors_hold_whole_windows():
+    from cbm.specular import METAL_SCREEN_BLOCK, metal_screen
+
+    cand = np.ones((70, 100), bool)
+    cand[40:44, 50:52] = False
+    sample, core = metal_screen(cand, 7)
+    b = METAL_SCREEN_BLOCK
+    ys, xs = np.divmod(sample, 100)
+    assert set(np.unique(ys // b)) == {1, 4} and set(np.unique(xs // b)) == {1, 4}  # every third block
+    assert np.all(cand.ravel()[sample]) and np.isin(core, sample).all()
+    inside = np.zeros(70 * 100, bool)
+    inside[sample] = True
+    inside = inside.reshape(70, 100)
+    for p in core:  # each interior pixel's 7 x 7 window lies in the sample's blocks, wholly
+        y, x = divmod(int(p), 100)
+        win = cand[y - 3:y + 4, x - 3:x + 4]
+        assert np.array_equal(inside[y - 3:y + 4, x - 3:x + 4], win)
+    assert metal_screen(np.ones((18, 100), bool), 7) is None  # no block interior: no screen
+
+
+def test_the_metal_screen_keeps_a_metal_and_skips_the_search_where_there_is_none(monkeypatch):
+    """With the screen on (its threshold lowered to these small images): a brushed metal, which the screen
+    finds, is fitted bitwise as without the screen; a glossy dielectric whose every pixel is a candidate gets
+    no metal lobe, and only the screen's ninth of the image is searched."""
+    from cbm import specular
+
+    n, fit_l, held_l, direct = brushed_case(40, 40)
+    d = direct(fit_l)
+    inp = make_fit_input(fit_l, d, np.zeros_like(d))
+    kw = {"spec_camera": "distant", "spec_shape": "ggx"}
+    monkeypatch.setattr(specular, "METAL_SCREEN_MIN", 1 << 30)
+    off = fit_cbm(inp, CONFIGS["cbm-phys"], **kw).arrays()
+    monkeypatch.setattr(specular, "METAL_SCREEN_MIN", 0)
+    searched: list[int] = []
+    fit_metal = specular.fit_metal
+    monkeypatch.setattr(specular, "fit_metal",
+                        lambda *a, **k: (searched.append(len(k["pixels"])), fit_metal(*a, **k))[1])
+    on = fit_cbm(inp, CONFIGS["cbm-phys"], **kw).arrays()
+    assert searched[0] < 40 * 40 / 4 and max(searched) > 0.9 * 40 * 40  # the screen, then the whole search
+    assert on["spec.metal"].mean() > 0.9
+    assert sorted(on) == sorted(off) and all(np.array_equal(on[k], off[k]) for k in off)
+    # a dielectric: lambertian plus a lobe, noisy, so that the dielectric model misses > 2% of the energy
+    nd = bumpy_normals(40, 40, seed=4, amp=0.2)
+    lam = np.clip(fit_l @ (0.5 * nd.reshape(-1, 3)).T, 0, None).reshape(len(fit_l), 40, 40)
+    img = lam + 0.5 * ggx(fit_l, nd, 0.2)
+    img = img * (1 + 0.15 * np.random.default_rng(1).standard_normal(img.shape))
+    rgb = np.repeat(np.clip(img, 0, None)[..., None], 3, -1).astype(np.float32)
+    searched.clear()
+    m = fit_cbm(make_fit_input(fit_l, rgb, np.zeros_like(rgb)), CONFIGS["cbm-phys"], **kw)
+    assert searched and max(searched) < 40 * 40 / 4  # only the screen ran
+    assert m.specular is None or m.specular.metal is None
