@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from cbm.data import all_finite
 from cbm.errors import InputError
 from cbm.model import DEFAULT_RENDER_PIXELS, Model, linear_to_srgb
 
@@ -116,7 +117,7 @@ def to_file_array(linear: np.ndarray, fmt: str, encoding: str) -> np.ndarray:
     In place on one copy (a render is finite, as the model contract says: one pass checks that before the
     non-finite values are replaced): 4 passes over the image instead of 9, the same codes."""
     x = np.array(linear, np.float32)
-    if not np.isfinite(x).all():
+    if not all_finite(x):
         np.nan_to_num(x, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     if fmt == "exr":
         return x
@@ -129,6 +130,6 @@ def _quantized(x: np.ndarray, fmt: str, encoding: str) -> np.ndarray:
     """Values in 0..1 (float32; overwritten) -> the integer codes of a ``fmt`` file for inputs of ``encoding``:
     ``round(x * 255)`` or ``round(x * 65535)`` in float32 (half to even), as integers."""
     scale = 255.0 if fmt == "jpg" or (fmt == "png" and encoding == "srgb") else 65535.0
-    x = np.multiply(x, np.float32(scale), out=x) if x.dtype == np.float32 else x * scale
+    np.multiply(x, np.float32(scale), out=x)
     np.rint(x, out=x)
     return x.astype(np.uint8 if scale == 255.0 else np.uint16)

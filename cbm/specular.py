@@ -1128,12 +1128,11 @@ def _metal_errors(y: np.ndarray, wv: np.ndarray, yy: np.ndarray, lights: np.ndar
                   views: np.ndarray | None, deltas: np.ndarray, tail: float, aniso: Anisotropy | None,
                   cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Squared error and least-squares peak (len(deltas), B) of the lobe around normals ``m`` (B, 3) for the
-    weighted targets ``y`` (N, B) (``wv`` (N, B): weight times shadow term, ``yy`` (B,) the weighted sum
-    of y^2), the peak at most ``cap`` (B,)."""
+    weighted targets ``y`` (N, B) float64 (``wv`` (N, B): weight times shadow term, ``yy`` (B,) the weighted
+    sum of y^2), the peak at most ``cap`` (B,)."""
     err = np.empty((len(deltas), m.shape[0]))
     eta = np.empty_like(err)
     geometry = _metal_geometry(lights, m, views, aniso)
-    y = np.asarray(y, np.float64)  # (a no-op for _search_normals' float64 y)
     for k, dl in enumerate(deltas):
         # the sums in float64 of float64 operands: bitwise einsum(..., dtype=float64) of the float32 ones (a
         # float32 product is exact in float64), without einsum's buffered casts: 1.7x faster

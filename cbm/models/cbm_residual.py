@@ -424,7 +424,7 @@ class _BandResidual:
             k = int(counts.sum())
             if fast is not None:
                 block = np.empty((n, k * c), np.float32)
-                fast["gather_rows_t"](a, p0, order[:k].astype(np.int64), block)
+                fast["gather_rows_t"](a, p0, order[:k].astype(np.int64, copy=False), block)
             else:
                 block = np.ascontiguousarray(a[p0:p1][order[:k]].transpose(1, 0, 2), np.float32).reshape(n, k * c)
             ends = np.cumsum(counts)
