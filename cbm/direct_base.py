@@ -30,6 +30,7 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from cbm.colour import REC709, luminance
+from cbm.data import all_finite
 
 __all__ = [
     "LUMA",
@@ -242,6 +243,13 @@ def _solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
+def _finite64(a: np.ndarray) -> np.ndarray:
+    """A float64 copy of ``a`` with NaN 0 and infinities the largest finite values (``np.nan_to_num``), the
+    replacement only where something is not finite (one fast check)."""
+    x = np.array(a, np.float64)
+    return x if all_finite(x) else np.nan_to_num(x, copy=False)
+
+
 JOINT_BLOCK = 8192  # pixels per block of joint_lstsq: its float64 copies are (N, 8192, F), not (N, P, F)
 
 
@@ -255,11 +263,13 @@ def joint_lstsq(X: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: np.ndarray) 
     out = np.empty((P, F), np.float32)
     for p0 in range(0, P, JOINT_BLOCK):
         s = slice(p0, min(P, p0 + JOINT_BLOCK))
-        Xs = np.nan_to_num(X[:, s].astype(np.float64))
-        ws = np.clip(np.nan_to_num(w[:, s].astype(np.float64)), 0.0, None)
-        ys = np.nan_to_num(y[:, s].astype(np.float64))
-        A = np.einsum("np,npf,npg->pfg", ws, Xs, Xs)
-        b = np.einsum("np,npf,np->pf", ws, Xs, ys)
+        Xs, ws, ys = (_finite64(a[:, s]) for a in (X, w, y))
+        np.clip(ws, 0.0, None, out=ws)
+        # the normal equations as batched products per pixel, (F, N) x (N, F): 2x the three-operand einsums
+        xt = np.ascontiguousarray(Xs.transpose(1, 0, 2))  # (P, N, F)
+        wxt = (xt * ws.T[:, :, None]).transpose(0, 2, 1)
+        A = np.matmul(wxt, xt)
+        b = np.matmul(wxt, ys.T[:, :, None])[..., 0]
         tr = np.trace(A, axis1=1, axis2=2) / F
         A += (tr[:, None, None] + 1e-12) * np.diag(np.asarray(ridge, dtype=np.float64))[None] + 1e-12 * np.eye(F)
         out[s] = np.linalg.solve(A, b[..., None])[..., 0]
