@@ -263,7 +263,7 @@ def all_finite(a: np.ndarray) -> bool:
         return bool(np.isfinite(np.add.reduce(a, axis=None)))
 
 
-def _nonfinite_pixels(a: np.ndarray) -> np.ndarray:
+def nonfinite_pixels(a: np.ndarray) -> np.ndarray:
     """(..., C) -> (...) True where some channel is NaN/inf. One fast reduction first (:func:`all_finite`):
     the per-pixel mask, a slow reduce over the short last axis, is only built when something is not finite."""
     if all_finite(a):
@@ -296,9 +296,9 @@ def make_fit_input(light_dirs: np.ndarray, direct: np.ndarray, global_: np.ndarr
     v = None if valid is None else np.asarray(valid, bool)
     r = None if reasons is None else np.asarray(reasons, np.uint8)
     if not finite:
-        bad = _nonfinite_pixels(d)
+        bad = nonfinite_pixels(d)
         if g is not None and g.shape == d.shape:
-            bad |= _nonfinite_pixels(g)
+            bad |= nonfinite_pixels(g)
         if bad.any():
             d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
             if g is not None:

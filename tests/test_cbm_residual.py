@@ -9,7 +9,7 @@ import pytest
 from cbm.data import FitInput, make_fit_input
 from cbm.fit import fit, fit_model
 from cbm.io.modelfile import load_model, save_model
-from cbm.models.cbm_residual import ResidualModel, _kernel, loo_kernel_ridge, rbf_loo, residual_grid
+from cbm.models.cbm_residual import ResidualModel, _fit_trend, _kernel, loo_kernel_ridge, rbf_loo, residual_grid
 from cbm.models.rbf import fit_rbf
 from tests.test_validated import dome, held_lights  # the benches' fit set, and held-out lights
 
@@ -44,14 +44,20 @@ def split(images: np.ndarray, n: int) -> tuple[FitInput, np.ndarray]:
 
 
 # ---- the closed form ----------------------------------------------------------------------------------------
-def test_leave_one_out_is_exact():
-    """The closed-form LOO error equals refitting the kernel ridge without each light, for every grid point."""
+@pytest.mark.parametrize("weights", ["mixed", "all valid", "none given"])
+def test_leave_one_out_is_exact(weights: str):
+    """The closed-form LOO error equals refitting the kernel ridge without each light, for every grid point:
+    pixels with invalid samples (weighted squares of the errors), pixels whose samples are all valid (the
+    quadratic forms), and both in one block."""
     rng = np.random.default_rng(0)
     l = dome(20).astype(np.float64)
     r = rng.normal(size=(20, 5, 3))
     w = (rng.uniform(size=(20, 5)) > 0.2).astype(float)
+    w[:, [0, 3]] = 1.0
+    if weights != "mixed":
+        w[:] = 1.0
     grid = residual_grid(l, (0.75, 2.0), (1e-3, 0.3))
-    sse, solvers = loo_kernel_ridge(l, r, grid, w, dtype=np.float64)
+    sse, solvers = loo_kernel_ridge(l, r, grid, None if weights == "none given" else w, dtype=np.float64)
     np.testing.assert_allclose(sse[0], (w * (r**2).sum(-1)).sum(0))
     for g, (eps, lam) in enumerate(grid):
         brute = np.zeros(5)
@@ -63,6 +69,39 @@ def test_leave_one_out_is_exact():
             brute += w[i] * ((r[i] - pred) ** 2).sum(-1)
         np.testing.assert_allclose(sse[g + 1], brute, rtol=1e-6)
         np.testing.assert_allclose(solvers[g], np.linalg.inv(_kernel(l, l, eps) + lam * np.eye(20)), atol=1e-8)
+
+
+def test_quadratic_forms_equal_the_weighted_squares_across_blocks():
+    """The quadratic forms (pixels whose weights are all 1) give the weighted squares' errors, over more pixels
+    than a block (weights of 2 take the other path: twice the errors)."""
+    rng = np.random.default_rng(5)
+    l = dome(12).astype(np.float64)
+    r = rng.normal(size=(12, 5000, 3)).astype(np.float32)
+    grid = residual_grid(l, (0.75, 2.0), (1e-3, 0.3))
+    sse, _ = loo_kernel_ridge(l, r, grid)
+    twice, _ = loo_kernel_ridge(l, r, grid, np.full((12, 5000), 2.0), dtype=np.float64)
+    np.testing.assert_allclose(2 * sse, twice, rtol=1e-9)
+
+
+def test_trend_is_each_pixels_weighted_least_squares_plane():
+    """_fit_trend's plane c0 + c1 lx + c2 ly per pixel and channel is the least-squares fit through that pixel's
+    valid samples (with its tiny ridge), also where a pixel has fewer than 3 valid lights."""
+    rng = np.random.default_rng(3)
+    l = dome(20).astype(np.float64)
+    t = rng.normal(size=(20, 2, 3, 3)).astype(np.float32)
+    ok = rng.uniform(size=(20, 2, 3)) > 0.3
+    ok[:, 0, 0] = True
+    ok[:, 1, 2] = False
+    ok[[2, 7], 1, 2] = True  # 2 valid lights: the ridge keeps it finite
+    got = _fit_trend(l, t, ok)
+    f = np.stack([np.ones(20), l[:, 0], l[:, 1]], axis=1)
+    for y in range(2):
+        for x in range(3):
+            wv = ok[:, y, x].astype(np.float64)
+            a = (f * wv[:, None]).T @ f + 1e-6 * np.eye(3)
+            want = np.linalg.solve(a, (f * wv[:, None]).T @ t[:, y, x].astype(np.float64))
+            np.testing.assert_allclose(got[y, x], want, rtol=1e-5, atol=1e-6)
+    assert np.isfinite(got).all()
 
 
 def test_rbf_leave_one_out_is_exact():

@@ -50,7 +50,7 @@ from scipy import ndimage
 
 from cbm import _kernels
 from cbm import models as registry
-from cbm.data import FitInput, all_finite
+from cbm.data import FitInput, all_finite, nonfinite_pixels
 from cbm.errors import InputError
 from cbm.fitspace import decode, encode, fitted_values, resolve_saturated, resolve_space
 from cbm.models import FittedModel, apply_intensities, check_light_dirs, register
@@ -125,7 +125,8 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
     weight : (N, P), optional
         1 where a sample counts in the error (valid), 0 where not; default all.
     dtype : numpy float type
-        Of the products over the pixels (float32: half the time; the eigendecompositions are float64).
+        Of the products over the pixels where some weight is not 1 (float32: half the time; the
+        eigendecompositions, and the quadratic forms of the pixels whose weights are all 1, are float64).
 
     Returns
     -------
@@ -140,10 +141,12 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
     rr: np.ndarray = np.asarray(r, dtype).reshape(n, p * c)
     w: np.ndarray = np.ones((n, p), dtype) if weight is None else np.asarray(weight, dtype)
     # per grid point, from one eigendecomposition per width shared by all pixels: the LOO errors are
-    # m @ (shrink * z), z = u^T r, m = u / diag(I - H) (I - H in the eigenbasis is diag(shrink))
+    # e = m @ (shrink * z), z = u^T r, m = u / diag(I - H) (I - H in the eigenbasis is diag(shrink)), i.e.
+    # e = b r with b = diag(I - H)^-1 (I - H)
     solvers: list[np.ndarray] = []
     steps: list[tuple[int, np.ndarray, np.ndarray]] = []  # (width index, shrink[:, None], m) per grid point
     widths: list[np.ndarray] = []  # u^T per width, in ``dtype``
+    forms: list[np.ndarray] = [np.eye(n)]  # b^T b per grid point (row 0: no residual, e = r)
     current: tuple[float, np.ndarray, np.ndarray] | None = None
     for eps, lam in grid:
         if current is None or current[0] != eps:
@@ -156,6 +159,17 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
         one_minus_h = (u * u) @ shrink  # diag(I - H) >= lam / (s_max + lam) > 0
         steps.append((len(widths) - 1, shrink.astype(dtype)[:, None], (u / one_minus_h[:, None]).astype(dtype)))
         solvers.append((u / (s + lam)) @ u.T)
+        b = ((u * shrink) @ u.T) / one_minus_h[:, None]
+        forms.append(b.T @ b)
+    # where every light of a pixel counts (weight 1), its pooled error is the quadratic form r^T (b^T b) r:
+    # one float64 product of the forms' upper triangles (1 + G, T) with the pixels' channel-summed products of
+    # light pairs (T, pixels), T = n (n + 1) / 2, in place of a float32 product and a float64 square per grid
+    # point. 2.5x less time, and closer to the exact errors (float32 products of float32 values are exact in
+    # float64); elsewhere the weighted squares of the errors themselves
+    iu = np.triu_indices(n)
+    quad = np.array([f[iu] for f in forms])
+    quad[:, iu[0] != iu[1]] *= 2.0
+    full = np.ones(p, bool) if weight is None else (w == 1).all(axis=0)
 
     def pooled(e: np.ndarray, wk: np.ndarray) -> np.ndarray:
         # sum over lights and channels of w e^2 in float64, as channel passes (a float32 value's square is
@@ -167,18 +181,47 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
         sq *= wk
         return sq.sum(axis=0)
 
+    def quadratic(rk: np.ndarray) -> np.ndarray:  # (n, b, c) -> (1 + G, b)
+        out = np.empty((len(quad), rk.shape[1]))
+        for q0 in range(0, rk.shape[1], 2048):  # (the pairs of 2048 pixels stay in cache: 1.25x 4096)
+            rc = np.asarray(rk[:, q0:q0 + 2048], np.float64).transpose(2, 0, 1).copy()  # (c, n, b)
+            pairs = np.empty((len(iu[0]), rc.shape[2]))
+            t = 0
+            for k in range(n):
+                dst = pairs[t:t + n - k]
+                np.multiply(rc[0, k:], rc[0, k], out=dst)
+                for ch in range(1, c):
+                    dst += rc[ch, k:] * rc[ch, k]
+                t += n - k
+            np.matmul(quad, pairs, out=out[:, q0:q0 + 2048])
+        return np.maximum(out, 0.0, out=out)  # (>= 0: round-off of a form that is positive semi-definite)
+
+    def weighted(rk: np.ndarray, wk: np.ndarray) -> np.ndarray:  # (n, b * c), (n, b) -> (1 + G, b)
+        out = np.empty((1 + len(grid), wk.shape[1]))
+        out[0] = pooled(rk, wk)
+        zs = [ut @ rk for ut in widths]
+        for g, (wi, shrink_k, m) in enumerate(steps):
+            out[g + 1] = pooled(m @ (shrink_k * zs[wi]), wk)
+        return out
+
     # in blocks of pixels, so that each block's products and their squares stay in the CPU's cache: 2x
     # faster than whole-image passes. The blocks start at the input's first pixel, so a band fits alike
     # wherever it runs (a local tile, a Dask task); BLAS rounds a block's products like the whole's to 1e-7.
     sse = np.empty((1 + len(grid), p))
+    r3 = np.asarray(r).reshape(n, p, c)
     for p0 in range(0, p, LOO_BLOCK_PIXELS):
         p1 = min(p, p0 + LOO_BLOCK_PIXELS)
-        rk = np.ascontiguousarray(rr[:, p0 * c:p1 * c])
-        wk = w[:, p0:p1]
-        sse[0, p0:p1] = pooled(rk, wk)
-        zs = [ut @ rk for ut in widths]
-        for g, (wi, shrink_k, m) in enumerate(steps):
-            sse[g + 1, p0:p1] = pooled(m @ (shrink_k * zs[wi]), wk)
+        fk = full[p0:p1]
+        if fk.all():
+            sse[:, p0:p1] = quadratic(r3[:, p0:p1])
+            continue
+        if fk.any():
+            sel = p0 + np.flatnonzero(fk)
+            sse[:, sel] = quadratic(r3[:, sel])
+            rest = p0 + np.flatnonzero(~fk)
+            sse[:, rest] = weighted(np.ascontiguousarray(rr.reshape(n, p, c)[:, rest]).reshape(n, -1), w[:, rest])
+        else:
+            sse[:, p0:p1] = weighted(np.ascontiguousarray(rr[:, p0 * c:p1 * c]), w[:, p0:p1])
     return sse, solvers
 
 
@@ -702,7 +745,7 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", respons
     fin, target = fitted_values(inp, sp, resolve_saturated(None, sp))
     target = np.asarray(target, np.float32)
     valid = fin.valid_or_none()
-    ok = np.isfinite(target).all(-1)
+    ok = ~nonfinite_pixels(target)  # (one fast reduction where all is finite: not a reduce over C)
     if valid is not None:
         ok &= valid
     trend = _fit_trend(l, target, ok) if "trend" in alts else None
@@ -714,6 +757,8 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", respons
     rs, sses = [], []
     solvers: list[np.ndarray] = []
     rbf_coef: np.ndarray | None = None
+    # the physical alternatives in one banded pass, the terms they share evaluated once (2x three renders)
+    pre = _physical_renders(phys, l, [a for a in alts if a not in ("trend", "rbf")], response, sp)
     for name in alts:
         if name == "rbf":
             sse, rbf_coef = rbf_loo(l, target, ok, grid[-1])
@@ -721,8 +766,8 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", respons
             rs.append(np.zeros((n, 0, c), np.float32))
             sses.append(sse)
             continue
-        r = target - alternative_values(phys, name, l, response, sp, trend)
-        r = np.where((ok & np.isfinite(r).all(-1))[..., None], r, np.float32(0.0)).reshape(n, h * w, c)
+        r = target - (pre.pop(name) if name in pre else alternative_values(phys, name, l, response, sp, trend))
+        r = np.where((ok & ~nonfinite_pixels(r))[..., None], r, np.float32(0.0)).reshape(n, h * w, c)
         sse, solvers = loo_kernel_ridge(l, r, grid[:len(grid) - extra], ok.reshape(n, h * w))
         if extra:
             sse = np.concatenate([sse, np.full((1, h * w), UNAVAILABLE)])
@@ -823,8 +868,17 @@ def _fit_trend(l: np.ndarray, target: np.ndarray, ok: np.ndarray) -> np.ndarray:
     n, h, w, c = target.shape
     f = _trend_features(l)
     wt = ok.reshape(n, -1).astype(np.float64)
-    gram = np.einsum("np,nk,nl->pkl", wt, f, f) + 1e-6 * np.eye(3)
-    rhs = np.einsum("np,nk,npc->pkc", wt, f, target.reshape(n, -1, c).astype(np.float64))
+    p = wt.shape[1]
+    # the normal equations as two matrix products over the lights (4x the three-operand einsums)
+    iu = np.triu_indices(3)
+    upper = (f[:, iu[0]] * f[:, iu[1]]).T @ wt  # (6, P)
+    gram = np.empty((p, 3, 3))
+    gram[:, iu[0], iu[1]] = upper.T
+    gram[:, iu[1], iu[0]] = upper.T
+    gram += 1e-6 * np.eye(3)
+    wtt = target.reshape(n, -1, c).astype(np.float64)
+    wtt *= wt[..., None]
+    rhs = (f.T @ wtt.reshape(n, -1)).reshape(3, p, c).transpose(1, 0, 2)
     return np.linalg.solve(gram, rhs).astype(np.float32).reshape(h, w, 3, c)
 
 
