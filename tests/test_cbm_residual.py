@@ -9,7 +9,15 @@ import pytest
 from cbm.data import FitInput, make_fit_input
 from cbm.fit import fit, fit_model
 from cbm.io.modelfile import load_model, save_model
-from cbm.models.cbm_residual import ResidualModel, _fit_trend, _kernel, loo_kernel_ridge, rbf_loo, residual_grid
+from cbm.models.cbm_residual import (
+    ResidualModel,
+    _fit_trend,
+    _kernel,
+    _loo_new_pixels,
+    loo_kernel_ridge,
+    rbf_loo,
+    residual_grid,
+)
 from cbm.models.rbf import fit_rbf
 from tests.test_validated import dome, held_lights  # the benches' fit set, and held-out lights
 
@@ -81,6 +89,28 @@ def test_quadratic_forms_equal_the_weighted_squares_across_blocks():
     sse, _ = loo_kernel_ridge(l, r, grid)
     twice, _ = loo_kernel_ridge(l, r, grid, np.full((12, 5000), 2.0), dtype=np.float64)
     np.testing.assert_allclose(2 * sse, twice, rtol=1e-9)
+
+
+def test_an_alternatives_errors_are_copied_only_where_its_residuals_are_the_same():
+    """Where an alternative's residuals are an earlier one's numbers (a CBM without its lobe where it has
+    none), its LOO errors are copied, and computed elsewhere: the errors of the whole computation."""
+    rng = np.random.default_rng(6)
+    l = dome(12).astype(np.float64)
+    first = rng.normal(size=(12, 300, 3)).astype(np.float32)
+    second = first.copy()
+    second[:, 100:180] += rng.normal(size=(12, 80, 3)).astype(np.float32)
+    second[5, 250, 1] += np.float32(1e-3)  # one value off: computed, not copied
+    w = np.ones((12, 300))
+    w[3, 10] = 0.0
+    grid = residual_grid(l, (0.75, 2.0), (1e-3, 0.3))
+    sse1, _ = loo_kernel_ridge(l, first, grid, w)
+    want, solvers = loo_kernel_ridge(l, second, grid, w)
+    got, got_solvers = _loo_new_pixels(l, second, grid, w, [(np.zeros((12, 0, 3), np.float32), sse1[:, :0]),
+                                                            (first, sse1)])
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_array_equal(got[:, :100], sse1[:, :100])
+    assert not np.allclose(got[:, 250], sse1[:, 250], rtol=1e-9)
+    np.testing.assert_array_equal(np.array(got_solvers), np.array(solvers))
 
 
 def test_trend_is_each_pixels_weighted_least_squares_plane():

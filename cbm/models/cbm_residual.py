@@ -768,7 +768,8 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", respons
             continue
         r = target - (pre.pop(name) if name in pre else alternative_values(phys, name, l, response, sp, trend))
         r = np.where((ok & ~nonfinite_pixels(r))[..., None], r, np.float32(0.0)).reshape(n, h * w, c)
-        sse, solvers = loo_kernel_ridge(l, r, grid[:len(grid) - extra], ok.reshape(n, h * w))
+        sse, solvers = _loo_new_pixels(l, r, grid[:len(grid) - extra], ok.reshape(n, h * w),
+                                       list(zip(rs, sses, strict=True)))
         if extra:
             sse = np.concatenate([sse, np.full((1, h * w), UNAVAILABLE)])
         rs.append(r)
@@ -810,6 +811,32 @@ def add_residual(inp: FitInput, phys: FittedModel, *, kind: str = "cbm", respons
               "margin": float(margin)}
     return ResidualModel(kind, phys, l.astype(np.float32), alpha.reshape(h, w, n, c), choice.reshape(h, w),
                          grid, response, sp, params, diag, base=base.reshape(h, w), trend=trend, alternatives=alts)
+
+
+def _loo_new_pixels(l: np.ndarray, r: np.ndarray, grid: list[tuple[float, float]], weight: np.ndarray,
+                    earlier: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """:func:`loo_kernel_ridge` of an alternative's residuals ``r`` (N, P, C), its errors copied from an
+    ``earlier`` alternative's (residuals, errors) at the pixels where the residuals are the same numbers (a
+    CBM without its lobe, where the pixel has none, is the CBM): only the other pixels are computed."""
+    p = r.shape[1]
+    todo = np.ones(p, bool)
+    copied: list[tuple[np.ndarray, np.ndarray]] = []
+    for r0, sse0 in earlier:
+        if r0.shape != r.shape or not todo.any():
+            continue
+        same = todo & (r0 == r).all(axis=(0, 2))
+        if same.any():
+            copied.append((same, sse0))
+            todo &= ~same
+    if not copied:
+        return loo_kernel_ridge(l, r, grid, weight)
+    idx = np.flatnonzero(todo)
+    part, solvers = loo_kernel_ridge(l, r[:, idx], grid, weight[:, idx])
+    sse = np.empty((len(part), p))
+    sse[:, idx] = part
+    for same, sse0 in copied:
+        sse[:, same] = sse0[:len(part), same]
+    return sse, solvers
 
 
 def _rbf_kernel(inp: FitInput, space: str) -> tuple[float, float]:
