@@ -10,7 +10,9 @@ from cbm.data import FitInput, make_fit_input
 from cbm.fit import fit, fit_model
 from cbm.io.modelfile import load_model, save_model
 from cbm.models.cbm_residual import (
+    UNAVAILABLE,
     ResidualModel,
+    _choose,
     _fit_trend,
     _kernel,
     _loo_new_pixels,
@@ -111,6 +113,23 @@ def test_an_alternatives_errors_are_copied_only_where_its_residuals_are_the_same
     np.testing.assert_array_equal(got[:, :100], sse1[:, :100])
     assert not np.allclose(got[:, 250], sse1[:, 250], rtol=1e-9)
     np.testing.assert_array_equal(np.array(got_solvers), np.array(solvers))
+
+
+def test_an_unavailable_option_is_out_of_the_boxes_that_hold_it_and_nowhere_else():
+    """The per-pixel choice's box filter: a pixel that may not take an option (an rbf with an invalid sample)
+    rules it out within the box radius; the rest of its row and column see the box means of their own
+    errors. (The 1e30 in the running sums left round-off as large as the errors along them.)"""
+    rng = np.random.default_rng(7)
+    h, w = 24, 40
+    a = 1.0 + 0.001 * rng.standard_normal(h * w)  # option 0: a little better everywhere ...
+    a[10 * w + 5] = UNAVAILABLE  # ... but at one pixel it may not be taken
+    b = np.full(h * w, 1.01)
+    c = 1.02 + 0.001 * rng.standard_normal(h * w)  # option 2: worse everywhere, and unavailable at one pixel
+    c[3 * w + 30] = UNAVAILABLE
+    pick = _choose(np.stack([a, b, c]), (h, w), 2).reshape(h, w)
+    yy, xx = np.mgrid[:h, :w]
+    near = (np.abs(yy - 10) <= 2) & (np.abs(xx - 5) <= 2)
+    assert (pick[near] == 1).all() and (pick[~near] == 0).all()
 
 
 def test_trend_is_each_pixels_weighted_least_squares_plane():

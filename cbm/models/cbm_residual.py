@@ -574,9 +574,22 @@ def _choose(sse: np.ndarray, hw: tuple[int, int], radius: int) -> np.ndarray:
     """Per pixel, the row of ``sse`` (1 + G, H W) least after a box filter over the neighbourhood."""
     h, w = hw
     if radius > 0:
-        size = 2 * radius + 1
-        sse = np.stack([ndimage.uniform_filter(s.reshape(h, w), size=size, mode="nearest").ravel() for s in sse])
+        sse = np.stack([_box_filter(s, (h, w), 2 * radius + 1) for s in sse])
     return np.argmin(sse, axis=0)
+
+
+def _box_filter(s: np.ndarray, hw: tuple[int, int], size: int) -> np.ndarray:
+    """The ``size`` x ``size`` box mean of one option's errors (H W,): ``UNAVAILABLE`` where the box holds a
+    pixel that may not take the option. Those pixels are left out of the running sums: a 1e30 in them left
+    round-off of the order of the errors themselves in the rest of the row and column (values off by their
+    own size, some negative, which the choice then took)."""
+    bad = s >= UNAVAILABLE
+    if not bad.any() or bad.all():
+        return np.asarray(ndimage.uniform_filter(s.reshape(hw), size=size, mode="nearest").ravel())
+    out = ndimage.uniform_filter(np.where(bad, 0.0, s).reshape(hw), size=size, mode="nearest").ravel()
+    near = ndimage.uniform_filter(bad.reshape(hw).astype(np.float64), size=size, mode="nearest").ravel()
+    out[near > 0.5 / (size * size)] = UNAVAILABLE
+    return np.asarray(out)
 
 
 def fit_residual_cbm(inp: FitInput, *, kind: str = "cbm", physical: str | None = None,
