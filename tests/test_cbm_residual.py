@@ -81,15 +81,16 @@ def test_leave_one_out_is_exact(weights: str):
         np.testing.assert_allclose(solvers[g], np.linalg.inv(_kernel(l, l, eps) + lam * np.eye(20)), atol=1e-8)
 
 
-def test_quadratic_forms_equal_the_weighted_squares_across_blocks():
+@pytest.mark.parametrize(("n", "p"), [(12, 5000), (120, 1300)])  # 120 lights: products of 577 pixels
+def test_quadratic_forms_equal_the_weighted_squares_across_blocks(n: int, p: int):
     """The quadratic forms (pixels whose weights are all 1) give the weighted squares' errors, over more pixels
-    than a block (weights of 2 take the other path: twice the errors)."""
+    than a block or a product (weights of 2 take the other path: twice the errors)."""
     rng = np.random.default_rng(5)
-    l = dome(12).astype(np.float64)
-    r = rng.normal(size=(12, 5000, 3)).astype(np.float32)
+    l = dome(n).astype(np.float64)
+    r = rng.normal(size=(n, p, 3)).astype(np.float32)
     grid = residual_grid(l, (0.75, 2.0), (1e-3, 0.3))
     sse, _ = loo_kernel_ridge(l, r, grid)
-    twice, _ = loo_kernel_ridge(l, r, grid, np.full((12, 5000), 2.0), dtype=np.float64)
+    twice, _ = loo_kernel_ridge(l, r, grid, np.full((n, p), 2.0), dtype=np.float64)
     np.testing.assert_allclose(2 * sse, twice, rtol=1e-9)
 
 

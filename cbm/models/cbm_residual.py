@@ -170,6 +170,9 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
     quad = np.array([f[iu] for f in forms])
     quad[:, iu[0] != iu[1]] *= 2.0
     full = np.ones(p, bool) if weight is None else (w == 1).all(axis=0)
+    # pixels per product: 2048 (their pairs stay in cache: 1.25x 4096 at 30 lights), fewer where many lights
+    # make the pairs large (at most 2^22 float64 values, 32 MB: 200 lights, 208 pixels)
+    step = int(max(64, min(2048, (1 << 22) // len(iu[0]))))
 
     def pooled(e: np.ndarray, wk: np.ndarray) -> np.ndarray:
         # sum over lights and channels of w e^2 in float64, as channel passes (a float32 value's square is
@@ -183,8 +186,8 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
 
     def quadratic(rk: np.ndarray) -> np.ndarray:  # (n, b, c) -> (1 + G, b)
         out = np.empty((len(quad), rk.shape[1]))
-        for q0 in range(0, rk.shape[1], 2048):  # (the pairs of 2048 pixels stay in cache: 1.25x 4096)
-            rc = np.asarray(rk[:, q0:q0 + 2048], np.float64).transpose(2, 0, 1).copy()  # (c, n, b)
+        for q0 in range(0, rk.shape[1], step):
+            rc = np.asarray(rk[:, q0:q0 + step], np.float64).transpose(2, 0, 1).copy()  # (c, n, b)
             pairs = np.empty((len(iu[0]), rc.shape[2]))
             t = 0
             for k in range(n):
@@ -193,7 +196,7 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
                 for ch in range(1, c):
                     dst += rc[ch, k:] * rc[ch, k]
                 t += n - k
-            np.matmul(quad, pairs, out=out[:, q0:q0 + 2048])
+            np.matmul(quad, pairs, out=out[:, q0:q0 + step])
         return np.maximum(out, 0.0, out=out)  # (>= 0: round-off of a form that is positive semi-definite)
 
     def weighted(rk: np.ndarray, wk: np.ndarray) -> np.ndarray:  # (n, b * c), (n, b) -> (1 + G, b)
