@@ -89,4 +89,23 @@ def _compile(numba: Any) -> dict[str, Callable[..., Any]]:
                 for ch in range(c):
                     out[j, q * c + ch] = src[j, ch]
 
-    return {"march": march, "gather_rows_t": gather_rows_t}
+    @njit  # type: ignore[untyped-decorator]
+    def light_pairs(rc, out):  # type: ignore[no-untyped-def]
+        # cbm.models.cbm_residual.loo_kernel_ridge's light pairs: out[t, b] = sum_ch rc[ch, k, b] rc[ch, l, b]
+        # for the pairs k <= l in order, the channels summed first to last (the numpy passes' order: bitwise
+        # the same), each pair written once instead of once per channel and read back
+        n_ch, n, nb = rc.shape
+        t = 0
+        for k in range(n):
+            for l in range(k, n):
+                o = out[t]
+                a0, b0 = rc[0, k], rc[0, l]
+                for q in range(nb):
+                    o[q] = b0[q] * a0[q]
+                for ch in range(1, n_ch):
+                    a, b = rc[ch, k], rc[ch, l]
+                    for q in range(nb):
+                        o[q] += b[q] * a[q]
+                t += 1
+
+    return {"march": march, "gather_rows_t": gather_rows_t, "light_pairs": light_pairs}

@@ -215,3 +215,32 @@ def test_compiled_residual_layout_is_the_numpy_layout(monkeypatch: pytest.Monkey
     cols = block.reshape(n, -1, c)
     for p in np.flatnonzero(has):
         assert np.array_equal(cols[:, where[p]], flat[p])
+
+
+def test_compiled_light_pairs_are_the_numpy_passes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The LOO quadratic forms' light pairs (cbm_residual.light_pairs: per pair k <= l, the products summed over
+    the channels) compiled are the numpy passes' bitwise, and the LOO errors through either are the same."""
+    from cbm import _kernels
+    from cbm.lights import directions, hemisphere
+    from cbm.models import cbm_residual
+
+    monkeypatch.delenv("CBM_NUMBA", raising=False)
+    fast = _kernels.kernels()
+    if fast is None:
+        pytest.skip("numba not installed (the 'fast' extra): only the numpy passes exist")
+    rng = np.random.default_rng(8)
+    rc = rng.normal(size=(3, 11, 300))
+    got, want = np.empty((66, 300)), np.empty((66, 300))
+    fast["light_pairs"](rc, got)
+    cbm_residual.light_pairs(rc, want)
+    assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
+    k, l = np.triu_indices(11)
+    np.testing.assert_allclose(want, (rc[:, k] * rc[:, l]).sum(0), rtol=1e-12)
+    lights = directions(hemisphere(11))
+    r = rng.normal(size=(11, 500, 3)).astype(np.float32)
+    grid = cbm_residual.residual_grid(lights, (0.75, 2.0), (1e-3, 0.3))
+    monkeypatch.setattr(cbm_residual, "PAIRS_KERNEL_VALUES", 0)
+    compiled, _ = cbm_residual.loo_kernel_ridge(lights, r, grid)
+    monkeypatch.setenv("CBM_NUMBA", "0")
+    passes, _ = cbm_residual.loo_kernel_ridge(lights, r, grid)
+    assert np.array_equal(compiled, passes)

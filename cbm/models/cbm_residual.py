@@ -69,6 +69,7 @@ ALTERNATIVE_MARGIN = 0.1
 RESPONSES = ("decoded", "stored", "auto")
 UNAVAILABLE = 1e30  # the pooled LOO error of a choice a pixel may not take (finite: the box filter sums it)
 LOO_BLOCK_PIXELS = 4096  # pixels per block of loo_kernel_ridge's products (see there)
+PAIRS_KERNEL_VALUES = 1 << 23  # light pairs from which loo_kernel_ridge loads the compiled kernel
 RESPONSE_SAMPLE_PIXELS = 16384  # pixels of the strided sample an "auto" response is chosen on
 PREFIX = "phys."
 # the options this module reads; everything else goes to the physical part's fit
@@ -108,6 +109,19 @@ def residual_grid(light_dirs: np.ndarray, eps_factors: tuple[float, ...] = EPS_F
     median nearest-light spacing (chord distance), so the grid follows the light set, not a scene."""
     h0 = _nearest_spacing(np.asarray(light_dirs, np.float64))
     return [(float(k * h0), float(lm)) for k in eps_factors for lm in lambdas]
+
+
+def light_pairs(rc: np.ndarray, out: np.ndarray) -> None:
+    """``out[t, b] = sum_ch rc[ch, k, b] rc[ch, l, b]`` (T, B) for the light pairs ``k <= l`` in order, from
+    (C, N, B) float64 residuals: the channel passes that :func:`cbm._kernels` compiles (the same values)."""
+    n_ch, n, _ = rc.shape
+    t = 0
+    for k in range(n):
+        dst = out[t:t + n - k]
+        np.multiply(rc[0, k:], rc[0, k], out=dst)
+        for ch in range(1, n_ch):
+            dst += rc[ch, k:] * rc[ch, k]
+        t += n - k
 
 
 def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[float, float]],
@@ -184,18 +198,19 @@ def loo_kernel_ridge(light_dirs: np.ndarray, r: np.ndarray, grid: list[tuple[flo
         sq *= wk
         return sq.sum(axis=0)
 
+    # the light pairs compiled where numba is loaded or the work repays its import (cbm._kernels: bitwise
+    # the numpy passes, 2.6x: each pair written once instead of once per channel)
+    fast = _kernels.kernels(load=p * len(iu[0]) >= PAIRS_KERNEL_VALUES)
+
     def quadratic(rk: np.ndarray) -> np.ndarray:  # (n, b, c) -> (1 + G, b)
         out = np.empty((len(quad), rk.shape[1]))
         for q0 in range(0, rk.shape[1], step):
             rc = np.asarray(rk[:, q0:q0 + step], np.float64).transpose(2, 0, 1).copy()  # (c, n, b)
             pairs = np.empty((len(iu[0]), rc.shape[2]))
-            t = 0
-            for k in range(n):
-                dst = pairs[t:t + n - k]
-                np.multiply(rc[0, k:], rc[0, k], out=dst)
-                for ch in range(1, c):
-                    dst += rc[ch, k:] * rc[ch, k]
-                t += n - k
+            if fast is not None:
+                fast["light_pairs"](rc, pairs)
+            else:
+                light_pairs(rc, pairs)
             np.matmul(quad, pairs, out=out[:, q0:q0 + step])
         return np.maximum(out, 0.0, out=out)  # (>= 0: round-off of a form that is positive semi-definite)
 
