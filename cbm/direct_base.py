@@ -129,9 +129,9 @@ def percentile_high(x: np.ndarray, q: float) -> float:
 
 def finite(x: np.ndarray, nan: float = 0.0) -> np.ndarray:
     """``np.nan_to_num(x, nan=nan)``, but ``x`` itself (no copy) when it is all finite already, which one
-    sum tells (any NaN or infinity makes the sum non-finite; an overflowing sum only costs the copy)."""
+    sum tells (:func:`cbm.data.all_finite`: an overflowing sum only costs the copy)."""
     x = np.asarray(x)
-    if x.dtype.kind not in "fc" or np.isfinite(x.sum()):
+    if x.dtype.kind not in "fc" or all_finite(x):
         return x
     return np.nan_to_num(x, nan=nan)
 
@@ -243,13 +243,6 @@ def _solve_sym3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
-def _finite64(a: np.ndarray) -> np.ndarray:
-    """A float64 copy of ``a`` with NaN 0 and infinities the largest finite values (``np.nan_to_num``), the
-    replacement only where something is not finite (one fast check)."""
-    x = np.array(a, np.float64)
-    return x if all_finite(x) else np.nan_to_num(x, copy=False)
-
-
 JOINT_BLOCK = 8192  # pixels per block of joint_lstsq: its float64 copies are (N, 8192, F), not (N, P, F)
 
 
@@ -263,7 +256,7 @@ def joint_lstsq(X: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: np.ndarray) 
     out = np.empty((P, F), np.float32)
     for p0 in range(0, P, JOINT_BLOCK):
         s = slice(p0, min(P, p0 + JOINT_BLOCK))
-        Xs, ws, ys = (_finite64(a[:, s]) for a in (X, w, y))
+        Xs, ws, ys = (finite(np.array(a[:, s], np.float64)) for a in (X, w, y))
         np.clip(ws, 0.0, None, out=ws)
         # the normal equations as batched products per pixel, (F, N) x (N, F): 2x the three-operand einsums
         xt = np.ascontiguousarray(Xs.transpose(1, 0, 2))  # (P, N, F)
